@@ -1,0 +1,35 @@
+# leafpipe: the two commands a new user needs are `make render` and `make test`.
+SHELL := /bin/bash
+PYTHON_BOOT ?= $(shell bash tools/find_python.sh)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.leafpipe-installed
+SHOT ?= scenes/default.yaml
+RENDER_ARGS ?=
+
+.PHONY: setup render test test-fast docs bench clean
+
+setup: $(STAMP)
+	@bash tools/ensure_llvm.sh
+
+$(STAMP): pyproject.toml
+	@test -n "$(PYTHON_BOOT)" || { echo "make setup: Python 3.12 not found (set PYTHON_BOOT=/path/to/python3.12)" >&2; exit 2; }
+	@test -x $(PY) || $(PYTHON_BOOT) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	@touch $(STAMP)
+
+render: setup
+	$(VENV)/bin/leafpipe render $(SHOT) $(RENDER_ARGS)
+
+test: setup
+	$(PY) -m pytest -n 2 -q
+
+docs: setup
+	$(VENV)/bin/leafpipe docs --out docs/config-reference.md
+
+bench: setup
+	$(VENV)/bin/leafpipe bench sim --leaves 1000000 --frames 48 --json
+
+clean:
+	rm -rf $(VENV) build *.egg-info src/*.egg-info
