@@ -1,0 +1,106 @@
+"""Frames as integers plus a rate; the USD tools' frame-spec grammar; ``####`` output paths.
+
+A frame's identity is its integer number. Time in seconds is derived, never the reverse:
+``t = (frame - frame_start + offset) / fps`` with ``fps`` a :class:`fractions.Fraction` (24, 24000/1001)
+and ``offset`` an optional sub-frame offset (motion blur).
+
+Frame specs follow ``usdAppUtils.framesArgs``: comma-separated items, each ``F`` or ``A:B`` or
+``A:BxS`` (inclusive range with stride S), e.g. ``1001:1100x2,1200``.
+"""
+
+from __future__ import annotations
+
+import re
+from fractions import Fraction
+
+from .errors import InputError
+
+_ITEM = re.compile(r"^\s*(-?\d+)\s*(?::\s*(-?\d+)\s*(?:x\s*(\d+)\s*)?)?$")
+_HASHES = re.compile(r"#+")
+
+
+def parse_fps(value) -> Fraction:
+    """Parse a frame rate: an int, a float with an exact decimal, or 'N/D' (e.g. '24000/1001')."""
+    if isinstance(value, Fraction):
+        fps = value
+    elif isinstance(value, bool):
+        raise ValueError("expected a frame rate such as 24 or '24000/1001'")
+    elif isinstance(value, int):
+        fps = Fraction(value)
+    elif isinstance(value, float):
+        fps = Fraction(str(value))
+    elif isinstance(value, str):
+        try:
+            fps = Fraction(value.strip())
+        except (ValueError, ZeroDivisionError):
+            raise ValueError("expected a frame rate such as 24 or '24000/1001'") from None
+    else:
+        raise ValueError("expected a frame rate such as 24 or '24000/1001'")
+    if fps <= 0:
+        raise ValueError("frame rate must be positive")
+    return fps
+
+
+def parse_frame_spec(spec: str, *, lo: int | None = None, hi: int | None = None) -> list[int]:
+    """Parse ``1001:1100x2,1200`` into a sorted list of unique frames.
+
+    Raises InputError naming the bad item, or a frame outside ``[lo, hi]`` when they are given.
+    """
+    frames: set[int] = set()
+    if not spec or not spec.strip():
+        raise InputError("--frames: empty frame spec (expected e.g. 1001:1100x2,1200)")
+    for item in spec.split(","):
+        m = _ITEM.match(item)
+        if not m:
+            raise InputError(f"--frames: bad frame spec item {item.strip()!r} "
+                             "(expected F, A:B or A:BxS, e.g. 1001:1100x2,1200)")
+        a = int(m.group(1))
+        b = int(m.group(2)) if m.group(2) is not None else a
+        step = int(m.group(3)) if m.group(3) is not None else 1
+        if step < 1:
+            raise InputError(f"--frames: stride must be >= 1 in {item.strip()!r}")
+        if b < a:
+            raise InputError(f"--frames: range {item.strip()!r} ends before it starts")
+        frames.update(range(a, b + 1, step))
+    out = sorted(frames)
+    if lo is not None and hi is not None:
+        bad = [f for f in out if f < lo or f > hi]
+        if bad:
+            raise InputError(f"--frames: frame {bad[0]} is outside the shot's range {lo}:{hi}")
+    return out
+
+
+def format_frame_spec(frames: list[int]) -> str:
+    """Inverse of :func:`parse_frame_spec` for contiguous runs (``1001:1010,1020``)."""
+    frames = sorted(set(frames))
+    items, i = [], 0
+    while i < len(frames):
+        j = i
+        while j + 1 < len(frames) and frames[j + 1] == frames[j] + 1:
+            j += 1
+        items.append(str(frames[i]) if i == j else f"{frames[i]}:{frames[j]}")
+        i = j + 1
+    return ",".join(items)
+
+
+def chunks(frames: list[int], size: int) -> list[list[int]]:
+    """Split frames into consecutive chunks of at most ``size`` frames."""
+    if size < 1:
+        raise InputError(f"--chunk-size: must be >= 1 (got {size})")
+    return [frames[i:i + size] for i in range(0, len(frames), size)]
+
+
+def frame_path(template: str, frame: int) -> str:
+    """Replace the last run of ``#`` in ``template`` by the zero-padded frame number."""
+    runs = list(_HASHES.finditer(template))
+    if not runs:
+        raise InputError(f"output path {template!r} has no #### frame placeholder")
+    m = runs[-1]
+    width = len(m.group(0))
+    num = f"{frame:0{width}d}" if frame >= 0 else f"-{-frame:0{width}d}"
+    return template[:m.start()] + num + template[m.end():]
+
+
+def frame_time(frame: int, frame_start: int, fps: Fraction, offset: float = 0.0) -> float:
+    """Seconds since the shot start of ``frame`` (+ sub-frame ``offset`` in frames)."""
+    return float(Fraction(frame - frame_start) / fps) + float(offset) / float(fps)

@@ -1,0 +1,125 @@
+"""Shot config: strict schema, located one-line errors, overrides, docs drift, example scenes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import MINIMAL_SHOT, ROOT, SCENES
+from leafpipe.cli import main
+from leafpipe.config import load_shot
+from leafpipe.errors import ConfigError
+
+
+def run_cli(args, capsys):
+    rc = main(args)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_minimal_shot_defaults(shot_file):
+    loaded = load_shot(shot_file(MINIMAL_SHOT))
+    shot = loaded.shot
+    assert shot.leaves.count == 50
+    assert shot.frames.count == 4
+    assert shot.render.motion_blur.shutter_deg == 180.0
+    assert shot.wind.base_speed_mps == 0.5  # the paper's constant of Eq. (6)
+
+
+def test_rational_fps(shot_file):
+    text = MINIMAL_SHOT.replace("fps: 24", "fps: '24000/1001'")
+    from fractions import Fraction
+
+    assert load_shot(shot_file(text)).shot.frames.rate == Fraction(24000, 1001)
+
+
+@pytest.mark.parametrize("edit, line, key, fragment", [
+    (("count: 50", "count: -5"), 6, "leaves.count", "(got -5, expected a value > 0)"),
+    (("count: 50", "count: lots"), 6, "leaves.count", "(got 'lots', expected an integer)"),
+    (("count: 50", "count: 50\n  colour: red"), 7, "leaves.colour", "unknown key (got 'red', expected one of: "),
+    (("seed: 3", "seed: 3\nseed: 4"), 4, "seed", "duplicate key 'seed'"),
+    (("fps: 24", "fps: fast"), 4, "frames.fps", "expected a frame rate"),
+    (("end: 4", "end: 0"), 4, "frames", "frames.end (0) is before frames.start (1)"),
+    (("radii: [1, 0.5, 1]", "radii: [1, 0.5]"), 8, "emitters[0].radii",
+     "too few items (got [1, 0.5], expected at least 3 items)"),
+    (("version: 1", "version: 2"), 1, "version", "unsupported schema version (got 2, expected 1)"),
+])
+def test_located_errors(shot_file, capsys, edit, line, key, fragment):
+    path = shot_file(MINIMAL_SHOT.replace(*edit))
+    rc, out, err = run_cli(["validate", str(path)], capsys)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err                      # one line, no traceback
+    assert lines[0].startswith(f"leafpipe: {path}:{line}: {key}: "), lines[0]
+    assert fragment in lines[0]
+    assert out == ""
+
+
+def test_yaml_tags_rejected(shot_file, capsys):
+    path = shot_file(MINIMAL_SHOT.replace("name: tiny", "name: !!python/object:os.system 'echo x'"))
+    rc, _, err = run_cli(["validate", str(path)], capsys)
+    assert rc == 2 and ":2: name:" in err and "Traceback" not in err
+
+
+def test_syntax_error_located(shot_file, capsys):
+    path = shot_file(MINIMAL_SHOT.replace("leaves:\n", "leaves: [\n"))
+    rc, _, err = run_cli(["validate", str(path)], capsys)
+    assert rc == 2 and f"{path}:" in err and "YAML syntax error" in err
+
+
+def test_missing_file(capsys, tmp_path):
+    rc, _, err = run_cli(["validate", str(tmp_path / "nope.yaml")], capsys)
+    assert rc == 2 and "nope.yaml: shot file not found" in err
+
+
+def test_override_and_override_errors(shot_file, capsys):
+    path = shot_file(MINIMAL_SHOT)
+    loaded = load_shot(path, ["leaves.count=7", "emitters.0.weight=2.5", "wind.direction=[0, 0, 1]"])
+    assert loaded.shot.leaves.count == 7
+    assert loaded.shot.emitters[0].weight == 2.5
+    assert loaded.shot.wind.direction == (0.0, 0.0, 1.0)
+    rc, _, err = run_cli(["validate", str(path), "-D", "leaves.count=zero"], capsys)
+    assert rc == 2
+    assert err.strip() == (f"leafpipe: {path} (-D leaves.count=zero): leaves.count: Input should be a valid "
+                           "integer, unable to parse string as an integer (got 'zero', expected an integer)")
+    rc, _, err = run_cli(["validate", str(path), "--leaves", "0"], capsys)
+    assert rc == 2 and "--leaves: must be > 0" in err
+
+
+def test_memory_estimate_refuses_impossible_count(shot_file, capsys):
+    path = shot_file(MINIMAL_SHOT.replace("count: 50", "count: 2000000000"))
+    rc, _, err = run_cli(["validate", str(path)], capsys)
+    assert rc == 2
+    assert f"{path}:6: leaves.count: leaf count needs about" in err and "GiB" in err
+
+
+def test_config_hash_tracks_content(shot_file):
+    a = load_shot(shot_file(MINIMAL_SHOT, "a.yaml")).config_hash()
+    b = load_shot(shot_file(MINIMAL_SHOT.replace("seed: 3", "seed: 4"), "b.yaml")).config_hash()
+    c = load_shot(shot_file("# comment only changes\n" + MINIMAL_SHOT, "c.yaml")).config_hash()
+    assert a != b and a == c
+
+
+@pytest.mark.parametrize("scene", sorted(p.name for p in SCENES.glob("*.yaml")))
+def test_example_scenes_validate(scene, capsys):
+    rc, out, err = run_cli(["validate", str(SCENES / scene)], capsys)
+    assert rc == 0, err
+    assert ": ok (shot " in out
+
+
+def test_docs_reference_is_current():
+    from leafpipe.docs import generate
+
+    committed = (ROOT / "docs" / "config-reference.md").read_text()
+    assert committed == generate(), "docs/config-reference.md drifted: run `make docs`"
+    for key in ("leaves.count", "wind.strength", "emitters[].release.profile", "features.initial_label_probs"):
+        assert f"| `{key}` |" in committed
+
+
+def test_console_script_help():
+    out = subprocess.run([sys.executable, "-m", "leafpipe", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "validate" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "leafpipe", "validate", "--bogus", "x"], capture_output=True, text=True)
+    assert out.returncode == 2 and "unrecognized arguments: --bogus" in out.stderr

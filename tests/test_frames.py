@@ -1,0 +1,37 @@
+"""Frame specs, rational rates and #### paths."""
+
+from fractions import Fraction
+
+import pytest
+
+from leafpipe.errors import InputError
+from leafpipe.frames import chunks, format_frame_spec, frame_path, frame_time, parse_fps, parse_frame_spec
+
+
+def test_spec_grammar():
+    assert parse_frame_spec("1001:1010x3,1020") == [1001, 1004, 1007, 1010, 1020]
+    assert parse_frame_spec("5,3,3:4") == [3, 4, 5]
+    assert format_frame_spec([1, 2, 3, 7, 9, 10]) == "1:3,7,9:10"
+
+
+@pytest.mark.parametrize("bad", ["", "a", "1:2:3", "5:1", "1:4x0"])
+def test_bad_specs(bad):
+    with pytest.raises(InputError, match="--frames"):
+        parse_frame_spec(bad)
+
+
+def test_out_of_range():
+    with pytest.raises(InputError, match="frame 1200 is outside the shot's range 1001:1100"):
+        parse_frame_spec("1099:1100,1200", lo=1001, hi=1100)
+
+
+def test_paths_and_time():
+    assert frame_path("r/garden.####.exr", 1001) == "r/garden.1001.exr"
+    assert frame_path("x##.y.#####.exr", 7) == "x##.y.00007.exr"
+    with pytest.raises(InputError):
+        frame_path("nohash.exr", 1)
+    fps = parse_fps("24000/1001")
+    assert fps == Fraction(24000, 1001)
+    assert frame_time(1025, 1001, fps) == float(Fraction(24 * 1001, 24000))
+    assert frame_time(1001, 1001, Fraction(24), 0.5) == pytest.approx(1 / 48)
+    assert [len(c) for c in chunks(list(range(10)), 4)] == [4, 4, 2]
