@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError
 from .features import FeatureSettings
@@ -35,7 +35,16 @@ SCHEMA_VERSION = 1
 
 Vec3 = tuple[float, float, float]
 PosFloat = Annotated[float, Field(gt=0)]
-Colour = str | tuple[float, float, float]
+
+
+def _check_colour(value):
+    from .colour_utils import parse_colour
+
+    parse_colour(value)
+    return value
+
+
+Colour = Annotated[str | tuple[float, float, float], AfterValidator(_check_colour)]
 
 
 # ----------------------------------------------------------------------------- sections
@@ -70,8 +79,8 @@ class FrameRange(StrictModel):
 class Distribution(StrictModel):
     """A positive quantity drawn per leaf: uniform in [min, max]."""
 
-    min: float = Field(description="Smallest value.")
-    max: float = Field(description="Largest value.")
+    min: float = Field(ge=0, description="Smallest value.")
+    max: float = Field(ge=0, description="Largest value.")
 
     @model_validator(mode="after")
     def _order(self):

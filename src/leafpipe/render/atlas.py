@@ -1,0 +1,237 @@
+"""Procedural leaf textures: opacity silhouettes and a vein/mottle detail map, per species.
+
+Everything is generated here from closed-form shapes (no image files), deterministically.
+
+UV convention (the one Mitsuba's ``bitmap`` texture uses): array row ``i`` holds ``v = (i + 0.5) /
+size`` and column ``j`` holds ``u = (j + 0.5) / size``; the petiole (stem) starts at ``v = 0`` and
+the blade tip points to ``v = 1``; the midrib lies on ``u = 0.5``. (Row 0 is the *first* row of the
+array, i.e. the top of an image viewer; flip rows to look at a leaf upright.)
+
+Shapes are defined by a point-in-leaf test on a fine grid and box-filtered (``_SS`` x ``_SS``
+supersampling per texel), which anti-aliases the edge. The detail map is a greyscale multiplier in
+[0.6, 1] for the per-leaf tint: a low-frequency mottle, a midrib, lateral (pinnate) or radiating
+(palmate) veins, and a slightly darker margin. It is defined over the whole cell, not only inside
+the silhouette, so bilinear/mip filtering at the edge never pulls in a foreign value.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SPECIES = ("maple", "oak", "birch")
+_SS = 4                 # supersamples per texel axis for the opacity box filter
+_STEM_HALF_WIDTH = 0.011
+_DETAIL_MIN, _DETAIL_MAX = 0.6, 1.0
+
+
+def _grid(size: int, ss: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) sample positions, shape (size*ss, size*ss); row index follows v."""
+    n = size * ss
+    t = (np.arange(n, dtype=np.float64) + 0.5) / n
+    v, u = np.meshgrid(t, t, indexing="ij")
+    return u, v
+
+
+def _box_down(mask: np.ndarray, ss: int) -> np.ndarray:
+    n = mask.shape[0] // ss
+    return mask.reshape(n, ss, n, ss).mean(axis=(1, 3))
+
+
+def _index(species: str) -> int:
+    try:
+        return SPECIES.index(species)
+    except ValueError:
+        raise ValueError(f"unknown leaf species {species!r} (expected one of: "
+                         f"{', '.join(SPECIES)})") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Silhouettes: inside(u, v) -> bool, plus where the blade starts (for the stem).
+# ---------------------------------------------------------------------------------------------
+
+# Blade spans v in [_V_BASE, _V_TIP] for the pinnate species; the petiole runs from v=0 to it.
+_PINNATE = {"oak": (0.16, 0.97), "birch": (0.20, 0.96)}
+# Maple: palmate, lobes radiate from this point.
+_MAPLE_CENTRE = (0.5, 0.30)
+# Maple lobes: (angle from +v in degrees, length, half-width in degrees).
+_MAPLE_LOBES = ((0.0, 0.66, 22.0), (52.0, 0.58, 21.0), (-52.0, 0.58, 21.0),
+                (108.0, 0.36, 20.0), (-108.0, 0.36, 20.0))
+
+
+def _stem(u: np.ndarray, v: np.ndarray, v_end: float) -> np.ndarray:
+    # A slightly curved petiole from (0.5, 0) to (0.5, v_end), thinning towards the blade.
+    t = np.clip(v / v_end, 0.0, 1.0)
+    centre = 0.5 + 0.012 * np.sin(np.pi * t)
+    half = _STEM_HALF_WIDTH * (1.15 - 0.35 * t)
+    return (v >= 0.004) & (v <= v_end + 0.02) & (np.abs(u - centre) <= half)
+
+
+def _pinnate_width(species: str, t: np.ndarray) -> np.ndarray:
+    """Half-width of the blade at relative position t in [0, 1] along the midrib (0 = base)."""
+    tt = np.clip(t, 0.0, 1.0)
+    if species == "birch":
+        # Ovate: widest at ~40 % of the length, acuminate tip, rounded-cuneate base.
+        env = 0.36 * (tt ** 0.55) * ((1.0 - tt) ** 0.95) / (0.37 ** 0.55 * 0.63 ** 0.95)
+        # Doubly serrate margin: big teeth every 1/11 of the length, small ones between.
+        saw = lambda x: x - np.floor(x)  # noqa: E731
+        teeth = 0.05 * saw(tt * 11.0) + 0.022 * saw(tt * 33.0)
+        return env * (1.0 - teeth * np.clip(tt * 6.0, 0.0, 1.0))
+    # Oak: oblong-obovate envelope with 5 rounded lobes a side, deep rounded sinuses.
+    env = 0.40 * (tt ** 0.8) * ((1.0 - tt) ** 0.5) / (0.62 ** 0.8 * 0.38 ** 0.5)
+    phase = tt * 5.0 + 0.35
+    lobe = np.abs(np.sin(np.pi * phase))
+    lobe = lobe ** 0.6  # fuller, rounder lobes
+    return env * (0.42 + 0.58 * lobe)
+
+
+def _inside(species: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    if species == "maple":
+        cu, cv = _MAPLE_CENTRE
+        x, y = u - cu, v - cv
+        r = np.hypot(x, y)
+        theta = np.degrees(np.arctan2(x, y))        # 0 along +v, positive towards +u
+        reach = np.full_like(r, 0.07)                # small central disc joins the lobes
+        for ang, length, half in _MAPLE_LOBES:
+            d = np.abs((theta - ang + 180.0) % 360.0 - 180.0) / half
+            # Pointed lobe: full length on its axis, falling off to 0 at |d| = 1.
+            prof = np.clip(1.0 - d, 0.0, 1.0) ** 0.75
+            # Marginal teeth along the lobe.
+            teeth = 1.0 - 0.07 * np.abs(np.sin(np.pi * d * 3.0))
+            reach = np.maximum(reach, length * prof * teeth)
+        blade = r <= reach
+        return blade | _stem(u, v, cv)
+    v0, v1 = _PINNATE[species]
+    t = (v - v0) / (v1 - v0)
+    blade = (t >= 0.0) & (t <= 1.0) & (np.abs(u - 0.5) <= _pinnate_width(species, t))
+    return blade | _stem(u, v, v0)
+
+
+def leaf_opacity(species: str, size: int = 256) -> np.ndarray:
+    """Anti-aliased silhouette of one leaf, petiole included.
+
+    Args:
+        species: one of :data:`SPECIES`.
+        size: texels per side.
+
+    Returns:
+        float32 (size, size) in [0, 1]; rows follow v (stem at row 0), columns follow u.
+    """
+    _index(species)
+    if int(size) < 8:
+        raise ValueError(f"atlas size must be >= 8 texels, got {size}")
+    u, v = _grid(int(size), _SS)
+    return _box_down(_inside(species, u, v).astype(np.float32), _SS).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Detail (albedo multiplier)
+# ---------------------------------------------------------------------------------------------
+
+def _line(dist: np.ndarray, half_width: float) -> np.ndarray:
+    """Soft vein profile: 1 on the vein, falling to 0 a few half-widths away."""
+    return np.exp(-0.5 * (dist / half_width) ** 2)
+
+
+def _mottle(u: np.ndarray, v: np.ndarray, k: int) -> np.ndarray:
+    # A fixed sum of incommensurate sinusoids: smooth, deterministic, in [-1, 1].
+    f = ((3.1, 2.3, 0.7), (5.7, -4.1, 1.9), (-8.3, 7.7, 4.2), (13.1, 11.3, 2.6))
+    m = sum(np.sin(2 * np.pi * (a * u + b * v) + c + k) for a, b, c in f)
+    return m / len(f)
+
+
+def leaf_albedo_variation(species: str, size: int = 256) -> np.ndarray:
+    """Greyscale vein/mottle multiplier for the per-leaf tint.
+
+    Args:
+        species: one of :data:`SPECIES`.
+        size: texels per side.
+
+    Returns:
+        float32 (size, size) in [0.6, 1], same UV layout as :func:`leaf_opacity`.
+    """
+    k = _index(species)
+    u, v = _grid(int(size))
+    x = u - 0.5
+    veins = np.zeros_like(u)
+    if species == "maple":
+        cu, cv = _MAPLE_CENTRE
+        y = v - cv
+        r = np.hypot(x, y)
+        theta = np.arctan2(x, y)
+        for ang, length, _ in _MAPLE_LOBES:
+            a = np.radians(ang)
+            along = r * np.cos(theta - a)
+            perp = np.abs(r * np.sin(theta - a))
+            on = (along > 0) & (along < length)
+            w = 0.006 * (1.0 - 0.6 * np.clip(along / length, 0, 1))
+            veins = np.maximum(veins, np.where(on, _line(perp, w), 0.0))
+            # Secondary veins leaving each primary at 45 degrees, both sides.
+            s = 0.055
+            for side in (-1.0, 1.0):
+                q = (along - side * perp * 1.0)  # lines at 45 deg from the primary
+                dist = np.abs(((q + s / 2) % s) - s / 2) / np.sqrt(2.0)
+                sec = (along > 0.03) & (perp < 0.45 * length * (1.0 - along / (length + 1e-9)))
+                sec &= (side * np.sign(r * np.sin(theta - a)) >= 0)
+                veins = np.maximum(veins, 0.55 * np.where(sec & on, _line(dist, 0.0035), 0.0))
+        stem = _line(np.abs(x), 0.007) * (v < cv)
+        veins = np.maximum(veins, stem)
+    else:
+        v0, v1 = _PINNATE[species]
+        t = (v - v0) / (v1 - v0)
+        midrib = _line(np.abs(x), 0.007 * (1.0 - 0.6 * np.clip(t, 0, 1)))
+        # Lateral veins: straight, parallel, climbing at ~40-50 degrees from the midrib.
+        spacing = 0.072 if species == "birch" else 0.095
+        slope = 1.0 if species == "birch" else 0.8
+        q = v - slope * np.abs(x)
+        dist = np.abs(((q + spacing / 2) % spacing) - spacing / 2) / np.hypot(1.0, slope)
+        lateral = _line(dist, 0.0035) * (t > 0.03) * (t < 0.95)
+        veins = np.maximum(midrib, 0.6 * lateral)
+    edge = 0.0
+    if True:
+        # Darker margin: a gentle fall-off with distance from the leaf's centre line / centre.
+        if species == "maple":
+            rr = np.hypot(x, v - _MAPLE_CENTRE[1]) / 0.6
+        else:
+            v0, v1 = _PINNATE[species]
+            rr = np.abs(x) / 0.4
+        edge = np.clip(rr, 0.0, 1.0) ** 2
+    base = 0.85 + 0.05 * _mottle(u, v, k) - 0.12 * edge
+    detail = base + (1.0 - base) * veins
+    return np.clip(detail, _DETAIL_MIN, _DETAIL_MAX).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Atlas
+# ---------------------------------------------------------------------------------------------
+
+def species_uv_rect(index: int) -> tuple[float, float]:
+    """The u range ``(u0, u1)`` of species ``index`` (0, 1, 2 in :data:`SPECIES` order) in the atlas.
+
+    A leaf's atlas coordinate is ``(u0 + u * (u1 - u0), v)``; v spans the whole atlas.
+    """
+    if not 0 <= int(index) < len(SPECIES):
+        raise ValueError(f"species index must be in [0, {len(SPECIES)}), got {index}")
+    n = len(SPECIES)
+    return int(index) / n, (int(index) + 1) / n
+
+
+def build_atlas(size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """The three species side by side (in :data:`SPECIES` order).
+
+    Returns:
+        ``(opacity, detail)``, each float32 (size, size * 3).
+    """
+    opacity = np.concatenate([leaf_opacity(s, size) for s in SPECIES], axis=1)
+    detail = np.concatenate([leaf_albedo_variation(s, size) for s in SPECIES], axis=1)
+    return opacity, detail
+
+
+def atlas_images(size: int = 256) -> dict[str, np.ndarray]:
+    """Atlas arrays ready for ``mi.Bitmap``: ``{"opacity": ..., "detail": ...}``.
+
+    Each is a C-contiguous float32 (size, size * 3, 1) single-channel image in Mitsuba's row order
+    (row 0 = v = 0), to be loaded with ``raw=True`` (the values are linear data, not sRGB).
+    """
+    opacity, detail = build_atlas(size)
+    return {"opacity": np.ascontiguousarray(opacity[..., None]),
+            "detail": np.ascontiguousarray(detail[..., None])}
