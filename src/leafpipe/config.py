@@ -195,6 +195,20 @@ class Camera(StrictModel):
     keyframes: list[CameraKey] = Field(default_factory=list,
                                        description="Optional animation; overrides position/target when given.")
 
+    @model_validator(mode="after")
+    def _pose(self):
+        import numpy as np
+
+        for pos, tgt in [(self.position, self.target)] + [(k.position, k.target) for k in self.keyframes]:
+            d = np.subtract(tgt, pos)
+            if np.linalg.norm(d) < 1e-9:
+                raise ValueError(f"camera position {list(pos)} equals its target")
+            if np.linalg.norm(np.cross(d, self.up)) < 1e-9 * np.linalg.norm(d):
+                raise ValueError("camera up vector is parallel to the view direction")
+        if self.far_clip_m <= self.near_clip_m:
+            raise ValueError("camera.far_clip_m must be beyond near_clip_m")
+        return self
+
 
 class Lighting(StrictModel):
     """Sun and sky (Mitsuba `sunsky`, rotated for Y up) or an HDR environment map."""

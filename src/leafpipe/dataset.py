@@ -431,8 +431,16 @@ def angular_drive(spec: RecordSpec, t_s: np.ndarray) -> tuple[np.ndarray, np.nda
     """Drive of Eq. (3) for a record: ``(V, α)`` at times ``t_s`` (see the module docstring)."""
     t = np.asarray(t_s, dtype=np.float64)
     vel = record_velocity(spec, t)
-    speed = np.hypot(vel[:, 0], vel[:, 1])
-    alpha = np.arctan2(vel[:, 1], vel[:, 0]) - spec.tumble_rad_s * t
+    if spec.label in ("TH", "PS"):
+        # Plane of the velocity and the vertical: V = |v|, flow angle below the horizontal.
+        horizontal = np.hypot(vel[:, 0], vel[:, 2])
+        speed = np.hypot(horizontal, vel[:, 1])
+        flow = np.arctan2(vel[:, 1], horizontal)
+    else:
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        flow = np.arctan2(vel[:, 1], vel[:, 0])
+    # alpha + theta = 0 (stable) is broadside to the relative flow; PT adds its tumbling drift.
+    alpha = flow + 0.5 * np.pi - spec.tumble_rad_s * t
     return speed, alpha
 
 
@@ -450,6 +458,8 @@ def _angular_records(specs: list[RecordSpec], p: DatasetParams) -> np.ndarray:
     _, w = integrate_angular(speed, alpha, dt, -alpha[0], w0, k_a=p.k_a_per_s,
                              torque_coef=p.torque_coef)
     window = w[p.warmup_records * s * sub::sub].T          # (R, S+1): t = 0 .. T
+    global _LAST_SEAM
+    _LAST_SEAM = window[:, 0] - window[:, -1]
     ramp = np.arange(s + 1) / s
     window = window + (window[:, :1] - window[:, -1:]) * ramp[None, :]
     return window[:, :s]

@@ -53,9 +53,11 @@ def _index(species: str) -> int:
 _PINNATE = {"oak": (0.16, 0.97), "birch": (0.20, 0.96)}
 # Maple: palmate, lobes radiate from this point.
 _MAPLE_CENTRE = (0.5, 0.30)
-# Maple lobes: (angle from +v in degrees, length, half-width in degrees).
-_MAPLE_LOBES = ((0.0, 0.66, 22.0), (52.0, 0.58, 21.0), (-52.0, 0.58, 21.0),
-                (108.0, 0.36, 20.0), (-108.0, 0.36, 20.0))
+# Maple lobes: (angle from +v in degrees, length, half-width in degrees). The lower pair points
+# down and out; the sinus between the lower lobes holds the petiole.
+_MAPLE_LOBES = ((0.0, 0.66, 32.0), (57.0, 0.56, 31.0), (-57.0, 0.56, 31.0),
+                (120.0, 0.35, 27.0), (-120.0, 0.35, 27.0))
+_MAPLE_BODY = 0.18      # radius of the central disc: sets how deep the sinuses cut
 
 
 def _stem(u: np.ndarray, v: np.ndarray, v_end: float) -> np.ndarray:
@@ -66,22 +68,26 @@ def _stem(u: np.ndarray, v: np.ndarray, v_end: float) -> np.ndarray:
     return (v >= 0.004) & (v <= v_end + 0.02) & (np.abs(u - centre) <= half)
 
 
-def _pinnate_width(species: str, t: np.ndarray) -> np.ndarray:
-    """Half-width of the blade at relative position t in [0, 1] along the midrib (0 = base)."""
+def _pinnate_width(species: str, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Half-width of the blade at relative position t in [0, 1] along the midrib (0 = base).
+
+    ``x`` (distance from the midrib) only tilts the oak's lobes towards the tip; the point is
+    inside the blade when ``x <= width``.
+    """
     tt = np.clip(t, 0.0, 1.0)
     if species == "birch":
-        # Ovate: widest at ~40 % of the length, acuminate tip, rounded-cuneate base.
-        env = 0.36 * (tt ** 0.55) * ((1.0 - tt) ** 0.95) / (0.37 ** 0.55 * 0.63 ** 0.95)
-        # Doubly serrate margin: big teeth every 1/11 of the length, small ones between.
-        saw = lambda x: x - np.floor(x)  # noqa: E731
-        teeth = 0.05 * saw(tt * 11.0) + 0.022 * saw(tt * 33.0)
-        return env * (1.0 - teeth * np.clip(tt * 6.0, 0.0, 1.0))
-    # Oak: oblong-obovate envelope with 5 rounded lobes a side, deep rounded sinuses.
-    env = 0.40 * (tt ** 0.8) * ((1.0 - tt) ** 0.5) / (0.62 ** 0.8 * 0.38 ** 0.5)
-    phase = tt * 5.0 + 0.35
-    lobe = np.abs(np.sin(np.pi * phase))
-    lobe = lobe ** 0.6  # fuller, rounder lobes
-    return env * (0.42 + 0.58 * lobe)
+        # Ovate, widest at ~35 % of the length, tapering to an acuminate tip; rounded base.
+        env = 0.37 * (tt ** 0.45) * ((1.0 - tt) ** 1.1) / (0.29 ** 0.45 * 0.71 ** 1.1)
+        # Doubly serrate margin, teeth pointing towards the tip: each tooth rises slowly from
+        # below and drops steeply above its point.
+        frac = lambda x: x - np.floor(x)  # noqa: E731
+        teeth = 0.045 * (1.0 - frac(tt * 12.0)) + 0.018 * (1.0 - frac(tt * 36.0))
+        return env * (1.0 - teeth * np.clip(tt * 8.0, 0.0, 1.0))
+    # Oak: obovate envelope, 5 broad rounded lobes a side with narrow deep sinuses.
+    env = 0.36 * (tt ** 0.7) * ((1.0 - tt) ** 0.35) / (0.667 ** 0.7 * 0.333 ** 0.35)
+    lobe = np.abs(np.sin(np.pi * ((tt - 0.45 * x) * 4.4 + 0.15)))
+    lobe = 1.0 - (1.0 - lobe) ** 2.5    # rounded lobes, narrow sinuses
+    return env * (0.30 + 0.70 * lobe)
 
 
 def _inside(species: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -90,19 +96,23 @@ def _inside(species: str, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         x, y = u - cu, v - cv
         r = np.hypot(x, y)
         theta = np.degrees(np.arctan2(x, y))        # 0 along +v, positive towards +u
-        reach = np.full_like(r, 0.07)                # small central disc joins the lobes
+        reach = np.full_like(r, _MAPLE_BODY)
         for ang, length, half in _MAPLE_LOBES:
-            d = np.abs((theta - ang + 180.0) % 360.0 - 180.0) / half
-            # Pointed lobe: full length on its axis, falling off to 0 at |d| = 1.
-            prof = np.clip(1.0 - d, 0.0, 1.0) ** 0.75
-            # Marginal teeth along the lobe.
-            teeth = 1.0 - 0.07 * np.abs(np.sin(np.pi * d * 3.0))
-            reach = np.maximum(reach, length * prof * teeth)
+            # Each lobe: a broad pointed blade on its axis plus two coarse side teeth, all
+            # "spikes" of angular profile (1 - |d|)^p (pointed tips, rounded sinuses between).
+            for off, frac_len, frac_half, power in ((0.0, 1.0, 1.0, 0.75),
+                                                    (0.55, 0.72, 0.28, 1.0),
+                                                    (-0.55, 0.72, 0.28, 1.0)):
+                centre = ang + off * half
+                d = np.abs((theta - centre + 180.0) % 360.0 - 180.0) / (half * frac_half)
+                prof = np.clip(1.0 - d, 0.0, 1.0) ** power
+                reach = np.maximum(reach, length * frac_len * prof)
         blade = r <= reach
         return blade | _stem(u, v, cv)
     v0, v1 = _PINNATE[species]
+    x = np.abs(u - 0.5)
     t = (v - v0) / (v1 - v0)
-    blade = (t >= 0.0) & (t <= 1.0) & (np.abs(u - 0.5) <= _pinnate_width(species, t))
+    blade = (t >= 0.0) & (t <= 1.0) & (x <= _pinnate_width(species, t, x))
     return blade | _stem(u, v, v0)
 
 
@@ -158,8 +168,9 @@ def leaf_albedo_variation(species: str, size: int = 256) -> np.ndarray:
         y = v - cv
         r = np.hypot(x, y)
         theta = np.arctan2(x, y)
-        for ang, length, _ in _MAPLE_LOBES:
+        for ang, length, half in _MAPLE_LOBES:
             a = np.radians(ang)
+            sector = np.abs((np.degrees(theta) - ang + 180.0) % 360.0 - 180.0) < half
             along = r * np.cos(theta - a)
             perp = np.abs(r * np.sin(theta - a))
             on = (along > 0) & (along < length)
@@ -172,7 +183,7 @@ def leaf_albedo_variation(species: str, size: int = 256) -> np.ndarray:
                 dist = np.abs(((q + s / 2) % s) - s / 2) / np.sqrt(2.0)
                 sec = (along > 0.03) & (perp < 0.45 * length * (1.0 - along / (length + 1e-9)))
                 sec &= (side * np.sign(r * np.sin(theta - a)) >= 0)
-                veins = np.maximum(veins, 0.55 * np.where(sec & on, _line(dist, 0.0035), 0.0))
+                veins = np.maximum(veins, 0.5 * np.where(sec & on & sector, _line(dist, 0.003), 0.0))
         stem = _line(np.abs(x), 0.007) * (v < cv)
         veins = np.maximum(veins, stem)
     else:
