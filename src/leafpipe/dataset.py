@@ -31,22 +31,29 @@ How each primitive is made
 Angular velocity, Eq. (3)
 -------------------------
 ``dw/dt = -k_a w - (3πρV²/l) cos(α+θ) sin(α+θ)``, ``dθ/dt = w``, integrated with classical RK4 at
-``dt = 1/(rate_hz * ode_substeps)`` (1/480 s by default; physics-notes: RK4 at 1/240 s is within
-1e-3 rad of a fine solution for ``ω₀ = V sqrt(3πρ/l) <= 60`` rad/s, and ω₀ here stays below
-~70 rad/s). Choices (the paper does not give values):
+``dt = 1/(rate_hz * ode_substeps)`` (1/960 s by default; physics-notes: RK4 at 1/240 s is within
+1e-3 rad of a fine solution for ``ω₀ = V sqrt(3πρ/l) <= 60`` rad/s, i.e. ``ω₀ dt <= 0.25``; here
+``ω₀ <= 175`` rad/s, ``ω₀ dt <= 0.18``). Choices (the paper does not give values):
 
 * ``V = sqrt(v_x² + v_y²)``, the speed in the x-y plane of the primitive's own velocity, as the
-  paper defines it (for TH/PS this is the projection onto x-y).
-* ``α`` is the flow angle of that velocity, ``atan2(v_y, v_x)``, as in Tanabe & Kaneko 1994 where
-  the torque turns the plate towards the relative flow; the torque is π-periodic in ``α`` so no
-  unwrapping is needed. For PT a tumbling drift ``-2π f t`` is added to ``α``: the stable angle
+  paper defines it. For TH/PS, whose x-y projection is not their plane of motion, ``V = |v|`` and
+  the flow angle is taken in the vertical plane through the velocity (so PS, a steady banked
+  helix, has ``w ≈ 0`` and TH rocks at ``kΩ``).
+* ``α = φ + π/2`` with ``φ = atan2(v_y, v_x)`` the flow angle of that velocity (Tanabe & Kaneko
+  1994 measure α from the velocity); the ``π/2`` makes the stable state ``α + θ = 0`` broadside to
+  the flow, as thin plates fall (physics-notes marks TK's sign conventions unverified; the offset
+  does not change ``w``). The torque is π-periodic in ``α``, so no unwrapping is needed. For PT a
+  tumbling drift ``-2π f t`` is added to ``α``: the stable angle
   ``θ = -α`` then turns one revolution per segment, so the leaf tumbles at ``f`` rev/s with
   ``w > 0`` (the sense that sends a falling plate towards ``+x``, where PT glides; Maxwell's
   observation reported by Andersen et al. 2005).
-* ``ρ = 4`` (dimensionless fluid-to-plate coefficient of Tanabe & Kaneko's reduced model; with ``l``
-  it only sets ``ω₀``), ``l = 0.06`` m (a 6 cm leaf, inside the 3-10 cm of the flutter-frequency
-  estimate), so ``ω₀ ≈ 25 V`` rad/s stays above the 1-3 Hz forcing (no resonance);
-  ``k_a = 5`` 1/s (decay time 0.4 s, a few flutter periods).
+* ``ρ = 40`` (dimensionless fluid-to-plate coefficient of Tanabe & Kaneko's reduced model; with
+  ``l`` it only sets ``ω₀``), ``l = 0.06`` m (a 6 cm leaf, inside the 3-10 cm of the
+  flutter-frequency estimate), so ``ω₀ ≈ 79 V`` rad/s (18-175 rad/s here) stays well above the
+  1-3 Hz forcing; ``k_a = 25`` 1/s (damping ratio 0.1-0.7). With weaker torque or damping
+  (tried: ρ = 4-23, k_a = 5-20) the leaf slips out of the flow at 2.5-2.75 Hz and ``w`` is no
+  longer periodic; with these values every record locks onto one periodic orbit (PF/TC/TH/PS/SD:
+  mean ``w`` = 0; PT: mean ``w`` = 2π f).
 
 Looping: velocities are exactly periodic, each record being an integer number of periods (all
 frequencies are multiples of ``1/record_s``; TC's random segment durations are rescaled to fill
@@ -63,7 +70,7 @@ descend at 0.35-1.0 m/s and SD (curled leaves, Field et al. 1997) at 0.8-1.5 m/s
 frequency 1.6-2.9 Hz for 3-10 cm leaves (*derived*, pendulum scaling), the paper's Fig. 3 uses
 Ω = 9.8 rad/s (1.56 Hz): PF 1.5-2.75 Hz. Tumbling 1-2.5 rev/s (Mahadevan et al. 1999 scaling):
 PT 1-2.5 Hz. Lateral swing ``A_x/Ω`` of a few leaf lengths and glide angles of tens of degrees
-(Andersen et al. 2005): ``A_x/U`` in 0.8-1.5 (PF), 0.5-1.0 (PT). Spiral/helical rotation 1-1.75 Hz
+(Andersen et al. 2005): ``A_x/U`` in 0.6-1.2 (PF), 0.5-1.0 (PT). Spiral/helical rotation 1-1.75 Hz
 with radii of a few cm to 12 cm. All values live in :class:`DatasetParams`.
 
 Files
@@ -115,15 +122,15 @@ class DatasetParams(StrictModel):
     record_s: float = Field(8.0, gt=0, description="Length of one looping record [s]; "
                             "record_s * rate_hz must be an integer.")
     variants: int = Field(8, ge=1, le=64, description="Records (variants) per primitive.")
-    ode_substeps: int = Field(4, ge=1, description="RK4 steps of Eq. (3) per sample "
+    ode_substeps: int = Field(8, ge=1, description="RK4 steps of Eq. (3) per sample "
                               "(step = 1 / (rate_hz * ode_substeps) s).")
     warmup_records: int = Field(3, ge=1, description="Records of periodic drive integrated before "
                                 "the kept window, so w settles on its periodic orbit.")
     # Eq. (3)
-    rho: float = Field(4.0, gt=0, description="rho of Eq. (3), dimensionless fluid-to-plate "
+    rho: float = Field(40.0, gt=0, description="rho of Eq. (3), dimensionless fluid-to-plate "
                        "coefficient (Tanabe & Kaneko 1994); sets w0 = V sqrt(3 pi rho / l).")
     leaf_length_m: float = Field(0.06, gt=0, description="l of Eq. (3), leaf length [m].")
-    k_a_per_s: float = Field(5.0, ge=0, description="k_a of Eq. (3), rotational damping [1/s].")
+    k_a_per_s: float = Field(25.0, ge=0, description="k_a of Eq. (3), rotational damping [1/s].")
     # SD
     sd_descent_mps: Range = Field((0.8, 1.5), description="SD descent speed U [m/s].")
     sd_disturbance: float = Field(0.04, ge=0, description="SD disturbance RMS per velocity "
@@ -136,8 +143,8 @@ class DatasetParams(StrictModel):
                                       "'similar' segment path lengths.")
     pf_descent_mps: Range = Field((0.35, 0.65), description="PF mean descent U [m/s].")
     pf_frequency_hz: Range = Field((1.5, 2.75), description="PF flutter frequency Omega/2pi [Hz].")
-    pf_ax_ratio: Range = Field((0.8, 1.5), description="PF lateral velocity amplitude A_x / U.")
-    pf_ay_ratio: Range = Field((0.3, 0.9), description="PF vertical velocity amplitude A_y / U (< 1: "
+    pf_ax_ratio: Range = Field((0.6, 1.2), description="PF lateral velocity amplitude A_x / U.")
+    pf_ay_ratio: Range = Field((0.2, 0.6), description="PF vertical velocity amplitude A_y / U (< 1: "
                                "the leaf never rises).")
     pt_descent_mps: Range = Field((0.5, 1.0), description="PT mean descent U [m/s].")
     pt_frequency_hz: Range = Field((1.0, 2.5), description="PT tumbling rate = segment rate "
@@ -148,7 +155,7 @@ class DatasetParams(StrictModel):
     tc_frequency_hz: Range = Field((1.25, 2.5), description="TC mean flutter frequency "
                                    "(half the segment rate) [Hz].")
     tc_ax_ratio: Range = Field((0.4, 1.5), description="TC lateral velocity amplitude A_x / U.")
-    tc_ay_ratio: Range = Field((0.1, 0.9), description="TC vertical velocity amplitude A_y / U.")
+    tc_ay_ratio: Range = Field((0.1, 0.6), description="TC vertical velocity amplitude A_y / U.")
     tc_duration_jitter: float = Field(0.3, ge=0, lt=1, description="TC segment durations vary by "
                                       "+- this fraction before rescaling to fill the record.")
     # Eq. (2)
@@ -458,8 +465,6 @@ def _angular_records(specs: list[RecordSpec], p: DatasetParams) -> np.ndarray:
     _, w = integrate_angular(speed, alpha, dt, -alpha[0], w0, k_a=p.k_a_per_s,
                              torque_coef=p.torque_coef)
     window = w[p.warmup_records * s * sub::sub].T          # (R, S+1): t = 0 .. T
-    global _LAST_SEAM
-    _LAST_SEAM = window[:, 0] - window[:, -1]
     ramp = np.arange(s + 1) / s
     window = window + (window[:, :1] - window[:, -1:]) * ramp[None, :]
     return window[:, :s]
@@ -498,9 +503,9 @@ def sample(ds: MotionDataset, label, variant, u) -> np.ndarray:
     Returns:
         float64 (N, 4) array of (v_x, v_y, v_z, w), N the broadcast size.
     """
-    lab = np.asarray(label)
-    if lab.dtype.kind in "US":
-        lab = np.vectorize(PRIMITIVES.index, otypes=[np.int64])(lab)
+    lab = np.asarray(label, dtype=object)
+    lab = np.vectorize(lambda x: PRIMITIVES.index(x) if isinstance(x, str) else int(x),
+                       otypes=[np.int64])(lab) if lab.size else lab.astype(np.int64)
     lab, var, pos = np.broadcast_arrays(lab.astype(np.int64), np.asarray(variant, dtype=np.int64),
                                         np.asarray(u, dtype=np.float64))
     lab, var, pos = lab.ravel(), var.ravel(), pos.ravel()
@@ -536,6 +541,7 @@ def _write_npz(path: Path, members: dict[str, np.ndarray]) -> None:
                 info.compress_type = zipfile.ZIP_STORED
                 info.external_attr = 0o644 << 16
                 zf.writestr(info, buf.getvalue())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -283,8 +283,7 @@ def write_root(path: str | os.PathLike, meta: CacheMeta, static: InstancerStatic
             world = UsdGeom.Xform.Define(stage, WORLD_PATH)
             stage.SetDefaultPrim(world.GetPrim())
             looks = _author_materials(stage, meta, static)
-            inst = _author_instancer(stage, static, looks)
-            _author_clips(inst.GetPrim(), path.parent, clips, manifest_path)
+            _author_instancer(stage, static, looks)
             if any(_has_camera(cl) for cl in clip_layers):
                 cam_attrs = _define_camera(stage, meta)
                 _copy_camera_samples(layer, clip_layers, clips, cam_attrs, meta)
@@ -293,6 +292,9 @@ def write_root(path: str | os.PathLike, meta: CacheMeta, static: InstancerStatic
             _author_sun(stage, meta)
         finally:
             stage = None
+        # Clip metadata last, through Sdf: a live stage over the (anonymous) layer would try to
+        # open the clips relative to nothing.
+        _author_clips(layer, path.parent, clips, manifest_path)
 
     _atomic_layer_write(path, fill_root, create_on_disk=False)
     return path
@@ -393,8 +395,8 @@ def validate(path: str | os.PathLike) -> list[str]:
         sites = ", ".join(str(s.GetPrim().GetPath()) if s.IsPrim() else
                           str(s.GetProperty().GetPath()) if s.IsProperty() else "stage"
                           for s in err.GetSites())
-        out.append(f"{err.GetType().displayName if hasattr(err.GetType(), 'displayName') else err.GetType()} "
-                   f"{err.GetIdentifier()}: {err.GetMessage()}" + (f" @ {sites}" if sites else ""))
+        out.append(f"{err.GetType().displayName} {err.GetIdentifier()}: {err.GetMessage()}"
+                   + (f" @ {sites}" if sites else ""))
     return out
 
 
@@ -564,10 +566,9 @@ def _rotate(q_xyzw: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def _instances_extent(positions: np.ndarray, orientations: np.ndarray,
                       scales: np.ndarray) -> np.ndarray:
-    """Axis-aligned bounds of all instanced quads, (2, 3) float32; computed from the stored
-    (float16, renormalised) orientations so it matches what readers compute."""
+    """Axis-aligned bounds of all instanced quads, (2, 3) float32; computed from the stored float16
+    orientations, not renormalised, exactly as ``UsdGeomPointInstancer.ComputeExtentAtTime``."""
     q = orientations.astype(np.float16).astype(np.float32)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
     corners = scales[:, None, :] * QUAD_POINTS[None, :, :]              # (N, 4, 3) scaled local
     world = positions[:, None, :] + _rotate(q[:, None, :], corners)      # scale, rotate, translate
     return np.stack([world.min(axis=(0, 1)), world.max(axis=(0, 1))]).astype(np.float32)
@@ -717,20 +718,23 @@ def _author_instancer(stage: Usd.Stage, static: InstancerStatic,
     return inst
 
 
-def _author_clips(prim: Usd.Prim, root_dir: Path, clips: list[ClipInfo],
+def _author_clips(layer: Sdf.Layer, root_dir: Path, clips: list[ClipInfo],
                   manifest_path: Path) -> None:
-    """One clip per chunk, active from its first frame, identity time mapping."""
+    """Clip set ``default`` on /World/Leaves: one clip per chunk, active from its first frame,
+    identity time mapping, explicit manifest (the same fields ``Usd.ClipsAPI`` writes)."""
     def rel(p: Path) -> str:
         return _anchored(os.path.relpath(p.resolve(), root_dir.resolve()))
 
-    api = Usd.ClipsAPI(prim)
-    api.SetClipAssetPaths(Sdf.AssetPathArray([Sdf.AssetPath(rel(c.path)) for c in clips]))
-    api.SetClipPrimPath(str(LEAVES_PATH))
-    api.SetClipActive(Vt.Vec2dArray([Gf.Vec2d(c.start, i) for i, c in enumerate(clips)]))
     knots = sorted({float(t) for c in clips for t in (c.start, c.end)})
-    api.SetClipTimes(Vt.Vec2dArray([Gf.Vec2d(t, t) for t in knots]))
-    api.SetClipManifestAssetPath(Sdf.AssetPath(rel(manifest_path)))
-    api.SetInterpolateMissingClipValues(False)
+    clip_set = {
+        "assetPaths": Sdf.AssetPathArray([Sdf.AssetPath(rel(c.path)) for c in clips]),
+        "primPath": str(LEAVES_PATH),
+        "active": Vt.Vec2dArray([Gf.Vec2d(c.start, i) for i, c in enumerate(clips)]),
+        "times": Vt.Vec2dArray([Gf.Vec2d(t, t) for t in knots]),
+        "manifestAssetPath": Sdf.AssetPath(rel(manifest_path)),
+        "interpolateMissingClipValues": False,
+    }
+    layer.GetPrimAtPath(LEAVES_PATH).SetInfo("clips", {"default": clip_set})
 
 
 def _has_camera(layer: Sdf.Layer) -> bool:

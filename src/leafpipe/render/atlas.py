@@ -21,6 +21,7 @@ import numpy as np
 SPECIES = ("maple", "oak", "birch")
 _SS = 4                 # supersamples per texel axis for the opacity box filter
 _STEM_HALF_WIDTH = 0.011
+_STEM_START = 0.02      # petiole base: a 2 % gap keeps the texel row at v = 0 (and its wrap) clear
 _DETAIL_MIN, _DETAIL_MAX = 0.6, 1.0
 
 
@@ -35,6 +36,12 @@ def _grid(size: int, ss: int = 1) -> tuple[np.ndarray, np.ndarray]:
 def _box_down(mask: np.ndarray, ss: int) -> np.ndarray:
     n = mask.shape[0] // ss
     return mask.reshape(n, ss, n, ss).mean(axis=(1, 3))
+
+
+def _check_size(size: int) -> int:
+    if int(size) != size or int(size) < 8:
+        raise ValueError(f"atlas size must be an integer >= 8 texels, got {size!r}")
+    return int(size)
 
 
 def _index(species: str) -> int:
@@ -65,7 +72,7 @@ def _stem(u: np.ndarray, v: np.ndarray, v_end: float) -> np.ndarray:
     t = np.clip(v / v_end, 0.0, 1.0)
     centre = 0.5 + 0.012 * np.sin(np.pi * t)
     half = _STEM_HALF_WIDTH * (1.15 - 0.35 * t)
-    return (v >= 0.004) & (v <= v_end + 0.02) & (np.abs(u - centre) <= half)
+    return (v >= _STEM_START) & (v <= v_end + 0.02) & (np.abs(u - centre) <= half)
 
 
 def _pinnate_width(species: str, t: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -127,9 +134,7 @@ def leaf_opacity(species: str, size: int = 256) -> np.ndarray:
         float32 (size, size) in [0, 1]; rows follow v (stem at row 0), columns follow u.
     """
     _index(species)
-    if int(size) < 8:
-        raise ValueError(f"atlas size must be >= 8 texels, got {size}")
-    u, v = _grid(int(size), _SS)
+    u, v = _grid(_check_size(size), _SS)
     return _box_down(_inside(species, u, v).astype(np.float32), _SS).astype(np.float32)
 
 
@@ -160,7 +165,7 @@ def leaf_albedo_variation(species: str, size: int = 256) -> np.ndarray:
         float32 (size, size) in [0.6, 1], same UV layout as :func:`leaf_opacity`.
     """
     k = _index(species)
-    u, v = _grid(int(size))
+    u, v = _grid(_check_size(size))
     x = u - 0.5
     veins = np.zeros_like(u)
     if species == "maple":
@@ -176,14 +181,13 @@ def leaf_albedo_variation(species: str, size: int = 256) -> np.ndarray:
             on = (along > 0) & (along < length)
             w = 0.006 * (1.0 - 0.6 * np.clip(along / length, 0, 1))
             veins = np.maximum(veins, np.where(on, _line(perp, w), 0.0))
-            # Secondary veins leaving each primary at 45 degrees, both sides.
+            # Secondary veins leaving each primary at 45 degrees towards its tip, both sides.
             s = 0.055
-            for side in (-1.0, 1.0):
-                q = (along - side * perp * 1.0)  # lines at 45 deg from the primary
-                dist = np.abs(((q + s / 2) % s) - s / 2) / np.sqrt(2.0)
-                sec = (along > 0.03) & (perp < 0.45 * length * (1.0 - along / (length + 1e-9)))
-                sec &= (side * np.sign(r * np.sin(theta - a)) >= 0)
-                veins = np.maximum(veins, 0.5 * np.where(sec & on & sector, _line(dist, 0.003), 0.0))
+            q = along - perp
+            dist = np.abs(((q + s / 2) % s) - s / 2) / np.sqrt(2.0)
+            sec = on & sector & (along > 0.03)
+            sec &= perp < 0.45 * length * (1.0 - along / length)
+            veins = np.maximum(veins, 0.5 * np.where(sec, _line(dist, 0.003), 0.0))
         stem = _line(np.abs(x), 0.007) * (v < cv)
         veins = np.maximum(veins, stem)
     else:
@@ -197,15 +201,12 @@ def leaf_albedo_variation(species: str, size: int = 256) -> np.ndarray:
         dist = np.abs(((q + spacing / 2) % spacing) - spacing / 2) / np.hypot(1.0, slope)
         lateral = _line(dist, 0.0035) * (t > 0.03) * (t < 0.95)
         veins = np.maximum(midrib, 0.6 * lateral)
-    edge = 0.0
-    if True:
-        # Darker margin: a gentle fall-off with distance from the leaf's centre line / centre.
-        if species == "maple":
-            rr = np.hypot(x, v - _MAPLE_CENTRE[1]) / 0.6
-        else:
-            v0, v1 = _PINNATE[species]
-            rr = np.abs(x) / 0.4
-        edge = np.clip(rr, 0.0, 1.0) ** 2
+    # Darker margin: a gentle fall-off with distance from the midrib (or the palmate centre).
+    if species == "maple":
+        rr = np.hypot(x, v - _MAPLE_CENTRE[1]) / 0.6
+    else:
+        rr = np.abs(x) / 0.4
+    edge = np.clip(rr, 0.0, 1.0) ** 2
     base = 0.85 + 0.05 * _mottle(u, v, k) - 0.12 * edge
     detail = base + (1.0 - base) * veins
     return np.clip(detail, _DETAIL_MIN, _DETAIL_MAX).astype(np.float32)
