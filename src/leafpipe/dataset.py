@@ -69,9 +69,9 @@ leaf mass per area); fluttering nearly doubles time aloft (Pesavento & Wang 2004
 descend at 0.35-1.0 m/s and SD (curled leaves, Field et al. 1997) at 0.8-1.5 m/s. Flutter
 frequency 1.6-2.9 Hz for 3-10 cm leaves (*derived*, pendulum scaling), the paper's Fig. 3 uses
 Ω = 9.8 rad/s (1.56 Hz): PF 1.5-2.75 Hz. Tumbling 1-2.5 rev/s (Mahadevan et al. 1999 scaling):
-PT 1-2.5 Hz. Lateral swing ``A_x/Ω`` of a few leaf lengths and glide angles of tens of degrees
-(Andersen et al. 2005): ``A_x/U`` in 0.6-1.2 (PF), 0.5-1.0 (PT). Spiral/helical rotation 1-1.75 Hz
-with radii of a few cm to 12 cm. All values live in :class:`DatasetParams`.
+PT 1-2.5 Hz. Lateral half-swing ``A_x/Ω`` of 2-8 cm (about one leaf length) and glide angles of
+tens of degrees (Andersen et al. 2005): ``A_x/U`` in 0.6-1.2 (PF), 0.5-1.0 (PT). Spiral/helical
+rotation 1-1.75 Hz with radii of a few cm to 12 cm. All values live in :class:`DatasetParams`.
 
 Files
 -----

@@ -64,6 +64,7 @@ LAYER_SUFFIXES = (".usd", ".usda", ".usdc")
 ROOT_FORMATS = ("usdc", "usda")
 
 #: Unit leaf quad (normal +Z, counter-clockwise seen from +Z) and its texture coordinates.
+#: :func:`_instances_extent` relies on it spanning +-0.5 in x and y.
 QUAD_POINTS = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]],
                        dtype=np.float32)
 QUAD_ST = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=np.float32)
@@ -557,21 +558,21 @@ def _open_instancer(root_path) -> tuple[Usd.Stage, UsdGeom.PointInstancer]:
 # Per-frame authoring
 # ------------------------------------------------------------------------------------------------
 
-def _rotate(q_xyzw: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions (x, y, z, w) broadcast against them."""
-    u, w = q_xyzw[..., :3], q_xyzw[..., 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def _instances_extent(positions: np.ndarray, orientations: np.ndarray,
                       scales: np.ndarray) -> np.ndarray:
-    """Axis-aligned bounds of all instanced quads, (2, 3) float32; computed from the stored float16
-    orientations, not renormalised, exactly as ``UsdGeomPointInstancer.ComputeExtentAtTime``."""
+    """Axis-aligned bounds of all instanced leaf quads, (2, 3) float32.
+
+    Uses the stored float16 orientations, as ``UsdGeomPointInstancer.ComputeExtentAtTime`` does.
+    The quad spans +-0.5 along local x and y, so an instance's half-widths per world axis are
+    ``0.5 * (|R e_x| * size_x + |R e_y| * size_y)``: exact, without forming the 4 corners.
+    """
     q = orientations.astype(np.float16).astype(np.float32)
-    corners = scales[:, None, :] * QUAD_POINTS[None, :, :]              # (N, 4, 3) scaled local
-    world = positions[:, None, :] + _rotate(q[:, None, :], corners)      # scale, rotate, translate
-    return np.stack([world.min(axis=(0, 1)), world.max(axis=(0, 1))]).astype(np.float32)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    col_x = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=1)
+    col_y = np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], axis=1)
+    half = 0.5 * (np.abs(col_x) * np.abs(scales[:, 0:1]) + np.abs(col_y) * np.abs(scales[:, 1:2]))
+    return np.stack([(positions - half).min(axis=0),
+                     (positions + half).max(axis=0)]).astype(np.float32)
 
 
 def _author_leaf_frame(attrs, sample: InstancerSample, static: InstancerStatic) -> None:

@@ -1,0 +1,245 @@
+"""Our own primary-ray AOV and Cryptomatte pass (Mitsuba's ``aov`` integrator does not fit).
+
+Mitsuba's ``aov`` integrator reports ray distance as depth and ignores ``mask`` opacity, so a
+leaf's quad would show as a square in every AOV. Here, per pixel, ``aov_spp`` jittered rays
+(box filter, uniform weights) are traced from the sensor's lens centre (``sensor.sample_ray`` with
+aperture sample (0.5, 0.5): pinhole rays, so AOVs are sharp even when the beauty has depth of
+field). A ray that hits a leaf draws a uniform number against the atlas opacity at the hit's uv and
+continues through the leaf when it is above (stochastic transparency, up to ``max_layers`` times),
+so coverage and mattes follow the silhouette exactly as the beauty's ``mask`` BSDF does.
+
+Outputs per pixel, in the conventions our compositors asked for:
+
+* ``alpha``: coverage (fraction of samples that stopped on a surface).
+* ``depth`` (EXR ``Z``): camera-space depth in metres, the distance along the camera's view axis
+  (not the ray length), *closest* sample of the pixel (Arnold's closest filter: no depth halfway
+  between a leaf and the ground at silhouettes). Empty pixels get the camera's far clip (default
+  1000 m): finite, so it survives the writer's NaN/Inf clamping and reads as "far" in ZDefocus.
+* ``normal`` (``N``): world-space shading normal facing the camera, averaged over all samples with
+  empty samples counting 0 (premultiplied by alpha, like the beauty).
+* ``albedo``: leaf tint x atlas detail, or the shape's albedo; premultiplied like ``normal``.
+* ``motion``: forward screen-space motion in pixels per frame, +X right and **+Y up** (Nuke's
+  convention), the mean over the pixel's *hit* samples (not premultiplied; 0 where empty). A point
+  on a leaf moves by its barycentric blend of per-vertex displacements (rigid motion makes that
+  exact: see :func:`rigid_vertex_displacement`, ``v + omega x (p - c)``); static shapes do not move,
+  but every point is projected with the next frame's camera, so camera moves show.
+* Cryptomatte samples: per sample the pixel, the float ID (0 = nothing) and weight 1, for leaves
+  (``leaf.<leaf_id>``) and objects (``leaves``, ``ground``, ``<emitter>_trunk``, set names).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import cryptomatte as cm
+from .scene import CameraState, SceneInfo
+
+LEAF_OBJECT = "leaves"
+
+
+def _rows(v) -> np.ndarray:
+    """A Dr.Jit k-vector of n entries (stored (k, n)) as a float64 numpy (n, k) array."""
+    return np.ascontiguousarray(np.asarray(v, np.float64).T)
+
+
+def leaf_name(leaf_id: int) -> str:
+    """Cryptomatte name of a leaf."""
+    return f"leaf.{int(leaf_id)}"
+
+
+@dataclass
+class AovResult:
+    """Per-pixel AOVs (H, W[, C]) and ranked Cryptomatte pairs (H*W, ranks, 2)."""
+
+    alpha: np.ndarray
+    depth: np.ndarray
+    normal: np.ndarray
+    albedo: np.ndarray
+    motion: np.ndarray
+    crypto_leaf: np.ndarray
+    crypto_object: np.ndarray
+    leaf_names: list[str]
+    object_names: list[str]
+
+
+def rigid_vertex_displacement(vertex_positions, centre, velocity, angular_velocity, dt: float) -> np.ndarray:
+    """Per-vertex displacement over ``dt`` of rigidly moving quads: ``(v + omega x (p - c)) dt``.
+
+    Args:
+        vertex_positions: (N*4*3,) or (N, 4, 3) quad corners.
+        centre, velocity, angular_velocity: (N, 3) leaf centre (m), velocity (m/s), angular
+            velocity (rad/s, world frame).
+        dt: seconds (one frame: ``1 / fps``).
+
+    Returns:
+        float32 (N*4*3,) displacement in metres.
+    """
+    p = np.asarray(vertex_positions, np.float64).reshape(-1, 4, 3)
+    c = np.asarray(centre, np.float64).reshape(-1, 1, 3)
+    v = np.asarray(velocity, np.float64).reshape(-1, 1, 3)
+    w = np.asarray(angular_velocity, np.float64).reshape(-1, 1, 3)
+    return ((v + np.cross(w, p - c)) * dt).astype(np.float32).reshape(-1)
+
+
+class LeafIds:
+    """Cryptomatte float IDs of the leaves (computed once per scene)."""
+
+    def __init__(self, leaf_ids: np.ndarray):
+        self.leaf_ids = np.asarray(leaf_ids, np.int64)
+        _, self.ids = cm.name_hashes(leaf_name(i) for i in self.leaf_ids)
+
+
+def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraState, *, spp: int, seed: int,
+             leaf_ids: LeafIds | None = None, vertex_displacement=None, max_layers: int = 8,
+             ranks: int = cm.DEFAULT_RANKS) -> AovResult:
+    """Trace the AOV pass of the scene as it is now (sensor and leaves already updated).
+
+    Args:
+        scene: the Mitsuba scene of :func:`leafpipe.render.scene.build_scene`.
+        info: its :class:`SceneInfo`.
+        camera, next_camera: the camera at this frame and at the next one (for motion).
+        spp: samples per pixel.
+        seed: sampler seed (same seed, same result).
+        leaf_ids: Cryptomatte IDs of the leaves (default: leaf ids 0..N-1).
+        vertex_displacement: (12N,) per-vertex displacement of the leaves to the next frame, metres
+            (None: leaves static).
+        max_layers: how many leaves a ray may pass through.
+
+    Returns:
+        :class:`AovResult`.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    w, h, spp = info.width, info.height, int(spp)
+    n_pix = w * h
+    n = n_pix * spp
+
+    # 1. Jittered camera rays from the lens centre.
+    idx = dr.arange(mi.UInt32, n)
+    pix = idx // spp
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(int(seed) & 0xFFFFFFFF, n)
+    jitter = sampler.next_2d()
+    pos = mi.Point2f((mi.Float(pix % w) + jitter.x) / w, (mi.Float(pix // w) + jitter.y) / h)
+    sensor = scene.sensors()[0]
+    ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
+    d0 = mi.Vector3f(ray.d)
+
+    # 2. Intersect, passing stochastically through the transparent parts of leaves.
+    leaf_ptr = mi.ShapePtr(info.leaf_mesh) if info.leaf_mesh is not None else None
+    n_obj = len(info.objects)
+    active = mi.Bool(True)
+    hit = mi.Bool(False)
+    p = dr.zeros(mi.Point3f, n)
+    nrm = dr.zeros(mi.Vector3f, n)
+    prim = dr.zeros(mi.UInt32, n)
+    bary = dr.zeros(mi.Point2f, n)
+    obj = dr.full(mi.Int32, -1, n)
+    detail = dr.zeros(mi.Float, n)
+    for _ in range(max_layers):
+        pi = scene.ray_intersect_preliminary(ray, active=active)
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
+        valid = active & si.is_valid()
+        is_leaf = valid & (pi.shape == leaf_ptr) if leaf_ptr is not None else mi.Bool(False)
+        through = mi.Bool(False)
+        det = mi.Float(1.0)
+        if leaf_ptr is not None:
+            opacity = info.opacity_texture.eval_1(si, is_leaf)
+            through = is_leaf & (sampler.next_1d(is_leaf) >= opacity)
+            det = info.detail_texture.eval_1(si, is_leaf)
+        stop = valid & ~through
+        kind = dr.full(mi.Int32, -1, n)
+        for j, o in enumerate(info.objects):
+            kind = dr.select(pi.shape == mi.ShapePtr(o.shape), j, kind)
+        kind = dr.select(is_leaf, n_obj, kind)
+        hit |= stop
+        p = dr.select(stop, si.p, p)
+        nrm = dr.select(stop, mi.Vector3f(si.sh_frame.n), nrm)
+        prim = dr.select(stop, pi.prim_index, prim)
+        bary = dr.select(stop, pi.prim_uv, bary)
+        obj = dr.select(stop, kind, obj)
+        detail = dr.select(stop, det, detail)
+        active = through
+        ray = si.spawn_ray(d0)
+        dr.eval(hit, p, nrm, prim, bary, obj, detail, active, ray)
+        if not dr.any(active):
+            break
+
+    # 3. To numpy: per-sample records, samples of a pixel contiguous.
+    hit_np = np.asarray(hit, bool)
+    p_np = _rows(p)
+    n_np = _rows(nrm)
+    d_np = _rows(d0)
+    prim_np = np.asarray(prim, np.int64)
+    b_np = _rows(bary)
+    obj_np = np.asarray(obj, np.int64)
+    det_np = np.asarray(detail, np.float64)
+    is_leaf_np = hit_np & (obj_np == n_obj)
+    leaf_index = np.where(is_leaf_np, prim_np // 2, 0)
+
+    # Normals face the camera.
+    flip = np.einsum("ij,ij->i", n_np, d_np) > 0
+    n_np = np.where(flip[:, None], -n_np, n_np)
+    n_np[~hit_np] = 0.0
+
+    # Albedo: leaf tint x detail, or the object's albedo.
+    alb = np.zeros((n, 3))
+    if info.n_leaves:
+        alb[is_leaf_np] = info.leaf_tint[leaf_index[is_leaf_np]] * det_np[is_leaf_np, None]
+    for j, o in enumerate(info.objects):
+        sel = hit_np & (obj_np == j)
+        alb[sel] = o.albedo
+
+    # Depth along the view axis; motion from the projections at this frame and the next.
+    cam = camera.camera_coords(p_np)
+    depth = cam[:, 2]
+    p_next = p_np.copy()
+    if vertex_displacement is not None and info.n_leaves and is_leaf_np.any():
+        disp = np.asarray(vertex_displacement, np.float64).reshape(-1, 3)
+        faces = np.asarray(info.leaf_mesh.faces_buffer(), np.int64).reshape(-1, 3)
+        f = faces[prim_np[is_leaf_np]]
+        b1, b2 = b_np[is_leaf_np, 0:1], b_np[is_leaf_np, 1:2]
+        p_next[is_leaf_np] += (1.0 - b1 - b2) * disp[f[:, 0]] + b1 * disp[f[:, 1]] + b2 * disp[f[:, 2]]
+    xy0 = camera.project(p_np)
+    xy1 = next_camera.project(p_next)
+    mv = xy1 - xy0
+    mv[:, 1] = -mv[:, 1]          # +Y up (Nuke)
+    mv[~hit_np] = 0.0
+
+    # 4. Per-pixel reductions (samples of pixel k are rows k*spp .. k*spp+spp-1).
+    hits = hit_np.reshape(n_pix, spp)
+    count = hits.sum(axis=1)
+    alpha = count / spp
+    zs = np.where(hits, depth.reshape(n_pix, spp), np.inf).min(axis=1)
+    zs = np.where(count > 0, zs, camera.far)
+    normal = n_np.reshape(n_pix, spp, 3).sum(axis=1) / spp
+    albedo = alb.reshape(n_pix, spp, 3).sum(axis=1) / spp
+    motion = mv.reshape(n_pix, spp, 2).sum(axis=1) / np.maximum(count, 1)[:, None]
+
+    # 5. Cryptomatte: leaves by id, objects by name.
+    if leaf_ids is None and info.n_leaves:
+        leaf_ids = LeafIds(np.arange(info.n_leaves))
+    pix_np = np.arange(n, dtype=np.int64) // spp
+    ones = np.ones(n, np.float32)
+    leaf_f = np.zeros(n, np.float32)
+    leaf_names: list[str] = []
+    if info.n_leaves and is_leaf_np.any():
+        leaf_f[is_leaf_np] = leaf_ids.ids[leaf_index[is_leaf_np]]
+        leaf_names = [leaf_name(i) for i in np.unique(leaf_ids.leaf_ids[leaf_index[is_leaf_np]])]
+    obj_names = [o.name for o in info.objects] + [LEAF_OBJECT]
+    _, obj_ids = cm.name_hashes(obj_names)
+    obj_f = np.zeros(n, np.float32)
+    obj_f[hit_np] = obj_ids[obj_np[hit_np]]
+    present = sorted({obj_names[k] for k in np.unique(obj_np[hit_np])})
+    crypto_leaf = cm.encode_layers(pix_np, leaf_f, ones, n_pix, ranks)
+    crypto_object = cm.encode_layers(pix_np, obj_f, ones, n_pix, ranks)
+
+    return AovResult(alpha=alpha.reshape(h, w).astype(np.float32), depth=zs.reshape(h, w).astype(np.float32),
+                     normal=normal.reshape(h, w, 3).astype(np.float32),
+                     albedo=albedo.reshape(h, w, 3).astype(np.float32),
+                     motion=motion.reshape(h, w, 2).astype(np.float32),
+                     crypto_leaf=crypto_leaf, crypto_object=crypto_object,
+                     leaf_names=leaf_names, object_names=present)
