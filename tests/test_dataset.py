@@ -285,3 +285,24 @@ def test_deterministic_and_seeded():
     np.testing.assert_array_equal(a.samples, b.samples)
     c = D.build_dataset(small.model_copy(update={"seed": small.seed + 1}))
     assert not np.array_equal(a.samples, c.samples)
+
+
+def test_cli_build_reproduces_shipped_file(tmp_path):
+    """`leafpipe dataset build` (the user's command) rebuilds the shipped file bit for bit."""
+    import subprocess
+    import sys
+
+    from leafpipe.dataset import DEFAULT_PATH
+
+    out = subprocess.run([sys.executable, "-m", "leafpipe", "dataset", "build", "--out", str(tmp_path / "dataset")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    built = (tmp_path / "dataset" / "motion_dataset.npz").read_bytes()
+    assert built == DEFAULT_PATH.read_bytes()
+    info = subprocess.run([sys.executable, "-m", "leafpipe", "dataset", "info", str(tmp_path / "dataset" / "motion_dataset.npz")],
+                          capture_output=True, text=True, timeout=120)
+    assert info.returncode == 0 and '"primitives": [' in info.stdout
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(built[:1000])
+    info = subprocess.run([sys.executable, "-m", "leafpipe", "dataset", "info", str(bad)], capture_output=True, text=True)
+    assert info.returncode == 2 and str(bad) in info.stderr and "Traceback" not in info.stderr

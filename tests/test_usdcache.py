@@ -204,6 +204,7 @@ def test_ids_are_static_and_stable(shot):
     stage = Usd.Stage.Open(str(shot))
     ids_attr = instancer(stage).GetIdsAttr()
     assert ids_attr.GetNumTimeSamples() == 0
+    assert instancer(stage).GetPositionsAttr().GetTimeSamples() == [float(f) for f in FRAMES]
     for f in FRAMES:
         ids, pos = read_positions(shot, f)
         assert ids.dtype == np.int64
@@ -214,16 +215,15 @@ def test_ids_are_static_and_stable(shot):
 def test_chunked_equals_single_chunk(shot, single):
     a, b = Usd.Stage.Open(str(shot)), Usd.Stage.Open(str(single))
     ia, ib = instancer(a), instancer(b)
-    for f in FRAMES:
+    cam_a, cam_b = (UsdGeom.Camera(s.GetPrimAtPath("/World/Camera")) for s in (a, b))
+    # Frames and quarter frames (shutter -0.25..0.25), also across the chunk boundaries
+    # 1002|1003 and 1005|1006, where USD brackets samples from two clips.
+    for t in np.arange(1001.0, 1006.01, 0.25):
         for name in ("positions", "orientations", "velocities", "angularVelocities", "extent", "ids",
                      "scales", "protoIndices", "primvars:displayColor"):
-            va = ia.GetPrim().GetAttribute(name).Get(f)
-            vb = ib.GetPrim().GetAttribute(name).Get(f)
-            assert va == vb, (name, f)
-    # Sub-frames (shutter -0.25..0.25, across chunk boundaries 1002|1003 and 1005|1006): the
-    # velocity-aware instance transforms and the camera agree.
-    cam_a, cam_b = (UsdGeom.Camera(s.GetPrimAtPath("/World/Camera")) for s in (a, b))
-    for t in np.arange(1001.0, 1006.01, 0.25):
+            va = ia.GetPrim().GetAttribute(name).Get(t)
+            vb = ib.GetPrim().GetAttribute(name).Get(t)
+            assert va is not None and va == vb, (name, t)
         ma = np.array(ia.ComputeInstanceTransformsAtTime(t, t))
         mb = np.array(ib.ComputeInstanceTransformsAtTime(t, t))
         np.testing.assert_allclose(ma, mb, rtol=0, atol=1e-6, err_msg=f"t={t}")

@@ -23,10 +23,9 @@ Contracts (tested in ``tests/test_usdcache.py``):
   one value per instance (the PointInstancer's per-instance primvar convention).
 * Time-sampled leaf data reaches the root through value clips authored with
   :class:`pxr.Usd.ClipsAPI` on ``/World/Leaves`` (identity time mapping, one clip per chunk, an
-  explicit manifest). Between two chunks a sub-frame query of ``positions`` holds the earlier
-  chunk's last sample (value-clip semantics); velocity-aware readers
-  (``UsdGeomPointInstancer.ComputeInstanceTransformsAtTime``, renderers' velocity blur) use the
-  sample at or before ``t`` plus velocity, which gives the same result as a single-chunk cache.
+  explicit manifest). USD brackets time samples across clip boundaries, so sub-frame values
+  (motion-blur shutter times) interpolate between the last frame of one chunk and the first of
+  the next: the composed stage equals a single-chunk cache at every time.
 * The camera is small: its samples are copied from the chunks into the root layer, so it
   interpolates across chunk boundaries. ``camera_to_world`` is column-vector (``p_w = M p_c``);
   USD matrices are row-vector, so the authored ``xformOp:transform`` is ``M.T``. Focal length

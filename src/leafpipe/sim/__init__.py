@@ -1,0 +1,160 @@
+"""Leaf simulation on Dr.Jit (Li et al. 2015, Sec. 5): streams, kernels, quads, one object per shot.
+
+:class:`LeafSim` owns the per-leaf streams of one shot and the last on-grid state. Its
+``state_at(frame, offset)`` is a pure function of (shot, time): the state at grid point ``k``
+(``t_k = k dt_s`` from the shot start) is computed by the same compiled step for every k, so a
+frame computed alone, after the previous frame, or inside any chunk is bit-identical. Requests
+later than the cached grid point integrate forward from it; earlier ones restart from the shot
+start (so seeking costs at most the integration from the start). Times between grid points take
+one partial step from the grid point below without touching the cache. Nothing is kept per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from .. import backend, rng
+from ..frames import frame_time
+from . import kernels, quads
+from .kernels import SimParams
+from .quads import QuadBuffers
+from .streams import GeometricStreams, LeafState, MotionConstants, TrajectoryStreams, build_streams
+
+__all__ = ["LeafSim", "LeafState", "QuadBuffers", "SimParams", "GeometricStreams", "MotionConstants",
+           "TrajectoryStreams", "grid_index"]
+
+GRID_EPS = 1e-6   # a time within this many steps of a grid point is that grid point
+
+
+def grid_index(t: float, dt: float) -> tuple[int, float]:
+    """(k, h): the grid point k = floor(t/dt) at or below t, and the remainder h = t - k dt (0 on grid)."""
+    k = math.floor(t / dt + GRID_EPS)
+    h = t - k * dt
+    if h < GRID_EPS * dt:
+        h = 0.0
+    return max(k, 0), h
+
+
+def load_shot_dataset(shot, base_dir=None):
+    """The motion dataset a shot names (simulation.dataset, relative to base_dir) or the shipped one."""
+    from ..dataset import load_dataset
+
+    path = shot.simulation.dataset
+    if path is not None and base_dir is not None and not Path(path).is_absolute():
+        path = Path(base_dir) / path
+    return load_dataset(path)
+
+
+class LeafSim:
+    """The falling leaves of one shot.
+
+    Args:
+        shot: a validated :class:`leafpipe.config.Shot`.
+        dataset: the :class:`leafpipe.dataset.MotionDataset` (``samples`` (6, V, S, 4), ``rate_hz``).
+        base_dir: directory relative dataset paths are resolved against (unused when ``dataset`` is given).
+        leaf_ids: optional subset of leaf ids (default ``0..leaves.count-1``); a leaf's motion
+            does not depend on which other leaves are simulated.
+    """
+
+    def __init__(self, shot, dataset=None, base_dir=None, leaf_ids=None):
+        import drjit as dr
+
+        self.shot = shot
+        self.dataset = dataset if dataset is not None else load_shot_dataset(shot, base_dir)
+        m = backend.current().module
+        self._m = m
+        n = int(shot.leaves.count)
+        ids = dr.arange(m.UInt32, n) if leaf_ids is None else m.UInt32(np.asarray(leaf_ids, dtype=np.uint32))
+        self.n = dr.width(ids)
+        samples = np.ascontiguousarray(self.dataset.samples, dtype=np.float32)
+        if samples.ndim != 4 or samples.shape[0] != 6 or samples.shape[3] != 4:
+            from ..errors import DatasetError
+
+            raise DatasetError(f"motion dataset: samples must have shape (6, V, S, 4) (got {samples.shape})")
+        self.data = m.Float(samples.ravel())
+        self.geo, self.traj, self.cons, q0 = build_streams(shot, self.dataset, ids)
+        gust = rng.leaf_uniforms(int(shot.seed), m.UInt32(0), "sim.gust.phase", 3)
+        phases = tuple(2.0 * math.pi * float(g[0]) for g in gust)
+        self.params = SimParams.from_shot(shot, self.dataset, phases)
+        self._initial = kernels.initial_state(self.cons, q0, self.params)
+        self._cache_k, self._cache = 0, self._initial
+        self._quad_static = None
+        self.fps: Fraction = shot.frames.rate
+
+    # ------------------------------------------------------------------ time
+    def time_of(self, frame: int, offset: float = 0.0) -> float:
+        """Seconds since the shot start of ``frame`` + sub-frame ``offset``."""
+        return frame_time(frame, self.shot.frames.start, self.fps, offset)
+
+    def state_at_time(self, t: float) -> LeafState:
+        """State at ``t`` seconds after the shot start (t >= 0)."""
+        if t < 0:
+            from ..errors import InputError
+
+            raise InputError(f"simulation: time {t} s is before the shot start")
+        k, h = grid_index(t, self.params.dt)
+        base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, self._initial)
+        grid = self._args()
+        st = kernels.advance(base, *grid, base_k, k)
+        self._cache_k, self._cache = k, st
+        if h == 0.0:
+            return st
+        return kernels.partial_step(st, *grid, t, h)
+
+    def state_at(self, frame: int, offset: float = 0.0) -> LeafState:
+        """State at ``frame`` (+ ``offset`` in frames, motion blur: [-0.5, 0.5])."""
+        return self.state_at_time(self.time_of(frame, offset))
+
+    def _args(self):
+        return (self.cons, self.traj, self.geo.size, self.data, self.params)
+
+    # ------------------------------------------------------------------ outputs
+    @property
+    def static(self) -> dict:
+        """Per-leaf constants as Dr.Jit arrays: leaf_id, species, size, tint, wind_i."""
+        return {"leaf_id": self.cons.leaf_id, "species": self.geo.species, "size": self.geo.size,
+                "tint": self.geo.tint, "wind_i": self.cons.wind_i}
+
+    def quads(self, state: LeafState, normals: bool = True) -> QuadBuffers:
+        """Quad mesh buffers of ``state`` (faces and texcoords are built once and reused)."""
+        if self._quad_static is None:
+            self._quad_static = quads.static_buffers(self.geo.species, self.n)
+        return quads.build_quads(state, self.geo.size, self.geo.species, self._quad_static, normals)
+
+    @staticmethod
+    def to_numpy(state: LeafState) -> dict:
+        """Host copies: positions (N,3), orientations (N,4 xyzw), velocities, angular_velocities,
+        landed (N,) bool, landing_time (N,) (inf while in the air)."""
+        def a3(v, k=3):
+            return np.stack([np.asarray(v[i]) for i in range(k)], axis=1) if len(v[0]) else \
+                np.zeros((0, k), np.float32)
+
+        return {"positions": a3(state.position), "orientations": a3(state.orientation, 4),
+                "velocities": a3(state.velocity), "angular_velocities": a3(state.angular_velocity),
+                "landed": np.asarray(state.landed, dtype=bool),
+                "landing_time": np.asarray(state.landing_time, dtype=np.float32)}
+
+    def reference_inputs(self) -> dict:
+        """Numpy copies of the streams the numpy reference (:mod:`.reference`) needs."""
+        def n(x):
+            return np.asarray(x)
+
+        c, t, g = self.cons, self.traj, self.geo
+        return {
+            "anchor": np.stack([n(c.anchor[i]) for i in range(3)], 1).astype(np.float64),
+            "release_time": n(c.release_time).astype(np.float64),
+            "heading": np.stack([n(c.heading[0]), n(c.heading[1])], 1).astype(np.float64),
+            "wind_i": n(c.wind_i).astype(np.float64), "fall_scale": n(c.fall_scale).astype(np.float64),
+            "sway_phase": n(c.sway_phase).astype(np.float64), "sway_amp": n(c.sway_amp).astype(np.float64),
+            "lift": n(c.lift).astype(np.float64),
+            "size": np.stack([n(g.size[0]), n(g.size[1])], 1).astype(np.float64),
+            "labels": np.stack([n(x) for x in t.labels], 1).astype(np.int64),
+            "variants": np.stack([n(x) for x in t.variants], 1).astype(np.int64),
+            "durations": np.stack([n(x) for x in t.durations], 1).astype(np.float64),
+            "phases": np.stack([n(x) for x in t.phases], 1).astype(np.float64),
+            "q0": self.to_numpy(self._initial)["orientations"].astype(np.float64),
+        }
