@@ -77,10 +77,12 @@ def make_cameras() -> list[CameraSample]:
 
 def make_meta(**over) -> CacheMeta:
     kw = dict(shot_name="sh010", fps=FPS, frame_start=FRAMES[0], frame_end=FRAMES[-1],
-              leafpipe_version="0.1.0", config_hash="cfg1234", command_line="leafpipe render sh010.yaml",
+              leafpipe_version="0.1.0", config_hash="cfg1234",
+              command_line="leafpipe render sh010.yaml",
               shutter_open=-0.25, shutter_close=0.25, sun_direction=(0.3, 0.8, -0.2),
               sun_intensity=3.5, ground_size=40.0, ground_height=-0.5,
-              set_meshes=[("rock 1", np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32), [3], [0, 1, 2])],
+              set_meshes=[("rock 1", np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32),
+                           [3], [0, 1, 2])],
               leaf_textures={"maple": "textures/maple.png", "oak": None})
     kw.update(over)
     return CacheMeta(**kw)
@@ -94,8 +96,9 @@ def write_chunks(out_dir: Path, sizes, meta=None, static=None, first=0, cameras=
     paths = []
     for size in sizes:
         chunk, cam_chunk = samples[i:i + size], cams[i:i + size]
-        paths.append(write_clip_layer(clip_path(out_dir, meta.shot_name, chunk[0].frame), iter(chunk),
-                                      static, meta, iter(cam_chunk) if cameras else None))
+        path = clip_path(out_dir, meta.shot_name, chunk[0].frame)
+        paths.append(write_clip_layer(path, iter(chunk), static, meta,
+                                      iter(cam_chunk) if cameras else None))
         i += size
     return paths
 
@@ -145,11 +148,13 @@ def test_clip_layers_carry_their_frame_range(shot):
         layer = Sdf.Layer.FindOrOpen(str(p))
         assert layer.timeCodesPerSecond == layer.framesPerSecond == float(FPS)
         ranges.append((p.name, layer.startTimeCode, layer.endTimeCode))
-    assert ranges == [("sh010.leaves.1001.usdc", 1001, 1002), ("sh010.leaves.1003.usdc", 1003, 1005),
+    assert ranges == [("sh010.leaves.1001.usdc", 1001, 1002),
+                      ("sh010.leaves.1003.usdc", 1003, 1005),
                       ("sh010.leaves.1006.usdc", 1006, 1006)]
 
 
-@pytest.mark.parametrize("sizes", [(6,), (2, 2, 2), (3, 3), (1, 2, 3)], ids=lambda s: "x".join(map(str, s)))
+@pytest.mark.parametrize("sizes", [(6,), (2, 2, 2), (3, 3), (1, 2, 3)],
+                         ids=lambda s: "x".join(map(str, s)))
 def test_values_round_trip_every_frame(tmp_path, sizes):
     root = build_shot(tmp_path, sizes=sizes)
     static, samples = make_static(), make_samples()
@@ -158,15 +163,16 @@ def test_values_round_trip_every_frame(tmp_path, sizes):
     for s in samples:
         np.testing.assert_array_equal(np.array(inst.GetPositionsAttr().Get(s.frame)), s.positions)
         np.testing.assert_array_equal(np.array(inst.GetVelocitiesAttr().Get(s.frame)), s.velocities)
-        np.testing.assert_allclose(np.array(inst.GetOrientationsAttr().Get(s.frame)), s.orientations,
-                                   rtol=0, atol=Q_ATOL)
+        np.testing.assert_allclose(np.array(inst.GetOrientationsAttr().Get(s.frame)),
+                                   s.orientations, rtol=0, atol=Q_ATOL)
         np.testing.assert_allclose(np.array(inst.GetAngularVelocitiesAttr().Get(s.frame)),
                                    np.degrees(s.angular_velocities), rtol=1e-6)
         ids, back = read_sample(root, s.frame)
         np.testing.assert_array_equal(ids, static.leaf_id.astype(np.int64))
         np.testing.assert_array_equal(back.positions, s.positions)
         np.testing.assert_allclose(back.orientations, s.orientations, rtol=0, atol=Q_ATOL)
-        np.testing.assert_allclose(back.angular_velocities, s.angular_velocities, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(back.angular_velocities, s.angular_velocities,
+                                   rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(np.array(inst.GetScalesAttr().Get()), static.scales)
     assert list(inst.GetProtoIndicesAttr().Get()) == list(static.proto_index)
 
@@ -186,18 +192,20 @@ def test_quaternion_order_known_rotation(shot):
 
 
 def test_instance_transforms_match_scipy_reference(shot):
-    """Every leaf, every frame: USD's instance matrix == T * R(xyzw, scipy) * S on the quad corners."""
+    """Every leaf and frame: USD's instance matrix == T R(xyzw, scipy) S on the quad corners."""
     stage = Usd.Stage.Open(str(shot))
     inst = instancer(stage)
     static = make_static()
     corners = np.array([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]])
     for s in make_samples():
         mats = inst.ComputeInstanceTransformsAtTime(s.frame, s.frame)
-        rot = Rotation.from_quat(s.orientations.astype(np.float64))  # scipy: scalar-last (x, y, z, w)
+        rot = Rotation.from_quat(s.orientations.astype(np.float64))  # scipy: scalar last
         for i, m in enumerate(mats):
             want = rot[i].apply(corners * static.scales[i]) + s.positions[i]
             got = np.array([m.Transform(Gf.Vec3d(*c)) for c in corners])
-            np.testing.assert_allclose(got, want, atol=1e-3 * 0.12 * 2 + 1e-6)
+            # float16 quaternion: <= 1e-3 per component, x2 as USD does not renormalise, times
+            # the largest leaf size 0.12 m.
+            np.testing.assert_allclose(got, want, atol=1e-3 * 2 * 0.12 + 1e-6)
 
 
 def test_ids_are_static_and_stable(shot):
@@ -219,8 +227,8 @@ def test_chunked_equals_single_chunk(shot, single):
     # Frames and quarter frames (shutter -0.25..0.25), also across the chunk boundaries
     # 1002|1003 and 1005|1006, where USD brackets samples from two clips.
     for t in np.arange(1001.0, 1006.01, 0.25):
-        for name in ("positions", "orientations", "velocities", "angularVelocities", "extent", "ids",
-                     "scales", "protoIndices", "primvars:displayColor"):
+        for name in ("positions", "orientations", "velocities", "angularVelocities", "extent",
+                     "ids", "scales", "protoIndices", "primvars:displayColor"):
             va = ia.GetPrim().GetAttribute(name).Get(t)
             vb = ib.GetPrim().GetAttribute(name).Get(t)
             assert va is not None and va == vb, (name, t)
@@ -246,7 +254,8 @@ def test_camera_column_vector_matrix_and_lens(shot):
     assert cam.GetShutterOpenAttr().Get() == -0.25 and cam.GetShutterCloseAttr().Get() == 0.25
     for c in make_cameras():
         m = cam.ComputeLocalToWorldTransform(c.frame)
-        np.testing.assert_allclose(np.array(m.ExtractTranslation()), c.camera_to_world[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(np.array(m.ExtractTranslation()), c.camera_to_world[:3, 3],
+                                   atol=1e-9)
         view = np.array(m.TransformDir(Gf.Vec3d(0, 0, -1)))  # the camera looks down local -Z
         np.testing.assert_allclose(view, -c.camera_to_world[:3, 2], atol=1e-9)
         g = cam.GetCamera(c.frame)
@@ -319,7 +328,8 @@ def test_missing_last_frames(tmp_path):
 def test_overlapping_clips_are_refused(tmp_path):
     write_chunks(tmp_path, (3, 3))
     samples = make_samples()
-    write_clip_layer(clip_path(tmp_path, "sh010", 1003), iter(samples[2:4]), make_static(), make_meta())
+    write_clip_layer(clip_path(tmp_path, "sh010", 1003), iter(samples[2:4]), make_static(),
+                     make_meta())
     with pytest.raises(InputError, match=r"overlapping clips.*frames 1003"):
         stitch(tmp_path, make_meta(), make_static())
 
@@ -353,3 +363,9 @@ def test_interrupted_write_leaves_no_file(tmp_path):
     with pytest.raises(RuntimeError):
         write_clip_layer(final, failing(), make_static(), make_meta())
     assert list(final.parent.iterdir()) == []
+
+
+def test_sub_frames_interpolate_across_chunk_boundaries(shot):
+    s = make_samples()
+    _, mid = read_positions(shot, 1002.5)  # last frame of chunk 1001:1002, first of 1003:1005
+    np.testing.assert_allclose(mid, 0.5 * (s[1].positions + s[2].positions), rtol=0, atol=1e-6)

@@ -450,7 +450,8 @@ def _check_static(static: InstancerStatic) -> None:
     if not static.species:
         raise LeafpipeError("InstancerStatic.species: no prototypes")
     if n and (static.proto_index.min() < 0 or static.proto_index.max() >= len(static.species)):
-        raise LeafpipeError(f"InstancerStatic.proto_index: values outside 0..{len(static.species) - 1}")
+        raise LeafpipeError("InstancerStatic.proto_index: values outside "
+                            f"0..{len(static.species) - 1}")
     if len(np.unique(static.leaf_id)) != n:
         raise LeafpipeError("InstancerStatic.leaf_id: ids are not unique")
 
@@ -759,7 +760,8 @@ def _copy_camera_samples(root: Sdf.Layer, clip_layers: list[Sdf.Layer], clips: l
 
 
 def _mesh_extent(points: np.ndarray) -> Vt.Vec3fArray:
-    return Vt.Vec3fArray([Gf.Vec3f(*map(float, points.min(0))), Gf.Vec3f(*map(float, points.max(0)))])
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))])
 
 
 def _author_ground(stage: Usd.Stage, meta: CacheMeta) -> None:
@@ -787,12 +789,14 @@ def _author_set(stage: Usd.Stage, meta: CacheMeta) -> None:
         counts = np.asarray(counts, dtype=np.int32)
         indices = np.asarray(indices, dtype=np.int32)
         if points.ndim != 2 or points.shape[1] != 3 or not len(points):
-            raise InputError(f"set mesh {name!r}: points have shape {points.shape}, expected (P, 3)")
+            raise InputError(f"set mesh {name!r}: points have shape {points.shape}, "
+                             "expected (P, 3)")
         if counts.sum() != len(indices) or (counts < 3).any():
             raise InputError(f"set mesh {name!r}: face vertex counts sum to {counts.sum()} "
                              f"(expected {len(indices)}, each >= 3)")
         if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
-            raise InputError(f"set mesh {name!r}: face vertex index out of range 0..{len(points) - 1}")
+            raise InputError(f"set mesh {name!r}: face vertex index out of range "
+                             f"0..{len(points) - 1}")
         mesh = UsdGeom.Mesh.Define(stage, f"/World/Set/{prim_name}")
         mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points)))
         mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(counts)))

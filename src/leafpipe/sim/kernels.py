@@ -269,5 +269,5 @@ def initial_state(c, q0, p: SimParams) -> LeafState:
     st = LeafState(position=pos, orientation=m.Array4f(q0), velocity=vel,
                    angular_velocity=dr.zeros(m.Array3f, n), landed=dr.full(m.Bool, False, n),
                    landing_time=dr.full(m.Float, math.inf, n))
-    dr.eval(st)
+    dr.make_opaque(st)   # evaluated arrays, not literals: the step kernel is the same for every k
     return st
