@@ -109,10 +109,14 @@ def parse_openjd_range(text: str) -> list[int]:
 
 
 # ----------------------------------------------------------------------------- render overrides
+class _OverrideParser(argparse.ArgumentParser):
+    def error(self, message):                       # an InputError (exit 2), never sys.exit
+        raise InputError(f"Overrides: {message}")
+
+
 def _override_parser() -> argparse.ArgumentParser:
     """The only options a task's ``Overrides`` may hold (render overrides, never paths)."""
-    p = argparse.ArgumentParser(prog="Overrides", add_help=False, allow_abbrev=False,
-                                exit_on_error=False)
+    p = _OverrideParser(prog="Overrides", add_help=False, allow_abbrev=False, exit_on_error=False)
     p.add_argument("--res", metavar="WxH")
     p.add_argument("--spp", type=int)
     p.add_argument("--leaves", type=int)
@@ -147,12 +151,10 @@ def parse_overrides(text: str) -> list[str]:
     except ValueError as e:
         raise InputError(f"Overrides: cannot split {text!r} into words: {e}") from None
     try:
-        ns, extra = _override_parser().parse_known_args(words)
+        ns = _override_parser().parse_args(words)
     except argparse.ArgumentError as e:
-        raise InputError(f"Overrides: {e} (in {text!r})") from None
-    if extra:
-        raise InputError(f"Overrides: {extra[0]!r} is not a render override "
-                         "(expected --res WxH, --spp N, --leaves N, -D key=value, --backend, --force)")
+        raise InputError(f"Overrides: {e} (in {text!r}; expected --res WxH, --spp N, --leaves N, "
+                         "-D key=value, --backend B, --force)") from None
     return override_argv(res=ns.res, spp=ns.spp, leaves=ns.leaves, defines=ns.overrides,
                          backend=ns.backend, force=ns.force)
 
@@ -313,7 +315,7 @@ def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, ch
         return [stage, need("shot", shot), f"--frames={spec}", f"--out={need('out', out)}",
                 *parse_overrides(overrides)]
     if stage == "stitch":
-        return ["cache", f"--stitch={need('cache-dir', cache_dir)}"]
+        return ["cache", "--stitch", need("cache-dir", cache_dir)]
     if stage == "preview":
         return ["preview", need("render-dir", render_dir), "-o", need("out", out)]
     raise InputError(f"farm task: unknown stage {stage!r} (expected cache, stitch, render or preview)")

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..errors import InputError, LeafpipeError
+from ..errors import InputError
 
 STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "write")
 HALF = "half"
@@ -122,63 +122,34 @@ def _np(v, cols: int | None = None) -> np.ndarray:
 
 
 class SimLeafSource(LeafSource):
-    """Adapter over the simulation helper's ``leafpipe.sim.LeafSim`` (``state_at``, ``quads``)."""
+    """Adapter over the simulation's :class:`leafpipe.sim.LeafSim` (``state_at``, ``quads``, ``static``)."""
 
     def __init__(self, loaded):
-        try:
-            from ..sim import LeafSim  # type: ignore[attr-defined]
-        except ImportError as e:
-            raise LeafpipeError(f"the leaf simulation (leafpipe.sim.LeafSim) is not available: {e}") from None
-        self.sim = LeafSim(loaded) if _accepts_loaded(LeafSim) else LeafSim(loaded.shot)
+        from ..sim import LeafSim
+
+        self.sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
         self.fps = float(loaded.shot.frames.rate)
-        self.n_leaves = int(getattr(self.sim, "n_leaves", loaded.shot.leaves.count))
-        geo = next((getattr(self.sim, k) for k in ("geometric", "static", "statics", "geometry")
-                    if getattr(self.sim, k, None) is not None), None)
-        self.static = {}
-        if geo is not None:
-            self.static["species"] = _np(getattr(geo, "species")).astype(np.int32)
-            self.static["tint"] = _np(getattr(geo, "tint"), 3).astype(np.float32)
-        # faces / texcoords come with the quads: take them from the first frame once
-        self.vertex_positions(self.state(loaded.shot.frames.start, 0.0))
+        self.n_leaves = int(self.sim.n)
+        st = self.sim.static
+        q = self.sim.quads(self.sim.state_at(loaded.shot.frames.start, 0.0), normals=False)
+        self.static = {"species": _np(st["species"]).astype(np.int32),
+                       "tint": _np(st["tint"], 3).astype(np.float32),
+                       "leaf_ids": _np(st["leaf_id"]).astype(np.int64),
+                       "faces": _np(q.faces).astype(np.uint32),
+                       "vertex_texcoords": _np(q.vertex_texcoords).astype(np.float32)}
 
     def state(self, frame, offset):
         return self.sim.state_at(frame, offset)
 
-    def _quads(self, state):
-        q = self.sim.quads(state)
-        if isinstance(q, dict):
-            return q
-        if isinstance(q, tuple):
-            return dict(zip(("vertex_positions", "faces", "vertex_texcoords"), q))
-        return {k: getattr(q, k) for k in ("vertex_positions", "faces", "vertex_texcoords") if hasattr(q, k)}
-
     def vertex_positions(self, state):
-        q = self._quads(state)
-        if "faces" in q and "faces" not in self.static:
-            self.static["faces"] = _np(q["faces"]).astype(np.uint32)
-            self.static["vertex_texcoords"] = _np(q["vertex_texcoords"]).astype(np.float32)
-        return q["vertex_positions"]
+        return self.sim.quads(state, normals=False).vertex_positions
 
     def displacement(self, state, frame, positions):
+        """Rigid motion over one frame from the state's velocity and angular velocity."""
         from .aovpass import rigid_vertex_displacement
 
-        v = getattr(state, "velocity", None)
-        w = getattr(state, "angular_velocity", None)
-        c = getattr(state, "position", None)
-        if v is None or w is None or c is None:
-            nxt = _np(self.vertex_positions(self.sim.state_at(frame + 1, 0.0)), None).astype(np.float64)
-            return (nxt - _np(positions).astype(np.float64)).astype(np.float32)
-        return rigid_vertex_displacement(_np(positions), _np(c, 3), _np(v, 3), _np(w, 3), 1.0 / self.fps)
-
-
-def _accepts_loaded(cls) -> bool:
-    import inspect
-
-    try:
-        params = list(inspect.signature(cls).parameters)
-    except (TypeError, ValueError):
-        return True
-    return bool(params) and params[0] in ("loaded", "loaded_shot")
+        return rigid_vertex_displacement(_np(positions), _np(state.position, 3), _np(state.velocity, 3),
+                                         _np(state.angular_velocity, 3), 1.0 / self.fps)
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -304,9 +275,9 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
             # 2. Motion-blur sub-frames (offset 0 last).
             for k in order:
                 off = offsets[k]
-                state = source.state(frame, off)
+                state = _evaluated(source.state(frame, off))
                 t = clock.add("simulate", t)
-                pos = source.vertex_positions(state)
+                pos = _evaluated(source.vertex_positions(state))
                 set_leaf_positions(params, info, pos)
                 set_camera(params, info, frame + off)
                 t = clock.add("geometry", t)
@@ -319,9 +290,9 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
                 if abs(off) < 1e-12:
                     state0, pos0 = state, pos
             if state0 is None:
-                state0 = source.state(frame, 0.0)
+                state0 = _evaluated(source.state(frame, 0.0))
                 t = clock.add("simulate", t)
-                pos0 = source.vertex_positions(state0)
+                pos0 = _evaluated(source.vertex_positions(state0))
                 set_leaf_positions(params, info, pos0)
                 set_camera(params, info, frame)
                 t = clock.add("geometry", t)
@@ -379,6 +350,16 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
         if log_file:
             log_file.close()
     return reports
+
+
+def _evaluated(x):
+    """Force Dr.Jit to compute ``x`` now, so each stage's time is its own (lazy arrays otherwise
+    run inside the next stage)."""
+    if x is not None and not isinstance(x, (np.ndarray, float, int)):
+        import drjit as dr
+
+        dr.eval(x)
+    return x
 
 
 def _progress(enabled: bool, total: int):

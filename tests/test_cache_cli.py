@@ -1,0 +1,72 @@
+"""`leafpipe cache`: chunked clip layers + --stitch agree with the simulation and with one-shot writing."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import MINIMAL_SHOT
+from leafpipe.cli import main
+
+SHOT = MINIMAL_SHOT.replace("end: 4", "end: 9").replace("count: 50", "count: 40") + \
+    "render: {resolution: [64, 36]}\n"
+
+
+@pytest.fixture
+def shot(shot_file):
+    return shot_file(SHOT)
+
+
+def test_chunks_stitch_equal_simulation_and_single_run(shot, tmp_path, capsys, llvm):
+    from leafpipe.usdcache import read_sample, validate
+
+    chunked, whole, sim_npz = tmp_path / "chunked", tmp_path / "whole", tmp_path / "sim.npz"
+    for spec in ("1:3", "4:4", "5:9"):
+        assert main(["cache", str(shot), "--frames", spec, "--out", str(chunked)]) == 0
+    assert main(["cache", "--stitch", str(chunked)]) == 0
+    assert main(["cache", str(shot), "--out", str(whole)]) == 0
+    assert main(["simulate", str(shot), "--frames", "1:9", "-o", str(sim_npz)]) == 0
+    capsys.readouterr()
+    sim = np.load(sim_npz)
+    root_c, root_w = chunked / "tiny.usdc", whole / "tiny.usdc"
+    assert validate(root_c) == [] and validate(root_w) == []
+    for i, f in enumerate(range(1, 10)):
+        ids_c, s_c = read_sample(root_c, f)
+        ids_w, s_w = read_sample(root_w, f)
+        np.testing.assert_array_equal(ids_c, sim["leaf_id"])             # ids stable across chunks
+        np.testing.assert_array_equal(ids_c, ids_w)
+        np.testing.assert_array_equal(s_c.positions, s_w.positions)       # chunking changes nothing
+        np.testing.assert_allclose(s_c.positions, sim["positions"][i], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(s_c.velocities, sim["velocities"][i], rtol=0, atol=1e-5)
+        # orientations are stored as half floats: 1e-3 is the half-precision step near 1
+        np.testing.assert_allclose(s_c.orientations, sim["orientations"][i], rtol=0, atol=2e-3)
+
+
+def test_missing_chunk_is_reported(shot, tmp_path, capsys, llvm):
+    out = tmp_path / "c"
+    assert main(["cache", str(shot), "--frames", "1:3", "--out", str(out)]) == 0
+    assert main(["cache", str(shot), "--frames", "6:9", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["cache", "--stitch", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "4:5" in err and "missing" in err
+    assert not (out / "tiny.usdc").exists()
+
+
+def test_complete_chunks_are_skipped_and_changed_shot_invalidates(shot, tmp_path, capsys, llvm):
+    out = tmp_path / "c"
+    assert main(["cache", str(shot), "--frames", "1:3", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["cache", str(shot), "--frames", "1:3", "--out", str(out)]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[0])["skipped"] == "complete"
+    assert main(["cache", str(shot), "--frames", "1:3", "--out", str(out), "--force"]) == 0
+    assert "skipped" not in capsys.readouterr().out
+    assert main(["cache", str(shot), "--frames", "1:3", "--out", str(out), "-D", "seed=99"]) == 0
+    assert "skipped" not in capsys.readouterr().out
+
+
+def test_stitch_without_cache_dir_is_input_error(tmp_path, capsys):
+    assert main(["cache", "--stitch", str(tmp_path)]) == 2
+    assert "not a leafpipe cache directory" in capsys.readouterr().err
