@@ -167,8 +167,12 @@ def test_task_argv_one_value_per_element(tmp_path):
     argv = farm.task_argv("render", shot="a b; c/shot.yaml", out="renders", chunk="1001-1002",
                           overrides=shlex.join(["--res", "32x18", "-D", evil]))
     assert argv == ["render", os.path.abspath("a b; c/shot.yaml"), "--frames=1001:1002",
-                    f"--out={os.path.abspath('renders')}", "--res=32x18", f"-D{evil}"]
-    assert farm.task_argv("cache", shot="s.yaml", out="c", chunk="1005-1005")[2] == "--frames=1005"
+                    f"--out={os.path.abspath('renders')}", "--log-json", "--force", "--res=32x18", f"-D{evil}"]
+    # cache has no --res/--spp: the same shot through -D (after the user's -D, as in the render)
+    argv = farm.task_argv("cache", shot="s.yaml", out="c", chunk="1005-1005",
+                          overrides=shlex.join(["--res", "32x18", "--spp", "2", "-D", evil, "--leaves", "7"]))
+    assert argv == ["cache", os.path.abspath("s.yaml"), "--frames=1005", f"--out={os.path.abspath('c')}",
+                    "--leaves=7", f"-D{evil}", "-Drender.resolution=[32, 18]", "-Drender.spp=2"]
     assert farm.task_argv("stitch", cache_dir="c") == ["cache", "--stitch", os.path.abspath("c")]
     assert farm.task_argv("preview", render_dir="r", out="p") == ["preview", os.path.abspath("r"),
                                                                   "-o", os.path.abspath("p")]
@@ -219,7 +223,9 @@ def test_run_local_order_chunks_and_quoting(tmp_path):
             assert _opt(a, "shot") == str(shot.absolute())          # spaces and ';' in one element
             argv = farm.task_argv(stage, shot=_opt(a, "shot"), out=_opt(a, "out"), chunk=_opt(a, "chunk"),
                                   overrides=_opt(a, "overrides"))
-            assert argv[-3:] == ["--res=32x18", "--spp=1", "-D" + EVIL_D.format(marker=marker)]
+            d = "-D" + EVIL_D.format(marker=marker)
+            assert argv[-3:] == ({"render": ["--res=32x18", "--spp=1", d],
+                                  "cache": [d, "-Drender.resolution=[32, 18]", "-Drender.spp=1"]}[stage])
     assert not marker.exists()
 
 
@@ -266,9 +272,10 @@ def test_bundle_end_to_end(tmp_path):
     import OpenEXR
     from pxr import Usd
 
+    # the whole shot (Stitch needs clips for all its frames): 3 frames, 60 leaves, 32x18, 1 spp
     bundle, _ = _bundle(tmp_path, tmp_path / "shots", "--res", "32x18", "--spp", "1", "--leaves", "60",
-                        "-D", "render.aov_spp=1", "-D", "render.motion_blur.samples=1",
-                        frames="1001:1003", chunk=2)
+                        "-D", "render.aov_spp=1", "-D", "render.motion_blur.samples=1", chunk=2,
+                        shot_text=TINY_SHOT.replace("end: 1012", "end: 1003"))
     r = subprocess.run([str(RUN_LOCAL), str(bundle)], env=_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-3000:]
     values = farm.read_values(bundle)
@@ -278,17 +285,23 @@ def test_bundle_end_to_end(tmp_path):
     assert len(exrs) == 3, exrs
     for p in exrs:
         with OpenEXR.File(str(p), separate_channels=True) as f:
-            lo, hi = f.parts[0].header()["dataWindow"]
+            lo, hi = f.parts[0].header["dataWindow"]
             assert (hi[0] - lo[0] + 1, hi[1] - lo[1] + 1) == (32, 18)
-            assert f.parts[0].channels()
+            for c in "RGBA":
+                assert f.parts[0].channels[c].pixels.shape == (18, 32)
     # USD: two clip layers (chunks 1001:1002, 1003) and a root that opens with frames 1001..1003
     clips = sorted((cache_dir / "clips").glob("tiny.leaves.*.usd*"))
     assert [c.name.split(".")[2] for c in clips] == ["1001", "1003"]
     (root,) = [p for p in cache_dir.iterdir() if p.name in ("tiny.usdc", "tiny.usda")]
     stage = Usd.Stage.Open(str(root))
     assert stage and (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1001, 1003)
+    positions = stage.GetPrimAtPath("/World/Leaves").GetAttribute("positions")
+    assert positions.GetTimeSamples() == [1001.0, 1002.0, 1003.0]
+    assert len(positions.Get(1002)) == 60
     # contact sheet and logs with the stages' JSON lines
-    assert list((out / "preview").glob("*.png"))
+    assert (out / "preview" / "contact_sheet.png").stat().st_size > 0
     logs = {p.name for p in (out / "logs").glob("*.log")}
     assert {"Cache.1001-1002.log", "Cache.1003-1003.log", "Stitch.log", "Render.1001-1002.log",
             "Render.1003-1003.log", "Preview.log"} <= logs
+    render_log = (out / "logs" / "Render.1001-1002.log").read_text().splitlines()
+    assert json.loads(render_log[-1]) == {**json.loads(render_log[-1]), "event": "farm_task_end", "status": 0}

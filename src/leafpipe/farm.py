@@ -23,8 +23,12 @@ Safety: no task runs a shell. Every action is ``command`` + ``args``, every valu
 element (``--opt=VALUE``), and the task command is ``leafpipe farm task STAGE ...``, which turns the
 OpenJD chunk (``1001-1010``) into a frame spec (``1001:1010``), splits the ``Overrides`` job parameter
 (POSIX shell words, parsed, never executed) and accepts only render overrides in it
-(``--res --spp --leaves -D --backend --force``). Values holding ``{{`` are rejected when the bundle
-is written, so no value can read as an OpenJD format string. Each task tees its output (the stages'
+(``--res --spp --leaves -D --backend --force``). Render tasks always add ``--force`` (a retried
+chunk overwrites its partial frames) and ``--log-json``; ``leafpipe cache`` has no --res/--spp, so
+its tasks get them as ``-D render.resolution=[W, H]`` / ``-D render.spp=N`` (the same shot and config
+hash as the render) and no --force unless asked (a retried chunk skips its complete clip layers).
+Values holding ``{{`` are rejected when the bundle is written, so no value can read as an OpenJD
+format string. Each task tees its output (the stages'
 JSON timing lines included) into ``OUTPUTDIR/logs/<Step>[.<chunk>].log``; exit status 0 done,
 2 bad input, 1 run-time failure.
 """
@@ -143,20 +147,36 @@ def override_argv(*, res=None, spp=None, leaves=None, defines=(), backend=None, 
     return out
 
 
-def parse_overrides(text: str) -> list[str]:
-    """Split the ``Overrides`` job parameter (POSIX shell words; nothing is executed or expanded)
-    and return them as normalised argv elements; anything but a render override is an InputError."""
+def _override_namespace(text: str) -> argparse.Namespace:
     try:
         words = shlex.split(text or "", comments=False, posix=True)
     except ValueError as e:
         raise InputError(f"Overrides: cannot split {text!r} into words: {e}") from None
     try:
-        ns = _override_parser().parse_args(words)
+        return _override_parser().parse_args(words)
     except argparse.ArgumentError as e:
         raise InputError(f"Overrides: {e} (in {text!r}; expected --res WxH, --spp N, --leaves N, "
                          "-D key=value, --backend B, --force)") from None
+
+
+def parse_overrides(text: str) -> list[str]:
+    """Split the ``Overrides`` job parameter (POSIX shell words; nothing is executed or expanded)
+    and return them as normalised argv elements; anything but a render override is an InputError."""
+    ns = _override_namespace(text)
     return override_argv(res=ns.res, spp=ns.spp, leaves=ns.leaves, defines=ns.overrides,
                          backend=ns.backend, force=ns.force)
+
+
+def cache_overrides(text: str) -> list[str]:
+    """The Overrides for ``leafpipe cache``, which has no --res/--spp: they become the equivalent
+    ``-D render.resolution=[W, H]`` / ``-D render.spp=N`` (after the user's -D, as in the render),
+    so the cache sees the same shot (and config hash) as the render."""
+    from .cli import _overrides
+
+    ns = _override_namespace(text)
+    render_d = _overrides(argparse.Namespace(overrides=[], leaves=None, res=ns.res, spp=ns.spp))
+    return override_argv(leaves=ns.leaves, defines=[*ns.overrides, *render_d], backend=ns.backend,
+                         force=ns.force)
 
 
 def _reject_format_strings(what: str, value: str) -> str:
@@ -301,7 +321,8 @@ def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, ch
               overrides: str = "", cache_dir: str | None = None, render_dir: str | None = None) -> list[str]:
     """The leafpipe command line (after ``leafpipe``) a farm task runs, one value per element.
 
-    Paths are made absolute so no value can start with ``-`` and read as an option.
+    Paths are made absolute so no value can start with ``-`` and read as an option. Render tasks
+    always pass ``--force`` (farm retries) and ``--log-json``; cache tasks get --res/--spp as -D.
     """
     def need(name, value):
         if not value:
@@ -312,8 +333,13 @@ def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, ch
         spec = _frame_spec(parse_openjd_range(chunk)) if chunk else None
         if spec is None:
             raise InputError(f"farm task {stage}: --chunk is required")
-        return [stage, need("shot", shot), f"--frames={spec}", f"--out={need('out', out)}",
-                *parse_overrides(overrides)]
+        argv = [stage, need("shot", shot), f"--frames={spec}", f"--out={need('out', out)}"]
+        if stage == "cache":
+            # no --force by default: a retried chunk skips its complete clip layers
+            return argv + cache_overrides(overrides)
+        # --force: a retried chunk overwrites the frames it wrote before failing (each is atomic);
+        # --log-json: one JSON line of stage timings per frame, into the task log
+        return argv + ["--log-json", "--force"] + [a for a in parse_overrides(overrides) if a != "--force"]
     if stage == "stitch":
         return ["cache", "--stitch", need("cache-dir", cache_dir)]
     if stage == "preview":

@@ -123,50 +123,61 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
     sampler = mi.load_dict({"type": "independent"})
     sampler.seed(int(seed) & 0xFFFFFFFF, n)
     jitter = sampler.next_2d()
+    del sampler
     pos = mi.Point2f((mi.Float(pix % w) + jitter.x) / w, (mi.Float(pix // w) + jitter.y) / h)
     sensor = scene.sensors()[0]
     ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
     d0 = mi.Vector3f(ray.d)
 
-    # 2. Intersect, passing stochastically through the transparent parts of leaves.
+    # 2. Intersect, passing stochastically through the transparent parts of leaves. Each layer
+    #    traces only the rays still going (compacted), with flags for what is read (uv, frame).
     leaf_ptr = mi.ShapePtr(info.leaf_mesh) if info.leaf_mesh is not None else None
     n_obj = len(info.objects)
-    active = mi.Bool(True)
-    hit = mi.Bool(False)
+    flags = mi.RayFlags.Minimal | mi.RayFlags.UV | mi.RayFlags.ShadingFrame
+    hit = dr.zeros(mi.Bool, n)
     p = dr.zeros(mi.Point3f, n)
     nrm = dr.zeros(mi.Vector3f, n)
     prim = dr.zeros(mi.UInt32, n)
     bary = dr.zeros(mi.Point2f, n)
     obj = dr.full(mi.Int32, -1, n)
     detail = dr.zeros(mi.Float, n)
-    for _ in range(max_layers):
-        pi = scene.ray_intersect_preliminary(ray, active=active)
-        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
-        valid = active & si.is_valid()
-        is_leaf = valid & (pi.shape == leaf_ptr) if leaf_ptr is not None else mi.Bool(False)
-        through = mi.Bool(False)
-        det = mi.Float(1.0)
+    live = idx
+    for layer in range(max_layers):
+        pi = scene.ray_intersect_preliminary(ray)
+        si = pi.compute_surface_interaction(ray, flags)
+        valid = si.is_valid()
+        is_leaf = valid & (pi.shape == leaf_ptr) if leaf_ptr is not None else dr.zeros(mi.Bool, dr.width(live))
+        through = dr.zeros(mi.Bool, dr.width(live))
+        det = dr.full(mi.Float, 1.0, dr.width(live))
         if leaf_ptr is not None:
             opacity = info.opacity_texture.eval_1(si, is_leaf)
-            through = is_leaf & (sampler.next_1d(is_leaf) >= opacity)
+            u = mi.sample_tea_float32(live, dr.opaque(mi.UInt32, (int(seed) * 131 + layer) & 0xFFFFFFFF), 4)
+            through = is_leaf & (u >= opacity)
             det = info.detail_texture.eval_1(si, is_leaf)
         stop = valid & ~through
-        kind = dr.full(mi.Int32, -1, n)
+        kind = dr.full(mi.Int32, -1, dr.width(live))
         for j, o in enumerate(info.objects):
             kind = dr.select(pi.shape == mi.ShapePtr(o.shape), j, kind)
         kind = dr.select(is_leaf, n_obj, kind)
-        hit |= stop
-        p = dr.select(stop, si.p, p)
-        nrm = dr.select(stop, mi.Vector3f(si.sh_frame.n), nrm)
-        prim = dr.select(stop, pi.prim_index, prim)
-        bary = dr.select(stop, pi.prim_uv, bary)
-        obj = dr.select(stop, kind, obj)
-        detail = dr.select(stop, det, detail)
-        active = through
-        ray = si.spawn_ray(d0)
-        dr.eval(hit, p, nrm, prim, bary, obj, detail, active, ray)
-        if not dr.any(active):
+        dr.scatter(hit, True, live, stop)
+        dr.scatter(p, si.p, live, stop)
+        dr.scatter(nrm, mi.Vector3f(si.sh_frame.n), live, stop)
+        dr.scatter(prim, pi.prim_index, live, stop)
+        dr.scatter(bary, pi.prim_uv, live, stop)
+        dr.scatter(obj, kind, live, stop)
+        dr.scatter(detail, det, live, stop)
+        keep = dr.compress(through)
+        dr.eval(hit, p, nrm, prim, bary, obj, detail, keep)
+        if dr.width(keep) == 0:
             break
+        origin = dr.gather(mi.Point3f, si.p, keep)
+        live = dr.gather(mi.UInt32, live, keep)
+        d = dr.gather(mi.Vector3f, d0, live)
+        n_geo = dr.gather(mi.Normal3f, si.n, keep)
+        # step off the leaf along the ray (spawn_ray's offset, with the geometric normal)
+        ray = mi.Ray3f(origin, d)
+        ray.o = mi.Point3f(origin + n_geo * dr.mulsign(mi.math.RayEpsilon * (1.0 + dr.max(dr.abs(origin))),
+                                                       dr.dot(n_geo, d)))
 
     # 3. To numpy: per-sample records, samples of a pixel contiguous.
     hit_np = np.asarray(hit, bool)

@@ -221,7 +221,7 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     from . import cryptomatte as cm
     from .aovpass import LEAF_OBJECT, LeafIds, aov_pass
     from .exr import write_exr
-    from .scene import build_scene, set_camera, set_leaf_positions
+    from .scene import build_scene, check_assets, set_camera, set_leaf_positions
 
     shot = loaded_shot.shot
     frames = [int(f) for f in frames]
@@ -238,7 +238,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
         os.makedirs(d, exist_ok=True)
 
-    # 1. Build the simulation and the scene once.
+    # 1. Assets first (bad files fail before any work), then the simulation and the scene, once.
+    check_assets(loaded_shot)
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
     scene, params, info = build_scene(loaded_shot, n, source.static)

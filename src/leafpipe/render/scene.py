@@ -262,6 +262,11 @@ def _static_arrays(sim_static, n: int, shot) -> tuple[np.ndarray, np.ndarray]:
     if tint is None:
         tint = np.tile(_linear(shot.leaves.species[0].colours[0]), (n, 1))
     tint = np.asarray(tint, np.float32).reshape(-1, 3)
+    # Dr.Jit literals (one species / colour for all leaves) arrive with width 1: broadcast
+    if species.shape[0] == 1 and n != 1:
+        species = np.full(n, species[0], np.int32)
+    if tint.shape[0] == 1 and n != 1:
+        tint = np.repeat(tint, n, axis=0)
     if species.shape[0] != n or tint.shape[0] != n:
         raise ValueError(f"sim statics hold {species.shape[0]} species and {tint.shape[0]} tints "
                          f"for {n} leaves")
@@ -379,6 +384,14 @@ def _set_shape(loaded, i: int):
     except Exception as e:  # noqa: BLE001
         raise _located(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {_first_line(e)}") from None
     return shape, _linear(s.colour)
+
+
+def check_assets(loaded_shot) -> None:
+    """Raise the located :class:`AssetError` of the first missing or unreadable file the shot names
+    (environment map, set meshes), before any simulation or rendering work."""
+    emitter_dict(loaded_shot)
+    for i in range(len(loaded_shot.shot.set)):
+        _set_shape(loaded_shot, i)
 
 
 def build_scene(loaded_shot, n_leaves: int, sim_static=None):

@@ -22,7 +22,8 @@ from ..frames import frame_time
 from . import kernels, quads
 from .kernels import SimParams
 from .quads import QuadBuffers
-from .streams import GeometricStreams, LeafState, MotionConstants, TrajectoryStreams, build_streams
+from .streams import (GeometricStreams, LeafState, MotionConstants, TrajectoryStreams, build_streams,
+                      release_times)
 
 __all__ = ["LeafSim", "LeafState", "QuadBuffers", "SimParams", "GeometricStreams", "MotionConstants",
            "TrajectoryStreams", "grid_index"]
@@ -58,9 +59,13 @@ class LeafSim:
         base_dir: directory relative dataset paths are resolved against (unused when ``dataset`` is given).
         leaf_ids: optional subset of leaf ids (default ``0..leaves.count-1``); a leaf's motion
             does not depend on which other leaves are simulated.
+        order: ``"release"`` (default) keeps the leaves sorted by release time internally (faster on
+            CPU: coherent SIMD packets), ``"id"`` in the order of ``leaf_ids``. Dr.Jit arrays
+            (states, quads, :attr:`static`) are in this simulation order; :meth:`to_numpy`
+            returns leaf-id order by default. Every leaf's values are bit-identical either way.
     """
 
-    def __init__(self, shot, dataset=None, base_dir=None, leaf_ids=None):
+    def __init__(self, shot, dataset=None, base_dir=None, leaf_ids=None, order: str = "release"):
         import drjit as dr
 
         self.shot = shot
@@ -68,7 +73,17 @@ class LeafSim:
         m = backend.current().module
         self._m = m
         n = int(shot.leaves.count)
-        ids = dr.arange(m.UInt32, n) if leaf_ids is None else m.UInt32(np.asarray(leaf_ids, dtype=np.uint32))
+        ids = np.arange(n, dtype=np.uint32) if leaf_ids is None else np.asarray(leaf_ids, dtype=np.uint32)
+        if order == "release":
+            # Simulation order: by release time, so SIMD packets hold leaves in the same regime
+            # (on the tree / in the air / at rest) and skip the branches they do not need.
+            rel = np.asarray(release_times(shot, m.UInt32(ids)))
+            ids = ids[np.argsort(rel, kind="stable")]
+        elif order != "id":
+            raise ValueError(f"LeafSim: order must be 'release' or 'id' (got {order!r})")
+        self.order = order
+        self._ids_np = ids
+        ids = m.UInt32(ids)
         self.n = dr.width(ids)
         samples = np.ascontiguousarray(self.dataset.samples, dtype=np.float32)
         if samples.ndim != 4 or samples.shape[0] != 6 or samples.shape[3] != 4:
@@ -125,18 +140,33 @@ class LeafSim:
             self._quad_static = quads.static_buffers(self.geo.species, self.n)
         return quads.build_quads(state, self.geo.size, self.geo.species, self._quad_static, normals)
 
-    @staticmethod
-    def to_numpy(state: LeafState) -> dict:
-        """Host copies: positions (N,3), orientations (N,4 xyzw), velocities, angular_velocities,
-        landed (N,) bool, landing_time (N,) (inf while in the air)."""
-        def a3(v, k=3):
-            return np.stack([np.asarray(v[i]) for i in range(k)], axis=1) if len(v[0]) else \
-                np.zeros((0, k), np.float32)
+    @property
+    def leaf_ids(self) -> np.ndarray:
+        """Leaf ids in simulation order (host copy)."""
+        return self._ids_np
 
-        return {"positions": a3(state.position), "orientations": a3(state.orientation, 4),
-                "velocities": a3(state.velocity), "angular_velocities": a3(state.angular_velocity),
-                "landed": np.asarray(state.landed, dtype=bool),
-                "landing_time": np.asarray(state.landing_time, dtype=np.float32)}
+    def to_numpy(self, state: LeafState, order: str = "id") -> dict:
+        """Host copies: leaf_id (N,), positions (N,3), orientations (N,4 xyzw), velocities,
+        angular_velocities (N,3), landed (N,) bool, landing_time (N,) (inf while in the air).
+
+        ``order="id"``: rows sorted by leaf id; ``"sim"``: simulation order.
+        """
+        def a(v, k):
+            if self.n == 0:
+                return np.zeros((0, k), np.float32)
+            return np.stack([np.asarray(v[i]) for i in range(k)], axis=1)
+
+        out = {"leaf_id": self._ids_np.copy(),
+               "positions": a(state.position, 3), "orientations": a(state.orientation, 4),
+               "velocities": a(state.velocity, 3), "angular_velocities": a(state.angular_velocity, 3),
+               "landed": np.asarray(state.landed, dtype=bool).reshape(self.n),
+               "landing_time": np.asarray(state.landing_time, dtype=np.float32).reshape(self.n)}
+        if order == "id":
+            perm = np.argsort(self._ids_np, kind="stable")
+            out = {k: v[perm] for k, v in out.items()}
+        elif order != "sim":
+            raise ValueError(f"to_numpy: order must be 'id' or 'sim' (got {order!r})")
+        return out
 
     def reference_inputs(self) -> dict:
         """Numpy copies of the streams the numpy reference (:mod:`.reference`) needs."""
@@ -156,5 +186,5 @@ class LeafSim:
             "variants": np.stack([n(x) for x in t.variants], 1).astype(np.int64),
             "durations": np.stack([n(x) for x in t.durations], 1).astype(np.float64),
             "phases": np.stack([n(x) for x in t.phases], 1).astype(np.float64),
-            "q0": self.to_numpy(self._initial)["orientations"].astype(np.float64),
+            "q0": self.to_numpy(self._initial, order="sim")["orientations"].astype(np.float64),
         }

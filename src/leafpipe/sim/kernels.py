@@ -114,38 +114,41 @@ def wind_speed(p: SimParams, t, xw):
 
 
 # ----------------------------------------------------------------------------- one step
-def step(st: LeafState, c, traj, size, data, p: SimParams, t_new, h) -> LeafState:
-    """Advance ``st`` from ``t_new - h`` to ``t_new`` (pure; see the module docstring)."""
+def _record(c, traj, data, p: SimParams, ts):
+    """Eq. (5): (record value (vx, vy, vz, w) at the leaf's stage and position, helical flag)."""
     import drjit as dr
 
     m = backend.current().module
-    Float, UInt32 = m.Float, m.UInt32
-    dx, dz = p.wind_dir
-    ts = t_new - c.release_time
-    released = ts > 0.0
-    h_eff = dr.minimum(dr.maximum(ts, 0.0), h)       # moving part of this step
-    landed = st.landed
-    moving = released & ~landed
-
-    # Eq. (5): stage i (switches at t_release + (T_1..T_i) fall_time) and its record position.
+    # Stage i switches at t_release + (T_1 + ... + T_i) fall_time; after stage 5 ends it stays.
     base, off, hel = traj.rec_base[0], traj.rec_offset[0], traj.helical & 1
     for i in range(1, 5):
         later = ts >= traj.stage_end[i - 1]
         base = dr.select(later, traj.rec_base[i], base)
         off = dr.select(later, traj.rec_offset[i], off)
         hel = dr.select(later, (traj.helical >> i) & 1, hel)
+    # Record position u = (ts - t_s,i) rate + P_i S samples (periodic), linear interpolation.
     n_s = float(p.n_samples)
     u = dr.fma(ts, p.rate_hz, off)
     u = u - n_s * dr.floor(u * (1.0 / n_s))
-    i0 = dr.minimum(UInt32(u), p.n_samples - 1)
-    frac = u - Float(i0)
-    i1 = dr.select(i0 + 1 >= p.n_samples, UInt32(0), i0 + 1)
+    i0 = dr.minimum(m.UInt32(u), p.n_samples - 1)
+    frac = u - m.Float(i0)
+    i1 = dr.select(i0 + 1 >= p.n_samples, m.UInt32(0), i0 + 1)
     r0 = dr.gather(m.Array4f, data, base + i0)
     r1 = dr.gather(m.Array4f, data, base + i1)
-    rec = dr.fma(m.Array4f(frac), r1 - r0, r0)
+    return dr.fma(m.Array4f(frac), r1 - r0, r0), hel
 
-    # Heading rotation about +Y, fall-speed scale: V_T; flutter axis (local z, or for TH/PS the
-    # horizontal axis perpendicular to the primitive's horizontal velocity).
+
+def _move(st: LeafState, c, traj, size, data, p: SimParams, t_new, ts, h_eff) -> LeafState:
+    """A leaf in the air: Eqs. (5)-(7), semi-implicit Euler, exact rotation, ground contact."""
+    import drjit as dr
+
+    m = backend.current().module
+    dx, dz = p.wind_dir
+    rec, hel = _record(c, traj, data, p, ts)
+
+    # Heading rotation about +Y and fall-speed scale: V_T. Flutter axis: local z (planar
+    # primitives), or for TH/PS the horizontal axis perpendicular to the primitive's horizontal
+    # velocity (local z if that velocity vanishes).
     ch, sh = c.heading[0], c.heading[1]
     rx, ry, rz = rec[0] * c.fall_scale, rec[1] * c.fall_scale, rec[2] * c.fall_scale
     vh2 = rx * rx + rz * rz
@@ -154,15 +157,45 @@ def step(st: LeafState, c, traj, size, data, p: SimParams, t_new, h) -> LeafStat
     ax_l = dr.select(use_perp, -rz * inv, 0.0)
     az_l = dr.select(use_perp, rx * inv, 1.0)
 
-    # Eq. (6)-(7): V = V_T + V_W W_I (along the wind), Omega = Omega_T.
+    # Eqs. (6)-(7): V = V_T + V_W W_I along the wind (evaluated at the new time, old position);
+    # Omega = w * flutter axis.
     pos = st.position
     vw = wind_speed(p, t_new, pos[0] * dx + pos[2] * dz) * c.wind_i
     v = m.Array3f(ch * rx + sh * rz + vw * dx, ry, ch * rz - sh * rx + vw * dz)
-    omega_axis = m.Array3f(ch * ax_l + sh * az_l, 0.0, ch * az_l - sh * ax_l)
+    axis = m.Array3f(ch * ax_l + sh * az_l, 0.0, ch * az_l - sh * ax_l)
     w = rec[3]
 
-    # Landed leaves: rotate towards flat (normal -> +-Y, whichever is closer) so the remaining
-    # angle reaches 0 at landing_time + settle_time (a slerp at constant angular rate).
+    # Orientation: exact axis-angle increment over the moving part of the step.
+    q = st.orientation
+    s_half, c_half = dr.sincos((0.5 * h_eff) * w)
+    q_new = quat_mul(m.Array4f(axis[0] * s_half, 0.0, axis[2] * s_half, c_half), q)
+    q_new = q_new * dr.rsqrt(dr.squared_norm(q_new))
+    p_new = dr.fma(m.Array3f(h_eff), v, pos)
+
+    # Ground: the lowest vertex reached the ground -> land (time interpolated on the lowest
+    # vertex height), rest with that vertex just above the ground, stop.
+    ext_new = half_extent_y(q_new, size)
+    low_new = p_new[1] - ext_new
+    hit = low_new <= p.ground
+    low_old = pos[1] - half_extent_y(q, size)
+    drop = low_old - low_new
+    alpha = dr.select(drop > 0.0, (low_old - p.ground) / dr.select(drop > 0.0, drop, 1.0), 1.0)
+    alpha = dr.minimum(dr.maximum(alpha, 0.0), 1.0)
+    t_hit = (t_new - h_eff) + alpha * h_eff
+    p_new = m.Array3f(p_new[0], dr.select(hit, p.ground + ext_new + c.lift, p_new[1]), p_new[2])
+    zero3 = m.Array3f(0.0)
+    return LeafState(position=p_new, orientation=q_new, velocity=dr.select(hit, zero3, v),
+                     angular_velocity=dr.select(hit, zero3, axis * w), landed=m.Bool(hit),
+                     landing_time=dr.select(hit, t_hit, st.landing_time))
+
+
+def _settle(st: LeafState, c, size, p: SimParams, h, rem) -> LeafState:
+    """A landed leaf: rotate towards flat (normal -> +-Y, whichever is closer) so the remaining
+    angle reaches 0 at landing_time + settle_time (a slerp at constant angular rate), its lowest
+    vertex kept on the ground."""
+    import drjit as dr
+
+    m = backend.current().module
     q = st.orientation
     qx, qy, qz, qw = q
     nx = 2.0 * (qx * qy - qw * qz)
@@ -171,50 +204,74 @@ def step(st: LeafState, c, traj, size, data, p: SimParams, t_new, h) -> LeafStat
     sgn = dr.select(ny >= 0.0, 1.0, -1.0)
     sin_t = dr.sqrt(nx * nx + nz * nz)
     theta = dr.atan2(sin_t, dr.abs(ny))
-    rem = st.landing_time + p.settle_time - (t_new - h)
-    settle_frac = dr.select(rem > h, h / dr.select(rem > h, rem, 1.0), dr.select(rem > 0.0, 1.0, 0.0))
-    inv_s = dr.select(sin_t > 1e-12, 1.0 / dr.select(sin_t > 1e-12, sin_t, 1.0), 0.0)
-    settle_axis = m.Array3f(-sgn * nz * inv_s, 0.0, sgn * nx * inv_s)
-    settled = landed & (rem <= 0.0)
-
-    # Orientation: exact axis-angle increment (one sincos for all cases).
-    angle = dr.select(landed, theta * settle_frac, dr.select(moving, w * h_eff, 0.0))
-    axis = dr.select(landed, settle_axis, omega_axis)
-    s_half, c_half = dr.sincos(0.5 * angle)
-    dq = m.Array4f(axis[0] * s_half, axis[1] * s_half, axis[2] * s_half, c_half)
+    frac = dr.select(rem > h, h / dr.select(rem > h, rem, 1.0), 1.0)
+    ok = sin_t > 1e-12
+    inv_s = dr.select(ok, 1.0 / dr.select(ok, sin_t, 1.0), 0.0)
+    s_half, c_half = dr.sincos(0.5 * theta * frac)
+    dq = m.Array4f(-sgn * nz * inv_s * s_half, 0.0, sgn * nx * inv_s * s_half, c_half)
     q_new = quat_mul(dq, q)
     q_new = q_new * dr.rsqrt(dr.squared_norm(q_new))
-    q_new = dr.select(settled | ~released, q, q_new)
+    pos = st.position
+    p_new = m.Array3f(pos[0], p.ground + half_extent_y(q_new, size) + c.lift, pos[2])
+    return LeafState(position=p_new, orientation=q_new, velocity=st.velocity,
+                     angular_velocity=st.angular_velocity, landed=st.landed, landing_time=st.landing_time)
 
-    # Position: hanging (sway), moving (explicit with the new velocity), landed (on the ground).
+
+def hang(c, q, p: SimParams, t):
+    """A leaf still on the tree at time t: anchor + smooth periodic sway (horizontal along the wind,
+    vertical bob at twice the frequency), its velocity the sway's derivative."""
+    import drjit as dr
+
+    m = backend.current().module
+    dx, dz = p.wind_dir
     ws = 2.0 * math.pi * SWAY_HZ
-    s_sw, c_sw = dr.sincos(ws * t_new + c.sway_phase)
+    s_sw, c_sw = dr.sincos(ws * t + c.sway_phase)
     amp = c.sway_amp
-    p_hang = m.Array3f(c.anchor[0] + amp * s_sw * dx,
-                       c.anchor[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
-                       c.anchor[2] + amp * s_sw * dz)
-    v_hang = m.Array3f(amp * ws * c_sw * dx, (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw),
-                       amp * ws * c_sw * dz)
-    p_move = dr.fma(m.Array3f(h_eff), v, pos)
-    ext_new = half_extent_y(q_new, size)
-    low_new = p_move[1] - ext_new
-    hit = moving & (low_new <= p.ground)
-    low_old = pos[1] - half_extent_y(q, size)
-    drop = low_old - low_new
-    alpha = dr.select(drop > 0.0, (low_old - p.ground) / dr.select(drop > 0.0, drop, 1.0), 1.0)
-    alpha = dr.minimum(dr.maximum(alpha, 0.0), 1.0)
-    t_hit = (t_new - h_eff) + alpha * h_eff
-    rest = landed | hit
-    y_rest = p.ground + ext_new + c.lift
-    p_rest = m.Array3f(dr.select(landed, pos[0], p_move[0]), y_rest, dr.select(landed, pos[2], p_move[2]))
-    p_new = dr.select(rest, p_rest, dr.select(released, p_move, p_hang))
-    p_new = dr.select(settled, pos, p_new)
+    a = c.anchor
+    pos = m.Array3f(a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
+                    a[2] + amp * s_sw * dz)
+    vel = m.Array3f(amp * ws * c_sw * dx, (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw),
+                    amp * ws * c_sw * dz)
+    n = dr.width(c.release_time)
+    return LeafState(position=pos, orientation=m.Array4f(q), velocity=vel,
+                     angular_velocity=dr.zeros(m.Array3f, n), landed=dr.full(m.Bool, False, n),
+                     landing_time=dr.full(m.Float, math.inf, n))
 
-    zero3 = m.Array3f(0.0)
-    v_new = dr.select(rest, zero3, dr.select(released, v, v_hang))
-    om_new = dr.select(rest | ~released, zero3, omega_axis * w)
-    return LeafState(position=p_new, orientation=q_new, velocity=v_new, angular_velocity=om_new,
-                     landed=rest, landing_time=dr.select(hit, t_hit, st.landing_time))
+
+def step(st: LeafState, c, traj, size, data, p: SimParams, t_new, h) -> LeafState:
+    """Advance ``st`` from ``t_new - h`` to ``t_new`` (pure; see the module docstring).
+
+    The three regimes (in the air, settling on the ground, on the tree) are symbolic
+    ``dr.if_stmt`` branches: on LLVM a packet of leaves runs only the branches its leaves need
+    (leaves at rest run nothing); every leaf's result is the same as if it were alone.
+    """
+    import drjit as dr
+
+    ts = t_new - c.release_time
+    released = ts > 0.0
+    h_eff = dr.minimum(ts, h)                       # the moving part of this step (release inside)
+    rem = st.landing_time + p.settle_time - (t_new - h)
+    moving = released & ~st.landed
+    settling = st.landed & (rem > 0.0)
+
+    def f_move(s):
+        return _move(s, c, traj, size, data, p, t_new, ts, h_eff)
+
+    def f_settle(s):
+        return _settle(s, c, size, p, h, rem)
+
+    def f_hang(s):
+        return hang(c, s.orientation, p, t_new)
+
+    def f_keep(s):
+        return s
+
+    def f_rest(s):
+        return dr.if_stmt((s,), settling, f_settle,
+                          lambda s: dr.if_stmt((s,), ~released, f_hang, f_keep, label="hang"),
+                          label="settle")
+
+    return dr.if_stmt((st,), moving, f_move, f_rest, label="move")
 
 
 # ----------------------------------------------------------------------------- drivers
@@ -256,18 +313,6 @@ def initial_state(c, q0, p: SimParams) -> LeafState:
     import drjit as dr
 
     m = backend.current().module
-    ws = 2.0 * math.pi * SWAY_HZ
-    dx, dz = p.wind_dir
-    s_sw, c_sw = dr.sincos(c.sway_phase)
-    amp = c.sway_amp
-    n = dr.width(c.release_time)
-    pos = m.Array3f(c.anchor[0] + amp * s_sw * dx,
-                    c.anchor[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
-                    c.anchor[2] + amp * s_sw * dz)
-    vel = m.Array3f(amp * ws * c_sw * dx, (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw),
-                    amp * ws * c_sw * dz)
-    st = LeafState(position=pos, orientation=m.Array4f(q0), velocity=vel,
-                   angular_velocity=dr.zeros(m.Array3f, n), landed=dr.full(m.Bool, False, n),
-                   landing_time=dr.full(m.Float, math.inf, n))
+    st = hang(c, q0, p, m.Float(0.0))
     dr.make_opaque(st)   # evaluated arrays, not literals: the step kernel is the same for every k
     return st

@@ -156,6 +156,31 @@ def quat_mul_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- build
+def _emitter_index(m, shot, ids):
+    return _inverse_cdf_index(m, rng.leaf_uniforms(int(shot.seed), ids, "sim.emitter", 1)[0],
+                              [x.weight for x in shot.emitters])
+
+
+def _release_time(m, shot, ids, e):
+    """Release time from the emitter's window and profile (inverse CDF)."""
+    import drjit as dr
+
+    ems = shot.emitters
+    ur = rng.leaf_uniforms(int(shot.seed), ids, "sim.release", 1)[0]
+    win = _table_gather(m, [(x.release.start_s, x.release.end_s) for x in ems], e, 2)
+    prof = _table_gather(m, [[{"uniform": 0.0, "ramp_up": 1.0, "ramp_down": 2.0}[x.release.profile]]
+                             for x in ems], e, 1)
+    frac = dr.select(prof == 1.0, dr.sqrt(ur), dr.select(prof == 2.0, 1.0 - dr.sqrt(1.0 - ur), ur))
+    return win[0] + (win[1] - win[0]) * frac
+
+
+def release_times(shot, leaf_ids):
+    """Release times (Float) of the given leaves (UInt32): the same values :func:`build_streams` uses."""
+    m = backend.current().module
+    ids = leaf_ids if isinstance(leaf_ids, m.UInt32) else m.UInt32(np.asarray(leaf_ids, dtype=np.uint32))
+    return _release_time(m, shot, ids, _emitter_index(m, shot, ids))
+
+
 def build_streams(shot, dataset, leaf_ids):
     """Per-leaf streams of the given leaves (backend UInt32 or array-like ids), evaluated.
 
@@ -178,7 +203,7 @@ def build_streams(shot, dataset, leaf_ids):
 
     # Emitter by weight, uniform position in its ellipsoid.
     ems = shot.emitters
-    e = _inverse_cdf_index(m, U("sim.emitter", 1)[0], [x.weight for x in ems])
+    e = _emitter_index(m, shot, ids)
     up = U("sim.position", 3)
     r = dr.cbrt(up[0])
     cos_t = 1.0 - 2.0 * up[1]
@@ -190,13 +215,7 @@ def build_streams(shot, dataset, leaf_ids):
     radii = _table_gather(m, [x.radii for x in ems], e, 3)
     anchor = centre + radii * unit
 
-    # Release time from the window and profile (inverse CDF).
-    ur = U("sim.release", 1)[0]
-    win = _table_gather(m, [(x.release.start_s, x.release.end_s) for x in ems], e, 2)
-    prof = _table_gather(m, [[{"uniform": 0.0, "ramp_up": 1.0, "ramp_down": 2.0}[x.release.profile]]
-                             for x in ems], e, 1)
-    frac = dr.select(prof == 1.0, dr.sqrt(ur), dr.select(prof == 2.0, 1.0 - dr.sqrt(1.0 - ur), ur))
-    release = win[0] + (win[1] - win[0]) * frac
+    release = _release_time(m, shot, ids, e)
     sway_amp = _table_gather(m, [[x.release.prerelease_sway_m] for x in ems], e, 1)
 
     # Heading (plane of the planar primitive) and initial tilt.
