@@ -172,6 +172,10 @@ def test_cryptomatte_matte_covers_the_leaf(tmp_path):
     assert ys.min() >= math.floor(y0) and ys.max() <= math.ceil(y1)
     inside = matte[int(math.ceil(y0)):int(y1), int(math.ceil(x0)):int(x1)]
     assert 0.25 < inside.mean() < 0.9
+    # worldToNDC maps the leaf centre to its pixel position / image size ((0, 0) top-left)
+    q = np.array([cx, cy, 0.0, 1.0]) @ np.asarray(hd["worldToNDC"], np.float64)
+    np.testing.assert_allclose(q[:2] / q[3], [(W / 2 + f * cx / 5.0) / W, (H / 2 - f * (cy - 1.0) / 5.0) / H],
+                               atol=1e-5)
     # Z of the leaf is its camera depth (5 m); empty pixels read the far clip
     np.testing.assert_allclose(ch["Z"][alpha > 0.99], 5.0, rtol=1e-4)
     np.testing.assert_allclose(ch["Z"][alpha == 0], loaded.shot.camera.far_clip_m)
@@ -190,6 +194,22 @@ def test_motion_vectors_of_a_moving_leaf(tmp_path):
     np.testing.assert_allclose(ch["motion.X"][full], f * d[0] / 5.0, rtol=1e-4)
     np.testing.assert_allclose(ch["motion.Y"][full], f * d[1] / 5.0, rtol=1e-4)
     np.testing.assert_array_equal(ch["motion.X"][ch["A"] == 0], 0.0)
+
+
+def test_camera_motion_moves_static_geometry(tmp_path):
+    # Camera 10 m above the ground looking down, image right = +X, trucking +0.5 m/frame in X:
+    # the static ground moves -f_px * 0.5 / 10 pixels per frame in X everywhere, 0 in Y.
+    cam = ("{position: [0.0, 10.0, 0.0], target: [0.0, 0.0, 0.0], up: [0.0, 0.0, -1.0], keyframes: ["
+           "{frame: 1, position: [0.0, 10.0, 0.0], target: [0.0, 0.0, 0.0]}, "
+           "{frame: 3, position: [1.0, 10.0, 0.0], target: [1.0, 0.0, 0.0]}]}")
+    loaded = load(write_shot(tmp_path / "s.yaml", camera=cam, ground="{height: 0.0, size_m: 200.0}"))
+    ch, hd = render_one(loaded, tmp_path, NoLeaves(), frame=2)
+    f = focal_px()
+    np.testing.assert_allclose(ch["motion.X"], -f * 0.5 / 10.0, rtol=1e-4)
+    np.testing.assert_allclose(ch["motion.Y"], 0.0, atol=1e-4)
+    # frame 2 is halfway: the camera sits at x = 0.5
+    p = np.array([0.5, 0.0, 0.0, 1.0]) @ np.asarray(hd["worldToCamera"], np.float64)
+    np.testing.assert_allclose(p[:3], [0.0, 0.0, -10.0], atol=1e-5)
 
 
 def test_rigid_vertex_displacement_closed_form():

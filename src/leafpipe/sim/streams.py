@@ -110,9 +110,10 @@ class LeafState:
 def _inverse_cdf_index(m, u, weights) -> Any:
     """Index j with probability weights[j]/sum: the number of float32 thresholds <= u."""
     w = np.asarray(weights, dtype=np.float64)
-    c = np.cumsum(w / w.sum())[:-1].astype(np.float32)
-    idx = m.UInt32(0)
     import drjit as dr
+
+    c = np.cumsum(w / w.sum())[:-1].astype(np.float32)
+    idx = dr.zeros(m.UInt32, dr.width(u))
 
     for cj in c:
         idx = idx + dr.select(u >= float(cj), m.UInt32(1), m.UInt32(0))
