@@ -167,7 +167,7 @@ def test_task_argv_one_value_per_element(tmp_path):
     argv = farm.task_argv("render", shot="a b; c/shot.yaml", out="renders", chunk="1001-1002",
                           overrides=shlex.join(["--res", "32x18", "-D", evil]))
     assert argv == ["render", os.path.abspath("a b; c/shot.yaml"), "--frames=1001:1002",
-                    f"--out={os.path.abspath('renders')}", "--log-json", "--force", "--res=32x18", f"-D{evil}"]
+                    f"--out={os.path.abspath('renders')}", "--log-json", "--res=32x18", f"-D{evil}"]
     # cache has no --res/--spp: the same shot through -D (after the user's -D, as in the render)
     argv = farm.task_argv("cache", shot="s.yaml", out="c", chunk="1005-1005",
                           overrides=shlex.join(["--res", "32x18", "--spp", "2", "-D", evil, "--leaves", "7"]))

@@ -297,7 +297,7 @@ def test_bad_assets_exit_2_with_located_message(tmp_path, capsys, case):
 
 
 # ----------------------------------------------------------------------------- CLI end to end
-def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys, monkeypatch):
+def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys):
     pytest.importorskip("leafpipe.sim")
     import sys
 
@@ -308,7 +308,6 @@ def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys, monkeypatc
     out = tmp_path / "r"
     argv = ["render", str(shot), "--out", str(out), "--frames", "2", "--leaves", "300", "--res", "48x27",
             "--spp", "2", "--log-json"]
-    monkeypatch.setattr(sys, "argv", ["leafpipe"] + argv)   # cli.command_line() reads sys.argv
     rc = main(argv)
     captured = capsys.readouterr()
     assert rc == 0, captured.err
@@ -320,8 +319,17 @@ def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys, monkeypatc
 
     ch, hd = read_exr(out / "t.0002.exr")
     assert ch["R"].shape == (27, 48) and hd["leafpipe/commandLine"].startswith("leafpipe render")
-    # without --force an existing frame is refused
-    assert main(["render", str(shot), "--out", str(out), "--frames", "2", "--leaves", "300", "--res", "48x27"]) == 2
+    # idempotent: a complete frame of the same shot is kept; a changed shot or --force re-renders it
+    exr = out / "t.0002.exr"
+    stamp = exr.stat().st_mtime_ns
+    base = ["render", str(shot), "--out", str(out), "--frames", "2", "--leaves", "300", "--res", "48x27", "--spp", "2"]
+    assert main(base) == 0
+    assert "kept 1 complete frame(s)" in capsys.readouterr().err and exr.stat().st_mtime_ns == stamp
+    assert main(base + ["-D", "seed=5"]) == 0
+    assert "kept" not in capsys.readouterr().err and exr.stat().st_mtime_ns != stamp
+    stamp = exr.stat().st_mtime_ns
+    assert main(base + ["-D", "seed=5", "--force"]) == 0 and exr.stat().st_mtime_ns != stamp
+    capsys.readouterr()
     prev = tmp_path / "prev"
     assert main(["preview", str(out / "t.0002.exr"), "-o", str(prev), "--exposure", "1"]) == 0
     png = (prev / "t.0002.png").read_bytes()

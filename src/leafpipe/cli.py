@@ -71,8 +71,13 @@ def frames_of(args, shot) -> list[int]:
     return list(range(shot.frames.start, shot.frames.end + 1))
 
 
+_argv: list[str] | None = None
+
+
 def command_line() -> str:
-    return " ".join(shlex.quote(a) for a in ["leafpipe"] + sys.argv[1:])
+    """The command line of this run (the argv given to :func:`main`), shell-quoted."""
+    args = _argv if _argv is not None else sys.argv[1:]
+    return " ".join(shlex.quote(a) for a in ["leafpipe"] + list(args))
 
 
 # ----------------------------------------------------------------------------- commands
@@ -194,6 +199,8 @@ def _load_plugins() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     # 1. parse arguments (unknown or mistyped flags are errors, never swallowed)
+    global _argv
+    _argv = list(sys.argv[1:] if argv is None else argv)
     _load_plugins()
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -23,10 +23,11 @@ Safety: no task runs a shell. Every action is ``command`` + ``args``, every valu
 element (``--opt=VALUE``), and the task command is ``leafpipe farm task STAGE ...``, which turns the
 OpenJD chunk (``1001-1010``) into a frame spec (``1001:1010``), splits the ``Overrides`` job parameter
 (POSIX shell words, parsed, never executed) and accepts only render overrides in it
-(``--res --spp --leaves -D --backend --force``). Render tasks always add ``--force`` (a retried
-chunk overwrites its partial frames) and ``--log-json``; ``leafpipe cache`` has no --res/--spp, so
-its tasks get them as ``-D render.resolution=[W, H]`` / ``-D render.spp=N`` (the same shot and config
-hash as the render) and no --force unless asked (a retried chunk skips its complete clip layers).
+(``--res --spp --leaves -D --backend --force``). Render tasks add ``--log-json``; ``leafpipe cache``
+has no --res/--spp, so its tasks get them as ``-D render.resolution=[W, H]`` / ``-D render.spp=N``
+(the same shot and config hash as the render). Neither passes --force unless asked: a retried chunk
+skips the frames and clip layers it already completed (complete = readable and made from the same
+shot, by config hash) and redoes the rest.
 Values holding ``{{`` are rejected when the bundle is written, so no value can read as an OpenJD
 format string. Each task tees its output (the stages'
 JSON timing lines included) into ``OUTPUTDIR/logs/<Step>[.<chunk>].log``; exit status 0 done,
@@ -322,7 +323,8 @@ def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, ch
     """The leafpipe command line (after ``leafpipe``) a farm task runs, one value per element.
 
     Paths are made absolute so no value can start with ``-`` and read as an option. Render tasks
-    always pass ``--force`` (farm retries) and ``--log-json``; cache tasks get --res/--spp as -D.
+    pass ``--log-json``; cache tasks get --res/--spp as -D. Only an explicit --force re-does complete
+    outputs.
     """
     def need(name, value):
         if not value:
@@ -337,9 +339,9 @@ def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, ch
         if stage == "cache":
             # no --force by default: a retried chunk skips its complete clip layers
             return argv + cache_overrides(overrides)
-        # --force: a retried chunk overwrites the frames it wrote before failing (each is atomic);
+        # no --force by default: a retried chunk skips the frames it completed before it failed;
         # --log-json: one JSON line of stage timings per frame, into the task log
-        return argv + ["--log-json", "--force"] + [a for a in parse_overrides(overrides) if a != "--force"]
+        return argv + ["--log-json"] + parse_overrides(overrides)
     if stage == "stitch":
         return ["cache", "--stitch", need("cache-dir", cache_dir)]
     if stage == "preview":

@@ -124,16 +124,17 @@ def _samples(sim, frames, stats):
 
 
 def _cameras(shot, frames):
-    from .camera import camera_at
+    from .render.scene import camera_state
     from .usdcache import CameraSample
 
+    cam = shot.camera
     w, h = shot.render.resolution
     for f in frames:
-        pose = camera_at(shot.camera, f, w, h)
-        yield CameraSample(frame=f, camera_to_world=pose.camera_to_world, focal_length_mm=pose.focal_length_mm,
-                           horizontal_aperture_mm=pose.horizontal_aperture_mm,
-                           vertical_aperture_mm=pose.vertical_aperture_mm, clipping=(pose.near, pose.far),
-                           focus_distance=pose.focus_distance_m, f_stop=pose.f_stop)
+        state = camera_state(shot, f)
+        yield CameraSample(frame=f, camera_to_world=state.camera_to_world(), focal_length_mm=cam.focal_length_mm,
+                           horizontal_aperture_mm=cam.sensor_width_mm, vertical_aperture_mm=cam.sensor_width_mm * h / w,
+                           clipping=(cam.near_clip_m, cam.far_clip_m), focus_distance=cam.focus_distance_m,
+                           f_stop=cam.f_stop)
 
 
 def _clip_is_current(path: Path, loaded, run: list[int]) -> bool:

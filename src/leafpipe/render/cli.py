@@ -34,8 +34,12 @@ def cmd_render(args) -> int:
     template = output_path(loaded, args.out)
     reports = render_frames(loaded, frames, template, log_json=sys.stdout if args.log_json else None,
                             force=args.force, command_line=command_line())
+    kept = len(frames) - len(reports)
+    if args.log_json and kept:
+        print(json.dumps({"stage": "render", "skipped_complete_frames": kept}))
     if not args.log_json:
-        print(f"wrote {len(reports)} frame(s) to {template}", file=sys.stderr)
+        print(f"wrote {len(reports)} frame(s) to {template}" + (f"; kept {kept} complete frame(s)" if kept else ""),
+              file=sys.stderr)
     return 0
 
 
@@ -106,7 +110,7 @@ def add(sub) -> None:
     _shot_options(p, frames=True)
     _render_options(p)
     p.add_argument("--out", metavar="DIR", help="output directory (default: outputs.exr.path)")
-    p.add_argument("--force", action="store_true", help="overwrite existing frames")
+    p.add_argument("--force", action="store_true", help="re-render frames whose EXR is already complete (default: skip them)")
     p.add_argument("--log-json", action="store_true",
                    help="per-frame stage timings as JSON lines on stdout (default: <dir>/<shot>.render.jsonl)")
     p.set_defaults(func=cmd_render)

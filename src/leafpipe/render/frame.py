@@ -193,6 +193,19 @@ def header_for(loaded, frame: int, command_line: str) -> dict:
             "leafpipe/colourSpace": shot.outputs.exr.colour_space}
 
 
+def frame_is_complete(path, config_hash: str) -> bool:
+    """An EXR at ``path`` that reads back whole and whose header carries ``config_hash``."""
+    if not os.path.exists(path):
+        return False
+    try:
+        from .exr import read_exr
+
+        _, header = read_exr(path)
+    except Exception:  # noqa: BLE001 - unreadable means incomplete: render it again
+        return False
+    return header.get("leafpipe/configHash") == config_hash
+
+
 def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, leaf_source: LeafSource | None = None,
                   log_json=None, force: bool = True, command_line: str | None = None, writer=None,
                   progress: bool = True) -> list[FrameReport]:
@@ -206,7 +219,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
         leaf_source: a :class:`LeafSource` (default: the shot's simulation).
         log_json: a text stream for one JSON line per frame (default: ``<dir>/<shot>.render.jsonl``
             beside the EXRs); ``False`` to log nowhere.
-        force: overwrite existing frames (else an existing output is an InputError before any work).
+        force: re-render frames whose EXR is already complete (else those are skipped: an EXR
+            counts as complete when it reads back and its header's config hash is the shot's).
         command_line: stamped into the header (default: :func:`leafpipe.cli.command_line`).
         writer: replaces :func:`leafpipe.render.exr.write_exr` (tests).
         progress: show a rich progress bar on stderr when it is a terminal.
@@ -226,11 +240,15 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     shot = loaded_shot.shot
     frames = [int(f) for f in frames]
     paths = [frame_path(out_template, f) for f in frames]
+    skipped = []
     if not force:
-        existing = [p for p in paths if os.path.exists(p)]
-        if existing:
-            raise InputError(f"{existing[0]}: output exists ({len(existing)} of {len(paths)} frames); "
-                             f"use --force to overwrite")
+        # Idempotent: frames whose EXR is complete and made from this very shot are kept.
+        keep = {f for f, p in zip(frames, paths) if frame_is_complete(p, loaded_shot.config_hash())}
+        skipped = [f for f in frames if f in keep]
+        paths = [p for f, p in zip(frames, paths) if f not in keep]
+        frames = [f for f in frames if f not in keep]
+        if not frames:
+            return []
     if command_line is None:
         from ..cli import command_line as _cl
         command_line = _cl()

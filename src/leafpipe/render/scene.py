@@ -97,6 +97,13 @@ class CameraState:
         y = 0.5 * self.height - self.focal_px * c[..., 1] / z
         return np.stack([x, y], axis=-1)
 
+    def camera_to_world(self) -> np.ndarray:
+        """USD/OpenGL camera matrix (column vectors): looks down -Z, +X right, +Y up; the cache's
+        ``/World/Camera`` transform, so render and cache share one camera."""
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = self.right, self.up, -self.forward, self.origin
+        return m
+
     def world_to_camera(self) -> np.ndarray:
         """OpenEXR ``worldToCamera`` (Imath row vectors: ``p_cam = [p, 1] @ M``), camera looking down
         -Z with +X right and +Y up (the convention Nuke and Maya read)."""

@@ -1,0 +1,116 @@
+"""``leafpipe bench sim``: Dr.Jit kernels vs the numpy reference, in one process, as one JSON object.
+
+Timing is with ``dr.sync_thread()`` around each frame. The first frame (kernel compile) is timed
+separately (``compile_ms``); later frames must compile nothing (``kernels_compiled_after_first``,
+from ``dr.kernel_history``). ``bytes_per_leaf`` is what one frame's kernel reads and writes per
+leaf (state in and out plus the per-leaf constants it reads; the dataset is cache-resident);
+``measured_bandwidth_gbps`` is a Dr.Jit streaming copy (``y = x + 0``, read + write) of 64M
+floats measured in the same run; ``bandwidth_fraction`` = bytes_per_leaf * N / time / bandwidth.
+The numpy baseline runs on at most ``numpy_leaves`` leaves and is scaled per leaf to N (stated in
+the JSON).
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+
+import numpy as np
+
+# Per leaf and frame: read position 3, orientation 4, landed 1 byte, landing_time 1 (+ velocity and
+# angular velocity are written only); constants release 1, heading 2, wind_i 1, fall_scale 1,
+# size 2, anchor 3, sway phase/amp 2, lift 1, stage ends 4, record bases 5, offsets 5, helical 1.
+STATE_READ_BYTES = 4 * (3 + 4 + 1) + 1
+STATE_WRITE_BYTES = 4 * (3 + 4 + 3 + 3 + 1) + 1
+CONST_BYTES = 4 * (1 + 2 + 1 + 1 + 2 + 3 + 2 + 1 + 4 + 5 + 5 + 1)
+BYTES_PER_LEAF = STATE_READ_BYTES + STATE_WRITE_BYTES + CONST_BYTES
+
+
+def measure_bandwidth_gbps(m, n: int = 32 << 20) -> float:
+    import drjit as dr
+
+    x = dr.arange(m.Float, n)
+    dr.eval(x)
+    best = float("inf")
+    for _ in range(4):
+        dr.sync_thread()
+        t0 = time.perf_counter()
+        y = x + 0.5
+        dr.eval(y)
+        dr.sync_thread()
+        best = min(best, time.perf_counter() - t0)
+        del y
+    return 2 * 4 * n / best / 1e9
+
+
+def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, warm_s: float = 1.0) -> dict:
+    """Benchmark ``frames`` consecutive frames starting ``warm_s`` after the shot start."""
+    import drjit as dr
+
+    from .. import backend
+    from . import LeafSim
+    from .reference import ReferenceSim
+
+    b = backend.current()
+    m = b.module
+    shot = loaded.shot
+    sim = LeafSim(shot, base_dir=loaded.base_dir)
+    f0 = shot.frames.start + int(round(warm_s * float(shot.frames.rate)))
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    sim.state_at(shot.frames.start + 1)       # first frame: traces and compiles the step kernel
+    dr.sync_thread()
+    compile_ms = (time.perf_counter() - t0) * 1e3
+    sim.state_at(f0 + 1)                      # seek to the benchmarked window
+    dr.sync_thread()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()                       # clear
+    times = []
+    for f in range(f0 + 2, f0 + 2 + frames):
+        t = time.perf_counter()
+        sim.state_at(f)
+        dr.sync_thread()
+        times.append(time.perf_counter() - t)
+    rss_sim_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    hist = dr.kernel_history()
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    compiled = sum(1 for k in hist if not k.get("cache_hit", True))
+    launched = len(hist)
+    dr_ms = float(np.mean(times)) * 1e3
+
+    # numpy reference on a subset of the same leaves (same streams, same order), scaled per leaf.
+    n_np = min(numpy_leaves, sim.n)
+    inputs = {k: v[:n_np] for k, v in sim.reference_inputs().items()}
+    ref = ReferenceSim(inputs, sim.params, sim.dataset.samples)
+    ref.state_at_time(sim.time_of(f0 + 1))
+    np_times = []
+    for f in range(f0 + 2, f0 + 2 + max(1, min(frames, 5))):
+        t = time.perf_counter()
+        ref.state_at_time(sim.time_of(f))
+        np_times.append(time.perf_counter() - t)
+    np_ms = float(np.mean(np_times)) * 1e3 * sim.n / n_np
+
+    bw = measure_bandwidth_gbps(m)
+    moved = BYTES_PER_LEAF * sim.n
+    st = sim.state_at(f0 + 1 + frames)
+    landed = float(np.asarray(st.landed).mean()) if sim.n else 0.0
+    released = float((np.asarray(sim.cons.release_time) < sim.time_of(f0 + 1 + frames)).mean())
+    return {
+        "backend": b.name, "leaves": sim.n, "frames": frames, "first_frame": f0,
+        "steps_per_frame": float(1.0 / float(shot.frames.rate) / sim.params.dt),
+        "drjit_ms_per_frame": round(dr_ms, 3), "drjit_ms_min": round(min(times) * 1e3, 3),
+        "numpy_ms_per_frame": round(np_ms, 3), "numpy_leaves": n_np,
+        "numpy_scaled_per_leaf": n_np != sim.n,
+        "ratio": round(np_ms / dr_ms, 2),
+        "bytes_per_leaf": BYTES_PER_LEAF,
+        "measured_bandwidth_gbps": round(bw, 2),
+        "bandwidth_method": "drjit streaming y = x + 0.5 over 32M float32 (read + write), best of 4",
+        "bandwidth_fraction": round(moved / (dr_ms / 1e3) / (bw * 1e9), 3),
+        "compile_ms": round(compile_ms, 1),
+        "kernels_compiled_after_first": compiled, "kernels_per_frame": round(launched / frames, 2),
+        "released_fraction_end": round(released, 3), "landed_fraction_end": round(landed, 3),
+        "peak_rss_mb": round(rss_sim_mb, 1),
+        "peak_rss_note": "high-water mark after the Dr.Jit part (before the numpy baseline and the bandwidth test)",
+        "peak_rss_mb_total": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "threads": int(dr.thread_count()) if hasattr(dr, "thread_count") else None,
+    }

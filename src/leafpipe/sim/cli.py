@@ -1,0 +1,110 @@
+"""``leafpipe simulate`` and ``leafpipe bench sim`` (registered into :mod:`leafpipe.cli`).
+
+Other modules add actions to ``leafpipe bench`` through :func:`register_bench`::
+
+    from leafpipe.sim.cli import register_bench
+
+    @register_bench
+    def _frame(bench_sub):            # the argparse subparsers object of `leafpipe bench`
+        p = bench_sub.add_parser("frame", help=...)
+        ...
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from leafpipe.cli import _shot_options, frames_of, init, load, register
+from leafpipe.errors import InputError
+
+_BENCH_ACTIONS: list = []
+
+
+def register_bench(fn):
+    """Decorator: ``fn(bench_subparsers)`` adds an action to ``leafpipe bench``."""
+    _BENCH_ACTIONS.append(fn)
+    return fn
+
+
+def cmd_simulate(args) -> int:
+    # 1. load and validate the shot, choose the backend
+    loaded = load(args)
+    init(args, loaded)
+    shot = loaded.shot
+    frames = frames_of(args, shot)
+    out = str(args.output)
+    if not out.endswith(".npz"):
+        raise InputError(f"-o/--output: expected a .npz file (got {out!r})")
+    # 2. simulate, frame by frame (the simulation keeps only the last grid state)
+    from leafpipe.atomic import atomic_output
+    from leafpipe.sim import LeafSim
+
+    sim = LeafSim(shot, base_dir=loaded.base_dir)
+    n, f = sim.n, len(frames)
+    arrays = {"positions": np.empty((f, n, 3), np.float32), "orientations": np.empty((f, n, 4), np.float32),
+              "velocities": np.empty((f, n, 3), np.float32),
+              "angular_velocities": np.empty((f, n, 3), np.float32), "landed": np.empty((f, n), bool)}
+    leaf_id = None
+    for i, fr in enumerate(frames):
+        host = sim.to_numpy(sim.state_at(fr))
+        leaf_id = host["leaf_id"]
+        for k in arrays:
+            arrays[k][i] = host[k]
+    # 3. write atomically
+    with atomic_output(out) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, frames=np.asarray(frames, np.int64), leaf_id=leaf_id, **arrays)
+    print(f"wrote {out} ({f} frames, {n} leaves)")
+    return 0
+
+
+def cmd_bench_sim(args) -> int:
+    overrides = list(args.overrides)
+    if args.leaves is not None:
+        if args.leaves <= 0:
+            raise InputError(f"--leaves: must be > 0 (got {args.leaves})")
+        overrides.append(f"leaves.count={args.leaves}")
+    if args.frames <= 0:
+        raise InputError(f"--frames: must be > 0 (got {args.frames})")
+    from leafpipe.backend import init_backend
+    from leafpipe.config import load_shot
+
+    loaded = load_shot(args.shot, overrides)
+    init_backend(args.backend or loaded.shot.backend)
+    from leafpipe.sim.bench import run_bench
+
+    res = run_bench(loaded, args.leaves, args.frames, numpy_leaves=args.numpy_leaves, warm_s=args.start_s)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:>28}: {v}")
+    return 0
+
+
+@register
+def _register(sub) -> None:
+    p = sub.add_parser("simulate", help="simulate the leaves and write per-frame states (.npz)",
+                       allow_abbrev=False)
+    _shot_options(p, frames=True)
+    p.add_argument("-o", "--output", required=True, help="output .npz")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("bench", help="benchmarks (never part of the tests)", allow_abbrev=False)
+    bsub = p.add_subparsers(dest="bench_command", metavar="ACTION", required=True)
+    q = bsub.add_parser("sim", help="simulation: Dr.Jit vs numpy, bandwidth, compile time",
+                        allow_abbrev=False)
+    q.add_argument("shot", nargs="?", default="scenes/default.yaml", help="shot YAML (default: scenes/default.yaml)")
+    q.add_argument("-D", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE")
+    q.add_argument("--leaves", type=int, default=1_000_000, help="leaf count (default 1000000)")
+    q.add_argument("--frames", type=int, default=24, help="frames timed (default 24)")
+    q.add_argument("--start-s", type=float, default=1.0, help="seconds into the shot the timing starts")
+    q.add_argument("--numpy-leaves", type=int, default=100_000,
+                   help="leaves the numpy baseline runs (scaled per leaf to --leaves)")
+    q.add_argument("--backend", choices=("llvm", "cuda"))
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=cmd_bench_sim)
+    for fn in _BENCH_ACTIONS:
+        fn(bsub)
