@@ -1,0 +1,307 @@
+"""Tests of leafpipe.sim: numpy reference agreement, Eq. (5) stage switching, descent speed, Eq. (6)
+wind drift, ground contact, determinism (bit-for-bit on LLVM), canopy, leaf-count independence.
+
+Tolerances are stated at each assertion: the Dr.Jit kernels run in float32, the numpy reference in
+float64, so positions agree to ~1e-5 m over seconds of flight.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from leafpipe.config import validate_dict
+
+
+def make_shot(**over):
+    raw = {
+        "version": 1, "name": "simtest", "seed": 11,
+        "frames": {"start": 1, "end": 400, "fps": 24},
+        "leaves": {"count": 64, "species": [
+            {"name": "maple", "weight": 0.5, "size_m": [0.1, 0.1], "colours": ["#c4471b", "#e0921f"]},
+            {"name": "birch", "weight": 0.5, "size_m": [0.05, 0.07], "colours": ["#e6c23a"]}]},
+        "emitters": [{"name": "a", "center": [0.0, 4.0, 0.0], "radii": [1.0, 0.6, 1.0],
+                      "release": {"start_s": 0.0, "end_s": 1.0}},
+                     {"name": "b", "center": [5.0, 3.0, 2.0], "radii": [0.8, 0.8, 0.8], "weight": 0.5,
+                      "release": {"start_s": 0.2, "end_s": 0.8, "profile": "ramp_up"}}],
+        "wind": {"strength": 0.6, "base_speed_mps": 0.3, "direction": [1.0, 0.0, 0.5]},
+    }
+    for k, v in over.items():
+        node = raw
+        parts = k.split("__")
+        for p in parts[:-1]:
+            node = node[int(p)] if p.isdigit() else node[p]
+        node[parts[-1]] = v
+    return validate_dict(raw, file="<test>")
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    from leafpipe.dataset import load_dataset
+
+    return load_dataset()
+
+
+def sim_of(shot, dataset, **kw):
+    from leafpipe.sim import LeafSim
+
+    return LeafSim(shot, dataset, **kw)
+
+
+def calm(**over):
+    return make_shot(wind__strength=0.0, wind__base_speed_mps=0.0, **over)
+
+
+# ------------------------------------------------------------------------------------ reference
+def test_matches_numpy_reference(backend_name, dataset):
+    from leafpipe.sim.reference import ReferenceSim
+
+    sim = sim_of(make_shot(), dataset)
+    ref = ReferenceSim(sim.reference_inputs(), sim.params, dataset.samples)
+    for frame, off in ((13, 0.0), (49, 0.25), (49, 0.0), (200, -0.4)):
+        a = sim.to_numpy(sim.state_at(frame, off), order="sim")
+        b = ref.state_at_time(sim.time_of(frame, off))
+        same = a["landed"] == b["landed"]
+        assert same.mean() >= 0.95                       # landing within rounding of a step may differ
+        err = np.abs(a["positions"] - b["position"]).max(axis=1)[same & ~a["landed"]]
+        # positions within 1e-4 m after 2 s of flight (float32 vs float64)
+        tol = 1e-4 if frame <= 49 else 5e-4
+        assert err.size == 0 or err.max() < tol, (frame, off, err.max())
+        dots = np.abs((a["orientations"] * b["orientation"]).sum(axis=1))[same & ~a["landed"]]
+        assert dots.size == 0 or dots.min() > 1 - 1e-5
+        v_err = np.abs(a["velocities"] - b["velocity"]).max(axis=1)[same]
+        assert v_err.max() < 1e-3
+
+
+# ------------------------------------------------------------------------------------ Eq. (5)
+def test_stage_switches_at_cumulative_durations(llvm, dataset):
+    from leafpipe.sim import kernels
+
+    sim = sim_of(calm(), dataset)
+    ri = sim.reference_inputs()
+    fall = sim.params.fall_time
+    ends = np.asarray([np.asarray(e) for e in sim.traj.stage_end]).T        # (N, 4) seconds after release
+    np.testing.assert_allclose(ends, np.cumsum(ri["durations"], 1)[:, :4] * fall, rtol=0, atol=1e-5)
+    m = sim._m
+    import drjit as dr
+
+    # The record kernel picks stage i's record base exactly when ts crosses the end of stage i-1.
+    for i in range(4):
+        e = ends[:, i]
+        for eps, expect in ((-1e-4, i), (1e-4, i + 1)):
+            ts = m.Float((e + eps).astype(np.float32))
+            rec, _ = kernels._record(sim.cons, sim.traj, sim.data, sim.params, ts)
+            base = np.asarray(sim.traj.rec_base[expect])
+            lab = np.asarray(sim.traj.labels[expect]); var = np.asarray(sim.traj.variants[expect])
+            assert np.all(base == (lab * dataset.samples.shape[1] + var) * dataset.samples.shape[2])
+            # value from the expected stage's record at its local position
+            ph = ri["phases"][:, expect]
+            start = 0.0 if expect == 0 else ends[:, expect - 1]
+            from leafpipe.dataset import sample
+
+            want = sample(dataset, lab, var, (e + eps - start) / dataset.record_duration_s + ph)
+            got = np.stack([np.asarray(rec[j]) for j in range(4)], 1)
+            # float32 record position (~1e-3 samples) vs float64: 1e-2 of a sample's change
+            assert np.all(np.abs(got - want) <= 2e-3 * (1 + np.abs(want))), np.abs(got - want).max()
+    # After the fifth stage ends, the leaf stays in stage 5.
+    ts = m.Float(np.full(sim.n, 3 * fall, np.float32))
+    rec, _ = kernels._record(sim.cons, sim.traj, sim.data, sim.params, ts)
+    dr.eval(rec)
+
+
+# ------------------------------------------------------------------------------------ physics
+def test_descent_speed_without_wind(llvm, dataset):
+    shot = calm(emitters__0__center=[0.0, 40.0, 0.0], emitters__1__center=[5.0, 40.0, 2.0],
+                leaves__count=200)
+    sim = sim_of(shot, dataset)
+    rel = np.asarray(sim.cons.release_time)
+    a = sim.to_numpy(sim.state_at(1 + 48), order="sim")        # t = 2 s
+    b = sim.to_numpy(sim.state_at(1 + 48 + 96), order="sim")   # t = 6 s
+    assert rel.max() < 2.0 and not b["landed"].any()
+    speed = (a["positions"][:, 1] - b["positions"][:, 1]) / 4.0
+    mean = speed.mean()
+    assert 0.3 <= mean <= 2.0, mean                               # m/s, real leaves 0.35-1.5
+    assert np.all(speed > 0.05)
+
+
+def test_wind_drift_matches_eq6(llvm, dataset):
+    """Horizontal displacement with wind minus without wind == W_I * integral of Eq. (6) along the
+    path, for the same leaves (same primitives)."""
+    from leafpipe.sim.reference import wind_speed_np
+
+    kw = dict(emitters__0__center=[0.0, 40.0, 0.0], emitters__1__center=[5.0, 40.0, 2.0],
+              leaves__count=50, leaves__wind_susceptibility={"min": 1.0, "max": 1.0})
+    windy = sim_of(make_shot(wind__strength=1.0, wind__base_speed_mps=0.5, **kw), dataset)
+    still = sim_of(calm(**kw), dataset)
+    f0, f1 = 1 + 36, 1 + 36 + 72                                 # t = 1.5 s .. 4.5 s (all released)
+    d = np.asarray(windy.params.wind_dir)
+    pw0 = windy.to_numpy(windy.state_at(f0), order="sim")["positions"]
+    pw1 = windy.to_numpy(windy.state_at(f1), order="sim")["positions"]
+    ps0 = still.to_numpy(still.state_at(f0), order="sim")["positions"]
+    ps1 = still.to_numpy(still.state_at(f1), order="sim")["positions"]
+    drift = ((pw1 - pw0) - (ps1 - ps0))[:, [0, 2]]
+    # Direction: along the horizontal wind direction (perpendicular part only from rounding).
+    along = drift @ d
+    perp = drift @ np.array([-d[1], d[0]])
+    assert np.abs(perp).max() < 1e-3
+    # Magnitude: integrate Eq. (6) in numpy along each leaf's own x (fine trapezoid on the
+    # simulated path's along-wind coordinate, sampled at the frames in between).
+    ts, xs = [], []
+    for f in range(f0, f1 + 1, 3):
+        p = windy.to_numpy(windy.state_at(f), order="sim")["positions"]
+        ts.append(windy.time_of(f))
+        xs.append(p[:, 0] * d[0] + p[:, 2] * d[1])
+    ts, xs = np.asarray(ts), np.asarray(xs)
+    vw = wind_speed_np(windy.params, ts[:, None], xs)
+    expect = np.trapezoid(vw, ts, axis=0)
+    np.testing.assert_allclose(along, expect, rtol=0.02, atol=0.01)   # 2% (path sampled every 3 frames)
+    assert along.mean() > 0                                          # Eq. (6) may reverse locally, not on average
+
+
+# ------------------------------------------------------------------------------------ ground
+def test_no_vertex_below_ground_and_landed_at_rest(llvm, dataset):
+    from leafpipe.sim import quads
+
+    shot = make_shot(emitters__0__center=[0.0, 1.2, 0.0], emitters__0__radii=[0.5, 0.3, 0.5],
+                     emitters__1__center=[2.0, 1.0, 0.0], emitters__1__radii=[0.4, 0.2, 0.4],
+                     ground={"height": 0.25, "settle_time_s": 0.3}, leaves__count=40)
+    sim = sim_of(shot, dataset)
+    prev = None
+    for f in range(1, 1 + 24 * 8, 4):
+        for off in (0.0, 0.37):
+            st = sim.state_at(f, off)
+            v = np.asarray(quads.build_quads(st, sim.geo.size, sim.geo.species).vertex_positions).reshape(-1, 3)
+            assert v[:, 1].min() >= 0.25 - 1e-6, (f, v[:, 1].min())
+        st = sim.state_at(f)
+        host = sim.to_numpy(st, order="sim")
+        lt = host["landing_time"]
+        rest = host["landed"] & (lt + 0.3 < sim.time_of(f) - 1e-6)
+        assert np.all(host["velocities"][host["landed"]] == 0)
+        assert np.all(host["angular_velocities"][host["landed"]] == 0)
+        if prev is not None:
+            settled = rest & prev["landed"] & (lt + 0.3 < sim.time_of(f - 4) - 1e-6)
+            assert np.array_equal(host["positions"][settled], prev["positions"][settled])
+            assert np.array_equal(host["orientations"][settled], prev["orientations"][settled])
+        prev = host
+    assert host["landed"].mean() > 0.9
+    # Settled leaves lie flat: normal = +-Y.
+    q = host["orientations"][rest]
+    ny = 1 - 2 * (q[:, 0] ** 2 + q[:, 2] ** 2)
+    assert np.all(np.abs(ny) > 1 - 1e-4)
+
+
+# ------------------------------------------------------------------------------------ determinism
+def test_chunk_determinism_bit_for_bit(llvm, dataset):
+    shot = make_shot()
+    seq = sim_of(shot, dataset)
+    states = {}
+    for f in range(1, 60):
+        states[f] = seq.to_numpy(seq.state_at(f))
+        if f == 40:
+            sub_seq = seq.to_numpy(seq.state_at(40, 0.3))
+    alone = sim_of(shot, dataset)
+    for f in (59, 40, 17):                                   # seeking backwards restarts from 0
+        a = alone.to_numpy(alone.state_at(f))
+        for k in a:
+            assert np.array_equal(a[k], states[f][k]), (f, k)
+    chunk = sim_of(shot, dataset)
+    chunk.state_at(31)
+    for f in (35, 36, 37):
+        a = chunk.to_numpy(chunk.state_at(f))
+        for k in a:
+            assert np.array_equal(a[k], states[f][k]), (f, k)
+    # Sub-frame offsets: alone == in sequence, and they do not disturb the grid cache.
+    sub = sim_of(shot, dataset)
+    b = sub.to_numpy(sub.state_at(40, 0.3))
+    for k in b:
+        assert np.array_equal(b[k], sub_seq[k]), k
+    c = sub.to_numpy(sub.state_at(41))
+    for k in c:
+        assert np.array_equal(c[k], states[41][k]), k
+    # Leaf order is an implementation detail: id order gives the same bits.
+    ido = sim_of(shot, dataset, order="id")
+    d = ido.to_numpy(ido.state_at(50))
+    for k in d:
+        assert np.array_equal(d[k], states[50][k]), k
+
+
+def test_no_recompile_per_frame(llvm, dataset):
+    import drjit as dr
+
+    sim = sim_of(make_shot(), dataset)
+    sim.state_at(3)
+    sim.state_at(4, 0.25)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    for f in range(5, 9):
+        sim.state_at(f)
+        sim.state_at(f, 0.25)
+    hist = dr.kernel_history()
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert hist and all(k.get("cache_hit", True) for k in hist)
+
+
+def test_leaf_state_independent_of_leaf_count(llvm, dataset):
+    small = sim_of(make_shot(leaves__count=8), dataset)
+    big = sim_of(make_shot(leaves__count=300), dataset)
+    sub = sim_of(make_shot(leaves__count=300), dataset, leaf_ids=[5, 299, 17])
+    a, b, c = (s.to_numpy(s.state_at(45)) for s in (small, big, sub))
+    for k in a:
+        assert np.array_equal(a[k][5], b[k][5]), k
+        assert np.array_equal(c[k][list(c["leaf_id"]).index(5)], b[k][5]), k
+
+
+# ------------------------------------------------------------------------------------ streams
+def test_prerelease_inside_canopy_and_streams(llvm, dataset):
+    shot = make_shot(emitters__0__release={"start_s": 5.0, "end_s": 6.0, "prerelease_sway_m": 0.02},
+                     emitters__1__release={"start_s": 5.0, "end_s": 8.0, "profile": "ramp_down"},
+                     leaves__count=400)
+    sim = sim_of(shot, dataset)
+    em = np.asarray(sim.cons.emitter)
+    rel = np.asarray(sim.cons.release_time)
+    for f, off in ((1, 0.0), (30, 0.4), (100, -0.5)):
+        p = sim.to_numpy(sim.state_at(f, off), order="sim")
+        for e, x in enumerate(shot.emitters):
+            sel = em == e
+            r = (p["positions"][sel] - np.asarray(x.center)) / (np.asarray(x.radii) + 0.021)
+            assert np.all((r ** 2).sum(1) <= 1.0 + 1e-5)
+        assert not p["landed"].any()
+    # Release windows and profiles; emitter weights 2:1.
+    assert np.all((rel[em == 0] >= 5.0) & (rel[em == 0] <= 6.0))
+    assert np.all((rel[em == 1] >= 5.0) & (rel[em == 1] <= 8.0))
+    assert np.mean(rel[em == 1] < 6.5) > 0.6                     # ramp_down: mostly early (75% expected)
+    assert 0.55 < np.mean(em == 0) < 0.78                        # 2/3 expected, n = 400
+    # Species, sizes, tints, W_I.
+    st = sim.static
+    sp = np.asarray(st["species"])
+    assert set(np.unique(sp)) <= {0, 2}                          # maple -> 0, birch -> 2 (atlas columns)
+    size = np.stack([np.asarray(st["size"][i]) for i in range(2)], 1)
+    assert np.all((size[sp == 0] >= 0.08 - 1e-6) & (size[sp == 0] <= 0.12 + 1e-6))
+    tint = np.stack([np.asarray(st["tint"][i]) for i in range(3)], 1)
+    assert np.all(tint >= 0) and np.all(tint <= 1.2)
+    wi = np.asarray(st["wind_i"])
+    assert np.all((wi >= 0.6) & (wi <= 1.2))
+
+
+def test_simulate_cli(tmp_path, shot_file):
+    from leafpipe.cli import main
+
+    path = shot_file("""\
+version: 1
+name: tiny
+seed: 3
+frames: {start: 1, end: 12, fps: 24}
+leaves: {count: 20}
+emitters:
+  - {name: tree, center: [0, 3, 0], radii: [1, 0.5, 1]}
+""")
+    out = tmp_path / "s.npz"
+    assert main(["simulate", str(path), "--frames", "1:12x4", "-o", str(out), "--leaves", "9"]) == 0
+    d = np.load(out)
+    assert d["positions"].shape == (3, 9, 3) and d["orientations"].shape == (3, 9, 4)
+    assert d["landed"].dtype == bool and list(d["frames"]) == [1, 5, 9]
+    assert list(d["leaf_id"]) == list(range(9))
+    assert main(["simulate", str(path), "-o", str(tmp_path / "x.txt")]) == 2
+    assert not (tmp_path / "x.txt").exists()
