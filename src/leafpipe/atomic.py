@@ -29,3 +29,42 @@ def atomic_output(final: str | os.PathLike):
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True  # someone else's process (or not a PID we can ask about): leave its file alone
+    return True
+
+
+def remove_stale_temps(final: str | os.PathLike) -> list[Path]:
+    """Remove temporary files of ``final`` left by writers on this machine that died mid-write.
+
+    Knows the temporary names of every leafpipe writer: ``.name.tmp-PID`` (EXR frames),
+    ``.stem.tmp-PID.suffix`` (:func:`atomic_output`) and ``.stem.tmp-PID-N.suffix`` (USD layers).
+    Only files whose PID is not a live process here are removed (a killed task's leftovers); the
+    final path itself is never touched. Returns the removed paths.
+    """
+    import re
+
+    final = Path(final)
+    if not final.parent.is_dir():
+        return []
+    pattern = re.compile(rf"^\.(?:{re.escape(final.name)}\.tmp-(\d+)|"
+                         rf"{re.escape(final.stem)}\.tmp-(\d+)(?:-\d+)?{re.escape(final.suffix)})$")
+    removed = []
+    for entry in os.scandir(final.parent):
+        m = pattern.match(entry.name)
+        if not m or not entry.is_file(follow_symlinks=False):
+            continue
+        if not _pid_alive(int(m.group(1) or m.group(2))):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(entry.path)
+            removed.append(Path(entry.path))
+    return removed

@@ -213,6 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     except LeafpipeError as e:
         print(f"leafpipe: error: {e}", file=sys.stderr)
         return 1
+    except OSError as e:  # file system at run time (unwritable or non-directory output...): one line
+        where = f": {e.filename}" if e.filename else ""
+        print(f"leafpipe: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("leafpipe: interrupted", file=sys.stderr)
         return 130

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_output
+from .atomic import atomic_output, remove_stale_temps
 from .cli import _overrides, _shot_options, command_line, frames_of, init, load, register
 from .errors import InputError, LeafpipeError
 
@@ -82,9 +82,11 @@ def instancer_static(sim):
     from .usdcache import InstancerStatic
 
     st, n = sim.static, sim.n
+    ids = np.broadcast_to(np.asarray(st["leaf_id"], dtype=np.uint32), (n,))
+    order = np.argsort(ids, kind="stable")    # the simulation's own order -> leaf-id order (as to_numpy)
 
     def host(x, dtype):  # Dr.Jit literals of width 1 broadcast to every leaf
-        return np.broadcast_to(np.asarray(x, dtype=dtype), (n,)).copy()
+        return np.broadcast_to(np.asarray(x, dtype=dtype), (n,))[order].copy()
 
     size = np.stack([host(st["size"][0], np.float32), host(st["size"][1], np.float32)], axis=1)
     tint = np.stack([host(st["tint"][i], np.float32) for i in range(3)], axis=1)
@@ -117,7 +119,7 @@ def _samples(sim, frames, stats):
 
     for f in frames:
         t0 = time.perf_counter()
-        host = sim.to_numpy(sim.state_at(f))
+        host = sim.to_numpy(sim.state_at(f), order="id")
         stats.append(time.perf_counter() - t0)
         yield InstancerSample(frame=f, positions=host["positions"], orientations=host["orientations"],
                               velocities=host["velocities"], angular_velocities=host["angular_velocities"])
@@ -181,6 +183,7 @@ def cmd_cache(args) -> int:
         if not args.force and _clip_is_current(path, loaded, run):
             print(json.dumps({"stage": "cache", "clip": str(path), "skipped": "complete"}))
             continue
+        remove_stale_temps(path)  # left by a killed earlier run of this chunk
         sim_s: list[float] = []
         t0 = time.perf_counter()
         write_clip_layer(path, _samples(sim, run, sim_s), static, meta, _cameras(shot, run))

@@ -129,6 +129,7 @@ class SimLeafSource(LeafSource):
 
         self.sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
         self.fps = float(loaded.shot.frames.rate)
+        self.frame_start = int(loaded.shot.frames.start)
         self.n_leaves = int(self.sim.n)
         st = self.sim.static
         q = self.sim.quads(self.sim.state_at(loaded.shot.frames.start, 0.0), normals=False)
@@ -139,6 +140,10 @@ class SimLeafSource(LeafSource):
                        "vertex_texcoords": _np(q.vertex_texcoords).astype(np.float32)}
 
     def state(self, frame, offset):
+        """The state at ``frame + offset``; sub-frame times before the shot start (the opening of
+        the first frame's shutter) hold the start state, as nothing moves before the shot begins."""
+        if frame + offset < self.frame_start:
+            frame, offset = self.frame_start, 0.0
         return self.sim.state_at(frame, offset)
 
     def vertex_positions(self, state):
@@ -231,6 +236,7 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     import mitsuba as mi
 
     from ..colour_utils import rec709_to_working
+    from ..atomic import remove_stale_temps
     from ..frames import frame_path
     from . import cryptomatte as cm
     from .aovpass import LEAF_OBJECT, LeafIds, aov_pass
@@ -255,6 +261,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     writer = writer or write_exr
     for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
         os.makedirs(d, exist_ok=True)
+    for p in paths:  # a killed earlier run of these frames may have left its temporary files
+        remove_stale_temps(p)
 
     # 1. Assets first (bad files fail before any work), then the simulation and the scene, once.
     check_assets(loaded_shot)
