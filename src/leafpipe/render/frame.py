@@ -246,6 +246,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     shot = loaded_shot.shot
     frames = [int(f) for f in frames]
     paths = [frame_path(out_template, f) for f in frames]
+    for p in paths:  # a killed earlier run of these frames may have left its temporary files
+        remove_stale_temps(p)
     skipped = []
     if not force:
         # Idempotent: frames whose EXR is complete and made from this very shot are kept.
@@ -261,8 +263,6 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     writer = writer or write_exr
     for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
         os.makedirs(d, exist_ok=True)
-    for p in paths:  # a killed earlier run of these frames may have left its temporary files
-        remove_stale_temps(p)
 
     # 1. Assets first (bad files fail before any work), then the simulation and the scene, once.
     check_assets(loaded_shot)

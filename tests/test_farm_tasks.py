@@ -1,0 +1,266 @@
+"""Tasks that survive the farm: resumable after SIGKILL, idempotent, chunking-independent, clear exits.
+
+Everything runs the real leafpipe (subprocesses where a process boundary matters: kills, exit
+status, farm tasks) on a tiny shot with motion blur on (shutter 180, 3 sub-frames), so sub-frame
+states, the first frame's shutter opening before the shot start included, are exercised.
+Pixels and USD samples are compared bit for bit (np.array_equal), no tolerances.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from leafpipe.cli import main
+from leafpipe.render.exr import read_exr
+from leafpipe.render.frame import STAGES
+
+SHOT = """\
+version: 1
+name: tiny
+seed: 3
+frames: {start: 1, end: 6, fps: 24}
+leaves:
+  count: 60
+emitters:
+  - {name: tree, center: [0, 3, 0], radii: [1, 0.5, 1]}
+camera: {position: [0.0, 1.7, 9.5], target: [0.0, 2.6, -2.5]}
+render:
+  motion_blur: {shutter_deg: 180, samples: 3}
+"""
+TINY = ["--res", "32x18", "--spp", "2", "--leaves", "60", "-D", "render.aov_spp=1"]
+FRAMES = range(1, 7)
+
+
+def _leafpipe(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "leafpipe", *argv]
+
+
+def _run(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(_leafpipe(*argv), capture_output=True, text=True, timeout=timeout)
+
+
+def _render_argv(shot: Path, out: Path, frames: str, *extra: str) -> list[str]:
+    return ["render", str(shot), "--frames", frames, "--out", str(out), *TINY, *extra]
+
+
+def _exrs(d: Path) -> dict[int, Path]:
+    return {int(p.name.split(".")[1]): p for p in sorted(d.glob("tiny.*.exr"))}
+
+
+def _config_hash(shot: Path) -> str:
+    from leafpipe.config import load_shot
+
+    # the same overrides the CLI builds from TINY (the --res/--spp/--leaves flags come after -D)
+    return load_shot(shot, ["render.aov_spp=1", "leaves.count=60", "render.resolution=[32, 18]",
+                            "render.spp=2"]).config_hash()
+
+
+def _assert_same_pixels(a: Path, b: Path) -> None:
+    ca, _ = read_exr(a)
+    cb, _ = read_exr(b)
+    assert sorted(ca) == sorted(cb)
+    for name in ca:
+        assert ca[name].dtype == cb[name].dtype and np.array_equal(ca[name], cb[name]), (a, b, name)
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("shot") / "shot.yaml"
+    p.write_text(SHOT)
+    return p
+
+
+@pytest.fixture(scope="module")
+def reference(shot, tmp_path_factory) -> Path:
+    """A clean, uninterrupted render of frames 1:6 in one process."""
+    out = tmp_path_factory.mktemp("ref")
+    r = _run(*_render_argv(shot, out, "1:6"))
+    assert r.returncode == 0, r.stderr
+    assert sorted(_exrs(out)) == list(FRAMES)
+    return out
+
+
+# ----------------------------------------------------------------------------- 1. resumable
+def _kill_when(proc: subprocess.Popen, ready, extra_s: float, deadline_s: float = 60) -> None:
+    """Poll until ``ready()``, wait ``extra_s`` more, then SIGKILL ``proc`` (if still running)."""
+    t_end = time.monotonic() + deadline_s
+    while not ready() and proc.poll() is None and time.monotonic() < t_end:
+        time.sleep(0.002)
+    time.sleep(extra_s)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+
+
+def test_killed_render_leaves_no_partial_frame_and_resumes_bit_identical(shot, reference, tmp_path):
+    out = tmp_path / "work"
+    out.mkdir()
+    want_hash = _config_hash(shot)
+    argv = _leafpipe(*_render_argv(shot, out, "1:6"))
+    killed = []
+    # Kill at four moments: as soon as the first frame lands; a few ms after the next one lands
+    # (inside the following frame's work); at a pseudo-random delay after another one; and at a
+    # fixed delay into a run (most likely still starting up). The first three poll the directory.
+    jitter = random.Random(7).uniform(0.0, 0.08)
+    plans = [(lambda n0: len(_exrs(out)) >= 1, 0.0),
+             (lambda n0: len(_exrs(out)) >= n0 + 1, 0.03),
+             (lambda n0: len(_exrs(out)) >= n0 + 1, jitter),
+             (lambda n0: True, 0.8)]
+    for i, (ready, extra) in enumerate(plans):
+        n0 = len(_exrs(out))
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        _kill_when(proc, lambda: ready(n0), extra)
+        killed.append((proc.pid, proc.returncode))
+        # Every final path is whole: it reads back completely, with this shot's config hash.
+        for f, p in _exrs(out).items():
+            ch, hd = read_exr(p)
+            assert hd["leafpipe/configHash"] == want_hash and hd["leafpipe/frame"] == f, (i, p)
+            assert ch["R"].shape == (18, 32) and len(ch) > 4
+    assert any(rc == -signal.SIGKILL for _, rc in killed) and len(_exrs(out)) < 6  # work was cut short
+    # Leftovers a killed writer can leave: a temp file of a dead PID (planted, as a SIGKILL rarely
+    # lands inside the write itself), and a truncated file at a final path (e.g. a broken copy).
+    dead = _dead_pid()
+    (out / f".tiny.0002.exr.tmp-{dead}").write_bytes(b"\x76\x2f\x31\x01partial")
+    complete = _exrs(reference)[6].read_bytes()
+    (out / "tiny.0006.exr").write_bytes(complete[: len(complete) // 2])
+
+    r = _run(*_render_argv(shot, out, "1:6"))
+    assert r.returncode == 0, r.stderr
+    assert sorted(_exrs(out)) == list(FRAMES)
+    for f in FRAMES:
+        _assert_same_pixels(_exrs(out)[f], _exrs(reference)[f])
+    leftovers = [p.name for p in out.iterdir() if ".tmp-" in p.name]
+    assert not any(p.endswith(tuple(f"tmp-{pid}" for pid in [dead, *(k for k, _ in killed)])) for p in leftovers), leftovers
+
+
+def _dead_pid() -> int:
+    """The PID of a process that has exited (and been reaped)."""
+    p = subprocess.Popen(["true"])
+    p.wait()
+    return p.pid
+
+
+# ----------------------------------------------------------------------------- 2. idempotent
+def test_rerun_renders_nothing_force_redoes_changed_shot_invalidates(shot, tmp_path, capsys, llvm):
+    out = tmp_path / "r"
+    argv = _render_argv(shot, out, "2:3")
+    assert main(argv) == 0
+    capsys.readouterr()
+    stamps = {f: p.stat().st_mtime_ns for f, p in _exrs(out).items()}
+    assert sorted(stamps) == [2, 3]
+    assert main(argv) == 0
+    assert "wrote 0 frame(s)" in (err := capsys.readouterr().err) and "kept 2 complete frame(s)" in err, err
+    assert {f: p.stat().st_mtime_ns for f, p in _exrs(out).items()} == stamps
+    assert main([*argv, "--force"]) == 0
+    assert "kept" not in capsys.readouterr().err
+    forced = {f: p.stat().st_mtime_ns for f, p in _exrs(out).items()}
+    assert all(forced[f] != stamps[f] for f in stamps)
+    assert main([*argv, "-D", "seed=11"]) == 0
+    assert "kept" not in capsys.readouterr().err
+    assert all(p.stat().st_mtime_ns != forced[f] for f, p in _exrs(out).items())
+    assert read_exr(_exrs(out)[2])[1]["leafpipe/seed"] == "11"
+
+
+def test_cache_rerun_skips_force_rewrites_changed_shot_invalidates(shot, tmp_path, capsys, llvm):
+    out = tmp_path / "c"
+    clip = out / "clips" / "tiny.leaves.0001.usdc"
+    argv = ["cache", str(shot), "--frames", "1:3", "--out", str(out), "--leaves", "60"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    stamp = clip.stat().st_mtime_ns
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[0])["skipped"] == "complete"
+    assert clip.stat().st_mtime_ns == stamp
+    assert main([*argv, "--force"]) == 0
+    assert "skipped" not in capsys.readouterr().out and clip.stat().st_mtime_ns != stamp
+    stamp = clip.stat().st_mtime_ns
+    assert main([*argv, "-D", "seed=11"]) == 0
+    assert "skipped" not in capsys.readouterr().out and clip.stat().st_mtime_ns != stamp
+
+
+# ----------------------------------------------------------------------------- 3. deterministic
+def test_render_chunking_does_not_change_pixels(shot, reference, tmp_path, capsys, llvm):
+    singles, thirds = tmp_path / "singles", tmp_path / "thirds"
+    for f in FRAMES:                                  # one frame per call (this process)
+        assert main(_render_argv(shot, singles, f"{f}")) == 0
+    for spec in ("1:3", "4:6"):                       # two chunks, each its own process
+        r = _run(*_render_argv(shot, thirds, spec))
+        assert r.returncode == 0, r.stderr
+    capsys.readouterr()
+    for f in FRAMES:                                  # reference: the whole range in one process
+        _assert_same_pixels(_exrs(singles)[f], _exrs(reference)[f])
+        _assert_same_pixels(_exrs(thirds)[f], _exrs(reference)[f])
+
+
+def test_cache_chunking_does_not_change_samples(shot, tmp_path, capsys, llvm):
+    from leafpipe.usdcache import read_sample
+
+    roots = {}
+    for name, specs in (("singles", [f"{f}" for f in FRAMES]), ("thirds", ["1:3", "4:6"]), ("whole", [None])):
+        out = tmp_path / name
+        for spec in specs:
+            argv = ["cache", str(shot), "--out", str(out), "--leaves", "60"]
+            assert main(argv + (["--frames", spec] if spec else [])) == 0
+        if specs != [None]:
+            assert main(["cache", "--stitch", str(out)]) == 0
+        roots[name] = out / "tiny.usdc"
+    capsys.readouterr()
+    for f in FRAMES:
+        ids_w, s_w = read_sample(roots["whole"], f)
+        for name in ("singles", "thirds"):
+            ids, s = read_sample(roots[name], f)
+            assert np.array_equal(ids, ids_w)
+            for field in ("positions", "orientations", "velocities", "angular_velocities"):
+                assert np.array_equal(getattr(s, field), getattr(s_w, field)), (name, f, field)
+
+
+# ----------------------------------------------------------------------------- 4. exit status, logs
+def test_exit_status_bad_input_2_runtime_failure_1(shot, tmp_path):
+    out = tmp_path / "r"
+    r = _run("render", str(shot), "--frames", "1", "--out", str(out), "-D", "render.spp=abc")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert str(shot) in lines[0] and "render.spp" in lines[0] and "expected an integer" in lines[0]
+    assert not out.exists()
+
+    blocker = tmp_path / "somefile"
+    blocker.write_text("a regular file, not a directory\n")
+    for argv in (_render_argv(shot, blocker / "sub", "1"),
+                 ["cache", str(shot), "--frames", "1", "--out", str(blocker / "sub"), "--leaves", "60"]):
+        r = _run(*argv)
+        assert r.returncode == 1, (argv[0], r.stderr)
+        assert "Traceback" not in r.stderr, r.stderr
+        last = r.stderr.strip().splitlines()[-1]
+        assert last.startswith("leafpipe: error: ") and "Not a directory" in last and "somefile" in last, last
+
+
+def test_farm_task_log_has_per_frame_stage_timings(shot, tmp_path):
+    out, log = tmp_path / "render", tmp_path / "logs" / "Render.1-2.log"
+    task = ["farm", "task", "render", f"--shot={shot}", f"--out={out}", "--chunk=1-2",
+            "--overrides=--res 32x18 --spp 1 --leaves 60 -D render.aov_spp=1", f"--log={log}"]
+    r = _run(*task)
+    assert r.returncode == 0, r.stdout
+    lines = [json.loads(s) for s in log.read_text().splitlines() if s.startswith("{")]
+    per_frame = [d for d in lines if "frame" in d]
+    assert [d["frame"] for d in per_frame] == [1, 2]
+    for d in per_frame:
+        assert set(STAGES) <= set(d) and all(isinstance(d[k], float) and d[k] >= 0 for k in STAGES)
+    assert lines[-1]["event"] == "farm_task_end" and lines[-1]["status"] == 0
+    # the retried task (same log, appended) keeps both frames
+    assert _run(*task).returncode == 0
+    again = [json.loads(s) for s in log.read_text().splitlines() if s.startswith("{")][len(lines):]
+    assert {"stage": "render", "skipped_complete_frames": 2} in again
+    # bad input through the farm: the task's status is 2 and the log names the bad key
+    bad = [a if not a.startswith("--overrides") else "--overrides=-D render.spp=abc" for a in task]
+    bad[-1] = f"--log={tmp_path / 'logs' / 'bad.log'}"
+    r = _run(*bad)
+    assert r.returncode == 2 and "render.spp" in (tmp_path / "logs" / "bad.log").read_text()
