@@ -4,13 +4,26 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from pathlib import Path
 
 
+def temp_tag() -> str:
+    """``HOST-PID`` of this writer, part of every temporary name.
+
+    The host matters on shared farm disks: stale-temp cleanup must only ever judge PIDs of its own
+    machine (a PID that is dead here may be a live writer on another worker).
+    """
+    import socket
+
+    host = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname().split(".")[0]) or "host"
+    return f"{host}-{os.getpid()}"
+
+
 def temp_name(final: Path) -> Path:
-    """``dir/.name.tmp-PID.suffix``: same directory (atomic rename) and same suffix (format plugins)."""
+    """``dir/.stem.tmp-HOST-PID.suffix``: same directory (atomic rename), same suffix (format plugins)."""
     final = Path(final)
-    return final.with_name(f".{final.stem}.tmp-{os.getpid()}{final.suffix}")
+    return final.with_name(f".{final.stem}.tmp-{temp_tag()}{final.suffix}")
 
 
 @contextlib.contextmanager
@@ -46,24 +59,25 @@ def _pid_alive(pid: int) -> bool:
 def remove_stale_temps(final: str | os.PathLike) -> list[Path]:
     """Remove temporary files of ``final`` left by writers on this machine that died mid-write.
 
-    Knows the temporary names of every leafpipe writer: ``.name.tmp-PID`` (EXR frames),
-    ``.stem.tmp-PID.suffix`` (:func:`atomic_output`) and ``.stem.tmp-PID-N.suffix`` (USD layers).
-    Only files whose PID is not a live process here are removed (a killed task's leftovers); the
-    final path itself is never touched. Returns the removed paths.
+    Knows the temporary names of every leafpipe writer, all tagged ``HOST-PID`` (:func:`temp_tag`):
+    ``.name.tmp-TAG`` (EXR frames), ``.stem.tmp-TAG.suffix`` (:func:`atomic_output`) and
+    ``.stem.tmp-TAG-N.suffix`` (USD layers). Only files of this host whose PID is not a live process
+    are removed (a killed task's leftovers); other hosts' files and the final path are never touched.
+    Returns the removed paths.
     """
-    import re
-
     final = Path(final)
     if not final.parent.is_dir():
         return []
-    pattern = re.compile(rf"^\.(?:{re.escape(final.name)}\.tmp-(\d+)|"
-                         rf"{re.escape(final.stem)}\.tmp-(\d+)(?:-\d+)?{re.escape(final.suffix)})$")
+    host = temp_tag().rsplit("-", 1)[0]
+    pattern = re.compile(rf"^\.(?:{re.escape(final.name)}\.tmp-([A-Za-z0-9]+)-(\d+)|"
+                         rf"{re.escape(final.stem)}\.tmp-([A-Za-z0-9]+)-(\d+)(?:-\d+)?{re.escape(final.suffix)})$")
     removed = []
     for entry in os.scandir(final.parent):
         m = pattern.match(entry.name)
         if not m or not entry.is_file(follow_symlinks=False):
             continue
-        if not _pid_alive(int(m.group(1) or m.group(2))):
+        owner, pid = (m.group(1), m.group(2)) if m.group(1) else (m.group(3), m.group(4))
+        if owner == host and not _pid_alive(int(pid)):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(entry.path)
             removed.append(Path(entry.path))

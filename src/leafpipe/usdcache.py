@@ -32,7 +32,7 @@ Contracts (tested in ``tests/test_usdcache.py``):
   and apertures are in mm (the DCC convention; only their ratio sets the projection).
 * ``sun_direction`` points from the scene towards the sun (as in Mitsuba's ``sunsky``); a
   DistantLight emits along its local -Z, so its local +Z is aimed at ``sun_direction``.
-* Writes are atomic: every layer is written to ``.<name>.tmp-<pid>-<n><suffix>`` in the target
+* Writes are atomic: every layer is written to ``.<name>.tmp-<host>-<pid>-<n><suffix>`` in the target
   directory and moved into place with :func:`os.replace`; on any failure the temp file is removed
   and nothing appears at the final path.
 """
@@ -50,6 +50,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade, UsdValidation, Vt
 
+from .atomic import temp_tag
 from .errors import InputError, LeafpipeError
 from .frames import format_frame_spec
 
@@ -494,7 +495,7 @@ def _atomic_layer_write(path: Path, fill, *, create_on_disk: bool) -> None:
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     # Unique per call: a failed write's layer may stay registered while its traceback lives.
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{next(_TMP_SERIAL)}{path.suffix}")
+    tmp = path.with_name(f".{path.stem}.tmp-{temp_tag()}-{next(_TMP_SERIAL)}{path.suffix}")
     layer = None
     try:
         tmp.unlink(missing_ok=True)

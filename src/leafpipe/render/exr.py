@@ -9,7 +9,7 @@ Contract of :func:`write_exr`:
 * NaN and +-Inf never reach the file: NaN -> 0, +-Inf -> +-(largest finite value of the channel's
   pixel type); finite values beyond the half range in HALF channels are clamped likewise (they
   would become Inf in the cast). Both are counted per channel in the returned :class:`WriteStats`.
-* Atomic: the file is written to ``.<name>.tmp-<pid>`` in the target directory, flushed and
+* Atomic: the file is written to ``.<name>.tmp-<host>-<pid>`` in the target directory, flushed and
   fsynced, then ``os.replace``d onto the final path (and the directory fsynced). On any exception
   the temporary file is removed and the final path is left as it was.
 
@@ -34,6 +34,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from ..atomic import temp_tag
 from ..errors import LeafpipeError
 
 COMPRESSIONS = ("zip", "dwaa", "piz", "none")
@@ -238,7 +239,7 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], *,
         return h
 
     directory = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{os.path.basename(path)}.tmp-{os.getpid()}")
+    tmp = os.path.join(directory, f".{os.path.basename(path)}.tmp-{temp_tag()}")
 
     # 4. Write to the temporary name, fsync, rename into place.
     try:
