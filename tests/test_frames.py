@@ -35,3 +35,6 @@ def test_paths_and_time():
     assert frame_time(1025, 1001, fps) == float(Fraction(24 * 1001, 24000))
     assert frame_time(1001, 1001, Fraction(24), 0.5) == pytest.approx(1 / 48)
     assert [len(c) for c in chunks(list(range(10)), 4)] == [4, 4, 2]
+    assert chunks([1, 2, 3, 7, 8, 10], 2) == [[1, 2], [3], [7, 8], [10]]     # never across a gap
+    assert chunks([5, 1, 2, 3]) == [[1, 2, 3], [5]]
+    assert format_frame_spec([1, 2, 3, 7], range_sep="-") == "1-3,7"

@@ -53,6 +53,7 @@ import yaml
 from . import __version__
 from .cli import _shot_options, command_line, frames_of, load, register
 from .errors import InputError, LeafpipeError
+from .frames import chunks, format_frame_spec
 
 TEMPLATE_NAME = "template.yaml"
 VALUES_NAME = "parameter_values.yaml"
@@ -69,29 +70,12 @@ def plan(frames: list[int], chunk_size: int) -> list[list[int]]:
     Each run of consecutive frames is cut into pieces of at most ``chunk_size`` frames; a chunk
     never spans a gap (a strided spec like ``1001:1010x2`` gives one-frame chunks).
     """
-    if chunk_size < 1:
-        raise InputError(f"--chunk-size: must be >= 1 (got {chunk_size})")
-    frames = sorted(set(frames))
-    out: list[list[int]] = []
-    for f in frames:
-        if out and f == out[-1][-1] + 1 and len(out[-1]) < chunk_size:
-            out[-1].append(f)
-        else:
-            out.append([f])
-    return out
+    return chunks(frames, chunk_size)
 
 
 def to_openjd_range(frames: list[int]) -> str:
     """``[1001, 1002, 1003, 1010]`` -> ``"1001-1003,1010"`` (an OpenJD range expression)."""
-    frames = sorted(set(frames))
-    items, i = [], 0
-    while i < len(frames):
-        j = i
-        while j + 1 < len(frames) and frames[j + 1] == frames[j] + 1:
-            j += 1
-        items.append(str(frames[i]) if i == j else f"{frames[i]}-{frames[j]}")
-        i = j + 1
-    return ",".join(items)
+    return format_frame_spec(frames, range_sep="-")
 
 
 def parse_openjd_range(text: str) -> list[int]:

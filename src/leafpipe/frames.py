@@ -70,24 +70,29 @@ def parse_frame_spec(spec: str, *, lo: int | None = None, hi: int | None = None)
     return out
 
 
-def format_frame_spec(frames: list[int]) -> str:
-    """Inverse of :func:`parse_frame_spec` for contiguous runs (``1001:1010,1020``)."""
-    frames = sorted(set(frames))
-    items, i = [], 0
-    while i < len(frames):
-        j = i
-        while j + 1 < len(frames) and frames[j + 1] == frames[j] + 1:
-            j += 1
-        items.append(str(frames[i]) if i == j else f"{frames[i]}:{frames[j]}")
-        i = j + 1
-    return ",".join(items)
+def format_frame_spec(frames: list[int], range_sep: str = ":") -> str:
+    """Inverse of :func:`parse_frame_spec` for contiguous runs (``1001:1010,1020``).
+
+    ``range_sep="-"`` writes OpenJD range expressions instead (``1001-1010,1020``).
+    """
+    return ",".join(str(run[0]) if len(run) == 1 else f"{run[0]}{range_sep}{run[-1]}"
+                    for run in chunks(frames))
 
 
-def chunks(frames: list[int], size: int) -> list[list[int]]:
-    """Split frames into consecutive chunks of at most ``size`` frames."""
-    if size < 1:
+def chunks(frames: list[int], size: int | None = None) -> list[list[int]]:
+    """Runs of consecutive frames, each cut into pieces of at most ``size`` frames.
+
+    A chunk never spans a gap (``1001:1010x2`` gives one-frame chunks); ``size=None`` keeps runs whole.
+    """
+    if size is not None and size < 1:
         raise InputError(f"--chunk-size: must be >= 1 (got {size})")
-    return [frames[i:i + size] for i in range(0, len(frames), size)]
+    out: list[list[int]] = []
+    for f in sorted(set(frames)):
+        if out and f == out[-1][-1] + 1 and (size is None or len(out[-1]) < size):
+            out[-1].append(f)
+        else:
+            out.append([f])
+    return out
 
 
 def frame_path(template: str, frame: int) -> str:

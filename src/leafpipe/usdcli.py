@@ -20,22 +20,13 @@ from . import __version__
 from .atomic import atomic_output, remove_stale_temps
 from .cli import _overrides, _shot_options, command_line, frames_of, init, load, register
 from .errors import InputError, LeafpipeError
+from .frames import chunks
 
 SIDE_CAR = "leafpipe_cache.json"
 
 
 def cache_dir_of(loaded, out: str | None) -> Path:
     return Path(out) if out else Path(loaded.shot.outputs.usd.dir.replace("{shot}", loaded.shot.name))
-
-
-def _runs(frames: list[int]) -> list[list[int]]:
-    runs: list[list[int]] = []
-    for f in frames:
-        if runs and f == runs[-1][-1] + 1:
-            runs[-1].append(f)
-        else:
-            runs.append([f])
-    return runs
 
 
 def cache_meta(loaded):
@@ -178,7 +169,7 @@ def cmd_cache(args) -> int:
             "config_hash": loaded.config_hash(), "leafpipe_version": __version__}
     with atomic_output(out / SIDE_CAR) as tmp:
         tmp.write_text(json.dumps(side, indent=2) + "\n")
-    for run in _runs(frames):
+    for run in chunks(frames):
         path = clip_path(out, shot.name, run[0], suffix)
         if not args.force and _clip_is_current(path, loaded, run):
             print(json.dumps({"stage": "cache", "clip": str(path), "skipped": "complete"}))
