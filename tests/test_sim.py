@@ -87,12 +87,12 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
     m = sim._m
     import drjit as dr
 
-    # The record kernel picks stage i's record base exactly when ts crosses the end of stage i-1.
+    # The record lookup picks stage i's record exactly when ts crosses the end of stage i-1.
     for i in range(4):
         e = ends[:, i]
         for eps, expect in ((-1e-4, i), (1e-4, i + 1)):
             ts = m.Float((e + eps).astype(np.float32))
-            rec, _ = kernels._record(sim.cons, sim.traj, sim.data, sim.params, ts)
+            rec = kernels.stage_record(sim.packed, sim.params, sim.n, ts)
             base = np.asarray(sim.traj.rec_base[expect])
             lab = np.asarray(sim.traj.labels[expect]); var = np.asarray(sim.traj.variants[expect])
             assert np.all(base == (lab * dataset.samples.shape[1] + var) * dataset.samples.shape[2])
@@ -107,7 +107,7 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
             assert np.all(np.abs(got - want) <= 2e-3 * (1 + np.abs(want))), np.abs(got - want).max()
     # After the fifth stage ends, the leaf stays in stage 5.
     ts = m.Float(np.full(sim.n, 3 * fall, np.float32))
-    rec, _ = kernels._record(sim.cons, sim.traj, sim.data, sim.params, ts)
+    rec = kernels.stage_record(sim.packed, sim.params, sim.n, ts)
     dr.eval(rec)
 
 

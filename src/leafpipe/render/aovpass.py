@@ -91,10 +91,17 @@ class LeafIds:
         _, self.ids = cm.name_hashes(leaf_name(i) for i in self.leaf_ids)
 
 
+AOV_TILE_SAMPLES = 1 << 20   # samples traced per tile: bounds the pass's memory at any resolution
+
+
 def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraState, *, spp: int, seed: int,
              leaf_ids: LeafIds | None = None, vertex_displacement=None, max_layers: int = 8,
              ranks: int = cm.DEFAULT_RANKS) -> AovResult:
     """Trace the AOV pass of the scene as it is now (sensor and leaves already updated).
+
+    The image is traced in tiles of whole pixels (about ``AOV_TILE_SAMPLES`` samples each), so the
+    per-sample temporaries stay bounded at any resolution and spp; tile ``t`` draws its samples from
+    ``(seed, t)``, so the result depends only on the arguments.
 
     Args:
         scene: the Mitsuba scene of :func:`leafpipe.render.scene.build_scene`.
@@ -110,16 +117,44 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
     Returns:
         :class:`AovResult`.
     """
+    w, h, spp = info.width, info.height, int(spp)
+    n_pix = w * h
+    if leaf_ids is None and info.n_leaves:
+        leaf_ids = LeafIds(np.arange(info.n_leaves))
+    disp = None if vertex_displacement is None else np.asarray(vertex_displacement, np.float64).reshape(-1, 3)
+    faces = np.asarray(info.leaf_mesh.faces_buffer(), np.int64).reshape(-1, 3) if info.n_leaves else None
+    tile_pix = max(1, AOV_TILE_SAMPLES // spp)
+    tiles = [_aov_tile(scene, info, camera, next_camera, p0, min(n_pix, p0 + tile_pix), spp,
+                       (int(seed) * 1000003 + t) & 0xFFFFFFFF, leaf_ids, disp, faces, max_layers, ranks)
+             for t, p0 in enumerate(range(0, n_pix, tile_pix))]
+
+    def cat(k):
+        return np.concatenate([tile[k] for tile in tiles], axis=0)
+
+    return AovResult(alpha=cat("alpha").reshape(h, w).astype(np.float32),
+                     depth=cat("depth").reshape(h, w).astype(np.float32),
+                     normal=cat("normal").reshape(h, w, 3).astype(np.float32),
+                     albedo=cat("albedo").reshape(h, w, 3).astype(np.float32),
+                     motion=cat("motion").reshape(h, w, 2).astype(np.float32),
+                     crypto_leaf=cat("crypto_leaf"), crypto_object=cat("crypto_object"),
+                     leaf_names=sorted(set().union(*(tile["leaf_names"] for tile in tiles)),
+                                       key=lambda s: int(s.split(".")[1])),
+                     object_names=sorted(set().union(*(tile["object_names"] for tile in tiles))))
+
+
+def _aov_tile(scene, info, camera, next_camera, pix0: int, pix1: int, spp: int, seed: int, leaf_ids,
+              disp, faces, max_layers: int, ranks: int) -> dict:
+    """The AOV pass of pixels ``pix0 .. pix1-1`` (row-major): per-pixel arrays and ranked mattes."""
     import drjit as dr
     import mitsuba as mi
 
-    w, h, spp = info.width, info.height, int(spp)
-    n_pix = w * h
+    w, h = info.width, info.height
+    n_pix = pix1 - pix0
     n = n_pix * spp
 
     # 1. Jittered camera rays from the lens centre.
     idx = dr.arange(mi.UInt32, n)
-    pix = idx // spp
+    pix = idx // spp + pix0
     sampler = mi.load_dict({"type": "independent"})
     sampler.seed(int(seed) & 0xFFFFFFFF, n)
     jitter = sampler.next_2d()
@@ -208,9 +243,7 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
     cam = camera.camera_coords(p_np)
     depth = cam[:, 2]
     p_next = p_np.copy()
-    if vertex_displacement is not None and info.n_leaves and is_leaf_np.any():
-        disp = np.asarray(vertex_displacement, np.float64).reshape(-1, 3)
-        faces = np.asarray(info.leaf_mesh.faces_buffer(), np.int64).reshape(-1, 3)
+    if disp is not None and info.n_leaves and is_leaf_np.any():
         f = faces[prim_np[is_leaf_np]]
         b1, b2 = b_np[is_leaf_np, 0:1], b_np[is_leaf_np, 1:2]
         p_next[is_leaf_np] += (1.0 - b1 - b2) * disp[f[:, 0]] + b1 * disp[f[:, 1]] + b2 * disp[f[:, 2]]
@@ -231,8 +264,6 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
     motion = mv.reshape(n_pix, spp, 2).sum(axis=1) / np.maximum(count, 1)[:, None]
 
     # 5. Cryptomatte: leaves by id, objects by name.
-    if leaf_ids is None and info.n_leaves:
-        leaf_ids = LeafIds(np.arange(info.n_leaves))
     pix_np = np.arange(n, dtype=np.int64) // spp
     ones = np.ones(n, np.float32)
     leaf_f = np.zeros(n, np.float32)
@@ -248,9 +279,6 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
     crypto_leaf = cm.encode_layers(pix_np, leaf_f, ones, n_pix, ranks)
     crypto_object = cm.encode_layers(pix_np, obj_f, ones, n_pix, ranks)
 
-    return AovResult(alpha=alpha.reshape(h, w).astype(np.float32), depth=zs.reshape(h, w).astype(np.float32),
-                     normal=normal.reshape(h, w, 3).astype(np.float32),
-                     albedo=albedo.reshape(h, w, 3).astype(np.float32),
-                     motion=motion.reshape(h, w, 2).astype(np.float32),
-                     crypto_leaf=crypto_leaf, crypto_object=crypto_object,
-                     leaf_names=leaf_names, object_names=present)
+    return {"alpha": alpha, "depth": zs, "normal": normal, "albedo": albedo, "motion": motion,
+            "crypto_leaf": crypto_leaf, "crypto_object": crypto_object, "leaf_names": set(leaf_names),
+            "object_names": set(present)}

@@ -1,12 +1,13 @@
 """Leaf simulation on Dr.Jit (Li et al. 2015, Sec. 5): streams, kernels, quads, one object per shot.
 
-:class:`LeafSim` owns the per-leaf streams of one shot and the last on-grid state. Its
-``state_at(frame, offset)`` is a pure function of (shot, time): the state at grid point ``k``
-(``t_k = k dt_s`` from the shot start) is computed by the same compiled step for every k, so a
-frame computed alone, after the previous frame, or inside any chunk is bit-identical. Requests
-later than the cached grid point integrate forward from it; earlier ones restart from the shot
-start (so seeking costs at most the integration from the start). Times between grid points take
-one partial step from the grid point below without touching the cache. Nothing is kept per frame.
+:class:`LeafSim` owns the packed per-leaf constants of one shot and the last on-grid drift state.
+Its ``state_at(frame, offset)`` is a pure function of (shot, time): the primitive motion, ground
+contact and settling are closed forms of the time (:mod:`.kernels`); only the wind drift is
+integrated, on the absolute grid ``t_k = k wind_dt_s`` from the shot start, by the same compiled
+step for every k, so a frame computed alone, after the previous frame, or inside any chunk is
+bit-identical. Requests later than the cached grid point integrate forward from it; earlier ones
+restart from the shot start. Times between grid points take one partial step from the grid point
+below without touching the cache. Nothing is kept per frame.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from . import kernels, quads
 from .kernels import SimParams
 from .quads import QuadBuffers
 from .streams import (GeometricStreams, LeafState, MotionConstants, TrajectoryStreams, build_streams,
-                      release_times)
+                      motion_table, release_times)
 
 __all__ = ["LeafSim", "LeafState", "QuadBuffers", "SimParams", "GeometricStreams", "MotionConstants",
            "TrajectoryStreams", "grid_index"]
@@ -95,7 +96,10 @@ class LeafSim:
         gust = rng.leaf_uniforms(int(shot.seed), m.UInt32(0), "sim.gust.phase", 3)
         phases = tuple(2.0 * math.pi * float(g[0]) for g in gust)
         self.params = SimParams.from_shot(shot, self.dataset, phases)
-        self._initial = kernels.initial_state(self.cons, q0, self.params)
+        self.table = motion_table(samples, self.params.rate_hz)
+        self.packed = kernels.build_packed(self.cons, self.traj, self.geo, q0, self.table, self.params, self.n)
+        self._q0 = q0
+        self._initial = kernels.initial(self.packed, self.params, self.n)
         self._cache_k, self._cache = 0, self._initial
         self._quad_static = None
         self.fps: Fraction = shot.frames.rate
@@ -111,21 +115,18 @@ class LeafSim:
             from ..errors import InputError
 
             raise InputError(f"simulation: time {t} s is before the shot start")
-        k, h = grid_index(t, self.params.dt)
+        k, h = grid_index(t, self.params.wind_dt)
         base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, self._initial)
-        grid = self._args()
-        st = kernels.advance(base, *grid, base_k, k)
-        self._cache_k, self._cache = k, st
+        if k > base_k:
+            base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k)
+        self._cache_k, self._cache = k, base
         if h == 0.0:
-            return st
-        return kernels.partial_step(st, *grid, t, h)
+            return base[1]
+        return kernels.partial_step(base[0], self.packed, self.params, self.n, k, t)
 
     def state_at(self, frame: int, offset: float = 0.0) -> LeafState:
         """State at ``frame`` (+ ``offset`` in frames, motion blur: [-0.5, 0.5])."""
         return self.state_at_time(self.time_of(frame, offset))
-
-    def _args(self):
-        return (self.cons, self.traj, self.geo.size, self.data, self.params)
 
     # ------------------------------------------------------------------ outputs
     @property
@@ -186,5 +187,5 @@ class LeafSim:
             "variants": np.stack([n(x) for x in t.variants], 1).astype(np.int64),
             "durations": np.stack([n(x) for x in t.durations], 1).astype(np.float64),
             "phases": np.stack([n(x) for x in t.phases], 1).astype(np.float64),
-            "q0": self.to_numpy(self._initial, order="sim")["orientations"].astype(np.float64),
+            "q0": np.stack([n(self._q0[i]) for i in range(4)], 1).astype(np.float64),
         }

@@ -1,35 +1,44 @@
-"""Pure simulation kernels over Dr.Jit arrays: ``(state, constants, params, t) -> state``.
+"""Pure simulation kernels over Dr.Jit arrays: ``(drift state, packed constants, params, t) -> state``.
 
-One step from ``t_new - h`` to ``t_new`` (the paper's Sec. 5 compute shader, per leaf):
+Closed-form primitive motion (Eq. (5)). The records are played at their physical rate from the
+record position ``u = (ts - t_s,i) rate + P_i S`` samples (ts = time since release; the paper's
+``(t - t_s) / T_i`` would stretch a record over a whole stage, so T_i only sets when stage i switches,
+at ``t_release + (T_1 + ... + T_i) fall_time_s``). Every record is stored with its cumulative
+integrals ``C(u) = (X, Y, Z, Theta)(u)`` (:func:`.streams.motion_table`, the exact integral of the
+linearly interpolated velocity), so a leaf's primitive displacement in stage i is
+``fall_scale R(psi) (C(u) - C(u_start,i))`` and its flutter angle ``Theta(u) - Theta(u_start,i)``,
+exact at any time: no substeps, no quaternion integration. The stage-start positions and
+orientations are derived once per leaf (:func:`build_packed`); the orientation in stage i is
+``rot(axis(t), Delta Theta) * q_start,i`` with the flutter axis local z (planar primitives) or, for
+TH/PS, the horizontal axis perpendicular to the primitive's horizontal velocity.
 
-1. Eq. (5): stage i from the time since release ``ts``; sample primitive L_i (variant v_i) at record
-   position ``u = (ts - t_s,i) / R + P_i`` (R = the record's duration, periodic, linear
-   interpolation), giving V_T and the scalar rate w.
-2. Eq. (6)/(7): add the wind ``V_W(t, x) W_I`` along the horizontal wind direction.
-3. Integrate: velocity first (at the new time, old position), then position with it (semi-implicit
-   Euler); orientation by the exact axis-angle increment of Omega over the step.
-4. Ground: a leaf whose lowest quad vertex reaches the ground lands (landing time interpolated in
-   the step), stops, settles flat over ``settle_time_s`` and stays.
+Wind (Eqs. (6)-(7)) is the only stepped term: V = V_T + V_W(t, x) W_I d adds a drift D along the
+horizontal wind direction d, ``dD/dt = W_I V_W(t, x_T(t) + D)``, integrated with the explicit
+midpoint rule on the absolute grid ``t_k = k wind_dt_s``. The drift state per leaf is (D, f) with
+f = W_I V_W at the grid point (the wind part of the velocity, and the midpoint's predictor slope).
 
-Reading of Eq. (5): the paper divides ``t - t_s`` by T_i, which would stretch a record over the
-whole stage (and make a 1-3 Hz flutter slower for longer stages). The records loop seamlessly, so we
-play them at their physical rate: ``u = (t - t_s) / R + P_i`` with R = S / rate_hz; T_i only sets
-when the stage switches (at ``t_release + (T_1 + ... + T_i) * fall_time_s``).
+Ground contact does not depend on the wind (the wind is horizontal), so it is found once per leaf
+at set-up (:func:`landing_search`): the first point ``j dt_s`` of the contact grid at which the
+lowest quad vertex is at or below the ground; the landing time is interpolated between the grid
+points on the lowest-vertex height. A landed leaf keeps its drift and its pose at that grid point,
+then turns flat (normal -> +-Y, whichever is closer) at a constant rate, reaching flat at
+landing_time + settle_time_s, its lowest vertex kept ``lift`` above the ground; then it stays.
 
-Time is an absolute grid ``t_k = k * dt_s`` from the shot start: :func:`advance` runs steps
-k0 -> k1 in ONE kernel (a symbolic ``dr.while_loop`` whose body is the same compiled code for
-every step, with k0/k1 opaque), so the state at grid point k is bit-identical however the
-interval was chunked, and a new frame never recompiles. :func:`partial_step` does one step of
-length ``h < dt`` for sub-frame times (opaque t and h: one kernel for every offset).
+:func:`advance` runs wind steps k0 -> k1 in ONE kernel (a symbolic ``dr.while_loop`` with k0/k1
+opaque) and builds the output :class:`LeafState` at k1 in the same kernel, so the state at grid
+point k is bit-identical however the interval was chunked and a new frame never recompiles.
+:func:`partial_step` does one step of length ``h < wind_dt_s`` for sub-frame times (opaque t: one
+kernel for every offset).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from .. import backend
-from .streams import SWAY_HZ, SWAY_VERTICAL, LeafState
+from .streams import N_STAGES, SWAY_HZ, SWAY_VERTICAL, LeafState
 
 # Eq. (6) constants, as printed.
 W_A = (0.6, 2.4, 0.2, 0.4, 0.35)     # 0.6 F cos(2.4 + 0.2 t + x) sin(0.4 + 0.35 t + x)
@@ -38,13 +47,22 @@ GUST_FREQ = (1.0, 1.618, 2.618)      # gust harmonics: frequency multipliers of 
 GUST_WAVE = (1.0, 0.618, 0.382)      # wavelength multipliers of wavelength_m
 GUST_WEIGHT = (0.6, 0.3, 0.1)        # amplitude shares (sum 1: |gust| <= amplitude)
 AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
+SEARCH_BITS = 20                     # landing search horizon: 2^20 contact steps after release
+SCAN_MAX = 1 << 14                   # contact steps scanned past the bounding-height crossing
+
+# Packed per-leaf constants (one Float buffer, LEAF_VECS Array4f per leaf, one vector load each).
+LEAF_VECS = 4      # 0 (t_release, t_detect, W_I, fall_scale) 1 stage ends 1..4
+#                    2 (cos psi, sin psi, size x, size y)   3 (lift, landing_time, sway phase, sway amp)
+STAGE_VECS = 3     # per stage: 0 (B_x, B_y, B_z, Theta_start) 1 q_start (xyzw) 2 (u0, record base, helical, 0)
+HANG_VECS = 1      # (anchor x, y, z, 0)
+TABLE_VECS = 2     # per table entry: (v_x, v_y, v_z, w), (X, Y, Z, Theta)
 
 
 @dataclass(frozen=True)
 class SimParams:
     """Shot-wide constants baked into the kernels as literals (same shot -> same kernel)."""
 
-    dt: float
+    dt: float                            # contact grid step (simulation.dt_s)
     fall_time: float
     rate_hz: float
     n_samples: int
@@ -57,6 +75,7 @@ class SimParams:
     gust_phase: tuple[float, ...] = field(default=())   # rad per harmonic (from the shot seed)
     ground: float = 0.0
     settle_time: float = 0.35
+    wind_dt: float = 1.0 / 48.0          # wind-drift grid step (simulation.wind_dt_s)
 
     @staticmethod
     def from_shot(shot, dataset, gust_phases=(0.0, 0.0, 0.0)) -> "SimParams":
@@ -72,7 +91,26 @@ class SimParams:
             gust_omega=tuple(2 * math.pi * g.frequency_hz * f for f in GUST_FREQ),
             gust_k=tuple(2 * math.pi / (g.wavelength_m * f) for f in GUST_WAVE),
             gust_phase=tuple(float(p) for p in gust_phases),
-            ground=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s))
+            ground=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s),
+            wind_dt=float(shot.simulation.wind_dt_s))
+
+
+@dataclass
+class PackedStreams:
+    """The per-frame kernel's inputs, interleaved so each group is one vector load per leaf."""
+
+    leaf: Any     # Float, 4 * LEAF_VECS per leaf
+    stage: Any    # Float, 4 * STAGE_VECS * N_STAGES per leaf
+    hang: Any     # Float, 4 * HANG_VECS per leaf
+    table: Any    # Float, (6, V, S + 1, 8) motion table
+
+
+@dataclass
+class DriftState:
+    """Wind drift of N leaves at a grid point: D (m along the wind) and f = W_I V_W (m/s) there."""
+
+    drift: Any
+    slope: Any
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -113,206 +151,412 @@ def wind_speed(p: SimParams, t, xw):
     return v
 
 
-# ----------------------------------------------------------------------------- one step
-def _record(c, traj, data, p: SimParams, ts):
-    """Eq. (5): (record value (vx, vy, vz, w) at the leaf's stage and position, helical flag)."""
+def table_eval(table, base, u, p: SimParams):
+    """Record values and cumulative integrals at record position u >= 0 (samples, unbounded).
+
+    Returns (v, C), Array4f each: v linearly interpolated, C = k C(S) + C(i0) + the exact integral
+    of the interpolated v from i0 to u (u = k S + i0 + frac).
+    """
     import drjit as dr
 
     m = backend.current().module
-    # Stage i switches at t_release + (T_1 + ... + T_i) fall_time; after stage 5 ends it stays.
-    base, off, hel = traj.rec_base[0], traj.rec_offset[0], traj.helical & 1
-    for i in range(1, 5):
-        later = ts >= traj.stage_end[i - 1]
-        base = dr.select(later, traj.rec_base[i], base)
-        off = dr.select(later, traj.rec_offset[i], off)
-        hel = dr.select(later, (traj.helical >> i) & 1, hel)
-    # Record position u = (ts - t_s,i) rate + P_i S samples (periodic), linear interpolation.
     n_s = float(p.n_samples)
-    u = dr.fma(ts, p.rate_hz, off)
-    u = u - n_s * dr.floor(u * (1.0 / n_s))
-    i0 = dr.minimum(m.UInt32(u), p.n_samples - 1)
-    frac = u - m.Float(i0)
-    i1 = dr.select(i0 + 1 >= p.n_samples, m.UInt32(0), i0 + 1)
-    r0 = dr.gather(m.Array4f, data, base + i0)
-    r1 = dr.gather(m.Array4f, data, base + i1)
-    return dr.fma(m.Array4f(frac), r1 - r0, r0), hel
+    k = dr.floor(u * (1.0 / n_s))
+    rem = u - k * n_s
+    i0 = dr.minimum(m.UInt32(dr.maximum(rem, 0.0)), p.n_samples - 1)
+    frac = rem - m.Float(i0)
+    e = (base + i0) * TABLE_VECS
+    v0 = dr.gather(m.Array4f, table, e)
+    c0 = dr.gather(m.Array4f, table, e + 1)
+    v1 = dr.gather(m.Array4f, table, e + TABLE_VECS)
+    c_loop = dr.gather(m.Array4f, table, (base + p.n_samples) * TABLE_VECS + 1)
+    dv = v1 - v0
+    v = dr.fma(m.Array4f(frac), dv, v0)
+    c = dr.fma(m.Array4f(k), c_loop, c0) + (frac * (1.0 / p.rate_hz)) * dr.fma(m.Array4f(0.5 * frac), dv, v0)
+    return v, c
 
 
-def _move(st: LeafState, c, traj, size, data, p: SimParams, t_new, ts, h_eff) -> LeafState:
-    """A leaf in the air: Eqs. (5)-(7), semi-implicit Euler, exact rotation, ground contact."""
+def _to_world(ch, sh, fs, x, y, z):
+    """Local primitive frame -> world: fall-speed scale, then the heading rotation about +Y."""
+    lx, ly, lz = fs * x, fs * y, fs * z
+    return ch * lx + sh * lz, ly, ch * lz - sh * lx
+
+
+def _flutter_axis(ch, sh, fs, v, helical):
+    """World flutter axis: local z, or (TH/PS) horizontal, perpendicular to the primitive's velocity."""
     import drjit as dr
 
-    m = backend.current().module
-    dx, dz = p.wind_dir
-    rec, hel = _record(c, traj, data, p, ts)
-
-    # Heading rotation about +Y and fall-speed scale: V_T. Flutter axis: local z (planar
-    # primitives), or for TH/PS the horizontal axis perpendicular to the primitive's horizontal
-    # velocity (local z if that velocity vanishes).
-    ch, sh = c.heading[0], c.heading[1]
-    rx, ry, rz = rec[0] * c.fall_scale, rec[1] * c.fall_scale, rec[2] * c.fall_scale
+    rx, rz = v[0] * fs, v[2] * fs
     vh2 = rx * rx + rz * rz
-    use_perp = (hel != 0) & (vh2 > AXIS_EPS * AXIS_EPS)
+    use_perp = helical & (vh2 > AXIS_EPS * AXIS_EPS)
     inv = dr.rsqrt(dr.select(use_perp, vh2, 1.0))
     ax_l = dr.select(use_perp, -rz * inv, 0.0)
     az_l = dr.select(use_perp, rx * inv, 1.0)
-
-    # Eqs. (6)-(7): V = V_T + V_W W_I along the wind (evaluated at the new time, old position);
-    # Omega = w * flutter axis.
-    pos = st.position
-    vw = wind_speed(p, t_new, pos[0] * dx + pos[2] * dz) * c.wind_i
-    v = m.Array3f(ch * rx + sh * rz + vw * dx, ry, ch * rz - sh * rx + vw * dz)
-    axis = m.Array3f(ch * ax_l + sh * az_l, 0.0, ch * az_l - sh * ax_l)
-    w = rec[3]
-
-    # Orientation: exact axis-angle increment over the moving part of the step.
-    q = st.orientation
-    s_half, c_half = dr.sincos((0.5 * h_eff) * w)
-    q_new = quat_mul(m.Array4f(axis[0] * s_half, 0.0, axis[2] * s_half, c_half), q)
-    q_new = q_new * dr.rsqrt(dr.squared_norm(q_new))
-    p_new = dr.fma(m.Array3f(h_eff), v, pos)
-
-    # Ground: the lowest vertex reached the ground -> land (time interpolated on the lowest
-    # vertex height), rest with that vertex just above the ground, stop.
-    ext_new = half_extent_y(q_new, size)
-    low_new = p_new[1] - ext_new
-    hit = low_new <= p.ground
-    low_old = pos[1] - half_extent_y(q, size)
-    drop = low_old - low_new
-    alpha = dr.select(drop > 0.0, (low_old - p.ground) / dr.select(drop > 0.0, drop, 1.0), 1.0)
-    alpha = dr.minimum(dr.maximum(alpha, 0.0), 1.0)
-    t_hit = (t_new - h_eff) + alpha * h_eff
-    p_new = m.Array3f(p_new[0], dr.select(hit, p.ground + ext_new + c.lift, p_new[1]), p_new[2])
-    zero3 = m.Array3f(0.0)
-    return LeafState(position=p_new, orientation=q_new, velocity=dr.select(hit, zero3, v),
-                     angular_velocity=dr.select(hit, zero3, axis * w), landed=m.Bool(hit),
-                     landing_time=dr.select(hit, t_hit, st.landing_time))
+    return ch * ax_l + sh * az_l, ch * az_l - sh * ax_l
 
 
-def _settle(st: LeafState, c, size, p: SimParams, h, rem) -> LeafState:
-    """A landed leaf: rotate towards flat (normal -> +-Y, whichever is closer) so the remaining
-    angle reaches 0 at landing_time + settle_time (a slerp at constant angular rate), its lowest
-    vertex kept on the ground."""
+def _axis_angle(ax, az, angle):
+    """Quaternion of a rotation by angle about the horizontal unit axis (ax, 0, az)."""
     import drjit as dr
 
     m = backend.current().module
-    q = st.orientation
-    qx, qy, qz, qw = q
-    nx = 2.0 * (qx * qy - qw * qz)
-    ny = 1.0 - 2.0 * (qx * qx + qz * qz)
-    nz = 2.0 * (qy * qz + qw * qx)
-    sgn = dr.select(ny >= 0.0, 1.0, -1.0)
-    sin_t = dr.sqrt(nx * nx + nz * nz)
-    theta = dr.atan2(sin_t, dr.abs(ny))
-    frac = dr.select(rem > h, h / dr.select(rem > h, rem, 1.0), 1.0)
-    ok = sin_t > 1e-12
-    inv_s = dr.select(ok, 1.0 / dr.select(ok, sin_t, 1.0), 0.0)
-    s_half, c_half = dr.sincos(0.5 * theta * frac)
-    dq = m.Array4f(-sgn * nz * inv_s * s_half, 0.0, sgn * nx * inv_s * s_half, c_half)
-    q_new = quat_mul(dq, q)
-    q_new = q_new * dr.rsqrt(dr.squared_norm(q_new))
-    pos = st.position
-    p_new = m.Array3f(pos[0], p.ground + half_extent_y(q_new, size) + c.lift, pos[2])
-    return LeafState(position=p_new, orientation=q_new, velocity=st.velocity,
-                     angular_velocity=st.angular_velocity, landed=st.landed, landing_time=st.landing_time)
+    s, c = dr.sincos(0.5 * angle)
+    return m.Array4f(ax * s, 0.0, az * s, c)
 
 
-def hang(c, q, p: SimParams, t):
-    """A leaf still on the tree at time t: anchor + smooth periodic sway (horizontal along the wind,
-    vertical bob at twice the frequency), its velocity the sway's derivative."""
+# ----------------------------------------------------------------------------- per-leaf loads
+class _Leaf:
+    """The packed constants of the leaves ``idx`` (one vector load per group, on first use)."""
+
+    def __init__(self, pk: PackedStreams, idx):
+        import drjit as dr
+
+        m = backend.current().module
+        self.pk, self.idx = pk, idx
+        b = idx * LEAF_VECS
+        self.a = dr.gather(m.Array4f, pk.leaf, b)            # t_release, t_detect, W_I, fall_scale
+        self.ends = dr.gather(m.Array4f, pk.leaf, b + 1)
+        self.g = dr.gather(m.Array4f, pk.leaf, b + 2)        # cos psi, sin psi, size
+
+    @property
+    def r(self):
+        """(lift, landing time, sway phase, sway amplitude): loaded where used (not cached: a load
+        traced inside a symbolic loop must not escape it)."""
+        import drjit as dr
+
+        m = backend.current().module
+        return dr.gather(m.Array4f, self.pk.leaf, self.idx * LEAF_VECS + 3)
+
+    @property
+    def size(self):
+        m = backend.current().module
+        return m.Array2f(self.g[2], self.g[3])
+
+    def stage_of(self, ts):
+        """Stage index 0..4: the number of stage ends at or before ts."""
+        import drjit as dr
+
+        m = backend.current().module
+        s = m.UInt32(0)
+        for i in range(N_STAGES - 1):
+            s = s + dr.select(ts >= self.ends[i], m.UInt32(1), m.UInt32(0))
+        return s
+
+
+def primitive_pose(lf: _Leaf, p: SimParams, t, full: bool = True):
+    """Eq. (5) in closed form at time t (in the air, without the wind drift).
+
+    Returns position (x, y, z) if not ``full``, else (position, orientation Array4f, primitive
+    velocity (x, y, z), angular velocity (x, y, z)).
+    """
+    import drjit as dr
+
+    m = backend.current().module
+    ts = t - lf.a[0]
+    s = lf.stage_of(ts)
+    sv = (lf.idx * N_STAGES + s) * STAGE_VECS
+    b = dr.gather(m.Array4f, lf.pk.stage, sv)
+    rec = dr.gather(m.Array4f, lf.pk.stage, sv + 2)
+    v, c = table_eval(lf.pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)
+    fs, ch, sh = lf.a[3], lf.g[0], lf.g[1]
+    wx, wy, wz = _to_world(ch, sh, fs, c[0], c[1], c[2])
+    pos = (b[0] + wx, b[1] + wy, b[2] + wz)
+    if not full:
+        return pos
+    q_start = dr.gather(m.Array4f, lf.pk.stage, sv + 1)
+    ax, az = _flutter_axis(ch, sh, fs, v, rec[2] > 0.5)
+    q = quat_mul(_axis_angle(ax, az, c[3] - b[3]), q_start)
+    vel = _to_world(ch, sh, fs, v[0], v[1], v[2])
+    omega = (ax * v[3], m.Float(0.0), az * v[3])
+    return pos, q, vel, omega
+
+
+def stage_record(pk: PackedStreams, p: SimParams, n: int, ts):
+    """Eq. (5) lookup alone: the record value (v_x, v_y, v_z, w) of each leaf's stage at ts seconds
+    after its release (stage i from ts >= the end of stage i-1), linearly interpolated."""
+    import drjit as dr
+
+    m = backend.current().module
+    lf = _leaf(pk, n)
+    sv = (lf.idx * N_STAGES + lf.stage_of(ts)) * STAGE_VECS
+    rec = dr.gather(m.Array4f, pk.stage, sv + 2)
+    return table_eval(pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)[0]
+
+
+def _hang_pose(lf: _Leaf, p: SimParams, t):
+    """A leaf still on the tree: anchor + smooth periodic sway (horizontal along the wind, vertical
+    bob at twice the frequency); its velocity the sway's derivative."""
     import drjit as dr
 
     m = backend.current().module
     dx, dz = p.wind_dir
     ws = 2.0 * math.pi * SWAY_HZ
-    s_sw, c_sw = dr.sincos(ws * t + c.sway_phase)
-    amp = c.sway_amp
-    a = c.anchor
+    s_sw, c_sw = dr.sincos(ws * t + lf.r[2])
+    amp = lf.r[3]
+    a = dr.gather(m.Array4f, lf.pk.hang, lf.idx * HANG_VECS)
     pos = m.Array3f(a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
                     a[2] + amp * s_sw * dz)
     vel = m.Array3f(amp * ws * c_sw * dx, (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw),
                     amp * ws * c_sw * dz)
-    n = dr.width(c.release_time)
-    return LeafState(position=pos, orientation=m.Array4f(q), velocity=vel,
-                     angular_velocity=dr.zeros(m.Array3f, n), landed=dr.full(m.Bool, False, n),
-                     landing_time=dr.full(m.Float, math.inf, n))
+    return pos, vel
 
 
-def step(st: LeafState, c, traj, size, data, p: SimParams, t_new, h) -> LeafState:
-    """Advance ``st`` from ``t_new - h`` to ``t_new`` (pure; see the module docstring).
-
-    The three regimes (in the air, settling on the ground, on the tree) are symbolic
-    ``dr.if_stmt`` branches: on LLVM a packet of leaves runs only the branches its leaves need
-    (leaves at rest run nothing); every leaf's result is the same as if it were alone.
-    """
-    import drjit as dr
-
-    ts = t_new - c.release_time
-    released = ts > 0.0
-    h_eff = dr.minimum(ts, h)                       # the moving part of this step (release inside)
-    rem = st.landing_time + p.settle_time - (t_new - h)
-    moving = released & ~st.landed
-    settling = st.landed & (rem > 0.0)
-
-    def f_move(s):
-        return _move(s, c, traj, size, data, p, t_new, ts, h_eff)
-
-    def f_settle(s):
-        return _settle(s, c, size, p, h, rem)
-
-    def f_hang(s):
-        return hang(c, s.orientation, p, t_new)
-
-    def f_keep(s):
-        return s
-
-    def f_rest(s):
-        return dr.if_stmt((s,), settling, f_settle,
-                          lambda s: dr.if_stmt((s,), ~released, f_hang, f_keep, label="hang"),
-                          label="settle")
-
-    return dr.if_stmt((st,), moving, f_move, f_rest, label="move")
+def _xw(p: SimParams, pos):
+    dx, dz = p.wind_dir
+    return pos[0] * dx + pos[2] * dz
 
 
-# ----------------------------------------------------------------------------- drivers
-def advance(st: LeafState, c, traj, size, data, p: SimParams, k0: int, k1: int) -> LeafState:
-    """Grid steps k0 -> k1 (t_k = k dt) in one kernel; returns the evaluated state at k1."""
+# ----------------------------------------------------------------------------- wind step + output
+def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState) -> DriftState:
+    """Eqs. (6)-(7): drift (D, f) from grid time t_k to t_end (explicit midpoint over the part of
+    [t_k, t_end] the leaf spends in the air; f at t_end = W_I V_W there, or at the hanging position)."""
     import drjit as dr
 
     m = backend.current().module
-    if k1 <= k0:
-        return st
+    t_rel, t_det, wi = lf.a[0], lf.a[1], lf.a[2]
+    t0 = dr.maximum(t_k, t_rel)
+    t1 = dr.minimum(t_end, t_det)
+    h = t1 - t0
+    air = h > 0.0
+    tm = dr.fma(0.5, h, t0)
+    xm = _xw(p, primitive_pose(lf, p, tm, full=False)) + dr.fma(0.5 * h, st.slope, st.drift)
+    d1 = dr.select(air, dr.fma(h, wi * wind_speed(p, tm, xm), st.drift), st.drift)
+    hanging = t_end <= t_rel
+    x_air = _xw(p, primitive_pose(lf, p, t_end, full=False)) + d1
+    x_end = dr.select(hanging, _xw(p, _hang_pose(lf, p, t_end)[0]), x_air)
+    f1 = wi * wind_speed(p, t_end, x_end)
+    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, f1))
+
+
+def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState) -> LeafState:
+    """The output state at time t from the drift state at t (hanging / in the air / landed)."""
+    import drjit as dr
+
+    m = backend.current().module
+    dx, dz = p.wind_dir
+    t_rel, t_det = lf.a[0], lf.a[1]
+    released = t - t_rel > 0.0
+    landed = t >= t_det
+    t_eval = dr.select(landed, t_det, t)
+    (px, py, pz), q, vel, om = primitive_pose(lf, p, t_eval)
+    pos = m.Array3f(dr.fma(st.drift, dx, px), py, dr.fma(st.drift, dz, pz))
+    size = lf.size
+    lift, t_land = lf.r[0], lf.r[1]
+
+    # Landed: turn flat at a constant rate (a slerp), flat from t_land + settle_time on.
+    qx, qy, qz, qw = q
+    nx = 2.0 * (qx * qy - qw * qz)
+    ny = 1.0 - 2.0 * (qx * qx + qz * qz)
+    nz = 2.0 * (qy * qz + qw * qx)
+    sgn = dr.select(ny >= 0.0, 1.0, -1.0)
+    sin_t = dr.sqrt(dr.fma(nx, nx, nz * nz))
+    theta = dr.atan2(sin_t, dr.abs(ny))
+    span = t_land + p.settle_time - t_det
+    frac = dr.select(span > 0.0, dr.clip((t - t_det) / dr.select(span > 0.0, span, 1.0), 0.0, 1.0), 1.0)
+    ok = sin_t > 1e-12
+    inv_s = dr.select(ok, 1.0 / dr.select(ok, sin_t, 1.0), 0.0)
+    q_set = quat_mul(_axis_angle(-sgn * nz * inv_s, sgn * nx * inv_s, theta * frac), q)
+    q_set = q_set * dr.rsqrt(dr.squared_norm(q_set))
+    q = dr.select(landed, q_set, q)
+
+    # Ground: lowest vertex kept lift above the ground once landed; between contact grid points
+    # (sub-frame times) a leaf that reaches the ground is landed there.
+    ext = half_extent_y(q, size)
+    hit = landed | (released & (py - ext <= p.ground))
+    pos = m.Array3f(pos[0], dr.select(hit, p.ground + ext + lift, pos[1]), pos[2])
+    zero3 = m.Array3f(0.0)
+    v_air = m.Array3f(dr.fma(st.slope, dx, vel[0]), vel[1], dr.fma(st.slope, dz, vel[2]))
+    velocity = dr.select(hit, zero3, v_air)
+    omega = dr.select(hit, zero3, m.Array3f(om[0], om[1], om[2]))
+    landing_time = dr.select(hit, dr.minimum(t_land, t), math.inf)
+
+    # On the tree.
+    h_pos, h_vel = _hang_pose(lf, p, t)
+    q_start0 = dr.gather(m.Array4f, lf.pk.stage, lf.idx * (N_STAGES * STAGE_VECS) + 1)
+    return LeafState(position=dr.select(released, pos, h_pos), orientation=dr.select(released, q, q_start0),
+                     velocity=dr.select(released, velocity, h_vel),
+                     angular_velocity=dr.select(released, omega, zero3), landed=released & hit,
+                     landing_time=dr.select(released, landing_time, math.inf))
+
+
+# ----------------------------------------------------------------------------- drivers
+def _leaf(pk: PackedStreams, n: int):
+    import drjit as dr
+
+    m = backend.current().module
+    return _Leaf(pk, dr.arange(m.UInt32, n))
+
+
+def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1: int):
+    """Wind steps k0 -> k1 (t_k = k wind_dt) and the output state at k1, in one kernel (evaluated)."""
+    import drjit as dr
+
+    m = backend.current().module
     k = dr.opaque(m.UInt32, k0)
     k_end = dr.opaque(m.UInt32, k1)
-    dt = p.dt
+    lf = _leaf(pk, n)
 
     def cond(k, s):
         return k < k_end
 
     def body(k, s):
+        t_k = m.Float(k) * p.wind_dt
         k = k + 1
-        return k, step(s, c, traj, size, data, p, m.Float(k) * dt, dt)
+        return k, drift_step(lf, p, t_k, m.Float(k) * p.wind_dt, s)
 
-    _, out = dr.while_loop((k, st), cond, body, labels=("k", "state"), label="leafpipe.sim.advance")
+    _, out = dr.while_loop((k, st), cond, body, labels=("k", "drift"), label="leafpipe.sim.advance")
+    state = leaf_state(lf, p, m.Float(k_end) * p.wind_dt, out)
+    dr.eval(out, state)
+    return out, state
+
+
+def partial_step(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k: int, t: float) -> LeafState:
+    """The output state at t (between grid points k and k + 1) from the drift state at k; evaluated."""
+    import drjit as dr
+
+    m = backend.current().module
+    lf = _leaf(pk, n)
+    t_ = dr.opaque(m.Float, t)
+    s = drift_step(lf, p, m.Float(dr.opaque(m.UInt32, k)) * p.wind_dt, t_, st)
+    out = leaf_state(lf, p, t_, s)
     dr.eval(out)
     return out
 
 
-def partial_step(st: LeafState, c, traj, size, data, p: SimParams, t_new: float, h: float) -> LeafState:
-    """One step of length h (0 < h < dt) ending at t_new; evaluated; ``st`` is not modified."""
+def initial(pk: PackedStreams, p: SimParams, n: int):
+    """(DriftState, LeafState) at t = 0 (grid point 0): every leaf hanging (or just released)."""
     import drjit as dr
 
     m = backend.current().module
-    out = step(st, c, traj, size, data, p, dr.opaque(m.Float, t_new), dr.opaque(m.Float, h))
-    dr.eval(out)
-    return out
+    lf = _leaf(pk, n)
+    t0 = dr.opaque(m.Float, 0.0)
+    zero = dr.zeros(m.Float, n)
+    s = drift_step(lf, p, t0, t0, DriftState(drift=zero, slope=zero))
+    out = leaf_state(lf, p, t0, s)
+    dr.make_opaque(s)
+    dr.eval(s, out)
+    return s, out
 
 
-def initial_state(c, q0, p: SimParams) -> LeafState:
-    """State at t = 0 (grid point 0): every leaf hanging at its anchor + sway(0)."""
+# ----------------------------------------------------------------------------- set-up
+def _scatter_vecs(m, buf, idx, stride_vecs, offset_vec, vec):
+    import drjit as dr
+
+    for j in range(4):
+        dr.scatter(buf, vec[j], (idx * stride_vecs + offset_vec) * 4 + j)
+
+
+def build_packed(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedStreams:
+    """Interleave the per-leaf constants and derive the stage-start positions and orientations.
+
+    Stage i starts at the end of stage i-1 (position and orientation continuous): B_i is chosen so
+    that ``B_i + fall_scale R(psi) C(u)`` is the leaf's position in stage i.
+    """
+    import drjit as dr
+
+    from .streams import N_STAGES as NS
+
+    m = backend.current().module
+    idx = dr.arange(m.UInt32, n)
+    table = m.Float(table_np.ravel())
+    n_var = int(table_np.shape[1])
+    fs, ch, sh = cons.fall_scale, cons.heading[0], cons.heading[1]
+    rel = cons.release_time
+    # Position at release: the hanging position then.
+    dx, dz = p.wind_dir
+    ws = 2.0 * math.pi * SWAY_HZ
+    s_sw, c_sw = dr.sincos(ws * rel + cons.sway_phase)
+    amp = cons.sway_amp
+    a = cons.anchor
+    pos = (a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw), a[2] + amp * s_sw * dz)
+    q = m.Array4f(q0)
+    leaf = dr.zeros(m.Float, n * LEAF_VECS * 4)
+    stage = dr.zeros(m.Float, n * NS * STAGE_VECS * 4)
+    hang = dr.zeros(m.Float, n * HANG_VECS * 4)
+    for i in range(NS):
+        base = (traj.labels[i] * n_var + traj.variants[i]) * (p.n_samples + 1)
+        u_off = traj.rec_offset[i]
+        ts0 = m.Float(0.0) if i == 0 else traj.stage_end[i - 1]
+        _, c0 = table_eval(table, base, dr.fma(ts0, p.rate_hz, u_off), p)
+        w0 = _to_world(ch, sh, fs, c0[0], c0[1], c0[2])
+        b = m.Array4f(pos[0] - w0[0], pos[1] - w0[1], pos[2] - w0[2], c0[3])
+        hel = m.Float(dr.select(((traj.helical >> i) & 1) != 0, 1.0, 0.0))
+        sv = idx * NS + i
+        _scatter_vecs(m, stage, sv, STAGE_VECS, 0, b)
+        _scatter_vecs(m, stage, sv, STAGE_VECS, 1, q)
+        _scatter_vecs(m, stage, sv, STAGE_VECS, 2, m.Array4f(u_off, m.Float(base), hel, 0.0))
+        if i < NS - 1:
+            v1, c1 = table_eval(table, base, dr.fma(traj.stage_end[i], p.rate_hz, u_off), p)
+            w1 = _to_world(ch, sh, fs, c1[0], c1[1], c1[2])
+            pos = (b[0] + w1[0], b[1] + w1[1], b[2] + w1[2])
+            ax, az = _flutter_axis(ch, sh, fs, v1, hel > 0.5)
+            q = quat_mul(_axis_angle(ax, az, c1[3] - b[3]), q)
+            q = q * dr.rsqrt(dr.squared_norm(q))
+        dr.eval(stage, pos, q)
+    ends = traj.stage_end
+    _scatter_vecs(m, leaf, idx, LEAF_VECS, 0, m.Array4f(rel, math.inf, cons.wind_i, fs))
+    _scatter_vecs(m, leaf, idx, LEAF_VECS, 1, m.Array4f(ends[0], ends[1], ends[2], ends[3]))
+    _scatter_vecs(m, leaf, idx, LEAF_VECS, 2, m.Array4f(ch, sh, geo.size[0], geo.size[1]))
+    _scatter_vecs(m, leaf, idx, LEAF_VECS, 3, m.Array4f(cons.lift, math.inf, cons.sway_phase, amp))
+    _scatter_vecs(m, hang, idx, HANG_VECS, 0, m.Array4f(a[0], a[1], a[2], 0.0))
+    dr.eval(leaf, hang)
+    pk = PackedStreams(leaf=leaf, stage=stage, hang=hang, table=table)
+    t_det, t_land = landing_search(pk, p, n)
+    dr.scatter(leaf, t_det, idx * (LEAF_VECS * 4) + 1)
+    dr.scatter(leaf, t_land, idx * (LEAF_VECS * 4) + 13)
+    dr.eval(leaf)
+    return pk
+
+
+def _low(lf: _Leaf, p: SimParams, t):
+    """Lowest quad vertex height of the leaf in the air at t (no drift needed: the wind is horizontal)."""
+    (_, py, _), q, _, _ = primitive_pose(lf, p, t)
+    return py - half_extent_y(q, lf.size)
+
+
+def landing_search(pk: PackedStreams, p: SimParams, n: int):
+    """(t_detect, t_land) per leaf: the first contact grid time j dt > t_release at which the lowest
+    vertex is at or below the ground, and the landing time interpolated on the lowest-vertex height
+    between the previous point (or the release) and it; +inf if the leaf does not land within
+    2^SEARCH_BITS steps. The centre height falls monotonically after release (every record has
+    v_y < 0), so a bisection on the bound ``y - (sx + sy)/2 <= ground`` gives where to start the scan."""
     import drjit as dr
 
     m = backend.current().module
-    st = hang(c, q0, p, m.Float(0.0))
-    dr.make_opaque(st)   # evaluated arrays, not literals: the step kernel is the same for every k
-    return st
+    lf = _leaf(pk, n)
+    dt = p.dt
+    t_rel = lf.a[0]
+    j_rel = m.UInt32(dr.floor(t_rel * (1.0 / dt))) + 1
+    j_rel = dr.select(m.Float(j_rel) * dt - t_rel > 0.0, j_rel, j_rel + 1)
+    bound = 0.5 * (lf.g[2] + lf.g[3])
+
+    def below(j):
+        return primitive_pose(lf, p, m.Float(j) * dt, full=False)[1] - bound <= p.ground
+
+    # Bisection: pos stays before the first j with below(j) (pos = j_rel - 1 is taken as "above").
+    pos = j_rel - 1
+    for b in reversed(range(SEARCH_BITS)):
+        cand = pos + (1 << b)
+        pos = dr.select(below(cand), pos, cand)
+    j0 = dr.maximum(pos, j_rel + 1) - 1        # one step of slack for rounding
+    dr.eval(j0)
+
+    def cond(j, it):
+        return (it < SCAN_MAX) & (_low(lf, p, m.Float(j) * dt) > p.ground)
+
+    def body(j, it):
+        return j + 1, it + 1
+
+    j, it = dr.while_loop((j0, dr.zeros(m.UInt32, n)), cond, body, labels=("j", "it"),
+                          label="leafpipe.sim.landing_search")
+    t_det = m.Float(j) * dt
+    t_prev = dr.maximum(m.Float(j - 1) * dt, t_rel)
+    low1, low0 = _low(lf, p, t_det), _low(lf, p, t_prev)
+    drop = low0 - low1
+    alpha = dr.select(drop > 0.0, (low0 - p.ground) / dr.select(drop > 0.0, drop, 1.0), 1.0)
+    t_land = t_prev + dr.clip(alpha, 0.0, 1.0) * (t_det - t_prev)
+    never = it >= SCAN_MAX
+    t_det = dr.select(never, math.inf, t_det)
+    t_land = dr.select(never, math.inf, t_land)
+    dr.eval(t_det, t_land)
+    return t_det, t_land

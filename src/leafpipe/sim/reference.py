@@ -1,12 +1,14 @@
 """Plain numpy (float64) implementation of the same simulation math, for tests and the benchmark.
 
 It takes the per-leaf streams from :meth:`LeafSim.reference_inputs` (so the mapping of random
-numbers is shared; the dynamics are independent code) and integrates the same absolute time grid
-``t_k = k dt`` with the same step rule (kernels.py): Eq. (5) stage lookup and record
-interpolation, Eqs. (6)-(7) wind, semi-implicit Euler, exact axis-angle rotation, landing and
-settling. It uses the same float64 equations in a different association order, so it agrees with
-the float32 Dr.Jit kernels to rounding (tests state the tolerances), except for leaves whose
-landing or stage switch falls within rounding of a step boundary.
+numbers is shared; the dynamics are independent code) and follows the rules of kernels.py written
+out directly: the records' cumulative integrals by the trapezoid rule, the primitive displacement
+and flutter angle of each stage as differences of them (Eq. (5)), the stage-start positions and
+orientations by chaining the stages, the Eq. (6)-(7) wind drift by the explicit midpoint rule on
+the grid ``k wind_dt``, ground contact by checking every contact grid point ``j dt`` as time
+advances, and settling as a constant-rate rotation to flat. It agrees with the float32 Dr.Jit
+kernels to rounding (tests state the tolerances), except for leaves whose landing or stage switch
+falls within rounding of a grid point.
 """
 
 from __future__ import annotations
@@ -24,6 +26,11 @@ def _qmul(a, b):
     bx, by, bz, bw = b.T
     return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
                      aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], 1)
+
+
+def _rot(axis, angle):
+    """Quaternions (N, 4) of rotations by angle (N,) about unit axes (N, 3)."""
+    return np.concatenate([axis * np.sin(0.5 * angle)[:, None], np.cos(0.5 * angle)[:, None]], 1)
 
 
 def _ext(q, size):
@@ -50,123 +57,193 @@ class ReferenceSim:
     def __init__(self, inputs: dict, params: SimParams, samples: np.ndarray):
         self.i = {k: np.asarray(v) for k, v in inputs.items()}
         self.p = params
-        self.data = np.asarray(samples, dtype=np.float64)
-        fall = params.fall_time
-        cum = np.cumsum(self.i["durations"], axis=1)
+        i, p = self.i, params
+        data = np.asarray(samples, dtype=np.float64)
+        # Record values v(n) at n = 0..S (n = S is sample 0 again) and their integrals C(n).
+        self.v = np.concatenate([data, data[:, :, :1]], axis=2)
+        steps = (self.v[:, :, 1:] + self.v[:, :, :-1]) / 2 / p.rate_hz
+        self.c = np.concatenate([np.zeros_like(self.v[:, :, :1]), np.cumsum(steps, axis=2)], axis=2)
+        fall = p.fall_time
+        cum = np.cumsum(i["durations"], axis=1)
         self.stage_end = (cum[:, :4] * fall).astype(np.float32).astype(np.float64)
         self.stage_start = np.concatenate([np.zeros((len(cum), 1)), cum[:, :4] * fall], 1)
-        self.k = 0
-        self.state = self._hang(self.i["q0"].copy(), 0.0)
+        n = len(i["release_time"])
+        self.n = n
+        # Stage-start positions and orientations: each stage starts where the previous one ended.
+        self.pos0 = np.zeros((n, 5, 3))
+        self.q0 = np.zeros((n, 5, 4))
+        pos = self._hang(i["release_time"])[0]
+        q = i["q0"].copy()
+        for s in range(5):
+            stage = np.full(n, s)
+            self.pos0[:, s], self.q0[:, s] = pos, q
+            if s < 4:
+                pos, q, _, _ = self._in_stage(self.stage_end[:, s], stage)
+        # Contact detection so far (a pure function of each leaf, never undone).
+        self.t_detect = np.full(n, np.inf)
+        self.t_land = np.full(n, np.inf)
+        self.j_checked = 0
+        self._restart()
 
-    # ------------------------------------------------------------------ regimes
-    def _hang(self, q, t):
+    # ------------------------------------------------------------------ primitive motion
+    def _record(self, s, ts):
+        """(v, C) of each leaf's stage-s record at time ts since release."""
+        i, p = self.i, self.p
+        rows = np.arange(self.n)
+        lab, var = i["labels"][rows, s], i["variants"][rows, s]
+        u = (ts - self.stage_start[rows, s]) * p.rate_hz + i["phases"][rows, s] * p.n_samples
+        loops = np.floor(u / p.n_samples)
+        x = u - loops * p.n_samples
+        i0 = np.minimum(np.floor(x).astype(np.int64), p.n_samples - 1)
+        f = (x - i0)[:, None]
+        v0, v1 = self.v[lab, var, i0], self.v[lab, var, i0 + 1]
+        v = (1 - f) * v0 + f * v1
+        c = loops[:, None] * self.c[lab, var, p.n_samples] + self.c[lab, var, i0] + f / p.rate_hz * (v0 + f / 2 * (v1 - v0))
+        return v, c
+
+    def _in_stage(self, ts, s):
+        """Position (without wind drift), orientation, velocity, angular velocity in stage s at ts."""
+        i = self.i
+        rows = np.arange(self.n)
+        ch, sh = i["heading"].T
+        fs = i["fall_scale"][:, None]
+        start = np.where(s == 0, 0.0, self.stage_end[rows, np.maximum(s - 1, 0)])
+        v, c = self._record(s, ts)
+        _, c0 = self._record(s, start)
+
+        def world(a):                        # local primitive frame -> world: scale, heading about +Y
+            a = a * fs
+            return np.stack([ch * a[:, 0] + sh * a[:, 2], a[:, 1], ch * a[:, 2] - sh * a[:, 0]], 1)
+
+        pos = self.pos0[rows, s] + world(c[:, :3] - c0[:, :3])
+        rv = v[:, :3] * fs
+        vh = np.hypot(rv[:, 0], rv[:, 2])
+        perp = (i["labels"][rows, s] >= 4) & (vh > AXIS_EPS)
+        ax_l = np.where(perp, -rv[:, 2] / np.where(perp, vh, 1), 0.0)
+        az_l = np.where(perp, rv[:, 0] / np.where(perp, vh, 1), 1.0)
+        axis = np.stack([ch * ax_l + sh * az_l, np.zeros(self.n), ch * az_l - sh * ax_l], 1)
+        q = _qmul(_rot(axis, c[:, 3] - c0[:, 3]), self.q0[rows, s])
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        return pos, q, world(v[:, :3]), axis * v[:, 3:4]
+
+    def _air(self, t):
+        ts = t - self.i["release_time"]
+        s = (ts[:, None] >= self.stage_end).sum(1)
+        return self._in_stage(ts, s)
+
+    def _hang(self, t):
         i, p = self.i, self.p
         dx, dz = p.wind_dir
         ws = 2 * math.pi * SWAY_HZ
         ph = ws * t + i["sway_phase"]
-        s, c = np.sin(ph), np.cos(ph)
         amp = i["sway_amp"]
-        pos = i["anchor"] + np.stack([amp * s * dx, amp * SWAY_VERTICAL * np.sin(2 * ph), amp * s * dz], 1)
-        vel = np.stack([amp * ws * c * dx, amp * SWAY_VERTICAL * 2 * ws * np.cos(2 * ph), amp * ws * c * dz], 1)
-        n = len(amp)
-        return {"position": pos, "orientation": q, "velocity": vel, "angular_velocity": np.zeros((n, 3)),
-                "landed": np.zeros(n, bool), "landing_time": np.full(n, np.inf)}
+        pos = i["anchor"] + np.stack([amp * np.sin(ph) * dx, amp * SWAY_VERTICAL * np.sin(2 * ph),
+                                      amp * np.sin(ph) * dz], 1)
+        vel = np.stack([amp * ws * np.cos(ph) * dx, amp * SWAY_VERTICAL * 2 * ws * np.cos(2 * ph),
+                        amp * ws * np.cos(ph) * dz], 1)
+        return pos, vel
 
-    def _stage(self, ts):
-        s = (ts[:, None] >= self.stage_end).sum(1)
-        return np.minimum(s, 4)
+    def _low(self, t):
+        pos, q, _, _ = self._air(t)
+        return pos[:, 1] - _ext(q, self.i["size"])
 
-    def step(self, st: dict, t_new: float, h: float) -> dict:
+    # ------------------------------------------------------------------ ground contact
+    def _detect_until(self, t):
+        """Check every contact grid point j dt <= t: the first one with the lowest vertex at or
+        below the ground is the leaf's detection time; the landing time is interpolated."""
+        p, rel = self.p, self.i["release_time"]
+        while (self.j_checked + 1) * p.dt <= t + 1e-9:
+            j = self.j_checked + 1
+            tj = j * p.dt
+            todo = (rel < tj) & np.isinf(self.t_detect)
+            if todo.any():
+                low1 = self._low(np.full(self.n, tj))
+                t_prev = np.maximum((j - 1) * p.dt, rel)
+                hit = todo & (low1 <= p.ground)
+                if hit.any():
+                    low0 = self._low(t_prev)
+                    drop = low0 - low1
+                    alpha = np.clip(np.where(drop > 0, (low0 - p.ground) / np.where(drop > 0, drop, 1), 1.0), 0, 1)
+                    self.t_detect[hit] = tj
+                    self.t_land[hit] = (t_prev + alpha * (tj - t_prev))[hit]
+            self.j_checked = j
+
+    # ------------------------------------------------------------------ wind drift
+    def _xw(self, pos):
+        dx, dz = self.p.wind_dir
+        return pos[:, 0] * dx + pos[:, 2] * dz
+
+    def _restart(self):
+        self.k = 0
+        self.drift = np.zeros(self.n)
+        self.slope = self.i["wind_i"] * wind_speed_np(self.p, 0.0, self._xw(self._hang(0.0)[0]))
+
+    def _drift_step(self, t_k, t_end, drift, slope):
+        """Midpoint rule over the part of [t_k, t_end] in the air; slope at t_end."""
+        i, p = self.i, self.p
+        self._detect_until(t_end)
+        t0 = np.maximum(t_k, i["release_time"])
+        t1 = np.minimum(t_end, self.t_detect)
+        h = t1 - t0
+        air = h > 0
+        tm = t0 + h / 2
+        xm = self._xw(self._air(tm)[0]) + drift + h / 2 * slope
+        new = np.where(air, drift + h * i["wind_i"] * wind_speed_np(p, tm, xm), drift)
+        hanging = t_end <= i["release_time"]
+        x_end = np.where(hanging, self._xw(self._hang(np.full(self.n, float(t_end)))[0]),
+                         self._xw(self._air(np.full(self.n, float(t_end)))[0]) + new)
+        f = i["wind_i"] * wind_speed_np(p, t_end, x_end)
+        return new, np.where(t_end >= self.t_detect, 0.0, f)
+
+    # ------------------------------------------------------------------ state
+    def _state(self, t, drift, slope):
         i, p = self.i, self.p
         dx, dz = p.wind_dir
-        n = len(st["landed"])
-        rows = np.arange(n)
-        ts = t_new - i["release_time"]
-        released = ts > 0
-        h_eff = np.minimum(ts, h)
-        rem = st["landing_time"] + p.settle_time - (t_new - h)
-        landed = st["landed"]
-        moving = released & ~landed
-        settling = landed & (rem > 0)
-        out = {k: v.copy() for k, v in st.items()}
-
-        # In the air: Eq. (5) record lookup (physical rate, periodic, linear interpolation).
-        s = self._stage(ts)
-        lab, var = i["labels"][rows, s], i["variants"][rows, s]
-        u = (ts - self.stage_start[rows, s]) / (p.n_samples / p.rate_hz) + i["phases"][rows, s]
-        x = np.mod(u, 1.0) * p.n_samples
-        i0 = np.floor(x).astype(np.int64) % p.n_samples
-        f = (x - np.floor(x))[:, None]
-        i1 = (i0 + 1) % p.n_samples
-        rec = (1 - f) * self.data[lab, var, i0] + f * self.data[lab, var, i1]
-        rx, ry, rz = (rec[:, :3] * i["fall_scale"][:, None]).T
-        ch, sh = i["heading"].T
-        vh = np.hypot(rx, rz)
-        perp = (lab >= 4) & (vh > AXIS_EPS)
-        ax_l = np.where(perp, -rz / np.where(perp, vh, 1), 0.0)
-        az_l = np.where(perp, rx / np.where(perp, vh, 1), 1.0)
-        pos = st["position"]
-        vw = wind_speed_np(p, t_new, pos[:, 0] * dx + pos[:, 2] * dz) * i["wind_i"]
-        v = np.stack([ch * rx + sh * rz + vw * dx, ry, ch * rz - sh * rx + vw * dz], 1)
-        axis = np.stack([ch * ax_l + sh * az_l, np.zeros(n), ch * az_l - sh * ax_l], 1)
-        w = rec[:, 3]
-        half = 0.5 * h_eff * w
-        dq = np.concatenate([axis * np.sin(half)[:, None], np.cos(half)[:, None]], 1)
-        q = st["orientation"]
-        qm = _qmul(dq, q)
-        qm /= np.linalg.norm(qm, axis=1, keepdims=True)
-        pm = pos + h_eff[:, None] * v
-        ext_new = _ext(qm, i["size"])
-        low_new = pm[:, 1] - ext_new
-        hit = low_new <= p.ground
-        low_old = pos[:, 1] - _ext(q, i["size"])
-        drop = low_old - low_new
-        alpha = np.clip(np.where(drop > 0, (low_old - p.ground) / np.where(drop > 0, drop, 1), 1.0), 0, 1)
-        pm[:, 1] = np.where(hit, p.ground + ext_new + i["lift"], pm[:, 1])
-        mv = moving
-        out["position"][mv] = pm[mv]
-        out["orientation"][mv] = qm[mv]
-        out["velocity"][mv] = np.where(hit[:, None], 0.0, v)[mv]
-        out["angular_velocity"][mv] = np.where(hit[:, None], 0.0, axis * w[:, None])[mv]
-        out["landed"][mv] = hit[mv]
-        out["landing_time"][mv] = np.where(hit, t_new - h_eff + alpha * h_eff, st["landing_time"])[mv]
-
-        # Settling on the ground.
-        if settling.any():
-            qs = q[settling]
-            x_, y_, z_, w_ = qs.T
-            nx, ny, nz = 2 * (x_ * y_ - w_ * z_), 1 - 2 * (x_ * x_ + z_ * z_), 2 * (y_ * z_ + w_ * x_)
-            sgn = np.where(ny >= 0, 1.0, -1.0)
-            sin_t = np.hypot(nx, nz)
-            theta = np.arctan2(sin_t, np.abs(ny))
-            r = rem[settling]
-            frac = np.where(r > h, h / np.where(r > h, r, 1), 1.0)
-            inv = np.where(sin_t > 1e-12, 1 / np.where(sin_t > 1e-12, sin_t, 1), 0.0)
-            hs = 0.5 * theta * frac
-            dq = np.stack([-sgn * nz * inv * np.sin(hs), np.zeros_like(hs), sgn * nx * inv * np.sin(hs),
-                           np.cos(hs)], 1)
-            qn = _qmul(dq, qs)
-            qn /= np.linalg.norm(qn, axis=1, keepdims=True)
-            out["orientation"][settling] = qn
-            out["position"][settling, 1] = p.ground + _ext(qn, i["size"][settling]) + i["lift"][settling]
-
-        # On the tree.
-        hang = ~released
-        if hang.any():
-            hs_ = self._hang(q, t_new)
-            for k in out:
-                out[k][hang] = hs_[k][hang]
-        return out
+        rel = i["release_time"]
+        released = t - rel > 0
+        landed = t >= self.t_detect
+        t_eval = np.where(landed, self.t_detect, t)
+        pos, q, vel, om = self._air(t_eval)
+        pos = pos + drift[:, None] * np.array([dx, 0.0, dz])
+        # Settling: rotate the normal to +-Y at a constant rate, flat at t_land + settle_time.
+        x_, y_, z_, w_ = q.T
+        nx, ny, nz = 2 * (x_ * y_ - w_ * z_), 1 - 2 * (x_ * x_ + z_ * z_), 2 * (y_ * z_ + w_ * x_)
+        sgn = np.where(ny >= 0, 1.0, -1.0)
+        sin_t = np.hypot(nx, nz)
+        inv = np.where(sin_t > 1e-12, 1 / np.where(sin_t > 1e-12, sin_t, 1), 0.0)
+        with np.errstate(invalid="ignore"):
+            span = self.t_land + p.settle_time - self.t_detect
+            frac = np.where(span > 0, np.clip((t - self.t_detect) / np.where(span > 0, span, 1), 0, 1), 1.0)
+        frac = np.where(landed, frac, 0.0)
+        axis = np.stack([-sgn * nz * inv, np.zeros(self.n), sgn * nx * inv], 1)
+        qs = _qmul(_rot(axis, np.arctan2(sin_t, np.abs(ny)) * frac), q)
+        qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+        q = np.where(landed[:, None], qs, q)
+        ext = _ext(q, i["size"])
+        hit = landed | (released & (pos[:, 1] - ext <= p.ground))
+        pos[:, 1] = np.where(hit, p.ground + ext + i["lift"], pos[:, 1])
+        vel = vel + slope[:, None] * np.array([dx, 0.0, dz])
+        h_pos, h_vel = self._hang(t)
+        r = released[:, None]
+        return {"position": np.where(r, pos, h_pos), "orientation": np.where(r, q, i["q0"]),
+                "velocity": np.where(r, np.where(hit[:, None], 0.0, vel), h_vel),
+                "angular_velocity": np.where(r & ~hit[:, None], om, 0.0), "landed": released & hit,
+                "landing_time": np.where(released & hit, np.minimum(self.t_land, t), np.inf)}
 
     def state_at_time(self, t: float) -> dict:
-        """State at t (s), integrating the grid from the cached point (or from 0) as LeafSim does."""
+        """State at t (s), integrating the wind grid from the cached point (or from 0) as LeafSim does."""
         from . import grid_index
 
-        k, h = grid_index(t, self.p.dt)
+        k, h = grid_index(t, self.p.wind_dt)
         if k < self.k:
-            self.k, self.state = 0, self._hang(self.i["q0"].copy(), 0.0)
-        st = self.state
-        for j in range(self.k + 1, k + 1):
-            st = self.step(st, j * self.p.dt, self.p.dt)
-        self.k, self.state = k, st
-        return self.step(st, t, h) if h > 0 else st
+            self._restart()
+        dt = self.p.wind_dt
+        while self.k < k:
+            self.drift, self.slope = self._drift_step(self.k * dt, (self.k + 1) * dt, self.drift, self.slope)
+            self.k += 1
+        drift, slope = self.drift, self.slope
+        if h > 0:
+            drift, slope = self._drift_step(k * dt, t, drift, slope)
+        else:
+            self._detect_until(t)
+        return self._state(t, drift, slope)

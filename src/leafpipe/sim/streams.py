@@ -287,3 +287,19 @@ def build_streams(shot, dataset, leaf_ids):
     q0 = m.Array4f(sh * st, sh * ct, ch * st, ch * ct)
     dr.eval(geo, traj, cons, q0)
     return geo, traj, cons, q0
+
+
+# ----------------------------------------------------------------------------- closed-form primitive motion
+def motion_table(samples: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Per-record table for the closed-form primitive motion, float32 (6, V, S + 1, 8).
+
+    Entry n of a record holds ``(v_x, v_y, v_z, w)`` at sample n (n = S wraps to sample 0) and the
+    cumulative integrals ``(X, Y, Z, Theta)`` of those values from sample 0 to sample n: the exact
+    integral of the linearly interpolated record (trapezoid at ``rate_hz``, accumulated in float64).
+    Entry S is one whole loop, so ``C(u + k S) = C(u) + k C(S)`` for a record that plays on.
+    """
+    s = np.asarray(samples, dtype=np.float64)
+    v = np.concatenate([s, s[:, :, :1]], axis=2)                       # (6, V, S + 1, 4)
+    seg = 0.5 * (v[:, :, 1:] + v[:, :, :-1]) / float(rate_hz)
+    cum = np.concatenate([np.zeros_like(v[:, :, :1]), np.cumsum(seg, axis=2)], axis=2)
+    return np.ascontiguousarray(np.concatenate([v, cum], axis=3), dtype=np.float32)
