@@ -160,6 +160,27 @@ def test_wind_drift_matches_eq6(llvm, dataset):
     assert along.mean() > 0                                          # Eq. (6) may reverse locally, not on average
 
 
+def test_wind_drift_step_accuracy(llvm, dataset):
+    """The default wind step (explicit midpoint at simulation.wind_dt_s = 1/24 s) against the numpy
+    reference integrating the same drift ODE at 1/960 s: within 1 mm after 5 s of flight, in strong
+    wind (F_W = 1, W_I = 1.2)."""
+    import dataclasses
+
+    from leafpipe.sim.reference import ReferenceSim
+
+    shot = make_shot(emitters__0__center=[0.0, 40.0, 0.0], emitters__1__center=[5.0, 40.0, 2.0],
+                     leaves__count=100, wind__strength=1.0, wind__base_speed_mps=0.5,
+                     leaves__wind_susceptibility={"min": 1.2, "max": 1.2})
+    sim = sim_of(shot, dataset)
+    assert sim.params.wind_dt == pytest.approx(1 / 24)
+    fine = ReferenceSim(sim.reference_inputs(), dataclasses.replace(sim.params, wind_dt=1 / 960), dataset.samples)
+    a = sim.to_numpy(sim.state_at(1 + 120), order="sim")                  # t = 5 s
+    b = fine.state_at_time(sim.time_of(1 + 120))
+    assert not a["landed"].any()
+    err = np.abs(a["positions"] - b["position"]).max(axis=1)
+    assert err.max() < 1e-3, err.max()                                     # metres
+
+
 # ------------------------------------------------------------------------------------ ground
 def test_no_vertex_below_ground_and_landed_at_rest(llvm, dataset):
     from leafpipe.sim import quads

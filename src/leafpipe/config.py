@@ -294,9 +294,9 @@ class Simulation(StrictModel):
 
     dt_s: PosFloat = Field(1.0 / 120.0, le=0.1, description="Ground-contact grid: a leaf lands at the first "
                            "point k dt_s (absolute time) where its lowest vertex is at or below the ground, seconds.")
-    wind_dt_s: PosFloat = Field(1.0 / 48.0, le=0.1, description="Step of the Eq. (6) wind-drift integration "
-                                "(explicit midpoint) on the absolute grid k wind_dt_s, seconds; 1/48 s is "
-                                "within 1 mm of a fine integration after 4 s of flight.")
+    wind_dt_s: PosFloat = Field(1.0 / 24.0, le=0.1, description="Step of the Eq. (6) wind-drift integration "
+                                "(explicit midpoint) on the absolute grid k wind_dt_s, seconds; 1/24 s stays "
+                                "within 1 mm of a fine integration after 5 s of flight (tests/test_sim.py).")
     fall_time_s: PosFloat = Field(6.0, description="Nominal fall duration that the stage fractions T_i of Eq. (4) divide.")
     dataset: str | None = Field(None, description="Motion dataset file (default: the one shipped with leafpipe).")
 

@@ -156,7 +156,7 @@ def _aov_tile(scene, info, camera, next_camera, pix0: int, pix1: int, spp: int, 
     idx = dr.arange(mi.UInt32, n)
     pix = idx // spp + pix0
     sampler = mi.load_dict({"type": "independent"})
-    sampler.seed(int(seed) & 0xFFFFFFFF, n)
+    sampler.seed(dr.opaque(mi.UInt32, int(seed) & 0xFFFFFFFF), n)   # opaque: no recompiling per seed
     jitter = sampler.next_2d()
     del sampler
     pos = mi.Point2f((mi.Float(pix % w) + jitter.x) / w, (mi.Float(pix // w) + jitter.y) / h)

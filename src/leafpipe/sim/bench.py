@@ -2,9 +2,13 @@
 
 Timing is with ``dr.sync_thread()`` around each frame. The first frame (kernel compile) is timed
 separately (``compile_ms``); later frames must compile nothing (``kernels_compiled_after_first``,
-from ``dr.kernel_history``). ``bytes_per_leaf`` is what one frame's kernel reads and writes per
-leaf (state in and out plus the per-leaf constants it reads; the dataset is cache-resident);
-``measured_bandwidth_gbps`` is a Dr.Jit streaming copy (``y = x + 0``, read + write) of 64M
+from ``dr.kernel_history``). ``bytes_per_leaf`` is what one frame's kernel reads and writes per leaf in
+DRAM-streamed buffers: the packed leaf constants (4 x float4), the current stage's packet
+(3 x float4 padded to one 64-byte row), the drift state in and out (4 floats each) and the output state (position 3,
+orientation 4, velocity 3, angular velocity 3, landing time 1 float, landed 1 byte). The motion
+table (1.5 MB, shared by all leaves) is cache-resident and not counted; the hanging-position buffer
+(1 x float4) is only read for leaves still on the tree and is not counted either.
+``measured_bandwidth_gbps`` is a Dr.Jit streaming copy (``y = x + 0.5``, read + write) of 32M
 floats measured in the same run; ``bandwidth_fraction`` = bytes_per_leaf * N / time / bandwidth.
 The numpy baseline runs on at most ``numpy_leaves`` leaves and is scaled per leaf to N (stated in
 the JSON).
@@ -17,13 +21,13 @@ import time
 
 import numpy as np
 
-# Per leaf and frame: read position 3, orientation 4, landed 1 byte, landing_time 1 (+ velocity and
-# angular velocity are written only); constants release 1, heading 2, wind_i 1, fall_scale 1,
-# size 2, anchor 3, sway phase/amp 2, lift 1, stage ends 4, record bases 5, offsets 5, helical 1.
-STATE_READ_BYTES = 4 * (3 + 4 + 1) + 1
-STATE_WRITE_BYTES = 4 * (3 + 4 + 3 + 3 + 1) + 1
-CONST_BYTES = 4 * (1 + 2 + 1 + 1 + 2 + 3 + 2 + 1 + 4 + 5 + 5 + 1)
-BYTES_PER_LEAF = STATE_READ_BYTES + STATE_WRITE_BYTES + CONST_BYTES
+# Per leaf and frame (see the module docstring).
+from .kernels import LEAF_VECS, STAGE_ROW  # noqa: E402
+
+CONST_BYTES = 16 * (LEAF_VECS + STAGE_ROW)
+DRIFT_BYTES = 2 * 4 * 4
+OUTPUT_BYTES = 4 * (3 + 4 + 3 + 3 + 1) + 1
+BYTES_PER_LEAF = CONST_BYTES + DRIFT_BYTES + OUTPUT_BYTES
 
 
 def measure_bandwidth_gbps(m, n: int = 32 << 20) -> float:
@@ -97,7 +101,7 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
     released = float((np.asarray(sim.cons.release_time) < sim.time_of(f0 + 1 + frames)).mean())
     return {
         "backend": b.name, "leaves": sim.n, "frames": frames, "first_frame": f0,
-        "steps_per_frame": float(1.0 / float(shot.frames.rate) / sim.params.dt),
+        "steps_per_frame": float(1.0 / float(shot.frames.rate) / sim.params.wind_dt),
         "drjit_ms_per_frame": round(dr_ms, 3), "drjit_ms_min": round(min(times) * 1e3, 3),
         "numpy_ms_per_frame": round(np_ms, 3), "numpy_leaves": n_np,
         "numpy_scaled_per_leaf": n_np != sim.n,

@@ -54,6 +54,8 @@ SCAN_MAX = 1 << 14                   # contact steps scanned past the bounding-h
 LEAF_VECS = 4      # 0 (t_release, t_detect, W_I, fall_scale) 1 stage ends 1..4
 #                    2 (cos psi, sin psi, size x, size y)   3 (lift, landing_time, sway phase, sway amp)
 STAGE_VECS = 3     # per stage: 0 (B_x, B_y, B_z, Theta_start) 1 q_start (xyzw) 2 (u0, record base, helical, 0)
+STAGE_ROW = 4      # ... padded to one 64-byte row; stage-major (plane s holds every leaf's stage s), so a
+#                    frame streams one row per leaf rather than touching all five
 HANG_VECS = 1      # (anchor x, y, z, 0)
 TABLE_VECS = 2     # per table entry: (v_x, v_y, v_z, w), (X, Y, Z, Theta)
 
@@ -75,7 +77,7 @@ class SimParams:
     gust_phase: tuple[float, ...] = field(default=())   # rad per harmonic (from the shot seed)
     ground: float = 0.0
     settle_time: float = 0.35
-    wind_dt: float = 1.0 / 48.0          # wind-drift grid step (simulation.wind_dt_s)
+    wind_dt: float = 1.0 / 24.0          # wind-drift grid step (simulation.wind_dt_s)
 
     @staticmethod
     def from_shot(shot, dataset, gust_phases=(0.0, 0.0, 0.0)) -> "SimParams":
@@ -100,17 +102,20 @@ class PackedStreams:
     """The per-frame kernel's inputs, interleaved so each group is one vector load per leaf."""
 
     leaf: Any     # Float, 4 * LEAF_VECS per leaf
-    stage: Any    # Float, 4 * STAGE_VECS * N_STAGES per leaf
+    stage: Any    # Float, N_STAGES planes of N rows of 4 * STAGE_ROW floats
     hang: Any     # Float, 4 * HANG_VECS per leaf
     table: Any    # Float, (6, V, S + 1, 8) motion table
 
 
 @dataclass
 class DriftState:
-    """Wind drift of N leaves at a grid point: D (m along the wind) and f = W_I V_W (m/s) there."""
+    """Wind drift of N leaves at a grid point: D (m along the wind), f = W_I V_W (m/s) there, and
+    the primitive motion's along-wind coordinate and rate there (for the next step's midpoint)."""
 
     drift: Any
     slope: Any
+    prim_x: Any
+    prim_rate: Any
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -212,7 +217,7 @@ class _Leaf:
         import drjit as dr
 
         m = backend.current().module
-        self.pk, self.idx = pk, idx
+        self.pk, self.idx, self.n = pk, idx, dr.width(idx)
         b = idx * LEAF_VECS
         self.a = dr.gather(m.Array4f, pk.leaf, b)            # t_release, t_detect, W_I, fall_scale
         self.ends = dr.gather(m.Array4f, pk.leaf, b + 1)
@@ -246,28 +251,28 @@ class _Leaf:
 def primitive_pose(lf: _Leaf, p: SimParams, t, full: bool = True):
     """Eq. (5) in closed form at time t (in the air, without the wind drift).
 
-    Returns position (x, y, z) if not ``full``, else (position, orientation Array4f, primitive
-    velocity (x, y, z), angular velocity (x, y, z)).
+    Returns (position, primitive velocity) as (x, y, z) tuples if not ``full``, else (position,
+    orientation Array4f, primitive velocity, angular velocity (x, y, z)).
     """
     import drjit as dr
 
     m = backend.current().module
     ts = t - lf.a[0]
     s = lf.stage_of(ts)
-    sv = (lf.idx * N_STAGES + s) * STAGE_VECS
+    sv = (s * lf.n + lf.idx) * STAGE_ROW
     b = dr.gather(m.Array4f, lf.pk.stage, sv)
     rec = dr.gather(m.Array4f, lf.pk.stage, sv + 2)
     v, c = table_eval(lf.pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)
     fs, ch, sh = lf.a[3], lf.g[0], lf.g[1]
     wx, wy, wz = _to_world(ch, sh, fs, c[0], c[1], c[2])
     pos = (b[0] + wx, b[1] + wy, b[2] + wz)
+    vel = _to_world(ch, sh, fs, v[0], v[1], v[2])
     if not full:
-        return pos
+        return pos, vel
     q_start = dr.gather(m.Array4f, lf.pk.stage, sv + 1)
     ax, az = _flutter_axis(ch, sh, fs, v, rec[2] > 0.5)
     q = quat_mul(_axis_angle(ax, az, c[3] - b[3]), q_start)
-    vel = _to_world(ch, sh, fs, v[0], v[1], v[2])
-    omega = (ax * v[3], m.Float(0.0), az * v[3])
+    omega = (ax * v[3], dr.zeros(m.Float, dr.width(v[3])), az * v[3])
     return pos, q, vel, omega
 
 
@@ -278,7 +283,7 @@ def stage_record(pk: PackedStreams, p: SimParams, n: int, ts):
 
     m = backend.current().module
     lf = _leaf(pk, n)
-    sv = (lf.idx * N_STAGES + lf.stage_of(ts)) * STAGE_VECS
+    sv = (lf.stage_of(ts) * lf.n + lf.idx) * STAGE_ROW
     rec = dr.gather(m.Array4f, pk.stage, sv + 2)
     return table_eval(pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)[0]
 
@@ -307,9 +312,15 @@ def _xw(p: SimParams, pos):
 
 
 # ----------------------------------------------------------------------------- wind step + output
-def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState) -> DriftState:
-    """Eqs. (6)-(7): drift (D, f) from grid time t_k to t_end (explicit midpoint over the part of
-    [t_k, t_end] the leaf spends in the air; f at t_end = W_I V_W there, or at the hanging position)."""
+def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
+    """Eqs. (6)-(7): drift state from grid time t_k to t_end, by the explicit midpoint rule over
+    the part [t0, t1] of the step the leaf spends in the air (t0 = max(t_k, release),
+    t1 = min(t_end, detection)); the slope at t_end is W_I V_W there (in the air or hanging).
+
+    The along-wind primitive coordinate at the midpoint is the cubic Hermite interpolation of its
+    values and rates at t0 and t1 (error h^4 |x^(4)| / 384: micrometres at 1/24 s; a leaf on the
+    tree carries its values at the release). Returns (DriftState at t_end, primitive pose at t1).
+    """
     import drjit as dr
 
     m = backend.current().module
@@ -318,18 +329,30 @@ def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState) -> DriftStat
     t1 = dr.minimum(t_end, t_det)
     h = t1 - t0
     air = h > 0.0
+    pose = primitive_pose(lf, p, t1, full=full)
+    pos, vel = (pose[0], pose[2]) if full else pose
+    x1, u1 = _xw(p, pos), _xw(p, vel)
+    xm = dr.fma(0.125 * h, st.prim_rate - u1, 0.5 * (st.prim_x + x1))
     tm = dr.fma(0.5, h, t0)
-    xm = _xw(p, primitive_pose(lf, p, tm, full=False)) + dr.fma(0.5 * h, st.slope, st.drift)
-    d1 = dr.select(air, dr.fma(h, wi * wind_speed(p, tm, xm), st.drift), st.drift)
-    hanging = t_end <= t_rel
-    x_air = _xw(p, primitive_pose(lf, p, t_end, full=False)) + d1
-    x_end = dr.select(hanging, _xw(p, _hang_pose(lf, p, t_end)[0]), x_air)
+    fm = wi * wind_speed(p, tm, xm + dr.fma(0.5 * h, st.slope, st.drift))
+    d1 = dr.select(air, dr.fma(h, fm, st.drift), st.drift)
+
+    def f_hang(x, px, pu):
+        # Still on the tree at t_end: the wind at the hanging position, and the primitive
+        # coordinate and rate at the release (where the next step's air part starts).
+        r_pos, r_vel = primitive_pose(lf, p, t_rel, full=False)
+        return _xw(p, _hang_pose(lf, p, t_end)[0]), _xw(p, r_pos), _xw(p, r_vel)
+
+    def f_air(x, px, pu):
+        return m.Float(x), m.Float(px), m.Float(pu)
+
+    x_end, px, pu = dr.if_stmt((x1 + d1, x1, u1), t_end <= t_rel, f_hang, f_air, label="hang_x")
     f1 = wi * wind_speed(p, t_end, x_end)
-    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, f1))
+    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, f1), prim_x=px, prim_rate=pu), pose
 
 
-def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState) -> LeafState:
-    """The output state at time t from the drift state at t (hanging / in the air / landed)."""
+def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState, pose) -> LeafState:
+    """The output state at time t from the drift state and the primitive pose at min(t, detection)."""
     import drjit as dr
 
     m = backend.current().module
@@ -337,46 +360,56 @@ def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState) -> LeafState:
     t_rel, t_det = lf.a[0], lf.a[1]
     released = t - t_rel > 0.0
     landed = t >= t_det
-    t_eval = dr.select(landed, t_det, t)
-    (px, py, pz), q, vel, om = primitive_pose(lf, p, t_eval)
-    pos = m.Array3f(dr.fma(st.drift, dx, px), py, dr.fma(st.drift, dz, pz))
+    (px, py, pz), q, vel, om = pose
     size = lf.size
-    lift, t_land = lf.r[0], lf.r[1]
 
-    # Landed: turn flat at a constant rate (a slerp), flat from t_land + settle_time on.
-    qx, qy, qz, qw = q
-    nx = 2.0 * (qx * qy - qw * qz)
-    ny = 1.0 - 2.0 * (qx * qx + qz * qz)
-    nz = 2.0 * (qy * qz + qw * qx)
-    sgn = dr.select(ny >= 0.0, 1.0, -1.0)
-    sin_t = dr.sqrt(dr.fma(nx, nx, nz * nz))
-    theta = dr.atan2(sin_t, dr.abs(ny))
-    span = t_land + p.settle_time - t_det
-    frac = dr.select(span > 0.0, dr.clip((t - t_det) / dr.select(span > 0.0, span, 1.0), 0.0, 1.0), 1.0)
-    ok = sin_t > 1e-12
-    inv_s = dr.select(ok, 1.0 / dr.select(ok, sin_t, 1.0), 0.0)
-    q_set = quat_mul(_axis_angle(-sgn * nz * inv_s, sgn * nx * inv_s, theta * frac), q)
-    q_set = q_set * dr.rsqrt(dr.squared_norm(q_set))
-    q = dr.select(landed, q_set, q)
+    def f_settle(q):
+        # Landed: turn flat at a constant rate (a slerp), flat from t_land + settle_time on.
+        qx, qy, qz, qw = q
+        nx = 2.0 * (qx * qy - qw * qz)
+        ny = 1.0 - 2.0 * (qx * qx + qz * qz)
+        nz = 2.0 * (qy * qz + qw * qx)
+        sgn = dr.select(ny >= 0.0, 1.0, -1.0)
+        sin_t = dr.sqrt(dr.fma(nx, nx, nz * nz))
+        theta = dr.atan2(sin_t, dr.abs(ny))
+        span = lf.r[1] + p.settle_time - t_det
+        frac = dr.select(span > 0.0, dr.clip((t - t_det) / dr.select(span > 0.0, span, 1.0), 0.0, 1.0), 1.0)
+        ok = sin_t > 1e-12
+        inv_s = dr.select(ok, 1.0 / dr.select(ok, sin_t, 1.0), 0.0)
+        q_set = quat_mul(_axis_angle(-sgn * nz * inv_s, sgn * nx * inv_s, theta * frac), q)
+        return q_set * dr.rsqrt(dr.squared_norm(q_set))
 
+    def f_keep(q):
+        return m.Array4f(q)
+
+    q = dr.if_stmt((q,), landed, f_settle, f_keep, label="settle")
     # Ground: lowest vertex kept lift above the ground once landed; between contact grid points
     # (sub-frame times) a leaf that reaches the ground is landed there.
     ext = half_extent_y(q, size)
     hit = landed | (released & (py - ext <= p.ground))
-    pos = m.Array3f(pos[0], dr.select(hit, p.ground + ext + lift, pos[1]), pos[2])
     zero3 = m.Array3f(0.0)
-    v_air = m.Array3f(dr.fma(st.slope, dx, vel[0]), vel[1], dr.fma(st.slope, dz, vel[2]))
-    velocity = dr.select(hit, zero3, v_air)
-    omega = dr.select(hit, zero3, m.Array3f(om[0], om[1], om[2]))
-    landing_time = dr.select(hit, dr.minimum(t_land, t), math.inf)
+    air = LeafState(position=m.Array3f(dr.fma(st.drift, dx, px), py, dr.fma(st.drift, dz, pz)), orientation=q,
+                    velocity=m.Array3f(dr.fma(st.slope, dx, vel[0]), vel[1], dr.fma(st.slope, dz, vel[2])),
+                    angular_velocity=m.Array3f(om[0], om[1], om[2]), landed=released & hit,
+                    landing_time=dr.full(m.Float, math.inf, dr.width(t_rel)))
 
-    # On the tree.
-    h_pos, h_vel = _hang_pose(lf, p, t)
-    q_start0 = dr.gather(m.Array4f, lf.pk.stage, lf.idx * (N_STAGES * STAGE_VECS) + 1)
-    return LeafState(position=dr.select(released, pos, h_pos), orientation=dr.select(released, q, q_start0),
-                     velocity=dr.select(released, velocity, h_vel),
-                     angular_velocity=dr.select(released, omega, zero3), landed=released & hit,
-                     landing_time=dr.select(released, landing_time, math.inf))
+    def f_ground(s):
+        r = lf.r
+        return LeafState(position=m.Array3f(s.position[0], p.ground + ext + r[0], s.position[2]),
+                         orientation=s.orientation, velocity=zero3, angular_velocity=zero3, landed=s.landed,
+                         landing_time=dr.minimum(r[1], t))
+
+    def f_tree(s):
+        h_pos, h_vel = _hang_pose(lf, p, t)
+        q0 = dr.gather(m.Array4f, lf.pk.stage, lf.idx * STAGE_ROW + 1)
+        return LeafState(position=h_pos, orientation=q0, velocity=h_vel, angular_velocity=zero3,
+                         landed=s.landed, landing_time=s.landing_time)
+
+    def f_keep_state(s):
+        return s
+
+    out = dr.if_stmt((air,), hit, f_ground, f_keep_state, label="ground")
+    return dr.if_stmt((out,), ~released, f_tree, f_keep_state, label="tree")
 
 
 # ----------------------------------------------------------------------------- drivers
@@ -388,24 +421,27 @@ def _leaf(pk: PackedStreams, n: int):
 
 
 def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1: int):
-    """Wind steps k0 -> k1 (t_k = k wind_dt) and the output state at k1, in one kernel (evaluated)."""
+    """Wind steps k0 -> k1 (t_k = k wind_dt) and the output state at k1, in one kernel (evaluated).
+    The last step is outside the loop so that its primitive pose is also the output's."""
     import drjit as dr
 
     m = backend.current().module
     k = dr.opaque(m.UInt32, k0)
-    k_end = dr.opaque(m.UInt32, k1)
+    k_last = dr.opaque(m.UInt32, k1 - 1)
     lf = _leaf(pk, n)
 
     def cond(k, s):
-        return k < k_end
+        return k < k_last
 
     def body(k, s):
         t_k = m.Float(k) * p.wind_dt
         k = k + 1
-        return k, drift_step(lf, p, t_k, m.Float(k) * p.wind_dt, s)
+        return k, drift_step(lf, p, t_k, m.Float(k) * p.wind_dt, s, full=False)[0]
 
-    _, out = dr.while_loop((k, st), cond, body, labels=("k", "drift"), label="leafpipe.sim.advance")
-    state = leaf_state(lf, p, m.Float(k_end) * p.wind_dt, out)
+    k, st = dr.while_loop((k, st), cond, body, labels=("k", "drift"), label="leafpipe.sim.advance")
+    t_end = m.Float(k + 1) * p.wind_dt
+    out, pose = drift_step(lf, p, m.Float(k) * p.wind_dt, t_end, st, full=True)
+    state = leaf_state(lf, p, t_end, out, pose)
     dr.eval(out, state)
     return out, state
 
@@ -417,8 +453,8 @@ def partial_step(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k: int
     m = backend.current().module
     lf = _leaf(pk, n)
     t_ = dr.opaque(m.Float, t)
-    s = drift_step(lf, p, m.Float(dr.opaque(m.UInt32, k)) * p.wind_dt, t_, st)
-    out = leaf_state(lf, p, t_, s)
+    s, pose = drift_step(lf, p, m.Float(dr.opaque(m.UInt32, k)) * p.wind_dt, t_, st, full=True)
+    out = leaf_state(lf, p, t_, s, pose)
     dr.eval(out)
     return out
 
@@ -431,8 +467,9 @@ def initial(pk: PackedStreams, p: SimParams, n: int):
     lf = _leaf(pk, n)
     t0 = dr.opaque(m.Float, 0.0)
     zero = dr.zeros(m.Float, n)
-    s = drift_step(lf, p, t0, t0, DriftState(drift=zero, slope=zero))
-    out = leaf_state(lf, p, t0, s)
+    s, pose = drift_step(lf, p, t0, t0, DriftState(drift=zero, slope=zero, prim_x=zero, prim_rate=zero),
+                         full=True)
+    out = leaf_state(lf, p, t0, s, pose)
     dr.make_opaque(s)
     dr.eval(s, out)
     return s, out
@@ -471,7 +508,7 @@ def build_packed(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     pos = (a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw), a[2] + amp * s_sw * dz)
     q = m.Array4f(q0)
     leaf = dr.zeros(m.Float, n * LEAF_VECS * 4)
-    stage = dr.zeros(m.Float, n * NS * STAGE_VECS * 4)
+    stage = dr.zeros(m.Float, n * NS * STAGE_ROW * 4)
     hang = dr.zeros(m.Float, n * HANG_VECS * 4)
     for i in range(NS):
         base = (traj.labels[i] * n_var + traj.variants[i]) * (p.n_samples + 1)
@@ -481,10 +518,10 @@ def build_packed(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
         w0 = _to_world(ch, sh, fs, c0[0], c0[1], c0[2])
         b = m.Array4f(pos[0] - w0[0], pos[1] - w0[1], pos[2] - w0[2], c0[3])
         hel = m.Float(dr.select(((traj.helical >> i) & 1) != 0, 1.0, 0.0))
-        sv = idx * NS + i
-        _scatter_vecs(m, stage, sv, STAGE_VECS, 0, b)
-        _scatter_vecs(m, stage, sv, STAGE_VECS, 1, q)
-        _scatter_vecs(m, stage, sv, STAGE_VECS, 2, m.Array4f(u_off, m.Float(base), hel, 0.0))
+        sv = i * n + idx
+        _scatter_vecs(m, stage, sv, STAGE_ROW, 0, b)
+        _scatter_vecs(m, stage, sv, STAGE_ROW, 1, q)
+        _scatter_vecs(m, stage, sv, STAGE_ROW, 2, m.Array4f(u_off, m.Float(base), hel, 0.0))
         if i < NS - 1:
             v1, c1 = table_eval(table, base, dr.fma(traj.stage_end[i], p.rate_hz, u_off), p)
             w1 = _to_world(ch, sh, fs, c1[0], c1[1], c1[2])
@@ -531,7 +568,7 @@ def landing_search(pk: PackedStreams, p: SimParams, n: int):
     bound = 0.5 * (lf.g[2] + lf.g[3])
 
     def below(j):
-        return primitive_pose(lf, p, m.Float(j) * dt, full=False)[1] - bound <= p.ground
+        return primitive_pose(lf, p, m.Float(j) * dt, full=False)[0][1] - bound <= p.ground
 
     # Bisection: pos stays before the first j with below(j) (pos = j_rel - 1 is taken as "above").
     pos = j_rel - 1

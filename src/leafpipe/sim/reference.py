@@ -5,7 +5,8 @@ numbers is shared; the dynamics are independent code) and follows the rules of k
 out directly: the records' cumulative integrals by the trapezoid rule, the primitive displacement
 and flutter angle of each stage as differences of them (Eq. (5)), the stage-start positions and
 orientations by chaining the stages, the Eq. (6)-(7) wind drift by the explicit midpoint rule on
-the grid ``k wind_dt``, ground contact by checking every contact grid point ``j dt`` as time
+the grid ``k wind_dt`` (the primitive's along-wind coordinate at the midpoint by cubic Hermite
+interpolation of its values and rates at both ends of the step), ground contact by checking every contact grid point ``j dt`` as time
 advances, and settling as a constant-rate rotation to flat. It agrees with the float32 Dr.Jit
 kernels to rounding (tests state the tolerances), except for leaves whose landing or stage switch
 falls within rounding of a grid point.
@@ -187,7 +188,11 @@ class ReferenceSim:
         h = t1 - t0
         air = h > 0
         tm = t0 + h / 2
-        xm = self._xw(self._air(tm)[0]) + drift + h / 2 * slope
+        # The along-wind primitive coordinate at the midpoint: cubic Hermite from both ends.
+        pos0, _, vel0, _ = self._air(t0)
+        pos1, _, vel1, _ = self._air(t1)
+        xp = (self._xw(pos0) + self._xw(pos1)) / 2 + h / 8 * (self._xw(vel0) - self._xw(vel1))
+        xm = xp + drift + h / 2 * slope
         new = np.where(air, drift + h * i["wind_i"] * wind_speed_np(p, tm, xm), drift)
         hanging = t_end <= i["release_time"]
         x_end = np.where(hanging, self._xw(self._hang(np.full(self.n, float(t_end)))[0]),
