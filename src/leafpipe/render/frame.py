@@ -74,10 +74,31 @@ def split_spp(spp: int, n: int) -> list[int]:
     return [max(1, base + (1 if k < extra else 0)) for k in range(n)]
 
 
-def frame_seed(shot_seed: int, frame: int, sub: int) -> int:
-    """32-bit sampler seed of (shot seed, frame, sub-sample)."""
-    h = hashlib.blake2b(f"{int(shot_seed)}:{int(frame)}:{int(sub)}".encode(), digest_size=4)
-    return int.from_bytes(h.digest(), "little")
+def frame_seed(shot_seed: int, frame: int, sub, part: int = 0) -> int:
+    """32-bit sampler seed of (shot seed, frame, sub-sample or pass name, render pass)."""
+    key = f"{int(shot_seed)}:{int(frame)}:{sub}" + (f":{int(part)}" if part else "")
+    return int.from_bytes(hashlib.blake2b(key.encode(), digest_size=4).digest(), "little")
+
+
+RENDER_PASS_SAMPLES = 1 << 24   # samples per mi.render call: bounds Mitsuba's wavefront memory
+
+
+def render_passes(scene, spp: int, n_pixels: int, seed_of) -> np.ndarray:
+    """``mi.render`` ``spp`` samples per pixel in passes of at most RENDER_PASS_SAMPLES samples.
+
+    Returns the SUM over passes of (image x pass spp), RGB float64 (H, W, 3); pass ``p`` uses
+    ``seed_of(p)``. Splitting is fixed by the resolution, so results do not depend on anything else.
+    """
+    import mitsuba as mi
+
+    per_pass = max(1, RENDER_PASS_SAMPLES // max(1, n_pixels))
+    total, done, part = None, 0, 0
+    while done < spp:
+        s = min(per_pass, spp - done)
+        img = np.asarray(mi.render(scene, spp=s, seed=seed_of(part)), np.float64)[..., :3] * s
+        total = img if total is None else total + img
+        done, part = done + s, part + 1
+    return total
 
 
 # ----------------------------------------------------------------------------- leaf sources
@@ -310,8 +331,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
                 t = clock.add("geometry", t)
                 params.update()
                 t = clock.add("bvh_update", t)
-                img = mi.render(scene, spp=spps[k], seed=frame_seed(shot.seed, frame, k))
-                arr = np.asarray(img, np.float64)[..., :3] * spps[k]
+                arr = render_passes(scene, spps[k], info.width * info.height,
+                                    lambda part, k=k: frame_seed(shot.seed, frame, k, part))
                 accum = arr if accum is None else accum + arr
                 t = clock.add("render", t)
                 if abs(off) < 1e-12:
@@ -332,7 +353,7 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
             # 3. AOVs and Cryptomatte at the frame time.
             cam, cam_next = info.camera(frame), info.camera(frame + 1)
             aov = aov_pass(scene, info, cam, cam_next, spp=shot.render.aov_spp,
-                           seed=frame_seed(shot.seed, frame, 1000), leaf_ids=leaf_ids, vertex_displacement=disp)
+                           seed=frame_seed(shot.seed, frame, "aov"), leaf_ids=leaf_ids, vertex_displacement=disp)
             t = clock.add("aov", t)
 
             # 4. Channels and header; atomic write.
