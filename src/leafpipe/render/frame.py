@@ -254,7 +254,6 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     Returns:
         One :class:`FrameReport` per frame, with the seconds of each stage.
     """
-    import mitsuba as mi
 
     from ..colour_utils import rec709_to_working
     from ..atomic import remove_stale_temps
