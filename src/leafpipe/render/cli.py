@@ -56,8 +56,9 @@ def bench_frame(loaded, frame: int | None = None) -> dict:
 
     Returns:
         ``{"frame", "resolution", "spp", "leaves", "build_s", "first_frame_s", "stages": {...},
-        "total_s", "non_render_share", "peak_rss_mib"}``; ``non_render_share`` is everything but
-        Mitsuba's render over the frame total.
+        "total_s", "non_render_share", "aov_share", "peak_rss_mib"}``. ``non_render_share`` is the
+        pipeline around the ray tracing (simulate, geometry, BVH update, write) over the frame total;
+        ``aov_share`` is our own AOV/Cryptomatte ray pass; the rest is Mitsuba's beauty render.
     """
     from .frame import render_frames, shutter_offsets
 
@@ -77,7 +78,9 @@ def bench_frame(loaded, frame: int | None = None) -> dict:
             "leaves": shot.leaves.count, "first_call_s": round(t1 - t0, 3),
             "first_frame_stages": {k: round(v, 4) for k, v in first.seconds.items()},
             "stages": {k: round(v, 4) for k, v in rep.seconds.items()}, "total_s": round(total, 4),
-            "non_render_share": round((total - rep.seconds["render"]) / total, 4) if total else 0.0,
+            "non_render_share": round((total - rep.seconds["render"] - rep.seconds["aov"]) / total, 4)
+            if total else 0.0,
+            "aov_share": round(rep.seconds["aov"] / total, 4) if total else 0.0,
             "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
 
 
