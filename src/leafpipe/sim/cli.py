@@ -43,19 +43,34 @@ def cmd_simulate(args) -> int:
 
     sim = LeafSim(shot, base_dir=loaded.base_dir)
     n, f = sim.n, len(frames)
-    arrays = {"positions": np.empty((f, n, 3), np.float32), "orientations": np.empty((f, n, 4), np.float32),
-              "velocities": np.empty((f, n, 3), np.float32),
-              "angular_velocities": np.empty((f, n, 3), np.float32), "landed": np.empty((f, n), bool)}
-    leaf_id = None
-    for i, fr in enumerate(frames):
-        host = sim.to_numpy(sim.state_at(fr))
-        leaf_id = host["leaf_id"]
-        for k in arrays:
-            arrays[k][i] = host[k]
-    # 3. write atomically
-    with atomic_output(out) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, frames=np.asarray(frames, np.int64), leaf_id=leaf_id, **arrays)
+    # 3. stream frame by frame into memory-mapped .npy members (memory holds one frame, not F),
+    #    then pack them into the .npz, written atomically
+    import tempfile
+    import zipfile
+    from pathlib import Path
+
+    layout = {"positions": ((f, n, 3), np.float32), "orientations": ((f, n, 4), np.float32),
+              "velocities": ((f, n, 3), np.float32), "angular_velocities": ((f, n, 3), np.float32),
+              "landed": ((f, n), bool)}
+    with atomic_output(out) as tmp, tempfile.TemporaryDirectory(dir=Path(out).resolve().parent,
+                                                                 prefix=".leafpipe-simulate-") as scratch:
+        maps = {k: np.lib.format.open_memmap(Path(scratch) / f"{k}.npy", mode="w+", dtype=dt, shape=shape)
+                for k, (shape, dt) in layout.items()}
+        leaf_id = np.zeros(n, np.uint32)
+        for i, fr in enumerate(frames):
+            host = sim.to_numpy(sim.state_at(fr))
+            leaf_id = host["leaf_id"]
+            for k, m in maps.items():
+                m[i] = host[k]
+        for m in maps.values():
+            m.flush()
+        del maps
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+            for name, arr in (("frames", np.asarray(frames, np.int64)), ("leaf_id", leaf_id)):
+                with z.open(f"{name}.npy", "w") as fh:
+                    np.lib.format.write_array(fh, np.ascontiguousarray(arr))
+            for k in layout:
+                z.write(Path(scratch) / f"{k}.npy", arcname=f"{k}.npy")
     print(f"wrote {out} ({f} frames, {n} leaves)")
     return 0
 
