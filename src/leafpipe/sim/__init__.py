@@ -99,8 +99,8 @@ class LeafSim:
         self.table = motion_table(samples, self.params.rate_hz)
         self.packed = kernels.build_packed(self.cons, self.traj, self.geo, q0, self.table, self.params, self.n)
         self._q0 = q0
-        self._initial = kernels.initial(self.packed, self.params, self.n)
-        self._cache_k, self._cache = 0, self._initial
+        self._initial = kernels.initial(self.packed, self.params, self.n)[0]   # drift state at t = 0
+        self._cache_k, self._cache = 0, (self._initial, None)
         self._quad_static = None
         self.fps: Fraction = shot.frames.rate
 
@@ -116,9 +116,11 @@ class LeafSim:
 
             raise InputError(f"simulation: time {t} s is before the shot start")
         k, h = grid_index(t, self.params.wind_dt)
-        base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, self._initial)
+        base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, (self._initial, None))
         if k > base_k:
             base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k)
+        elif base[1] is None and h == 0.0:          # grid point 0: the output built with the initial state
+            base = kernels.initial(self.packed, self.params, self.n)
         self._cache_k, self._cache = k, base
         if h == 0.0:
             return base[1]

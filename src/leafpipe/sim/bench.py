@@ -4,7 +4,7 @@ Timing is with ``dr.sync_thread()`` around each frame. The first frame (kernel c
 separately (``compile_ms``); later frames must compile nothing (``kernels_compiled_after_first``,
 from ``dr.kernel_history``). ``bytes_per_leaf`` is what one frame's kernel reads and writes per leaf in
 DRAM-streamed buffers: the packed leaf constants (4 x float4), the current stage's packet
-(3 x float4 padded to one 64-byte row), the drift state in and out (4 floats each) and the output state (position 3,
+(3 x float4), the drift state in and out (4 floats each) and the output state (position 3,
 orientation 4, velocity 3, angular velocity 3, landing time 1 float, landed 1 byte). The motion
 table (1.5 MB, shared by all leaves) is cache-resident and not counted; the hanging-position buffer
 (1 x float4) is only read for leaves still on the tree and is not counted either.

@@ -54,8 +54,8 @@ SCAN_MAX = 1 << 14                   # contact steps scanned past the bounding-h
 LEAF_VECS = 4      # 0 (t_release, t_detect, W_I, fall_scale) 1 stage ends 1..4
 #                    2 (cos psi, sin psi, size x, size y)   3 (lift, landing_time, sway phase, sway amp)
 STAGE_VECS = 3     # per stage: 0 (B_x, B_y, B_z, Theta_start) 1 q_start (xyzw) 2 (u0, record base, helical, 0)
-STAGE_ROW = 4      # ... padded to one 64-byte row; stage-major (plane s holds every leaf's stage s), so a
-#                    frame streams one row per leaf rather than touching all five
+STAGE_ROW = 3      # stage-major (plane s holds every leaf's stage s), so a frame streams one 48-byte row
+#                    per leaf rather than touching all five (padding rows to 64 bytes cost 80 MB at 1M)
 HANG_VECS = 1      # (anchor x, y, z, 0)
 TABLE_VECS = 2     # per table entry: (v_x, v_y, v_z, w), (X, Y, Z, Theta)
 
