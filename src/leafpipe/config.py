@@ -609,14 +609,18 @@ def load_shot(path: str | os.PathLike, overrides: list[str] = ()) -> LoadedShot:
 
 
 # ----------------------------------------------------------------------------- checks that need the machine
-BYTES_PER_LEAF_SIM = 4 * (3 + 4 + 3 + 3 + 2 + 3 + 5 * 4 + 12)     # state, features, geometry streams
-BYTES_PER_LEAF_RENDER = 4 * 4 * (3 + 3 + 2) + 2 * 3 * 4 + 2 * 4 + 400  # quad vertices, faces, attrs, BVH
+# Measured here (peak resident memory, LLVM backend): the simulation of 1M leaves peaks at about
+# 0.9 GB (streams, packed constants, state, set-up); a 1920x1080 frame of 1M leaves at about 2.8 GB
+# (leaf mesh, Embree BVH, per-leaf render attributes, plus the bounded render/AOV wavefronts).
+BYTES_PER_LEAF_SIM = 900
+BYTES_PER_LEAF_RENDER = 1500
+RENDER_BASE_BYTES = 600 << 20
 
 
 def memory_estimate_bytes(shot: Shot, *, render: bool = True) -> int:
-    """Rough peak memory of simulating (and rendering) the shot's leaves."""
+    """Peak memory of simulating (and rendering) the shot's leaves, from the figures measured above."""
     per = BYTES_PER_LEAF_SIM + (BYTES_PER_LEAF_RENDER if render else 0)
-    return shot.leaves.count * per
+    return shot.leaves.count * per + (RENDER_BASE_BYTES if render else 0)
 
 
 def machine_memory_bytes() -> int:
@@ -633,13 +637,12 @@ def check_resources(loaded: LoadedShot) -> None:
     have = machine_memory_bytes()
     if need > 0.8 * have:
         line = loaded.line_of("leaves", "count")
+        where = str(loaded.path)
+        ov = [o for o in loaded.overrides if o.replace(" ", "").startswith("leaves.count=")]
+        if ov:
+            where, line = f"{where} (-D {ov[-1]})", None
         raise ConfigError(
-            f"leaf count needs about {need / 2**30:.1f} GiB (estimate {memory_estimate_bytes(shot) // shot.leaves.count}"
-            f" bytes/leaf), more than 80% of this machine's {have / 2**30:.1f} GiB",
-            file=str(loaded.path), line=line, key="leaves.count", got=shot.leaves.count,
-            expected=f"at most {int(0.8 * have / (need / shot.leaves.count))}")
-
-
-def with_overrides(loaded: LoadedShot, extra: list[str]) -> LoadedShot:
-    """Re-load ``loaded`` with additional overrides (e.g. --leaves, --res)."""
-    return load_shot(loaded.path, list(loaded.overrides) + list(extra))
+            f"leaf count needs about {need / 2**30:.1f} GiB ({BYTES_PER_LEAF_SIM + BYTES_PER_LEAF_RENDER} bytes/leaf"
+            f" + {RENDER_BASE_BYTES >> 20} MiB), more than 80% of this machine's {have / 2**30:.1f} GiB",
+            file=where, line=line, key="leaves.count", got=shot.leaves.count,
+            expected=f"at most {int((0.8 * have - RENDER_BASE_BYTES) / (BYTES_PER_LEAF_SIM + BYTES_PER_LEAF_RENDER))}")
