@@ -164,55 +164,52 @@ def _aov_tile(scene, info, camera, next_camera, pix0: int, pix1: int, spp: int, 
     ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
     d0 = mi.Vector3f(ray.d)
 
-    # 2. Intersect, passing stochastically through the transparent parts of leaves. Each layer
-    #    traces only the rays still going (compacted), with flags for what is read (uv, frame).
+    # 2. Intersect, passing stochastically through the transparent parts of leaves: one symbolic
+    #    loop over layers (a single kernel per tile), reading only what is used (uv, frame).
     leaf_ptr = mi.ShapePtr(info.leaf_mesh) if info.leaf_mesh is not None else None
     n_obj = len(info.objects)
     flags = mi.RayFlags.Minimal | mi.RayFlags.UV | mi.RayFlags.ShadingFrame
-    hit = dr.zeros(mi.Bool, n)
-    p = dr.zeros(mi.Point3f, n)
-    nrm = dr.zeros(mi.Vector3f, n)
-    prim = dr.zeros(mi.UInt32, n)
-    bary = dr.zeros(mi.Point2f, n)
-    obj = dr.full(mi.Int32, -1, n)
-    detail = dr.zeros(mi.Float, n)
-    live = idx
-    for layer in range(max_layers):
-        pi = scene.ray_intersect_preliminary(ray)
-        si = pi.compute_surface_interaction(ray, flags)
-        valid = si.is_valid()
-        is_leaf = valid & (pi.shape == leaf_ptr) if leaf_ptr is not None else dr.zeros(mi.Bool, dr.width(live))
-        through = dr.zeros(mi.Bool, dr.width(live))
-        det = dr.full(mi.Float, 1.0, dr.width(live))
+    seed_u = dr.opaque(mi.UInt32, (int(seed) * 131) & 0xFFFFFFFF)
+    shapes = [mi.ShapePtr(o.shape) for o in info.objects]
+
+    def body(layer, active, ray, hit, p, nrm, prim, bary, obj, detail):
+        pi = scene.ray_intersect_preliminary(ray, active=active)
+        si = pi.compute_surface_interaction(ray, flags, active)
+        valid = active & si.is_valid()
+        through = dr.zeros(mi.Bool, n)
+        det = mi.Float(1.0)
+        is_leaf = dr.zeros(mi.Bool, n)
         if leaf_ptr is not None:
+            is_leaf = valid & (pi.shape == leaf_ptr)
             opacity = info.opacity_texture.eval_1(si, is_leaf)
-            u = mi.sample_tea_float32(live, dr.opaque(mi.UInt32, (int(seed) * 131 + layer) & 0xFFFFFFFF), 4)
+            u = mi.sample_tea_float32(idx, seed_u + layer, 4)
             through = is_leaf & (u >= opacity)
-            det = info.detail_texture.eval_1(si, is_leaf)
+            det = info.detail_texture.eval_1(si, is_leaf & ~through)
         stop = valid & ~through
-        kind = dr.full(mi.Int32, -1, dr.width(live))
-        for j, o in enumerate(info.objects):
-            kind = dr.select(pi.shape == mi.ShapePtr(o.shape), j, kind)
+        kind = mi.Int32(-1)
+        for j, ptr in enumerate(shapes):
+            kind = dr.select(pi.shape == ptr, j, kind)
         kind = dr.select(is_leaf, n_obj, kind)
-        dr.scatter(hit, True, live, stop)
-        dr.scatter(p, si.p, live, stop)
-        dr.scatter(nrm, mi.Vector3f(si.sh_frame.n), live, stop)
-        dr.scatter(prim, pi.prim_index, live, stop)
-        dr.scatter(bary, pi.prim_uv, live, stop)
-        dr.scatter(obj, kind, live, stop)
-        dr.scatter(detail, det, live, stop)
-        keep = dr.compress(through)
-        dr.eval(hit, p, nrm, prim, bary, obj, detail, keep)
-        if dr.width(keep) == 0:
-            break
-        origin = dr.gather(mi.Point3f, si.p, keep)
-        live = dr.gather(mi.UInt32, live, keep)
-        d = dr.gather(mi.Vector3f, d0, live)
-        n_geo = dr.gather(mi.Normal3f, si.n, keep)
+        hit = hit | stop
+        p = dr.select(stop, si.p, p)
+        nrm = dr.select(stop, mi.Vector3f(si.sh_frame.n), nrm)
+        prim = dr.select(stop, pi.prim_index, prim)
+        bary = dr.select(stop, pi.prim_uv, bary)
+        obj = dr.select(stop, kind, obj)
+        detail = dr.select(stop, det, detail)
         # step off the leaf along the ray (spawn_ray's offset, with the geometric normal)
-        ray = mi.Ray3f(origin, d)
-        ray.o = mi.Point3f(origin + n_geo * dr.mulsign(mi.math.RayEpsilon * (1.0 + dr.max(dr.abs(origin))),
-                                                       dr.dot(n_geo, d)))
+        off = si.n * dr.mulsign(mi.math.RayEpsilon * (1.0 + dr.max(dr.abs(si.p))), dr.dot(si.n, ray.d))
+        ray = mi.Ray3f(dr.select(through, mi.Point3f(si.p + off), ray.o), ray.d)
+        layer = layer + 1
+        active = through & (layer < max_layers)
+        return layer, active, ray, hit, p, nrm, prim, bary, obj, detail
+
+    state = (mi.UInt32(0), dr.full(mi.Bool, True, n), ray, dr.zeros(mi.Bool, n), dr.zeros(mi.Point3f, n),
+             dr.zeros(mi.Vector3f, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Point2f, n),
+             dr.full(mi.Int32, -1, n), dr.zeros(mi.Float, n))
+    _, _, _, hit, p, nrm, prim, bary, obj, detail = dr.while_loop(
+        state, lambda layer, active, *rest: active, body, label="leafpipe_aov_layers")
+    dr.eval(hit, p, nrm, prim, bary, obj, detail)
 
     # 3. To numpy: per-sample records, samples of a pixel contiguous.
     hit_np = np.asarray(hit, bool)
