@@ -5,6 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.leafpipe-installed
 SHOT ?= scenes/default.yaml
+RENDER_DIR ?= renders/garden
 RENDER_ARGS ?=
 
 .PHONY: setup render test test-fast docs bench clean
@@ -20,7 +21,8 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 render: setup
-	$(VENV)/bin/leafpipe render $(SHOT) $(RENDER_ARGS)
+	$(VENV)/bin/leafpipe render $(SHOT) --out $(RENDER_DIR) $(RENDER_ARGS)
+	$(VENV)/bin/leafpipe preview $(RENDER_DIR) -o $(RENDER_DIR)/preview --exposure 1
 
 test: setup
 	$(PY) -m pytest -n 2 -q

@@ -19,15 +19,15 @@ emitters:
   - {name: birch_tree, center: [0.6, 4.0, -6.5], radii: [1.6, 1.8, 1.6], weight: 0.20,
      release: {start_s: 0.5, end_s: 3.0}}
 wind: {strength: 0.6, base_speed_mps: 0.3, direction: [1.0, 0.0, 0.3]}
-ground: {height: 0.0, size_m: 40.0, colour: "#4b5a2c"}
+ground: {height: 0.0, size_m: 400.0, colour: "#4b5a2c"}
 camera: {position: [0.0, 1.7, 9.5], target: [0.0, 2.6, -2.5], focal_length_mm: 30.0}
-lighting: {type: sunsky, sun_elevation_deg: 16.0, sun_azimuth_deg: 215.0, turbidity: 3.0}
+lighting: {type: sunsky, sun_elevation_deg: 26.0, sun_azimuth_deg: 70.0, turbidity: 3.0}
 render:
   resolution: [480, 270]
   spp: 8
   max_depth: 5
   aov_spp: 4
-  motion_blur: {shutter_deg: 180, samples: 2}
+  motion_blur: {shutter_deg: 180, samples: 3}
 outputs:
   exr: {path: "renders/{shot}/{shot}.####.exr"}
   usd: {dir: "cache/{shot}"}
