@@ -95,7 +95,7 @@ def contact_sheet(images: list[np.ndarray], columns: int | None = None, thumb_wi
     rows = int(np.ceil(n / columns))
     thumbs = []
     for img in images:
-        k = max(1, img.shape[1] // thumb_width)
+        k = max(1, -(-img.shape[1] // thumb_width))      # ceil: thumbnails at most thumb_width wide
         h, w = img.shape[0] // k * k, img.shape[1] // k * k
         t = img[:h, :w].reshape(h // k, k, w // k, k, 3).mean(axis=(1, 3))
         thumbs.append(np.round(t).astype(np.uint8))
