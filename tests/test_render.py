@@ -336,3 +336,29 @@ def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     assert int.from_bytes(png[16:20], "big") == 48 and int.from_bytes(png[20:24], "big") == 27
     assert (prev / "contact_sheet.png").exists()
+
+
+def test_nonfinite_values_are_clamped_counted_and_reported(tmp_path, capsys):
+    """NaN/Inf never reach the file: clamped by the writer, counted in the frame's JSON line."""
+    import io
+    import json
+
+    from leafpipe.render.exr import read_exr, write_exr
+
+    def poisoning_writer(path, channels, **kw):
+        channels = dict(channels)
+        r = np.array(channels["R"], np.float32)
+        r[0, 0], r[1, 1] = np.nan, np.inf
+        channels["R"] = r
+        return write_exr(path, channels, **kw)
+
+    log = io.StringIO()
+    loaded = load(write_shot(tmp_path / "s.yaml"))
+    out = str(tmp_path / "o" / "t.####.exr")
+    render_frames(loaded, [1], out, leaf_source=Quads([facing_quad(0.0, 1.0, 0.3)]), log_json=log,
+                  progress=False, command_line="test", writer=poisoning_writer)
+    line = json.loads(log.getvalue().strip().splitlines()[-1])
+    assert line["clamped"] == {"R": 2}
+    assert "frame 1: clamped 2 non-finite" in capsys.readouterr().err
+    ch, _ = read_exr(out.replace("####", "0001"))
+    assert np.isfinite(ch["R"].astype(np.float64)).all()

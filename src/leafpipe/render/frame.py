@@ -29,7 +29,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -184,10 +184,13 @@ class FrameReport:
     frame: int
     path: str
     seconds: dict
+    clamped: dict = field(default_factory=dict)   # channel -> NaN/Inf (and half-overflow) values clamped
 
     def json(self) -> str:
-        return json.dumps({"frame": self.frame, "path": self.path,
-                           **{k: round(v, 4) for k, v in self.seconds.items()}})
+        out = {"frame": self.frame, "path": self.path, **{k: round(v, 4) for k, v in self.seconds.items()}}
+        if self.clamped:
+            out["clamped"] = self.clamped
+        return json.dumps(out)
 
 
 class _Clock:
@@ -377,12 +380,20 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
                     continue
                 ch.update(cm.layer_channels(typ, ranked, info.width, info.height))
                 header.update(cm.metadata(typ, cm.manifest(names)))
-            writer(path, ch, half_channels={c for c, v in types.items() if v == HALF},
-                   compression=shot.outputs.exr.compression, header=header,
-                   world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
+            stats = writer(path, ch, half_channels={c for c, v in types.items() if v == HALF},
+                           compression=shot.outputs.exr.compression, header=header,
+                           world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
             clock.add("write", t)
 
-            rep = FrameReport(frame, path, clock.t)
+            clamped = {}
+            for counts in (getattr(stats, "nonfinite", None) or {}, getattr(stats, "half_overflow", None) or {}):
+                for c, k in counts.items():
+                    clamped[c] = clamped.get(c, 0) + int(k)
+            if clamped:
+                print(f"leafpipe: warning: frame {frame}: clamped {sum(clamped.values())} non-finite or "
+                      f"out-of-range values ({', '.join(f'{c}: {k}' for c, k in sorted(clamped.items()))})",
+                      file=sys.stderr)
+            rep = FrameReport(frame, path, clock.t, clamped)
             reports.append(rep)
             if log_stream is not None:
                 log_stream.write(rep.json() + "\n")
