@@ -80,6 +80,16 @@ def command_line() -> str:
     return " ".join(shlex.quote(a) for a in ["leafpipe"] + list(args))
 
 
+def emit(report: dict, as_json: bool) -> None:
+    """Print a benchmark/report dict: one JSON object, or ``key: value`` lines."""
+    if as_json:
+        print(json.dumps(report))
+    else:
+        width = max((len(k) for k in report), default=0)
+        for k, v in report.items():
+            print(f"{k:>{width}}: {v}")
+
+
 # ----------------------------------------------------------------------------- commands
 def cmd_validate(args) -> int:
     loaded = load(args)

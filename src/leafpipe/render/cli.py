@@ -14,7 +14,7 @@ import sys
 import tempfile
 import time
 
-from ..cli import _shot_options, command_line, frames_of, init, load, register
+from ..cli import _shot_options, command_line, emit, frames_of, init, load, register
 
 
 def _render_options(p: argparse.ArgumentParser) -> None:
@@ -87,12 +87,7 @@ def bench_frame(loaded, frame: int | None = None) -> dict:
 def cmd_bench_frame(args) -> int:
     loaded = load(args)
     init(args, loaded)
-    out = bench_frame(loaded, args.frame)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            print(f"{k}: {v}")
+    emit(bench_frame(loaded, args.frame), args.json)
     return 0
 
 

@@ -12,11 +12,10 @@ Other modules add actions to ``leafpipe bench`` through :func:`register_bench`::
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 
-from leafpipe.cli import _shot_options, frames_of, init, load, register
+from leafpipe.cli import _shot_options, emit, frames_of, init, load, register
 from leafpipe.errors import InputError
 
 _BENCH_ACTIONS: list = []
@@ -91,11 +90,7 @@ def cmd_bench_sim(args) -> int:
     from leafpipe.sim.bench import run_bench
 
     res = run_bench(loaded, args.leaves, args.frames, numpy_leaves=args.numpy_leaves, warm_s=args.start_s)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        for k, v in res.items():
-            print(f"{k:>28}: {v}")
+    emit(res, args.json)
     return 0
 
 
