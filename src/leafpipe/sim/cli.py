@@ -74,7 +74,20 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def default_shot() -> str:
+    """scenes/default.yaml of the current directory, else of the checkout leafpipe runs from."""
+    from pathlib import Path
+
+    import leafpipe
+
+    for p in (Path("scenes/default.yaml"), Path(leafpipe.__file__).resolve().parents[2] / "scenes" / "default.yaml"):
+        if p.is_file():
+            return str(p)
+    raise InputError("bench sim: no shot given and no scenes/default.yaml found; pass a shot file")
+
+
 def cmd_bench_sim(args) -> int:
+    args.shot = args.shot or default_shot()
     overrides = list(args.overrides)
     if args.leaves is not None:
         if args.leaves <= 0:
@@ -106,7 +119,8 @@ def _register(sub) -> None:
     bsub = p.add_subparsers(dest="bench_command", metavar="ACTION", required=True)
     q = bsub.add_parser("sim", help="simulation: Dr.Jit vs numpy, bandwidth, compile time",
                         allow_abbrev=False)
-    q.add_argument("shot", nargs="?", default="scenes/default.yaml", help="shot YAML (default: scenes/default.yaml)")
+    q.add_argument("shot", nargs="?", default=None,
+                   help="shot YAML (default: the default shot, scenes/default.yaml of this checkout)")
     q.add_argument("-D", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE")
     q.add_argument("--leaves", type=int, default=1_000_000, help="leaf count (default 1000000)")
     q.add_argument("--frames", type=int, default=24, help="frames timed (default 24)")
