@@ -3,11 +3,13 @@
 Timing is with ``dr.sync_thread()`` around each frame. The first frame (kernel compile) is timed
 separately (``compile_ms``); later frames must compile nothing (``kernels_compiled_after_first``,
 from ``dr.kernel_history``). ``bytes_per_leaf`` is what one frame's kernel reads and writes per leaf in
-DRAM-streamed buffers: the packed leaf constants (4 x float4), the current stage's packet
-(3 x float4), the drift state in and out (4 floats each) and the output state (position 3,
-orientation 4, velocity 3, angular velocity 3, landing time 1 float, landed 1 byte). The motion
-table (1.5 MB, shared by all leaves) is cache-resident and not counted; the hanging-position buffer
-(1 x float4) is only read for leaves still on the tree and is not counted either.
+DRAM-streamed buffers, averaged over the timed frames: every leaf reads its release time and the
+drift state (4 floats) and writes the drift state and the output state (position 3, orientation 4,
+velocity 3, angular velocity 3, landing time 1 float, landed 1 byte); a leaf still on the tree at
+the frame time also reads its tree constants (8 floats) and orientation (4 floats), a released leaf
+its in-air constants (16 floats) and its current stage's packet (3 x float4)
+(``released_fraction_timed``; a leaf released within the step also reads the tree constants, not
+counted). The motion table (3 MB, shared by all leaves) is cache-resident and not counted.
 ``measured_bandwidth_gbps`` is a Dr.Jit streaming copy (``y = x + 0.5``, read + write) of 32M
 floats measured in the same run; ``bandwidth_fraction`` = bytes_per_leaf * N / time / bandwidth.
 The numpy baseline runs on at most ``numpy_leaves`` leaves and is scaled per leaf to N (stated in
@@ -22,12 +24,13 @@ import time
 import numpy as np
 
 # Per leaf and frame (see the module docstring).
-from .kernels import LEAF_VECS, STAGE_ROW  # noqa: E402
+from .kernels import AIR_FLOATS, STAGE_ROW, TREE_FLOATS  # noqa: E402
 
-CONST_BYTES = 16 * (LEAF_VECS + STAGE_ROW)
 DRIFT_BYTES = 2 * 4 * 4
 OUTPUT_BYTES = 4 * (3 + 4 + 3 + 3 + 1) + 1
-BYTES_PER_LEAF = CONST_BYTES + DRIFT_BYTES + OUTPUT_BYTES
+COMMON_BYTES = 4 + DRIFT_BYTES + OUTPUT_BYTES                  # release time, drift in/out, output
+BYTES_PER_LEAF_TREE = COMMON_BYTES + 4 * (TREE_FLOATS + 4)     # + tree constants and orientation
+BYTES_PER_LEAF = COMMON_BYTES + 4 * AIR_FLOATS + 16 * STAGE_ROW  # a released leaf
 
 
 def measure_bandwidth_gbps(m, n: int = 32 << 20) -> float:
@@ -95,7 +98,11 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
     np_ms = float(np.mean(np_times)) * 1e3 * sim.n / n_np
 
     bw = measure_bandwidth_gbps(m)
-    moved = BYTES_PER_LEAF * sim.n
+    rel_np = np.asarray(sim.cons.release_time)
+    rel_timed = float(np.mean([(rel_np < sim.time_of(f)).mean() if sim.n else 0.0
+                               for f in range(f0 + 2, f0 + 2 + frames)]))
+    bytes_per_leaf = BYTES_PER_LEAF_TREE + (BYTES_PER_LEAF - BYTES_PER_LEAF_TREE) * rel_timed
+    moved = bytes_per_leaf * sim.n
     st = sim.state_at(f0 + 1 + frames)
     landed = float(np.asarray(st.landed).mean()) if sim.n else 0.0
     released = float((np.asarray(sim.cons.release_time) < sim.time_of(f0 + 1 + frames)).mean())
@@ -106,7 +113,9 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
         "numpy_ms_per_frame": round(np_ms, 3), "numpy_leaves": n_np,
         "numpy_scaled_per_leaf": n_np != sim.n,
         "ratio": round(np_ms / dr_ms, 2),
-        "bytes_per_leaf": BYTES_PER_LEAF,
+        "bytes_per_leaf": round(bytes_per_leaf, 1),
+        "bytes_per_leaf_released": BYTES_PER_LEAF, "bytes_per_leaf_on_tree": BYTES_PER_LEAF_TREE,
+        "released_fraction_timed": round(rel_timed, 3),
         "measured_bandwidth_gbps": round(bw, 2),
         "bandwidth_method": "drjit streaming y = x + 0.5 over 32M float32 (read + write), best of 4",
         "bandwidth_fraction": round(moved / (dr_ms / 1e3) / (bw * 1e9), 3),

@@ -28,7 +28,15 @@ landing_time + settle_time_s, its lowest vertex kept ``lift`` above the ground; 
 opaque) and builds the output :class:`LeafState` at k1 in the same kernel, so the state at grid
 point k is bit-identical however the interval was chunked and a new frame never recompiles.
 :func:`partial_step` does one step of length ``h < wind_dt_s`` for sub-frame times (opaque t: one
-kernel for every offset).
+kernel for every offset). Both are ``dr.freeze``-recorded, so a frame replays its kernel without
+re-tracing.
+
+CPU layout (LLVM): leaves are sorted by release time and a leaf still on the tree takes its own
+branch (``dr.if_stmt``, whole SIMD packets skip the rest): its drift state stays zero and it reads
+only its tree constants; a released leaf reads its in-air constants and stage packet. The
+constants are interleaved per group and packet-gathered inside the branch that reads them (arrays
+used directly are loaded for every leaf), and every buffer a kernel gathers from is made by a
+kernel (:func:`upload`): arrays made from numpy memory get per-lane gathers instead of packet loads.
 """
 
 from __future__ import annotations
@@ -50,14 +58,18 @@ AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses th
 SEARCH_BITS = 20                     # landing search horizon: 2^20 contact steps after release
 SCAN_MAX = 1 << 14                   # contact steps scanned past the bounding-height crossing
 
-# Packed per-leaf constants (one Float buffer, LEAF_VECS Array4f per leaf, one vector load each).
-LEAF_VECS = 4      # 0 (t_release, t_detect, W_I, fall_scale) 1 stage ends 1..4
-#                    2 (cos psi, sin psi, size x, size y)   3 (lift, landing_time, sway phase, sway amp)
+# Per-leaf constants, grouped by who reads them. The release time is its own array (every leaf
+# reads it: it picks the branch); the rest is interleaved per leaf and packet-gathered inside the
+# branch that needs it, so a leaf on the tree never touches the in-air constants and vice versa
+# (inputs used outside a branch are loaded for every leaf).
+AIR_FLOATS = 16    # 0 t_detect 1 W_I 2 fall_scale 3 lift 4-7 stage ends 1..4 8 cos psi 9 sin psi
+#                    10-11 size 12 landing time 13-15 -
+TREE_FLOATS = 8    # 0-2 anchor 3 sway phase 4 sway amplitude 5-6 along-wind primitive coordinate and
+#                    rate at the release 7 -; and the tree orientation q0 (4 floats, its own buffer)
 STAGE_VECS = 3     # per stage: 0 (B_x, B_y, B_z, Theta_start) 1 q_start (xyzw) 2 (u0, record base, helical, 0)
 STAGE_ROW = 3      # stage-major (plane s holds every leaf's stage s), so a frame streams one 48-byte row
 #                    per leaf rather than touching all five (padding rows to 64 bytes cost 80 MB at 1M)
-HANG_VECS = 1      # (anchor x, y, z, 0)
-TABLE_VECS = 2     # per table entry: (v_x, v_y, v_z, w), (X, Y, Z, Theta)
+TABLE_FLOATS = 16  # per table entry: v_n, v_(n+1) - v_n, C(n) = (X, Y, Z, Theta)(n), C(S)
 
 
 @dataclass(frozen=True)
@@ -101,16 +113,19 @@ class SimParams:
 class PackedStreams:
     """The per-frame kernel's inputs, interleaved so each group is one vector load per leaf."""
 
-    leaf: Any     # Float, 4 * LEAF_VECS per leaf
+    t_rel: Any    # Float release time (N)
+    air: Any      # Float, AIR_FLOATS per leaf
     stage: Any    # Float, N_STAGES planes of N rows of 4 * STAGE_ROW floats
-    hang: Any     # Float, 4 * HANG_VECS per leaf
-    table: Any    # Float, (6, V, S + 1, 8) motion table
+    tree: Any     # Float, TREE_FLOATS per leaf
+    q0: Any       # Float, 4 per leaf: orientation on the tree (stage 0's q_start)
+    table: Any    # Float, (6, V, S + 1, TABLE_FLOATS) kernel motion table (:func:`kernel_table`)
 
 
 @dataclass
 class DriftState:
     """Wind drift of N leaves at a grid point: D (m along the wind), f = W_I V_W (m/s) there, and
-    the primitive motion's along-wind coordinate and rate there (for the next step's midpoint)."""
+    the primitive motion's along-wind coordinate and rate there (for the next step's midpoint).
+    Zero for a leaf still on the tree (its step of release derives its start values)."""
 
     drift: Any
     slope: Any
@@ -140,6 +155,30 @@ def half_extent_y(q, size):
     return 0.5 * (dr.abs(tan_y) * size[0] + dr.abs(lup_y) * size[1])
 
 
+# sin on [-pi/2, pi/2]: r + r^3 P(r^2), an iteratively reweighted least-squares (near-minimax) fit;
+# float32 error <= 1e-7 absolute after the reduction below (checked for |x| <= 200 rad, the wind's
+# arguments are tens of rad); pi split in two float32 parts (Cody-Waite).
+SIN_POLY = (-0.16666656732559204, 0.008333009667694569, -0.00019806131604127586, 2.599123035906814e-06)
+PI_HI, PI_LO = 3.1415927410125732, -8.742277657347586e-08
+
+
+def sin_wind(x):
+    """sin(x) for the wind terms: one odd polynomial after reducing by the nearest multiple of pi
+    (about a third of the operations of ``dr.sin``, which evaluates both the sine and the cosine
+    polynomial and selects; its 1e-7 error is far below the wind model's)."""
+    import drjit as dr
+
+    m = backend.current().module
+    k = dr.round(x * (1.0 / math.pi))
+    r = dr.fma(k, -PI_HI, x)
+    r = dr.fma(k, -PI_LO, r)
+    r2 = r * r
+    c0, c1, c2, c3 = SIN_POLY
+    poly = dr.fma(dr.fma(dr.fma(c3, r2, c2), r2, c1), r2, c0)
+    sv = dr.fma(r * r2, poly, r)
+    return dr.select((m.Int32(k) & 1) != 0, -sv, sv)
+
+
 def wind_speed(p: SimParams, t, xw):
     """Eq. (6) (+ optional gust noise) at time t and coordinate xw along the wind direction."""
     import drjit as dr
@@ -147,20 +186,55 @@ def wind_speed(p: SimParams, t, xw):
     fw = p.wind_strength
     a0, a1, a2, a3, a4 = W_A
     b0, b1, b2, b3, b4 = W_B
+    # Product to sum, cos A sin B = (sin(A + B) - sin(A - B)) / 2: three sines per leaf instead of
+    # two sines and two cosines; the fourth, sin(A - B) of the first product, depends on t only
+    # (hoisted out of the per-leaf loop where t is the step's grid time).
     v = (p.wind_base
-         + (a0 * fw) * dr.cos(a1 + a2 * t + xw) * dr.sin(a3 + a4 * t + xw)
-         + (b0 * fw) * dr.cos(b1 + b2 * t + xw) * dr.sin(b3 + b4 * xw))
+         + (0.5 * a0 * fw) * (sin_wind(dr.fma(a2 + a4, t, a1 + a3) + 2.0 * xw) - sin_wind(dr.fma(a2 - a4, t, a1 - a3)))
+         + (0.5 * b0 * fw) * (sin_wind(dr.fma(b2, t, b1 + b3) + (1.0 + b4) * xw)
+                              - sin_wind(dr.fma(b2, t, b1 - b3) + (1.0 - b4) * xw)))
     if p.gust_amp > 0.0:
         for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
-            v = v + (p.gust_amp * wgt) * dr.sin(om * t - k * xw + ph)
+            v = v + (p.gust_amp * wgt) * sin_wind(om * t - k * xw + ph)
     return v
+
+
+def kernel_table(table_np):
+    """The motion table as the kernels read it: float32 (6, V, S + 1, TABLE_FLOATS), one 64-byte
+    entry (one cache line, one packet gather) per sample: ``(v_n, v_(n+1) - v_n, C(n), C(S))``.
+
+    The difference is formed in float32 from the stored float32 values (the same rounding as a
+    subtraction in the kernel); the whole-loop integral C(S) of the record is repeated in every entry.
+    """
+    import numpy as np
+
+    t = np.asarray(table_np, dtype=np.float32)
+    v, c = t[..., :4], t[..., 4:]
+    dv = np.zeros_like(v)
+    dv[:, :, :-1] = v[:, :, 1:] - v[:, :, :-1]
+    c_loop = np.broadcast_to(c[:, :, -1:], c.shape)
+    return np.ascontiguousarray(np.concatenate([v, dv, c, c_loop], axis=3), dtype=np.float32)
+
+
+def upload(m, a):
+    """A host float32 array as a flat Float made by a kernel (a scatter): unlike an array made from
+    numpy memory, it gets packet (vector) gathers on the LLVM backend."""
+    import drjit as dr
+    import numpy as np
+
+    flat = np.ascontiguousarray(a, dtype=np.float32).ravel()
+    out = dr.zeros(m.Float, flat.size)
+    dr.scatter(out, m.Float(flat), dr.arange(m.UInt32, flat.size))
+    dr.eval(out)
+    return out
 
 
 def table_eval(table, base, u, p: SimParams):
     """Record values and cumulative integrals at record position u >= 0 (samples, unbounded).
 
     Returns (v, C), Array4f each: v linearly interpolated, C = k C(S) + C(i0) + the exact integral
-    of the interpolated v from i0 to u (u = k S + i0 + frac).
+    of the interpolated v from i0 to u (u = k S + i0 + frac). One packet gather of the 64-byte entry
+    i0 (:func:`kernel_table`).
     """
     import drjit as dr
 
@@ -170,12 +244,11 @@ def table_eval(table, base, u, p: SimParams):
     rem = u - k * n_s
     i0 = dr.minimum(m.UInt32(dr.maximum(rem, 0.0)), p.n_samples - 1)
     frac = rem - m.Float(i0)
-    e = (base + i0) * TABLE_VECS
-    v0 = dr.gather(m.Array4f, table, e)
-    c0 = dr.gather(m.Array4f, table, e + 1)
-    v1 = dr.gather(m.Array4f, table, e + TABLE_VECS)
-    c_loop = dr.gather(m.Array4f, table, (base + p.n_samples) * TABLE_VECS + 1)
-    dv = v1 - v0
+    g = dr.gather(m.ArrayXf, table, base + i0, shape=(TABLE_FLOATS, dr.width(u)))
+    v0 = m.Array4f(g[0], g[1], g[2], g[3])
+    dv = m.Array4f(g[4], g[5], g[6], g[7])
+    c0 = m.Array4f(g[8], g[9], g[10], g[11])
+    c_loop = m.Array4f(g[12], g[13], g[14], g[15])
     v = dr.fma(m.Array4f(frac), dv, v0)
     c = dr.fma(m.Array4f(k), c_loop, c0) + (frac * (1.0 / p.rate_hz)) * dr.fma(m.Array4f(0.5 * frac), dv, v0)
     return v, c
@@ -211,26 +284,51 @@ def _axis_angle(ax, az, angle):
 
 # ----------------------------------------------------------------------------- per-leaf loads
 class _Leaf:
-    """The packed constants of the leaves ``idx`` (one vector load per group, on first use)."""
+    """The per-leaf constants of the leaves ``idx``; each group is gathered (one packet per leaf)
+    where it is used, so that the gather stays inside the branch that needs it (not cached: a load
+    traced inside a symbolic branch or loop must not escape it; repeated gathers are merged)."""
 
     def __init__(self, pk: PackedStreams, idx):
         import drjit as dr
 
-        m = backend.current().module
         self.pk, self.idx, self.n = pk, idx, dr.width(idx)
-        b = idx * LEAF_VECS
-        self.a = dr.gather(m.Array4f, pk.leaf, b)            # t_release, t_detect, W_I, fall_scale
-        self.ends = dr.gather(m.Array4f, pk.leaf, b + 1)
-        self.g = dr.gather(m.Array4f, pk.leaf, b + 2)        # cos psi, sin psi, size
+        self.t_rel = pk.t_rel
 
-    @property
-    def r(self):
-        """(lift, landing time, sway phase, sway amplitude): loaded where used (not cached: a load
-        traced inside a symbolic loop must not escape it)."""
+    def _air(self):
         import drjit as dr
 
         m = backend.current().module
-        return dr.gather(m.Array4f, self.pk.leaf, self.idx * LEAF_VECS + 3)
+        return dr.gather(m.ArrayXf, self.pk.air, self.idx, shape=(AIR_FLOATS, self.n))
+
+    def tree(self):
+        """(anchor x, y, z, sway phase, sway amplitude, release coordinate, release rate, -)."""
+        import drjit as dr
+
+        m = backend.current().module
+        return dr.gather(m.ArrayXf, self.pk.tree, self.idx, shape=(TREE_FLOATS, self.n))
+
+    @property
+    def a(self):
+        """(t_release, t_detect, W_I, fall_scale)."""
+        g = self._air()
+        return (self.t_rel, g[0], g[1], g[2])
+
+    @property
+    def ends(self):
+        g = self._air()
+        return (g[4], g[5], g[6], g[7])
+
+    @property
+    def g(self):
+        """(cos psi, sin psi, size x, size y)."""
+        g = self._air()
+        return (g[8], g[9], g[10], g[11])
+
+    @property
+    def r(self):
+        """(lift, landing time)."""
+        g = self._air()
+        return (g[3], g[12])
 
     @property
     def size(self):
@@ -257,7 +355,7 @@ def primitive_pose(lf: _Leaf, p: SimParams, t, full: bool = True):
     import drjit as dr
 
     m = backend.current().module
-    ts = t - lf.a[0]
+    ts = t - lf.t_rel
     s = lf.stage_of(ts)
     sv = (s * lf.n + lf.idx) * STAGE_ROW
     b = dr.gather(m.Array4f, lf.pk.stage, sv)
@@ -296,9 +394,9 @@ def _hang_pose(lf: _Leaf, p: SimParams, t):
     m = backend.current().module
     dx, dz = p.wind_dir
     ws = 2.0 * math.pi * SWAY_HZ
-    s_sw, c_sw = dr.sincos(ws * t + lf.r[2])
-    amp = lf.r[3]
-    a = dr.gather(m.Array4f, lf.pk.hang, lf.idx * HANG_VECS)
+    a = lf.tree()
+    s_sw, c_sw = dr.sincos(ws * t + a[3])
+    amp = a[4]
     pos = m.Array3f(a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
                     a[2] + amp * s_sw * dz)
     vel = m.Array3f(amp * ws * c_sw * dx, (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw),
@@ -312,10 +410,10 @@ def _xw(p: SimParams, pos):
 
 
 # ----------------------------------------------------------------------------- wind step + output
-def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
-    """Eqs. (6)-(7): drift state from grid time t_k to t_end, by the explicit midpoint rule over
-    the part [t0, t1] of the step the leaf spends in the air (t0 = max(t_k, release),
-    t1 = min(t_end, detection)); the slope at t_end is W_I V_W there (in the air or hanging).
+def _air_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
+    """Eqs. (6)-(7) for a leaf released before t_end: drift state from grid time t_k to t_end, by
+    the explicit midpoint rule over the part [t0, t1] of the step the leaf spends in the air
+    (t0 = max(t_k, release), t1 = min(t_end, detection)); the slope at t_end is W_I V_W there.
 
     The along-wind primitive coordinate at the midpoint is the cubic Hermite interpolation of its
     values and rates at t0 and t1 (error h^4 |x^(4)| / 384: micrometres at 1/24 s; a leaf on the
@@ -325,6 +423,19 @@ def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
 
     m = backend.current().module
     t_rel, t_det, wi = lf.a[0], lf.a[1], lf.a[2]
+
+    def f_first(s):
+        # Released in this step: a leaf on the tree carries a zero drift state (:func:`_hang_step`);
+        # the step starts from the wind slope at the hanging position at t_k and the primitive's
+        # coordinate and rate at the release.
+        tr = lf.tree()
+        f0 = wi * wind_speed(p, t_k, _xw(p, _hang_pose(lf, p, t_k)[0]))
+        return DriftState(drift=m.Float(s.drift), slope=f0, prim_x=m.Float(tr[5]), prim_rate=m.Float(tr[6]))
+
+    def f_keep(s):
+        return s
+
+    st = dr_if(t_rel >= t_k, f_first, f_keep, st, "first_air")
     t0 = dr.maximum(t_k, t_rel)
     t1 = dr.minimum(t_end, t_det)
     h = t1 - t0
@@ -336,23 +447,64 @@ def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
     tm = dr.fma(0.5, h, t0)
     fm = wi * wind_speed(p, tm, xm + dr.fma(0.5 * h, st.slope, st.drift))
     d1 = dr.select(air, dr.fma(h, fm, st.drift), st.drift)
+    f1 = wi * wind_speed(p, t_end, x1 + d1)
+    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, f1), prim_x=x1, prim_rate=u1), pose
 
-    def f_hang(x, px, pu):
-        # Still on the tree at t_end: the wind at the hanging position, and the primitive
-        # coordinate and rate at the release (where the next step's air part starts).
-        r_pos, r_vel = primitive_pose(lf, p, t_rel, full=False)
-        return _xw(p, _hang_pose(lf, p, t_end)[0]), _xw(p, r_pos), _xw(p, r_vel)
 
-    def f_air(x, px, pu):
-        return m.Float(x), m.Float(px), m.Float(pu)
+def _hang_step(lf: _Leaf, p: SimParams, t_end, st: DriftState) -> DriftState:
+    """The drift state at t_end of a leaf still on the tree then: unchanged (zero). The step in which
+    the leaf is released starts from the values a hanging leaf has at its grid point (the wind
+    slope at the hanging position, the primitive's coordinate and rate at the release), so
+    nothing is evaluated for a leaf on the tree."""
+    return st
 
-    x_end, px, pu = dr.if_stmt((x1 + d1, x1, u1), t_end <= t_rel, f_hang, f_air, label="hang_x")
-    f1 = wi * wind_speed(p, t_end, x_end)
-    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, f1), prim_x=px, prim_rate=pu), pose
+
+def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState) -> DriftState:
+    """Eqs. (6)-(7): the drift state from grid time t_k to t_end (``t_end - t_k <= wind_dt``).
+
+    Leaves still on the tree at t_end take :func:`_hang_step` under ``dr.if_stmt``: the leaves are
+    sorted by release time, so whole SIMD packets skip the primitive pose and the midpoint wind.
+    Either branch gives the values the other would compute for that leaf (bit for bit).
+    """
+    return dr_if(lf.t_rel >= t_end, lambda s: _hang_step(lf, p, t_end, s),
+                 lambda s: _air_step(lf, p, t_k, t_end, s, full=False)[0], st, "hang_step")
+
+
+def step_state(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState):
+    """(DriftState, LeafState) at t_end from the drift state at grid time t_k: one step and the
+    output state, with the leaves still on the tree at t_end on their own (cheap) branch."""
+    def f_hang(s):
+        return _hang_step(lf, p, t_end, s), tree_state(lf, p, t_end)
+
+    def f_air(s):
+        out, pose = _air_step(lf, p, t_k, t_end, s, full=True)
+        return out, leaf_state(lf, p, t_end, out, pose)
+
+    return dr_if(lf.t_rel >= t_end, f_hang, f_air, st, "hang_state")
+
+
+def dr_if(cond, f_true, f_false, arg, label: str):
+    """``dr.if_stmt`` on one PyTree argument."""
+    import drjit as dr
+
+    return dr.if_stmt((arg,), cond, f_true, f_false, label=label)
+
+
+def tree_state(lf: _Leaf, p: SimParams, t) -> LeafState:
+    """The output state of a leaf still on the tree at t: hanging pose, initial orientation."""
+    import drjit as dr
+
+    m = backend.current().module
+    h_pos, h_vel = _hang_pose(lf, p, t)
+    q0 = dr.gather(m.Array4f, lf.pk.q0, lf.idx)
+    zero3 = m.Array3f(dr.zeros(m.Float, lf.n))
+    return LeafState(position=h_pos, orientation=q0, velocity=h_vel, angular_velocity=zero3,
+                     landed=dr.zeros(m.Bool, lf.n), landing_time=dr.full(m.Float, math.inf, lf.n))
 
 
 def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState, pose) -> LeafState:
-    """The output state at time t from the drift state and the primitive pose at min(t, detection)."""
+    """The output state at time t of a leaf released before t (:func:`tree_state` otherwise) from
+    the drift state and the primitive pose at min(t, detection)."""
     import drjit as dr
 
     m = backend.current().module
@@ -399,17 +551,10 @@ def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState, pose) -> LeafState:
                          orientation=s.orientation, velocity=zero3, angular_velocity=zero3, landed=s.landed,
                          landing_time=dr.minimum(r[1], t))
 
-    def f_tree(s):
-        h_pos, h_vel = _hang_pose(lf, p, t)
-        q0 = dr.gather(m.Array4f, lf.pk.stage, lf.idx * STAGE_ROW + 1)
-        return LeafState(position=h_pos, orientation=q0, velocity=h_vel, angular_velocity=zero3,
-                         landed=s.landed, landing_time=s.landing_time)
-
     def f_keep_state(s):
         return s
 
-    out = dr.if_stmt((air,), hit, f_ground, f_keep_state, label="ground")
-    return dr.if_stmt((out,), ~released, f_tree, f_keep_state, label="tree")
+    return dr.if_stmt((air,), hit, f_ground, f_keep_state, label="ground")
 
 
 # ----------------------------------------------------------------------------- drivers
@@ -420,14 +565,25 @@ def _leaf(pk: PackedStreams, n: int):
     return _Leaf(pk, dr.arange(m.UInt32, n))
 
 
-def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1: int):
-    """Wind steps k0 -> k1 (t_k = k wind_dt) and the output state at k1, in one kernel (evaluated).
-    The last step is outside the loop so that its primitive pose is also the output's."""
+_FROZEN: dict = {}
+
+
+def _frozen(fn):
+    """``dr.freeze(fn)``, made on first use (not at import): a frame replays the recorded kernel
+    launch instead of re-tracing ~2000 operations in Python (milliseconds per frame). The step
+    indices and times are passed as opaque arrays, so every frame replays the same recording."""
+    import drjit as dr
+
+    f = _FROZEN.get(fn.__name__)
+    if f is None:
+        f = _FROZEN[fn.__name__] = dr.freeze(fn, warn_after=1000)
+    return f
+
+
+def _advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k, k_last):
     import drjit as dr
 
     m = backend.current().module
-    k = dr.opaque(m.UInt32, k0)
-    k_last = dr.opaque(m.UInt32, k1 - 1)
     lf = _leaf(pk, n)
 
     def cond(k, s):
@@ -436,14 +592,31 @@ def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1
     def body(k, s):
         t_k = m.Float(k) * p.wind_dt
         k = k + 1
-        return k, drift_step(lf, p, t_k, m.Float(k) * p.wind_dt, s, full=False)[0]
+        return k, drift_step(lf, p, t_k, m.Float(k) * p.wind_dt, s)
 
     k, st = dr.while_loop((k, st), cond, body, labels=("k", "drift"), label="leafpipe.sim.advance")
     t_end = m.Float(k + 1) * p.wind_dt
-    out, pose = drift_step(lf, p, m.Float(k) * p.wind_dt, t_end, st, full=True)
-    state = leaf_state(lf, p, t_end, out, pose)
+    out, state = step_state(lf, p, m.Float(k) * p.wind_dt, t_end, st)
     dr.eval(out, state)
     return out, state
+
+
+def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1: int):
+    """Wind steps k0 -> k1 (t_k = k wind_dt) and the output state at k1, in one kernel (evaluated).
+    The last step is outside the loop so that its primitive pose is also the output's."""
+    import drjit as dr
+
+    m = backend.current().module
+    return _frozen(_advance)(st, pk, p, n, dr.opaque(m.UInt32, k0), dr.opaque(m.UInt32, k1 - 1))
+
+
+def _partial(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k, t):
+    import drjit as dr
+
+    m = backend.current().module
+    out = step_state(_leaf(pk, n), p, m.Float(k) * p.wind_dt, t, st)[1]
+    dr.eval(out)
+    return out
 
 
 def partial_step(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k: int, t: float) -> LeafState:
@@ -451,12 +624,7 @@ def partial_step(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k: int
     import drjit as dr
 
     m = backend.current().module
-    lf = _leaf(pk, n)
-    t_ = dr.opaque(m.Float, t)
-    s, pose = drift_step(lf, p, m.Float(dr.opaque(m.UInt32, k)) * p.wind_dt, t_, st, full=True)
-    out = leaf_state(lf, p, t_, s, pose)
-    dr.eval(out)
-    return out
+    return _frozen(_partial)(st, pk, p, n, dr.opaque(m.UInt32, k), dr.opaque(m.Float, t))
 
 
 def initial(pk: PackedStreams, p: SimParams, n: int):
@@ -467,9 +635,7 @@ def initial(pk: PackedStreams, p: SimParams, n: int):
     lf = _leaf(pk, n)
     t0 = dr.opaque(m.Float, 0.0)
     zero = dr.zeros(m.Float, n)
-    s, pose = drift_step(lf, p, t0, t0, DriftState(drift=zero, slope=zero, prim_x=zero, prim_rate=zero),
-                         full=True)
-    out = leaf_state(lf, p, t0, s, pose)
+    s, out = step_state(lf, p, t0, t0, DriftState(drift=zero, slope=zero, prim_x=zero, prim_rate=zero))
     dr.make_opaque(s)
     dr.eval(s, out)
     return s, out
@@ -495,7 +661,7 @@ def build_packed(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
 
     m = backend.current().module
     idx = dr.arange(m.UInt32, n)
-    table = m.Float(table_np.ravel())
+    table = upload(m, kernel_table(table_np))
     n_var = int(table_np.shape[1])
     fs, ch, sh = cons.fall_scale, cons.heading[0], cons.heading[1]
     rel = cons.release_time
@@ -507,9 +673,8 @@ def build_packed(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     a = cons.anchor
     pos = (a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw), a[2] + amp * s_sw * dz)
     q = m.Array4f(q0)
-    leaf = dr.zeros(m.Float, n * LEAF_VECS * 4)
+    q_tree = q
     stage = dr.zeros(m.Float, n * NS * STAGE_ROW * 4)
-    hang = dr.zeros(m.Float, n * HANG_VECS * 4)
     for i in range(NS):
         base = (traj.labels[i] * n_var + traj.variants[i]) * (p.n_samples + 1)
         u_off = traj.rec_offset[i]
@@ -531,17 +696,33 @@ def build_packed(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
             q = q * dr.rsqrt(dr.squared_norm(q))
         dr.eval(stage, pos, q)
     ends = traj.stage_end
-    _scatter_vecs(m, leaf, idx, LEAF_VECS, 0, m.Array4f(rel, math.inf, cons.wind_i, fs))
-    _scatter_vecs(m, leaf, idx, LEAF_VECS, 1, m.Array4f(ends[0], ends[1], ends[2], ends[3]))
-    _scatter_vecs(m, leaf, idx, LEAF_VECS, 2, m.Array4f(ch, sh, geo.size[0], geo.size[1]))
-    _scatter_vecs(m, leaf, idx, LEAF_VECS, 3, m.Array4f(cons.lift, math.inf, cons.sway_phase, amp))
-    _scatter_vecs(m, hang, idx, HANG_VECS, 0, m.Array4f(a[0], a[1], a[2], 0.0))
-    dr.eval(leaf, hang)
-    pk = PackedStreams(leaf=leaf, stage=stage, hang=hang, table=table)
+    inf = dr.full(m.Float, math.inf, n)
+
+    def interleave(w, cols):
+        buf = dr.zeros(m.Float, n * w)
+        for j, c in enumerate(cols):
+            if c is not None:
+                dr.scatter(buf, c, idx * w + j)
+        dr.eval(buf)
+        return buf
+
+    rel = m.Float(rel)
+    dr.eval(rel)
+    air = interleave(AIR_FLOATS, [inf, cons.wind_i, fs, cons.lift, ends[0], ends[1], ends[2], ends[3],
+                                  ch, sh, geo.size[0], geo.size[1], inf, None, None, None])
+    tree = interleave(TREE_FLOATS, [a[0], a[1], a[2], cons.sway_phase, amp, None, None, None])
+    q_tree = interleave(4, list(q_tree))
+    pk = PackedStreams(t_rel=rel, air=air, stage=stage, tree=tree, table=table, q0=q_tree)
     t_det, t_land = landing_search(pk, p, n)
-    dr.scatter(leaf, t_det, idx * (LEAF_VECS * 4) + 1)
-    dr.scatter(leaf, t_land, idx * (LEAF_VECS * 4) + 13)
-    dr.eval(leaf)
+    dr.scatter(air, t_det, idx * AIR_FLOATS + 0)
+    dr.scatter(air, t_land, idx * AIR_FLOATS + 12)
+    dr.eval(air)
+    # The primitive's along-wind coordinate and rate at the release (the same traced code as in the
+    # frame kernels, so the same bits): the first air step of a leaf starts from them.
+    r_pos, r_vel = primitive_pose(_leaf(pk, n), p, rel, full=False)
+    dr.scatter(tree, _xw(p, r_pos), idx * TREE_FLOATS + 5)
+    dr.scatter(tree, _xw(p, r_vel), idx * TREE_FLOATS + 6)
+    dr.eval(tree)
     return pk
 
 
