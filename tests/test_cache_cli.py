@@ -70,3 +70,25 @@ def test_complete_chunks_are_skipped_and_changed_shot_invalidates(shot, tmp_path
 def test_stitch_without_cache_dir_is_input_error(tmp_path, capsys):
     assert main(["cache", "--stitch", str(tmp_path)]) == 2
     assert "not a leafpipe cache directory" in capsys.readouterr().err
+
+
+def test_cache_set_and_camera_agree_with_the_render(tmp_path, capsys, llvm):
+    """Trunks and camera in the cache are the render's own (one source for both)."""
+    from pxr import Usd, UsdGeom
+
+    from leafpipe.config import load_shot
+    from leafpipe.render.scene import camera_state, trunks
+
+    shot_path = tmp_path / "s.yaml"
+    shot_path.write_text(SHOT + "camera: {position: [1.0, 2.0, 6.0], target: [0.0, 1.5, 0.0]}\n")
+    out = tmp_path / "c"
+    assert main(["cache", str(shot_path), "--out", str(out)]) == 0
+    capsys.readouterr()
+    shot = load_shot(shot_path).shot
+    stage = Usd.Stage.Open(str(out / "tiny.usdc"))
+    (name, verts, _), = trunks(shot)
+    pts = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/Set/{name}")).GetPointsAttr().Get())
+    np.testing.assert_allclose(pts, verts, rtol=0, atol=1e-6)
+    cam = UsdGeom.Camera(stage.GetPrimAtPath("/World/Camera"))
+    m = np.asarray(cam.ComputeLocalToWorldTransform(3)).T       # USD row vectors -> column vectors
+    np.testing.assert_allclose(m, camera_state(shot, 3).camera_to_world(), rtol=0, atol=1e-5)

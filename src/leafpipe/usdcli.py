@@ -49,18 +49,10 @@ def cache_meta(loaded):
 
 def set_meshes(loaded) -> list:
     """Set geometry for USD: trunks under emitters and the shot's PLY/OBJ meshes, world space."""
-    from .render.scene import _set_shape, trunk_mesh_arrays
+    from .render.scene import _set_shape, trunks
 
     shot = loaded.shot
-    out = []
-    for e in shot.emitters:
-        if not e.trunk:
-            continue
-        base = (e.center[0], shot.ground.height, e.center[2])
-        top = (e.center[0], e.center[1], e.center[2])
-        r0 = 0.08 + 0.05 * e.radii[1]
-        v, f = trunk_mesh_arrays(base, top, r0, 0.4 * r0)
-        out.append((f"{e.name}_trunk", v, np.full(len(f), 3, np.int32), f.reshape(-1).astype(np.int32)))
+    out = [(name, v, np.full(len(f), 3, np.int32), f.reshape(-1).astype(np.int32)) for name, v, f in trunks(shot)]
     for i, s in enumerate(shot.set):
         shape, _ = _set_shape(loaded, i)
         v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)

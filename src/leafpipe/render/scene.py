@@ -306,6 +306,22 @@ def trunk_mesh_arrays(base, top, r0: float, r1: float, segments: int = 16) -> tu
     return v, f.astype(np.uint32)
 
 
+def trunks(shot) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The procedural trunks under emitters with ``trunk: true``: ``(name, vertices, faces)``.
+
+    Shared by the render and the USD cache, so both show the same set."""
+    out = []
+    for e in shot.emitters:
+        top = np.array(e.center, np.float64)
+        height = top[1] - shot.ground.height
+        if not e.trunk or height <= 0.05:
+            continue
+        r0 = float(np.clip(0.035 * height + 0.04 * min(e.radii[0], e.radii[2]), 0.06, 0.5))
+        verts, faces = trunk_mesh_arrays([top[0], shot.ground.height, top[2]], top, r0, 0.45 * r0)
+        out.append((f"{e.name}_trunk", verts, faces))
+    return out
+
+
 def _mesh(name: str, vertices: np.ndarray, faces: np.ndarray, bsdf_dict: dict):
     import mitsuba as mi
 
@@ -446,16 +462,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
     d["ground"] = ground
     objects.append(SceneObject("ground", ground, np.asarray(ground_albedo)))
     bark = _linear(BARK_SRGB)
-    for e in shot.emitters:
-        if not e.trunk:
-            continue
-        top = np.array(e.center, np.float64)
-        height = top[1] - g.height
-        if height <= 0.05:
-            continue
-        r0 = float(np.clip(0.035 * height + 0.04 * min(e.radii[0], e.radii[2]), 0.06, 0.5))
-        verts, faces = trunk_mesh_arrays([top[0], g.height, top[2]], top, r0, 0.45 * r0)
-        name = f"{e.name}_trunk"
+    for name, verts, faces in trunks(shot):
         m = _mesh(name, verts, faces, _diffuse(bark))
         d[name] = m
         objects.append(SceneObject(name, m, np.asarray(bark)))
