@@ -92,3 +92,36 @@ def test_cache_set_and_camera_agree_with_the_render(tmp_path, capsys, llvm):
     cam = UsdGeom.Camera(stage.GetPrimAtPath("/World/Camera"))
     m = np.asarray(cam.ComputeLocalToWorldTransform(3)).T       # USD row vectors -> column vectors
     np.testing.assert_allclose(m, camera_state(shot, 3).camera_to_world(), rtol=0, atol=1e-5)
+
+
+def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, llvm):
+    """Render and cache agree: each leaf's Cryptomatte matte sits where the cache's position projects."""
+    from leafpipe.config import load_shot
+    from leafpipe.render import cryptomatte as cm
+    from leafpipe.render.exr import read_exr
+    from leafpipe.render.scene import camera_state
+    from leafpipe.usdcache import read_positions
+
+    text = SHOT.replace("count: 40", "count: 12\n  species: [{name: maple, size_m: [0.5, 0.5]}]") + \
+        "camera: {position: [0.0, 3.0, 6.0], target: [0.0, 3.0, 0.0]}\n"
+    text = text.replace("render: {resolution: [64, 36]}", "render: {resolution: [256, 144], spp: 1, aov_spp: 8, "
+                                                          "motion_blur: {shutter_deg: 0}}")
+    shot_path = tmp_path / "s.yaml"
+    shot_path.write_text(text)
+    f = 6
+    assert main(["render", str(shot_path), "--frames", str(f), "--out", str(tmp_path / "r")]) == 0
+    assert main(["cache", str(shot_path), "--out", str(tmp_path / "c")]) == 0
+    capsys.readouterr()
+    ch, _ = read_exr(tmp_path / "r" / f"tiny.{f:04d}.exr")
+    ids, pos = read_positions(tmp_path / "c" / "tiny.usdc", f)
+    px = camera_state(load_shot(shot_path).shot, f).project(pos.astype(np.float64))
+    yy, xx = np.mgrid[0:144, 0:256] + 0.5
+    checked = 0
+    for leaf_id, p in zip(ids, px):
+        m = cm.matte(ch, f"leaf.{int(leaf_id)}", "CryptoLeaf")
+        if m.sum() < 15:                      # hidden behind others, edge-on or off screen
+            continue
+        centroid = np.array([(m * xx).sum(), (m * yy).sum()]) / m.sum()
+        assert np.linalg.norm(centroid - p) < 6.0, (leaf_id, centroid, p)   # a leaf is ~20 px wide here
+        checked += 1
+    assert checked >= 3
