@@ -125,3 +125,25 @@ def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, llvm):
         assert np.linalg.norm(centroid - p) < 6.0, (leaf_id, centroid, p)   # a leaf is ~20 px wide here
         checked += 1
     assert checked >= 3
+
+
+def test_stitched_root_equals_usdutils_stitchclips(shot, tmp_path, capsys, llvm):
+    """Our root's value clips give exactly what UsdUtils.StitchClips makes of the same chunk layers."""
+    from pxr import Sdf, Usd, UsdGeom, UsdUtils
+
+    from leafpipe.usdcache import read_positions
+
+    out = tmp_path / "c"
+    for spec in ("1:4", "5:9"):
+        assert main(["cache", str(shot), "--frames", spec, "--out", str(out)]) == 0
+    assert main(["cache", "--stitch", str(out)]) == 0
+    capsys.readouterr()
+    clips = sorted(str(p) for p in (out / "clips").glob("tiny.leaves.*.usdc"))
+    result = Sdf.Layer.CreateNew(str(tmp_path / "stitched.usda"))
+    assert UsdUtils.StitchClips(result, clips, "/World/Leaves", 1, 9)
+    result.Save()
+    stage = Usd.Stage.Open(result)
+    inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Leaves"))
+    for f in (1, 4, 5, 7.5, 9):
+        _, ours = read_positions(out / "tiny.usdc", f)
+        np.testing.assert_array_equal(ours, np.asarray(inst.GetPositionsAttr().Get(f)))
