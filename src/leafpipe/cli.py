@@ -154,8 +154,11 @@ def cmd_features(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="leafpipe", description=__doc__.split("\n\n")[0],
-                                     allow_abbrev=False)
+    parser = argparse.ArgumentParser(
+        prog="leafpipe", allow_abbrev=False,
+        description="Falling leaves for film: simulate (Li et al. 2015 on Dr.Jit), path trace (Mitsuba 3) "
+                    "to multi-layer EXRs, cache to USD, and split shots into render-farm jobs.",
+        epilog="Every command takes --help. Bad input: one located line, exit status 2.")
     parser.add_argument("--version", action="version", version=f"leafpipe {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
