@@ -25,7 +25,8 @@ then turns flat (normal -> +-Y, whichever is closer) at a constant rate, reachin
 landing_time + settle_time_s, its lowest vertex kept ``lift`` above the ground; then it stays.
 
 :func:`advance` runs wind steps k0 -> k1 in ONE kernel (a symbolic ``dr.while_loop`` with k0/k1
-opaque) and builds the output :class:`LeafState` at k1 in the same kernel, so the state at grid
+opaque) and builds the output :class:`LeafState` at k1 in the same kernel (its :class:`KernelOut`
+part; the angular velocity's zero y component and ``landed`` stay lazy), so the state at grid
 point k is bit-identical however the interval was chunked and a new frame never recompiles.
 :func:`partial_step` does one step of length ``h < wind_dt_s`` for sub-frame times (opaque t: one
 kernel for every offset). Both are ``dr.freeze``-recorded, so a frame replays its kernel without
@@ -131,6 +132,32 @@ class DriftState:
     slope: Any
     prim_x: Any
     prim_rate: Any
+
+
+@dataclass
+class KernelOut:
+    """What the frame kernels write per leaf: the :class:`LeafState` minus its derived fields. The
+    angular velocity's y component is zero in every regime (the flutter axis is horizontal) and
+    ``landed`` is exactly ``landing_time < inf`` (a leaf gets a finite landing time in the branch
+    that lands it, and only there), so neither is a kernel output: :func:`to_state` makes them
+    lazy expressions, evaluated only by a consumer that reads them."""
+
+    position: Any
+    orientation: Any
+    velocity: Any
+    omega_xz: Any      # angular velocity (x, z)
+    landing_time: Any
+
+
+def to_state(o: KernelOut) -> LeafState:
+    """The :class:`LeafState` of a kernel output (no kernel: the derived fields stay lazy)."""
+    import drjit as dr
+
+    m = backend.current().module
+    n = dr.width(o.landing_time)
+    return LeafState(position=o.position, orientation=o.orientation, velocity=o.velocity,
+                     angular_velocity=m.Array3f(o.omega_xz[0], dr.zeros(m.Float, n), o.omega_xz[1]),
+                     landed=o.landing_time < math.inf, landing_time=o.landing_time)
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -471,7 +498,7 @@ def drift_step(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState) -> DriftStat
 
 
 def step_state(lf: _Leaf, p: SimParams, t_k, t_end, st: DriftState):
-    """(DriftState, LeafState) at t_end from the drift state at grid time t_k: one step and the
+    """(DriftState, KernelOut) at t_end from the drift state at grid time t_k: one step and the
     output state, with the leaves still on the tree at t_end on their own (cheap) branch."""
     def f_hang(s):
         return _hang_step(lf, p, t_end, s), tree_state(lf, p, t_end)
@@ -490,19 +517,19 @@ def dr_if(cond, f_true, f_false, arg, label: str):
     return dr.if_stmt((arg,), cond, f_true, f_false, label=label)
 
 
-def tree_state(lf: _Leaf, p: SimParams, t) -> LeafState:
+def tree_state(lf: _Leaf, p: SimParams, t) -> KernelOut:
     """The output state of a leaf still on the tree at t: hanging pose, initial orientation."""
     import drjit as dr
 
     m = backend.current().module
     h_pos, h_vel = _hang_pose(lf, p, t)
     q0 = dr.gather(m.Array4f, lf.pk.q0, lf.idx)
-    zero3 = m.Array3f(dr.zeros(m.Float, lf.n))
-    return LeafState(position=h_pos, orientation=q0, velocity=h_vel, angular_velocity=zero3,
-                     landed=dr.zeros(m.Bool, lf.n), landing_time=dr.full(m.Float, math.inf, lf.n))
+    zero2 = m.Array2f(dr.zeros(m.Float, lf.n))
+    return KernelOut(position=h_pos, orientation=q0, velocity=h_vel, omega_xz=zero2,
+                     landing_time=dr.full(m.Float, math.inf, lf.n))
 
 
-def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState, pose) -> LeafState:
+def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState, pose) -> KernelOut:
     """The output state at time t of a leaf released before t (:func:`tree_state` otherwise) from
     the drift state and the primitive pose at min(t, detection)."""
     import drjit as dr
@@ -539,16 +566,16 @@ def leaf_state(lf: _Leaf, p: SimParams, t, st: DriftState, pose) -> LeafState:
     # (sub-frame times) a leaf that reaches the ground is landed there.
     ext = half_extent_y(q, size)
     hit = landed | (released & (py - ext <= p.ground))
-    zero3 = m.Array3f(0.0)
-    air = LeafState(position=m.Array3f(dr.fma(st.drift, dx, px), py, dr.fma(st.drift, dz, pz)), orientation=q,
+    zero3, zero2 = m.Array3f(0.0), m.Array2f(0.0)
+    air = KernelOut(position=m.Array3f(dr.fma(st.drift, dx, px), py, dr.fma(st.drift, dz, pz)), orientation=q,
                     velocity=m.Array3f(dr.fma(st.slope, dx, vel[0]), vel[1], dr.fma(st.slope, dz, vel[2])),
-                    angular_velocity=m.Array3f(om[0], om[1], om[2]), landed=released & hit,
+                    omega_xz=m.Array2f(om[0], om[2]),
                     landing_time=dr.full(m.Float, math.inf, dr.width(t_rel)))
 
     def f_ground(s):
         r = lf.r
-        return LeafState(position=m.Array3f(s.position[0], p.ground + ext + r[0], s.position[2]),
-                         orientation=s.orientation, velocity=zero3, angular_velocity=zero3, landed=s.landed,
+        return KernelOut(position=m.Array3f(s.position[0], p.ground + ext + r[0], s.position[2]),
+                         orientation=s.orientation, velocity=zero3, omega_xz=zero2,
                          landing_time=dr.minimum(r[1], t))
 
     def f_keep_state(s):
@@ -607,7 +634,8 @@ def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1
     import drjit as dr
 
     m = backend.current().module
-    return _frozen(_advance)(st, pk, p, n, dr.opaque(m.UInt32, k0), dr.opaque(m.UInt32, k1 - 1))
+    out, o = _frozen(_advance)(st, pk, p, n, dr.opaque(m.UInt32, k0), dr.opaque(m.UInt32, k1 - 1))
+    return out, to_state(o)
 
 
 def _partial(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k, t):
@@ -624,7 +652,7 @@ def partial_step(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k: int
     import drjit as dr
 
     m = backend.current().module
-    return _frozen(_partial)(st, pk, p, n, dr.opaque(m.UInt32, k), dr.opaque(m.Float, t))
+    return to_state(_frozen(_partial)(st, pk, p, n, dr.opaque(m.UInt32, k), dr.opaque(m.Float, t)))
 
 
 def initial(pk: PackedStreams, p: SimParams, n: int):
@@ -638,7 +666,7 @@ def initial(pk: PackedStreams, p: SimParams, n: int):
     s, out = step_state(lf, p, t0, t0, DriftState(drift=zero, slope=zero, prim_x=zero, prim_rate=zero))
     dr.make_opaque(s)
     dr.eval(s, out)
-    return s, out
+    return s, to_state(out)
 
 
 # ----------------------------------------------------------------------------- set-up

@@ -102,7 +102,7 @@ class LeafState:
     orientation: Any       # Array4f unit quaternion (x, y, z, w): leaf local -> world
     velocity: Any          # Array3f m/s
     angular_velocity: Any  # Array3f rad/s (world frame)
-    landed: Any            # Bool
+    landed: Any            # Bool (from LeafSim: the lazy expression landing_time < inf)
     landing_time: Any      # Float seconds after the shot start (+inf while not landed)
 
 
