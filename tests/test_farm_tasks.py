@@ -270,3 +270,23 @@ def test_farm_task_log_has_per_frame_stage_timings(shot, tmp_path):
     bad[-1] = f"--log={tmp_path / 'logs' / 'bad.log'}"
     r = _run(*bad)
     assert r.returncode == 2 and "render.spp" in (tmp_path / "logs" / "bad.log").read_text()
+
+
+def test_sigterm_unwinds_cleanly(tmp_path):
+    """SIGTERM (a farm cancelling a task) unwinds like Ctrl-C: exit 143, no temporary files left."""
+    shot = tmp_path / "s.yaml"
+    shot.write_text(SHOT.replace("end: 6", "end: 40"))
+    out = tmp_path / "r"
+    proc = subprocess.Popen([sys.executable, "-m", "leafpipe", "render", str(shot), "--out", str(out),
+                             "--res", "160x90", "--spp", "2", "--leaves", "200"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(out.glob(".*tmp*")) and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines()[-1].startswith("leafpipe: terminated (SIGTERM)")
+    assert not [p.name for p in out.iterdir() if ".tmp-" in p.name]
+    for p in out.glob("*.exr"):
+        read_exr(p)                                   # every final path is whole

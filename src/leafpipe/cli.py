@@ -210,6 +210,14 @@ def _load_plugins() -> None:
                 raise
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a farm cancelling the task): unwinds like Ctrl-C, so temporary outputs are removed."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     # 1. parse arguments (unknown or mistyped flags are errors, never swallowed)
     global _argv
@@ -217,7 +225,12 @@ def main(argv: list[str] | None = None) -> int:
     _load_plugins()
     parser = build_parser()
     args = parser.parse_args(argv)
-    # 2. run the command; map errors to exit status
+    # 2. run the command; map errors to exit status (SIGTERM unwinds like Ctrl-C: writers clean up)
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.func(args) or 0)
     except InputError as e:
@@ -230,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
         where = f": {e.filename}" if e.filename else ""
         print(f"leafpipe: error: {e.strerror or e}{where}", file=sys.stderr)
         return 1
+    except Terminated:
+        print("leafpipe: terminated (SIGTERM); no partial output left", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("leafpipe: interrupted", file=sys.stderr)
         return 130

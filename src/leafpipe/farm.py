@@ -342,7 +342,8 @@ def _frame_spec(frames: list[int]) -> str:
 def run_logged(cmd: list[str], log: Path | None) -> int:
     """Run ``cmd`` (an argv list, no shell); tee its stdout+stderr into ``log``; return its status.
 
-    A child killed by a signal counts as a run-time failure (1). SIGTERM/SIGINT are passed on.
+    Status 0 (done) and 2 (bad input) pass through; anything else (a run-time failure, a child
+    interrupted (130/143) or killed by a signal) is 1. SIGTERM/SIGINT are passed on to the child.
     """
     fh = None
     if log is not None:
@@ -373,7 +374,7 @@ def run_logged(cmd: list[str], log: Path | None) -> int:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-    status = rc if rc >= 0 else 1
+    status = rc if rc in (0, 2) else 1
     emit(json.dumps({"event": "farm_task_end", "status": status, "returncode": rc,
                      "wall_s": round(time.monotonic() - t0, 3)}) + "\n")
     if rc < 0:
