@@ -53,7 +53,7 @@ import yaml
 from . import __version__
 from .cli import _shot_options, command_line, frames_of, load, register
 from .errors import InputError, LeafpipeError
-from .frames import chunks, format_frame_spec
+from .frames import chunks, format_frame_spec, parse_ranges
 
 TEMPLATE_NAME = "template.yaml"
 VALUES_NAME = "parameter_values.yaml"
@@ -80,21 +80,11 @@ def to_openjd_range(frames: list[int]) -> str:
 
 def parse_openjd_range(text: str) -> list[int]:
     """Parse an OpenJD range expression (``1001-1010``, ``1005-1005``, ``1-9:2,12``) into frames."""
-    frames: set[int] = set()
-    if not text or not text.strip():
-        raise InputError("--chunk: empty OpenJD range (expected e.g. 1001-1010)")
-    for item in text.split(","):
-        m = _OJD_ITEM.match(item)
-        if not m:
-            raise InputError(f"--chunk: bad OpenJD range item {item.strip()!r} "
-                             "(expected N, A-B or A-B:S, e.g. 1001-1010)")
-        a = int(m.group(1))
-        b = int(m.group(2)) if m.group(2) is not None else a
-        step = int(m.group(3)) if m.group(3) is not None else 1
-        if step < 1 or b < a:
-            raise InputError(f"--chunk: range item {item.strip()!r} must be ascending with a step >= 1")
-        frames.update(range(a, b + 1, step))
-    return sorted(frames)
+    return parse_ranges(
+        text, _OJD_ITEM, empty="--chunk: empty OpenJD range (expected e.g. 1001-1010)",
+        bad_item=lambda item: f"--chunk: bad OpenJD range item {item!r} (expected N, A-B or A-B:S, e.g. 1001-1010)",
+        invalid=lambda item, a, b, step: None if step >= 1 and b >= a else
+        f"--chunk: range item {item!r} must be ascending with a step >= 1")
 
 
 # ----------------------------------------------------------------------------- render overrides

@@ -41,28 +41,47 @@ def parse_fps(value) -> Fraction:
     return fps
 
 
+def parse_ranges(text: str, item_re: re.Pattern, *, empty: str, bad_item, invalid) -> list[int]:
+    """Comma-separated integer ranges: the parser under both frame grammars (USD and OpenJD).
+
+    ``item_re`` matches one item with groups (first, last, step), the last two optional;
+    ``empty`` is the message for an empty text; ``bad_item(item)`` and ``invalid(item, a, b, step)``
+    give the message for an unparsable item and for a bad range (``invalid`` returns None if fine).
+    Returns the sorted unique frames.
+    """
+    frames: set[int] = set()
+    if not text or not text.strip():
+        raise InputError(empty)
+    for item in text.split(","):
+        m = item_re.match(item)
+        if not m:
+            raise InputError(bad_item(item.strip()))
+        a = int(m.group(1))
+        b = int(m.group(2)) if m.group(2) is not None else a
+        step = int(m.group(3)) if m.group(3) is not None else 1
+        problem = invalid(item.strip(), a, b, step)
+        if problem:
+            raise InputError(problem)
+        frames.update(range(a, b + 1, step))
+    return sorted(frames)
+
+
 def parse_frame_spec(spec: str, *, lo: int | None = None, hi: int | None = None) -> list[int]:
     """Parse ``1001:1100x2,1200`` into a sorted list of unique frames.
 
     Raises InputError naming the bad item, or a frame outside ``[lo, hi]`` when they are given.
     """
-    frames: set[int] = set()
-    if not spec or not spec.strip():
-        raise InputError("--frames: empty frame spec (expected e.g. 1001:1100x2,1200)")
-    for item in spec.split(","):
-        m = _ITEM.match(item)
-        if not m:
-            raise InputError(f"--frames: bad frame spec item {item.strip()!r} "
-                             "(expected F, A:B or A:BxS, e.g. 1001:1100x2,1200)")
-        a = int(m.group(1))
-        b = int(m.group(2)) if m.group(2) is not None else a
-        step = int(m.group(3)) if m.group(3) is not None else 1
+    def invalid(item, a, b, step):
         if step < 1:
-            raise InputError(f"--frames: stride must be >= 1 in {item.strip()!r}")
+            return f"--frames: stride must be >= 1 in {item!r}"
         if b < a:
-            raise InputError(f"--frames: range {item.strip()!r} ends before it starts")
-        frames.update(range(a, b + 1, step))
-    out = sorted(frames)
+            return f"--frames: range {item!r} ends before it starts"
+        return None
+
+    out = parse_ranges(spec, _ITEM, empty="--frames: empty frame spec (expected e.g. 1001:1100x2,1200)",
+                       bad_item=lambda item: f"--frames: bad frame spec item {item!r} "
+                                             "(expected F, A:B or A:BxS, e.g. 1001:1100x2,1200)",
+                       invalid=invalid)
     if lo is not None and hi is not None:
         bad = [f for f in out if f < lo or f > hi]
         if bad:
