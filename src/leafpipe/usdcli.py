@@ -21,6 +21,7 @@ from .atomic import atomic_output, remove_stale_temps
 from .cli import _overrides, _shot_options, command_line, frames_of, init, load, register
 from .errors import InputError, LeafpipeError
 from .frames import chunks
+from .render.atlas import SPECIES
 
 SIDE_CAR = "leafpipe_cache.json"
 
@@ -44,7 +45,7 @@ def cache_meta(loaded):
         sun_direction=tuple(sun_direction(shot.lighting.sun_elevation_deg, shot.lighting.sun_azimuth_deg)),
         sun_intensity=float(shot.lighting.sun_scale), ground_size=float(shot.ground.size_m),
         ground_height=float(shot.ground.height), set_meshes=set_meshes(loaded),
-        leaf_textures={s: f"textures/{s}.png" for s in ("maple", "oak", "birch")})
+        leaf_textures={s: f"textures/{s}.png" for s in SPECIES})
 
 
 def set_meshes(loaded) -> list:
@@ -76,7 +77,7 @@ def instancer_static(sim):
     return InstancerStatic(
         leaf_id=host(st["leaf_id"], np.uint32), proto_index=host(st["species"], np.int32),
         scales=np.c_[size, np.ones(len(size), np.float32)].astype(np.float32), tint=tint,
-        species=("maple", "oak", "birch"))
+        species=SPECIES)
 
 
 def write_textures(cache_dir: Path) -> None:

@@ -122,7 +122,7 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
     if leaf_ids is None and info.n_leaves:
         leaf_ids = LeafIds(np.arange(info.n_leaves))
     disp = None if vertex_displacement is None else np.asarray(vertex_displacement, np.float64).reshape(-1, 3)
-    faces = np.asarray(info.leaf_mesh.faces_buffer(), np.int64).reshape(-1, 3) if info.n_leaves else None
+    faces = info.leaf_faces
     tile_pix = max(1, AOV_TILE_SAMPLES // spp)
     tiles = [_aov_tile(scene, info, camera, next_camera, p0, min(n_pix, p0 + tile_pix), spp,
                        (int(seed) * 1000003 + t) & 0xFFFFFFFF, leaf_ids, disp, faces, max_layers, ranks)

@@ -274,7 +274,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     skipped = []
     if not force:
         # Idempotent: frames whose EXR is complete and made from this very shot are kept.
-        keep = {f for f, p in zip(frames, paths) if frame_is_complete(p, loaded_shot.config_hash())}
+        config_hash = loaded_shot.config_hash()
+        keep = {f for f, p in zip(frames, paths) if frame_is_complete(p, config_hash)}
         skipped = [f for f in frames if f in keep]
         paths = [p for f, p in zip(frames, paths) if f not in keep]
         frames = [f for f in frames if f not in keep]
@@ -313,6 +314,7 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     elif log_json:
         log_stream = log_json
 
+    base_header = header_for(loaded_shot, frames[0] if frames else 0, command_line)  # all but the frame is constant
     reports: list[FrameReport] = []
     bar = _progress(progress, len(frames))
     try:
@@ -372,7 +374,7 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
                     ch[f"albedo.{c}"] = alb[..., i]
             if "motion.X" in types:
                 ch["motion.X"], ch["motion.Y"] = aov.motion[..., 0], aov.motion[..., 1]
-            header = header_for(loaded_shot, frame, command_line)
+            header = dict(base_header, **{"leafpipe/frame": int(frame)})
             for typ, ranked, names in (("CryptoLeaf", aov.crypto_leaf, aov.leaf_names),
                                        ("CryptoObject", aov.crypto_object,
                                         [o.name for o in info.objects] + ([LEAF_OBJECT] if n else []))):

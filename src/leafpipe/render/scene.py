@@ -180,6 +180,7 @@ class SceneInfo:
     leaf_species: np.ndarray            # (N,) int, index into atlas.SPECIES
     leaf_tint: np.ndarray               # (N, 3) linear Rec.709
     objects: list[SceneObject] = field(default_factory=list)
+    leaf_faces: np.ndarray | None = None  # (2N, 3) int64 host copy of the leaf mesh's (constant) faces
     leaf_key: str = LEAF_KEY
 
     @property
@@ -283,9 +284,12 @@ def _static_arrays(sim_static, n: int, shot) -> tuple[np.ndarray, np.ndarray]:
 def default_texcoords(species: np.ndarray) -> np.ndarray:
     """Quad texcoords (N*4*2,) for the vertex order (stem-left, stem-right, tip-right, tip-left):
     species s covers u in [s/3, (s+1)/3]; v is 0 at the stem and 1 at the tip."""
-    s = np.asarray(species, np.float32)[:, None]
-    u0, u1 = s / 3.0, (s + 1.0) / 3.0
-    z, o = np.zeros_like(s), np.ones_like(s)
+    from .atlas import SPECIES, species_uv_rect
+
+    rects = np.array([species_uv_rect(i) for i in range(len(SPECIES))], np.float32)
+    s = np.asarray(species, np.int64)
+    u0, u1 = rects[s, 0:1], rects[s, 1:2]
+    z, o = np.zeros_like(u0), np.ones_like(u0)
     return np.concatenate([u0, z, u1, z, u1, o, u0, o], axis=1).astype(np.float32).reshape(-1)
 
 
@@ -485,7 +489,9 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
         mp = mi.traverse(leaf_mesh)
         faces = _get(sim_static, "faces")
         tex = _get(sim_static, "vertex_texcoords")
-        mp["faces"] = mi.UInt32(default_faces(n) if faces is None else np.asarray(faces, np.uint32).reshape(-1))
+        faces = default_faces(n) if faces is None else np.asarray(faces, np.uint32).reshape(-1)
+        leaf_faces = faces.astype(np.int64).reshape(-1, 3)
+        mp["faces"] = mi.UInt32(faces)
         mp["vertex_texcoords"] = mi.Float(default_texcoords(species) if tex is None
                                           else np.asarray(tex, np.float32).reshape(-1))
         # placeholder positions (degenerate quads at the canopy centre) until the first frame
@@ -500,11 +506,13 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
                                     "b": detail_tex}}}))
         d[LEAF_KEY] = leaf_mesh
 
+    if not n:
+        leaf_faces = None
     scene = mi.load_dict(d)
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf_mesh,
                      opacity_texture=opacity_tex, detail_texture=detail_tex, leaf_species=species,
-                     leaf_tint=tint, objects=objects)
+                     leaf_tint=tint, objects=objects, leaf_faces=leaf_faces)
     return scene, params, info
 
 

@@ -40,10 +40,11 @@ import numpy as np
 
 from .. import backend, rng
 from ..errors import InputError
+from ..render.atlas import SPECIES as ATLAS_SPECIES
 
 N_STAGES = 5
-N_SPECIES_ATLAS = 3
-SPECIES_ORDER = ("maple", "oak", "birch")    # atlas columns: species s covers u in [s/3, (s+1)/3]
+SPECIES_ORDER = ATLAS_SPECIES                # atlas columns: species s covers u in [s/3, (s+1)/3]
+N_SPECIES_ATLAS = len(SPECIES_ORDER)
 PLANAR_LABELS = (0, 1, 2, 3)                  # SD, PT, TC, PF: flutter axis = local z
 HELICAL_LABELS = (4, 5)                       # TH, PS: axis perpendicular to the horizontal velocity
 TILT_MAX_RAD = math.radians(30.0)
