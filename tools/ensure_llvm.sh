@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
 # Make sure a libLLVM that Dr.Jit 1.5 accepts (19 here; 15/16 crash, 14 is refused) is installed.
 set -euo pipefail
-if ls /usr/lib/x86_64-linux-gnu/libLLVM-19.so* /usr/lib/*/libLLVM.so.19* >/dev/null 2>&1; then
-  exit 0
-fi
+# the places leafpipe.backend looks for it (any one is enough)
+for pattern in '/usr/lib/*/libLLVM-19.so*' '/usr/lib/*/libLLVM.so.19*' '/usr/lib/llvm-19/lib/libLLVM*.so*'; do
+  if compgen -G "$pattern" >/dev/null; then
+    exit 0
+  fi
+done
 if [ -n "${DRJIT_LIBLLVM_PATH:-}" ] && [ -e "${DRJIT_LIBLLVM_PATH}" ]; then
   exit 0
 fi

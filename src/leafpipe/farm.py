@@ -306,7 +306,7 @@ def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, ch
         return os.path.abspath(value)
 
     if stage in ("cache", "render"):
-        spec = _frame_spec(parse_openjd_range(chunk)) if chunk else None
+        spec = format_frame_spec(parse_openjd_range(chunk)) if chunk else None
         if spec is None:
             raise InputError(f"farm task {stage}: --chunk is required")
         argv = [stage, need("shot", shot), f"--frames={spec}", f"--out={need('out', out)}"]
@@ -321,12 +321,6 @@ def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, ch
     if stage == "preview":
         return ["preview", need("render-dir", render_dir), "-o", need("out", out)]
     raise InputError(f"farm task: unknown stage {stage!r} (expected cache, stitch, render or preview)")
-
-
-def _frame_spec(frames: list[int]) -> str:
-    from .frames import format_frame_spec
-
-    return format_frame_spec(frames)
 
 
 def run_logged(cmd: list[str], log: Path | None) -> int:
@@ -416,7 +410,7 @@ def cmd_openjd(args) -> int:
 def cmd_plan(args) -> int:
     loaded = load(args)
     for c in plan(frames_of(args, loaded.shot), args.chunk_size):
-        print(_frame_spec(c))
+        print(format_frame_spec(c))
     return 0
 
 

@@ -84,6 +84,7 @@ class LeafSim:
             raise ValueError(f"LeafSim: order must be 'release' or 'id' (got {order!r})")
         self.order = order
         self._ids_np = ids
+        self._id_order = None
         ids = m.UInt32(ids)
         self.n = dr.width(ids)
         samples = np.ascontiguousarray(self.dataset.samples, dtype=np.float32)
@@ -91,7 +92,6 @@ class LeafSim:
             from ..errors import DatasetError
 
             raise DatasetError(f"motion dataset: samples must have shape (6, V, S, 4) (got {samples.shape})")
-        self.data = m.Float(samples.ravel())
         self.geo, self.traj, self.cons, q0 = build_streams(shot, self.dataset, ids)
         gust = rng.leaf_uniforms(int(shot.seed), m.UInt32(0), "sim.gust.phase", 3)
         phases = tuple(2.0 * math.pi * float(g[0]) for g in gust)
@@ -165,8 +165,9 @@ class LeafSim:
                "landed": np.asarray(state.landed, dtype=bool).reshape(self.n),
                "landing_time": np.asarray(state.landing_time, dtype=np.float32).reshape(self.n)}
         if order == "id":
-            perm = np.argsort(self._ids_np, kind="stable")
-            out = {k: v[perm] for k, v in out.items()}
+            if self._id_order is None:              # constant over the shot: sort once
+                self._id_order = np.argsort(self._ids_np, kind="stable")
+            out = {k: v[self._id_order] for k, v in out.items()}
         elif order != "sim":
             raise ValueError(f"to_numpy: order must be 'id' or 'sim' (got {order!r})")
         return out

@@ -147,16 +147,6 @@ def species_colours(species) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(cols, dtype=np.float32), np.asarray(off), np.asarray(cnt)
 
 
-def quat_mul_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (..., 4) xyzw quaternions (numpy)."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
-
-
 # ----------------------------------------------------------------------------- build
 def _emitter_index(m, shot, ids):
     return _inverse_cdf_index(m, rng.leaf_uniforms(int(shot.seed), ids, "sim.emitter", 1)[0],
