@@ -87,7 +87,6 @@ import hashlib
 import io
 import math
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -529,11 +528,10 @@ def _checksum(samples: np.ndarray) -> str:
 
 def _write_npz(path: Path, members: dict[str, np.ndarray]) -> None:
     """Write an uncompressed .npz with fixed member timestamps, atomically (temp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED) as zf:
+    from .atomic import atomic_output
+
+    with atomic_output(path) as tmp:
+        with open(tmp, "wb") as fh, zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED) as zf:
             for name, array in members.items():
                 buf = io.BytesIO()
                 np.lib.format.write_array(buf, np.asarray(array), allow_pickle=False)
@@ -542,11 +540,6 @@ def _write_npz(path: Path, members: dict[str, np.ndarray]) -> None:
                 info.external_attr = 0o644 << 16
                 zf.writestr(info, buf.getvalue())
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save_dataset(ds: MotionDataset, path: Path | str) -> Path:
