@@ -65,18 +65,10 @@ def set_meshes(loaded) -> list:
 def instancer_static(sim):
     from .usdcache import InstancerStatic
 
-    st, n = sim.static, sim.n
-    ids = np.broadcast_to(np.asarray(st["leaf_id"], dtype=np.uint32), (n,))
-    order = np.argsort(ids, kind="stable")    # the simulation's own order -> leaf-id order (as to_numpy)
-
-    def host(x, dtype):  # Dr.Jit literals of width 1 broadcast to every leaf
-        return np.broadcast_to(np.asarray(x, dtype=dtype), (n,))[order].copy()
-
-    size = np.stack([host(st["size"][0], np.float32), host(st["size"][1], np.float32)], axis=1)
-    tint = np.stack([host(st["tint"][i], np.float32) for i in range(3)], axis=1)
+    st = sim.static_numpy(order="id")     # the same leaf order as to_numpy(order="id")
     return InstancerStatic(
-        leaf_id=host(st["leaf_id"], np.uint32), proto_index=host(st["species"], np.int32),
-        scales=np.c_[size, np.ones(len(size), np.float32)].astype(np.float32), tint=tint,
+        leaf_id=st["leaf_id"], proto_index=st["species"],
+        scales=np.c_[st["size"], np.ones(len(st["size"]), np.float32)].astype(np.float32), tint=st["tint"],
         species=SPECIES)
 
 

@@ -152,11 +152,10 @@ class SimLeafSource(LeafSource):
         self.fps = float(loaded.shot.frames.rate)
         self.frame_start = int(loaded.shot.frames.start)
         self.n_leaves = int(self.sim.n)
-        st = self.sim.static
+        st = self.sim.static_numpy()          # simulation order: the order of the quads
         q = self.sim.quads(self.sim.state_at(loaded.shot.frames.start, 0.0), normals=False)
-        self.static = {"species": _np(st["species"]).astype(np.int32),
-                       "tint": _np(st["tint"], 3).astype(np.float32),
-                       "leaf_ids": _np(st["leaf_id"]).astype(np.int64),
+        self.static = {"species": st["species"], "tint": st["tint"],
+                       "leaf_ids": st["leaf_id"].astype(np.int64),
                        "faces": _np(q.faces).astype(np.uint32),
                        "vertex_texcoords": _np(q.vertex_texcoords).astype(np.float32)}
 

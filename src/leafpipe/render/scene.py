@@ -270,11 +270,6 @@ def _static_arrays(sim_static, n: int, shot) -> tuple[np.ndarray, np.ndarray]:
     if tint is None:
         tint = np.tile(_linear(shot.leaves.species[0].colours[0]), (n, 1))
     tint = np.asarray(tint, np.float32).reshape(-1, 3)
-    # Dr.Jit literals (one species / colour for all leaves) arrive with width 1: broadcast
-    if species.shape[0] == 1 and n != 1:
-        species = np.full(n, species[0], np.int32)
-    if tint.shape[0] == 1 and n != 1:
-        tint = np.repeat(tint, n, axis=0)
     if species.shape[0] != n or tint.shape[0] != n:
         raise ValueError(f"sim statics hold {species.shape[0]} species and {tint.shape[0]} tints "
                          f"for {n} leaves")

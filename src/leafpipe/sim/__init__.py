@@ -137,6 +137,30 @@ class LeafSim:
         return {"leaf_id": self.cons.leaf_id, "species": self.geo.species, "size": self.geo.size,
                 "tint": self.geo.tint, "wind_i": self.cons.wind_i}
 
+    def static_numpy(self, order: str = "sim") -> dict:
+        """Host copies of :attr:`static`, each broadcast to N rows (Dr.Jit keeps a constant, e.g.
+        one species for all leaves, as a width-1 literal): leaf_id (N,), species (N,), size (N, 2),
+        tint (N, 3) linear Rec.709, wind_i (N,); rows in simulation order or, ``order="id"``, by leaf id.
+        """
+        n = self.n
+
+        def host(v, k=None):
+            if k is None:
+                return np.broadcast_to(np.asarray(v), (n,)).copy()
+            return np.stack([np.broadcast_to(np.asarray(v[i]), (n,)) for i in range(k)], axis=1)
+
+        st = self.static
+        out = {"leaf_id": host(st["leaf_id"]).astype(np.uint32), "species": host(st["species"]).astype(np.int32),
+               "size": host(st["size"], 2).astype(np.float32), "tint": host(st["tint"], 3).astype(np.float32),
+               "wind_i": host(st["wind_i"]).astype(np.float32)}
+        if order == "id":
+            if self._id_order is None:
+                self._id_order = np.argsort(self._ids_np, kind="stable")
+            out = {k: v[self._id_order] for k, v in out.items()}
+        elif order != "sim":
+            raise ValueError(f"static_numpy: order must be 'id' or 'sim' (got {order!r})")
+        return out
+
     def quads(self, state: LeafState, normals: bool = True) -> QuadBuffers:
         """Quad mesh buffers of ``state`` (faces and texcoords are built once and reused)."""
         if self._quad_static is None:
