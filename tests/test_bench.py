@@ -23,6 +23,14 @@ def test_bench_sim_json(capsys, llvm):
     expect = r["bytes_per_leaf"] * 3000 / (r["drjit_ms_per_frame"] * 1e-3) / (r["measured_bandwidth_gbps"] * 1e9)
     assert r["bandwidth_fraction"] == pytest.approx(expect, rel=0.02, abs=1e-3)
     assert r["kernels_compiled_after_first"] == 0          # time is opaque: no recompiling per frame
+    assert r["packet_width"] == 16
+    tree, air = r["regimes"]["on_tree"], r["regimes"]["in_air"]
+    assert tree["released_fraction"] < 0.1 and air["released_fraction"] == 1.0
+    assert air["bytes_per_leaf"] == r["bytes_per_leaf_released"] > tree["bytes_per_leaf"]
+    for g in (tree, air):
+        expect = g["bytes_per_leaf"] * 3000 / (g["ms_per_frame"] * 1e-3) / (r["measured_bandwidth_gbps"] * 1e9)
+        assert g["bandwidth_fraction"] == pytest.approx(expect, rel=0.02, abs=1e-3)
+        assert g["core_ns_per_leaf"] == pytest.approx(g["ms_per_frame"] * 1e6 * r["threads"] / 3000, rel=0.02)
 
 
 def test_bench_frame_json(capsys, llvm):

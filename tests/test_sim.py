@@ -248,6 +248,35 @@ def test_chunk_determinism_bit_for_bit(llvm, dataset):
         assert np.array_equal(d[k], states[50][k]), k
 
 
+def test_packet_width_changes_only_rounding(llvm, dataset, monkeypatch):
+    """The frame kernels run at 16 lanes (whole-cache-line stores); the width is set only around
+    them and restored after. At 8 lanes LLVM picks other instructions for some operations (the
+    reciprocal square root), so states agree to float32 rounding, not bit for bit: the width is
+    a constant of the simulation, never chosen per run."""
+    from leafpipe import backend
+    from leafpipe.sim import kernels
+
+    before = backend.llvm_width()
+    assert before in (4, 8, 16)
+    with backend.llvm_packet_width(16):
+        assert backend.llvm_width() == 16
+    assert backend.llvm_width() == before
+    shot = make_shot()
+    states = {}
+    for width in (16, 8):
+        monkeypatch.setattr(kernels, "SIM_WIDTH", width)
+        monkeypatch.setattr(kernels, "_FROZEN", {})        # fresh recordings at this width
+        sim = sim_of(shot, dataset)
+        states[width] = [sim.to_numpy(sim.state_at(f, off)) for f, off in ((30, 0.0), (31, 0.0), (45, 0.3))]
+        assert backend.llvm_width() == before
+    for a, b in zip(states[16], states[8]):
+        for k in a:
+            if a[k].dtype.kind == "f":
+                np.testing.assert_allclose(a[k], b[k], rtol=1e-6, atol=2e-6, err_msg=k)
+            else:
+                assert np.array_equal(a[k], b[k]), k
+
+
 def test_no_recompile_per_frame(llvm, dataset):
     import drjit as dr
 

@@ -16,6 +16,7 @@ import glob
 import os
 from dataclasses import dataclass
 from types import ModuleType
+from typing import Any
 
 from .errors import BackendError
 
@@ -116,3 +117,73 @@ def init_backend(name: str = "llvm") -> Backend:
 def current() -> Backend:
     """The backend chosen by :func:`init_backend` (LLVM is chosen on first use if none was)."""
     return _current if _current is not None else init_backend("llvm")
+
+
+# ----------------------------------------------------------------------------- LLVM packet width
+# Dr.Jit's LLVM kernels store every output with non-temporal stores, one vector per output per
+# iteration. At the AVX2 width (8 floats = 32 bytes) a kernel with more than three outputs keeps
+# more half-filled 64-byte write-combining lines open than the core has buffers, and its stores
+# fall to about a quarter of the streaming rate (measured here: 16 outputs 7.8 GB/s at width 8,
+# 31.9 GB/s at width 16). Width 16 writes whole cache lines. Dr.Jit's Python API does not expose
+# the width, so the C entry points of libdrjit-core are called directly; Mitsuba's kernels keep
+# the default width (16 makes its path tracer slower here), so the width is set only around the
+# simulation kernels (:func:`llvm_packet_width`).
+_JIT_SET_TARGET = "_Z19jit_llvm_set_targetPKcS0_j"     # jit_llvm_set_target(cpu, features, width)
+_JIT_TARGET_CPU = "_Z19jit_llvm_target_cpuv"
+_JIT_TARGET_FEATURES = "_Z24jit_llvm_target_featuresv"
+_JIT_VECTOR_WIDTH = "_Z21jit_llvm_vector_widthv"
+_jit_core: Any = None
+
+
+def _core():
+    """libdrjit-core's width entry points via ctypes, or None where they are not exported."""
+    global _jit_core
+    if _jit_core is None:
+        import ctypes
+
+        import drjit as dr
+
+        _jit_core = False
+        path = os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so")
+        try:
+            lib = ctypes.CDLL(path)
+            fns = [getattr(lib, s) for s in (_JIT_SET_TARGET, _JIT_TARGET_CPU, _JIT_TARGET_FEATURES,
+                                             _JIT_VECTOR_WIDTH)]
+        except (OSError, AttributeError):
+            return None
+        fns[1].restype = fns[2].restype = ctypes.c_char_p
+        fns[3].restype = ctypes.c_uint32
+        fns[0].argtypes = (ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32)
+        _jit_core = fns
+    return _jit_core or None
+
+
+def llvm_width() -> int | None:
+    """The LLVM backend's packet width in lanes (None if it cannot be read)."""
+    fns = _core() if current().name == "llvm" else None
+    return int(fns[3]()) if fns else None
+
+
+class llvm_packet_width:
+    """Context: Dr.Jit LLVM kernels compiled inside use ``width`` lanes (no-op on CUDA, or if the
+    entry points are missing). Every kernel a frozen function records must be replayed inside the
+    same width, so the simulation evaluates all of its kernels inside this context."""
+
+    def __init__(self, width: int = 16):
+        self.width, self._prev = width, None
+
+    def __enter__(self):
+        fns = _core() if current().name == "llvm" else None
+        if fns:
+            prev = int(fns[3]())
+            if prev != self.width:
+                self._prev = (fns[1](), fns[2](), prev)
+                fns[0](self._prev[0], self._prev[1], self.width)
+        return self
+
+    def __exit__(self, *exc):
+        if self._prev is not None:
+            cpu, feat, width = self._prev
+            _core()[0](cpu, feat, width)
+            self._prev = None
+        return False

@@ -16,10 +16,17 @@ counted). The motion table (3 MB, shared by all leaves) is cache-resident and no
 floats measured in the same run; ``bandwidth_fraction`` = bytes_per_leaf * N / time / bandwidth.
 The numpy baseline runs on at most ``numpy_leaves`` leaves and is scaled per leaf to N (stated in
 the JSON).
+
+``regimes`` times the same kernel in two extreme windows of the same shot, in the same run: frames
+right after the shot start (almost every leaf still on the tree) and frames just after the last
+release (every leaf in the air, few landed), each with its released fraction, bytes per leaf and
+bandwidth fraction, and ``core_ns_per_leaf`` (time x threads / N), so that where a frame's time
+goes, and how far a regime is from the streaming rate, can be read off one JSON object.
 """
 
 from __future__ import annotations
 
+import math
 import resource
 import time
 
@@ -50,6 +57,44 @@ def measure_bandwidth_gbps(m, n: int = 32 << 20) -> float:
         best = min(best, time.perf_counter() - t0)
         del y
     return 2 * 4 * n / best / 1e9
+
+
+def _sim_packet_width():
+    """The LLVM packet width the simulation kernels run at (what the width context gives)."""
+    from .. import backend
+    from .kernels import SIM_WIDTH
+
+    with backend.llvm_packet_width(SIM_WIDTH):
+        return backend.llvm_width()
+
+
+def _time_frames(sim, frames) -> list[float]:
+    """Seconds per frame of ``sim.state_at`` over consecutive ``frames`` (the first one is seeked
+    to and not timed)."""
+    import drjit as dr
+
+    sim.state_at(frames[0])
+    dr.sync_thread()
+    out = []
+    for f in frames[1:]:
+        t = time.perf_counter()
+        sim.state_at(f)
+        dr.sync_thread()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def _regime(sim, frames, bw_gbps: float, threads: int) -> dict:
+    """Timing of one window of frames: ms per frame, released fraction, bytes, bandwidth fraction."""
+    times = _time_frames(sim, frames)
+    rel = np.asarray(sim.cons.release_time)
+    released = float(np.mean([(rel < sim.time_of(f)).mean() for f in frames[1:]])) if sim.n else 0.0
+    ms = float(np.mean(times)) * 1e3
+    bpl = BYTES_PER_LEAF_TREE + (BYTES_PER_LEAF - BYTES_PER_LEAF_TREE) * released
+    return {"frames": [frames[1], frames[-1]], "ms_per_frame": round(ms, 3),
+            "released_fraction": round(released, 3), "bytes_per_leaf": round(bpl, 1),
+            "bandwidth_fraction": round(bpl * sim.n / (ms / 1e3) / (bw_gbps * 1e9), 3),
+            "core_ns_per_leaf": round(ms * 1e6 * threads / max(sim.n, 1), 2)}
 
 
 def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, warm_s: float = 1.0) -> dict:
@@ -100,7 +145,16 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
     np_ms = float(np.mean(np_times)) * 1e3 * sim.n / n_np
 
     bw = measure_bandwidth_gbps(m)
+    threads = int(dr.thread_count()) if hasattr(dr, "thread_count") else 1
     rel_np = np.asarray(sim.cons.release_time)
+    start = shot.frames.start
+    k = min(6, max(2, frames))
+    last_release = float(rel_np.max()) if sim.n else 0.0
+    f_air = start + int(math.ceil(last_release * float(shot.frames.rate))) + 1
+    regimes = {"on_tree": _regime(sim, list(range(start, start + k + 1)), bw, threads),
+               "in_air": _regime(sim, list(range(f_air, f_air + k + 1)), bw, threads)}
+    regimes["in_air"]["landed_fraction"] = round(float(np.asarray(sim.state_at(f_air + k).landed).mean()), 3) \
+        if sim.n else 0.0
     rel_timed = float(np.mean([(rel_np < sim.time_of(f)).mean() if sim.n else 0.0
                                for f in range(f0 + 2, f0 + 2 + frames)]))
     bytes_per_leaf = BYTES_PER_LEAF_TREE + (BYTES_PER_LEAF - BYTES_PER_LEAF_TREE) * rel_timed
@@ -127,5 +181,7 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
         "peak_rss_mb": round(rss_sim_mb, 1),
         "peak_rss_note": "high-water mark after the Dr.Jit part (before the numpy baseline and the bandwidth test)",
         "peak_rss_mb_total": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "threads": int(dr.thread_count()) if hasattr(dr, "thread_count") else None,
+        "threads": threads,
+        "packet_width": _sim_packet_width() if b.name == "llvm" else None,
+        "regimes": regimes,
     }

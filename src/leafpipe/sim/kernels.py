@@ -58,6 +58,7 @@ GUST_WEIGHT = (0.6, 0.3, 0.1)        # amplitude shares (sum 1: |gust| <= amplit
 AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
 SEARCH_BITS = 20                     # landing search horizon: 2^20 contact steps after release
 SCAN_MAX = 1 << 14                   # contact steps scanned past the bounding-height crossing
+SIM_WIDTH = 16                       # LLVM packet width of the frame kernels (backend.llvm_packet_width)
 
 # Per-leaf constants, grouped by who reads them. The release time is its own array (every leaf
 # reads it: it picks the branch); the rest is interleaved per leaf and packet-gathered inside the
@@ -634,7 +635,8 @@ def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1
     import drjit as dr
 
     m = backend.current().module
-    out, o = _frozen(_advance)(st, pk, p, n, dr.opaque(m.UInt32, k0), dr.opaque(m.UInt32, k1 - 1))
+    with backend.llvm_packet_width(SIM_WIDTH):
+        out, o = _frozen(_advance)(st, pk, p, n, dr.opaque(m.UInt32, k0), dr.opaque(m.UInt32, k1 - 1))
     return out, to_state(o)
 
 
@@ -652,7 +654,8 @@ def partial_step(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k: int
     import drjit as dr
 
     m = backend.current().module
-    return to_state(_frozen(_partial)(st, pk, p, n, dr.opaque(m.UInt32, k), dr.opaque(m.Float, t)))
+    with backend.llvm_packet_width(SIM_WIDTH):
+        return to_state(_frozen(_partial)(st, pk, p, n, dr.opaque(m.UInt32, k), dr.opaque(m.Float, t)))
 
 
 def initial(pk: PackedStreams, p: SimParams, n: int):
@@ -660,12 +663,13 @@ def initial(pk: PackedStreams, p: SimParams, n: int):
     import drjit as dr
 
     m = backend.current().module
-    lf = _leaf(pk, n)
-    t0 = dr.opaque(m.Float, 0.0)
-    zero = dr.zeros(m.Float, n)
-    s, out = step_state(lf, p, t0, t0, DriftState(drift=zero, slope=zero, prim_x=zero, prim_rate=zero))
-    dr.make_opaque(s)
-    dr.eval(s, out)
+    with backend.llvm_packet_width(SIM_WIDTH):
+        lf = _leaf(pk, n)
+        t0 = dr.opaque(m.Float, 0.0)
+        zero = dr.zeros(m.Float, n)
+        s, out = step_state(lf, p, t0, t0, DriftState(drift=zero, slope=zero, prim_x=zero, prim_rate=zero))
+        dr.make_opaque(s)
+        dr.eval(s, out)
     return s, to_state(out)
 
 
@@ -678,6 +682,13 @@ def _scatter_vecs(m, buf, idx, stride_vecs, offset_vec, vec):
 
 
 def build_packed(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedStreams:
+    """:func:`_build_packed` at the frame kernels' packet width (every simulation kernel runs at one
+    width: LLVM picks other instructions for some operations at another width)."""
+    with backend.llvm_packet_width(SIM_WIDTH):
+        return _build_packed(cons, traj, geo, q0, table_np, p, n)
+
+
+def _build_packed(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedStreams:
     """Interleave the per-leaf constants and derive the stage-start positions and orientations.
 
     Stage i starts at the end of stage i-1 (position and orientation continuous): B_i is chosen so
