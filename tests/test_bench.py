@@ -31,6 +31,11 @@ def test_bench_sim_json(capsys, llvm):
         expect = g["bytes_per_leaf"] * 3000 / (g["ms_per_frame"] * 1e-3) / (r["measured_bandwidth_gbps"] * 1e9)
         assert g["bandwidth_fraction"] == pytest.approx(expect, rel=0.02, abs=1e-3)
         assert g["core_ns_per_leaf"] == pytest.approx(g["ms_per_frame"] * 1e6 * r["threads"] / 3000, rel=0.02)
+    fl = r["floor_kernels"]
+    assert set(fl) == {"stream", "+table", "+wind", "+rotation", "all", "bytes_per_leaf"}
+    for k in ("stream", "+table", "+wind", "+rotation", "all"):
+        expect = fl["bytes_per_leaf"] * 3000 / (fl[k]["ms_per_frame"] * 1e-3) / (r["measured_bandwidth_gbps"] * 1e9)
+        assert fl[k]["bandwidth_fraction"] == pytest.approx(expect, rel=0.02, abs=1e-3), k
 
 
 def test_bench_frame_json(capsys, llvm):

@@ -59,6 +59,81 @@ def measure_bandwidth_gbps(m, n: int = 32 << 20) -> float:
     return 2 * 4 * n / best / 1e9
 
 
+FLOOR_BYTES = 4 * (3 + 4 + 3) + 4 * (3 + 4 + 3)    # read position, orientation, u, record, W_I; write
+#                                                  position, orientation, velocity
+
+
+def floor_kernels(sim, frame: int, bw_gbps: float, reps: int = 8) -> dict:
+    """A lower bound for this machine: the least an in-air step of the issue's model needs, as one
+    stateful kernel at the simulation's packet width, timed in the same run. Per leaf it reads the
+    position, orientation, record position, record and W_I, and writes position, orientation and
+    velocity (:data:`FLOOR_BYTES`); ``stream`` does only that (plus a few arithmetic operations),
+    ``+table`` adds the Eq. (5) sample (an 8-float packet gather of the motion table and the
+    interpolation), ``+wind`` the Eq. (6)-(7) wind, ``+rotation`` the orientation update (a
+    quaternion rotation about the flutter axis), ``all`` all three. None has stages, ground
+    contact, settling or sub-frame times. ms per frame and bandwidth fraction each."""
+    import drjit as dr
+
+    from .. import backend
+    from .kernels import SIM_WIDTH, TABLE_FLOATS, wind_speed
+
+    m = backend.current().module
+    n, p = sim.n, sim.params
+    st = sim.state_at(frame)
+    pos0 = [m.Float(st.position[j]) for j in range(3)]
+    q0 = [m.Float(st.orientation[j]) for j in range(4)]
+    n_var = int(sim.dataset.samples.shape[1])
+    base = (m.UInt32(sim.traj.labels[0]) * n_var + m.UInt32(sim.traj.variants[0])) * (p.n_samples + 1)
+    u0, wi = m.Float(sim.traj.rec_offset[0]), m.Float(sim.cons.wind_i)
+    dr.eval(pos0, q0, base, u0, wi)
+    table = sim.packed.table
+    dx, dz = p.wind_dir
+    t0 = sim.time_of(frame)
+
+    def step(table_on, wind_on, rot_on, t, a):
+        pos0, q0, base, u0, wi, table = a["pos"], a["q"], a["base"], a["u0"], a["wi"], a["table"]
+        u = dr.maximum(dr.fma(t, p.rate_hz, u0), 0.0)
+        i0 = dr.minimum(m.UInt32(u), p.n_samples - 1)
+        fr = u - m.Float(i0)
+        if table_on:   # (v_n, v_(n+1) - v_n) of the entry: the first 8 of its TABLE_FLOATS
+            g = dr.gather(m.ArrayXf, table, (base + i0) * (TABLE_FLOATS // 8), shape=(8, n))
+        else:
+            g = [fr * (0.25 * j) for j in range(8)]
+        v = [dr.fma(fr, g[4 + j], g[j]) for j in range(4)]
+        xw = pos0[0] * dx + pos0[2] * dz
+        vw = wi * (wind_speed(p, t, xw) if wind_on else dr.fma(xw, 0.01, p.wind_base))
+        vel = (dr.fma(vw, dx, v[0]), v[1], dr.fma(vw, dz, v[2]))
+        pos = [dr.fma(vel[j], 1.0 / float(sim.fps), pos0[j]) for j in range(3)]
+        half = (0.5 / float(sim.fps)) * v[3]
+        if rot_on:
+            sn, cs = dr.sincos(half)
+        else:
+            sn, cs = half, 1.0 - half * half
+        q = (cs * q0[0] + sn * q0[1], cs * q0[1] - sn * q0[0], cs * q0[2] + sn * q0[3], cs * q0[3] - sn * q0[2])
+        out = pos + list(q) + list(vel)
+        dr.eval(out)
+
+    arrays = {"pos": pos0, "q": q0, "base": base, "u0": u0, "wi": wi, "table": table}
+    frozen = dr.freeze(step)      # replayed like the frame kernels: no tracing in the timed part
+    res = {}
+    for name, flags in (("stream", (0, 0, 0)), ("+table", (1, 0, 0)), ("+wind", (0, 1, 0)),
+                        ("+rotation", (0, 0, 1)), ("all", (1, 1, 1))):
+        times = []
+        with backend.llvm_packet_width(SIM_WIDTH):
+            for r in range(reps + 1):
+                t = dr.opaque(m.Float, t0 + r / float(sim.fps))
+                dr.sync_thread()
+                t1 = time.perf_counter()
+                frozen(*flags, t, arrays)
+                dr.sync_thread()
+                times.append(time.perf_counter() - t1)
+        ms = float(np.median(times[1:])) * 1e3
+        res[name] = {"ms_per_frame": round(ms, 3),
+                     "bandwidth_fraction": round(FLOOR_BYTES * n / (ms / 1e3) / (bw_gbps * 1e9), 3)}
+    res["bytes_per_leaf"] = FLOOR_BYTES
+    return res
+
+
 def _sim_packet_width():
     """The LLVM packet width the simulation kernels run at (what the width context gives)."""
     from .. import backend
@@ -153,6 +228,7 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
     f_air = start + int(math.ceil(last_release * float(shot.frames.rate))) + 1
     regimes = {"on_tree": _regime(sim, list(range(start, start + k + 1)), bw, threads),
                "in_air": _regime(sim, list(range(f_air, f_air + k + 1)), bw, threads)}
+    floor = floor_kernels(sim, f_air, bw)
     regimes["in_air"]["landed_fraction"] = round(float(np.asarray(sim.state_at(f_air + k).landed).mean()), 3) \
         if sim.n else 0.0
     rel_timed = float(np.mean([(rel_np < sim.time_of(f)).mean() if sim.n else 0.0
@@ -184,4 +260,5 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
         "threads": threads,
         "packet_width": _sim_packet_width() if b.name == "llvm" else None,
         "regimes": regimes,
+        "floor_kernels": floor,
     }
