@@ -95,6 +95,30 @@ def test_memory_estimate_refuses_impossible_count(shot_file, capsys):
     assert f"{path}:6: leaves.count: leaf count needs about" in err and "GiB" in err
 
 
+def test_memory_check_is_per_workload(shot_file, capsys, monkeypatch):
+    """The memory check is for what the command does: a leaf count too large to render here is
+    still accepted by the commands that only simulate (simulate, cache, bench sim) or only draw
+    features; each refusal names the workload and the largest count that fits."""
+    from leafpipe import config
+
+    gib = 2**30
+    monkeypatch.setattr(config, "machine_memory_bytes", lambda: 4 * gib)
+    count = 2_000_000                       # render: 2M x 2400 B + 600 MiB > 3.2 GiB >= simulate's need
+    path = shot_file(MINIMAL_SHOT.replace("count: 50", f"count: {count}"))
+    rc, _, err = run_cli(["validate", str(path)], capsys)
+    per, base = config.WORKLOADS["render"]
+    assert rc == 2 and "to render" in err
+    assert f"(got {count}, expected at most {int((0.8 * 4 * gib - base) / per)})" in err
+    for w in ("simulate", "features"):
+        config.load_shot(path, workload=w)                       # accepted
+    # The CLI's simulate passes its own workload: it gets past the memory check to the frame check.
+    rc, _, err = run_cli(["simulate", str(path), "--frames", "99999", "-o", str(path.parent / "o.npz")], capsys)
+    assert rc == 2 and "needs about" not in err and "99999" in err
+    over = int((0.8 * 4 * gib - config.WORKLOADS["simulate"][1]) / config.WORKLOADS["simulate"][0]) + 1
+    with pytest.raises(config.ConfigError, match="to simulate"):
+        config.load_shot(path, [f"leaves.count={over}"], workload="simulate")
+
+
 def test_config_hash_tracks_content(shot_file):
     a = load_shot(shot_file(MINIMAL_SHOT, "a.yaml")).config_hash()
     b = load_shot(shot_file(MINIMAL_SHOT.replace("seed: 3", "seed: 4"), "b.yaml")).config_hash()

@@ -48,11 +48,12 @@ def _overrides(args) -> list[str]:
     return ov
 
 
-def load(args):
-    """Phase: load and validate the shot with the command's overrides."""
+def load(args, workload: str = "render"):
+    """Phase: load and validate the shot with the command's overrides; the memory check is for the
+    command's ``workload`` (config.WORKLOADS: 'features', 'simulate' or 'render')."""
     from .config import load_shot
 
-    return load_shot(args.shot, _overrides(args))
+    return load_shot(args.shot, _overrides(args), workload)
 
 
 def init(args, loaded=None):
@@ -96,8 +97,10 @@ def cmd_validate(args) -> int:
     shot = loaded.shot
     from .config import memory_estimate_bytes
 
+    mib = {w: memory_estimate_bytes(shot, workload=w) / 2**20 for w in ("render", "simulate")}
     print(f"{args.shot}: ok (shot {shot.name!r}, frames {shot.frames.start}:{shot.frames.end} at "
-          f"{shot.frames.rate} fps, {shot.leaves.count} leaves, ~{memory_estimate_bytes(shot) / 2**20:.0f} MiB)")
+          f"{shot.frames.rate} fps, {shot.leaves.count} leaves, ~{mib['render']:.0f} MiB to render, "
+          f"~{mib['simulate']:.0f} MiB to simulate or cache)")
     return 0
 
 
@@ -137,7 +140,7 @@ def cmd_dataset_info(args) -> int:
 
 
 def cmd_features(args) -> int:
-    loaded = load(args)
+    loaded = load(args, "features")
     init(args, loaded)
     import numpy as np
 

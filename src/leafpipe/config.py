@@ -581,8 +581,9 @@ def _trim_loc(raw, loc):
     return tuple(out)
 
 
-def load_shot(path: str | os.PathLike, overrides: list[str] = ()) -> LoadedShot:
-    """Load, override and validate a shot file; raise ConfigError with file/line/key on any problem."""
+def load_shot(path: str | os.PathLike, overrides: list[str] = (), workload: str = "render") -> LoadedShot:
+    """Load, override and validate a shot file; raise ConfigError with file/line/key on any problem
+    (including a leaf count that ``workload``, see :data:`WORKLOADS`, cannot hold in memory)."""
     path = Path(path)
     file = str(path)
     try:
@@ -604,23 +605,31 @@ def load_shot(path: str | os.PathLike, overrides: list[str] = ()) -> LoadedShot:
         override_paths[parts] = text_ov
     shot = validate_dict(raw, file=file, lines=lines, override_paths=override_paths)
     loaded = LoadedShot(shot, path, raw, list(overrides), lines)
-    check_resources(loaded)
+    check_resources(loaded, workload)
     return loaded
 
 
 # ----------------------------------------------------------------------------- checks that need the machine
-# Measured here (peak resident memory, LLVM backend): the simulation of 1M leaves peaks at about
-# 0.9 GB (streams, packed constants, state, set-up); a 1920x1080 frame of 1M leaves at about 2.8 GB
-# (leaf mesh, Embree BVH, per-leaf render attributes, plus the bounded render/AOV wavefronts).
+# Peak resident memory per workload, measured here (LLVM backend, 1M leaves, `/usr/bin/time -v`):
+# `features` 0.37 GB; the simulation alone (`bench sim`) 0.93 GB; `simulate` (8 frames, host
+# copies and the .npz streams) 1.49 GB; `cache` 1.26 GB; a 1920x1080 frame (`render`) 2.8 GB (leaf
+# mesh, Embree BVH, per-leaf render attributes, plus the bounded render/AOV wavefronts). About
+# 0.2 GB of each is the interpreter and libraries. Nothing scales with the number of frames.
 BYTES_PER_LEAF_SIM = 900
 BYTES_PER_LEAF_RENDER = 1500
 RENDER_BASE_BYTES = 600 << 20
+WORKLOADS = {                        # name: (bytes per leaf, fixed bytes)
+    "features": (200, 200 << 20),
+    "simulate": (1400, 200 << 20),   # simulate, cache, bench sim
+    "render": (BYTES_PER_LEAF_SIM + BYTES_PER_LEAF_RENDER, RENDER_BASE_BYTES),
+}
 
 
-def memory_estimate_bytes(shot: Shot, *, render: bool = True) -> int:
-    """Peak memory of simulating (and rendering) the shot's leaves, from the figures measured above."""
-    per = BYTES_PER_LEAF_SIM + (BYTES_PER_LEAF_RENDER if render else 0)
-    return shot.leaves.count * per + (RENDER_BASE_BYTES if render else 0)
+def memory_estimate_bytes(shot: Shot, *, workload: str = "render") -> int:
+    """Peak memory of a workload ('features', 'simulate' or 'render') on the shot's leaves, from
+    the figures measured above."""
+    per, base = WORKLOADS[workload]
+    return shot.leaves.count * per + base
 
 
 def machine_memory_bytes() -> int:
@@ -630,10 +639,12 @@ def machine_memory_bytes() -> int:
         return 16 << 30
 
 
-def check_resources(loaded: LoadedShot) -> None:
-    """Values that validate but cannot work on this machine (memory) are errors too."""
+def check_resources(loaded: LoadedShot, workload: str = "render") -> None:
+    """Values that validate but cannot work on this machine (memory) are errors too: the leaf count
+    the command's workload (:data:`WORKLOADS`) cannot hold in 80% of this machine's memory."""
     shot = loaded.shot
-    need = memory_estimate_bytes(shot)
+    need = memory_estimate_bytes(shot, workload=workload)
+    per, base = WORKLOADS[workload]
     have = machine_memory_bytes()
     if need > 0.8 * have:
         line = loaded.line_of("leaves", "count")
@@ -642,7 +653,7 @@ def check_resources(loaded: LoadedShot) -> None:
         if ov:
             where, line = f"{where} (-D {ov[-1]})", None
         raise ConfigError(
-            f"leaf count needs about {need / 2**30:.1f} GiB ({BYTES_PER_LEAF_SIM + BYTES_PER_LEAF_RENDER} bytes/leaf"
-            f" + {RENDER_BASE_BYTES >> 20} MiB), more than 80% of this machine's {have / 2**30:.1f} GiB",
+            f"leaf count needs about {need / 2**30:.1f} GiB to {workload} ({per} bytes/leaf"
+            f" + {base >> 20} MiB), more than 80% of this machine's {have / 2**30:.1f} GiB",
             file=where, line=line, key="leaves.count", got=shot.leaves.count,
-            expected=f"at most {int((0.8 * have - RENDER_BASE_BYTES) / (BYTES_PER_LEAF_SIM + BYTES_PER_LEAF_RENDER))}")
+            expected=f"at most {int((0.8 * have - base) / per)}")

@@ -136,7 +136,7 @@ def cmd_cache(args) -> int:
     if not args.shot:
         raise InputError("cache: give a shot file, or --stitch DIR")
     # 1. load and validate the shot, choose the backend
-    loaded = load(args)
+    loaded = load(args, "simulate")
     shot = loaded.shot
     frames = frames_of(args, shot)
     out = cache_dir_of(loaded, args.out)
@@ -186,7 +186,7 @@ def cmd_stitch(args) -> int:
     except (OSError, ValueError) as e:
         raise InputError(f"{side_path}: unreadable ({e})") from None
     shot_path = args.shot or side["shot"]
-    loaded = load_shot(shot_path, side.get("overrides", []))
+    loaded = load_shot(shot_path, side.get("overrides", []), "features")
     if loaded.config_hash() != side.get("config_hash"):
         raise InputError(f"{side_path}: the shot {shot_path} changed since the clips were written "
                          "(config hash differs); rerun `leafpipe cache` for it")

@@ -29,7 +29,7 @@ def register_bench(fn):
 
 def cmd_simulate(args) -> int:
     # 1. load and validate the shot, choose the backend
-    loaded = load(args)
+    loaded = load(args, "simulate")
     init(args, loaded)
     shot = loaded.shot
     frames = frames_of(args, shot)
@@ -98,7 +98,7 @@ def cmd_bench_sim(args) -> int:
     from leafpipe.backend import init_backend
     from leafpipe.config import load_shot
 
-    loaded = load_shot(args.shot, overrides)
+    loaded = load_shot(args.shot, overrides, "simulate")
     init_backend(args.backend or loaded.shot.backend)
     from leafpipe.sim.bench import run_bench
 
