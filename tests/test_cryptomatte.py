@@ -44,6 +44,19 @@ def test_spec_manifest_ids(name, hex8):
     assert json.loads(cm.manifest([name])) == {name: hex8}
 
 
+def test_manifest_from_precomputed_ids():
+    """A manifest built from float IDs hashed earlier (a scene's leaves, once) equals the one that
+    hashes the names itself, and its entries are the spec's IDs; mismatched lengths are refused."""
+    names = sorted(SPEC_MANIFEST) + ["leaf.17", "leaf.3"]
+    _, ids = cm.name_hashes(names)
+    assert cm.manifest(names, ids) == cm.manifest(names)
+    got = json.loads(cm.manifest(names, ids))
+    assert {k: got[k] for k in SPEC_MANIFEST} == SPEC_MANIFEST
+    assert list(got) == sorted(names)                      # keys sorted
+    with pytest.raises(ValueError):
+        cm.manifest(names, ids[:-1])
+
+
 def test_exponent_fixup_cases():
     # Names whose raw hash has exponent 0 / 255 (found by search): bit 23 must be flipped.
     for name, raw in (("leaf_00199", 0x80004B59), ("leaf_00612", 0x0030BA5C),

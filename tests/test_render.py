@@ -12,6 +12,8 @@ about 99.9 % do; a biased loop, e.g. a wrong spp weighting or a missing sub-samp
 
 from __future__ import annotations
 
+import json
+
 import math
 import os
 
@@ -162,7 +164,9 @@ def test_cryptomatte_matte_covers_the_leaf(tmp_path):
     np.testing.assert_allclose(matte, alpha, atol=1e-3)
     obj = cm.matte(ch, "leaves", "CryptoObject")
     np.testing.assert_allclose(obj, alpha, atol=1e-3)
-    assert '"leaf.0"' in hd[f"cryptomatte/{cm.layer_key('CryptoLeaf')}/manifest"]
+    # the manifest names exactly the leaf seen, with the ID its name hashes to
+    manifest = json.loads(hd[f"cryptomatte/{cm.layer_key('CryptoLeaf')}/manifest"])
+    assert manifest == {"leaf.0": cm.id_hex(cm.name_hash("leaf.0")[1])}
     # the matte lies inside the projected quad, and is the silhouette, not the square
     f = focal_px()
     x0, x1 = W / 2 + f * (cx - half) / 5.0, W / 2 + f * (cx + half) / 5.0

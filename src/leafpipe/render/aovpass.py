@@ -60,8 +60,9 @@ class AovResult:
     motion: np.ndarray
     crypto_leaf: np.ndarray
     crypto_object: np.ndarray
-    leaf_names: list[str]
+    leaf_names: list[str]          # the leaves seen in the frame, by leaf id
     object_names: list[str]
+    leaf_float_ids: np.ndarray | None = None   # their Cryptomatte float IDs (same order), from LeafIds
 
 
 def rigid_vertex_displacement(vertex_positions, centre, velocity, angular_velocity, dt: float) -> np.ndarray:
@@ -131,14 +132,23 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
     def cat(k):
         return np.concatenate([tile[k] for tile in tiles], axis=0)
 
+    # The leaves seen, in leaf-id order, with the float IDs hashed once per scene (LeafIds).
+    seen = np.unique(cat("seen")) if tiles else np.zeros(0, np.int64)
+    if seen.size:
+        ids_of_seen = leaf_ids.leaf_ids[seen]
+        order = np.argsort(ids_of_seen, kind="stable")
+        seen, ids_of_seen = seen[order], ids_of_seen[order]
+        names, float_ids = [leaf_name(i) for i in ids_of_seen], leaf_ids.ids[seen]
+    else:
+        names, float_ids = [], np.zeros(0, np.float32)
+
     return AovResult(alpha=cat("alpha").reshape(h, w).astype(np.float32),
                      depth=cat("depth").reshape(h, w).astype(np.float32),
                      normal=cat("normal").reshape(h, w, 3).astype(np.float32),
                      albedo=cat("albedo").reshape(h, w, 3).astype(np.float32),
                      motion=cat("motion").reshape(h, w, 2).astype(np.float32),
                      crypto_leaf=cat("crypto_leaf"), crypto_object=cat("crypto_object"),
-                     leaf_names=sorted(set().union(*(tile["leaf_names"] for tile in tiles)),
-                                       key=lambda s: int(s.split(".")[1])),
+                     leaf_names=names, leaf_float_ids=float_ids,
                      object_names=sorted(set().union(*(tile["object_names"] for tile in tiles))))
 
 
@@ -264,10 +274,10 @@ def _aov_tile(scene, info, camera, next_camera, pix0: int, pix1: int, spp: int, 
     pix_np = np.arange(n, dtype=np.int64) // spp
     ones = np.ones(n, np.float32)
     leaf_f = np.zeros(n, np.float32)
-    leaf_names: list[str] = []
+    seen = np.zeros(0, np.int64)
     if info.n_leaves and is_leaf_np.any():
         leaf_f[is_leaf_np] = leaf_ids.ids[leaf_index[is_leaf_np]]
-        leaf_names = [leaf_name(i) for i in np.unique(leaf_ids.leaf_ids[leaf_index[is_leaf_np]])]
+        seen = np.unique(leaf_index[is_leaf_np]).astype(np.int64)
     obj_names = [o.name for o in info.objects] + [LEAF_OBJECT]
     _, obj_ids = cm.name_hashes(obj_names)
     obj_f = np.zeros(n, np.float32)
@@ -277,5 +287,5 @@ def _aov_tile(scene, info, camera, next_camera, pix0: int, pix1: int, spp: int, 
     crypto_object = cm.encode_layers(pix_np, obj_f, ones, n_pix, ranks)
 
     return {"alpha": alpha, "depth": zs, "normal": normal, "albedo": albedo, "motion": motion,
-            "crypto_leaf": crypto_leaf, "crypto_object": crypto_object, "leaf_names": set(leaf_names),
+            "crypto_leaf": crypto_leaf, "crypto_object": crypto_object, "seen": seen,
             "object_names": set(present)}

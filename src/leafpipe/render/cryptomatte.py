@@ -92,11 +92,18 @@ def layer_key(typename: str) -> str:
     return id_hex(name_hash(typename)[1])[:7]
 
 
-def manifest(names: Iterable[str]) -> str:
-    """JSON manifest ``{name: "hex8"}`` (keys sorted, duplicates merged) for the header."""
-    unique = sorted(set(names))
-    _, ids = name_hashes(unique)
-    return json.dumps({n: id_hex(i) for n, i in zip(unique, ids)}, sort_keys=True,
+def manifest(names: Iterable[str], float_ids=None) -> str:
+    """JSON manifest ``{name: "hex8"}`` (keys sorted, duplicates merged) for the header.
+
+    ``float_ids``: the names' float IDs (:func:`name_hashes`, same order) where the caller hashed
+    them already (a scene's leaves are hashed once, not every frame)."""
+    names = list(names)
+    if float_ids is None:
+        _, float_ids = name_hashes(names)
+    bits = np.asarray(float_ids, dtype=np.float32).reshape(-1).view(np.uint32)
+    if bits.size != len(names):
+        raise ValueError(f"manifest: {len(names)} names but {bits.size} float IDs")
+    return json.dumps({n: f"{int(b):08x}" for n, b in zip(names, bits)}, sort_keys=True,
                       separators=(",", ":"))
 
 

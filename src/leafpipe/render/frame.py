@@ -374,13 +374,13 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
             if "motion.X" in types:
                 ch["motion.X"], ch["motion.Y"] = aov.motion[..., 0], aov.motion[..., 1]
             header = dict(base_header, **{"leafpipe/frame": int(frame)})
-            for typ, ranked, names in (("CryptoLeaf", aov.crypto_leaf, aov.leaf_names),
-                                       ("CryptoObject", aov.crypto_object,
-                                        [o.name for o in info.objects] + ([LEAF_OBJECT] if n else []))):
+            for typ, ranked, names, ids in (("CryptoLeaf", aov.crypto_leaf, aov.leaf_names, aov.leaf_float_ids),
+                                            ("CryptoObject", aov.crypto_object,
+                                             [o.name for o in info.objects] + ([LEAF_OBJECT] if n else []), None)):
                 if f"{typ}00.R" not in types:
                     continue
                 ch.update(cm.layer_channels(typ, ranked, info.width, info.height))
-                header.update(cm.metadata(typ, cm.manifest(names)))
+                header.update(cm.metadata(typ, cm.manifest(names, ids)))
             stats = writer(path, ch, half_channels={c for c, v in types.items() if v == HALF},
                            compression=shot.outputs.exr.compression, header=header,
                            world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
