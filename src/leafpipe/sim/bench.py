@@ -144,14 +144,11 @@ def _sim_packet_width():
 
 
 def _time_frames(sim, frames) -> list[float]:
-    """Seconds per frame of ``sim.state_at`` over consecutive ``frames`` (the first one is seeked
-    to and not timed)."""
+    """Seconds of ``sim.state_at`` for each of ``frames``, in order (timed with ``dr.sync_thread``)."""
     import drjit as dr
 
-    sim.state_at(frames[0])
-    dr.sync_thread()
     out = []
-    for f in frames[1:]:
+    for f in frames:
         t = time.perf_counter()
         sim.state_at(f)
         dr.sync_thread()
@@ -160,8 +157,13 @@ def _time_frames(sim, frames) -> list[float]:
 
 
 def _regime(sim, frames, bw_gbps: float, threads: int) -> dict:
-    """Timing of one window of frames: ms per frame, released fraction, bytes, bandwidth fraction."""
-    times = _time_frames(sim, frames)
+    """Timing of one window of frames (the first is seeked to, not timed): ms per frame, released
+    fraction, bytes, bandwidth fraction."""
+    import drjit as dr
+
+    sim.state_at(frames[0])
+    dr.sync_thread()
+    times = _time_frames(sim, frames[1:])
     rel = np.asarray(sim.cons.release_time)
     released = float(np.mean([(rel < sim.time_of(f)).mean() for f in frames[1:]])) if sim.n else 0.0
     ms = float(np.mean(times)) * 1e3
@@ -194,12 +196,7 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
     dr.sync_thread()
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()                       # clear
-    times = []
-    for f in range(f0 + 2, f0 + 2 + frames):
-        t = time.perf_counter()
-        sim.state_at(f)
-        dr.sync_thread()
-        times.append(time.perf_counter() - t)
+    times = _time_frames(sim, range(f0 + 2, f0 + 2 + frames))
     rss_sim_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     hist = dr.kernel_history()
     dr.set_flag(dr.JitFlag.KernelHistory, False)
