@@ -38,6 +38,9 @@ only its tree constants; a released leaf reads its in-air constants and stage pa
 constants are interleaved per group and packet-gathered inside the branch that reads them (arrays
 used directly are loaded for every leaf), and every buffer a kernel gathers from is made by a
 kernel (:func:`upload`): arrays made from numpy memory get per-lane gathers instead of packet loads.
+Every simulation kernel is compiled at 16 lanes (:data:`SIM_WIDTH`, :class:`.backend.llvm_packet_width`):
+Dr.Jit writes kernel outputs with non-temporal stores, and at 8 lanes (half a cache line) the frame
+kernel's 17 output streams overflow the write-combining buffers.
 """
 
 from __future__ import annotations
