@@ -92,17 +92,30 @@ class LeafSim:
             from ..errors import DatasetError
 
             raise DatasetError(f"motion dataset: samples must have shape (6, V, S, 4) (got {samples.shape})")
-        self.geo, self.traj, self.cons, q0 = build_streams(shot, self.dataset, ids)
+        self.geo, traj, self.cons, q0 = build_streams(shot, self.dataset, ids)
         gust = rng.leaf_uniforms(int(shot.seed), m.UInt32(0), "sim.gust.phase", 3)
         phases = tuple(2.0 * math.pi * float(g[0]) for g in gust)
         self.params = SimParams.from_shot(shot, self.dataset, phases)
         self.table = motion_table(samples, self.params.rate_hz)
-        self.packed = kernels.build_packed(self.cons, self.traj, self.geo, q0, self.table, self.params, self.n)
+        self.packed = kernels.build_packed(self.cons, traj, self.geo, q0, self.table, self.params, self.n)
+        # The frame kernels read only the packed streams: the 35 trajectory arrays (140 MB at 1M
+        # leaves) are dropped and rebuilt, bit for bit, if a test or the benchmark asks (traj).
+        del traj
+        self._traj = None
         self._q0 = q0
         self._initial = kernels.initial(self.packed, self.params, self.n)[0]   # drift state at t = 0
         self._cache_k, self._cache = 0, (self._initial, None)
         self._quad_static = None
         self.fps: Fraction = shot.frames.rate
+
+    @property
+    def traj(self) -> TrajectoryStreams:
+        """The leaves' trajectory streams (features D and what the kernels derive from them),
+        rebuilt on first use: they are a pure function of (shot seed, leaf id)."""
+        if self._traj is None:
+            m = self._m
+            self._traj = build_streams(self.shot, self.dataset, m.UInt32(self._ids_np))[1]
+        return self._traj
 
     # ------------------------------------------------------------------ time
     def time_of(self, frame: int, offset: float = 0.0) -> float:
