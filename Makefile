@@ -8,7 +8,7 @@ SHOT ?= scenes/default.yaml
 RENDER_DIR ?= renders/garden
 RENDER_ARGS ?=
 
-.PHONY: setup render test test-fast docs bench clean
+.PHONY: setup render test test-fast docs bench device-bundle clean
 
 setup: $(STAMP)
 	@bash tools/ensure_llvm.sh
@@ -32,6 +32,9 @@ docs: setup
 
 bench: setup
 	$(VENV)/bin/leafpipe bench sim --leaves 1000000 --frames 48 --json
+
+device-bundle: setup
+	$(PY) tools/device_bundle.py --out .devcarry
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info

@@ -43,11 +43,13 @@ def backend_name(request):
     """Parametrize a test over backends: LLVM always, CUDA only where a GPU is present."""
     if request.param == "cuda" and not _cuda_available():
         pytest.skip("CUDA backend not available on this machine")
-    from leafpipe.backend import init_backend
+    from leafpipe import backend
 
-    init_backend(request.param)
+    before = backend._current
+    backend.init_backend(request.param)
     yield request.param
-    init_backend("llvm")
+    if before is not None:               # restore; a GPU machine without libLLVM never had LLVM
+        backend.init_backend(before.name)
 
 
 @pytest.fixture
