@@ -88,18 +88,11 @@ def default_shot() -> str:
 
 def cmd_bench_sim(args) -> int:
     args.shot = args.shot or default_shot()
-    overrides = list(args.overrides)
-    if args.leaves is not None:
-        if args.leaves <= 0:
-            raise InputError(f"--leaves: must be > 0 (got {args.leaves})")
-        overrides.append(f"leaves.count={args.leaves}")
     if args.frames <= 0:
         raise InputError(f"--frames: must be > 0 (got {args.frames})")
-    from leafpipe.backend import init_backend
-    from leafpipe.config import load_shot
-
-    loaded = load_shot(args.shot, overrides, "simulate")
-    init_backend(args.backend or loaded.shot.backend)
+    # the same phases as every command: load (with --leaves, -D), then the backend
+    loaded = load(args, "simulate")
+    init(args, loaded)
     from leafpipe.sim.bench import run_bench
 
     res = run_bench(loaded, args.leaves, args.frames, numpy_leaves=args.numpy_leaves, warm_s=args.start_s)
