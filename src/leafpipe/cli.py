@@ -144,11 +144,11 @@ def cmd_features(args) -> int:
     init(args, loaded)
     import numpy as np
 
-    from .dataset import load_dataset
+    from .dataset import load_shot_dataset
     from .features import compute_features
 
     shot = loaded.shot
-    ds = load_dataset(loaded.resolve(shot.simulation.dataset) if shot.simulation.dataset else None)
+    ds = load_shot_dataset(shot, loaded.base_dir)
     feats = compute_features(shot.seed, np.arange(shot.leaves.count, dtype=np.uint32), shot.features,
                              n_variants=int(ds.samples.shape[1]))
     feats.to_npz(args.output)

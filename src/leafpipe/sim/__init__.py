@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import math
 from fractions import Fraction
-from pathlib import Path
 
 import numpy as np
 
 from .. import backend, rng
+from ..dataset import load_shot_dataset
 from ..frames import frame_time
 from . import kernels, quads
 from .kernels import SimParams
@@ -39,16 +39,6 @@ def grid_index(t: float, dt: float) -> tuple[int, float]:
     if h < GRID_EPS * dt:
         h = 0.0
     return max(k, 0), h
-
-
-def load_shot_dataset(shot, base_dir=None):
-    """The motion dataset a shot names (simulation.dataset, relative to base_dir) or the shipped one."""
-    from ..dataset import load_dataset
-
-    path = shot.simulation.dataset
-    if path is not None and base_dir is not None and not Path(path).is_absolute():
-        path = Path(base_dir) / path
-    return load_dataset(path)
 
 
 class LeafSim:
