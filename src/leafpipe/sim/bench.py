@@ -59,8 +59,8 @@ def measure_bandwidth_gbps(m, n: int = 32 << 20) -> float:
     return 2 * 4 * n / best / 1e9
 
 
-FLOOR_BYTES = 4 * (3 + 4 + 3) + 4 * (3 + 4 + 3)    # read position, orientation, u, record, W_I; write
-#                                                  position, orientation, velocity
+FLOOR_BYTES = 4 * (3 + 4 + 1 + 1 + 1) + 4 * (3 + 4 + 3)   # read position, orientation, record
+#                                          position, record, W_I; write position, orientation, velocity
 
 
 def floor_kernels(sim, frame: int, bw_gbps: float, reps: int = 8) -> dict:
@@ -70,7 +70,8 @@ def floor_kernels(sim, frame: int, bw_gbps: float, reps: int = 8) -> dict:
     velocity (:data:`FLOOR_BYTES`); ``stream`` does only that (plus a few arithmetic operations),
     ``+table`` adds the Eq. (5) sample (an 8-float packet gather of the motion table and the
     interpolation), ``+wind`` the Eq. (6)-(7) wind, ``+rotation`` the orientation update (a
-    quaternion rotation about the flutter axis), ``all`` all three. None has stages, ground
+    quaternion rotation by the record's angular rate, about the leaf's local z axis), ``all`` all
+    three. None has stages, ground
     contact, settling or sub-frame times. ms per frame and bandwidth fraction each."""
     import drjit as dr
 
