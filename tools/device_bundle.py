@@ -75,20 +75,35 @@ def trim_mitsuba(src: Path, dst: Path) -> None:
                 zout.writestr(info, zin.read(info.filename))
 
 
+def write_wheel(src: Path, dst: Path) -> None:
+    """``dst`` from ``src`` (trimmed if it is Mitsuba's), under a temporary name renamed when
+    complete: an interrupted run leaves no partial wheel for the device to unpack."""
+    tmp = dst.with_name(dst.name + ".part")
+    try:
+        if src.name.startswith("mitsuba-"):
+            trim_mitsuba(src, tmp)
+        else:
+            tmp.write_bytes(src.read_bytes())
+        tmp.replace(dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=".devcarry", help="output folder (git-ignored)")
     args = ap.parse_args(argv)
     out = Path(args.out)
-    wheels = download(out)
+    try:
+        wheels = download(out)
+    except (subprocess.CalledProcessError, md.PackageNotFoundError) as e:
+        print(f"device_bundle: could not download the wheels ({e}); run it from the project's "
+              f".venv (make device-bundle) on a machine that reaches PyPI", file=sys.stderr)
+        return 1
     for old in out.glob("*.whl"):
         old.unlink()
     for w in wheels:
-        dst = out / w.name
-        if w.name.startswith("mitsuba-"):
-            trim_mitsuba(w, dst)
-        else:
-            dst.write_bytes(w.read_bytes())
+        write_wheel(w, out / w.name)
     total = sum(p.stat().st_size for p in out.glob("*.whl"))
     for p in sorted(out.glob("*.whl")):
         print(f"{p.stat().st_size / 2**20:7.2f} MiB  {p.name}")
@@ -100,4 +115,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        print("device_bundle: interrupted (no partial wheel left)", file=sys.stderr)
+        sys.exit(130)
