@@ -83,7 +83,11 @@ def name_hashes(names: Iterable[str]) -> tuple[np.ndarray, np.ndarray]:
 
 def id_hex(float_id) -> str:
     """The manifest form of a float ID: its float32 bits as 8 lowercase hex digits."""
-    bits = np.asarray(float_id, dtype=np.float32).reshape(()).view(np.uint32)
+    return _hex8(np.asarray(float_id, dtype=np.float32).reshape(()).view(np.uint32))
+
+
+def _hex8(bits) -> str:
+    """A float ID's uint32 bits as the manifest's 8 lowercase hex digits."""
     return f"{int(bits):08x}"
 
 
@@ -103,7 +107,7 @@ def manifest(names: Iterable[str], float_ids=None) -> str:
     bits = np.asarray(float_ids, dtype=np.float32).reshape(-1).view(np.uint32)
     if bits.size != len(names):
         raise ValueError(f"manifest: {len(names)} names but {bits.size} float IDs")
-    return json.dumps({n: f"{int(b):08x}" for n, b in zip(names, bits)}, sort_keys=True,
+    return json.dumps({n: _hex8(b) for n, b in zip(names, bits)}, sort_keys=True,
                       separators=(",", ":"))
 
 
