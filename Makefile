@@ -37,4 +37,4 @@ device-bundle: setup
 	$(PY) tools/device_bundle.py --out .devcarry
 
 clean:
-	rm -rf $(VENV) build *.egg-info src/*.egg-info
+	rm -rf $(VENV) build *.egg-info

@@ -15,7 +15,7 @@ set -uo pipefail
 OUT=${OUT:-out/cuda_check}
 mkdir -p "$OUT" /tmp/site
 cd "$(dirname "$0")/.."
-export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site:$PWD/src${PYTHONPATH:+:$PYTHONPATH}
+export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
 PY=${PY:-python3}
 status=0
 step() { echo "== $*"; }

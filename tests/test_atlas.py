@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from leafpipe.render import atlas
+from leafpipe.scene import atlas
 
 SIZE = 128
 

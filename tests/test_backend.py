@@ -61,7 +61,7 @@ def test_unknown_backend(capsys, tmp_path):
 
 
 def test_no_backend_at_import():
-    code = ("import leafpipe, leafpipe.config, leafpipe.features, leafpipe.rng, leafpipe.frames, sys;"
+    code = ("import leafpipe, leafpipe.config, leafpipe.motion.features, leafpipe.rng, leafpipe.frames, sys;"
             "import leafpipe.backend as b; assert b._current is None;"
             "assert 'mitsuba' not in sys.modules, 'mitsuba imported at import time'")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

@@ -20,7 +20,7 @@ def shot(shot_file):
 
 
 def test_chunks_stitch_equal_simulation_and_single_run(shot, tmp_path, capsys, llvm):
-    from leafpipe.usdcache import read_sample, validate
+    from leafpipe.usd.layers import read_sample, validate
 
     chunked, whole, sim_npz = tmp_path / "chunked", tmp_path / "whole", tmp_path / "sim.npz"
     for spec in ("1:3", "4:4", "5:9"):
@@ -77,7 +77,8 @@ def test_cache_set_and_camera_agree_with_the_render(tmp_path, capsys, llvm):
     from pxr import Usd, UsdGeom
 
     from leafpipe.config import load_shot
-    from leafpipe.render.scene import camera_state, trunks
+    from leafpipe.scene.camera import camera_state
+    from leafpipe.scene.setpieces import trunks
 
     shot_path = tmp_path / "s.yaml"
     shot_path.write_text(SHOT + "camera: {position: [1.0, 2.0, 6.0], target: [0.0, 1.5, 0.0]}\n")
@@ -99,8 +100,8 @@ def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, llvm):
     from leafpipe.config import load_shot
     from leafpipe.render import cryptomatte as cm
     from leafpipe.render.exr import read_exr
-    from leafpipe.render.scene import camera_state
-    from leafpipe.usdcache import read_positions
+    from leafpipe.scene.camera import camera_state
+    from leafpipe.usd.layers import read_positions
 
     text = SHOT.replace("count: 40", "count: 12\n  species: [{name: maple, size_m: [0.5, 0.5]}]") + \
         "camera: {position: [0.0, 3.0, 6.0], target: [0.0, 3.0, 0.0]}\n"
@@ -131,7 +132,7 @@ def test_stitched_root_equals_usdutils_stitchclips(shot, tmp_path, capsys, llvm)
     """Our root's value clips give exactly what UsdUtils.StitchClips makes of the same chunk layers."""
     from pxr import Sdf, Usd, UsdGeom, UsdUtils
 
-    from leafpipe.usdcache import read_positions
+    from leafpipe.usd.layers import read_positions
 
     out = tmp_path / "c"
     for spec in ("1:4", "5:9"):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from leafpipe.config import Camera, CameraKey
-from leafpipe.render.scene import CameraState, camera_pose, fov_x_deg
+from leafpipe.config.schema import Camera, CameraKey
+from leafpipe.scene.camera import CameraState, camera_pose, fov_x_deg
 
 
 def test_camera_to_world_usd_convention():

@@ -8,7 +8,7 @@ from leafpipe.cli import main
 
 def test_features_command(shot_file, tmp_path, capsys, llvm):
     from leafpipe.config import load_shot
-    from leafpipe.features import compute_features
+    from leafpipe.motion.features import compute_features
 
     path = shot_file(MINIMAL_SHOT)
     out = tmp_path / "f.npz"

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from leafpipe import colour_utils as cu
+from leafpipe import colour as cu
 
 # sRGB decoding (IEC 61966-2-1): ((c + 0.055) / 1.055) ** 2.4 above 0.04045, c / 12.92 below.
 def _srgb_decode(c):

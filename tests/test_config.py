@@ -98,25 +98,28 @@ def test_memory_estimate_refuses_impossible_count(shot_file, capsys):
 def test_memory_check_is_per_workload(shot_file, capsys, monkeypatch):
     """The memory check is for what the command does: a leaf count too large to render here is
     still accepted by the commands that only simulate (simulate, cache, bench sim) or only draw
-    features; each refusal names the workload and the largest count that fits."""
-    from leafpipe import config
+    features; each refusal names the workload and the largest count that fits. The bytes per leaf
+    are the README's figures (render 2400 + 600 MiB, simulate/cache 1400 + 200 MiB, features
+    200 + 200 MiB), pinned here rather than read from the code."""
+    from leafpipe.config import resources
 
-    gib = 2**30
-    monkeypatch.setattr(config, "machine_memory_bytes", lambda: 4 * gib)
+    gib, mib = 2**30, 2**20
+    monkeypatch.setattr(resources, "machine_memory_bytes", lambda: 4 * gib)
     count = 2_000_000                       # render: 2M x 2400 B + 600 MiB > 3.2 GiB >= simulate's need
     path = shot_file(MINIMAL_SHOT.replace("count: 50", f"count: {count}"))
     rc, _, err = run_cli(["validate", str(path)], capsys)
-    per, base = config.WORKLOADS["render"]
-    assert rc == 2 and "to render" in err
-    assert f"(got {count}, expected at most {int((0.8 * 4 * gib - base) / per)})" in err
+    assert rc == 2 and "to render (2400 bytes/leaf + 600 MiB)" in err
+    assert f"(got {count}, expected at most {int((0.8 * 4 * gib - 600 * mib) / 2400)})" in err
     for w in ("simulate", "features"):
-        config.load_shot(path, workload=w)                       # accepted
+        load_shot(path, workload=w)                              # accepted
     # The CLI's simulate passes its own workload: it gets past the memory check to the frame check.
     rc, _, err = run_cli(["simulate", str(path), "--frames", "99999", "-o", str(path.parent / "o.npz")], capsys)
     assert rc == 2 and "needs about" not in err and "99999" in err
-    over = int((0.8 * 4 * gib - config.WORKLOADS["simulate"][1]) / config.WORKLOADS["simulate"][0]) + 1
-    with pytest.raises(config.ConfigError, match="to simulate"):
-        config.load_shot(path, [f"leaves.count={over}"], workload="simulate")
+    for workload, per, base in (("simulate", 1400, 200 * mib), ("features", 200, 200 * mib)):
+        fits = int((0.8 * 4 * gib - base) / per)
+        load_shot(path, [f"leaves.count={fits}"], workload=workload)      # the largest count that fits
+        with pytest.raises(ConfigError, match=f"to {workload} \\({per} bytes/leaf"):
+            load_shot(path, [f"leaves.count={fits + 1}"], workload=workload)
 
 
 def test_config_hash_tracks_content(shot_file):
@@ -134,7 +137,7 @@ def test_example_scenes_validate(scene, capsys):
 
 
 def test_docs_reference_is_current():
-    from leafpipe.docs import generate
+    from leafpipe.config.reference import generate
 
     committed = (ROOT / "docs" / "config-reference.md").read_text()
     assert committed == generate(), "docs/config-reference.md drifted: run `make docs`"

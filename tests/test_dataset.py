@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from leafpipe import dataset as D
+from leafpipe.motion import dataset as D
 from leafpipe.errors import DatasetError
 
 IDX = {name: i for i, name in enumerate(D.PRIMITIVES)}
@@ -292,7 +292,7 @@ def test_cli_build_reproduces_shipped_file(tmp_path):
     import subprocess
     import sys
 
-    from leafpipe.dataset import DEFAULT_PATH
+    from leafpipe.motion.dataset import DEFAULT_PATH
 
     out = subprocess.run([sys.executable, "-m", "leafpipe", "dataset", "build", "--out", str(tmp_path / "dataset")],
                          capture_output=True, text=True, timeout=300)

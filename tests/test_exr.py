@@ -7,7 +7,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from leafpipe import colour_utils
+from leafpipe import colour as colour_utils
 from leafpipe.errors import LeafpipeError
 from leafpipe.render import cryptomatte as cm
 from leafpipe.render import exr

@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from leafpipe import farm
+from leafpipe.cli import farm as farm_cli
+from leafpipe.farm import openjd, tasks
 from leafpipe.cli import main
 from leafpipe.errors import InputError
 from leafpipe.frames import parse_frame_spec
@@ -97,7 +98,7 @@ def test_template_steps_dependencies_and_chunking(tmp_path):
     assert list(steps) == ["Cache", "Stitch", "Render", "Preview"]
     deps = {n: [d["dependsOn"] for d in s.get("dependencies", [])] for n, s in steps.items()}
     assert deps == {"Cache": [], "Stitch": ["Cache"], "Render": [], "Preview": ["Render"]}
-    assert farm.step_order(t) == ["Cache", "Stitch", "Render", "Preview"]
+    assert openjd.step_order(t) == ["Cache", "Stitch", "Render", "Preview"]
     for name in ("Cache", "Render"):
         (p,) = steps[name]["parameterSpace"]["taskParameterDefinitions"]
         assert p["type"] == "CHUNK[INT]" and p["range"] == "{{Param.Frames}}"
@@ -109,11 +110,11 @@ def test_template_steps_dependencies_and_chunking(tmp_path):
         action = s["script"]["actions"]["onRun"]
         assert action["command"] == "{{Param.LeafpipeExe}}" and isinstance(action["args"], list)
         assert "embeddedFiles" not in s["script"]
-    values = farm.read_values(bundle)
+    values = openjd.read_values(bundle)
     assert values["Frames"] == "1001-1006,1010" and values["ChunkSize"] == 3
     assert values["ShotFile"] == str(shot.absolute())
     assert Path(values["LeafpipeExe"]).is_file()
-    assert farm.parse_overrides(values["Overrides"]) == [
+    assert farm_cli.parse_overrides(values["Overrides"]) == [
         "--res=32x18", "--spp=2", "--leaves=60", "-Drender.aov_spp=1"]
     # PATH parameters carry no (absolute) defaults; their values are in parameter_values.yaml
     for p in t["parameterDefinitions"]:
@@ -126,11 +127,11 @@ def test_template_steps_dependencies_and_chunking(tmp_path):
                                        ("1001:1004,1007,1009:1012", 3), ("1001:1011x2", 4)])
 def test_plan_covers_frames_once(spec, size):
     frames = parse_frame_spec(spec)
-    plan = farm.plan(frames, size)
+    plan = openjd.plan(frames, size)
     flat = [f for c in plan for f in c]
     assert flat == frames                                          # every frame exactly once, in order
     assert all(len(c) <= size and c == list(range(c[0], c[-1] + 1)) for c in plan)   # contiguous
-    assert farm.parse_openjd_range(farm.to_openjd_range(frames)) == frames
+    assert openjd.parse_openjd_range(openjd.to_openjd_range(frames)) == frames
 
 
 def test_plan_cli(capsys, shot_file):
@@ -142,42 +143,42 @@ def test_plan_cli(capsys, shot_file):
 
 
 def test_openjd_ranges():
-    assert farm.parse_openjd_range("1001-1003") == [1001, 1002, 1003]
-    assert farm.parse_openjd_range("1005-1005") == [1005]
-    assert farm.parse_openjd_range("-3--1,4,7-11:2") == [-3, -2, -1, 4, 7, 9, 11]
-    assert farm.to_openjd_range([-3, -2, -1, 4, 5]) == "-3--1,4-5"
+    assert openjd.parse_openjd_range("1001-1003") == [1001, 1002, 1003]
+    assert openjd.parse_openjd_range("1005-1005") == [1005]
+    assert openjd.parse_openjd_range("-3--1,4,7-11:2") == [-3, -2, -1, 4, 7, 9, 11]
+    assert openjd.to_openjd_range([-3, -2, -1, 4, 5]) == "-3--1,4-5"
     for bad in ("", "a", "5-1", "1-5:0", "1:5"):
         with pytest.raises(InputError, match="--chunk"):
-            farm.parse_openjd_range(bad)
+            openjd.parse_openjd_range(bad)
 
 
 # ----------------------------------------------------------------------------- overrides and injection
 def test_overrides_parse_and_reject():
     evil = "outputs.exr.path=a b; touch /tmp/x `id` $(id)"
     words = shlex.join(["--res", "32x18", "--spp=2", "-D", evil, "--backend", "llvm", "--force"])
-    assert farm.parse_overrides(words) == ["--res=32x18", "--spp=2", f"-D{evil}", "--backend=llvm", "--force"]
-    assert farm.parse_overrides("") == []
+    assert farm_cli.parse_overrides(words) == ["--res=32x18", "--spp=2", f"-D{evil}", "--backend=llvm", "--force"]
+    assert farm_cli.parse_overrides("") == []
     for bad in ("--out /", "--frames 1:2", "extra", "--spp two", "-D 'unterminated", "--backend metal"):
         with pytest.raises(InputError, match="Overrides"):
-            farm.parse_overrides(bad)
+            farm_cli.parse_overrides(bad)
 
 
 def test_task_argv_one_value_per_element(tmp_path):
     evil = "outputs.exr.path=r/x; touch /tmp/pwned/####.exr"
-    argv = farm.task_argv("render", shot="a b; c/shot.yaml", out="renders", chunk="1001-1002",
+    argv = farm_cli.task_argv("render", shot="a b; c/shot.yaml", out="renders", chunk="1001-1002",
                           overrides=shlex.join(["--res", "32x18", "-D", evil]))
     assert argv == ["render", os.path.abspath("a b; c/shot.yaml"), "--frames=1001:1002",
                     f"--out={os.path.abspath('renders')}", "--log-json", "--res=32x18", f"-D{evil}"]
     # cache has no --res/--spp: the same shot through -D (after the user's -D, as in the render)
-    argv = farm.task_argv("cache", shot="s.yaml", out="c", chunk="1005-1005",
+    argv = farm_cli.task_argv("cache", shot="s.yaml", out="c", chunk="1005-1005",
                           overrides=shlex.join(["--res", "32x18", "--spp", "2", "-D", evil, "--leaves", "7"]))
     assert argv == ["cache", os.path.abspath("s.yaml"), "--frames=1005", f"--out={os.path.abspath('c')}",
                     "--leaves=7", f"-D{evil}", "-Drender.resolution=[32, 18]", "-Drender.spp=2"]
-    assert farm.task_argv("stitch", cache_dir="c") == ["cache", "--stitch", os.path.abspath("c")]
-    assert farm.task_argv("preview", render_dir="r", out="p") == ["preview", os.path.abspath("r"),
+    assert farm_cli.task_argv("stitch", cache_dir="c") == ["cache", "--stitch", os.path.abspath("c")]
+    assert farm_cli.task_argv("preview", render_dir="r", out="p") == ["preview", os.path.abspath("r"),
                                                                   "-o", os.path.abspath("p")]
     with pytest.raises(InputError, match="--chunk is required"):
-        farm.task_argv("render", shot="s.yaml", out="r")
+        farm_cli.task_argv("render", shot="s.yaml", out="r")
 
 
 def test_schema_rejects_shell_in_shot_name(tmp_path, capsys):
@@ -217,11 +218,11 @@ def test_run_local_order_chunks_and_quoting(tmp_path):
     assert stages == ["cache"] * 4 + ["stitch"] + ["render"] * 4 + ["preview"]
     want = [[1001, 1002], [1003, 1004], [1005], [1010]]
     for stage in ("cache", "render"):
-        got = [farm.parse_openjd_range(_opt(a, "chunk")) for a in runs if a[2] == stage]
-        assert got == want == farm.plan(parse_frame_spec("1001:1005,1010"), 2)
+        got = [openjd.parse_openjd_range(_opt(a, "chunk")) for a in runs if a[2] == stage]
+        assert got == want == openjd.plan(parse_frame_spec("1001:1005,1010"), 2)
         for a in (a for a in runs if a[2] == stage):
             assert _opt(a, "shot") == str(shot.absolute())          # spaces and ';' in one element
-            argv = farm.task_argv(stage, shot=_opt(a, "shot"), out=_opt(a, "out"), chunk=_opt(a, "chunk"),
+            argv = farm_cli.task_argv(stage, shot=_opt(a, "shot"), out=_opt(a, "out"), chunk=_opt(a, "chunk"),
                                   overrides=_opt(a, "overrides"))
             d = "-D" + EVIL_D.format(marker=marker)
             assert argv[-3:] == ({"render": ["--res=32x18", "--spp=1", d],
@@ -241,11 +242,11 @@ def test_run_logged_tees_and_keeps_status(tmp_path):
     log = tmp_path / "logs" / "Render.1001-1002.log"
     code = "import json, sys; print(json.dumps(sys.argv[1:])); sys.exit(2)"
     evil = f"x; touch {marker}"
-    assert farm.run_logged([sys.executable, "-c", code, evil], log) == 2
+    assert tasks.run_logged([sys.executable, "-c", code, evil], log) == 2
     lines = log.read_text().splitlines()
     assert json.loads(lines[1]) == [evil] and not marker.exists()
     assert json.loads(lines[-1])["status"] == 2
-    assert farm.run_logged([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"],
+    assert tasks.run_logged([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"],
                            log) == 1
 
 
@@ -255,20 +256,9 @@ def test_bad_bundle_is_input_error(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- end to end
-def _has_commands(*names: str) -> bool:
-    from leafpipe.cli import _load_plugins, build_parser
-
-    _load_plugins()
-    parser = build_parser()
-    sub = next(a for a in parser._actions if a.dest == "command")
-    return all(n in sub.choices for n in names)
-
-
 @pytest.mark.slow
 def test_bundle_end_to_end(tmp_path):
     """The whole tiny bundle with farm_scripts/run_local.sh and the real stages (< 3 min)."""
-    if not _has_commands("render", "cache", "preview"):
-        pytest.skip("leafpipe render/cache/preview are not registered yet")
     import OpenEXR
     from pxr import Usd
 
@@ -278,7 +268,7 @@ def test_bundle_end_to_end(tmp_path):
                         shot_text=TINY_SHOT.replace("end: 1012", "end: 1003"))
     r = subprocess.run([str(RUN_LOCAL), str(bundle)], env=_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-3000:]
-    values = farm.read_values(bundle)
+    values = openjd.read_values(bundle)
     out, render_dir, cache_dir = (Path(values[k]) for k in ("OutputDir", "RenderDir", "CacheDir"))
     # EXRs: one per frame, readable, 32x18
     exrs = sorted(render_dir.rglob("*.exr"))

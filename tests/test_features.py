@@ -1,4 +1,4 @@
-"""Tests of leafpipe.features: invariants, statistics against Table 1, the numpy reference, goldens.
+"""Tests of leafpipe.motion.features: invariants, statistics against Table 1, the numpy reference, goldens.
 
 Statistical tests use a family-wise significance level ALPHA = 1e-3, Bonferroni-split across the
 hypotheses of each test; they pass when every p-value exceeds its share. Seeds are fixed, so each
@@ -28,7 +28,7 @@ def _llvm():
 
 @pytest.fixture(scope="module")
 def F():
-    from leafpipe import features
+    from leafpipe.motion import features
     return features
 
 

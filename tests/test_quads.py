@@ -13,7 +13,7 @@ from test_sim import make_shot
 
 @pytest.fixture(scope="module")
 def dataset():
-    from leafpipe.dataset import load_dataset
+    from leafpipe.motion.dataset import load_dataset
 
     return load_dataset()
 

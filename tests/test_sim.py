@@ -39,7 +39,7 @@ def make_shot(**over):
 
 @pytest.fixture(scope="module")
 def dataset():
-    from leafpipe.dataset import load_dataset
+    from leafpipe.motion.dataset import load_dataset
 
     return load_dataset()
 
@@ -99,7 +99,7 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
             # value from the expected stage's record at its local position
             ph = ri["phases"][:, expect]
             start = 0.0 if expect == 0 else ends[:, expect - 1]
-            from leafpipe.dataset import sample
+            from leafpipe.motion.dataset import sample
 
             want = sample(dataset, lab, var, (e + eps - start) / dataset.record_duration_s + ph)
             got = np.stack([np.asarray(rec[j]) for j in range(4)], 1)

@@ -19,7 +19,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 from scipy.spatial.transform import Rotation
 
 from leafpipe.errors import InputError
-from leafpipe.usdcache import (CacheMeta, CameraSample, InstancerSample, InstancerStatic,
+from leafpipe.usd.layers import (CacheMeta, CameraSample, InstancerSample, InstancerStatic,
                                clip_path, read_positions, read_sample, stitch, validate,
                                write_clip_layer)
 

@@ -1,0 +1,5 @@
+import sys
+
+from leafpipe.cli import main
+
+sys.exit(main())

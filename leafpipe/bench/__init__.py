@@ -1,0 +1,1 @@
+"""Benchmarks (never part of the tests): the simulation (:mod:`.sim`) and one frame (:mod:`.frame`)."""

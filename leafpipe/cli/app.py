@@ -1,0 +1,80 @@
+"""The ``leafpipe`` command line: the parser, built explicitly from each command group's module, and
+:func:`main`, which maps errors to exit status.
+
+Each subcommand's ``cmd_*`` reads as numbered phases: parse, load and validate the shot, choose the
+backend, run the stage, write outputs atomically. Bad input prints one located line and exits 2;
+a run-time failure exits 1 with the reason on the last line. Nothing outside :mod:`leafpipe.cli`
+imports it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from leafpipe import __version__
+from leafpipe.cli import cache, core, farm, render, sim
+from leafpipe.errors import InputError, LeafpipeError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="leafpipe", allow_abbrev=False,
+        description="Falling leaves for film: simulate (Li et al. 2015 on Dr.Jit), path trace (Mitsuba 3) "
+                    "to multi-layer EXRs, cache to USD, and split shots into render-farm jobs.",
+        epilog="Every command takes --help. Bad input: one located line, exit status 2.")
+    parser.add_argument("--version", action="version", version=f"leafpipe {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    core.add_commands(sub)
+    sim.add_commands(sub)
+    bench = sub.add_parser("bench", help="benchmarks (never part of the tests)", allow_abbrev=False)
+    bench_sub = bench.add_subparsers(dest="bench_command", metavar="ACTION", required=True)
+    sim.add_bench(bench_sub)
+    render.add_bench(bench_sub)
+    render.add_commands(sub)
+    cache.add_commands(sub)
+    farm.add_commands(sub)
+    return parser
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a farm cancelling the task): unwinds like Ctrl-C, so temporary outputs are removed."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def main(argv: list[str] | None = None) -> int:
+    # 1. parse arguments (unknown or mistyped flags are errors, never swallowed)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    args.argv = argv                       # the command line stamped into outputs (options.command_line)
+    # 2. run the command; map errors to exit status (SIGTERM unwinds like Ctrl-C: writers clean up)
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return int(args.func(args) or 0)
+    except InputError as e:
+        print(f"leafpipe: {e}", file=sys.stderr)
+        return 2
+    except LeafpipeError as e:
+        print(f"leafpipe: error: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:  # file system at run time (unwritable or non-directory output...): one line
+        where = f": {e.filename}" if e.filename else ""
+        print(f"leafpipe: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
+    except Terminated:
+        print("leafpipe: terminated (SIGTERM); no partial output left", file=sys.stderr)
+        return 143
+    except KeyboardInterrupt:
+        print("leafpipe: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

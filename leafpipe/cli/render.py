@@ -1,0 +1,77 @@
+"""``leafpipe render``, ``leafpipe preview`` and ``leafpipe bench frame``.
+
+Each ``cmd_*`` reads as phases: parse, load and validate the shot (overrides applied), choose the
+backend, run, write outputs atomically. Bad input (shot values, missing assets, frame specs) exits 2
+with a located one-line message before any output is written.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from leafpipe.cli.options import command_line, emit, frames_of, init, load, render_options, shot_options
+
+
+def cmd_render(args) -> int:
+    from leafpipe.render.frame import output_path, render_frames
+
+    # 1. load and validate the shot (+ -D, --res, --spp, --leaves); frames
+    loaded = load(args)
+    frames = frames_of(args, loaded.shot)
+    # 2. backend, once
+    init(args, loaded)
+    # 3. render; each frame is written atomically
+    template = output_path(loaded, args.out)
+    reports = render_frames(loaded, frames, template, log_json=sys.stdout if args.log_json else None,
+                            force=args.force, command_line=command_line(args))
+    kept = len(frames) - len(reports)
+    if args.log_json and kept:
+        print(json.dumps({"stage": "render", "skipped_complete_frames": kept}))
+    if not args.log_json:
+        print(f"wrote {len(reports)} frame(s) to {template}" + (f"; kept {kept} complete frame(s)" if kept else ""),
+              file=sys.stderr)
+    return 0
+
+
+def cmd_preview(args) -> int:
+    from leafpipe.render.preview import preview
+
+    written = preview(args.src, args.output, exposure=args.exposure)
+    print(f"wrote {len(written) - 1} preview(s) and {written[-1]}")
+    return 0
+
+
+def cmd_bench_frame(args) -> int:
+    loaded = load(args)
+    init(args, loaded)
+    from leafpipe.bench.frame import bench_frame
+
+    emit(bench_frame(loaded, args.frame), args.json)
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("render", help="path trace frames to multi-layer EXRs", allow_abbrev=False)
+    shot_options(p, frames=True)
+    render_options(p)
+    p.add_argument("--out", metavar="DIR", help="output directory (default: outputs.exr.path)")
+    p.add_argument("--force", action="store_true", help="re-render frames whose EXR is already complete (default: skip them)")
+    p.add_argument("--log-json", action="store_true",
+                   help="per-frame stage timings as JSON lines on stdout (default: <dir>/<shot>.render.jsonl)")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("preview", help="sRGB PNGs and a contact sheet of an EXR sequence", allow_abbrev=False)
+    p.add_argument("src", help="EXR directory, or the first file of a sequence")
+    p.add_argument("-o", "--output", required=True, metavar="OUT_DIR", help="directory for the PNGs")
+    p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="exposure in stops")
+    p.set_defaults(func=cmd_preview)
+
+
+def add_bench(bench_sub) -> None:
+    q = bench_sub.add_parser("frame", help="stage breakdown of one rendered frame", allow_abbrev=False)
+    shot_options(q)
+    render_options(q)
+    q.add_argument("--frame", type=int, help="frame to render (default: the shot's first)")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=cmd_bench_frame)

@@ -1,0 +1,105 @@
+"""``leafpipe simulate`` and ``leafpipe bench sim``."""
+
+from __future__ import annotations
+
+
+import numpy as np
+
+from leafpipe.cli.options import backend_option, define_option, emit, frames_of, init, load, shot_options
+from leafpipe.errors import InputError
+
+def cmd_simulate(args) -> int:
+    # 1. load and validate the shot, choose the backend
+    loaded = load(args, "simulate")
+    init(args, loaded)
+    shot = loaded.shot
+    frames = frames_of(args, shot)
+    out = str(args.output)
+    if not out.endswith(".npz"):
+        raise InputError(f"-o/--output: expected a .npz file (got {out!r})")
+    # 2. simulate, frame by frame (the simulation keeps only the last grid state)
+    from leafpipe.atomic import atomic_output
+    from leafpipe.sim import LeafSim
+
+    sim = LeafSim(shot, base_dir=loaded.base_dir)
+    n, f = sim.n, len(frames)
+    # 3. stream frame by frame into memory-mapped .npy members (memory holds one frame, not F),
+    #    then pack them into the .npz, written atomically
+    import tempfile
+    import zipfile
+    from pathlib import Path
+
+    layout = {"positions": ((f, n, 3), np.float32), "orientations": ((f, n, 4), np.float32),
+              "velocities": ((f, n, 3), np.float32), "angular_velocities": ((f, n, 3), np.float32),
+              "landed": ((f, n), bool)}
+    with atomic_output(out) as tmp, tempfile.TemporaryDirectory(dir=Path(out).resolve().parent,
+                                                                 prefix=".leafpipe-simulate-") as scratch:
+        maps = {k: np.lib.format.open_memmap(Path(scratch) / f"{k}.npy", mode="w+", dtype=dt, shape=shape)
+                for k, (shape, dt) in layout.items()}
+        leaf_id = np.zeros(n, np.uint32)
+        for i, fr in enumerate(frames):
+            host = sim.to_numpy(sim.state_at(fr))
+            leaf_id = host["leaf_id"]
+            for k, m in maps.items():
+                m[i] = host[k]
+        for m in maps.values():
+            m.flush()
+        del maps
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+            for name, arr in (("frames", np.asarray(frames, np.int64)), ("leaf_id", leaf_id)):
+                with z.open(f"{name}.npy", "w") as fh:
+                    np.lib.format.write_array(fh, np.ascontiguousarray(arr))
+            for k in layout:
+                z.write(Path(scratch) / f"{k}.npy", arcname=f"{k}.npy")
+    print(f"wrote {out} ({f} frames, {n} leaves)")
+    return 0
+
+
+def default_shot() -> str:
+    """scenes/default.yaml of the current directory, else of the checkout leafpipe runs from."""
+    from pathlib import Path
+
+    import leafpipe
+
+    for p in (Path("scenes/default.yaml"), Path(leafpipe.__file__).resolve().parents[1] / "scenes" / "default.yaml"):
+        if p.is_file():
+            return str(p)
+    raise InputError("bench sim: no shot given and no scenes/default.yaml found; pass a shot file")
+
+
+def cmd_bench_sim(args) -> int:
+    args.shot = args.shot or default_shot()
+    if args.frames <= 0:
+        raise InputError(f"--frames: must be > 0 (got {args.frames})")
+    # the same phases as every command: load (with --leaves, -D), then the backend
+    loaded = load(args, "simulate")
+    init(args, loaded)
+    from leafpipe.bench.sim import run_bench
+
+    res = run_bench(loaded, args.leaves, args.frames, numpy_leaves=args.numpy_leaves, warm_s=args.start_s)
+    emit(res, args.json)
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("simulate", help="simulate the leaves and write per-frame states (.npz)",
+                       allow_abbrev=False)
+    shot_options(p, frames=True)
+    p.add_argument("-o", "--output", required=True, help="output .npz")
+    p.set_defaults(func=cmd_simulate)
+
+
+def add_bench(bench_sub) -> None:
+    q = bench_sub.add_parser("sim", help="simulation: Dr.Jit vs numpy, bandwidth, compile time",
+                             allow_abbrev=False)
+    q.add_argument("shot", nargs="?", default=None,
+                   help="shot YAML (default: the default shot, scenes/default.yaml of this checkout)")
+    define_option(q)
+    q.add_argument("--leaves", type=int, default=1_000_000, help="leaf count (default 1000000)")
+    q.add_argument("--frames", type=int, default=24, help="frames timed (default 24)")
+    q.add_argument("--start-s", type=float, default=1.0, help="seconds into the shot the timing starts")
+    q.add_argument("--numpy-leaves", type=int, default=100_000,
+                   help="leaves the numpy baseline runs (scaled per leaf to --leaves)")
+    backend_option(q)
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=cmd_bench_sim)

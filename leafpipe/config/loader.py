@@ -1,0 +1,294 @@
+"""Loading a shot: YAML with line tracking, ``-D`` overrides, validation with located errors."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+
+from leafpipe.errors import ConfigError
+from leafpipe.config.base import StrictModel
+from leafpipe.config.resources import check_resources
+from leafpipe.config.schema import SCHEMA_VERSION, Shot
+
+# ----------------------------------------------------------------------------- loading
+class LoadedShot:
+    """A validated shot plus where it came from (for located errors and relative paths)."""
+
+    def __init__(self, shot: Shot, path: Path | None, raw: dict, overrides: list[str],
+                 lines: dict | None = None):
+        self.shot, self.path, self.raw, self.overrides = shot, path, raw, list(overrides)
+        self.lines = lines or {}
+
+    def line_of(self, *key) -> int | None:
+        return _locate(self.lines, tuple(key))
+
+    @property
+    def base_dir(self) -> Path:
+        return self.path.parent if self.path else Path.cwd()
+
+    def resolve(self, rel: str) -> Path:
+        p = Path(rel)
+        return p if p.is_absolute() else self.base_dir / p
+
+    def config_hash(self) -> str:
+        """sha256 of the validated shot (canonical JSON): equal shots, equal hash."""
+        text = json.dumps(self.shot.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+class _Loader(yaml.SafeLoader):
+    """Safe loader that rejects duplicate keys."""
+
+
+def _compose(text: str, file: str):
+    try:
+        return yaml.compose(text, Loader=_Loader)
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        line = mark.line + 1 if mark else None
+        raise ConfigError(f"YAML syntax error: {e.problem or e}", file=file, line=line) from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"YAML error: {e}", file=file) from None
+
+
+def _to_python(node, file: str, path: tuple, lines: dict):
+    """Convert a composed YAML node into plain Python, recording each key path's line."""
+    lines[path] = node.start_mark.line + 1
+    if isinstance(node, yaml.MappingNode):
+        out = {}
+        for knode, vnode in node.value:
+            if not isinstance(knode, yaml.ScalarNode):
+                raise ConfigError("mapping keys must be plain strings", file=file,
+                                  line=knode.start_mark.line + 1, key=_dotted(path))
+            key = knode.value
+            if key in out:
+                raise ConfigError(f"duplicate key {key!r}", file=file, line=knode.start_mark.line + 1,
+                                  key=_dotted(path + (key,)))
+            out[key] = _to_python(vnode, file, path + (key,), lines)
+            lines[path + (key,)] = knode.start_mark.line + 1
+        return out
+    if isinstance(node, yaml.SequenceNode):
+        return [_to_python(v, file, path + (i,), lines) for i, v in enumerate(node.value)]
+    if node.tag.startswith("!") and not node.tag.startswith("tag:yaml.org"):
+        raise ConfigError(f"YAML tags are not allowed ({node.tag})", file=file, line=node.start_mark.line + 1,
+                          key=_dotted(path))
+    try:
+        return _construct_scalar(node)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"bad value: {e}", file=file, line=node.start_mark.line + 1, key=_dotted(path)) from None
+
+
+def _construct_scalar(node):
+    loader = _Loader("")
+    try:
+        return loader.construct_object(node, deep=True)
+    finally:
+        loader.dispose()
+
+
+def _dotted(path: tuple) -> str:
+    out = ""
+    for p in path:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out
+
+
+def parse_override(text: str) -> tuple[tuple, Any]:
+    """Parse ``key.path=value`` (value as YAML; list items as ``emitters.0.center``)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not key.path=value", file="-D")
+    key, _, value = text.partition("=")
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"override {text!r} has no key", file="-D")
+    try:
+        parsed = yaml.load(value, Loader=_Loader) if value.strip() else ""
+    except yaml.YAMLError:
+        parsed = value
+    parts = tuple(int(p) if p.isdigit() else p for p in key.split("."))
+    return parts, parsed
+
+
+def _apply_override(raw: dict, parts: tuple, value, text: str):
+    node = raw
+    for i, p in enumerate(parts[:-1]):
+        if isinstance(node, list):
+            if not isinstance(p, int) or p >= len(node):
+                raise ConfigError(f"override {text!r}: no list item {p}", file="-D", key=_dotted(parts[:i + 1]))
+            node = node[p]
+        else:
+            if p not in node or not isinstance(node[p], (dict, list)):
+                node[p] = {}
+            node = node[p]
+    last = parts[-1]
+    if isinstance(node, list):
+        if not isinstance(last, int) or last >= len(node):
+            raise ConfigError(f"override {text!r}: no list item {last}", file="-D", key=_dotted(parts))
+    node[last] = value
+
+
+def _expected(err: dict) -> str | None:
+    t = err.get("type", "")
+    ctx = err.get("ctx") or {}
+    table = {
+        "int_parsing": "an integer", "int_type": "an integer", "int_from_float": "an integer",
+        "float_parsing": "a number", "float_type": "a number", "bool_parsing": "true or false",
+        "bool_type": "true or false", "string_type": "a string", "dict_type": "a mapping",
+        "list_type": "a list", "tuple_type": "a list", "model_type": "a mapping",
+        "missing": "a value", "extra_forbidden": "one of the known keys",
+    }
+    if t in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+        op = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}[t]
+        bound = next(iter(ctx.values())) if ctx else "?"
+        return f"a value {op} {bound}"
+    if t == "literal_error":
+        return ctx.get("expected")
+    if t in ("too_short", "too_long"):
+        return f"{ctx.get('min_length', ctx.get('max_length', '?'))} items" if t == "too_short" else \
+            f"at most {ctx.get('max_length')} items"
+    if t == "string_pattern_mismatch":
+        return f"a string matching {ctx.get('pattern')}"
+    return table.get(t)
+
+
+def _known_keys(model, loc: tuple) -> list[str]:
+    """Names of the fields valid at the mapping that holds ``loc[-1]``."""
+    cur = model
+    for p in loc[:-1]:
+        if isinstance(p, int):
+            continue
+        f = getattr(cur, "model_fields", {}).get(p)
+        if f is None:
+            return []
+        ann = f.annotation
+        cur = _model_of(ann)
+        if cur is None:
+            return []
+    return sorted(getattr(cur, "model_fields", {}).keys())
+
+
+def _model_of(ann):
+    import typing
+
+    if isinstance(ann, type) and issubclass(ann, StrictModel):
+        return ann
+    for a in typing.get_args(ann):
+        m = _model_of(a)
+        if m is not None:
+            return m
+    return None
+
+
+def _locate(lines: dict, loc: tuple) -> int | None:
+    for n in range(len(loc), -1, -1):
+        if loc[:n] in lines:
+            return lines[loc[:n]]
+    return None
+
+
+def validate_dict(raw: Any, *, file: str, lines: dict | None = None,
+                  override_paths: dict | None = None) -> Shot:
+    """Validate plain data as a Shot, raising the first error as a located ConfigError."""
+    lines = lines or {}
+    override_paths = override_paths or {}
+    if not isinstance(raw, dict):
+        raise ConfigError("a shot file must be a YAML mapping", file=file, line=1,
+                          got=type(raw).__name__, expected="a mapping with version: 1")
+    if "version" not in raw:
+        raise ConfigError("missing schema version", file=file, line=1, key="version", expected=f"version: {SCHEMA_VERSION}")
+    if raw.get("version") != SCHEMA_VERSION:
+        raise ConfigError("unsupported schema version", file=file, line=lines.get(("version",)), key="version",
+                          got=raw.get("version"), expected=f"{SCHEMA_VERSION}")
+    try:
+        shot = Shot.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith(("function-", "tagged-"))))
+        # pydantic appends the union member name to locs of union-typed fields: drop those not in data
+        full_loc = loc
+        loc = _trim_loc(raw, loc)
+        key = _dotted(loc)
+        msg = err["msg"]
+        if err["type"] == "missing" and len(full_loc) > len(loc) and isinstance(full_loc[len(loc)], int):
+            n = _node_at(raw, loc)
+            err = {"type": "too_short", "input": n, "ctx": {}}
+            msg = "too few items"
+            expected_override = f"at least {full_loc[len(loc)] + 1} items"
+        else:
+            expected_override = None
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        expected = expected_override or _expected(err)
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+            known = _known_keys(Shot, loc)
+            expected = f"one of: {', '.join(known)}" if known else None
+        where_file, where_line = file, _locate(lines, loc)
+        for opath, otext in override_paths.items():
+            if loc[:len(opath)] == opath or opath[:len(loc)] == loc:
+                where_file, where_line = f"{file} (-D {otext})", None
+        has_got = err["type"] != "missing" and "input" in err
+        got = err.get("input") if has_got else None
+        if isinstance(got, dict):
+            got, has_got = "a mapping", True
+        raise ConfigError(msg, file=where_file, line=where_line, key=key or None, got=got,
+                          expected=expected, has_got=has_got) from None
+    return shot
+
+
+def _node_at(raw, loc):
+    node = raw
+    for p in loc:
+        node = node[p]
+    return node
+
+
+def _trim_loc(raw, loc):
+    out, node = [], raw
+    for p in loc:
+        if isinstance(node, dict) and p in node:
+            out.append(p)
+            node = node[p]
+        elif isinstance(node, list) and isinstance(p, int) and p < len(node):
+            out.append(p)
+            node = node[p]
+        elif isinstance(node, (dict,)) and isinstance(p, str):
+            out.append(p)  # missing or unknown key
+            break
+        else:
+            break
+    return tuple(out)
+
+
+def load_shot(path: str | os.PathLike, overrides: list[str] = (), workload: str = "render") -> LoadedShot:
+    """Load, override and validate a shot file; raise ConfigError with file/line/key on any problem
+    (including a leaf count that ``workload``, see :data:`WORKLOADS`, cannot hold in memory)."""
+    path = Path(path)
+    file = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("shot file not found", file=file) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"cannot read shot file: {e}", file=file) from None
+    node = _compose(text, file)
+    if node is None:
+        raise ConfigError("shot file is empty", file=file, line=1, expected="a mapping with version: 1")
+    lines: dict = {}
+    raw = _to_python(node, file, (), lines)
+    override_paths = {}
+    for text_ov in overrides:
+        parts, value = parse_override(text_ov)
+        if isinstance(raw, dict):
+            _apply_override(raw, parts, value, text_ov)
+        override_paths[parts] = text_ov
+    shot = validate_dict(raw, file=file, lines=lines, override_paths=override_paths)
+    loaded = LoadedShot(shot, path, raw, list(overrides), lines)
+    check_resources(loaded, workload)
+    return loaded

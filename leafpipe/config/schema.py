@@ -1,0 +1,355 @@
+"""The shot: a versioned, strict YAML schema (``version: 1``) and its loader.
+
+A shot file names everything a render of falling leaves needs: frame range and rate, leaf
+population, emitters (tree canopies), wind (Eq. 6), ground, camera, lighting, render settings and
+outputs. Each section is a :class:`~leafpipe.schema_base.StrictModel`: unknown keys, wrong types and
+out-of-range values are errors, reported with the file, the line and the key path::
+
+    scenes/bad.yaml:12: leaves.count: Input should be greater than 0 (got -5, expected int > 0)
+
+YAML is loaded with PyYAML's safe loader (no object tags), duplicate keys are errors, and
+``-D key.path=value`` overrides (value parsed as YAML) are applied before validation.
+
+Stages read their own sections: :mod:`leafpipe.features` owns ``features``; later stages add their
+fields here under their section, so one schema describes the whole shot.
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator, Field, field_validator, model_validator
+
+from leafpipe.frames import parse_fps
+from leafpipe.scene.species import SPECIES
+from leafpipe.config.base import StrictModel
+
+SCHEMA_VERSION = 1
+
+Vec3 = tuple[float, float, float]
+PosFloat = Annotated[float, Field(gt=0)]
+
+
+def _check_colour(value):
+    from leafpipe.colour import parse_colour
+
+    parse_colour(value)
+    return value
+
+
+Colour = Annotated[str | tuple[float, float, float], AfterValidator(_check_colour)]
+
+
+DEFAULT_INITIAL_LABEL_PROBS = tuple(w / 21.0 for w in (6, 5, 4, 3, 2, 1))
+
+class FeatureSettings(StrictModel):
+    """How the per-leaf trajectory features are drawn (shot config key ``features``)."""
+
+    initial_label_probs: tuple[float, float, float, float, float, float] = Field(
+        default=DEFAULT_INITIAL_LABEL_PROBS,
+        description=("Probabilities of the first stage's primitive motion, in the order SD, PT, TC, "
+                     "PF, TH, PS (the paper's L1..L6); each >= 0, summing to 1 within 1e-6. The "
+                     "default weights them 6:5:4:3:2:1, favouring calm motions right after release."))
+    duration_concentration: float = Field(
+        default=1.0, gt=0.0, le=1.0e6, allow_inf_nan=False,
+        description=("Concentration alpha of the symmetric Dirichlet the five stage durations "
+                     "T_1..T_5 (fractions of the fall, Eq. 4) are drawn from: 1 = uniform on the "
+                     "simplex, < 1 uneven stages, > 1 stages of similar length."))
+
+    @field_validator("initial_label_probs")
+    @classmethod
+    def _check_probs(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if any(not math.isfinite(p) or p < 0.0 for p in v):
+            raise ValueError(f"initial_label_probs must all be finite and >= 0 (got {list(v)})")
+        total = math.fsum(v)
+        if abs(total - 1.0) > 1e-6:
+            raise ValueError(f"initial_label_probs must sum to 1 within 1e-6 (got sum {total!r} "
+                             f"for {list(v)})")
+        return v
+
+
+# ----------------------------------------------------------------------------- sections
+class FrameRange(StrictModel):
+    """The shot's frames: integers plus a rate."""
+
+    start: int = Field(1001, description="First frame of the shot (inclusive).")
+    end: int = Field(1096, description="Last frame of the shot (inclusive).")
+    fps: str | int | float = Field(24, description="Frame rate: a number or a rational such as '24000/1001'.")
+
+    @field_validator("fps")
+    @classmethod
+    def _fps(cls, v):
+        parse_fps(v)
+        return v
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.end < self.start:
+            raise ValueError(f"frames.end ({self.end}) is before frames.start ({self.start})")
+        return self
+
+    @property
+    def rate(self) -> Fraction:
+        return parse_fps(self.fps)
+
+    @property
+    def count(self) -> int:
+        return self.end - self.start + 1
+
+
+class Distribution(StrictModel):
+    """A positive quantity drawn per leaf: uniform in [min, max]."""
+
+    min: float = Field(ge=0, description="Smallest value.")
+    max: float = Field(ge=0, description="Largest value.")
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.max < self.min:
+            raise ValueError(f"max ({self.max}) is below min ({self.min})")
+        return self
+
+
+class Species(StrictModel):
+    """One leaf species of the population."""
+
+    name: Literal[SPECIES] = Field(description="Leaf shape from leafpipe's atlas.")
+    weight: float = Field(1.0, ge=0, description="Relative share of the population.")
+    size_m: tuple[PosFloat, PosFloat] = Field((0.08, 0.08), description="Mean leaf size (width, length) in metres.")
+    size_jitter: float = Field(0.2, ge=0, lt=1, description="Relative per-leaf size variation (uniform +- this fraction).")
+    colours: list[Colour] = Field(default_factory=lambda: ["#c8581e"], min_length=1,
+                                  description="Tints (sRGB hex or [r, g, b] in 0..1); each leaf picks one and varies it slightly.")
+
+
+class Leaves(StrictModel):
+    """The leaf population."""
+
+    count: int = Field(10000, gt=0, description="Number of leaves in the shot.")
+    species: list[Species] = Field(default_factory=lambda: [Species(name="maple")], min_length=1,
+                                   description="Species mix of the population.")
+    wind_susceptibility: Distribution = Field(default_factory=lambda: Distribution(min=0.6, max=1.2),
+                                              description="Per-leaf W_I of Eq. (7): how strongly wind carries the leaf.")
+    fall_speed_scale: Distribution = Field(default_factory=lambda: Distribution(min=0.85, max=1.15),
+                                           description="Per-leaf scale of the primitive's descent velocity.")
+
+
+class Release(StrictModel):
+    """When an emitter lets its leaves go (defoliation)."""
+
+    start_s: float = Field(0.0, ge=0, description="Seconds after the shot start when the first leaf falls.")
+    end_s: float = Field(4.0, ge=0, description="Seconds after the shot start when the last leaf falls.")
+    profile: Literal["uniform", "ramp_up", "ramp_down"] = Field(
+        "uniform", description="Release-time density over the window: constant, rising or falling linearly.")
+    prerelease_sway_m: float = Field(0.01, ge=0, description="Amplitude of the sway of attached leaves, metres.")
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.end_s < self.start_s:
+            raise ValueError(f"release.end_s ({self.end_s}) is before release.start_s ({self.start_s})")
+        return self
+
+
+class Emitter(StrictModel):
+    """A tree canopy: an ellipsoid volume where leaves hang before release."""
+
+    name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="Identifier (letters, digits, underscore).")
+    center: Vec3 = Field(description="Centre of the canopy ellipsoid, metres (Y up).")
+    radii: tuple[PosFloat, PosFloat, PosFloat] = Field(description="Semi-axes of the canopy ellipsoid, metres.")
+    weight: float = Field(1.0, gt=0, description="Relative share of the leaves this canopy holds.")
+    release: Release = Field(default_factory=Release, description="Release window and profile.")
+    trunk: bool = Field(True, description="Draw a procedural trunk under the canopy in renders.")
+
+
+class Gust(StrictModel):
+    """Optional gust noise added to the wind of Eq. (6)."""
+
+    amplitude: float = Field(0.0, ge=0, description="Gust speed amplitude, m/s (0 disables gusts).")
+    frequency_hz: float = Field(0.2, gt=0, description="Typical gust frequency.")
+    wavelength_m: float = Field(8.0, gt=0, description="Spatial scale of gusts along the wind.")
+
+
+class Wind(StrictModel):
+    """Wind of Eq. (6), V_W as a function of time and position along the wind direction."""
+
+    strength: float = Field(1.0, ge=0, description="F_W of Eq. (6): user wind strength.")
+    base_speed_mps: float = Field(0.5, ge=0, description="Constant term of Eq. (6) (the paper's 0.5 m/s); 0 with strength 0 is calm.")
+    direction: Vec3 = Field((1.0, 0.0, 0.0), description="Wind direction (projected to horizontal, normalised).")
+    gust: Gust = Field(default_factory=Gust, description="Gust noise.")
+
+    @field_validator("direction")
+    @classmethod
+    def _dir(cls, v):
+        if abs(v[0]) + abs(v[2]) < 1e-6:
+            raise ValueError("wind.direction must have a horizontal (x or z) component")
+        return v
+
+
+class Ground(StrictModel):
+    """The ground plane leaves land on."""
+
+    height: float = Field(0.0, description="Ground plane height (y), metres.")
+    size_m: PosFloat = Field(40.0, description="Width of the square ground in renders and caches.")
+    colour: Colour = Field("#4b5a2c", description="Ground albedo (sRGB hex or [r, g, b]).")
+    settle_time_s: PosFloat = Field(0.35, description="Time a landed leaf takes to settle flat.")
+
+
+class CameraKey(StrictModel):
+    """A camera keyframe (linearly interpolated between keys)."""
+
+    frame: int = Field(description="Frame of the key.")
+    position: Vec3 = Field(description="Camera position, metres.")
+    target: Vec3 = Field(description="Point the camera looks at.")
+
+
+class Camera(StrictModel):
+    """A perspective camera with optional thin-lens depth of field."""
+
+    position: Vec3 = Field((0.0, 1.6, 9.0), description="Camera position, metres.")
+    target: Vec3 = Field((0.0, 2.0, 0.0), description="Point the camera looks at.")
+    up: Vec3 = Field((0.0, 1.0, 0.0), description="Up vector.")
+    focal_length_mm: PosFloat = Field(35.0, description="Focal length in mm.")
+    sensor_width_mm: PosFloat = Field(36.0, description="Horizontal film aperture in mm.")
+    f_stop: float = Field(0.0, ge=0, description="Aperture f-number for depth of field (0 = pinhole).")
+    focus_distance_m: PosFloat = Field(9.0, description="Focus distance for depth of field.")
+    near_clip_m: PosFloat = Field(0.05, description="Near clip.")
+    far_clip_m: PosFloat = Field(1000.0, description="Far clip.")
+    keyframes: list[CameraKey] = Field(default_factory=list,
+                                       description="Optional animation; overrides position/target when given.")
+
+    @model_validator(mode="after")
+    def _pose(self):
+        import numpy as np
+
+        for pos, tgt in [(self.position, self.target)] + [(k.position, k.target) for k in self.keyframes]:
+            d = np.subtract(tgt, pos)
+            if np.linalg.norm(d) < 1e-9:
+                raise ValueError(f"camera position {list(pos)} equals its target")
+            if np.linalg.norm(np.cross(d, self.up)) < 1e-9 * np.linalg.norm(d):
+                raise ValueError("camera up vector is parallel to the view direction")
+        if self.far_clip_m <= self.near_clip_m:
+            raise ValueError("camera.far_clip_m must be beyond near_clip_m")
+        return self
+
+
+class Lighting(StrictModel):
+    """Sun and sky (Mitsuba `sunsky`, rotated for Y up) or an HDR environment map."""
+
+    type: Literal["sunsky", "envmap"] = Field("sunsky", description="Light rig.")
+    sun_elevation_deg: float = Field(18.0, ge=-10, le=90, description="Sun elevation above the horizon.")
+    sun_azimuth_deg: float = Field(235.0, description="Sun azimuth, degrees clockwise from +Z towards +X.")
+    turbidity: float = Field(3.0, ge=1, le=10, description="Atmospheric turbidity of the sky model.")
+    sun_scale: float = Field(1.0, ge=0, description="Sun radiance multiplier.")
+    sky_scale: float = Field(1.0, ge=0, description="Sky radiance multiplier.")
+    envmap: str | None = Field(None, description="HDR environment map (path relative to the shot) when type is envmap.")
+    envmap_scale: float = Field(1.0, ge=0, description="Environment radiance multiplier.")
+
+    @model_validator(mode="after")
+    def _env(self):
+        if self.type == "envmap" and not self.envmap:
+            raise ValueError("lighting.envmap is required when lighting.type is 'envmap'")
+        return self
+
+
+class MotionBlur(StrictModel):
+    """Motion blur from sub-frame samples (Mitsuba 3.9.1 has none of its own)."""
+
+    shutter_deg: float = Field(180.0, ge=0, le=360, description="Shutter angle; 0 disables motion blur.")
+    samples: int = Field(3, ge=1, le=64, description="Sub-frame times across the shutter interval.")
+
+
+class RenderSettings(StrictModel):
+    """Path-tracing settings."""
+
+    resolution: tuple[Annotated[int, Field(gt=0, le=16384)], Annotated[int, Field(gt=0, le=16384)]] = Field(
+        (960, 540), description="Image width and height in pixels.")
+    spp: int = Field(16, gt=0, le=65536, description="Samples per pixel (split across motion-blur samples).")
+    max_depth: int = Field(6, ge=1, le=64, description="Maximum path depth.")
+    aov_spp: int = Field(16, gt=0, le=1024, description="Samples per pixel of the AOV/Cryptomatte pass.")
+    motion_blur: MotionBlur = Field(default_factory=MotionBlur, description="Motion blur.")
+
+
+class SetMesh(StrictModel):
+    """A piece of set geometry read from a PLY or OBJ file."""
+
+    name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="Object name (Cryptomatte, USD prim).")
+    file: str = Field(description="PLY or OBJ file, relative to the shot file.")
+    colour: Colour = Field("#808080", description="Albedo.")
+    translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation, metres.")
+    scale: PosFloat = Field(1.0, description="Uniform scale.")
+
+    @field_validator("file")
+    @classmethod
+    def _suffix(cls, v):
+        if Path(v).suffix.lower() not in (".ply", ".obj"):
+            raise ValueError(f"set mesh file must be .ply or .obj (got {Path(v).suffix or 'no suffix'})")
+        return v
+
+
+class ExrOutput(StrictModel):
+    """Multi-layer EXR output."""
+
+    path: str = Field("renders/{shot}/{shot}.####.exr", description="EXR path template; {shot} and #### are replaced.")
+    compression: Literal["zip", "dwaa", "piz", "none"] = Field("zip", description="Compression; dwaa applies to the beauty.")
+    colour_space: Literal["acescg", "rec709"] = Field("acescg", description="Output colour space (linear).")
+    layers: list[Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]] = Field(
+        default_factory=lambda: ["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"],
+        description="Layers written besides RGBA.")
+
+
+class UsdOutput(StrictModel):
+    """USD cache output."""
+
+    dir: str = Field("cache/{shot}", description="Cache directory template; {shot} is replaced.")
+    format: Literal["usdc", "usda"] = Field("usdc", description="Layer format.")
+
+
+class Outputs(StrictModel):
+    """Where results go (relative paths are relative to the current directory)."""
+
+    exr: ExrOutput = Field(default_factory=ExrOutput, description="EXR sequence.")
+    usd: UsdOutput = Field(default_factory=UsdOutput, description="USD cache.")
+
+
+class Simulation(StrictModel):
+    """Numerical settings of the leaf simulation."""
+
+    dt_s: PosFloat = Field(1.0 / 120.0, le=0.1, description="Ground-contact grid: a leaf lands at the first "
+                           "point k dt_s (absolute time) where its lowest vertex is at or below the ground, seconds.")
+    wind_dt_s: PosFloat = Field(1.0 / 24.0, le=0.1, description="Step of the Eq. (6) wind-drift integration "
+                                "(explicit midpoint) on the absolute grid k wind_dt_s, seconds; 1/24 s stays "
+                                "within 1 mm of a fine integration after 5 s of flight (tests/test_sim.py).")
+    fall_time_s: PosFloat = Field(6.0, description="Nominal fall duration that the stage fractions T_i of Eq. (4) divide.")
+    dataset: str | None = Field(None, description="Motion dataset file (default: the one shipped with leafpipe).")
+
+
+class Shot(StrictModel):
+    """A leafpipe shot, schema version 1."""
+
+    version: Literal[1] = Field(description="Schema version of this file (1).")
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+                      description="Shot name: letters, digits, '_', '.', '-' (used in file names).")
+    seed: int = Field(1, ge=0, lt=2**63, description="Shot seed: every per-leaf random value derives from it and the leaf id.")
+    backend: Literal["llvm", "cuda"] = Field("llvm", description="Dr.Jit backend (the --backend option wins).")
+    frames: FrameRange = Field(default_factory=FrameRange, description="Frame range and rate.")
+    leaves: Leaves = Field(default_factory=Leaves, description="Leaf population.")
+    features: FeatureSettings = Field(default_factory=FeatureSettings, description="Trajectory features (paper 4.2).")
+    emitters: list[Emitter] = Field(min_length=1, description="Tree canopies the leaves fall from.")
+    wind: Wind = Field(default_factory=Wind, description="Wind.")
+    ground: Ground = Field(default_factory=Ground, description="Ground.")
+    camera: Camera = Field(default_factory=Camera, description="Camera.")
+    lighting: Lighting = Field(default_factory=Lighting, description="Lighting.")
+    render: RenderSettings = Field(default_factory=RenderSettings, description="Render settings.")
+    set: list[SetMesh] = Field(default_factory=list, description="Set geometry from files.")
+    simulation: Simulation = Field(default_factory=Simulation, description="Simulation.")
+    outputs: Outputs = Field(default_factory=Outputs, description="Outputs.")
+
+    @model_validator(mode="after")
+    def _names(self):
+        names = [e.name for e in self.emitters] + [s.name for s in self.set]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"emitter/set names must be unique (duplicated: {', '.join(sorted(dup))})")
+        return self

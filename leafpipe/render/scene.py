@@ -1,0 +1,346 @@
+"""The Mitsuba 3 scene of a shot, built once from a plain dict and updated per frame.
+
+:func:`build_scene` assembles camera, sun and sky (or an environment map), ground, procedural
+trunks, set meshes and the leaves -- *one* :class:`mitsuba.Mesh` of ``N`` quads (``4N`` vertices,
+``2N`` triangles) whose ``vertex_positions`` are replaced every (sub-)frame through
+``mi.traverse`` + ``update()`` (which rebuilds the BVH). Never one shape per leaf.
+
+Leaf material: ``mask(principledthin)``. The mask's opacity is the atlas silhouette as its own
+1-channel ``bitmap`` (bilinear, ``raw``), since ``bitmap`` drops alpha. The base colour is the
+product of the leaf's tint, stored as the face attribute ``face_tint`` (read by a ``mesh_attribute``
+texture), and the atlas detail map (greyscale vein/mottle multiplier); Mitsuba has no texture
+product, so :class:`_ProductTexture` (a small Python ``mi.Texture``, traced into the kernel like any
+plugin) multiplies the two. ``diff_trans`` 0.45 makes backlit leaves glow; roughness 0.6.
+
+Conventions: world Y up, metres. Colours in the scene are linear Rec.709 (the ``*_rgb`` variants'
+working space); the EXR writer converts to the output space. Mitsuba's ``sunsky`` is Z-up, so it
+gets ``to_world = rotate(x, -90 deg)`` (checked: zenith radiance then lies at +Y and
+``sun_direction`` is a world direction). Mitsuba's ``envmap`` is already Y-up (lat-long).
+
+The image: x to the right, y down (row 0 at the top), as Mitsuba's film and EXR scanlines.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from leafpipe.scene.atlas import SPECIES, atlas_images, species_uv_rect
+from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
+from leafpipe.scene.lighting import sun_direction
+from leafpipe.scene.setpieces import diffuse_bsdf as _diffuse
+from leafpipe.scene.setpieces import first_line as _first_line
+from leafpipe.scene.setpieces import linear_rec709 as _linear
+from leafpipe.scene.setpieces import located_error as _located
+from leafpipe.scene.setpieces import set_shape as _set_shape
+from leafpipe.scene.setpieces import trunks
+
+LEAF_KEY = "leaves"
+LEAF_ROUGHNESS = 0.6
+LEAF_DIFF_TRANS = 0.45
+BARK_SRGB = "#4a3b2e"
+ATLAS_SIZE = 256
+_registered: set[str] = set()
+
+
+# ----------------------------------------------------------------------------- scene info
+@dataclass
+class SceneObject:
+    """A non-leaf shape: its Cryptomatte name, the Mitsuba shape and its (constant) albedo."""
+
+    name: str
+    shape: object
+    albedo: np.ndarray
+
+
+@dataclass
+class SceneInfo:
+    """What the frame loop and the AOV pass need to know about the built scene."""
+
+    shot: object
+    width: int
+    height: int
+    n_leaves: int
+    leaf_mesh: object | None
+    opacity_texture: object | None
+    detail_texture: object | None
+    leaf_species: np.ndarray            # (N,) int, index into atlas.SPECIES
+    leaf_tint: np.ndarray               # (N, 3) linear Rec.709
+    objects: list[SceneObject] = field(default_factory=list)
+    leaf_faces: np.ndarray | None = None  # (2N, 3) int64 host copy of the leaf mesh's (constant) faces
+    leaf_key: str = LEAF_KEY
+
+    @property
+    def sensor_key(self) -> str:
+        return "sensor"
+
+    def camera(self, frame: float) -> CameraState:
+        return camera_state(self.shot, frame)
+
+    def sensor_to_world(self, frame: float):
+        import mitsuba as mi
+
+        c = self.camera(frame)
+        return mi.ScalarTransform4f().look_at(c.origin.tolist(), (c.origin + c.forward).tolist(), c.up.tolist())
+
+
+# ----------------------------------------------------------------------------- helpers
+def _register_product() -> None:
+    import mitsuba as mi
+
+    if mi.variant() in _registered:
+        return
+
+    class _ProductTexture(mi.Texture):
+        """``a * b`` of two nested textures (Mitsuba ships no texture product)."""
+
+        def __init__(self, props):
+            mi.Texture.__init__(self, props)
+            self.a = props["a"]
+            self.b = props["b"]
+
+        def eval(self, si, active=True):
+            return self.a.eval(si, active) * self.b.eval(si, active)
+
+        def eval_1(self, si, active=True):
+            return self.a.eval_1(si, active) * self.b.eval_1(si, active)
+
+        def mean(self):
+            return self.a.mean() * self.b.mean()
+
+        def traverse(self, cb):
+            pass
+
+        def to_string(self):
+            return "LeafpipeProduct[]"
+
+    mi.register_texture("leafpipe_product", lambda props: _ProductTexture(props))
+    _registered.add(mi.variant())
+
+
+def _static_arrays(sim_static, n: int, shot) -> tuple[np.ndarray, np.ndarray]:
+    """(species index (N,), tint (N, 3) linear Rec.709) from the simulation's per-leaf statics."""
+
+    def get(name):
+        if sim_static is None:
+            return None
+        if isinstance(sim_static, dict):
+            return sim_static.get(name)
+        return getattr(sim_static, name, None)
+
+    species = get("species")
+    if species is None:
+        species = np.full(n, SPECIES.index(shot.leaves.species[0].name), np.int32)
+    else:
+        species = np.asarray(species)
+        if species.dtype.kind in "US":
+            species = np.array([SPECIES.index(str(s)) for s in species], np.int32)
+        species = species.reshape(-1).astype(np.int32)
+    tint = get("tint")
+    if tint is None:
+        tint = np.tile(_linear(shot.leaves.species[0].colours[0]), (n, 1))
+    tint = np.asarray(tint, np.float32).reshape(-1, 3)
+    if species.shape[0] != n or tint.shape[0] != n:
+        raise ValueError(f"sim statics hold {species.shape[0]} species and {tint.shape[0]} tints "
+                         f"for {n} leaves")
+    return species, tint
+
+
+def default_texcoords(species: np.ndarray) -> np.ndarray:
+    """Quad texcoords (N*4*2,) for the vertex order (stem-left, stem-right, tip-right, tip-left):
+    species s covers u in [s/3, (s+1)/3]; v is 0 at the stem and 1 at the tip."""
+
+    rects = np.array([species_uv_rect(i) for i in range(len(SPECIES))], np.float32)
+    s = np.asarray(species, np.int64)
+    u0, u1 = rects[s, 0:1], rects[s, 1:2]
+    z, o = np.zeros_like(u0), np.ones_like(u0)
+    return np.concatenate([u0, z, u1, z, u1, o, u0, o], axis=1).astype(np.float32).reshape(-1)
+
+
+def default_faces(n: int) -> np.ndarray:
+    """Two triangles (0, 1, 2), (0, 2, 3) per quad: (N*6,) uint32."""
+    base = 4 * np.arange(n, dtype=np.uint32)[:, None]
+    return (base + np.array([0, 1, 2, 0, 2, 3], np.uint32)[None]).reshape(-1)
+
+
+def _mesh(name: str, vertices: np.ndarray, faces: np.ndarray, bsdf_dict: dict):
+    import mitsuba as mi
+
+    m = mi.Mesh(name, vertex_count=len(vertices), face_count=len(faces), has_vertex_normals=False)
+    p = mi.traverse(m)
+    p["vertex_positions"] = mi.Float(np.ascontiguousarray(vertices, np.float32).reshape(-1))
+    p["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).reshape(-1))
+    p.update()
+    m.set_bsdf(mi.load_dict(bsdf_dict))
+    return m
+
+
+# ----------------------------------------------------------------------------- build
+def sensor_dict(shot, frame: float, spp: int) -> dict:
+    """The Mitsuba sensor (perspective, or thinlens when ``f_stop > 0``) of the shot at ``frame``."""
+    import mitsuba as mi
+
+    cam = shot.camera
+    w, h = shot.render.resolution
+    c = camera_state(shot, frame)
+    d = {"type": "perspective", "fov": fov_x_deg(cam.focal_length_mm, cam.sensor_width_mm), "fov_axis": "x",
+         "near_clip": cam.near_clip_m, "far_clip": cam.far_clip_m,
+         "to_world": mi.ScalarTransform4f().look_at(c.origin.tolist(), (c.origin + c.forward).tolist(),
+                                                     c.up.tolist()),
+         "sampler": {"type": "independent", "sample_count": int(spp), "seed": 0},
+         "film": {"type": "hdrfilm", "width": int(w), "height": int(h), "pixel_format": "rgb",
+                  "rfilter": {"type": "gaussian"}}}
+    if cam.f_stop > 0:
+        d["type"] = "thinlens"
+        d["aperture_radius"] = (cam.focal_length_mm / 1000.0) / (2.0 * cam.f_stop)
+        d["focus_distance"] = cam.focus_distance_m
+    return d
+
+
+def emitter_dict(loaded) -> dict:
+    """The light rig: ``sunsky`` rotated for Y up, or ``envmap`` (checked to be readable)."""
+    import mitsuba as mi
+
+    lt = loaded.shot.lighting
+    if lt.type == "envmap":
+        path = loaded.resolve(lt.envmap)
+        if not path.is_file():
+            raise _located(loaded, ("lighting", "envmap"), f"environment map {str(path)!r} not found")
+        d = {"type": "envmap", "filename": str(path), "scale": float(lt.envmap_scale)}
+        try:
+            mi.load_dict(d)
+        except Exception as e:  # noqa: BLE001 - Mitsuba raises RuntimeError / ValueError
+            raise _located(loaded, ("lighting", "envmap"),
+                           f"cannot read environment map {str(path)!r}: {_first_line(e)}") from None
+        return d
+    return {"type": "sunsky", "sun_direction": sun_direction(lt.sun_elevation_deg, lt.sun_azimuth_deg),
+            "turbidity": float(lt.turbidity), "sun_scale": float(lt.sun_scale), "sky_scale": float(lt.sky_scale),
+            "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)}
+
+
+def check_assets(loaded_shot) -> None:
+    """Raise the located :class:`AssetError` of the first missing or unreadable file the shot names
+    (environment map, set meshes), before any simulation or rendering work."""
+    emitter_dict(loaded_shot)
+    for i in range(len(loaded_shot.shot.set)):
+        _set_shape(loaded_shot, i)
+
+
+def build_scene(loaded_shot, n_leaves: int, sim_static=None):
+    """Build the shot's Mitsuba scene once.
+
+    Args:
+        loaded_shot: a :class:`leafpipe.config.LoadedShot`.
+        n_leaves: number of leaf quads of the merged leaf mesh (0: no leaf mesh).
+        sim_static: per-leaf statics of the simulation (object or dict with ``species`` -- (N,) atlas
+            index or names -- and ``tint`` -- (N, 3) linear Rec.709); optional ``faces`` (6N) and
+            ``vertex_texcoords`` (8N) replace the default quad layout (see :func:`default_texcoords`).
+
+    Returns:
+        ``(scene, params, info)``: the Mitsuba scene, its ``mi.traverse`` parameters and a
+        :class:`SceneInfo`. Update ``params[info.leaf_key + '.vertex_positions']`` (12N floats) and
+        ``params['sensor.to_world']`` per frame, then ``params.update()``.
+
+    Raises:
+        AssetError: a set mesh or the environment map is missing or unreadable (located message).
+    """
+    import mitsuba as mi
+
+
+    shot = loaded_shot.shot
+    w, h = shot.render.resolution
+    n = int(n_leaves)
+
+    # 1. Assets first, so a bad file fails before any heavy work.
+    emitter = emitter_dict(loaded_shot)
+    set_shapes = [_set_shape(loaded_shot, i) for i in range(len(shot.set))]
+
+    # 2. Static geometry: ground, trunks, set.
+    objects: list[SceneObject] = []
+    d: dict = {"type": "scene",
+               "integrator": {"type": "path", "max_depth": int(shot.render.max_depth)},
+               "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp),
+               "sky": emitter}
+    g = shot.ground
+    ground_albedo = _linear(g.colour)
+    ground = mi.load_dict({"type": "rectangle", "bsdf": _diffuse(ground_albedo),
+                           "to_world": mi.ScalarTransform4f().translate([0.0, g.height, 0.0])
+                           @ mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)
+                           @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
+    d["ground"] = ground
+    objects.append(SceneObject("ground", ground, np.asarray(ground_albedo)))
+    bark = _linear(BARK_SRGB)
+    for name, verts, faces in trunks(shot):
+        m = _mesh(name, verts, faces, _diffuse(bark))
+        d[name] = m
+        objects.append(SceneObject(name, m, np.asarray(bark)))
+    for s, (shape, albedo) in zip(shot.set, set_shapes):
+        d[f"set_{s.name}"] = shape
+        objects.append(SceneObject(s.name, shape, np.asarray(albedo)))
+
+    # 3. The leaves: one mesh of N quads.
+    leaf_mesh = opacity_tex = detail_tex = None
+    species, tint = _static_arrays(sim_static, n, shot)
+    if n > 0:
+        _register_product()
+        images = atlas_images(ATLAS_SIZE)
+        opacity_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["opacity"]),
+                                    "filter_type": "bilinear", "raw": True})
+        detail_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["detail"]),
+                                   "filter_type": "bilinear", "raw": True})
+        leaf_mesh = mi.Mesh(LEAF_KEY, vertex_count=4 * n, face_count=2 * n, has_vertex_normals=False,
+                            has_vertex_texcoords=True)
+        mp = mi.traverse(leaf_mesh)
+        faces = _get(sim_static, "faces")
+        tex = _get(sim_static, "vertex_texcoords")
+        faces = default_faces(n) if faces is None else np.asarray(faces, np.uint32).reshape(-1)
+        leaf_faces = faces.astype(np.int64).reshape(-1, 3)
+        mp["faces"] = mi.UInt32(faces)
+        mp["vertex_texcoords"] = mi.Float(default_texcoords(species) if tex is None
+                                          else np.asarray(tex, np.float32).reshape(-1))
+        # placeholder positions (degenerate quads at the canopy centre) until the first frame
+        mp["vertex_positions"] = mi.Float(np.zeros(12 * n, np.float32))
+        mp.update()
+        leaf_mesh.add_attribute("face_tint", 3, mi.Float(np.repeat(tint, 2, axis=0).reshape(-1)))
+        leaf_mesh.set_bsdf(mi.load_dict({
+            "type": "mask", "opacity": opacity_tex,
+            "bsdf": {"type": "principledthin", "roughness": LEAF_ROUGHNESS, "diff_trans": LEAF_DIFF_TRANS,
+                     "base_color": {"type": "leafpipe_product",
+                                    "a": {"type": "mesh_attribute", "name": "face_tint"},
+                                    "b": detail_tex}}}))
+        d[LEAF_KEY] = leaf_mesh
+
+    if not n:
+        leaf_faces = None
+    scene = mi.load_dict(d)
+    params = mi.traverse(scene)
+    info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf_mesh,
+                     opacity_texture=opacity_tex, detail_texture=detail_tex, leaf_species=species,
+                     leaf_tint=tint, objects=objects, leaf_faces=leaf_faces)
+    return scene, params, info
+
+
+def _get(obj, name):
+    if obj is None:
+        return None
+    if isinstance(obj, dict):
+        return obj.get(name)
+    return getattr(obj, name, None)
+
+
+def set_camera(params, info: SceneInfo, frame: float) -> None:
+    """Point the sensor at its pose at (fractional) ``frame`` (call ``params.update()`` after)."""
+    params["sensor.to_world"] = info.sensor_to_world(frame)
+
+
+def set_leaf_positions(params, info: SceneInfo, vertex_positions) -> None:
+    """Replace the leaf mesh's 12N vertex coordinates (flat Dr.Jit or numpy buffer)."""
+    import mitsuba as mi
+
+    if info.n_leaves == 0:
+        return
+    v = vertex_positions if isinstance(vertex_positions, mi.Float) else \
+        mi.Float(np.ascontiguousarray(vertex_positions, np.float32).reshape(-1))
+    params[f"{info.leaf_key}.vertex_positions"] = v
+

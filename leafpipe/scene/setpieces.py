@@ -1,0 +1,87 @@
+"""Set geometry the render and the USD cache share: procedural trunks under emitters and the shot's
+PLY/OBJ set meshes (loaded through Mitsuba's readers, so both see the same vertices)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from leafpipe.errors import AssetError
+
+
+def located_error(loaded, key_path: tuple, message: str) -> AssetError:
+    file = str(loaded.path) if loaded.path else "<shot>"
+    line = loaded.line_of(*key_path)
+    where = f"{file}:{line}" if line is not None else file
+    key = ""
+    for p in key_path:
+        key += f"[{p}]" if isinstance(p, int) else (f".{p}" if key else str(p))
+    return AssetError(f"{where}: {key}: {message}")
+
+
+def trunk_mesh_arrays(base, top, r0: float, r1: float, segments: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """A tapered open cylinder from ``base`` (radius r0) to ``top`` (radius r1): (vertices (2S, 3), faces (2S, 3))."""
+    a = 2.0 * np.pi * np.arange(segments) / segments
+    ring = np.stack([np.cos(a), np.zeros_like(a), np.sin(a)], axis=1)
+    v = np.concatenate([np.asarray(base) + r0 * ring, np.asarray(top) + r1 * ring]).astype(np.float32)
+    i = np.arange(segments, dtype=np.uint32)
+    j = (i + 1) % segments
+    f = np.concatenate([np.stack([i, i + segments, j], 1), np.stack([j, i + segments, j + segments], 1)])
+    return v, f.astype(np.uint32)
+
+
+def trunks(shot) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The procedural trunks under emitters with ``trunk: true``: ``(name, vertices, faces)``.
+
+    Shared by the render and the USD cache, so both show the same set."""
+    out = []
+    for e in shot.emitters:
+        top = np.array(e.center, np.float64)
+        height = top[1] - shot.ground.height
+        if not e.trunk or height <= 0.05:
+            continue
+        r0 = float(np.clip(0.035 * height + 0.04 * min(e.radii[0], e.radii[2]), 0.06, 0.5))
+        verts, faces = trunk_mesh_arrays([top[0], shot.ground.height, top[2]], top, r0, 0.45 * r0)
+        out.append((f"{e.name}_trunk", verts, faces))
+    return out
+
+
+def first_line(e: Exception) -> str:
+    text = str(e).strip().splitlines()
+    return text[-1].strip() if text else type(e).__name__
+
+
+def set_shape(loaded, i: int, bsdf: dict | None = None):
+    import mitsuba as mi
+
+    s = loaded.shot.set[i]
+    path = loaded.resolve(s.file)
+    if not path.is_file():
+        raise located_error(loaded, ("set", i, "file"), f"mesh file {str(path)!r} not found")
+    kind = "ply" if path.suffix.lower() == ".ply" else "obj"
+    to_world = mi.ScalarTransform4f().translate(list(s.translate)) @ mi.ScalarTransform4f().scale(float(s.scale))
+    d = {"type": kind, "filename": str(path), "to_world": to_world, "bsdf": bsdf or diffuse_bsdf(linear_rec709(s.colour))}
+    try:
+        shape = mi.load_dict(d)
+    except Exception as e:  # noqa: BLE001
+        raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {first_line(e)}") from None
+    return shape, linear_rec709(s.colour)
+
+
+def diffuse_bsdf(rgb) -> dict:
+    """Mitsuba's ``diffuse`` BSDF dict of a linear Rec.709 colour."""
+    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(rgb)}}
+
+
+def linear_rec709(colour) -> list[float]:
+    """A config colour as linear Rec.709 floats (the scene's working space)."""
+    from leafpipe.colour import parse_colour
+
+    return [float(x) for x in parse_colour(colour, "rec709")]
+
+
+def set_mesh_arrays(loaded, i: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """World-space (vertices (V, 3) float32, triangles (F, 3) int32, linear colour) of set mesh ``i``."""
+    shape, colour = set_shape(loaded, i)
+    v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
+    f = np.asarray(shape.faces_buffer(), dtype=np.int32).reshape(-1, 3)
+    return v, f, colour

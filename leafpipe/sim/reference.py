@@ -1,0 +1,254 @@
+"""Plain numpy (float64) implementation of the same simulation math, for tests and the benchmark.
+
+It takes the per-leaf streams from :meth:`LeafSim.reference_inputs` (so the mapping of random
+numbers is shared; the dynamics are independent code) and follows the rules of kernels.py written
+out directly: the records' cumulative integrals by the trapezoid rule, the primitive displacement
+and flutter angle of each stage as differences of them (Eq. (5)), the stage-start positions and
+orientations by chaining the stages, the Eq. (6)-(7) wind drift by the explicit midpoint rule on
+the grid ``k wind_dt`` (the primitive's along-wind coordinate at the midpoint by cubic Hermite
+interpolation of its values and rates at both ends of the step), ground contact by checking every contact grid point ``j dt`` as time
+advances, and settling as a constant-rate rotation to flat. It agrees with the float32 Dr.Jit
+kernels to rounding (tests state the tolerances), except for leaves whose landing or stage switch
+falls within rounding of a grid point.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from leafpipe.sim.kernels import AXIS_EPS, GUST_WEIGHT, W_A, W_B, SimParams
+from leafpipe.sim.streams import SWAY_HZ, SWAY_VERTICAL
+
+
+def _qmul(a, b):
+    ax, ay, az, aw = a.T
+    bx, by, bz, bw = b.T
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], 1)
+
+
+def _rot(axis, angle):
+    """Quaternions (N, 4) of rotations by angle (N,) about unit axes (N, 3)."""
+    return np.concatenate([axis * np.sin(0.5 * angle)[:, None], np.cos(0.5 * angle)[:, None]], 1)
+
+
+def _ext(q, size):
+    x, y, z, w = q.T
+    return 0.5 * (np.abs(2 * (x * y + w * z)) * size[:, 0] + np.abs(2 * (w * x - y * z)) * size[:, 1])
+
+
+def wind_speed_np(p: SimParams, t, xw):
+    """Eq. (6) (+ gust) in numpy."""
+    fw = p.wind_strength
+    a0, a1, a2, a3, a4 = W_A
+    b0, b1, b2, b3, b4 = W_B
+    v = (p.wind_base + a0 * fw * np.cos(a1 + a2 * t + xw) * np.sin(a3 + a4 * t + xw)
+         + b0 * fw * np.cos(b1 + b2 * t + xw) * np.sin(b3 + b4 * xw))
+    if p.gust_amp > 0:
+        for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
+            v = v + p.gust_amp * wgt * np.sin(om * t - k * xw + ph)
+    return v
+
+
+class ReferenceSim:
+    """Numpy twin of :class:`leafpipe.sim.LeafSim` (same leaves, same order)."""
+
+    def __init__(self, inputs: dict, params: SimParams, samples: np.ndarray):
+        self.i = {k: np.asarray(v) for k, v in inputs.items()}
+        self.p = params
+        i, p = self.i, params
+        data = np.asarray(samples, dtype=np.float64)
+        # Record values v(n) at n = 0..S (n = S is sample 0 again) and their integrals C(n).
+        self.v = np.concatenate([data, data[:, :, :1]], axis=2)
+        steps = (self.v[:, :, 1:] + self.v[:, :, :-1]) / 2 / p.rate_hz
+        self.c = np.concatenate([np.zeros_like(self.v[:, :, :1]), np.cumsum(steps, axis=2)], axis=2)
+        fall = p.fall_time
+        cum = np.cumsum(i["durations"], axis=1)
+        self.stage_end = (cum[:, :4] * fall).astype(np.float32).astype(np.float64)
+        self.stage_start = np.concatenate([np.zeros((len(cum), 1)), cum[:, :4] * fall], 1)
+        n = len(i["release_time"])
+        self.n = n
+        # Stage-start positions and orientations: each stage starts where the previous one ended.
+        self.pos0 = np.zeros((n, 5, 3))
+        self.q0 = np.zeros((n, 5, 4))
+        pos = self._hang(i["release_time"])[0]
+        q = i["q0"].copy()
+        for s in range(5):
+            stage = np.full(n, s)
+            self.pos0[:, s], self.q0[:, s] = pos, q
+            if s < 4:
+                pos, q, _, _ = self._in_stage(self.stage_end[:, s], stage)
+        # Contact detection so far (a pure function of each leaf, never undone).
+        self.t_detect = np.full(n, np.inf)
+        self.t_land = np.full(n, np.inf)
+        self.j_checked = 0
+        self._restart()
+
+    # ------------------------------------------------------------------ primitive motion
+    def _record(self, s, ts):
+        """(v, C) of each leaf's stage-s record at time ts since release."""
+        i, p = self.i, self.p
+        rows = np.arange(self.n)
+        lab, var = i["labels"][rows, s], i["variants"][rows, s]
+        u = (ts - self.stage_start[rows, s]) * p.rate_hz + i["phases"][rows, s] * p.n_samples
+        loops = np.floor(u / p.n_samples)
+        x = u - loops * p.n_samples
+        i0 = np.minimum(np.floor(x).astype(np.int64), p.n_samples - 1)
+        f = (x - i0)[:, None]
+        v0, v1 = self.v[lab, var, i0], self.v[lab, var, i0 + 1]
+        v = (1 - f) * v0 + f * v1
+        c = loops[:, None] * self.c[lab, var, p.n_samples] + self.c[lab, var, i0] + f / p.rate_hz * (v0 + f / 2 * (v1 - v0))
+        return v, c
+
+    def _in_stage(self, ts, s):
+        """Position (without wind drift), orientation, velocity, angular velocity in stage s at ts."""
+        i = self.i
+        rows = np.arange(self.n)
+        ch, sh = i["heading"].T
+        fs = i["fall_scale"][:, None]
+        start = np.where(s == 0, 0.0, self.stage_end[rows, np.maximum(s - 1, 0)])
+        v, c = self._record(s, ts)
+        _, c0 = self._record(s, start)
+
+        def world(a):                        # local primitive frame -> world: scale, heading about +Y
+            a = a * fs
+            return np.stack([ch * a[:, 0] + sh * a[:, 2], a[:, 1], ch * a[:, 2] - sh * a[:, 0]], 1)
+
+        pos = self.pos0[rows, s] + world(c[:, :3] - c0[:, :3])
+        rv = v[:, :3] * fs
+        vh = np.hypot(rv[:, 0], rv[:, 2])
+        perp = (i["labels"][rows, s] >= 4) & (vh > AXIS_EPS)
+        ax_l = np.where(perp, -rv[:, 2] / np.where(perp, vh, 1), 0.0)
+        az_l = np.where(perp, rv[:, 0] / np.where(perp, vh, 1), 1.0)
+        axis = np.stack([ch * ax_l + sh * az_l, np.zeros(self.n), ch * az_l - sh * ax_l], 1)
+        q = _qmul(_rot(axis, c[:, 3] - c0[:, 3]), self.q0[rows, s])
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        return pos, q, world(v[:, :3]), axis * v[:, 3:4]
+
+    def _air(self, t):
+        ts = t - self.i["release_time"]
+        s = (ts[:, None] >= self.stage_end).sum(1)
+        return self._in_stage(ts, s)
+
+    def _hang(self, t):
+        i, p = self.i, self.p
+        dx, dz = p.wind_dir
+        ws = 2 * math.pi * SWAY_HZ
+        ph = ws * t + i["sway_phase"]
+        amp = i["sway_amp"]
+        pos = i["anchor"] + np.stack([amp * np.sin(ph) * dx, amp * SWAY_VERTICAL * np.sin(2 * ph),
+                                      amp * np.sin(ph) * dz], 1)
+        vel = np.stack([amp * ws * np.cos(ph) * dx, amp * SWAY_VERTICAL * 2 * ws * np.cos(2 * ph),
+                        amp * ws * np.cos(ph) * dz], 1)
+        return pos, vel
+
+    def _low(self, t):
+        pos, q, _, _ = self._air(t)
+        return pos[:, 1] - _ext(q, self.i["size"])
+
+    # ------------------------------------------------------------------ ground contact
+    def _detect_until(self, t):
+        """Check every contact grid point j dt <= t: the first one with the lowest vertex at or
+        below the ground is the leaf's detection time; the landing time is interpolated."""
+        p, rel = self.p, self.i["release_time"]
+        while (self.j_checked + 1) * p.dt <= t + 1e-9:
+            j = self.j_checked + 1
+            tj = j * p.dt
+            todo = (rel < tj) & np.isinf(self.t_detect)
+            if todo.any():
+                low1 = self._low(np.full(self.n, tj))
+                t_prev = np.maximum((j - 1) * p.dt, rel)
+                hit = todo & (low1 <= p.ground)
+                if hit.any():
+                    low0 = self._low(t_prev)
+                    drop = low0 - low1
+                    alpha = np.clip(np.where(drop > 0, (low0 - p.ground) / np.where(drop > 0, drop, 1), 1.0), 0, 1)
+                    self.t_detect[hit] = tj
+                    self.t_land[hit] = (t_prev + alpha * (tj - t_prev))[hit]
+            self.j_checked = j
+
+    # ------------------------------------------------------------------ wind drift
+    def _xw(self, pos):
+        dx, dz = self.p.wind_dir
+        return pos[:, 0] * dx + pos[:, 2] * dz
+
+    def _restart(self):
+        self.k = 0
+        self.drift = np.zeros(self.n)
+        self.slope = self.i["wind_i"] * wind_speed_np(self.p, 0.0, self._xw(self._hang(0.0)[0]))
+
+    def _drift_step(self, t_k, t_end, drift, slope):
+        """Midpoint rule over the part of [t_k, t_end] in the air; slope at t_end."""
+        i, p = self.i, self.p
+        self._detect_until(t_end)
+        t0 = np.maximum(t_k, i["release_time"])
+        t1 = np.minimum(t_end, self.t_detect)
+        h = t1 - t0
+        air = h > 0
+        tm = t0 + h / 2
+        # The along-wind primitive coordinate at the midpoint: cubic Hermite from both ends.
+        pos0, _, vel0, _ = self._air(t0)
+        pos1, _, vel1, _ = self._air(t1)
+        xp = (self._xw(pos0) + self._xw(pos1)) / 2 + h / 8 * (self._xw(vel0) - self._xw(vel1))
+        xm = xp + drift + h / 2 * slope
+        new = np.where(air, drift + h * i["wind_i"] * wind_speed_np(p, tm, xm), drift)
+        hanging = t_end <= i["release_time"]
+        x_end = np.where(hanging, self._xw(self._hang(np.full(self.n, float(t_end)))[0]),
+                         self._xw(self._air(np.full(self.n, float(t_end)))[0]) + new)
+        f = i["wind_i"] * wind_speed_np(p, t_end, x_end)
+        return new, np.where(t_end >= self.t_detect, 0.0, f)
+
+    # ------------------------------------------------------------------ state
+    def _state(self, t, drift, slope):
+        i, p = self.i, self.p
+        dx, dz = p.wind_dir
+        rel = i["release_time"]
+        released = t - rel > 0
+        landed = t >= self.t_detect
+        t_eval = np.where(landed, self.t_detect, t)
+        pos, q, vel, om = self._air(t_eval)
+        pos = pos + drift[:, None] * np.array([dx, 0.0, dz])
+        # Settling: rotate the normal to +-Y at a constant rate, flat at t_land + settle_time.
+        x_, y_, z_, w_ = q.T
+        nx, ny, nz = 2 * (x_ * y_ - w_ * z_), 1 - 2 * (x_ * x_ + z_ * z_), 2 * (y_ * z_ + w_ * x_)
+        sgn = np.where(ny >= 0, 1.0, -1.0)
+        sin_t = np.hypot(nx, nz)
+        inv = np.where(sin_t > 1e-12, 1 / np.where(sin_t > 1e-12, sin_t, 1), 0.0)
+        with np.errstate(invalid="ignore"):
+            span = self.t_land + p.settle_time - self.t_detect
+            frac = np.where(span > 0, np.clip((t - self.t_detect) / np.where(span > 0, span, 1), 0, 1), 1.0)
+        frac = np.where(landed, frac, 0.0)
+        axis = np.stack([-sgn * nz * inv, np.zeros(self.n), sgn * nx * inv], 1)
+        qs = _qmul(_rot(axis, np.arctan2(sin_t, np.abs(ny)) * frac), q)
+        qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+        q = np.where(landed[:, None], qs, q)
+        ext = _ext(q, i["size"])
+        hit = landed | (released & (pos[:, 1] - ext <= p.ground))
+        pos[:, 1] = np.where(hit, p.ground + ext + i["lift"], pos[:, 1])
+        vel = vel + slope[:, None] * np.array([dx, 0.0, dz])
+        h_pos, h_vel = self._hang(t)
+        r = released[:, None]
+        return {"position": np.where(r, pos, h_pos), "orientation": np.where(r, q, i["q0"]),
+                "velocity": np.where(r, np.where(hit[:, None], 0.0, vel), h_vel),
+                "angular_velocity": np.where(r & ~hit[:, None], om, 0.0), "landed": released & hit,
+                "landing_time": np.where(released & hit, np.minimum(self.t_land, t), np.inf)}
+
+    def state_at_time(self, t: float) -> dict:
+        """State at t (s), integrating the wind grid from the cached point (or from 0) as LeafSim does."""
+        from leafpipe.sim import grid_index
+
+        k, h = grid_index(t, self.p.wind_dt)
+        if k < self.k:
+            self._restart()
+        dt = self.p.wind_dt
+        while self.k < k:
+            self.drift, self.slope = self._drift_step(self.k * dt, (self.k + 1) * dt, self.drift, self.slope)
+            self.k += 1
+        drift, slope = self.drift, self.slope
+        if h > 0:
+            drift, slope = self._drift_step(k * dt, t, drift, slope)
+        else:
+            self._detect_until(t)
+        return self._state(t, drift, slope)

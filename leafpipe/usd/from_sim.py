@@ -1,0 +1,106 @@
+"""USD caches of the simulated leaves for compositing (Houdini, Nuke, usdview).
+
+Each invocation simulates the requested frames and writes one value-clip layer per contiguous run
+of frames (``DIR/clips/<shot>.leaves.####.usdc``, named by its first frame), so farm chunks write in
+parallel; ``leafpipe cache --stitch DIR`` composes them under the shot's root layer
+``DIR/<shot>.usdc``. Without ``--frames`` the whole shot is written and stitched in one go, which
+gives the same stage as any chunking. The cache directory also holds ``leafpipe_cache.json`` (the
+shot and overrides that made it, so ``--stitch`` needs no other argument) and the leaf textures.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from leafpipe import __version__
+from leafpipe.atomic import atomic_output
+from leafpipe.scene.atlas import SPECIES
+
+def cache_dir_of(loaded, out: str | None) -> Path:
+    return Path(out) if out else Path(loaded.shot.outputs.usd.dir.replace("{shot}", loaded.shot.name))
+
+
+def cache_meta(loaded, command_line: str):
+    """Shot-level facts for the USD layers (shared by chunk writing and stitching)."""
+    from leafpipe.scene.lighting import sun_direction
+    from leafpipe.usd.layers import CacheMeta
+
+    shot = loaded.shot
+    mb = shot.render.motion_blur
+    half = 0.5 * mb.shutter_deg / 360.0
+    return CacheMeta(
+        shot_name=shot.name, fps=shot.frames.rate, frame_start=shot.frames.start, frame_end=shot.frames.end,
+        leafpipe_version=__version__, config_hash=loaded.config_hash(), command_line=command_line,
+        shutter_open=-half, shutter_close=half,
+        sun_direction=tuple(sun_direction(shot.lighting.sun_elevation_deg, shot.lighting.sun_azimuth_deg)),
+        sun_intensity=float(shot.lighting.sun_scale), ground_size=float(shot.ground.size_m),
+        ground_height=float(shot.ground.height), set_meshes=set_meshes(loaded),
+        leaf_textures={s: f"textures/{s}.png" for s in SPECIES})
+
+
+def set_meshes(loaded) -> list:
+    """Set geometry for USD: trunks under emitters and the shot's PLY/OBJ meshes, world space."""
+    from leafpipe.scene.setpieces import set_mesh_arrays, trunks
+
+    shot = loaded.shot
+    out = [(name, v, np.full(len(f), 3, np.int32), f.reshape(-1).astype(np.int32)) for name, v, f in trunks(shot)]
+    for i, s in enumerate(shot.set):
+        v, f, _ = set_mesh_arrays(loaded, i)
+        out.append((s.name, v, np.full(len(f), 3, np.int32), f.reshape(-1)))
+    return out
+
+
+def instancer_static(sim):
+    from leafpipe.usd.layers import InstancerStatic
+
+    st = sim.static_numpy(order="id")     # the same leaf order as to_numpy(order="id")
+    return InstancerStatic(
+        leaf_id=st["leaf_id"], proto_index=st["species"],
+        scales=np.c_[st["size"], np.ones(len(st["size"]), np.float32)].astype(np.float32), tint=st["tint"],
+        species=SPECIES)
+
+
+def write_textures(cache_dir: Path) -> None:
+    """Leaf textures for the USD materials: RGBA PNGs (vein detail, opacity) from the render's atlas."""
+    import mitsuba as mi
+
+    from leafpipe.scene.atlas import SPECIES, leaf_albedo_variation, leaf_opacity
+
+    for s in SPECIES:
+        path = cache_dir / "textures" / f"{s}.png"
+        if path.exists():
+            continue
+        rgba = np.concatenate([np.repeat(leaf_albedo_variation(s, 256)[..., None], 3, axis=2),
+                               leaf_opacity(s, 256)[..., None]], axis=2)[::-1]  # row 0 = top in PNGs
+        bmp = mi.Bitmap(np.ascontiguousarray(rgba, dtype=np.float32), mi.Bitmap.PixelFormat.RGBA)
+        bmp = bmp.convert(mi.Bitmap.PixelFormat.RGBA, mi.Struct.Type.UInt8, srgb_gamma=True)
+        with atomic_output(path) as tmp:
+            bmp.write(str(tmp))
+
+
+def instancer_samples(sim, frames, stats):
+    from leafpipe.usd.layers import InstancerSample
+
+    for f in frames:
+        t0 = time.perf_counter()
+        host = sim.to_numpy(sim.state_at(f), order="id")
+        stats.append(time.perf_counter() - t0)
+        yield InstancerSample(frame=f, positions=host["positions"], orientations=host["orientations"],
+                              velocities=host["velocities"], angular_velocities=host["angular_velocities"])
+
+
+def camera_samples(shot, frames):
+    from leafpipe.scene.camera import camera_state
+    from leafpipe.usd.layers import CameraSample
+
+    cam = shot.camera
+    w, h = shot.render.resolution
+    for f in frames:
+        state = camera_state(shot, f)
+        yield CameraSample(frame=f, camera_to_world=state.camera_to_world(), focal_length_mm=cam.focal_length_mm,
+                           horizontal_aperture_mm=cam.sensor_width_mm, vertical_aperture_mm=cam.sensor_width_mm * h / w,
+                           clipping=(cam.near_clip_m, cam.far_clip_m), focus_distance=cam.focus_distance_m,
+                           f_stop=cam.f_stop)
