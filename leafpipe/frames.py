@@ -4,8 +4,12 @@ A frame's identity is its integer number. Time in seconds is derived, never the 
 ``t = (frame - frame_start + offset) / fps`` with ``fps`` a :class:`fractions.Fraction` (24, 24000/1001)
 and ``offset`` an optional sub-frame offset (motion blur).
 
-Frame specs follow ``usdAppUtils.framesArgs``: comma-separated items, each ``F`` or ``A:B`` or
-``A:BxS`` (inclusive range with stride S), e.g. ``1001:1100x2,1200``.
+Frame specs take both grammars users type, item by item in one comma list: USD's
+(``usdAppUtils.framesArgs``: ``F``, ``A:B``, ``A:BxS``) and the dash grammar of Deadline, Nuke,
+fileseq and OpenJD (``A-B``, ``A-BxS``). Ranges are inclusive; S is a whole stride >= 1. Dash items
+are parsed by fileseq; a USD item ``A:BxS`` is the same range as fileseq's ``A-BxS`` and is parsed
+as that (usd-core ships no usdAppUtils). ``1001:1100x2,1200`` and ``1001-1100x2,1200`` are the same
+frames.
 """
 
 from __future__ import annotations
@@ -15,7 +19,9 @@ from fractions import Fraction
 
 from leafpipe.errors import InputError
 
-_ITEM = re.compile(r"^\s*(-?\d+)\s*(?::\s*(-?\d+)\s*(?:x\s*(\d+)\s*)?)?$")
+_USD_RANGE = re.compile(r"^(-?\d+)\s*:\s*(-?\d+)\s*(?:x\s*(.*))?$")
+_STRIDE = re.compile(r"^(-?\d+)\s*-\s*(-?\d+)\s*(?:([xy:])\s*(.*))?$")
+SPEC_EXAMPLE = "1001-1100x2,1200 or 1001:1100x2,1200"
 _HASHES = re.compile(r"#+")
 
 
@@ -41,51 +47,57 @@ def parse_fps(value) -> Fraction:
     return fps
 
 
-def parse_ranges(text: str, item_re: re.Pattern, *, empty: str, bad_item, invalid) -> list[int]:
-    """Comma-separated integer ranges: the parser under both frame grammars (USD and OpenJD).
-
-    ``item_re`` matches one item with groups (first, last, step), the last two optional;
-    ``empty`` is the message for an empty text; ``bad_item(item)`` and ``invalid(item, a, b, step)``
-    give the message for an unparsable item and for a bad range (``invalid`` returns None if fine).
-    Returns the sorted unique frames.
-    """
-    frames: set[int] = set()
-    if not text or not text.strip():
-        raise InputError(empty)
-    for item in text.split(","):
-        m = item_re.match(item)
-        if not m:
-            raise InputError(bad_item(item.strip()))
-        a = int(m.group(1))
-        b = int(m.group(2)) if m.group(2) is not None else a
-        step = int(m.group(3)) if m.group(3) is not None else 1
-        problem = invalid(item.strip(), a, b, step)
-        if problem:
-            raise InputError(problem)
-        frames.update(range(a, b + 1, step))
-    return sorted(frames)
-
-
-def parse_frame_spec(spec: str, *, lo: int | None = None, hi: int | None = None) -> list[int]:
-    """Parse ``1001:1100x2,1200`` into a sorted list of unique frames.
-
-    Raises InputError naming the bad item, or a frame outside ``[lo, hi]`` when they are given.
-    """
-    def invalid(item, a, b, step):
-        if step < 1:
-            return f"--frames: stride must be >= 1 in {item!r}"
+def _dash_item(item: str, what: str, usd: bool = True) -> str:
+    """The fileseq (dash grammar) form of one spec item, or InputError for what leafpipe refuses:
+    a non-integer or non-positive stride, fileseq's ``y``/``:`` modifiers, a range ending before it
+    starts."""
+    given = item
+    m = _USD_RANGE.match(item) if usd else None
+    if m:
+        a, b, step = m.group(1), m.group(2), m.group(3)
+        item = f"{a}-{b}" + (f"x{step.strip()}" if step is not None else "")
+    m = _STRIDE.match(item)
+    if m:
+        a, b, mod, step = int(m.group(1)), int(m.group(2)), m.group(3), m.group(4)
+        if mod in ("y", ":"):
+            raise InputError(f"{what}: {given!r}: use 'x' for a stride (e.g. 1001-1100x2)")
+        if mod == "x" and not (step.isdigit() and int(step) >= 1):
+            raise InputError(f"{what}: stride must be a whole number >= 1 in {given!r} (got {step!r})")
         if b < a:
-            return f"--frames: range {item!r} ends before it starts"
-        return None
+            raise InputError(f"{what}: range {given!r} is empty: it ends before it starts")
+    return item
 
-    out = parse_ranges(spec, _ITEM, empty="--frames: empty frame spec (expected e.g. 1001:1100x2,1200)",
-                       bad_item=lambda item: f"--frames: bad frame spec item {item!r} "
-                                             "(expected F, A:B or A:BxS, e.g. 1001:1100x2,1200)",
-                       invalid=invalid)
+
+def parse_frame_spec(spec: str, *, lo: int | None = None, hi: int | None = None,
+                     what: str = "--frames", usd: bool = True) -> list[int]:
+    """Parse a frame spec in either grammar (``1001-1100x2,1200``, ``1001:1100x2,1200``) into the
+    sorted unique frames.
+
+    ``usd=False`` takes the dash grammar only. Raises InputError naming the bad item, or a frame
+    outside ``[lo, hi]`` when they are given.
+    """
+    import fileseq
+
+    items = [t.strip() for t in (spec or "").split(",")]
+    if not any(items):
+        raise InputError(f"{what}: empty frame spec (expected e.g. {SPEC_EXAMPLE})")
+    frames: set[int] = set()
+    for item in items:
+        if not item:
+            raise InputError(f"{what}: empty item in {spec!r} (expected e.g. {SPEC_EXAMPLE})")
+        try:
+            got = list(fileseq.FrameSet(_dash_item(item, what, usd)))
+        except fileseq.ParseException:
+            raise InputError(f"{what}: bad frame spec item {item!r} (expected F, A-B, A-BxS, A:B or "
+                             f"A:BxS, e.g. {SPEC_EXAMPLE})") from None
+        if any(int(f) != f for f in got):
+            raise InputError(f"{what}: frames must be whole numbers in {item!r}")
+        frames.update(int(f) for f in got)
+    out = sorted(frames)
     if lo is not None and hi is not None:
         bad = [f for f in out if f < lo or f > hi]
         if bad:
-            raise InputError(f"--frames: frame {bad[0]} is outside the shot's range {lo}:{hi}")
+            raise InputError(f"{what}: frame {bad[0]} is outside the shot's range {lo}:{hi}")
     return out
 
 

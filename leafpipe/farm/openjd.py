@@ -45,15 +45,12 @@ from pathlib import Path
 import yaml
 
 from leafpipe.errors import InputError, LeafpipeError
-from leafpipe.frames import chunks, format_frame_spec, parse_ranges
+from leafpipe.frames import chunks, format_frame_spec, parse_frame_spec
 
 TEMPLATE_NAME = "template.yaml"
 VALUES_NAME = "parameter_values.yaml"
 STEPS = ("Cache", "Stitch", "Render", "Preview")
 DEFAULT_CHUNK_SIZE = 10
-
-_OJD_ITEM = re.compile(r"^\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*(?::\s*(-?\d+)\s*)?)?$")
-
 
 # ----------------------------------------------------------------------------- frames <-> OpenJD ranges
 def plan(frames: list[int], chunk_size: int) -> list[list[int]]:
@@ -71,12 +68,11 @@ def to_openjd_range(frames: list[int]) -> str:
 
 
 def parse_openjd_range(text: str) -> list[int]:
-    """Parse an OpenJD range expression (``1001-1010``, ``1005-1005``, ``1-9:2,12``) into frames."""
-    return parse_ranges(
-        text, _OJD_ITEM, empty="--chunk: empty OpenJD range (expected e.g. 1001-1010)",
-        bad_item=lambda item: f"--chunk: bad OpenJD range item {item!r} (expected N, A-B or A-B:S, e.g. 1001-1010)",
-        invalid=lambda item, a, b, step: None if step >= 1 and b >= a else
-        f"--chunk: range item {item!r} must be ascending with a step >= 1")
+    """Parse an OpenJD range expression (``1001-1010``, ``1005-1005``, ``1-9:2,12``) into frames.
+
+    OpenJD writes a step as ``A-B:S``; that is fileseq's ``A-BxS``."""
+    items = [re.sub(r"^\s*(-?\d+)\s*-\s*(-?\d+)\s*:\s*(\d+)\s*$", r"\1-\2x\3", t) for t in (text or "").split(",")]
+    return parse_frame_spec(",".join(items), what="--chunk", usd=False)
 
 
 def reject_format_strings(what: str, value: str) -> str:
