@@ -45,9 +45,23 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+def check_defines(argv: list[str]) -> None:
+    """``-D KEY`` without ``=VALUE`` is refused by name (argparse would only say "unrecognized
+    arguments" about the value that follows)."""
+    for i, a in enumerate(argv):
+        value = argv[i + 1] if a == "-D" and i + 1 < len(argv) else (a[2:] if a.startswith("-D") and a != "-D" else None)
+        if value is not None and "=" not in value:
+            raise InputError(f"-D {value}: expected KEY.PATH=VALUE (e.g. -D render.spp=4)")
+
+
 def main(argv: list[str] | None = None) -> int:
     # 1. parse arguments (unknown or mistyped flags are errors, never swallowed)
     argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        check_defines(argv)
+    except InputError as e:
+        print(f"leafpipe: {e}", file=sys.stderr)
+        return 2
     args = build_parser().parse_args(argv)
     args.argv = argv                       # the command line stamped into outputs (options.command_line)
     # 2. run the command; map errors to exit status (SIGTERM unwinds like Ctrl-C: writers clean up)

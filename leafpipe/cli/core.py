@@ -10,8 +10,18 @@ from leafpipe.errors import LeafpipeError
 
 
 def cmd_validate(args) -> int:
+    """The pre-flight: the shot, every file it names, and the memory of the machine it runs on."""
+    # 1. the shot (schema, geometry, memory)
     loaded = load(args)
     shot = loaded.shot
+    # 2. the files it names: dataset, environment map, set meshes (missing, unreadable or corrupt)
+    init(args, loaded)
+    from leafpipe.motion.dataset import load_shot_dataset
+    from leafpipe.render.scene import check_assets
+
+    load_shot_dataset(shot, loaded.base_dir)
+    check_assets(loaded)
+    # 3. the summary
     from leafpipe.config import memory_estimate_bytes
 
     mib = {w: memory_estimate_bytes(shot, workload=w) / 2**20 for w in ("render", "simulate")}

@@ -124,7 +124,9 @@ def cmd_openjd(args) -> int:
     # 1. load and validate the shot with the overrides (bad input: exit 2, nothing written)
     for d in args.overrides:
         reject_format_strings(f"-D {d.partition('=')[0]}", d)
-    loaded = load(args)
+    if args.worker_memory <= 0:
+        raise InputError(f"--worker-memory: must be > 0 GiB (got {args.worker_memory:g})")
+    loaded = load(args, memory_bytes=int(args.worker_memory * 2**30))   # the farm node's memory, not ours
     shot = loaded.shot
     frames = frames_of(args, shot)
     chunks = plan(frames, args.chunk_size)
@@ -153,8 +155,13 @@ def cmd_openjd(args) -> int:
                               overrides=values["Overrides"], description=description)
     header = f"# written by {json.dumps(command_line(args))}\n"
     write_bundle(Path(args.output), template, values, header)
+    from leafpipe.config import memory_estimate_bytes
+
+    need = {w: memory_estimate_bytes(shot, workload=w) / 2**30 for w in ("render", "simulate")}
     print(f"wrote {args.output}/{TEMPLATE_NAME} and {VALUES_NAME} (shot {shot.name!r}, "
-          f"{len(frames)} frames in {len(chunks)} chunks; steps {', '.join(STEPS)})")
+          f"{len(frames)} frames in {len(chunks)} chunks; steps {', '.join(STEPS)}); a task needs "
+          f"~{need['render']:.1f} GiB to render, ~{need['simulate']:.1f} GiB to cache, of the worker's "
+          f"{args.worker_memory:g} GiB")
     return 0
 
 
@@ -192,6 +199,8 @@ def add_commands(sub) -> None:
                    help=f"frames per Cache/Render task (default {DEFAULT_CHUNK_SIZE})")
     render_options(q, what=" in every task")
     q.add_argument("--force", action="store_true", help="tasks pass --force (overwrite existing outputs)")
+    q.add_argument("--worker-memory", type=float, default=16.0, metavar="GiB",
+                   help="memory of the farm node the tasks run on; the shot must fit in 80%% of it (default 16)")
     q.add_argument("--output-dir", metavar="DIR", help="job output root (default ./farm_out/<shot>)")
     q.add_argument("--render-dir", metavar="DIR", help="EXR folder (default OUTPUT_DIR/render)")
     q.add_argument("--cache-dir", metavar="DIR", help="USD cache folder (default OUTPUT_DIR/cache)")

@@ -66,12 +66,13 @@ def overrides(args) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- phases
-def load(args, workload: str = "render"):
+def load(args, workload: str = "render", memory_bytes: int | None = None):
     """Phase: load and validate the shot with the command's overrides; the memory check is for the
-    command's ``workload`` (config.WORKLOADS: 'features', 'simulate' or 'render')."""
+    command's ``workload`` (config.WORKLOADS: 'features', 'simulate' or 'render') on this machine,
+    or on one of ``memory_bytes``."""
     from leafpipe.config import load_shot
 
-    return load_shot(args.shot, overrides(args), workload)
+    return load_shot(args.shot, overrides(args), workload, memory_bytes)
 
 
 def init(args, loaded=None):

@@ -24,7 +24,8 @@ def cmd_render(args) -> int:
     # 3. render; each frame is written atomically
     template = output_path(loaded, args.out)
     reports = render_frames(loaded, frames, template, log_json=sys.stdout if args.log_json else None,
-                            force=args.force, command_line=command_line(args))
+                            force=args.force, command_line=command_line(args),
+                            on_progress=None if sys.stderr.isatty() or args.log_json else _log_line)
     kept = len(frames) - len(reports)
     if args.log_json and kept:
         print(json.dumps({"stage": "render", "skipped_complete_frames": kept}))
@@ -32,6 +33,12 @@ def cmd_render(args) -> int:
         print(f"wrote {len(reports)} frame(s) to {template}" + (f"; kept {kept} complete frame(s)" if kept else ""),
               file=sys.stderr)
     return 0
+
+
+def _log_line(report, done: int, total: int) -> None:
+    """Without a terminal (a farm log) one line per frame as it completes; a terminal gets the bar."""
+    print(f"leafpipe: frame {report.frame} done ({done}/{total}, {sum(report.seconds.values()):.1f} s): "
+          f"{report.path}", file=sys.stderr, flush=True)
 
 
 def cmd_preview(args) -> int:

@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict
 
 
 class StrictModel(BaseModel):
-    """A frozen pydantic model that forbids unknown keys."""
+    """A frozen pydantic model that forbids unknown keys and NaN/Inf floats."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True,
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False,
                               use_attribute_docstrings=False)

@@ -46,8 +46,18 @@ class _Loader(yaml.SafeLoader):
     """Safe loader that rejects duplicate keys."""
 
 
+def _refuse_aliases(text: str, file: str) -> None:
+    """YAML anchors and aliases are refused (an "alias bomb" of nested aliases expands exponentially);
+    the event scan is linear in the file, so a hostile file is rejected at once."""
+    for event in yaml.parse(text, Loader=_Loader):
+        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None):
+            raise ConfigError("YAML anchors and aliases (&name, *name) are not allowed in shot files",
+                              file=file, line=event.start_mark.line + 1)
+
+
 def _compose(text: str, file: str):
     try:
+        _refuse_aliases(text, file)
         return yaml.compose(text, Loader=_Loader)
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
@@ -157,6 +167,21 @@ def _expected(err: dict) -> str | None:
     return table.get(t)
 
 
+def _first_error(errors: list[dict]) -> dict:
+    """The error to report: an unknown key first (a typo such as ``emiters:`` also makes the key it
+    meant "missing"; the typo is the cause), else pydantic's first."""
+    return next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
+
+
+def _unknown_key(loc: tuple, known: list[str]) -> tuple[str, str | None]:
+    """(message, expected) for an unknown key, with a "did you mean" for a near miss."""
+    import difflib
+
+    close = difflib.get_close_matches(str(loc[-1]), known, n=1, cutoff=0.6) if loc else []
+    msg = f"unknown key (did you mean {close[0]!r}?)" if close else "unknown key"
+    return msg, (f"one of: {', '.join(known)}" if known else None)
+
+
 def _known_keys(model, loc: tuple) -> list[str]:
     """Names of the fields valid at the mapping that holds ``loc[-1]``."""
     cur = model
@@ -208,7 +233,7 @@ def validate_dict(raw: Any, *, file: str, lines: dict | None = None,
     try:
         shot = Shot.model_validate(raw)
     except ValidationError as exc:
-        err = exc.errors(include_url=False)[0]
+        err = _first_error(exc.errors(include_url=False))
         loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith(("function-", "tagged-"))))
         # pydantic appends the union member name to locs of union-typed fields: drop those not in data
         full_loc = loc
@@ -226,9 +251,7 @@ def validate_dict(raw: Any, *, file: str, lines: dict | None = None,
             msg = msg[len("Value error, "):]
         expected = expected_override or _expected(err)
         if err["type"] == "extra_forbidden":
-            msg = "unknown key"
-            known = _known_keys(Shot, loc)
-            expected = f"one of: {', '.join(known)}" if known else None
+            msg, expected = _unknown_key(loc, _known_keys(Shot, loc))
         where_file, where_line = file, _locate(lines, loc)
         for opath, otext in override_paths.items():
             if loc[:len(opath)] == opath or opath[:len(loc)] == loc:
@@ -236,7 +259,9 @@ def validate_dict(raw: Any, *, file: str, lines: dict | None = None,
         has_got = err["type"] != "missing" and "input" in err
         got = err.get("input") if has_got else None
         if isinstance(got, dict):
-            got, has_got = "a mapping", True
+            got, has_got = None, False     # a check of a whole section: its message says what is wrong
+        elif isinstance(got, list) and len(repr(got)) > 60:
+            got = f"a list of {len(got)} items"
         raise ConfigError(msg, file=where_file, line=where_line, key=key or None, got=got,
                           expected=expected, has_got=has_got) from None
     return shot
@@ -266,9 +291,11 @@ def _trim_loc(raw, loc):
     return tuple(out)
 
 
-def load_shot(path: str | os.PathLike, overrides: list[str] = (), workload: str = "render") -> LoadedShot:
+def load_shot(path: str | os.PathLike, overrides: list[str] = (), workload: str = "render",
+              memory_bytes: int | None = None) -> LoadedShot:
     """Load, override and validate a shot file; raise ConfigError with file/line/key on any problem
-    (including a leaf count that ``workload``, see :data:`WORKLOADS`, cannot hold in memory)."""
+    (including a leaf count that ``workload``, see :data:`WORKLOADS`, cannot hold in memory: this
+    machine's, or ``memory_bytes`` for the machine the work will run on)."""
     path = Path(path)
     file = str(path)
     try:
@@ -290,5 +317,5 @@ def load_shot(path: str | os.PathLike, overrides: list[str] = (), workload: str 
         override_paths[parts] = text_ov
     shot = validate_dict(raw, file=file, lines=lines, override_paths=override_paths)
     loaded = LoadedShot(shot, path, raw, list(overrides), lines)
-    check_resources(loaded, workload)
+    check_resources(loaded, workload, memory_bytes)
     return loaded

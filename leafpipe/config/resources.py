@@ -36,13 +36,14 @@ def machine_memory_bytes() -> int:
         return 16 << 30
 
 
-def check_resources(loaded, workload: str = "render") -> None:
+def check_resources(loaded, workload: str = "render", memory_bytes: int | None = None) -> None:
     """Values that validate but cannot work on this machine (memory) are errors too: the leaf count
     the command's workload (:data:`WORKLOADS`) cannot hold in 80% of this machine's memory."""
     shot = loaded.shot
     need = memory_estimate_bytes(shot, workload=workload)
     per, base = WORKLOADS[workload]
-    have = machine_memory_bytes()
+    have = memory_bytes or machine_memory_bytes()
+    whose = "the worker's" if memory_bytes else "this machine's"
     if need > 0.8 * have:
         line = loaded.line_of("leaves", "count")
         where = str(loaded.path)
@@ -51,6 +52,6 @@ def check_resources(loaded, workload: str = "render") -> None:
             where, line = f"{where} (-D {ov[-1]})", None
         raise ConfigError(
             f"leaf count needs about {need / 2**30:.1f} GiB to {workload} ({per} bytes/leaf"
-            f" + {base >> 20} MiB), more than 80% of this machine's {have / 2**30:.1f} GiB",
+            f" + {base >> 20} MiB), more than 80% of {whose} {have / 2**30:.1f} GiB",
             file=where, line=line, key="leaves.count", got=shot.leaves.count,
             expected=f"at most {int((0.8 * have - base) / per)}")

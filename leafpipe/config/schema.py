@@ -135,6 +135,12 @@ class Leaves(StrictModel):
     fall_speed_scale: Distribution = Field(default_factory=lambda: Distribution(min=0.85, max=1.15),
                                            description="Per-leaf scale of the primitive's descent velocity.")
 
+    @model_validator(mode="after")
+    def _weights(self):
+        if sum(s.weight for s in self.species) <= 0:
+            raise ValueError("species weights must have a positive sum (all are 0)")
+        return self
+
 
 class Release(StrictModel):
     """When an emitter lets its leaves go (defoliation)."""
@@ -345,6 +351,14 @@ class Shot(StrictModel):
     set: list[SetMesh] = Field(default_factory=list, description="Set geometry from files.")
     simulation: Simulation = Field(default_factory=Simulation, description="Simulation.")
     outputs: Outputs = Field(default_factory=Outputs, description="Outputs.")
+
+    @model_validator(mode="after")
+    def _canopies_above_ground(self):
+        for i, e in enumerate(self.emitters):
+            if e.center[1] + e.radii[1] <= self.ground.height:
+                raise ValueError(f"emitters[{i}] ({e.name}): the canopy (top at y = {e.center[1] + e.radii[1]:g} m) "
+                                 f"lies entirely below the ground (y = {self.ground.height:g} m)")
+        return self
 
     @model_validator(mode="after")
     def _names(self):

@@ -590,7 +590,7 @@ def load_dataset(path: Path | str | None = None) -> MotionDataset:
     if not path.is_file():
         raise DatasetError(f"{path}: motion dataset not found")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:   # our handle: closed even when np.load fails
             names = set(z.files)
             if "version" not in names:
                 raise DatasetError(f"{path}: no format version (supported: {FORMAT_VERSION})")

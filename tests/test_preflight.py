@@ -1,0 +1,103 @@
+"""`leafpipe validate` as the pre-flight: what would fail later fails here, exit 2, one located line,
+no Python warning, nothing written. Each case runs the real CLI in a subprocess with warnings made
+visible (-W default), so a stray numpy/pydantic warning would show up on stderr."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import SCENES
+
+DEFAULT = str(SCENES / "default.yaml")
+
+
+def leafpipe(*args, cwd=None):
+    r = subprocess.run([sys.executable, "-W", "default", "-m", "leafpipe", *args], capture_output=True,
+                       text=True, cwd=cwd, timeout=120)
+    return r.returncode, r.stdout, r.stderr
+
+
+def refused(*args) -> str:
+    rc, out, err = leafpipe(*args)
+    assert rc == 2, (rc, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("leafpipe: "), err       # one line, no warning/traceback
+    assert "Traceback" not in err and "Warning" not in err
+    return lines[0]
+
+
+@pytest.mark.parametrize("overrides, fragment", [
+    (["-D", "set=[{name: rock, file: no_such_rock.ply}]"], "set[0].file: mesh file"),
+    (["-D", "lighting.type=envmap", "-D", "lighting.envmap=no_such_sky.exr"], "lighting.envmap: environment map"),
+    (["-D", "simulation.dataset=no_such_dataset.npz"], "no_such_dataset.npz"),
+    (["-D", "ground.height=10"], "emitters[0] (maple_tree): the canopy (top at y = 6.2 m) lies entirely below"),
+    (["-D", "leaves.species.0.weight=0", "-D", "leaves.species.1.weight=0", "-D", "leaves.species.2.weight=0"],
+     "leaves: species weights must have a positive sum"),
+    (["-D", "wind.strength=.nan"], "wind.strength: Input should be a finite number"),
+    (["-D", "camera.position=[0, 2.6, -2.5]"], "equals its target"),
+    (["-D", "camera.up=[0, 0.075, -1]"], "parallel to the view direction"),
+    (["-D", "wind.direction=[0, 1, 0]"], "horizontal"),
+    (["-D", "emitters.0.release.end_s=-1"], "emitters[0].release.end_s"),
+    (["-D", "render.spp", "4"], "-D render.spp: expected KEY.PATH=VALUE"),
+])
+def test_validate_refuses(overrides, fragment):
+    assert fragment in refused("validate", DEFAULT, *overrides)
+
+
+def test_corrupt_set_piece_and_dataset_are_refused(tmp_path):
+    bad = tmp_path / "rock.ply"
+    bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    assert "cannot read mesh" in refused("validate", DEFAULT, "-D", f"set=[{{name: rock, file: {bad}}}]")
+    npz = tmp_path / "d.npz"
+    npz.write_bytes(b"PK\x03\x04 not really a zip")
+    assert str(npz) in refused("validate", DEFAULT, "-D", f"simulation.dataset={npz}")
+
+
+def test_typo_gets_did_you_mean_at_its_line(tmp_path):
+    text = (SCENES / "default.yaml").read_text()
+    line = next(i for i, t in enumerate(text.splitlines(), 1) if t.startswith("emitters:"))
+    shot = tmp_path / "typo.yaml"
+    shot.write_text(text.replace("emitters:", "emiters:"))
+    msg = refused("validate", str(shot))
+    assert msg.startswith(f"leafpipe: {shot}:{line}: emiters: unknown key (did you mean 'emitters'?)"), msg
+
+
+def test_alias_bomb_is_refused_at_once(tmp_path):
+    """Nested aliases would expand to 9^7 items; the file is refused by the event scan, before
+    anything is built (the test would hang on the old loader)."""
+    rows = ['a: &a ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    for prev, name in zip("abcdef", "bcdefg"):
+        rows.append(f"{name}: &{name} [" + ", ".join([f"*{prev}"] * 9) + "]")
+    shot = tmp_path / "bomb.yaml"
+    shot.write_text("version: 1\n" + "\n".join(rows) + "\n")
+    rc, _, err = leafpipe("validate", str(shot))
+    assert rc == 2 and f"{shot}:2: YAML anchors and aliases" in err
+
+
+def test_validate_summary():
+    rc, out, err = leafpipe("validate", DEFAULT, "--leaves", "1000")
+    assert rc == 0 and err == ""
+    assert out.strip() == (f"{DEFAULT}: ok (shot 'garden', frames 1001:1072 at 24 fps, 1000 leaves, "
+                           "~602 MiB to render, ~201 MiB to simulate or cache)")
+
+
+def test_farm_memory_is_the_workers(tmp_path):
+    """9M leaves need ~20.7 GiB to render: refused for a 16 GiB node (the default), accepted for 64."""
+    assert "80% of the worker's 16.0 GiB" in refused("farm", "openjd", DEFAULT, "--leaves", "9000000",
+                                                     "-o", str(tmp_path / "b"))
+    assert not (tmp_path / "b").exists()
+    rc, out, err = leafpipe("farm", "openjd", DEFAULT, "--leaves", "9000000", "--worker-memory", "64",
+                            "-o", str(tmp_path / "b"))
+    assert rc == 0, err
+    assert "~20.7 GiB to render" in out and "of the worker's 64 GiB" in out
+
+
+def test_cuda_without_a_gpu_is_one_line():
+    import drjit as dr
+
+    if dr.has_backend(dr.JitBackend.CUDA):
+        pytest.skip("this machine has CUDA")
+    assert "cuda" in refused("validate", DEFAULT, "--backend", "cuda").lower()
