@@ -173,7 +173,10 @@ def cmd_plan(args) -> int:
 
 
 def cmd_steps(args) -> int:
-    print("\n".join(step_order(read_template(args.bundle))))
+    template = read_template(args.bundle)
+    deps = {s["name"]: [d["dependsOn"] for d in s.get("dependencies", [])] for s in template["steps"]}
+    for name in step_order(template):
+        print(f"{name} {','.join(deps[name]) or '-'}" if args.deps else name)
     return 0
 
 
@@ -215,6 +218,7 @@ def add_commands(sub) -> None:
 
     q = fsub.add_parser("steps", help="print a bundle's step names in dependency order", allow_abbrev=False)
     q.add_argument("bundle", metavar="BUNDLE_DIR")
+    q.add_argument("--deps", action="store_true", help="print 'STEP DEP1,DEP2' ('-' for none) per line")
     q.set_defaults(func=cmd_steps)
 
     q = fsub.add_parser("params", help="print a bundle's parameter values as one line of JSON (openjd run -p)",
