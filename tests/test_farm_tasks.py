@@ -132,8 +132,8 @@ def test_killed_render_leaves_no_partial_frame_and_resumes_bit_identical(shot, r
     # lands inside the write itself), and a truncated file at a final path (e.g. a broken copy).
     dead = _dead_pid()
     host = temp_tag().rsplit("-", 1)[0]
-    (out / f".tiny.0002.exr.tmp-{host}-{dead}").write_bytes(b"\x76\x2f\x31\x01partial")
-    other_host = out / f".tiny.0003.exr.tmp-otherworker-{dead}"   # a live writer elsewhere on a shared disk
+    (out / f".tiny.0002.tmp-{host}-{dead}.exr").write_bytes(b"\x76\x2f\x31\x01partial")
+    other_host = out / f".tiny.0003.tmp-otherworker-{dead}.exr"   # a live writer elsewhere on a shared disk
     other_host.write_bytes(b"in progress")
     complete = _exrs(reference)[6].read_bytes()
     (out / "tiny.0006.exr").write_bytes(complete[: len(complete) // 2])
@@ -144,7 +144,7 @@ def test_killed_render_leaves_no_partial_frame_and_resumes_bit_identical(shot, r
     for f in FRAMES:
         _assert_same_pixels(_exrs(out)[f], _exrs(reference)[f])
     leftovers = [p.name for p in out.iterdir() if ".tmp-" in p.name]
-    assert not any(p.endswith(tuple(f"{host}-{pid}" for pid in [dead, *(k for k, _ in killed)])) for p in leftovers), leftovers
+    assert not any(p.endswith(tuple(f".tmp-{host}-{pid}.exr" for pid in [dead, *(k for k, _ in killed)])) for p in leftovers), leftovers
     assert other_host.exists()       # never judged by a PID of this machine
 
 

@@ -261,7 +261,7 @@ def test_interrupted_write_leaves_nothing(tmp_path, monkeypatch):
 
     def broken_write(self, fh):
         fh.write(b"v/1\x01partial")
-        assert any(p.name.startswith(".t.0001.exr.tmp") for p in (tmp_path / "out").iterdir())
+        assert any(p.name.startswith(".t.0001.tmp-") and p.suffix == ".exr" for p in (tmp_path / "out").iterdir())
         raise RuntimeError("disk on fire")
 
     monkeypatch.setattr(OpenEXR.File, "write", broken_write)

@@ -9,9 +9,10 @@ Contract of :func:`write_exr`:
 * NaN and +-Inf never reach the file: NaN -> 0, +-Inf -> +-(largest finite value of the channel's
   pixel type); finite values beyond the half range in HALF channels are clamped likewise (they
   would become Inf in the cast). Both are counted per channel in the returned :class:`WriteStats`.
-* Atomic: the file is written to ``.<name>.tmp-<host>-<pid>`` in the target directory, flushed and
-  fsynced, then ``os.replace``d onto the final path (and the directory fsynced). On any exception
-  the temporary file is removed and the final path is left as it was.
+* Atomic, through :func:`leafpipe.atomic.atomic_output`: the file is written to
+  ``.<stem>.tmp-<host>-<pid>.exr`` in the target directory, fsynced, then ``os.replace``d onto the
+  final path (and the directory fsynced). On any exception (``KeyboardInterrupt`` included) the
+  temporary file is removed and the final path is left as it was.
 
 DWAA: compression is a per-*part* attribute in EXR, and DWAA is lossy not only on ``R/G/B`` but
 on every channel whose last name component is R, G, B, Y, BY or RY, FLOAT included (checked with
@@ -34,7 +35,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from leafpipe.atomic import temp_tag
+from leafpipe.atomic import atomic_output
 from leafpipe.errors import LeafpipeError
 
 COMPRESSIONS = ("zip", "dwaa", "piz", "none")
@@ -157,7 +158,7 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], *,
         dwaa_channels: the beauty channels that may take lossy DWAA.
         dwaa_level: ``dwaCompressionLevel`` of the DWAA part (OpenEXR's default 45).
         header: extra attributes: str, int, float, Fraction (rational), list of str, 4x4 array
-            (M44f), ``chromaticities`` as 8 floats (see :func:`leafpipe.colour_utils.chromaticities`),
+            (M44f), ``chromaticities`` as 8 floats (see :func:`leafpipe.colour.chromaticities`),
             ``framesPerSecond`` as a Fraction or (num, den).
         world_to_camera, world_to_ndc: 4x4 matrices stored as the standard ``worldToCamera`` /
             ``worldToNDC`` M44f attributes, in Imath's row-vector convention
@@ -171,8 +172,6 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], *,
         LeafpipeError: the OpenEXR library failed while writing; nothing is left behind.
         OSError: the file system failed; nothing is left behind.
     """
-    import OpenEXR
-
     path = os.fspath(path)
     if not channels:
         raise ValueError("write_exr: no channels to write")
@@ -182,8 +181,17 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], *,
     if unknown_half:
         raise ValueError(f"half_channels names channels that are not written: "
                          f"{sorted(unknown_half)} (channels: {sorted(channels)})")
+    pixels, nonfinite, overflow = _sanitised_pixels(channels, half_channels)
+    extra = _extra_header(header, world_to_camera, world_to_ndc)
+    layout = _part_layout(sorted(pixels), compression, dwaa_channels)
+    size = _write_atomically(path, _exr_file(layout, pixels, extra, dwaa_level))
+    return WriteStats(path=path, nonfinite=nonfinite, half_overflow=overflow,
+                      parts=[(p, c, list(ch)) for p, c, ch in layout], bytes=size)
 
-    # 1. Validate and sanitise pixels.
+
+def _sanitised_pixels(channels: Mapping[str, np.ndarray], half_channels: frozenset[str]
+                      ) -> tuple[dict[str, np.ndarray], dict[str, int], dict[str, int]]:
+    """Validate names and shapes and sanitise every channel; returns (pixels, nonfinite, overflow)."""
     shape = None
     pixels: dict[str, np.ndarray] = {}
     nonfinite: dict[str, int] = {}
@@ -204,8 +212,11 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], *,
             nonfinite[name] = n_bad
         if n_over:
             overflow[name] = n_over
+    return pixels, nonfinite, overflow
 
-    # 2. Header attributes, shared by every part.
+
+def _extra_header(header: Mapping[str, object] | None, world_to_camera, world_to_ndc) -> dict:
+    """The caller's header attributes and camera matrices, converted; shared by every part."""
     extra: dict[str, object] = {}
     for key, value in (header or {}).items():
         if key in _RESERVED:
@@ -216,20 +227,26 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], *,
         extra["worldToCamera"] = _matrix44("worldToCamera", world_to_camera)
     if world_to_ndc is not None:
         extra["worldToNDC"] = _matrix44("worldToNDC", world_to_ndc)
+    return extra
 
-    # 3. Parts: DWAA beauty + ZIP AOVs, or one part.
-    names = sorted(pixels)
-    if compression == "dwaa":
-        beauty = [n for n in names if n in dwaa_channels]
-        rest = [n for n in names if n not in dwaa_channels]
-        if beauty and rest:
-            layout = [("rgba", "dwaa", beauty), ("aovs", "zip", rest)]
-        elif beauty:
-            layout = [("rgba", "dwaa", beauty)]
-        else:
-            layout = [("aovs", "zip", rest)]
-    else:
-        layout = [("", compression, names)]
+
+def _part_layout(names: list[str], compression: str, dwaa_channels
+                 ) -> list[tuple[str, str, list[str]]]:
+    """``[(part name, compression, channels)]``: DWAA beauty + ZIP AOVs, or one part."""
+    if compression != "dwaa":
+        return [("", compression, names)]
+    beauty = [n for n in names if n in dwaa_channels]
+    rest = [n for n in names if n not in dwaa_channels]
+    if beauty and rest:
+        return [("rgba", "dwaa", beauty), ("aovs", "zip", rest)]
+    if beauty:
+        return [("rgba", "dwaa", beauty)]
+    return [("aovs", "zip", rest)]
+
+
+def _exr_file(layout, pixels: dict[str, np.ndarray], extra: dict, dwaa_level: float):
+    """The ``OpenEXR.File`` of the layout: single-part, or one ``OpenEXR.Part`` per entry."""
+    import OpenEXR
 
     def part_header(comp_name: str) -> dict:
         h = {"compression": _compression(comp_name), "type": OpenEXR.scanlineimage}
@@ -238,48 +255,22 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], *,
         h.update(extra)
         return h
 
-    directory = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(directory, f".{os.path.basename(path)}.tmp-{temp_tag()}")
+    if len(layout) == 1:
+        _, comp_name, chans = layout[0]
+        return OpenEXR.File(part_header(comp_name), {n: pixels[n] for n in chans})
+    return OpenEXR.File([OpenEXR.Part(part_header(c), {n: pixels[n] for n in chans}, pname)
+                         for pname, c, chans in layout])
 
-    # 4. Write to the temporary name, fsync, rename into place.
-    try:
-        if len(layout) == 1:
-            _, comp_name, chans = layout[0]
-            exr = OpenEXR.File(part_header(comp_name), {n: pixels[n] for n in chans})
-        else:
-            exr = OpenEXR.File([OpenEXR.Part(part_header(c), {n: pixels[n] for n in chans}, pname)
-                                for pname, c, chans in layout])
+
+def _write_atomically(path: str, exr) -> int:
+    """Write ``exr`` through :func:`leafpipe.atomic.atomic_output`; returns the file's size."""
+    with atomic_output(path) as tmp:
         with open(tmp, "wb") as fh:
             try:
                 exr.write(fh)
             except RuntimeError as e:
                 raise LeafpipeError(f"writing {path}: OpenEXR failed: {e}") from e
-            fh.flush()
-            os.fsync(fh.fileno())
-        size = os.path.getsize(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(directory)
-    return WriteStats(path=path, nonfinite=nonfinite, half_overflow=overflow,
-                      parts=[(p, c, list(ch)) for p, c, ch in layout], bytes=size)
-
-
-def _fsync_dir(directory: str) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        return os.path.getsize(tmp)
 
 
 def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, object]]:
