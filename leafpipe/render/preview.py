@@ -1,16 +1,16 @@
 """sRGB PNG previews and a contact sheet of an EXR sequence (for dailies, not for grading).
 
 The EXR's RGB are linear in the space its ``chromaticities`` name (ACEScg or Rec.709, matched
-against :func:`leafpipe.colour_utils.chromaticities`); they are taken back to linear Rec.709 with the
-inverse of :func:`leafpipe.colour_utils.rec709_to_working_matrix`, scaled by ``2**exposure``,
-clipped to [0, 1] and sRGB-encoded (IEC 61966-2-1 piecewise curve). No tone mapping.
+against :func:`leafpipe.colour.chromaticities`); they are taken back to linear Rec.709 with the
+inverse of :func:`leafpipe.colour.rec709_to_working_matrix`, scaled by ``2**exposure``,
+clipped to [0, 1] and sRGB-encoded with colour-science's IEC 61966-2-1 curve. No tone mapping.
+PNGs (8-bit RGB, tagged sRGB) are written synchronously by Mitsuba's :class:`mitsuba.Bitmap`
+through :func:`leafpipe.atomic.atomic_output`.
 """
 
 from __future__ import annotations
 
 import re
-import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +21,13 @@ _FRAME = re.compile(r"^(?P<head>.*?)(?P<num>-?\d+)(?P<tail>\.exr)$", re.IGNORECA
 
 
 def sequence_files(src: str | Path) -> list[Path]:
-    """The EXR files of a directory, or of the sequence whose first file is ``src``."""
+    """The EXR files of a directory, or of the sequence whose first file is ``src``.
+
+    Hidden files are skipped: they are temporary files of writers (``.stem.tmp-HOST-PID.exr``).
+    """
     src = Path(src)
     if src.is_dir():
-        files = sorted(src.glob("*.exr"))
+        files = sorted(p for p in src.glob("*.exr") if not p.name.startswith("."))
     elif src.is_file():
         m = _FRAME.match(src.name)
         if not m:
@@ -54,9 +57,10 @@ def space_of(header: dict) -> str:
 
 
 def srgb_encode(x: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] -> sRGB-encoded [0, 1] (IEC 61966-2-1)."""
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+    """Linear [0, 1] -> sRGB-encoded [0, 1] (IEC 61966-2-1, colour-science's ``cctf_encoding``)."""
+    from leafpipe.colour import _colour
+
+    return np.asarray(_colour().cctf_encoding(np.clip(x, 0.0, 1.0), function="sRGB"), np.float64)
 
 
 def to_display(channels: dict, header: dict, exposure: float = 0.0) -> np.ndarray:
@@ -71,20 +75,14 @@ def to_display(channels: dict, header: dict, exposure: float = 0.0) -> np.ndarra
 
 
 def write_png(path: str | Path, img: np.ndarray) -> None:
-    """Write an 8-bit RGB (H, W, 3) PNG, synchronously and atomically."""
+    """Write an 8-bit sRGB (H, W, 3) PNG, synchronously and atomically."""
+    import mitsuba as mi
+
     from leafpipe.atomic import atomic_output
 
-    img = np.ascontiguousarray(img, np.uint8)
-    h, w, _ = img.shape
-    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-
-    data = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+    bitmap = mi.Bitmap(np.ascontiguousarray(img, np.uint8), mi.Bitmap.PixelFormat.RGB)
     with atomic_output(path) as tmp:
-        Path(tmp).write_bytes(data)
+        bitmap.write(str(tmp), mi.Bitmap.FileFormat.PNG)
 
 
 def contact_sheet(images: list[np.ndarray], columns: int | None = None, thumb_width: int = 320,
