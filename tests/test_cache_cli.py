@@ -20,7 +20,8 @@ def shot(shot_file):
 
 
 def test_chunks_stitch_equal_simulation_and_single_run(shot, tmp_path, capsys, llvm):
-    from leafpipe.usd.layers import read_sample, validate
+    from leafpipe.usd.read import read_sample
+    from leafpipe.usd.validate import validate
 
     chunked, whole, sim_npz = tmp_path / "chunked", tmp_path / "whole", tmp_path / "sim.npz"
     for spec in ("1:3", "4:4", "5:9"):
@@ -101,7 +102,7 @@ def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, llvm):
     from leafpipe.render import cryptomatte as cm
     from leafpipe.render.exr import read_exr
     from leafpipe.scene.camera import camera_state
-    from leafpipe.usd.layers import read_positions
+    from leafpipe.usd.read import read_positions
 
     text = SHOT.replace("count: 40", "count: 12\n  species: [{name: maple, size_m: [0.5, 0.5]}]") + \
         "camera: {position: [0.0, 3.0, 6.0], target: [0.0, 3.0, 0.0]}\n"
@@ -132,7 +133,7 @@ def test_stitched_root_equals_usdutils_stitchclips(shot, tmp_path, capsys, llvm)
     """Our root's value clips give exactly what UsdUtils.StitchClips makes of the same chunk layers."""
     from pxr import Sdf, Usd, UsdGeom, UsdUtils
 
-    from leafpipe.usd.layers import read_positions
+    from leafpipe.usd.read import read_positions
 
     out = tmp_path / "c"
     for spec in ("1:4", "5:9"):

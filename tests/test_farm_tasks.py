@@ -208,7 +208,7 @@ def test_render_chunking_does_not_change_pixels(shot, reference, tmp_path, capsy
 
 
 def test_cache_chunking_does_not_change_samples(shot, tmp_path, capsys, llvm):
-    from leafpipe.usd.layers import read_sample
+    from leafpipe.usd.read import read_sample
 
     roots = {}
     for name, specs in (("singles", [f"{f}" for f in FRAMES]), ("thirds", ["1:3", "4:6"]), ("whole", [None])):

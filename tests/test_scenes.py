@@ -10,7 +10,7 @@ from leafpipe.cli import main
 def test_example_scene_renders_and_caches(scene, tmp_path, capsys, llvm):
     from leafpipe.config import load_shot
     from leafpipe.render.exr import read_exr
-    from leafpipe.usd.layers import read_positions
+    from leafpipe.usd.read import read_positions
 
     shot = load_shot(SCENES / scene).shot
     f = shot.frames.start + 12

@@ -20,8 +20,10 @@ from scipy.spatial.transform import Rotation
 
 from leafpipe.errors import InputError
 from leafpipe.usd.layers import (CacheMeta, CameraSample, InstancerSample, InstancerStatic,
-                               clip_path, read_positions, read_sample, stitch, validate,
-                               write_clip_layer)
+                                 clip_path, write_clip_layer)
+from leafpipe.usd.read import read_positions, read_sample
+from leafpipe.usd.stitch import stitch
+from leafpipe.usd.validate import validate
 
 FRAMES = list(range(1001, 1007))
 N = 7
@@ -363,6 +365,23 @@ def test_interrupted_write_leaves_no_file(tmp_path):
     with pytest.raises(RuntimeError):
         write_clip_layer(final, failing(), make_static(), make_meta())
     assert list(final.parent.iterdir()) == []
+
+
+def test_rewrite_after_a_failure_whose_traceback_is_kept(tmp_path):
+    """A failed write's layer outlives it while its exception is held; the path stays writable."""
+    final = clip_path(tmp_path, "sh010", 1001)
+
+    def failing():
+        yield make_samples()[0]
+        raise RuntimeError("simulation crashed")
+
+    with pytest.raises(RuntimeError) as kept:
+        write_clip_layer(final, failing(), make_static(), make_meta())
+    write_clip_layer(final, iter(make_samples()[:2]), make_static(), make_meta())
+    assert kept.value.__traceback__ is not None
+    assert sorted(p.name for p in final.parent.iterdir()) == [final.name]
+    layer = Sdf.Layer.OpenAsAnonymous(str(final))
+    assert layer.ListTimeSamplesForPath("/World/Leaves.positions") == [1001.0, 1002.0]
 
 
 def test_sub_frames_interpolate_across_chunk_boundaries(shot):

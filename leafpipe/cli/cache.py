@@ -54,7 +54,8 @@ def cmd_cache(args) -> int:
     init(args, loaded)
     # 2. simulate and write one clip layer per contiguous run of frames
     from leafpipe.sim import LeafSim
-    from leafpipe.usd.layers import clip_path, stitch, write_clip_layer
+    from leafpipe.usd.layers import clip_path, write_clip_layer
+    from leafpipe.usd.stitch import stitch
 
     sim = LeafSim(shot, base_dir=loaded.base_dir)
     static = instancer_static(sim)
@@ -102,7 +103,8 @@ def cmd_stitch(args) -> int:
                          "(config hash differs); rerun `leafpipe cache` for it")
     init(args, loaded)
     from leafpipe.sim import LeafSim
-    from leafpipe.usd.layers import stitch, validate
+    from leafpipe.usd.stitch import stitch
+    from leafpipe.usd.validate import validate
 
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
     root = stitch(out, cache_meta(loaded, command_line(args)), instancer_static(sim), root_format=side.get("format", "usdc"))

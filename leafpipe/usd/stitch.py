@@ -1,0 +1,424 @@
+"""The shot's root layer over its chunk layers: finding and checking the clips, the value-clip
+metadata and manifest, the camera copied from the chunks, and the shot's static prims
+(prototypes, materials, per-leaf constants, ground, set, sun)."""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade, Vt
+
+from leafpipe.errors import InputError
+from leafpipe.frames import format_frame_spec
+from leafpipe.usd.layers import (CAMERA_ATTRS, CAMERA_PATH, LEAVES_PATH, WORLD_PATH, CacheMeta,
+                                 InstancerStatic, check_static, check_suffix, define_camera,
+                                 open_layer, stamp_stage, write_layer)
+
+PROTOTYPES_PATH = LEAVES_PATH.AppendChild("Prototypes")
+LOOKS_PATH = Sdf.Path("/World/Looks")
+
+ROOT_FORMATS = ("usdc", "usda")
+
+#: Unit leaf quad (normal +Z, counter-clockwise seen from +Z) and its texture coordinates.
+#: The chunk layers' extents (``leafpipe.usd.layers._instances_extent``) rely on it spanning
+#: +-0.5 in x and y.
+QUAD_POINTS = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]],
+                       dtype=np.float32)
+QUAD_ST = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=np.float32)
+
+_OPACITY_THRESHOLD = 0.5
+_SUN_ANGLE_DEG = 0.53
+
+
+@dataclass(frozen=True)
+class ClipInfo:
+    """One chunk layer found on disk."""
+
+    path: Path
+    start: int
+    end: int
+
+
+# ------------------------------------------------------------------------------------------------
+# Public API
+# ------------------------------------------------------------------------------------------------
+
+def stitch(out_dir: str | os.PathLike, meta: CacheMeta, static: InstancerStatic,
+           root_format: str = "usdc") -> Path:
+    """Stitch ``out_dir/clips/<shot>.leaves.*`` into the root ``out_dir/<shot>.<root_format>``.
+
+    Raises:
+        InputError: unknown ``root_format`` (lists the known ones), or any chunk problem
+            reported by :func:`find_clips` (a gap names the missing frames).
+    """
+    if root_format not in ROOT_FORMATS:
+        raise InputError(f"unknown USD root format {root_format!r} "
+                         f"(expected one of {', '.join(ROOT_FORMATS)})")
+    out_dir = Path(out_dir)
+    return write_root(out_dir / f"{meta.shot_name}.{root_format}", meta, static, out_dir / "clips")
+
+
+def write_root(path: str | os.PathLike, meta: CacheMeta, static: InstancerStatic,
+               clip_dir: str | os.PathLike) -> Path:
+    """Write the shot's root layer over the chunk layers found in ``clip_dir``, atomically.
+
+    Checks the chunks first (see :func:`find_clips`), writes ``clip_dir/<shot>.manifest.usda``,
+    then the root: stage metadata, ``/World/Leaves`` (prototypes, static per-leaf data, value
+    clips), ``/World/Looks``, ``/World/Camera`` (when the chunks carry one), ``/World/Ground``,
+    ``/World/Set/*`` and ``/World/Sun``.
+
+    Args:
+        path: root layer path; ``.usdc``/``.usd`` (binary) or ``.usda`` (text).
+        meta: shot facts.
+        static: per-leaf constants.
+        clip_dir: folder holding ``<shot>.leaves.####.usd[ac]``.
+
+    Returns:
+        The root path.
+
+    Raises:
+        InputError: a missing, overlapping, incomplete or foreign chunk; bad set geometry; a
+            zero sun direction; duplicate prototype or set names.
+    """
+    path = Path(path)
+    check_suffix(path)
+    _check_meta(meta)
+    check_static(static)
+    clips = find_clips(clip_dir, meta, static)
+    clip_layers = [open_layer(c.path) for c in clips]
+
+    manifest_path = Path(clip_dir) / f"{meta.shot_name}.manifest.usda"
+    manifest = Usd.ClipsAPI.GenerateClipManifestFromLayers(clip_layers, LEAVES_PATH)
+    write_layer(manifest_path, lambda layer: layer.TransferContent(manifest), streamed=False)
+
+    def fill_root(layer: Sdf.Layer) -> None:
+        _fill_root(layer, meta, static, clips, clip_layers)
+        # Clip metadata last, through Sdf: a live stage over the (anonymous) layer would try to
+        # open the clips relative to nothing.
+        _author_clips(layer, path.parent, clips, manifest_path)
+
+    write_layer(path, fill_root, streamed=False)
+    return path
+
+
+def find_clips(clip_dir: str | os.PathLike, meta: CacheMeta,
+               static: InstancerStatic | None = None) -> list[ClipInfo]:
+    """The shot's chunk layers in ``clip_dir``, sorted, checked to tile the shot exactly.
+
+    Every frame of ``meta.frame_start..frame_end`` must be in exactly one chunk, every chunk must
+    hold a ``positions`` sample at each of its frames, and carry this shot's config hash (and
+    leaf count when ``static`` is given).
+
+    Raises:
+        InputError: no chunks; missing frames (named as a frame spec); overlapping chunks;
+            frames outside the shot; a chunk without time-code range, with missing samples or
+            from another config.
+    """
+    clip_dir = Path(clip_dir)
+    pattern = re.compile(rf"^{re.escape(meta.shot_name)}\.leaves\.-?\d+\.usd[ac]?$")
+    files = sorted(p for p in clip_dir.glob(f"{glob_escape(meta.shot_name)}.leaves.*")
+                   if pattern.match(p.name)) if clip_dir.is_dir() else []
+    if not files:
+        raise InputError(f"{clip_dir}: no clip layers {meta.shot_name}.leaves.####.usd[ac] "
+                         f"(expected chunks covering frames {meta.frame_start}:{meta.frame_end})")
+    clips = sorted((_read_clip(f, meta, static) for f in files), key=lambda c: (c.start, c.end))
+    _check_tiling(clip_dir, clips, meta)
+    return clips
+
+
+def glob_escape(text: str) -> str:
+    """Escape glob metacharacters in a literal file-name part."""
+    return re.sub(r"([\[\]*?])", r"[\1]", text)
+
+
+# ------------------------------------------------------------------------------------------------
+# Checks
+# ------------------------------------------------------------------------------------------------
+
+def _check_meta(meta: CacheMeta) -> None:
+    if meta.frame_end < meta.frame_start:
+        raise InputError(f"shot {meta.shot_name}: frame_end {meta.frame_end} is before "
+                         f"frame_start {meta.frame_start}")
+    if Fraction(meta.fps) <= 0:
+        raise InputError(f"shot {meta.shot_name}: fps must be positive (got {meta.fps})")
+
+
+def _read_clip(f: Path, meta: CacheMeta, static: InstancerStatic | None) -> ClipInfo:
+    """One chunk layer's frame range, checked: its config, leaf count and a sample per frame."""
+    layer = open_layer(f)
+    if not (layer.HasStartTimeCode() and layer.HasEndTimeCode()):
+        raise InputError(f"{f}: not a leafpipe clip layer (no startTimeCode/endTimeCode)")
+    start, end = int(layer.startTimeCode), int(layer.endTimeCode)
+    info = dict(layer.customLayerData).get("leafpipe", {})
+    if info.get("configHash") != meta.config_hash:
+        raise InputError(f"{f}: written for config {info.get('configHash')!r}, the shot's is "
+                         f"{meta.config_hash!r} (stale chunk; re-run it)")
+    if static is not None and info.get("leafCount") != int(static.leaf_id.shape[0]):
+        raise InputError(f"{f}: holds {info.get('leafCount')} leaves, the shot has "
+                         f"{static.leaf_id.shape[0]}")
+    times = layer.ListTimeSamplesForPath(LEAVES_PATH.AppendProperty("positions"))
+    have = {int(t) for t in times if float(t).is_integer()}
+    lacking = [fr for fr in range(start, end + 1) if fr not in have]
+    if lacking:
+        raise InputError(f"{f}: no leaf samples for frames {format_frame_spec(lacking)} "
+                         f"of its range {start}:{end}")
+    return ClipInfo(f, start, end)
+
+
+def _check_tiling(clip_dir: Path, clips: list[ClipInfo], meta: CacheMeta) -> None:
+    """The sorted ``clips`` cover every frame of the shot once and nothing outside it."""
+    shot_spec = f"{meta.frame_start}:{meta.frame_end}"
+    outside = [c for c in clips if c.start < meta.frame_start or c.end > meta.frame_end]
+    if outside:
+        c = outside[0]
+        raise InputError(f"{c.path}: frames {c.start}:{c.end} are outside the shot's range "
+                         f"{shot_spec}")
+    for a, b in zip(clips, clips[1:]):
+        if b.start <= a.end:
+            both = format_frame_spec(list(range(b.start, min(a.end, b.end) + 1)))
+            raise InputError(f"overlapping clips: {a.path.name} ({a.start}:{a.end}) and "
+                             f"{b.path.name} ({b.start}:{b.end}) both hold frames {both}")
+    covered = {fr for c in clips for fr in range(c.start, c.end + 1)}
+    missing = [fr for fr in range(meta.frame_start, meta.frame_end + 1) if fr not in covered]
+    if missing:
+        raise InputError(f"{clip_dir}: missing clips for frames {format_frame_spec(missing)} of "
+                         f"shot {meta.shot_name} ({shot_spec}); found "
+                         f"{', '.join(f'{c.start}:{c.end}' for c in clips)}")
+
+
+# ------------------------------------------------------------------------------------------------
+# Root authoring
+# ------------------------------------------------------------------------------------------------
+
+def _fill_root(layer: Sdf.Layer, meta: CacheMeta, static: InstancerStatic,
+               clips: list[ClipInfo], clip_layers: list[Sdf.Layer]) -> None:
+    """Everything of the root but the clip metadata, through a stage over ``layer``."""
+    stage = Usd.Stage.Open(layer)
+    try:
+        stamp_stage(stage, meta)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        stage.SetStartTimeCode(meta.frame_start)
+        stage.SetEndTimeCode(meta.frame_end)
+        world = UsdGeom.Xform.Define(stage, WORLD_PATH)
+        stage.SetDefaultPrim(world.GetPrim())
+        looks = _author_materials(stage, meta, static)
+        _author_instancer(stage, static, looks)
+        if any(_has_camera(cl) for cl in clip_layers):
+            cam_attrs = define_camera(stage, meta)
+            _copy_camera_samples(layer, clip_layers, clips, cam_attrs, meta)
+        _author_ground(stage, meta)
+        _author_set(stage, meta)
+        _author_sun(stage, meta)
+    finally:
+        stage = None
+
+
+def _prim_names(names: Iterable[str], what: str) -> list[str]:
+    out = [Tf.MakeValidIdentifier(str(n)) for n in names]
+    dup = sorted({n for n in out if out.count(n) > 1})
+    if dup:
+        raise InputError(f"{what}: names {dup} are not unique as USD prim names "
+                         f"(from {list(names)})")
+    return out
+
+
+def _anchored(asset: str) -> str:
+    """Relative asset paths anchored to the layer (``./x``) rather than search paths."""
+    asset = str(asset).replace(os.sep, "/")
+    if os.path.isabs(asset) or asset.startswith(("./", "../")) or ":" in asset.split("/")[0]:
+        return asset
+    return "./" + asset
+
+
+def _author_materials(stage: Usd.Stage, meta: CacheMeta,
+                      static: InstancerStatic) -> dict[str, UsdShade.Material]:
+    """One UsdPreviewSurface material per species: texture colour + alpha cut-out when the
+    species has a texture, else the per-instance tint (``displayColor``)."""
+    UsdGeom.Scope.Define(stage, LOOKS_PATH)
+    looks = {}
+    for species, name in zip(static.species, _prim_names(static.species, "species")):
+        mat = UsdShade.Material.Define(stage, LOOKS_PATH.AppendChild(name))
+        surf = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("PreviewSurface"))
+        surf.CreateIdAttr("UsdPreviewSurface")
+        surf.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.6)
+        surf.CreateInput("useSpecularWorkflow", Sdf.ValueTypeNames.Int).Set(0)
+        diffuse = surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
+        texture = (meta.leaf_textures or {}).get(species)
+        if texture:
+            _texture_network(stage, mat, surf, diffuse, texture)
+        else:
+            _tint_network(stage, mat, diffuse)
+        mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+        looks[species] = mat
+    return looks
+
+
+def _texture_network(stage: Usd.Stage, mat: UsdShade.Material, surf: UsdShade.Shader,
+                     diffuse: UsdShade.Input, texture: str) -> None:
+    """Diffuse colour and alpha cut-out from the leaf texture, read at the quad's ``st``."""
+    st = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("stReader"))
+    st.CreateIdAttr("UsdPrimvarReader_float2")
+    st.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+    st_out = st.CreateOutput("result", Sdf.ValueTypeNames.Float2)
+    tex = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("leafTexture"))
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(_anchored(texture)))
+    tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("sRGB")
+    tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
+    tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st_out)
+    diffuse.ConnectToSource(tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
+    surf.CreateInput("opacity", Sdf.ValueTypeNames.Float).ConnectToSource(
+        tex.CreateOutput("a", Sdf.ValueTypeNames.Float))
+    surf.CreateInput("opacityThreshold", Sdf.ValueTypeNames.Float).Set(_OPACITY_THRESHOLD)
+
+
+def _tint_network(stage: Usd.Stage, mat: UsdShade.Material, diffuse: UsdShade.Input) -> None:
+    """Diffuse colour from the instancer's per-instance ``displayColor``."""
+    tint = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("tintReader"))
+    tint.CreateIdAttr("UsdPrimvarReader_float3")
+    tint.CreateInput("varname", Sdf.ValueTypeNames.String).Set("displayColor")
+    tint.CreateInput("fallback", Sdf.ValueTypeNames.Float3).Set(Gf.Vec3f(0.3, 0.5, 0.1))
+    diffuse.ConnectToSource(tint.CreateOutput("result", Sdf.ValueTypeNames.Float3))
+
+
+def _author_instancer(stage: Usd.Stage, static: InstancerStatic,
+                      looks: dict[str, UsdShade.Material]) -> UsdGeom.PointInstancer:
+    inst = UsdGeom.PointInstancer.Define(stage, LEAVES_PATH)
+    UsdGeom.Scope.Define(stage, PROTOTYPES_PATH)
+    targets = []
+    for species, name in zip(static.species, _prim_names(static.species, "species")):
+        mesh = UsdGeom.Mesh.Define(stage, PROTOTYPES_PATH.AppendChild(name))
+        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(QUAD_POINTS))
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray([4]))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray([0, 1, 2, 3]))
+        mesh.CreateExtentAttr(_mesh_extent(QUAD_POINTS))
+        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        mesh.CreateDoubleSidedAttr(True)
+        st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                     UsdGeom.Tokens.vertex)
+        st.Set(Vt.Vec2fArray.FromNumpy(QUAD_ST))
+        UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(looks[species])
+        targets.append(mesh.GetPath())
+    inst.CreatePrototypesRel().SetTargets(targets)
+    inst.CreateProtoIndicesAttr(Vt.IntArray.FromNumpy(
+        np.ascontiguousarray(static.proto_index, dtype=np.int32)))
+    inst.CreateIdsAttr(Vt.Int64Array.FromNumpy(
+        np.ascontiguousarray(static.leaf_id, dtype=np.int64)))
+    inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(
+        np.ascontiguousarray(static.scales, dtype=np.float32)))
+    # Per-instance primvar on a PointInstancer: 'vertex' interpolation, one value per instance.
+    tint = UsdGeom.PrimvarsAPI(inst).CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray,
+                                                   UsdGeom.Tokens.vertex)
+    tint.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(static.tint, dtype=np.float32)))
+    # Declared here so the root alone shows the schema; their time samples come from the clips.
+    for create in (inst.CreatePositionsAttr, inst.CreateOrientationsAttr,
+                   inst.CreateVelocitiesAttr, inst.CreateAngularVelocitiesAttr,
+                   inst.CreateExtentAttr):
+        create()
+    return inst
+
+
+def _author_clips(layer: Sdf.Layer, root_dir: Path, clips: list[ClipInfo],
+                  manifest_path: Path) -> None:
+    """Clip set ``default`` on /World/Leaves: one clip per chunk, active from its first frame,
+    identity time mapping, explicit manifest (the same fields ``Usd.ClipsAPI`` writes)."""
+    def rel(p: Path) -> str:
+        return _anchored(os.path.relpath(p.resolve(), root_dir.resolve()))
+
+    knots = sorted({float(t) for c in clips for t in (c.start, c.end)})
+    clip_set = {
+        "assetPaths": Sdf.AssetPathArray([Sdf.AssetPath(rel(c.path)) for c in clips]),
+        "primPath": str(LEAVES_PATH),
+        "active": Vt.Vec2dArray([Gf.Vec2d(c.start, i) for i, c in enumerate(clips)]),
+        "times": Vt.Vec2dArray([Gf.Vec2d(t, t) for t in knots]),
+        "manifestAssetPath": Sdf.AssetPath(rel(manifest_path)),
+        "interpolateMissingClipValues": False,
+    }
+    layer.GetPrimAtPath(LEAVES_PATH).SetInfo("clips", {"default": clip_set})
+
+
+def _has_camera(layer: Sdf.Layer) -> bool:
+    return bool(layer.ListTimeSamplesForPath(CAMERA_PATH.AppendProperty("xformOp:transform")))
+
+
+def _copy_camera_samples(root: Sdf.Layer, clip_layers: list[Sdf.Layer], clips: list[ClipInfo],
+                         attrs: dict[str, Usd.Attribute], meta: CacheMeta) -> None:
+    lacking = []
+    for layer, clip in zip(clip_layers, clips):
+        have = set()
+        for name in CAMERA_ATTRS:
+            prop = CAMERA_PATH.AppendProperty(name)
+            for t in layer.ListTimeSamplesForPath(prop):
+                root.SetTimeSample(attrs[name].GetPath(), t, layer.QueryTimeSample(prop, t))
+                if name == "xformOp:transform":
+                    have.add(int(t))
+        lacking += [f for f in range(clip.start, clip.end + 1) if f not in have]
+    if lacking:
+        raise InputError(f"shot {meta.shot_name}: camera samples missing for frames "
+                         f"{format_frame_spec(lacking)} (chunks written without cameras)")
+
+
+def _mesh_extent(points: np.ndarray) -> Vt.Vec3fArray:
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))])
+
+
+def _author_ground(stage: Usd.Stage, meta: CacheMeta) -> None:
+    h, s = float(meta.ground_height), 0.5 * float(meta.ground_size)
+    if s <= 0:
+        return
+    # Counter-clockwise seen from +Y: the right-handed normal is +Y.
+    pts = np.array([[-s, h, -s], [-s, h, s], [s, h, s], [s, h, -s]], dtype=np.float32)
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Ground")
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([4]))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray([0, 1, 2, 3]))
+    mesh.CreateExtentAttr(_mesh_extent(pts))
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    mesh.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.18, 0.16, 0.12)]))
+
+
+def _author_set(stage: Usd.Stage, meta: CacheMeta) -> None:
+    if not meta.set_meshes:
+        return
+    UsdGeom.Xform.Define(stage, "/World/Set")
+    names = _prim_names([m[0] for m in meta.set_meshes], "set_meshes")
+    for prim_name, (name, points, counts, indices) in zip(names, meta.set_meshes):
+        points = np.asarray(points, dtype=np.float32)
+        counts = np.asarray(counts, dtype=np.int32)
+        indices = np.asarray(indices, dtype=np.int32)
+        if points.ndim != 2 or points.shape[1] != 3 or not len(points):
+            raise InputError(f"set mesh {name!r}: points have shape {points.shape}, "
+                             "expected (P, 3)")
+        if counts.sum() != len(indices) or (counts < 3).any():
+            raise InputError(f"set mesh {name!r}: face vertex counts sum to {counts.sum()} "
+                             f"(expected {len(indices)}, each >= 3)")
+        if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
+            raise InputError(f"set mesh {name!r}: face vertex index out of range "
+                             f"0..{len(points) - 1}")
+        mesh = UsdGeom.Mesh.Define(stage, f"/World/Set/{prim_name}")
+        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points)))
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(counts)))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(indices)))
+        mesh.CreateExtentAttr(_mesh_extent(points))
+
+
+def _author_sun(stage: Usd.Stage, meta: CacheMeta) -> None:
+    d = np.asarray(meta.sun_direction, dtype=np.float64)
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
+        raise InputError(f"sun_direction must be a non-zero 3-vector (got {list(d.ravel())})")
+    d /= np.linalg.norm(d)
+    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    sun.CreateIntensityAttr(float(meta.sun_intensity))
+    sun.CreateAngleAttr(_SUN_ANGLE_DEG)
+    # The light travels along local -Z: aim local +Z at the sun.
+    rot = Gf.Rotation(Gf.Vec3d(0.0, 0.0, 1.0), Gf.Vec3d(*d))
+    sun.AddOrientOp().Set(Gf.Quatf(rot.GetQuat()))
