@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import re
 import shutil
 import zipfile
 from pathlib import Path
@@ -10,10 +12,12 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from conftest import ROOT
 from leafpipe.motion import dataset as D
 from leafpipe.errors import DatasetError
 
 IDX = {name: i for i, name in enumerate(D.PRIMITIVES)}
+COMMITTED = ROOT / "dataset" / "motion_dataset.npz"      # the file in git, described by dataset/README.md
 
 
 @pytest.fixture(scope="module")
@@ -108,17 +112,42 @@ def test_pt_same_direction_and_tumbling(ds, specs):
         assert np.max(np.abs(w.mean(axis=1))) <= 1e-4 * np.abs(w).max() + 1e-6, name
 
 
-def test_similar_segment_lengths(specs):
+def _segment_path_lengths(ds, label, variant, starts):
+    """Path lengths [m] of the x-y trajectory between consecutive ``starts`` (and the record end),
+    measured from the samples: positions by trapezoid integration of the sampled velocity, the
+    polyline through them cut at the segment ends (linear interpolation), sum of |dp|."""
+    vel = ds.samples[IDX[label], variant, :, :2].astype(np.float64)
+    vel = np.concatenate([vel, vel[:1]])                              # the record loops
+    t = np.arange(len(vel)) / ds.rate_hz
+    pos = np.stack([_integrate(vel[:, k], 1.0 / ds.rate_hz) for k in range(2)], 1)
+    ends = np.append(starts, ds.record_duration_s)
+    out = []
+    for a, b in zip(ends[:-1], ends[1:]):
+        tt = np.concatenate([[a], t[(t > a) & (t < b)], [b]])
+        p = np.stack([np.interp(tt, t, pos[:, k]) for k in range(2)], 1)
+        out.append(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    return np.array(out)
+
+
+def test_similar_segment_lengths(ds, specs):
+    """PF and PT chain segments of similar path length: each is within ``similar_length_tol`` of
+    the base segment, so the spread is at most 2 tol / (1 - tol) of the longest. Lengths are
+    measured on the sampled trajectory; the measurement (trapezoid positions, chords for arcs,
+    120 Hz) is within 0.25 % of the closed-form arc length here, allowed for by the 1 % slack."""
     tol = D.DatasetParams().similar_length_tol
-    for name in ("PF", "PT"):
-        for spec in specs[IDX[name]]:
-            n = 512
-            tau = (np.arange(n) + 0.5) / n * spec.seg_duration_s[0]
-            om = np.pi / spec.seg_duration_s[0]
-            vx = spec.seg_ax[:, None] * np.sin(om * tau)
-            vy = -spec.descent_mps - spec.seg_ay[:, None] * np.sin(2 * om * tau)
-            length = np.hypot(vx, vy).mean(axis=1) * spec.seg_duration_s[0]
-            assert (length.max() - length.min()) <= 2 * tol * length.max() + 1e-12
+    bound = 2 * tol / (1 - tol) + 0.01
+    spread = {}
+    for name in ("PF", "PT", "TC"):
+        for v, spec in enumerate(specs[IDX[name]]):
+            length = _segment_path_lengths(ds, name, v, spec.seg_start_s)
+            # A segment runs at about the descent speed U (|v_y| averages U, |v_x| adds to it).
+            assert np.all(length >= spec.descent_mps * spec.seg_duration_s * (1 - 1e-3)), (name, v)
+            spread[name, v] = (length.max() - length.min()) / length.max()
+    for (name, v), s in spread.items():
+        if name != "TC":
+            assert s <= bound, (name, v, s, bound)
+    # Power: TC selects segments at random, and its spreads are far beyond the bound.
+    assert min(s for (name, _), s in spread.items() if name == "TC") > 2 * bound
 
 
 def test_ps_radius_and_pitch(ds, specs):
@@ -233,10 +262,12 @@ def test_round_trip_and_committed_file(ds, tmp_path):
     np.testing.assert_array_equal(back.frequency_hz, ds.frequency_hz)
     assert back.params == ds.params and back.rate_hz == ds.rate_hz and back.version == 1
     assert not [p for p in tmp_path.iterdir() if p.name != "m.npz"]         # no temp left over
+    # Run from the checkout, the shipped dataset is the committed dataset/ file.
+    assert D.DEFAULT_PATH.resolve() == COMMITTED.resolve()
     # build_command reproduces the committed file bit-for-bit.
     out = D.build_command(tmp_path / "rebuilt")
-    assert out.read_bytes() == D.DEFAULT_PATH.read_bytes()
-    assert D.DEFAULT_PATH.stat().st_size < 2_000_000
+    assert out.read_bytes() == COMMITTED.read_bytes()
+    assert COMMITTED.stat().st_size < 2_000_000
     assert D.load_dataset().samples.shape == ds.samples.shape
 
 
@@ -292,13 +323,11 @@ def test_cli_build_reproduces_shipped_file(tmp_path):
     import subprocess
     import sys
 
-    from leafpipe.motion.dataset import DEFAULT_PATH
-
     out = subprocess.run([sys.executable, "-m", "leafpipe", "dataset", "build", "--out", str(tmp_path / "dataset")],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     built = (tmp_path / "dataset" / "motion_dataset.npz").read_bytes()
-    assert built == DEFAULT_PATH.read_bytes()
+    assert built == COMMITTED.read_bytes()
     info = subprocess.run([sys.executable, "-m", "leafpipe", "dataset", "info", str(tmp_path / "dataset" / "motion_dataset.npz")],
                           capture_output=True, text=True, timeout=120)
     assert info.returncode == 0 and '"primitives": [' in info.stdout
@@ -306,3 +335,19 @@ def test_cli_build_reproduces_shipped_file(tmp_path):
     bad.write_bytes(built[:1000])
     info = subprocess.run([sys.executable, "-m", "leafpipe", "dataset", "info", str(bad)], capture_output=True, text=True)
     assert info.returncode == 2 and str(bad) in info.stderr and "Traceback" not in info.stderr
+
+
+def test_dataset_card_matches_file():
+    """dataset/README.md states the committed file's sha256, size, samples checksum and command."""
+    card = (ROOT / "dataset" / "README.md").read_text(encoding="utf-8")
+    data = COMMITTED.read_bytes()
+    file_sha = re.search(r"sha256 \(file\) \| `([0-9a-f]{64})`", card)
+    assert file_sha and file_sha.group(1) == hashlib.sha256(data).hexdigest()
+    samples_sha = re.search(r"sha256 \(member `samples`.*?\| `([0-9a-f]{64})`", card)
+    with np.load(COMMITTED, allow_pickle=False) as z:
+        assert samples_sha and samples_sha.group(1) == str(z["sha256"])
+        assert z["samples"].shape == (6, 8, 960, 4) and float(z["rate_hz"]) == 120.0
+        assert f"{z['samples'].shape}" in card and "120 Hz" in card
+    assert f"({len(data):,} bytes" in card
+    assert "leafpipe dataset build --out dataset/" in card
+    assert all(f"**{name}**" in card for name in D.PRIMITIVES)
