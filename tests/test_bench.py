@@ -1,11 +1,27 @@
-"""The benchmark commands print one JSON object whose figures are consistent with each other."""
+"""The benchmark commands print one JSON object of the promised shape, and what `bench sim` times
+on both sides (the Dr.Jit kernels and the numpy reference) computes the same leaves.
+
+The timings themselves are not asserted (machine-dependent); the byte counts are checked against
+the tally written out in leafpipe.bench.sim's docstring, counted here by hand.
+"""
 
 import json
 
+import numpy as np
 import pytest
 
 from conftest import SCENES
 from leafpipe.cli import main
+
+# Per-leaf bytes of one frame, counted from the bench docstring (4-byte floats):
+# every leaf: release time 1 + drift state in 4 + out 4 + output 3 + 4 + 3 + 2 + 1 = 22 floats;
+# on the tree: + tree constants 8 + orientation 4; in the air: + air constants 16 + a 3 x float4 packet.
+BYTES_ON_TREE = 4 * (22 + 8 + 4)                 # 136
+BYTES_IN_AIR = 4 * (22 + 16 + 12)                # 200
+# Floor kernel: reads position 3, orientation 4, record position 1, record 1, W_I 1;
+# writes position 3, orientation 4, velocity 3.
+BYTES_FLOOR = 4 * (3 + 4 + 1 + 1 + 1 + 3 + 4 + 3)   # 80
+BENCH = ["--leaves", "3000", "--frames", "3", "--numpy-leaves", "500"]
 
 
 def _json(capsys):
@@ -13,29 +29,57 @@ def _json(capsys):
 
 
 def test_bench_sim_json(capsys, llvm):
-    assert main(["bench", "sim", str(SCENES / "default.yaml"), "--leaves", "3000", "--frames", "3",
-                 "--numpy-leaves", "500", "--json"]) == 0
+    assert main(["bench", "sim", str(SCENES / "default.yaml"), *BENCH, "--json"]) == 0
     r = _json(capsys)
     for k in ("drjit_ms_per_frame", "numpy_ms_per_frame", "ratio", "bytes_per_leaf",
               "measured_bandwidth_gbps", "bandwidth_fraction", "compile_ms", "peak_rss_mb"):
         assert isinstance(r[k], (int, float)) and r[k] >= 0, k
-    assert r["ratio"] == pytest.approx(r["numpy_ms_per_frame"] / r["drjit_ms_per_frame"], rel=0.02)
-    expect = r["bytes_per_leaf"] * 3000 / (r["drjit_ms_per_frame"] * 1e-3) / (r["measured_bandwidth_gbps"] * 1e9)
-    assert r["bandwidth_fraction"] == pytest.approx(expect, rel=0.02, abs=1e-3)
+    assert r["leaves"] == 3000 and r["numpy_leaves"] == 500 and r["numpy_scaled_per_leaf"] is True
     assert r["kernels_compiled_after_first"] == 0          # time is opaque: no recompiling per frame
     assert r["packet_width"] == 16
+    assert r["bytes_per_leaf_released"] == BYTES_IN_AIR and r["bytes_per_leaf_on_tree"] == BYTES_ON_TREE
+    assert BYTES_ON_TREE <= r["bytes_per_leaf"] <= BYTES_IN_AIR
     tree, air = r["regimes"]["on_tree"], r["regimes"]["in_air"]
     assert tree["released_fraction"] < 0.1 and air["released_fraction"] == 1.0
-    assert air["bytes_per_leaf"] == r["bytes_per_leaf_released"] > tree["bytes_per_leaf"]
-    for g in (tree, air):
-        expect = g["bytes_per_leaf"] * 3000 / (g["ms_per_frame"] * 1e-3) / (r["measured_bandwidth_gbps"] * 1e9)
-        assert g["bandwidth_fraction"] == pytest.approx(expect, rel=0.02, abs=1e-3)
-        assert g["core_ns_per_leaf"] == pytest.approx(g["ms_per_frame"] * 1e6 * r["threads"] / 3000, rel=0.02)
+    assert BYTES_ON_TREE <= tree["bytes_per_leaf"] < air["bytes_per_leaf"] == BYTES_IN_AIR
     fl = r["floor_kernels"]
     assert set(fl) == {"stream", "+table", "+wind", "+rotation", "all", "bytes_per_leaf"}
-    for k in ("stream", "+table", "+wind", "+rotation", "all"):
-        expect = fl["bytes_per_leaf"] * 3000 / (fl[k]["ms_per_frame"] * 1e-3) / (r["measured_bandwidth_gbps"] * 1e9)
-        assert fl[k]["bandwidth_fraction"] == pytest.approx(expect, rel=0.02, abs=1e-3), k
+    assert fl["bytes_per_leaf"] == BYTES_FLOOR
+
+
+def test_bench_sim_drjit_and_numpy_agree(llvm):
+    """The two sides `bench sim` times agree, so its ratio compares equal work: the same set-up as
+    the command above (default shot, 3000 leaves; the numpy reference on the first 500 in
+    simulation order), at frames of its timed window (1 s in) and of its in-air regime (every leaf
+    released, 3 s in). Tolerances as in test_sim: Dr.Jit float32 vs numpy float64, positions within
+    1e-4 m after ~1 s of flight and 5e-4 m after ~3 s, orientations within 1e-5 (|dot| of the
+    quaternions), velocities within 1e-3 m/s; a leaf whose landing falls within rounding of a
+    contact step may land one step apart (at most 5 %)."""
+    from leafpipe.config.loader import load_shot
+    from leafpipe.sim import LeafSim
+    from leafpipe.sim.reference import ReferenceSim
+
+    loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000"], "simulate")
+    sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
+    n = 500
+    ref = ReferenceSim({k: v[:n] for k, v in sim.reference_inputs().items()}, sim.params, sim.dataset.samples)
+    start, rate = loaded.shot.frames.start, float(loaded.shot.frames.rate)
+    rel_all = np.asarray(sim.cons.release_time)
+    rel = rel_all[:n]
+    f_air = start + int(np.ceil(rel_all.max() * rate)) + 1      # the bench's in-air regime
+    for frame, tol in ((start + 26, 1e-4), (start + 28, 1e-4), (f_air, 5e-4)):
+        a = {k: v[:n] for k, v in sim.to_numpy(sim.state_at(frame), order="sim").items()}
+        b = ref.state_at_time(sim.time_of(frame))
+        flying = (rel < sim.time_of(frame)) & ~a["landed"]
+        assert flying.mean() > 0.3, (frame, flying.mean())      # compares leaves in flight
+        same = a["landed"] == b["landed"]
+        assert same.mean() >= 0.95, frame
+        err = np.abs(a["positions"] - b["position"]).max(axis=1)[same]
+        assert err.max() < tol, (frame, err.max())
+        dots = np.abs((a["orientations"] * b["orientation"]).sum(axis=1))[same]
+        assert dots.min() > 1 - 1e-5, (frame, dots.min())
+        v_err = np.abs(a["velocities"] - b["velocity"]).max(axis=1)[same]
+        assert v_err.max() < 1e-3, (frame, v_err.max())
 
 
 def test_bench_frame_json(capsys, llvm):

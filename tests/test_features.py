@@ -189,6 +189,11 @@ def test_features_dr_form(F):
 
 # ------------------------------------------------------------------------------------ determinism
 
+# Regression lock, not a correctness check: these values were produced by this implementation and
+# pin the random-stream layout (which counter of which stream feeds which feature of which leaf),
+# so that shots keep their leaves across releases. Correctness is tested above, against Table 1,
+# the Dirichlet/uniform laws and the numpy reference. Change them only together with a deliberate,
+# announced change of the stream layout.
 GOLDEN_LABELS = [[1, 5, 5, 5, 5], [0, 1, 1, 4, 4], [0, 4, 4, 4, 4], [1, 1, 4, 4, 5]]
 GOLDEN_VARIANTS = [[5, 3, 2, 1, 6], [5, 5, 4, 2, 5], [7, 3, 0, 1, 3], [0, 2, 6, 2, 4]]
 GOLDEN_DURATIONS = [[0.04397827, 0.31509528, 0.18172416, 0.34780398, 0.11139838],
@@ -202,7 +207,8 @@ GOLDEN_PHASES = [[0.29727113, 0.6889745, 0.5066515, 0.86198044, 0.08205211],
 
 
 def test_golden_values(F):
-    """seed 1234, leaves 0..3, default settings, V = 8 (values from this implementation)."""
+    """Regression lock on the stream layout: seed 1234, leaves 0..3, default settings, V = 8
+    (values recorded from this implementation, not derived independently)."""
     f = F.compute_features(1234, np.arange(4, dtype=np.uint32), F.FeatureSettings(), n_variants=8)
     np.testing.assert_array_equal(f.labels, GOLDEN_LABELS)
     np.testing.assert_array_equal(f.variants, GOLDEN_VARIANTS)

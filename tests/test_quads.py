@@ -99,3 +99,8 @@ def test_quads_one_kernel_each_and_mitsuba_mesh(llvm, dataset):
     params.update()
     bb = mesh.bbox()
     assert bb.valid()
+    # The mesh's bounding box is the min and max of the vertices we gave it (float32, exact).
+    v = np.asarray(qb2.vertex_positions).reshape(-1, 3)
+    np.testing.assert_array_equal(np.array([bb.min[i] for i in range(3)], np.float32), v.min(0))
+    np.testing.assert_array_equal(np.array([bb.max[i] for i in range(3)], np.float32), v.max(0))
+    assert np.all(v.max(0) - v.min(0) > 0.05)      # 50 leaves spread over metres, not one point
