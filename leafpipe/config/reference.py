@@ -6,6 +6,8 @@ default and description. A test regenerates it and fails when the committed file
 
 from __future__ import annotations
 
+import types
+
 import json
 import typing
 
@@ -35,7 +37,7 @@ def _type_name(ann) -> str:
                     if v is not None:
                         bounds.append(f"{op} {v}")
         return f"{text} ({', '.join(bounds)})" if bounds else text
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+    if origin in (typing.Union, types.UnionType):
         return " \\| ".join(_type_name(a) for a in args)
     if origin in (list, tuple):
         if origin is tuple and args and args[-1] is not Ellipsis:

@@ -116,7 +116,7 @@ def _shipped_path() -> Path:
 
 
 DEFAULT_PATH = _shipped_path()
-"""The packaged dataset, committed at ``src/leafpipe/data/motion_dataset.npz``."""
+"""The shipped dataset: ``dataset/motion_dataset.npz`` of the checkout (``leafpipe/_dataset/`` in the wheel)."""
 
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _MEMBERS = ("version", "samples", "rate_hz", "mean_descent", "frequency_hz", "params_json", "sha256")
