@@ -155,14 +155,27 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
 def _aov_tile(scene, info, camera, next_camera, pix0: int, pix1: int, spp: int, seed: int, leaf_ids,
               disp, faces, max_layers: int, ranks: int) -> dict:
     """The AOV pass of pixels ``pix0 .. pix1-1`` (row-major): per-pixel arrays and ranked mattes."""
+    n_pix = pix1 - pix0
+    idx, ray, d0 = _camera_rays(scene, info, pix0, n_pix, spp, seed)
+    hits = _intersect_layers(scene, info, idx, ray, seed, max_layers)
+    s = _Samples.from_trace(hits, d0, n_obj=len(info.objects))
+    depth, motion = _depth_and_motion(s, info, camera, next_camera, disp, faces)
+    out = _pixel_reductions(s, depth, _sample_albedo(s, info), motion, n_pix, spp, camera.far)
+    out.update(_cryptomatte_ranks(s, info, leaf_ids, n_pix, spp, ranks))
+    return out
+
+
+def _camera_rays(scene, info, pix0: int, n_pix: int, spp: int, seed: int):
+    """Jittered primary rays from the lens centre, ``spp`` per pixel (samples of a pixel contiguous).
+
+    Returns:
+        ``(idx, ray, d0)``: the sample index (UInt32), the rays and a copy of their directions.
+    """
     import drjit as dr
     import mitsuba as mi
 
     w, h = info.width, info.height
-    n_pix = pix1 - pix0
     n = n_pix * spp
-
-    # 1. Jittered camera rays from the lens centre.
     idx = dr.arange(mi.UInt32, n)
     pix = idx // spp + pix0
     sampler = mi.load_dict({"type": "independent"})
@@ -172,10 +185,42 @@ def _aov_tile(scene, info, camera, next_camera, pix0: int, pix1: int, spp: int, 
     pos = mi.Point2f((mi.Float(pix % w) + jitter.x) / w, (mi.Float(pix // w) + jitter.y) / h)
     sensor = scene.sensors()[0]
     ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
-    d0 = mi.Vector3f(ray.d)
+    return idx, ray, mi.Vector3f(ray.d)
 
-    # 2. Intersect, passing stochastically through the transparent parts of leaves: one symbolic
-    #    loop over layers (a single kernel per tile), reading only what is used (uv, frame).
+
+def _intersect_layers(scene, info, idx, ray, seed: int, max_layers: int) -> tuple:
+    """Intersect, passing stochastically through the transparent parts of leaves: one symbolic loop
+    over layers (a single kernel per tile), reading only what is used (uv, frame).
+
+    A ray that hits a leaf continues past it when a uniform number (``sample_tea_float32`` of the
+    sample index and ``seed * 131 + layer``) is at least the atlas opacity at the hit's uv, up to
+    ``max_layers`` surfaces.
+
+    Returns:
+        Evaluated Dr.Jit arrays of the surface each sample stopped on: ``(hit, p, normal,
+        prim_index, prim_uv, object, detail)``; object ``j`` is ``info.objects[j]``,
+        ``len(info.objects)`` the leaf mesh, -1 nothing; detail is the atlas detail (1 off leaves).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    n = dr.width(idx)
+    body = _layer_step(scene, info, idx, seed, max_layers)
+    state = (mi.UInt32(0), dr.full(mi.Bool, True, n), ray, dr.zeros(mi.Bool, n), dr.zeros(mi.Point3f, n),
+             dr.zeros(mi.Vector3f, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Point2f, n),
+             dr.full(mi.Int32, -1, n), dr.zeros(mi.Float, n))
+    _, _, _, hit, p, nrm, prim, bary, obj, detail = dr.while_loop(
+        state, lambda layer, active, *rest: active, body, label="leafpipe_aov_layers")
+    dr.eval(hit, p, nrm, prim, bary, obj, detail)
+    return hit, p, nrm, prim, bary, obj, detail
+
+
+def _layer_step(scene, info, idx, seed: int, max_layers: int):
+    """The body of :func:`_intersect_layers`' loop: one surface per active ray."""
+    import drjit as dr
+    import mitsuba as mi
+
+    n = dr.width(idx)
     leaf_ptr = mi.ShapePtr(info.leaf_mesh) if info.leaf_mesh is not None else None
     n_obj = len(info.objects)
     flags = mi.RayFlags.Minimal | mi.RayFlags.UV | mi.RayFlags.ShadingFrame
@@ -214,78 +259,97 @@ def _aov_tile(scene, info, camera, next_camera, pix0: int, pix1: int, spp: int, 
         active = through & (layer < max_layers)
         return layer, active, ray, hit, p, nrm, prim, bary, obj, detail
 
-    state = (mi.UInt32(0), dr.full(mi.Bool, True, n), ray, dr.zeros(mi.Bool, n), dr.zeros(mi.Point3f, n),
-             dr.zeros(mi.Vector3f, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Point2f, n),
-             dr.full(mi.Int32, -1, n), dr.zeros(mi.Float, n))
-    _, _, _, hit, p, nrm, prim, bary, obj, detail = dr.while_loop(
-        state, lambda layer, active, *rest: active, body, label="leafpipe_aov_layers")
-    dr.eval(hit, p, nrm, prim, bary, obj, detail)
+    return body
 
-    # 3. To numpy: per-sample records, samples of a pixel contiguous.
-    hit_np = np.asarray(hit, bool)
-    p_np = _rows(p)
-    n_np = _rows(nrm)
-    d_np = _rows(d0)
-    prim_np = np.asarray(prim, np.int64)
-    b_np = _rows(bary)
-    obj_np = np.asarray(obj, np.int64)
-    det_np = np.asarray(detail, np.float64)
-    is_leaf_np = hit_np & (obj_np == n_obj)
-    leaf_index = np.where(is_leaf_np, prim_np // 2, 0)
 
-    # Normals face the camera.
-    flip = np.einsum("ij,ij->i", n_np, d_np) > 0
-    n_np = np.where(flip[:, None], -n_np, n_np)
-    n_np[~hit_np] = 0.0
+@dataclass
+class _Samples:
+    """Per-sample records of a tile as numpy (samples of a pixel contiguous)."""
 
-    # Albedo: leaf tint x detail, or the object's albedo.
-    alb = np.zeros((n, 3))
+    hit: np.ndarray          # (n,) bool: stopped on a surface
+    p: np.ndarray            # (n, 3) hit point
+    normal: np.ndarray       # (n, 3) shading normal facing the camera, 0 where empty
+    prim: np.ndarray         # (n,) triangle index in its shape
+    bary: np.ndarray         # (n, 2) barycentrics (prim_uv)
+    obj: np.ndarray          # (n,) object index (see _intersect_layers)
+    detail: np.ndarray       # (n,) atlas detail
+    is_leaf: np.ndarray      # (n,) bool: stopped on a leaf
+    leaf_index: np.ndarray   # (n,) leaf (quad) index, 0 off leaves
+
+    @classmethod
+    def from_trace(cls, hits: tuple, d0, n_obj: int) -> "_Samples":
+        """From :func:`_intersect_layers`' arrays and the ray directions."""
+        hit, p, nrm, prim, bary, obj, detail = hits
+        hit_np = np.asarray(hit, bool)
+        p_np = _rows(p)
+        n_np = _rows(nrm)
+        d_np = _rows(d0)
+        prim_np = np.asarray(prim, np.int64)
+        b_np = _rows(bary)
+        obj_np = np.asarray(obj, np.int64)
+        det_np = np.asarray(detail, np.float64)
+        is_leaf_np = hit_np & (obj_np == n_obj)
+        leaf_index = np.where(is_leaf_np, prim_np // 2, 0)
+        flip = np.einsum("ij,ij->i", n_np, d_np) > 0
+        n_np = np.where(flip[:, None], -n_np, n_np)
+        n_np[~hit_np] = 0.0
+        return cls(hit_np, p_np, n_np, prim_np, b_np, obj_np, det_np, is_leaf_np, leaf_index)
+
+
+def _sample_albedo(s: _Samples, info) -> np.ndarray:
+    """(n, 3) albedo per sample: leaf tint x atlas detail, or the object's albedo; 0 where empty."""
+    alb = np.zeros((s.hit.shape[0], 3))
     if info.n_leaves:
-        alb[is_leaf_np] = info.leaf_tint[leaf_index[is_leaf_np]] * det_np[is_leaf_np, None]
+        alb[s.is_leaf] = info.leaf_tint[s.leaf_index[s.is_leaf]] * s.detail[s.is_leaf, None]
     for j, o in enumerate(info.objects):
-        sel = hit_np & (obj_np == j)
-        alb[sel] = o.albedo
+        alb[s.hit & (s.obj == j)] = o.albedo
+    return alb
 
-    # Depth along the view axis; motion from the projections at this frame and the next.
-    cam = camera.camera_coords(p_np)
-    depth = cam[:, 2]
-    p_next = p_np.copy()
-    if disp is not None and info.n_leaves and is_leaf_np.any():
-        f = faces[prim_np[is_leaf_np]]
-        b1, b2 = b_np[is_leaf_np, 0:1], b_np[is_leaf_np, 1:2]
-        p_next[is_leaf_np] += (1.0 - b1 - b2) * disp[f[:, 0]] + b1 * disp[f[:, 1]] + b2 * disp[f[:, 2]]
-    xy0 = camera.project(p_np)
-    xy1 = next_camera.project(p_next)
-    mv = xy1 - xy0
+
+def _depth_and_motion(s: _Samples, info, camera, next_camera, disp, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample: depth along the view axis, and the motion (pixels, +Y up; 0 where empty) from the
+    projections at this frame and, moved by the barycentric blend of ``disp``, the next."""
+    depth = camera.camera_coords(s.p)[:, 2]
+    p_next = s.p.copy()
+    if disp is not None and info.n_leaves and s.is_leaf.any():
+        f = faces[s.prim[s.is_leaf]]
+        b1, b2 = s.bary[s.is_leaf, 0:1], s.bary[s.is_leaf, 1:2]
+        p_next[s.is_leaf] += (1.0 - b1 - b2) * disp[f[:, 0]] + b1 * disp[f[:, 1]] + b2 * disp[f[:, 2]]
+    mv = next_camera.project(p_next) - camera.project(s.p)
     mv[:, 1] = -mv[:, 1]          # +Y up (Nuke)
-    mv[~hit_np] = 0.0
+    mv[~s.hit] = 0.0
+    return depth, mv
 
-    # 4. Per-pixel reductions (samples of pixel k are rows k*spp .. k*spp+spp-1).
-    hits = hit_np.reshape(n_pix, spp)
+
+def _pixel_reductions(s: _Samples, depth, albedo, motion, n_pix: int, spp: int, far: float) -> dict:
+    """Per-pixel alpha, closest depth (``far`` where empty), premultiplied normal and albedo, and the
+    mean motion of the hit samples (samples of pixel k are rows k*spp .. k*spp+spp-1)."""
+    hits = s.hit.reshape(n_pix, spp)
     count = hits.sum(axis=1)
-    alpha = count / spp
     zs = np.where(hits, depth.reshape(n_pix, spp), np.inf).min(axis=1)
-    zs = np.where(count > 0, zs, camera.far)
-    normal = n_np.reshape(n_pix, spp, 3).sum(axis=1) / spp
-    albedo = alb.reshape(n_pix, spp, 3).sum(axis=1) / spp
-    motion = mv.reshape(n_pix, spp, 2).sum(axis=1) / np.maximum(count, 1)[:, None]
+    return {"alpha": count / spp,
+            "depth": np.where(count > 0, zs, far),
+            "normal": s.normal.reshape(n_pix, spp, 3).sum(axis=1) / spp,
+            "albedo": albedo.reshape(n_pix, spp, 3).sum(axis=1) / spp,
+            "motion": motion.reshape(n_pix, spp, 2).sum(axis=1) / np.maximum(count, 1)[:, None]}
 
-    # 5. Cryptomatte: leaves by id, objects by name.
+
+def _cryptomatte_ranks(s: _Samples, info, leaf_ids, n_pix: int, spp: int, ranks: int) -> dict:
+    """Ranked Cryptomatte pairs of the tile (leaves by id, objects by name, weight 1 per sample), the
+    leaf indices seen and the object names present."""
+    n = s.hit.shape[0]
     pix_np = np.arange(n, dtype=np.int64) // spp
     ones = np.ones(n, np.float32)
     leaf_f = np.zeros(n, np.float32)
     seen = np.zeros(0, np.int64)
-    if info.n_leaves and is_leaf_np.any():
-        leaf_f[is_leaf_np] = leaf_ids.ids[leaf_index[is_leaf_np]]
-        seen = np.unique(leaf_index[is_leaf_np]).astype(np.int64)
+    if info.n_leaves and s.is_leaf.any():
+        leaf_f[s.is_leaf] = leaf_ids.ids[s.leaf_index[s.is_leaf]]
+        seen = np.unique(s.leaf_index[s.is_leaf]).astype(np.int64)
     obj_names = [o.name for o in info.objects] + [LEAF_OBJECT]
     _, obj_ids = cm.name_hashes(obj_names)
     obj_f = np.zeros(n, np.float32)
-    obj_f[hit_np] = obj_ids[obj_np[hit_np]]
-    present = sorted({obj_names[k] for k in np.unique(obj_np[hit_np])})
-    crypto_leaf = cm.encode_layers(pix_np, leaf_f, ones, n_pix, ranks)
-    crypto_object = cm.encode_layers(pix_np, obj_f, ones, n_pix, ranks)
-
-    return {"alpha": alpha, "depth": zs, "normal": normal, "albedo": albedo, "motion": motion,
-            "crypto_leaf": crypto_leaf, "crypto_object": crypto_object, "seen": seen,
-            "object_names": set(present)}
+    obj_f[s.hit] = obj_ids[s.obj[s.hit]]
+    present = sorted({obj_names[k] for k in np.unique(s.obj[s.hit])})
+    return {"crypto_leaf": cm.encode_layers(pix_np, leaf_f, ones, n_pix, ranks),
+            "crypto_object": cm.encode_layers(pix_np, obj_f, ones, n_pix, ranks),
+            "seen": seen, "object_names": set(present)}

@@ -24,6 +24,7 @@ Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays i
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -192,12 +193,15 @@ class FrameReport:
 
 
 class _Clock:
+    """Seconds per stage: ``lap(stage)`` adds the time since the previous lap (or the start)."""
+
     def __init__(self):
         self.t = {k: 0.0 for k in STAGES}
+        self.last = time.perf_counter()
 
-    def add(self, stage, t0):
-        self.t[stage] += time.perf_counter() - t0
-        return time.perf_counter()
+    def lap(self, stage: str) -> None:
+        self.t[stage] += time.perf_counter() - self.last
+        self.last = time.perf_counter()
 
 
 def output_path(loaded, out_dir: str | None) -> str:
@@ -255,156 +259,224 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     Returns:
         One :class:`FrameReport` per frame, with the seconds of each stage.
     """
-
-    from leafpipe.colour import rec709_to_working
-    from leafpipe.atomic import remove_stale_temps
-    from leafpipe.frames import frame_path
-    from leafpipe.render import cryptomatte as cm
-    from leafpipe.render.aovpass import LEAF_OBJECT, LeafIds, aov_pass
     from leafpipe.render.exr import write_exr
-    from leafpipe.render.scene import build_scene, check_assets, set_camera, set_leaf_positions
 
-    shot = loaded_shot.shot
-    frames = [int(f) for f in frames]
-    paths = [frame_path(out_template, f) for f in frames]
-    for p in paths:  # a killed earlier run of these frames may have left its temporary files
-        remove_stale_temps(p)
-    if not force:
-        # Idempotent: frames whose EXR is complete and made from this very shot are kept.
-        config_hash = loaded_shot.config_hash()
-        keep = {f for f, p in zip(frames, paths) if frame_is_complete(p, config_hash)}
-        paths = [p for f, p in zip(frames, paths) if f not in keep]
-        frames = [f for f in frames if f not in keep]
-        if not frames:
-            return []
-    if command_line is None:
-        command_line = ""
+    # 1. The frames to render; nothing to do when every one is complete.
+    frames, paths = frames_to_render(loaded_shot, frames, out_template, force)
+    if not frames and not force:
+        return []
     writer = writer or write_exr
     for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
         os.makedirs(d, exist_ok=True)
+    # 2. Assets, simulation and scene, once.
+    job = _prepare(loaded_shot, leaf_source, frames, command_line or "")
+    # 3. Per frame: render, write, report.
+    reports: list[FrameReport] = []
+    with contextlib.ExitStack() as stack:
+        log = _log_sink(stack, log_json, paths, loaded_shot.shot.name)
+        bar = _progress(progress, len(frames))
+        if bar:
+            stack.callback(bar.stop)
+        task = bar.add_task("render", total=len(frames)) if bar else None
+        for done, (frame, path) in enumerate(zip(frames, paths), start=1):
+            rep = _render_frame(job, frame, path, writer)
+            reports.append(rep)
+            if log is not None:
+                log.write(rep.json() + "\n")
+                log.flush()
+            if bar:
+                bar.update(task, advance=1)
+            if on_progress:
+                on_progress(rep, done, len(frames))
+    return reports
 
-    # 1. Assets first (bad files fail before any work), then the simulation and the scene, once.
+
+def frames_to_render(loaded_shot, frames, out_template: str, force: bool) -> tuple[list[int], list[str]]:
+    """The frames to render and their EXR paths; the temporary files of killed earlier runs removed.
+
+    Args:
+        loaded_shot: the :class:`leafpipe.config.LoadedShot`.
+        frames: integer frames.
+        out_template: EXR path with a ``####`` run.
+        force: keep every frame; else drop the frames whose EXR is complete (reads back whole, with
+            this shot's config hash in its header), so re-running a job is idempotent.
+
+    Returns:
+        ``(frames, paths)``, in the order given.
+    """
+    from leafpipe.atomic import remove_stale_temps
+    from leafpipe.frames import frame_path
+
+    frames = [int(f) for f in frames]
+    paths = [frame_path(out_template, f) for f in frames]
+    for p in paths:
+        remove_stale_temps(p)
+    if force:
+        return frames, paths
+    config_hash = loaded_shot.config_hash()
+    todo = [(f, p) for f, p in zip(frames, paths) if not frame_is_complete(p, config_hash)]
+    return [f for f, _ in todo], [p for _, p in todo]
+
+
+@dataclass
+class _Job:
+    """What every frame of one :func:`render_frames` call shares, built once."""
+
+    loaded: object
+    source: LeafSource
+    scene: object
+    params: object
+    info: object                  # render.scene.SceneInfo
+    leaf_ids: object              # render.aovpass.LeafIds, None without leaves
+    types: dict                   # EXR channel -> HALF / FLOAT
+    base_header: dict             # all but leafpipe/frame is constant
+
+
+def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str) -> _Job:
+    """Assets checked first (bad files fail before any work), then the leaf source and the scene."""
+    from leafpipe.render.aovpass import LeafIds
+    from leafpipe.render.scene import build_scene, check_assets
+
     check_assets(loaded_shot)
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
     scene, params, info = build_scene(loaded_shot, n, source.static)
     leaf_ids = None
     if n:
-        ids = (source.static or {}).get("leaf_ids") if isinstance(source.static, dict) else \
-            getattr(source.static, "leaf_ids", None)
+        static = source.static
+        ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
         leaf_ids = LeafIds(np.arange(n) if ids is None else np.asarray(ids))
-    layers = list(shot.outputs.exr.layers)
-    types = channel_types(layers)
-    space = shot.outputs.exr.colour_space
-    offsets = shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
-    order = sorted(range(len(offsets)), key=lambda k: (abs(offsets[k]) < 1e-12, k))
-    spps = split_spp(shot.render.spp, len(offsets))
+    return _Job(loaded_shot, source, scene, params, info, leaf_ids,
+                channel_types(list(loaded_shot.shot.outputs.exr.layers)),
+                header_for(loaded_shot, frames[0] if frames else 0, command_line))
 
-    log_stream, log_file = None, None
-    if log_json is None and frames:
-        log_path = Path(paths[0]).parent / f"{shot.name}.render.jsonl"
+
+def _log_sink(stack: contextlib.ExitStack, log_json, paths: list[str], shot_name: str):
+    """The stream for the per-frame JSON lines, or None: ``log_json`` itself, ``False`` for none,
+    ``None`` for ``<shot>.render.jsonl`` beside the first EXR (appended; ``stack`` closes it)."""
+    if log_json is None and paths:
+        log_path = Path(paths[0]).parent / f"{shot_name}.render.jsonl"
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        log_file = open(log_path, "a", encoding="utf-8")
-        log_stream = log_file
-    elif log_json:
-        log_stream = log_json
+        return stack.enter_context(open(log_path, "a", encoding="utf-8"))
+    return log_json or None
 
-    base_header = header_for(loaded_shot, frames[0] if frames else 0, command_line)  # all but the frame is constant
-    reports: list[FrameReport] = []
-    bar = _progress(progress, len(frames))
-    try:
-        task = bar.add_task("render", total=len(frames)) if bar else None
-        for done, (frame, path) in enumerate(zip(frames, paths), start=1):
-            clock = _Clock()
-            t = time.perf_counter()
-            accum = None
-            state0 = pos0 = None
-            # 2. Motion-blur sub-frames (offset 0 last).
-            for k in order:
-                off = offsets[k]
-                state = _evaluated(source.state(frame, off))
-                t = clock.add("simulate", t)
-                pos = _evaluated(source.vertex_positions(state))
-                set_leaf_positions(params, info, pos)
-                set_camera(params, info, frame + off)
-                t = clock.add("geometry", t)
-                params.update()
-                t = clock.add("bvh_update", t)
-                arr = render_passes(scene, spps[k], info.width * info.height,
-                                    lambda part, k=k: frame_seed(shot.seed, frame, k, part))
-                accum = arr if accum is None else accum + arr
-                t = clock.add("render", t)
-                if abs(off) < 1e-12:
-                    state0, pos0 = state, pos
-            if state0 is None:
-                state0 = _evaluated(source.state(frame, 0.0))
-                t = clock.add("simulate", t)
-                pos0 = _evaluated(source.vertex_positions(state0))
-                set_leaf_positions(params, info, pos0)
-                set_camera(params, info, frame)
-                t = clock.add("geometry", t)
-                params.update()
-                t = clock.add("bvh_update", t)
-            beauty = accum / float(sum(spps))
-            disp = source.displacement(state0, frame, pos0) if n else None
-            t = clock.add("simulate", t)
 
-            # 3. AOVs and Cryptomatte at the frame time.
-            cam, cam_next = info.camera(frame), info.camera(frame + 1)
-            aov = aov_pass(scene, info, cam, cam_next, spp=shot.render.aov_spp,
-                           seed=frame_seed(shot.seed, frame, "aov"), leaf_ids=leaf_ids, vertex_displacement=disp)
-            t = clock.add("aov", t)
+def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
+    """One frame: motion-blurred beauty, AOV / Cryptomatte pass at the frame time, atomic EXR write."""
+    from leafpipe.render.aovpass import aov_pass
 
-            # 4. Channels and header; atomic write.
-            rgb = rec709_to_working(beauty, space)
-            ch = {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": aov.alpha}
-            if "Z" in types:
-                ch["Z"] = aov.depth
-            if "N.X" in types:
-                for i, c in enumerate("XYZ"):
-                    ch[f"N.{c}"] = aov.normal[..., i]
-            if "albedo.R" in types:
-                alb = rec709_to_working(aov.albedo.astype(np.float64), space)
-                for i, c in enumerate("RGB"):
-                    ch[f"albedo.{c}"] = alb[..., i]
-            if "motion.X" in types:
-                ch["motion.X"], ch["motion.Y"] = aov.motion[..., 0], aov.motion[..., 1]
-            header = dict(base_header, **{"leafpipe/frame": int(frame)})
-            for typ, ranked, names, ids in (("CryptoLeaf", aov.crypto_leaf, aov.leaf_names, aov.leaf_float_ids),
-                                            ("CryptoObject", aov.crypto_object,
-                                             [o.name for o in info.objects] + ([LEAF_OBJECT] if n else []), None)):
-                if f"{typ}00.R" not in types:
-                    continue
-                ch.update(cm.layer_channels(typ, ranked, info.width, info.height))
-                header.update(cm.metadata(typ, cm.manifest(names, ids)))
-            stats = writer(path, ch, half_channels={c for c, v in types.items() if v == HALF},
-                           compression=shot.outputs.exr.compression, header=header,
-                           world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
-            clock.add("write", t)
+    shot, info = job.loaded.shot, job.info
+    clock = _Clock()
+    beauty, state0, pos0 = _render_beauty(job, frame, clock)
+    disp = job.source.displacement(state0, frame, pos0) if info.n_leaves else None
+    clock.lap("simulate")
 
-            clamped = {}
-            for counts in (getattr(stats, "nonfinite", None) or {}, getattr(stats, "half_overflow", None) or {}):
-                for c, k in counts.items():
-                    clamped[c] = clamped.get(c, 0) + int(k)
-            if clamped:
-                print(f"leafpipe: warning: frame {frame}: clamped {sum(clamped.values())} non-finite or "
-                      f"out-of-range values ({', '.join(f'{c}: {k}' for c, k in sorted(clamped.items()))})",
-                      file=sys.stderr)
-            rep = FrameReport(frame, path, clock.t, clamped)
-            reports.append(rep)
-            if log_stream is not None:
-                log_stream.write(rep.json() + "\n")
-                log_stream.flush()
-            if bar:
-                bar.update(task, advance=1)
-            if on_progress:
-                on_progress(rep, done, len(frames))
-    finally:
-        if bar:
-            bar.stop()
-        if log_file:
-            log_file.close()
-    return reports
+    cam, cam_next = info.camera(frame), info.camera(frame + 1)
+    aov = aov_pass(job.scene, info, cam, cam_next, spp=shot.render.aov_spp,
+                   seed=frame_seed(shot.seed, frame, "aov"), leaf_ids=job.leaf_ids, vertex_displacement=disp)
+    clock.lap("aov")
+
+    ch, header = _frame_channels(job, frame, beauty, aov)
+    stats = writer(path, ch, half_channels={c for c, v in job.types.items() if v == HALF},
+                   compression=shot.outputs.exr.compression, header=header,
+                   world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
+    clock.lap("write")
+    return FrameReport(frame, path, clock.t, _report_clamps(frame, stats))
+
+
+def _render_beauty(job: _Job, frame: int, clock: _Clock):
+    """The motion-blurred beauty of ``frame``: the spp-weighted mean of the sub-frame renders.
+
+    Sub-frame ``k`` (see :func:`shutter_offsets`) gets ``split_spp(spp, N)[k]`` samples and the
+    seeds ``frame_seed(shot seed, frame, k, pass)``; offset 0 is rendered last, so the scene is left
+    at the frame time for the AOV pass (posed there afterwards when no sub-frame lies on it).
+
+    Returns:
+        ``(beauty, state, positions)``: linear Rec.709 RGB float64 (H, W, 3), and the leaf state and
+        vertex positions at the frame time.
+    """
+    shot, info = job.loaded.shot, job.info
+    offsets = shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
+    spps = split_spp(shot.render.spp, len(offsets))
+    accum = state0 = pos0 = None
+    for k in sorted(range(len(offsets)), key=lambda k: (abs(offsets[k]) < 1e-12, k)):
+        state, pos = _pose(job, frame, offsets[k], clock)
+        arr = render_passes(job.scene, spps[k], info.width * info.height,
+                            lambda part, k=k: frame_seed(shot.seed, frame, k, part))
+        accum = arr if accum is None else accum + arr
+        clock.lap("render")
+        if abs(offsets[k]) < 1e-12:
+            state0, pos0 = state, pos
+    if state0 is None:
+        state0, pos0 = _pose(job, frame, 0.0, clock)
+    return accum / float(sum(spps)), state0, pos0
+
+
+def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
+    """Leaves and camera of the scene at ``frame + offset``; returns (leaf state, vertex positions)."""
+    from leafpipe.render.scene import set_camera, set_leaf_positions
+
+    state = _evaluated(job.source.state(frame, offset))
+    clock.lap("simulate")
+    pos = _evaluated(job.source.vertex_positions(state))
+    set_leaf_positions(job.params, job.info, pos)
+    set_camera(job.params, job.info, frame + offset)
+    clock.lap("geometry")
+    job.params.update()
+    clock.lap("bvh_update")
+    return state, pos
+
+
+def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov) -> tuple[dict, dict]:
+    """The EXR channels (see the module docstring) and header of one frame.
+
+    Args:
+        job: the call's shared :class:`_Job` (channel types, scene info, header).
+        frame: the frame (``leafpipe/frame``).
+        beauty: linear Rec.709 RGB (H, W, 3).
+        aov: the frame's :class:`leafpipe.render.aovpass.AovResult`.
+
+    Returns:
+        ``(channels, header)``: channel name -> (H, W) array in the output colour space where colour,
+        and the header with the Cryptomatte metadata of the layers written.
+    """
+    from leafpipe.colour import rec709_to_working
+    from leafpipe.render import cryptomatte as cm
+    from leafpipe.render.aovpass import LEAF_OBJECT
+
+    types, info, space = job.types, job.info, job.loaded.shot.outputs.exr.colour_space
+    rgb = rec709_to_working(beauty, space)
+    ch = {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": aov.alpha}
+    if "Z" in types:
+        ch["Z"] = aov.depth
+    if "N.X" in types:
+        ch.update({f"N.{c}": aov.normal[..., i] for i, c in enumerate("XYZ")})
+    if "albedo.R" in types:
+        alb = rec709_to_working(aov.albedo.astype(np.float64), space)
+        ch.update({f"albedo.{c}": alb[..., i] for i, c in enumerate("RGB")})
+    if "motion.X" in types:
+        ch["motion.X"], ch["motion.Y"] = aov.motion[..., 0], aov.motion[..., 1]
+    header = dict(job.base_header, **{"leafpipe/frame": int(frame)})
+    object_names = [o.name for o in info.objects] + ([LEAF_OBJECT] if info.n_leaves else [])
+    for typ, ranked, names, ids in (("CryptoLeaf", aov.crypto_leaf, aov.leaf_names, aov.leaf_float_ids),
+                                    ("CryptoObject", aov.crypto_object, object_names, None)):
+        if f"{typ}00.R" in types:
+            ch.update(cm.layer_channels(typ, ranked, info.width, info.height))
+            header.update(cm.metadata(typ, cm.manifest(names, ids)))
+    return ch, header
+
+
+def _report_clamps(frame: int, stats) -> dict:
+    """Channel -> values the writer clamped (non-finite, or out of half range), warned on stderr."""
+    clamped: dict = {}
+    for counts in (getattr(stats, "nonfinite", None) or {}, getattr(stats, "half_overflow", None) or {}):
+        for c, k in counts.items():
+            clamped[c] = clamped.get(c, 0) + int(k)
+    if clamped:
+        print(f"leafpipe: warning: frame {frame}: clamped {sum(clamped.values())} non-finite or "
+              f"out-of-range values ({', '.join(f'{c}: {k}' for c, k in sorted(clamped.items()))})",
+              file=sys.stderr)
+    return clamped
 
 
 def _evaluated(x):

@@ -247,7 +247,6 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
     """
     import mitsuba as mi
 
-
     shot = loaded_shot.shot
     w, h = shot.render.resolution
     n = int(n_leaves)
@@ -256,69 +255,91 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
     emitter = emitter_dict(loaded_shot)
     set_shapes = [_set_shape(loaded_shot, i) for i in range(len(shot.set))]
 
-    # 2. Static geometry: ground, trunks, set.
-    objects: list[SceneObject] = []
+    # 2. Integrator, sensor, light rig and the static geometry: ground, trunks, set.
     d: dict = {"type": "scene",
                "integrator": {"type": "path", "max_depth": int(shot.render.max_depth)},
                "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp),
                "sky": emitter}
+    objects = _static_objects(shot, set_shapes)
+    for key, o in objects:
+        d[key] = o.shape
+
+    # 3. The leaves: one mesh of N quads.
+    species, tint = _static_arrays(sim_static, n, shot)
+    leaf = _leaf_mesh(n, species, tint, sim_static) if n > 0 else _LeafMesh()
+    if leaf.mesh is not None:
+        d[LEAF_KEY] = leaf.mesh
+
+    # 4. The scene, its parameters and what the frame loop and the AOV pass need to know.
+    scene = mi.load_dict(d)
+    params = mi.traverse(scene)
+    info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
+                     opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
+                     leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces)
+    return scene, params, info
+
+
+def _static_objects(shot, set_shapes) -> list[tuple[str, SceneObject]]:
+    """(scene dict key, :class:`SceneObject`) of the ground, the procedural trunks and the set
+    pieces (``set_shapes``: their loaded (shape, albedo)), in that order."""
+    import mitsuba as mi
+
     g = shot.ground
     ground_albedo = _linear(g.colour)
     ground = mi.load_dict({"type": "rectangle", "bsdf": _diffuse(ground_albedo),
                            "to_world": mi.ScalarTransform4f().translate([0.0, g.height, 0.0])
                            @ mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)
                            @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
-    d["ground"] = ground
-    objects.append(SceneObject("ground", ground, np.asarray(ground_albedo)))
+    objects = [("ground", SceneObject("ground", ground, np.asarray(ground_albedo)))]
     bark = _linear(BARK_SRGB)
     for name, verts, faces in trunks(shot):
-        m = _mesh(name, verts, faces, _diffuse(bark))
-        d[name] = m
-        objects.append(SceneObject(name, m, np.asarray(bark)))
+        objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(bark)), np.asarray(bark))))
     for s, (shape, albedo) in zip(shot.set, set_shapes):
-        d[f"set_{s.name}"] = shape
-        objects.append(SceneObject(s.name, shape, np.asarray(albedo)))
+        objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))
+    return objects
 
-    # 3. The leaves: one mesh of N quads.
-    leaf_mesh = opacity_tex = detail_tex = None
-    species, tint = _static_arrays(sim_static, n, shot)
-    if n > 0:
-        _register_product()
-        images = atlas_images(ATLAS_SIZE)
-        opacity_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["opacity"]),
-                                    "filter_type": "bilinear", "raw": True})
-        detail_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["detail"]),
-                                   "filter_type": "bilinear", "raw": True})
-        leaf_mesh = mi.Mesh(LEAF_KEY, vertex_count=4 * n, face_count=2 * n, has_vertex_normals=False,
-                            has_vertex_texcoords=True)
-        mp = mi.traverse(leaf_mesh)
-        faces = _get(sim_static, "faces")
-        tex = _get(sim_static, "vertex_texcoords")
-        faces = default_faces(n) if faces is None else np.asarray(faces, np.uint32).reshape(-1)
-        leaf_faces = faces.astype(np.int64).reshape(-1, 3)
-        mp["faces"] = mi.UInt32(faces)
-        mp["vertex_texcoords"] = mi.Float(default_texcoords(species) if tex is None
-                                          else np.asarray(tex, np.float32).reshape(-1))
-        # placeholder positions (degenerate quads at the canopy centre) until the first frame
-        mp["vertex_positions"] = mi.Float(np.zeros(12 * n, np.float32))
-        mp.update()
-        leaf_mesh.add_attribute("face_tint", 3, mi.Float(np.repeat(tint, 2, axis=0).reshape(-1)))
-        leaf_mesh.set_bsdf(mi.load_dict({
-            "type": "mask", "opacity": opacity_tex,
-            "bsdf": {"type": "principledthin", "roughness": LEAF_ROUGHNESS, "diff_trans": LEAF_DIFF_TRANS,
-                     "base_color": {"type": "leafpipe_product",
-                                    "a": {"type": "mesh_attribute", "name": "face_tint"},
-                                    "b": detail_tex}}}))
-        d[LEAF_KEY] = leaf_mesh
 
-    if not n:
-        leaf_faces = None
-    scene = mi.load_dict(d)
-    params = mi.traverse(scene)
-    info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf_mesh,
-                     opacity_texture=opacity_tex, detail_texture=detail_tex, leaf_species=species,
-                     leaf_tint=tint, objects=objects, leaf_faces=leaf_faces)
-    return scene, params, info
+@dataclass
+class _LeafMesh:
+    """The leaf mesh and what the AOV pass reads of it (all None without leaves)."""
+
+    mesh: object = None
+    opacity: object = None                 # the atlas opacity texture (the mask's)
+    detail: object = None                  # the atlas detail texture
+    faces: np.ndarray | None = None        # (2N, 3) int64 host copy of the faces
+
+
+def _leaf_mesh(n: int, species: np.ndarray, tint: np.ndarray, sim_static) -> _LeafMesh:
+    """The merged leaf mesh of ``n`` quads (faces and texcoords from ``sim_static`` or the default
+    layout, degenerate placeholder positions, ``face_tint``) with its material (module docstring)."""
+    import mitsuba as mi
+
+    _register_product()
+    images = atlas_images(ATLAS_SIZE)
+    opacity_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["opacity"]),
+                                "filter_type": "bilinear", "raw": True})
+    detail_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["detail"]),
+                               "filter_type": "bilinear", "raw": True})
+    mesh = mi.Mesh(LEAF_KEY, vertex_count=4 * n, face_count=2 * n, has_vertex_normals=False,
+                   has_vertex_texcoords=True)
+    mp = mi.traverse(mesh)
+    faces = _get(sim_static, "faces")
+    tex = _get(sim_static, "vertex_texcoords")
+    faces = default_faces(n) if faces is None else np.asarray(faces, np.uint32).reshape(-1)
+    mp["faces"] = mi.UInt32(faces)
+    mp["vertex_texcoords"] = mi.Float(default_texcoords(species) if tex is None
+                                      else np.asarray(tex, np.float32).reshape(-1))
+    # placeholder positions (degenerate quads at the canopy centre) until the first frame
+    mp["vertex_positions"] = mi.Float(np.zeros(12 * n, np.float32))
+    mp.update()
+    mesh.add_attribute("face_tint", 3, mi.Float(np.repeat(tint, 2, axis=0).reshape(-1)))
+    mesh.set_bsdf(mi.load_dict({
+        "type": "mask", "opacity": opacity_tex,
+        "bsdf": {"type": "principledthin", "roughness": LEAF_ROUGHNESS, "diff_trans": LEAF_DIFF_TRANS,
+                 "base_color": {"type": "leafpipe_product",
+                                "a": {"type": "mesh_attribute", "name": "face_tint"},
+                                "b": detail_tex}}}))
+    return _LeafMesh(mesh, opacity_tex, detail_tex, faces.astype(np.int64).reshape(-1, 3))
 
 
 def _get(obj, name):
