@@ -77,7 +77,7 @@ def test_matches_numpy_reference(backend_name, dataset):
 
 # ------------------------------------------------------------------------------------ Eq. (5)
 def test_stage_switches_at_cumulative_durations(llvm, dataset):
-    from leafpipe.sim import kernels
+    from leafpipe.sim import pose
 
     sim = sim_of(calm(), dataset)
     ri = sim.reference_inputs()
@@ -92,7 +92,7 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
         e = ends[:, i]
         for eps, expect in ((-1e-4, i), (1e-4, i + 1)):
             ts = m.Float((e + eps).astype(np.float32))
-            rec = kernels.stage_record(sim.packed, sim.params, sim.n, ts)
+            rec = pose.stage_record(sim.packed, sim.params, sim.n, ts)
             base = np.asarray(sim.traj.rec_base[expect])
             lab = np.asarray(sim.traj.labels[expect]); var = np.asarray(sim.traj.variants[expect])
             assert np.all(base == (lab * dataset.samples.shape[1] + var) * dataset.samples.shape[2])
@@ -107,7 +107,7 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
             assert np.all(np.abs(got - want) <= 2e-3 * (1 + np.abs(want))), np.abs(got - want).max()
     # After the fifth stage ends, the leaf stays in stage 5.
     ts = m.Float(np.full(sim.n, 3 * fall, np.float32))
-    rec = kernels.stage_record(sim.packed, sim.params, sim.n, ts)
+    rec = pose.stage_record(sim.packed, sim.params, sim.n, ts)
     dr.eval(rec)
 
 

@@ -33,7 +33,7 @@ import time
 import numpy as np
 
 # Per leaf and frame (see the module docstring).
-from leafpipe.sim.kernels import AIR_FLOATS, STAGE_ROW, TREE_FLOATS  # noqa: E402
+from leafpipe.sim.layout import AIR_FLOATS, STAGE_ROW, TREE_FLOATS  # noqa: E402
 
 DRIFT_BYTES = 2 * 4 * 4
 OUTPUT_BYTES = 4 * (3 + 4 + 3 + 2 + 1)      # position, orientation, velocity, omega (x, z), landing time
@@ -76,7 +76,9 @@ def floor_kernels(sim, frame: int, bw_gbps: float, reps: int = 8) -> dict:
     import drjit as dr
 
     from leafpipe import backend
-    from leafpipe.sim.kernels import SIM_WIDTH, TABLE_FLOATS, wind_speed
+    from leafpipe.sim.kernels import SIM_WIDTH
+    from leafpipe.sim.layout import TABLE_FLOATS
+    from leafpipe.sim.wind import wind_speed
 
     m = backend.current().module
     n, p = sim.n, sim.params

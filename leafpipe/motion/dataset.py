@@ -570,10 +570,9 @@ def save_dataset(ds: MotionDataset, path: Path | str) -> Path:
     return path
 
 
-def load_shot_dataset(shot, base_dir=None) -> MotionDataset:
-    """The motion dataset a shot names (``simulation.dataset``, relative to ``base_dir``, the shot
-    file's folder) or, where it names none, the shipped one."""
-    path = shot.simulation.dataset
+def load_shot_dataset(path: Path | str | None, base_dir: Path | str | None = None) -> MotionDataset:
+    """The motion dataset a shot names (its ``simulation.dataset``, relative to ``base_dir``, the
+    shot file's folder) or, where ``path`` is None, the shipped one."""
     if path is not None and base_dir is not None and not Path(path).is_absolute():
         path = Path(base_dir) / path
     return load_dataset(path)

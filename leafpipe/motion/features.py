@@ -45,10 +45,10 @@ from leafpipe import backend, rng
 from leafpipe.atomic import atomic_output
 from leafpipe.config.schema import FeatureSettings
 from leafpipe.errors import InputError
+from leafpipe.motion.dataset import PRIMITIVES
 
 N_STAGES = 5
-N_LABELS = 6
-LABEL_NAMES = ("SD", "PT", "TC", "PF", "TH", "PS")
+N_LABELS = len(PRIMITIVES)      # labels 0..5: the primitives SD, PT, TC, PF, TH, PS
 GAMMA_PROPOSALS = 6
 
 # Table 1 of Li et al. 2015, exactly as printed (row = current label, column = next label).

@@ -21,12 +21,13 @@ from leafpipe import backend, rng
 from leafpipe.motion.dataset import load_shot_dataset
 from leafpipe.frames import frame_time
 from leafpipe.sim import kernels, quads
-from leafpipe.sim.kernels import SimParams
+from leafpipe.sim.inputs import SimInputs, sim_inputs
+from leafpipe.sim.params import SimParams
 from leafpipe.sim.quads import QuadBuffers
 from leafpipe.sim.streams import (GeometricStreams, LeafState, MotionConstants, TrajectoryStreams, build_streams,
                       motion_table, release_times)
 
-__all__ = ["LeafSim", "LeafState", "QuadBuffers", "SimParams", "GeometricStreams", "MotionConstants",
+__all__ = ["LeafSim", "LeafState", "QuadBuffers", "SimInputs", "SimParams", "GeometricStreams", "MotionConstants",
            "TrajectoryStreams", "grid_index"]
 
 GRID_EPS = 1e-6   # a time within this many steps of a grid point is that grid point
@@ -60,15 +61,17 @@ class LeafSim:
         import drjit as dr
 
         self.shot = shot
-        self.dataset = dataset if dataset is not None else load_shot_dataset(shot, base_dir)
+        self.inputs = inp = sim_inputs(shot)
+        self.dataset = dataset if dataset is not None else load_shot_dataset(shot.simulation.dataset, base_dir)
         m = backend.current().module
         self._m = m
-        n = int(shot.leaves.count)
+        pop = inp.population
+        n = pop.count
         ids = np.arange(n, dtype=np.uint32) if leaf_ids is None else np.asarray(leaf_ids, dtype=np.uint32)
         if order == "release":
             # Simulation order: by release time, so SIMD packets hold leaves in the same regime
             # (on the tree / in the air / at rest) and skip the branches they do not need.
-            rel = np.asarray(release_times(shot, m.UInt32(ids)))
+            rel = np.asarray(release_times(pop.seed, inp.emitters, m.UInt32(ids)))
             ids = ids[np.argsort(rel, kind="stable")]
         elif order != "id":
             raise ValueError(f"LeafSim: order must be 'release' or 'id' (got {order!r})")
@@ -82,10 +85,10 @@ class LeafSim:
             from leafpipe.errors import DatasetError
 
             raise DatasetError(f"motion dataset: samples must have shape (6, V, S, 4) (got {samples.shape})")
-        self.geo, traj, self.cons, q0 = build_streams(shot, self.dataset, ids)
-        gust = rng.leaf_uniforms(int(shot.seed), m.UInt32(0), "sim.gust.phase", 3)
+        self.geo, traj, self.cons, q0 = self._streams(ids)
+        gust = rng.leaf_uniforms(pop.seed, m.UInt32(0), "sim.gust.phase", 3)
         phases = tuple(2.0 * math.pi * float(g[0]) for g in gust)
-        self.params = SimParams.from_shot(shot, self.dataset, phases)
+        self.params = SimParams.build(inp.wind, inp.clock, inp.ground, self.dataset, phases)
         self.table = motion_table(samples, self.params.rate_hz)
         self.packed = kernels.build_packed(self.cons, traj, self.geo, q0, self.table, self.params, self.n)
         # The frame kernels read only the packed streams: the 35 trajectory arrays (140 MB at 1M
@@ -98,13 +101,17 @@ class LeafSim:
         self._quad_static = None
         self.fps: Fraction = shot.frames.rate
 
+    def _streams(self, ids):
+        """:func:`.streams.build_streams` of the leaves ``ids`` (UInt32) of this shot."""
+        inp = self.inputs
+        return build_streams(inp.population, inp.emitters, inp.clock.fall_time, inp.ground.height, self.dataset, ids)
+
     @property
     def traj(self) -> TrajectoryStreams:
         """The leaves' trajectory streams (features D and what the kernels derive from them),
         rebuilt on first use: they are a pure function of (shot seed, leaf id)."""
         if self._traj is None:
-            m = self._m
-            self._traj = build_streams(self.shot, self.dataset, m.UInt32(self._ids_np))[1]
+            self._traj = self._streams(self._m.UInt32(self._ids_np))[1]
         return self._traj
 
     # ------------------------------------------------------------------ time

@@ -18,8 +18,10 @@ import math
 
 import numpy as np
 
-from leafpipe.sim.kernels import AXIS_EPS, GUST_WEIGHT, W_A, W_B, SimParams
+from leafpipe.sim.params import SimParams
+from leafpipe.sim.pose import AXIS_EPS
 from leafpipe.sim.streams import SWAY_HZ, SWAY_VERTICAL
+from leafpipe.sim.wind import GUST_WEIGHT, W_A, W_B
 
 
 def _qmul(a, b):

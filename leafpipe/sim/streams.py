@@ -41,6 +41,7 @@ import numpy as np
 from leafpipe import backend, rng
 from leafpipe.errors import InputError
 from leafpipe.scene.atlas import SPECIES as ATLAS_SPECIES
+from leafpipe.sim.inputs import Emitters, Population
 
 N_STAGES = 5
 SPECIES_ORDER = ATLAS_SPECIES                # atlas columns: species s covers u in [s/3, (s+1)/3]
@@ -132,7 +133,8 @@ def _table_gather(m, table, idx, width: int):
 
 
 def species_colours(species) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(colour table (C, 3) linear Rec.709, per-species offset, per-species count)."""
+    """(colour table (C, 3) linear Rec.709, per-species offset, per-species count) of the
+    :class:`.inputs.SpeciesRow` rows ``species``."""
     from leafpipe.colour import parse_colour
 
     cols, off, cnt = [], [], []
@@ -148,109 +150,92 @@ def species_colours(species) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------- build
-def _emitter_index(m, shot, ids):
-    return _inverse_cdf_index(m, rng.leaf_uniforms(int(shot.seed), ids, "sim.emitter", 1)[0],
-                              [x.weight for x in shot.emitters])
+def _as_ids(m, leaf_ids):
+    return leaf_ids if isinstance(leaf_ids, m.UInt32) else m.UInt32(np.asarray(leaf_ids, dtype=np.uint32))
 
 
-def _release_time(m, shot, ids, e):
+def _emitter_index(m, seed: int, emitters: Emitters, ids):
+    return _inverse_cdf_index(m, rng.leaf_uniforms(seed, ids, "sim.emitter", 1)[0], emitters.weights)
+
+
+def _release_time(m, seed: int, emitters: Emitters, ids, e):
     """Release time from the emitter's window and profile (inverse CDF)."""
     import drjit as dr
 
-    ems = shot.emitters
-    ur = rng.leaf_uniforms(int(shot.seed), ids, "sim.release", 1)[0]
-    win = _table_gather(m, [(x.release.start_s, x.release.end_s) for x in ems], e, 2)
-    prof = _table_gather(m, [[{"uniform": 0.0, "ramp_up": 1.0, "ramp_down": 2.0}[x.release.profile]]
-                             for x in ems], e, 1)
+    ur = rng.leaf_uniforms(seed, ids, "sim.release", 1)[0]
+    win = _table_gather(m, emitters.windows, e, 2)
+    prof = _table_gather(m, [[{"uniform": 0.0, "ramp_up": 1.0, "ramp_down": 2.0}[x]] for x in emitters.profiles], e, 1)
     frac = dr.select(prof == 1.0, dr.sqrt(ur), dr.select(prof == 2.0, 1.0 - dr.sqrt(1.0 - ur), ur))
     return win[0] + (win[1] - win[0]) * frac
 
 
-def release_times(shot, leaf_ids):
-    """Release times (Float) of the given leaves (UInt32): the same values :func:`build_streams` uses."""
-    m = backend.current().module
-    ids = leaf_ids if isinstance(leaf_ids, m.UInt32) else m.UInt32(np.asarray(leaf_ids, dtype=np.uint32))
-    return _release_time(m, shot, ids, _emitter_index(m, shot, ids))
+def release_times(seed: int, emitters: Emitters, leaf_ids):
+    """Release times (Float) of the given leaves (UInt32): the same values :func:`build_streams` uses.
 
-
-def build_streams(shot, dataset, leaf_ids):
-    """Per-leaf streams of the given leaves (backend UInt32 or array-like ids), evaluated.
-
-    Returns (GeometricStreams, TrajectoryStreams, MotionConstants). Each leaf's values are a pure
-    function of (shot, dataset shape, leaf id).
+    Args:
+        seed: the shot seed.
+        emitters: the shot's canopies.
+        leaf_ids: backend UInt32 or array-like leaf ids.
     """
+    m = backend.current().module
+    ids = _as_ids(m, leaf_ids)
+    return _release_time(m, seed, emitters, ids, _emitter_index(m, seed, emitters, ids))
+
+
+def _canopy_position(m, seed: int, emitters: Emitters, ids, e):
+    """Uniform position in the leaf's emitter ellipsoid."""
     import drjit as dr
 
-    from leafpipe.motion.features import compute_features_dr
-
-    m = backend.current().module
-    ids = leaf_ids if isinstance(leaf_ids, m.UInt32) else m.UInt32(np.asarray(leaf_ids, dtype=np.uint32))
-    seed = int(shot.seed)
-    n_var = int(dataset.samples.shape[1])
-    n_samp = int(dataset.samples.shape[2])
-    rate = float(dataset.rate_hz)
-    fall = float(shot.simulation.fall_time_s)
-    ground = float(shot.ground.height)
-    U = lambda name, k: rng.leaf_uniforms(seed, ids, name, k)  # noqa: E731
-
-    # Emitter by weight, uniform position in its ellipsoid.
-    ems = shot.emitters
-    e = _emitter_index(m, shot, ids)
-    up = U("sim.position", 3)
+    up = rng.leaf_uniforms(seed, ids, "sim.position", 3)
     r = dr.cbrt(up[0])
     cos_t = 1.0 - 2.0 * up[1]
     sin_t = dr.sqrt(dr.maximum(0.0, 1.0 - cos_t * cos_t))
     phi = 2.0 * math.pi * up[2]
     sp, cp = dr.sincos(phi)
     unit = m.Array3f(r * sin_t * cp, r * cos_t, r * sin_t * sp)
-    centre = _table_gather(m, [x.center for x in ems], e, 3)
-    radii = _table_gather(m, [x.radii for x in ems], e, 3)
-    anchor = centre + radii * unit
+    centre = _table_gather(m, emitters.centres, e, 3)
+    radii = _table_gather(m, emitters.radii, e, 3)
+    return centre + radii * unit
 
-    release = _release_time(m, shot, ids, e)
-    sway_amp = _table_gather(m, [[x.release.prerelease_sway_m] for x in ems], e, 1)
 
-    # Heading (plane of the planar primitive) and initial tilt.
-    uh = U("sim.heading", 2)
-    psi = 2.0 * math.pi * uh[0]
-    s_psi, c_psi = dr.sincos(psi)
-    tilt = (2.0 * uh[1] - 1.0) * TILT_MAX_RAD
+def _tint(m, seed: int, species, ids, s_local):
+    """One of the species' colours, with brightness and red/blue jitter (linear Rec.709)."""
+    import drjit as dr
 
-    # Species by weight; size; tint.
-    spc = shot.leaves.species
-    s_local = _inverse_cdf_index(m, U("sim.species", 1)[0], [x.weight for x in spc])
-    atlas_col = np.array([SPECIES_ORDER.index(x.name) for x in spc], dtype=np.float32)[:, None]
-    species = m.UInt32(_table_gather(m, atlas_col, s_local, 1))
-    us = U("sim.size", 1)[0]
-    mean = _table_gather(m, [x.size_m for x in spc], s_local, 2)
-    jit = _table_gather(m, [[x.size_jitter] for x in spc], s_local, 1)
-    size = mean * (1.0 + jit * (2.0 * us - 1.0))
-    table, off, cnt = species_colours(spc)
-    ut = U("sim.tint", 4)
+    table, off, cnt = species_colours(species)
+    ut = rng.leaf_uniforms(seed, ids, "sim.tint", 4)
     cntf = _table_gather(m, cnt[:, None].astype(np.float32), s_local, 1)
     offu = m.UInt32(_table_gather(m, off[:, None].astype(np.float32), s_local, 1))
     pick = offu + dr.minimum(m.UInt32(ut[0] * cntf), m.UInt32(cntf) - 1)
     base_col = _table_gather(m, table, pick, 3)
     bright = 0.85 + 0.3 * ut[1]
-    tint = m.Array3f(base_col[0] * bright * (0.96 + 0.08 * ut[2]), base_col[1] * bright,
+    return m.Array3f(base_col[0] * bright * (0.96 + 0.08 * ut[2]), base_col[1] * bright,
                      base_col[2] * bright * (0.96 + 0.08 * ut[3]))
 
-    # W_I, fall-speed scale, sway phase, rest lift.
-    wi = shot.leaves.wind_susceptibility
-    wind_i = wi.min + (wi.max - wi.min) * U("sim.wind_i", 1)[0]
-    fs = shot.leaves.fall_speed_scale
-    fall_scale = fs.min + (fs.max - fs.min) * U("sim.fall_speed", 1)[0]
-    usw = U("sim.sway", 1)[0]
-    sway_phase = 2.0 * math.pi * usw
-    lift = LIFT_MIN_M + LIFT_RANGE_M * usw
 
-    # Hanging leaves stay above the ground even if a canopy dips into it.
-    half = 0.5 * dr.maximum(size[0], size[1])
-    anchor = m.Array3f(anchor[0], dr.maximum(anchor[1], ground + half + sway_amp * SWAY_VERTICAL + lift),
-                       anchor[2])
+def _geometry(m, pop: Population, ids) -> GeometricStreams:
+    """Species by weight, size (species mean times one jitter factor) and tint."""
+    seed, spc = pop.seed, pop.species
+    s_local = _inverse_cdf_index(m, rng.leaf_uniforms(seed, ids, "sim.species", 1)[0], [x.weight for x in spc])
+    atlas_col = np.array([SPECIES_ORDER.index(x.name) for x in spc], dtype=np.float32)[:, None]
+    species = m.UInt32(_table_gather(m, atlas_col, s_local, 1))
+    us = rng.leaf_uniforms(seed, ids, "sim.size", 1)[0]
+    mean = _table_gather(m, [x.size_m for x in spc], s_local, 2)
+    jit = _table_gather(m, [[x.size_jitter] for x in spc], s_local, 1)
+    size = mean * (1.0 + jit * (2.0 * us - 1.0))
+    return GeometricStreams(size=m.Array2f(size), tint=_tint(m, seed, spc, ids, s_local), species=species)
 
-    # Trajectory features and the kernel's derived per-stage values.
-    f = compute_features_dr(seed, ids, shot.features, n_variants=n_var)
+
+def _trajectory(m, pop: Population, dataset, fall: float, ids) -> TrajectoryStreams:
+    """Feature D of the leaves and the kernel's derived per-stage values."""
+    import drjit as dr
+
+    from leafpipe.motion.features import compute_features_dr
+
+    n_var = int(dataset.samples.shape[1])
+    n_samp = int(dataset.samples.shape[2])
+    rate = float(dataset.rate_hz)
+    f = compute_features_dr(pop.seed, ids, pop.features, n_variants=n_var)
     ends, acc = [], m.Float(0.0)
     starts = []
     for i in range(N_STAGES):
@@ -263,19 +248,67 @@ def build_streams(shot, dataset, leaf_ids):
     helical = m.UInt32(0)
     for i in range(N_STAGES):
         helical = helical | dr.select(f.labels[i] >= HELICAL_LABELS[0], m.UInt32(1 << i), m.UInt32(0))
-
-    geo = GeometricStreams(size=m.Array2f(size), tint=tint, species=species)
-    traj = TrajectoryStreams(labels=list(f.labels), variants=list(f.variants), durations=list(f.durations),
+    return TrajectoryStreams(labels=list(f.labels), variants=list(f.variants), durations=list(f.durations),
                              phases=list(f.phases), stage_end=ends, rec_base=rec_base,
                              rec_offset=rec_off, helical=helical)
-    cons = MotionConstants(leaf_id=m.UInt32(ids), emitter=m.UInt32(e), anchor=anchor, release_time=release,
-                           heading=m.Array2f(c_psi, s_psi), wind_i=wind_i, fall_scale=fall_scale,
-                           sway_phase=sway_phase, sway_amp=sway_amp, lift=lift)
-    # Initial orientation: R_y(psi) * R_z(tilt) (local z = flutter axis of the planar primitive).
+
+
+def _initial_orientation(m, psi, tilt):
+    """R_y(psi) * R_z(tilt) as a quaternion (local z = flutter axis of the planar primitive)."""
+    import drjit as dr
+
     sh, ch = dr.sincos(0.5 * psi)
     st, ct = dr.sincos(0.5 * tilt)
     # (x, y, z, w) of (0, sh, 0, ch) * (0, 0, st, ct) = (sh st, sh ct, ch st, ch ct)
-    q0 = m.Array4f(sh * st, sh * ct, ch * st, ch * ct)
+    return m.Array4f(sh * st, sh * ct, ch * st, ch * ct)
+
+
+def build_streams(pop: Population, emitters: Emitters, fall_time: float, ground_height: float, dataset, leaf_ids):
+    """Per-leaf streams of the given leaves, evaluated.
+
+    Args:
+        pop: the leaves (seed, species, scalar ranges, feature settings).
+        emitters: the canopies.
+        fall_time: nominal fall duration (simulation.fall_time_s) the stage fractions divide.
+        ground_height: ground plane height; hanging leaves are kept above it.
+        dataset: the motion dataset (its shape and rate).
+        leaf_ids: backend UInt32 or array-like leaf ids.
+
+    Returns:
+        (GeometricStreams, TrajectoryStreams, MotionConstants, q0 Array4f). Each leaf's values are
+        a pure function of (population, emitters, fall time, ground, dataset shape, leaf id).
+    """
+    import drjit as dr
+
+    m = backend.current().module
+    ids = _as_ids(m, leaf_ids)
+    seed = pop.seed
+    U = lambda name, k: rng.leaf_uniforms(seed, ids, name, k)  # noqa: E731
+    e = _emitter_index(m, seed, emitters, ids)
+    anchor = _canopy_position(m, seed, emitters, ids, e)
+    release = _release_time(m, seed, emitters, ids, e)
+    sway_amp = _table_gather(m, [[x] for x in emitters.sway], e, 1)
+    # Heading (plane of the planar primitive) and initial tilt.
+    uh = U("sim.heading", 2)
+    psi = 2.0 * math.pi * uh[0]
+    s_psi, c_psi = dr.sincos(psi)
+    tilt = (2.0 * uh[1] - 1.0) * TILT_MAX_RAD
+    geo = _geometry(m, pop, ids)
+    # W_I, fall-speed scale, sway phase, rest lift.
+    (wi_min, wi_max), (fs_min, fs_max) = pop.wind_susceptibility, pop.fall_speed_scale
+    wind_i = wi_min + (wi_max - wi_min) * U("sim.wind_i", 1)[0]
+    fall_scale = fs_min + (fs_max - fs_min) * U("sim.fall_speed", 1)[0]
+    usw = U("sim.sway", 1)[0]
+    lift = LIFT_MIN_M + LIFT_RANGE_M * usw
+    # Hanging leaves stay above the ground even if a canopy dips into it.
+    half = 0.5 * dr.maximum(geo.size[0], geo.size[1])
+    anchor = m.Array3f(anchor[0], dr.maximum(anchor[1], ground_height + half + sway_amp * SWAY_VERTICAL + lift),
+                       anchor[2])
+    traj = _trajectory(m, pop, dataset, fall_time, ids)
+    cons = MotionConstants(leaf_id=m.UInt32(ids), emitter=m.UInt32(e), anchor=anchor, release_time=release,
+                           heading=m.Array2f(c_psi, s_psi), wind_i=wind_i, fall_scale=fall_scale,
+                           sway_phase=2.0 * math.pi * usw, sway_amp=sway_amp, lift=lift)
+    q0 = _initial_orientation(m, psi, tilt)
     dr.eval(geo, traj, cons, q0)
     return geo, traj, cons, q0
 

@@ -1,0 +1,126 @@
+"""The parts of a shot the simulation reads, as plain frozen data built once (:func:`sim_inputs`).
+
+:class:`leafpipe.sim.LeafSim` takes the validated shot and hands each stage only its part: the
+per-leaf draws (:mod:`.streams`) read the :class:`Population` and the :class:`Emitters`, the
+kernel constants (:class:`.params.SimParams`) the :class:`WindParams`, the :class:`Clock` and the
+:class:`Ground`. Values are copied as they are (Python floats), so everything derived from them
+is the same, bit for bit, as when it read the shot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class SpeciesRow:
+    """One species of the population: its share, mean size and jitter, and its colours."""
+
+    name: str                       # atlas species (maple, oak, birch)
+    weight: float
+    size_m: tuple[float, float]     # mean (width, length), metres
+    size_jitter: float
+    colours: tuple[str, ...]        # as written in the shot (parsed by :func:`.streams.species_colours`)
+
+
+@dataclass(frozen=True)
+class Population:
+    """The leaves: count, shot seed, species rows and the ranges of the per-leaf scalars."""
+
+    count: int
+    seed: int
+    species: tuple[SpeciesRow, ...]
+    wind_susceptibility: tuple[float, float]   # (min, max) of W_I
+    fall_speed_scale: tuple[float, float]      # (min, max)
+    features: Any                              # :class:`leafpipe.config.schema.FeatureSettings`
+
+
+@dataclass(frozen=True)
+class Emitters:
+    """The canopies, one entry per emitter in the shot's order."""
+
+    weights: tuple[float, ...]
+    centres: tuple[tuple[float, float, float], ...]
+    radii: tuple[tuple[float, float, float], ...]
+    windows: tuple[tuple[float, float], ...]   # release (start_s, end_s)
+    profiles: tuple[str, ...]                  # release profile: uniform, ramp_up, ramp_down
+    sway: tuple[float, ...]                    # prerelease_sway_m
+
+
+@dataclass(frozen=True)
+class WindParams:
+    """Eq. (6) wind and its optional gusts."""
+
+    direction: tuple[float, float, float]
+    strength: float
+    base_speed: float
+    gust_amplitude: float
+    gust_frequency_hz: float
+    gust_wavelength_m: float
+
+
+@dataclass(frozen=True)
+class Clock:
+    """The simulation's time settings, seconds."""
+
+    dt: float              # contact grid step (simulation.dt_s)
+    wind_dt: float         # wind-drift grid step (simulation.wind_dt_s)
+    fall_time: float       # nominal fall duration (simulation.fall_time_s)
+
+
+@dataclass(frozen=True)
+class Ground:
+    """The ground plane and how long a landed leaf takes to lie flat."""
+
+    height: float
+    settle_time: float
+
+
+@dataclass(frozen=True)
+class SimInputs:
+    """Everything the simulation reads from a shot."""
+
+    population: Population
+    emitters: Emitters
+    wind: WindParams
+    clock: Clock
+    ground: Ground
+
+
+def _population(shot) -> Population:
+    lv = shot.leaves
+    rows = tuple(SpeciesRow(name=sp.name, weight=sp.weight, size_m=tuple(sp.size_m), size_jitter=sp.size_jitter,
+                            colours=tuple(sp.colours)) for sp in lv.species)
+    wi, fs = lv.wind_susceptibility, lv.fall_speed_scale
+    return Population(count=int(lv.count), seed=int(shot.seed), species=rows,
+                      wind_susceptibility=(wi.min, wi.max), fall_speed_scale=(fs.min, fs.max),
+                      features=shot.features)
+
+
+def _emitters(shot) -> Emitters:
+    ems = shot.emitters
+    return Emitters(weights=tuple(x.weight for x in ems), centres=tuple(tuple(x.center) for x in ems),
+                    radii=tuple(tuple(x.radii) for x in ems),
+                    windows=tuple((x.release.start_s, x.release.end_s) for x in ems),
+                    profiles=tuple(x.release.profile for x in ems),
+                    sway=tuple(x.release.prerelease_sway_m for x in ems))
+
+
+def sim_inputs(shot) -> SimInputs:
+    """The simulation's parts of a validated :class:`leafpipe.config.Shot`.
+
+    Args:
+        shot: the validated shot.
+
+    Returns:
+        :class:`SimInputs`: population, emitters, wind, clock and ground, frozen.
+    """
+    w, g, sim = shot.wind, shot.wind.gust, shot.simulation
+    wind = WindParams(direction=tuple(w.direction), strength=float(w.strength), base_speed=float(w.base_speed_mps),
+                      gust_amplitude=float(g.amplitude), gust_frequency_hz=g.frequency_hz,
+                      gust_wavelength_m=g.wavelength_m)
+    clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s), fall_time=float(sim.fall_time_s))
+    ground = Ground(height=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s))
+    return SimInputs(population=_population(shot), emitters=_emitters(shot), wind=wind, clock=clock,
+                     ground=ground)

@@ -1,0 +1,53 @@
+"""Shot-wide constants of the simulation kernels (:class:`SimParams`), from the shot's parts."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from leafpipe.sim.inputs import Clock, Ground, WindParams
+from leafpipe.sim.wind import GUST_FREQ, GUST_WAVE
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Shot-wide constants baked into the kernels as literals (same shot -> same kernel)."""
+
+    dt: float                            # contact grid step (simulation.dt_s)
+    fall_time: float
+    rate_hz: float
+    n_samples: int
+    wind_dir: tuple[float, float]        # horizontal unit (x, z)
+    wind_strength: float                 # F_W
+    wind_base: float                     # Eq. (6) constant (0.5 in the paper)
+    gust_amp: float
+    gust_omega: tuple[float, ...] = field(default=())   # rad/s per harmonic
+    gust_k: tuple[float, ...] = field(default=())       # rad/m per harmonic
+    gust_phase: tuple[float, ...] = field(default=())   # rad per harmonic (from the shot seed)
+    ground: float = 0.0
+    settle_time: float = 0.35
+    wind_dt: float = 1.0 / 24.0          # wind-drift grid step (simulation.wind_dt_s)
+
+    @staticmethod
+    def build(wind: WindParams, clock: Clock, ground: Ground, dataset,
+              gust_phases=(0.0, 0.0, 0.0)) -> "SimParams":
+        """The kernels' constants of a shot.
+
+        Args:
+            wind: the shot's wind (direction projected to the horizontal and normalised here).
+            clock: contact and wind grid steps, fall time.
+            ground: ground height and settle time.
+            dataset: the motion dataset (``rate_hz``, ``samples`` (6, V, S, 4)).
+            gust_phases: phase (rad) of each gust harmonic.
+        """
+        dx, dz = float(wind.direction[0]), float(wind.direction[2])
+        norm = math.hypot(dx, dz)
+        return SimParams(
+            dt=clock.dt, fall_time=clock.fall_time,
+            rate_hz=float(dataset.rate_hz), n_samples=int(dataset.samples.shape[2]),
+            wind_dir=(dx / norm, dz / norm), wind_strength=wind.strength,
+            wind_base=wind.base_speed, gust_amp=wind.gust_amplitude,
+            gust_omega=tuple(2 * math.pi * wind.gust_frequency_hz * f for f in GUST_FREQ),
+            gust_k=tuple(2 * math.pi / (wind.gust_wavelength_m * f) for f in GUST_WAVE),
+            gust_phase=tuple(float(p) for p in gust_phases),
+            ground=ground.height, settle_time=ground.settle_time, wind_dt=clock.wind_dt)

@@ -1,0 +1,119 @@
+"""Leaf pose in the air (Eq. (5), closed form) and on the tree, and the rotations they use.
+
+A leaf's primitive displacement in stage i is ``fall_scale R(psi) (C(u) - C(u_start,i))`` and its
+flutter angle ``Theta(u) - Theta(u_start,i)`` (:func:`primitive_pose`); the orientation is
+``rot(axis(t), Delta Theta) * q_start,i`` with the flutter axis local z (planar primitives) or, for
+TH/PS, the horizontal axis perpendicular to the primitive's horizontal velocity (:func:`flutter_axis`).
+A leaf still on the tree sways about its anchor (:func:`hang_pose`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from leafpipe import backend
+from leafpipe.sim.layout import STAGE_ROW, PackedLeaf, PackedStreams, packed_leaf, table_eval
+from leafpipe.sim.streams import SWAY_HZ, SWAY_VERTICAL
+
+if TYPE_CHECKING:
+    from leafpipe.sim.params import SimParams
+
+AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
+
+
+def quat_mul(a, b):
+    """Hamilton product of Array4f quaternions stored (x, y, z, w)."""
+    m = backend.current().module
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return m.Array4f(aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz)
+
+
+def to_world(ch, sh, fs, x, y, z):
+    """Local primitive frame -> world: fall-speed scale, then the heading rotation about +Y."""
+    lx, ly, lz = fs * x, fs * y, fs * z
+    return ch * lx + sh * lz, ly, ch * lz - sh * lx
+
+
+def flutter_axis(ch, sh, fs, v, helical):
+    """World flutter axis: local z, or (TH/PS) horizontal, perpendicular to the primitive's velocity."""
+    import drjit as dr
+
+    rx, rz = v[0] * fs, v[2] * fs
+    vh2 = rx * rx + rz * rz
+    use_perp = helical & (vh2 > AXIS_EPS * AXIS_EPS)
+    inv = dr.rsqrt(dr.select(use_perp, vh2, 1.0))
+    ax_l = dr.select(use_perp, -rz * inv, 0.0)
+    az_l = dr.select(use_perp, rx * inv, 1.0)
+    return ch * ax_l + sh * az_l, ch * az_l - sh * ax_l
+
+
+def axis_angle(ax, az, angle):
+    """Quaternion of a rotation by angle about the horizontal unit axis (ax, 0, az)."""
+    import drjit as dr
+
+    m = backend.current().module
+    s, c = dr.sincos(0.5 * angle)
+    return m.Array4f(ax * s, 0.0, az * s, c)
+
+
+def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
+    """Eq. (5) in closed form at time t (in the air, without the wind drift).
+
+    Returns (position, primitive velocity) as (x, y, z) tuples if not ``full``, else (position,
+    orientation Array4f, primitive velocity, angular velocity (x, y, z)).
+    """
+    import drjit as dr
+
+    m = backend.current().module
+    ts = t - lf.t_rel
+    s = lf.stage_of(ts)
+    sv = (s * lf.n + lf.idx) * STAGE_ROW
+    b = dr.gather(m.Array4f, lf.pk.stage, sv)
+    rec = dr.gather(m.Array4f, lf.pk.stage, sv + 2)
+    v, c = table_eval(lf.pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)
+    fs, ch, sh = lf.a[3], lf.g[0], lf.g[1]
+    wx, wy, wz = to_world(ch, sh, fs, c[0], c[1], c[2])
+    pos = (b[0] + wx, b[1] + wy, b[2] + wz)
+    vel = to_world(ch, sh, fs, v[0], v[1], v[2])
+    if not full:
+        return pos, vel
+    q_start = dr.gather(m.Array4f, lf.pk.stage, sv + 1)
+    ax, az = flutter_axis(ch, sh, fs, v, rec[2] > 0.5)
+    q = quat_mul(axis_angle(ax, az, c[3] - b[3]), q_start)
+    omega = (ax * v[3], dr.zeros(m.Float, dr.width(v[3])), az * v[3])
+    return pos, q, vel, omega
+
+
+def stage_record(pk: PackedStreams, p: SimParams, n: int, ts):
+    """Eq. (5) lookup alone: the record value (v_x, v_y, v_z, w) of each leaf's stage at ts seconds
+    after its release (stage i from ts >= the end of stage i-1), linearly interpolated."""
+    import drjit as dr
+
+    m = backend.current().module
+    lf = packed_leaf(pk, n)
+    sv = (lf.stage_of(ts) * lf.n + lf.idx) * STAGE_ROW
+    rec = dr.gather(m.Array4f, pk.stage, sv + 2)
+    return table_eval(pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)[0]
+
+
+def hang_pose(lf: PackedLeaf, p: SimParams, t):
+    """A leaf still on the tree: anchor + smooth periodic sway (horizontal along the wind, vertical
+    bob at twice the frequency); its velocity the sway's derivative."""
+    import drjit as dr
+
+    m = backend.current().module
+    dx, dz = p.wind_dir
+    ws = 2.0 * math.pi * SWAY_HZ
+    a = lf.tree()
+    s_sw, c_sw = dr.sincos(ws * t + a[3])
+    amp = a[4]
+    pos = m.Array3f(a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
+                    a[2] + amp * s_sw * dz)
+    vel = m.Array3f(amp * ws * c_sw * dx, (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw),
+                    amp * ws * c_sw * dz)
+    return pos, vel

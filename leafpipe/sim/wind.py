@@ -1,0 +1,157 @@
+"""Wind (Eqs. (6)-(7)): the wind speed V_W(t, x) and the drift it adds along the wind direction.
+
+Wind is the only stepped term: V = V_T + V_W(t, x) W_I d adds a drift D along the horizontal wind
+direction d, ``dD/dt = W_I V_W(t, x_T(t) + D)``, integrated with the explicit midpoint rule on the
+absolute grid ``t_k = k wind_dt_s`` (:func:`drift_step`). The drift state per leaf
+(:class:`DriftState`) is (D, f) with f = W_I V_W at the grid point (the wind part of the velocity,
+and the midpoint's predictor slope), and the primitive motion's along-wind coordinate and rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from leafpipe import backend
+from leafpipe.sim.layout import PackedLeaf
+from leafpipe.sim.pose import hang_pose, primitive_pose
+
+if TYPE_CHECKING:
+    from leafpipe.sim.params import SimParams
+
+# Eq. (6) constants, as printed.
+W_A = (0.6, 2.4, 0.2, 0.4, 0.35)     # 0.6 F cos(2.4 + 0.2 t + x) sin(0.4 + 0.35 t + x)
+W_B = (0.7, 0.3, 0.1, 1.2, 0.35)     # 0.7 F cos(0.3 + 0.1 t + x) sin(1.2 + 0.35 x)
+GUST_FREQ = (1.0, 1.618, 2.618)      # gust harmonics: frequency multipliers of frequency_hz
+GUST_WAVE = (1.0, 0.618, 0.382)      # wavelength multipliers of wavelength_m
+GUST_WEIGHT = (0.6, 0.3, 0.1)        # amplitude shares (sum 1: |gust| <= amplitude)
+
+
+@dataclass
+class DriftState:
+    """Wind drift of N leaves at a grid point: D (m along the wind), f = W_I V_W (m/s) there, and
+    the primitive motion's along-wind coordinate and rate there (for the next step's midpoint).
+    Zero for a leaf still on the tree (its step of release derives its start values)."""
+
+    drift: Any
+    slope: Any
+    prim_x: Any
+    prim_rate: Any
+
+
+# sin on [-pi/2, pi/2]: r + r^3 P(r^2), an iteratively reweighted least-squares (near-minimax) fit;
+# float32 error <= 1e-7 absolute after the reduction below (checked for |x| <= 200 rad, the wind's
+# arguments are tens of rad); pi split in two float32 parts (Cody-Waite).
+SIN_POLY = (-0.16666656732559204, 0.008333009667694569, -0.00019806131604127586, 2.599123035906814e-06)
+PI_HI, PI_LO = 3.1415927410125732, -8.742277657347586e-08
+
+
+def sin_wind(x):
+    """sin(x) for the wind terms: one odd polynomial after reducing by the nearest multiple of pi
+    (about a third of the operations of ``dr.sin``, which evaluates both the sine and the cosine
+    polynomial and selects; its 1e-7 error is far below the wind model's)."""
+    import drjit as dr
+
+    m = backend.current().module
+    k = dr.round(x * (1.0 / math.pi))
+    r = dr.fma(k, -PI_HI, x)
+    r = dr.fma(k, -PI_LO, r)
+    r2 = r * r
+    c0, c1, c2, c3 = SIN_POLY
+    poly = dr.fma(dr.fma(dr.fma(c3, r2, c2), r2, c1), r2, c0)
+    sv = dr.fma(r * r2, poly, r)
+    return dr.select((m.Int32(k) & 1) != 0, -sv, sv)
+
+
+def wind_speed(p: SimParams, t, xw):
+    """Eq. (6) (+ optional gust noise) at time t and coordinate xw along the wind direction."""
+    import drjit as dr
+
+    fw = p.wind_strength
+    a0, a1, a2, a3, a4 = W_A
+    b0, b1, b2, b3, b4 = W_B
+    # Product to sum, cos A sin B = (sin(A + B) - sin(A - B)) / 2: three sines per leaf instead of
+    # two sines and two cosines; the fourth, sin(A - B) of the first product, depends on t only
+    # (hoisted out of the per-leaf loop where t is the step's grid time).
+    v = (p.wind_base
+         + (0.5 * a0 * fw) * (sin_wind(dr.fma(a2 + a4, t, a1 + a3) + 2.0 * xw) - sin_wind(dr.fma(a2 - a4, t, a1 - a3)))
+         + (0.5 * b0 * fw) * (sin_wind(dr.fma(b2, t, b1 + b3) + (1.0 + b4) * xw)
+                              - sin_wind(dr.fma(b2, t, b1 - b3) + (1.0 - b4) * xw)))
+    if p.gust_amp > 0.0:
+        for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
+            v = v + (p.gust_amp * wgt) * sin_wind(om * t - k * xw + ph)
+    return v
+
+
+def along_wind(p: SimParams, pos):
+    """Coordinate (or rate, for a velocity) of ``pos`` (x, y, z) along the horizontal wind direction."""
+    dx, dz = p.wind_dir
+    return pos[0] * dx + pos[2] * dz
+
+
+def dr_if(cond, f_true, f_false, arg, label: str):
+    """``dr.if_stmt`` on one PyTree argument."""
+    import drjit as dr
+
+    return dr.if_stmt((arg,), cond, f_true, f_false, label=label)
+
+
+def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
+    """Eqs. (6)-(7) for a leaf released before t_end: drift state from grid time t_k to t_end, by
+    the explicit midpoint rule over the part [t0, t1] of the step the leaf spends in the air
+    (t0 = max(t_k, release), t1 = min(t_end, detection)); the slope at t_end is W_I V_W there.
+
+    The along-wind primitive coordinate at the midpoint is the cubic Hermite interpolation of its
+    values and rates at t0 and t1 (error h^4 |x^(4)| / 384: micrometres at 1/24 s; a leaf on the
+    tree carries its values at the release). Returns (DriftState at t_end, primitive pose at t1).
+    """
+    import drjit as dr
+
+    m = backend.current().module
+    t_rel, t_det, wi = lf.a[0], lf.a[1], lf.a[2]
+
+    def f_first(s):
+        # Released in this step: a leaf on the tree carries a zero drift state (:func:`hang_step`);
+        # the step starts from the wind slope at the hanging position at t_k and the primitive's
+        # coordinate and rate at the release.
+        tr = lf.tree()
+        f0 = wi * wind_speed(p, t_k, along_wind(p, hang_pose(lf, p, t_k)[0]))
+        return DriftState(drift=m.Float(s.drift), slope=f0, prim_x=m.Float(tr[5]), prim_rate=m.Float(tr[6]))
+
+    def f_keep(s):
+        return s
+
+    st = dr_if(t_rel >= t_k, f_first, f_keep, st, "first_air")
+    t0 = dr.maximum(t_k, t_rel)
+    t1 = dr.minimum(t_end, t_det)
+    h = t1 - t0
+    air = h > 0.0
+    pose = primitive_pose(lf, p, t1, full=full)
+    pos, vel = (pose[0], pose[2]) if full else pose
+    x1, u1 = along_wind(p, pos), along_wind(p, vel)
+    xm = dr.fma(0.125 * h, st.prim_rate - u1, 0.5 * (st.prim_x + x1))
+    tm = dr.fma(0.5, h, t0)
+    fm = wi * wind_speed(p, tm, xm + dr.fma(0.5 * h, st.slope, st.drift))
+    d1 = dr.select(air, dr.fma(h, fm, st.drift), st.drift)
+    f1 = wi * wind_speed(p, t_end, x1 + d1)
+    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, f1), prim_x=x1, prim_rate=u1), pose
+
+
+def hang_step(lf: PackedLeaf, p: SimParams, t_end, st: DriftState) -> DriftState:
+    """The drift state at t_end of a leaf still on the tree then: unchanged (zero). The step in which
+    the leaf is released starts from the values a hanging leaf has at its grid point (the wind
+    slope at the hanging position, the primitive's coordinate and rate at the release), so
+    nothing is evaluated for a leaf on the tree."""
+    return st
+
+
+def drift_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState) -> DriftState:
+    """Eqs. (6)-(7): the drift state from grid time t_k to t_end (``t_end - t_k <= wind_dt``).
+
+    Leaves still on the tree at t_end take :func:`hang_step` under ``dr.if_stmt``: the leaves are
+    sorted by release time, so whole SIMD packets skip the primitive pose and the midpoint wind.
+    Either branch gives the values the other would compute for that leaf (bit for bit).
+    """
+    return dr_if(lf.t_rel >= t_end, lambda s: hang_step(lf, p, t_end, s),
+                 lambda s: air_step(lf, p, t_k, t_end, s, full=False)[0], st, "hang_step")
