@@ -229,6 +229,83 @@ def test_cache_chunking_does_not_change_samples(shot, tmp_path, capsys, llvm):
                 assert np.array_equal(getattr(s, field), getattr(s_w, field)), (name, f, field)
 
 
+LONG_SHOT = SHOT.replace("frames: {start: 1, end: 6, fps: 24}", "frames: {start: 1, end: 30, fps: 24}")
+
+
+def _samples_through(root: Path, frames) -> dict:
+    from leafpipe.usd.read import read_sample
+
+    out = {}
+    for f in frames:
+        ids, s = read_sample(root, f)
+        out[f] = (ids, s.positions, s.orientations, s.velocities, s.angular_velocities)
+    return out
+
+
+def _same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for f in a:
+        for x, y in zip(a[f], b[f]):
+            assert np.array_equal(x, y), f
+
+
+def test_rechunked_cache_into_one_folder_matches_a_one_go_cache(tmp_path, capsys, llvm):
+    """Chunks of 24, then 10, then 7 into one folder: every stitch succeeds, no stale root survives
+    a re-chunk, and every frame's samples through the root equal those of a one-go cache. A chunk
+    replaces the older layers that hold its frames (the current job's layers win)."""
+    from leafpipe.usd.layers import clip_path
+
+    shot = tmp_path / "long.yaml"
+    shot.write_text(LONG_SHOT)
+    base = ["--leaves", "60"]
+    assert main(["cache", str(shot), "--out", str(tmp_path / "once"), *base]) == 0
+    want = _samples_through(tmp_path / "once" / "tiny.usdc", range(1, 31))
+    out = tmp_path / "rechunked"
+    for size in (24, 10, 7):
+        runs = [(a, min(a + size - 1, 30)) for a in range(1, 31, size)]
+        for i, (a, b) in enumerate(runs):
+            assert main(["cache", str(shot), "--out", str(out), "--frames", f"{a}-{b}", *base]) == 0
+            if i == 0:   # the first chunk of a new chunking removed the root stitched before it
+                assert not (out / "tiny.usdc").exists()
+        assert main(["cache", "--stitch", str(out)]) == 0
+        layers = sorted(p.name for p in (out / "clips").glob("tiny.leaves.*.usdc"))
+        assert layers == sorted(clip_path(out, "tiny", a).name for a, _ in runs), (size, layers)
+        _same(_samples_through(out / "tiny.usdc", range(1, 31)), want)
+    capsys.readouterr()
+
+
+def test_stale_root_is_refused_and_a_job_part_stitches_its_range(tmp_path, capsys, llvm):
+    """A root over a layer rewritten behind leafpipe's back is refused when opened through
+    leafpipe (its manifest of layer hashes); --stitch --frames writes a root of exactly those frames."""
+    import shutil
+
+    from leafpipe.errors import InputError
+    from leafpipe.usd.read import read_sample
+
+    shot = tmp_path / "long.yaml"
+    shot.write_text(LONG_SHOT)
+    out = tmp_path / "c"
+    for spec in ("1-4", "5-8"):
+        assert main(["cache", str(shot), "--out", str(out), "--frames", spec, "--leaves", "60"]) == 0
+    assert main(["cache", "--stitch", str(out)]) == 2                      # the shot is 1-30: missing
+    assert "missing clips for frames 9:30" in capsys.readouterr().err
+    assert main(["cache", "--stitch", str(out), "--frames", "1-8"]) == 0
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(out / "tiny.usdc"))
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1, 8)
+    read_sample(out / "tiny.usdc", 4)
+    stage = None
+    # a layer changed behind the root's back (copied over from another cache): refused
+    other = tmp_path / "o"
+    assert main(["cache", str(shot), "--out", str(other), "--frames", "1-4", "--leaves", "60",
+                 "-D", "seed=4"]) == 0
+    shutil.copy(other / "clips" / "tiny.leaves.0001.usdc", out / "clips" / "tiny.leaves.0001.usdc")
+    with pytest.raises(InputError, match="stale root: its clip layer clips/tiny.leaves.0001.usdc was rewritten"):
+        read_sample(out / "tiny.usdc", 4)
+    capsys.readouterr()
+
+
 # ----------------------------------------------------------------------------- 4. exit status, logs
 def test_exit_status_bad_input_2_runtime_failure_1(shot, tmp_path):
     out = tmp_path / "r"

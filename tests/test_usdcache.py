@@ -339,7 +339,8 @@ def test_overlapping_clips_are_refused(tmp_path):
 def test_stale_chunk_from_another_config(tmp_path):
     write_chunks(tmp_path, (3,))
     write_chunks(tmp_path, (3,), first=3, meta=make_meta(config_hash="other"))
-    with pytest.raises(InputError, match=r"sh010\.leaves\.1004\.usdc: written for config 'other'"):
+    with pytest.raises(InputError, match=r"clip layers of another config of shot sh010 hold frames asked for: "
+                                         r"sh010\.leaves\.1004\.usdc \(1004:1006\) \(written for config other"):
         stitch(tmp_path, make_meta(), make_static())
 
 

@@ -18,7 +18,7 @@ from leafpipe import __version__
 from leafpipe.atomic import atomic_output, remove_stale_temps
 from leafpipe.cli.options import command_line, frames_of, init, load, overrides, shot_options
 from leafpipe.errors import InputError, LeafpipeError
-from leafpipe.frames import chunks
+from leafpipe.frames import chunks, format_frame_spec
 from leafpipe.usd.from_sim import (cache_dir_of, cache_meta, camera_samples, instancer_samples, instancer_static,
                                    write_textures)
 
@@ -54,7 +54,7 @@ def cmd_cache(args) -> int:
     init(args, loaded)
     # 2. simulate and write one clip layer per contiguous run of frames
     from leafpipe.sim import LeafSim
-    from leafpipe.usd.layers import clip_path, write_clip_layer
+    from leafpipe.usd.layers import clip_path, retire_overlapping
     from leafpipe.usd.stitch import stitch
 
     sim = LeafSim(shot, base_dir=loaded.base_dir)
@@ -69,20 +69,33 @@ def cmd_cache(args) -> int:
         path = clip_path(out, shot.name, run[0], suffix)
         if not args.force and _clip_is_current(path, loaded, run):
             print(json.dumps({"stage": "cache", "clip": str(path), "skipped": "complete"}))
-            continue
-        remove_stale_temps(path)  # left by a killed earlier run of this chunk
-        sim_s: list[float] = []
-        t0 = time.perf_counter()
-        write_clip_layer(path, instancer_samples(sim, run, sim_s), static, meta, camera_samples(shot, run))
-        total = time.perf_counter() - t0
-        print(json.dumps({"stage": "cache", "clip": str(path), "frames": f"{run[0]}:{run[-1]}",
-                          "simulate_s": round(sum(sim_s), 4), "write_s": round(total - sum(sim_s), 4),
-                          "bytes": path.stat().st_size}))
+        else:
+            _write_chunk(path, run, sim, static, meta, shot)
+        # this chunk is the truth for its frames: layers of an earlier chunking that hold them go
+        for old in retire_overlapping(path, shot.name, run[0], run[-1]):
+            print(json.dumps({"stage": "cache", "replaced": str(old)}))
     # 3. a whole-shot run stitches immediately
     if not args.frames:
         root = stitch(out, meta, static, root_format=suffix[1:])
         print(json.dumps({"stage": "stitch", "root": str(root)}))
     return 0
+
+
+def _write_chunk(path: Path, run: list[int], sim, static, meta, shot) -> None:
+    """One chunk's clip layer; the shot's stitched root goes first (it must never point at a
+    layer written after it)."""
+    from leafpipe.usd.layers import remove_roots, write_clip_layer
+
+    for root in remove_roots(path.parent.parent, shot.name):
+        print(json.dumps({"stage": "cache", "invalidated_root": str(root)}))
+    remove_stale_temps(path)  # left by a killed earlier run of this chunk
+    sim_s: list[float] = []
+    t0 = time.perf_counter()
+    write_clip_layer(path, instancer_samples(sim, run, sim_s), static, meta, camera_samples(shot, run))
+    total = time.perf_counter() - t0
+    print(json.dumps({"stage": "cache", "clip": str(path), "frames": f"{run[0]}:{run[-1]}",
+                      "simulate_s": round(sum(sim_s), 4), "write_s": round(total - sum(sim_s), 4),
+                      "bytes": path.stat().st_size}))
 
 
 def cmd_stitch(args) -> int:
@@ -107,11 +120,14 @@ def cmd_stitch(args) -> int:
     from leafpipe.usd.validate import validate
 
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
-    root = stitch(out, cache_meta(loaded, command_line(args)), instancer_static(sim), root_format=side.get("format", "usdc"))
+    frames = frames_of(args, loaded.shot)          # the job's frames (default: the whole shot)
+    root = stitch(out, cache_meta(loaded, command_line(args)), instancer_static(sim),
+                  root_format=side.get("format", "usdc"), frames=frames)
     problems = validate(root)
     if problems:
         raise LeafpipeError(f"{root}: USD validation failed: {problems[0]}")
-    print(json.dumps({"stage": "stitch", "root": str(root), "validation_errors": 0}))
+    print(json.dumps({"stage": "stitch", "root": str(root), "frames": format_frame_spec(frames),
+                      "validation_errors": 0}))
     return 0
 
 

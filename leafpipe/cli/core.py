@@ -19,7 +19,7 @@ def cmd_validate(args) -> int:
     from leafpipe.motion.dataset import load_shot_dataset
     from leafpipe.render.scene import check_assets
 
-    load_shot_dataset(shot, loaded.base_dir)
+    load_shot_dataset(shot.simulation.dataset, loaded.base_dir)
     check_assets(loaded)
     # 3. the summary
     from leafpipe.config import memory_estimate_bytes
@@ -75,7 +75,7 @@ def cmd_features(args) -> int:
     from leafpipe.motion.features import compute_features
 
     shot = loaded.shot
-    ds = load_shot_dataset(shot, loaded.base_dir)
+    ds = load_shot_dataset(shot.simulation.dataset, loaded.base_dir)
     feats = compute_features(shot.seed, np.arange(shot.leaves.count, dtype=np.uint32), shot.features,
                              n_variants=int(ds.samples.shape[1]))
     feats.to_npz(args.output)

@@ -113,8 +113,9 @@ def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, ch
         # no --force by default: a retried chunk skips the frames it completed before it failed;
         # --log-json: one JSON line of stage timings per frame, into the task log
         return argv + ["--log-json"] + parse_overrides(overrides)
-    if stage == "stitch":
-        return ["cache", "--stitch", need("cache-dir", cache_dir)]
+    if stage == "stitch":   # the root covers exactly the job's frames (--chunk: the job's Frames)
+        spec = [f"--frames={format_frame_spec(parse_openjd_range(chunk))}"] if chunk else []
+        return ["cache", "--stitch", need("cache-dir", cache_dir), *spec]
     if stage == "preview":
         return ["preview", need("render-dir", render_dir), "-o", need("out", out)]
     raise InputError(f"farm task: unknown stage {stage!r} (expected cache, stitch, render or preview)")

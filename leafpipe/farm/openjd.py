@@ -10,7 +10,7 @@ both run::
 Steps and dependencies::
 
     Cache  (chunked)  leafpipe cache SHOT --frames CHUNK --out CACHEDIR OVERRIDES
-    Stitch            leafpipe cache --stitch CACHEDIR                  (depends on Cache)
+    Stitch            leafpipe cache --stitch CACHEDIR --frames FRAMES  (depends on Cache)
     Render (chunked)  leafpipe render SHOT --frames CHUNK --out RENDERDIR OVERRIDES
     Preview           leafpipe preview RENDERDIR -o OUTPUTDIR/preview   (depends on Render)
 
@@ -137,7 +137,8 @@ def build_template(shot_name: str, *, frames: list[int], chunk_size: int, overri
             {"name": "Stitch", "description": "Stitch the Cache step's clip layers into the shot's root layer",
              "dependencies": [{"dependsOn": "Cache"}],
              "script": {"actions": {"onRun": _action(
-                 "stitch", "--cache-dir={{Param.CacheDir}}", "--log={{Param.OutputDir}}/logs/Stitch.log")}}},
+                 "stitch", "--cache-dir={{Param.CacheDir}}", "--chunk={{Param.Frames}}",
+                 "--log={{Param.OutputDir}}/logs/Stitch.log")}}},
             _chunked("Render", "render", "RenderDir"),
             {"name": "Preview", "description": "Contact sheet of the Render step's EXRs",
              "dependencies": [{"dependsOn": "Render"}],

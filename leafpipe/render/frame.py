@@ -80,24 +80,22 @@ def frame_seed(shot_seed: int, frame: int, sub, part: int = 0) -> int:
     return int.from_bytes(hashlib.blake2b(key.encode(), digest_size=4).digest(), "little")
 
 
-RENDER_PASS_SAMPLES = 1 << 24   # samples per mi.render call: bounds Mitsuba's wavefront memory
-
-
 def render_passes(scene, spp: int, n_pixels: int, seed_of) -> np.ndarray:
-    """``mi.render`` ``spp`` samples per pixel in passes of at most RENDER_PASS_SAMPLES samples.
+    """``mi.render`` ``spp`` samples per pixel, one sample per pixel per call, summed on the host.
 
-    Returns the SUM over passes of (image x pass spp), RGB float64 (H, W, 3); pass ``p`` uses
-    ``seed_of(p)``. Splitting is fixed by the resolution, so results do not depend on anything else.
+    Returns the SUM over passes of the images, RGB float64 (H, W, 3); pass ``p`` uses ``seed_of(p)``.
+    One sample per pixel per call, with the box pixel filter, makes every pixel of a call the
+    single deposit of one sample, so the image does not depend on how Mitsuba's threads interleave
+    their atomic film updates (several samples of a pixel, or a wider filter, are summed in an order
+    that varies from run to run: 1 half-float ulp in a few pixels). The passes are then summed in
+    a fixed order here; each call's wavefront is one sample per pixel, so memory stays bounded.
     """
     import mitsuba as mi
 
-    per_pass = max(1, RENDER_PASS_SAMPLES // max(1, n_pixels))
-    total, done, part = None, 0, 0
-    while done < spp:
-        s = min(per_pass, spp - done)
-        img = np.asarray(mi.render(scene, spp=s, seed=seed_of(part)), np.float64)[..., :3] * s
+    total = None
+    for part in range(int(spp)):
+        img = np.asarray(mi.render(scene, spp=1, seed=seed_of(part)), np.float64)[..., :3]
         total = img if total is None else total + img
-        done, part = done + s, part + 1
     return total
 
 

@@ -190,7 +190,7 @@ def sensor_dict(shot, frame: float, spp: int) -> dict:
                                                      c.up.tolist()),
          "sampler": {"type": "independent", "sample_count": int(spp), "seed": 0},
          "film": {"type": "hdrfilm", "width": int(w), "height": int(h), "pixel_format": "rgb",
-                  "rfilter": {"type": "gaussian"}}}
+                  "rfilter": {"type": "box"}}}
     if cam.f_stop > 0:
         d["type"] = "thinlens"
         d["aperture_radius"] = (cam.focal_length_mm / 1000.0) / (2.0 * cam.f_stop)

@@ -7,6 +7,7 @@ definition, atomic layer writes). The cache's layout and contracts are in :mod:`
 from __future__ import annotations
 
 import os
+import re
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -100,6 +101,41 @@ def clip_path(out_dir: str | os.PathLike, shot_name: str, chunk_start: int,
     """The conventional path of a chunk layer: ``out_dir/clips/<shot>.leaves.####<suffix>``."""
     check_suffix(Path(f"x{suffix}"))
     return Path(out_dir) / "clips" / f"{shot_name}.leaves.{chunk_start:04d}{suffix}"
+
+
+def root_paths(out_dir: str | os.PathLike, shot_name: str) -> list[Path]:
+    """Where a shot's stitched root (either format) and its clip manifest live."""
+    out_dir = Path(out_dir)
+    return [out_dir / f"{shot_name}.usdc", out_dir / f"{shot_name}.usda",
+            out_dir / "clips" / f"{shot_name}.manifest.usda"]
+
+
+def remove_roots(out_dir: str | os.PathLike, shot_name: str) -> list[Path]:
+    """Remove the shot's stitched root before any of its clip layers is rewritten (an unlink is
+    atomic): a root never points at layers written after it. Returns what was removed."""
+    removed = [p for p in root_paths(out_dir, shot_name) if p.exists()]
+    for p in removed:
+        p.unlink(missing_ok=True)
+    return removed
+
+
+def retire_overlapping(path: str | os.PathLike, shot_name: str, start: int, end: int) -> list[Path]:
+    """The chunk layer at ``path`` (frames ``start..end``) is the truth for its frames: remove the
+    shot's other chunk layers in its folder that hold any of them (layers of an earlier job with
+    another chunking). Returns the removed paths."""
+    path = Path(path)
+    pattern = re.compile(rf"^{re.escape(shot_name)}\.leaves\.-?\d+\.usd[ac]?$")
+    removed = []
+    for other in sorted(path.parent.iterdir()) if path.parent.is_dir() else []:
+        if other == path or not pattern.match(other.name):
+            continue
+        layer = Sdf.Layer.FindOrOpen(str(other))
+        if layer is None or not (layer.HasStartTimeCode() and layer.HasEndTimeCode()):
+            continue
+        if int(layer.startTimeCode) <= end and int(layer.endTimeCode) >= start:
+            other.unlink(missing_ok=True)
+            removed.append(other)
+    return removed
 
 
 def write_clip_layer(path: str | os.PathLike, samples: Iterable[InstancerSample],
