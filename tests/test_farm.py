@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -258,27 +259,31 @@ def test_bad_bundle_is_input_error(tmp_path, capsys):
 # ----------------------------------------------------------------------------- end to end
 @pytest.mark.slow
 def test_bundle_end_to_end(tmp_path):
-    """The whole tiny bundle with farm_scripts/run_local.sh and the real stages (< 3 min)."""
-    import OpenEXR
+    """A tiny bundle for PART of a shot (frames 1001-1003 of 1001:1012) with farm_scripts/run_local.sh
+    and the real stages: every step completes (Stitch stitches the job's range), and the EXRs are
+    bit for bit those of a direct `leafpipe render` of the same frames."""
     from pxr import Usd
 
-    # the whole shot (Stitch needs clips for all its frames): 3 frames, 60 leaves, 32x18, 1 spp
-    bundle, _ = _bundle(tmp_path, tmp_path / "shots", "--res", "32x18", "--spp", "1", "--leaves", "60",
-                        "-D", "render.aov_spp=1", "-D", "render.motion_blur.samples=1", chunk=2,
-                        shot_text=TINY_SHOT.replace("end: 1012", "end: 1003"))
+    from leafpipe.render.exr import read_exr
+
+    tiny = ["--res", "32x18", "--spp", "1", "--leaves", "60", "-D", "render.aov_spp=1",
+            "-D", "render.motion_blur.samples=1"]
+    bundle, shot = _bundle(tmp_path, tmp_path / "shots", *tiny, chunk=2, frames="1001-1003")
     r = subprocess.run([str(RUN_LOCAL), str(bundle)], env=_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-3000:]
+    direct = tmp_path / "direct"
+    assert main(["render", str(shot), "--frames", "1001:1003", "--out", str(direct), *tiny]) == 0
     values = openjd.read_values(bundle)
     out, render_dir, cache_dir = (Path(values[k]) for k in ("OutputDir", "RenderDir", "CacheDir"))
     # EXRs: one per frame, readable, 32x18
     exrs = sorted(render_dir.rglob("*.exr"))
-    assert len(exrs) == 3, exrs
+    assert [p.name for p in exrs] == ["tiny.1001.exr", "tiny.1002.exr", "tiny.1003.exr"], exrs
     for p in exrs:
-        with OpenEXR.File(str(p), separate_channels=True) as f:
-            lo, hi = f.parts[0].header["dataWindow"]
-            assert (hi[0] - lo[0] + 1, hi[1] - lo[1] + 1) == (32, 18)
-            for c in "RGBA":
-                assert f.parts[0].channels[c].pixels.shape == (18, 32)
+        farm_px, _ = read_exr(p)
+        direct_px, _ = read_exr(direct / p.name)
+        assert sorted(farm_px) == sorted(direct_px) and farm_px["R"].shape == (18, 32)
+        for c in farm_px:
+            assert np.array_equal(farm_px[c], direct_px[c]), (p.name, c)
     # USD: two clip layers (chunks 1001:1002, 1003) and a root that opens with frames 1001..1003
     clips = sorted((cache_dir / "clips").glob("tiny.leaves.*.usd*"))
     assert [c.name.split(".")[2] for c in clips] == ["1001", "1003"]
@@ -295,3 +300,21 @@ def test_bundle_end_to_end(tmp_path):
             "Render.1003-1003.log", "Preview.log"} <= logs
     render_log = (out / "logs" / "Render.1001-1002.log").read_text().splitlines()
     assert json.loads(render_log[-1]) == {**json.loads(render_log[-1]), "event": "farm_task_end", "status": 0}
+
+
+def test_run_local_runs_what_its_dependencies_allow_and_passes_status_through(tmp_path):
+    """Stitch fails with bad input (2): Render and Preview still run (they do not depend on it), and
+    run_local.sh exits 2, the failed task's own status (not openjd's 1)."""
+    exe, calls = tmp_path / "fake_leafpipe", tmp_path / "calls.jsonl"
+    exe.write_text(f"#!{sys.executable}\nimport json, sys\n"
+                   f"open({str(calls)!r}, 'a').write(json.dumps(sys.argv[1:]) + '\\n')\n"
+                   "if sys.argv[3] == 'stitch':\n"
+                   "    print(json.dumps({'event': 'farm_task_end', 'status': 2}))\n"
+                   "    sys.exit(2)\n")
+    exe.chmod(exe.stat().st_mode | stat.S_IXUSR)
+    bundle, _ = _bundle(tmp_path, tmp_path / "shots", "--leafpipe-exe", str(exe), chunk=6)
+    r = subprocess.run([str(RUN_LOCAL), str(bundle)], env=_env(), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, r.stdout[-3000:] + r.stderr[-3000:]
+    stages = [json.loads(line)[2] for line in calls.read_text().splitlines()]
+    assert stages == ["cache", "cache", "stitch", "render", "render", "preview"], stages
+    assert "step Stitch failed (status 2)" in r.stderr

@@ -34,11 +34,22 @@ leaves:
   count: 60
 emitters:
   - {name: tree, center: [0, 3, 0], radii: [1, 0.5, 1]}
-camera: {position: [0.0, 1.7, 9.5], target: [0.0, 2.6, -2.5]}
+camera:
+  position: [0.0, 1.7, 9.5]
+  target: [0.0, 2.6, -2.5]
+  keyframes:
+    - {frame: 1, position: [0.0, 1.7, 9.5], target: [0.0, 2.6, -2.5]}
+    - {frame: 30, position: [2.0, 2.2, 8.0], target: [0.0, 2.4, -2.5]}
+set:
+  - {name: rock, file: rock.obj, translate: [0.8, 0.0, 1.0], scale: 0.6}
 render:
   motion_blur: {shutter_deg: 180, samples: 3}
 """
-TINY = ["--res", "32x18", "--spp", "2", "--leaves", "60", "-D", "render.aov_spp=1"]
+# A box: the OBJ set piece of the shot (a keyframed camera and an OBJ set piece once gave a 1-ulp
+# rerun difference, from Mitsuba's threads adding film samples in a varying order).
+ROCK_OBJ = "\n".join(["v 0 0 0", "v 1 0 0", "v 1 1 0", "v 0 1 0", "v 0 0 1", "v 1 0 1", "v 1 1 1", "v 0 1 1",
+                       "f 1 2 3 4", "f 5 8 7 6", "f 1 5 6 2", "f 2 6 7 3", "f 3 7 8 4", "f 4 8 5 1"]) + "\n"
+TINY = ["--res", "48x27", "--spp", "3", "--leaves", "60", "-D", "render.aov_spp=1"]
 FRAMES = range(1, 7)
 
 
@@ -62,8 +73,8 @@ def _config_hash(shot: Path) -> str:
     from leafpipe.config import load_shot
 
     # the same overrides the CLI builds from TINY (the --res/--spp/--leaves flags come after -D)
-    return load_shot(shot, ["render.aov_spp=1", "leaves.count=60", "render.resolution=[32, 18]",
-                            "render.spp=2"]).config_hash()
+    return load_shot(shot, ["render.aov_spp=1", "leaves.count=60", "render.resolution=[48, 27]",
+                            "render.spp=3"]).config_hash()
 
 
 def _assert_same_pixels(a: Path, b: Path) -> None:
@@ -78,6 +89,7 @@ def _assert_same_pixels(a: Path, b: Path) -> None:
 def shot(tmp_path_factory) -> Path:
     p = tmp_path_factory.mktemp("shot") / "shot.yaml"
     p.write_text(SHOT)
+    (p.parent / "rock.obj").write_text(ROCK_OBJ)
     return p
 
 
@@ -126,7 +138,7 @@ def test_killed_render_leaves_no_partial_frame_and_resumes_bit_identical(shot, r
         for f, p in _exrs(out).items():
             ch, hd = read_exr(p)
             assert hd["leafpipe/configHash"] == want_hash and hd["leafpipe/frame"] == f, (i, p)
-            assert ch["R"].shape == (18, 32) and len(ch) > 4
+            assert ch["R"].shape == (27, 48) and len(ch) > 4
     assert any(rc == -signal.SIGKILL for _, rc in killed) and len(_exrs(out)) < 6  # work was cut short
     # Leftovers a killed writer can leave: a temp file of a dead PID (planted, as a SIGKILL rarely
     # lands inside the write itself), and a truncated file at a final path (e.g. a broken copy).
@@ -146,6 +158,52 @@ def test_killed_render_leaves_no_partial_frame_and_resumes_bit_identical(shot, r
     leftovers = [p.name for p in out.iterdir() if ".tmp-" in p.name]
     assert not any(p.endswith(tuple(f".tmp-{host}-{pid}.exr" for pid in [dead, *(k for k, _ in killed)])) for p in leftovers), leftovers
     assert other_host.exists()       # never judged by a PID of this machine
+
+
+def test_killed_cache_task_resumes_to_the_same_samples(tmp_path, capsys, llvm):
+    """A farm Cache task (30 frames, 3000 leaves) SIGKILLed at three moments (start-up, simulating,
+    writing), then retried: no partial layer at a final path, and every frame's samples through
+    the root equal a clean one-go cache."""
+    shot = tmp_path / "long.yaml"
+    shot.write_text(LONG_SHOT)
+    (tmp_path / "rock.obj").write_text(ROCK_OBJ)
+    assert main(["cache", str(shot), "--out", str(tmp_path / "once"), "--leaves", "3000"]) == 0
+    want = _samples_through(tmp_path / "once" / "tiny.usdc", range(1, 31))
+    out = tmp_path / "work"
+    task = _leafpipe("farm", "task", "cache", f"--shot={shot}", f"--out={out}", "--chunk=1-30",
+                     "--overrides=--leaves 3000")
+    killed = []
+    for delay in (1.0, 1.8, 2.6):
+        proc = subprocess.Popen(task, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        _kill_when(proc, lambda: True, delay)
+        killed.append(proc.returncode)
+        for p in (out / "clips").glob("tiny.leaves.*.usdc") if (out / "clips").is_dir() else []:
+            from pxr import Sdf
+
+            assert Sdf.Layer.OpenAsAnonymous(str(p)) is not None, p      # a final path is whole
+    assert -signal.SIGKILL in killed, killed
+    r = subprocess.run(task, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout[-2000:]
+    assert main(["cache", "--stitch", str(out)]) == 0
+    assert not [p.name for p in (out / "clips").iterdir() if ".tmp-" in p.name]
+    _same(_samples_through(out / "tiny.usdc", range(1, 31)), want)
+    capsys.readouterr()
+
+
+def test_ctrl_c_exits_130_and_leaves_nothing(shot, tmp_path):
+    """SIGINT (Ctrl-C) mid-render: exit 130, one 'interrupted' line, no temporary file left."""
+    out = tmp_path / "r"
+    proc = subprocess.Popen(_leafpipe("render", str(shot), "--out", str(out), "--res", "160x90", "--spp", "2"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(out.glob(".*tmp*")) and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "leafpipe: interrupted"
+    assert not [p.name for p in out.iterdir() if ".tmp-" in p.name]
 
 
 def _dead_pid() -> int:
@@ -195,7 +253,11 @@ def test_cache_rerun_skips_force_rewrites_changed_shot_invalidates(shot, tmp_pat
 
 # ----------------------------------------------------------------------------- 3. deterministic
 def test_render_chunking_does_not_change_pixels(shot, reference, tmp_path, capsys, llvm):
-    singles, thirds = tmp_path / "singles", tmp_path / "thirds"
+    """Chunks of 1 (in this process), of 3 (each its own process) and a rerun of the whole range
+    give the reference's pixels bit for bit, with a keyframed camera and an OBJ set piece."""
+    singles, thirds, rerun = tmp_path / "singles", tmp_path / "thirds", tmp_path / "rerun"
+    r = _run(*_render_argv(shot, rerun, "1:6"))
+    assert r.returncode == 0, r.stderr
     for f in FRAMES:                                  # one frame per call (this process)
         assert main(_render_argv(shot, singles, f"{f}")) == 0
     for spec in ("1:3", "4:6"):                       # two chunks, each its own process
@@ -205,6 +267,7 @@ def test_render_chunking_does_not_change_pixels(shot, reference, tmp_path, capsy
     for f in FRAMES:                                  # reference: the whole range in one process
         _assert_same_pixels(_exrs(singles)[f], _exrs(reference)[f])
         _assert_same_pixels(_exrs(thirds)[f], _exrs(reference)[f])
+        _assert_same_pixels(_exrs(rerun)[f], _exrs(reference)[f])
 
 
 def test_cache_chunking_does_not_change_samples(shot, tmp_path, capsys, llvm):
@@ -257,6 +320,7 @@ def test_rechunked_cache_into_one_folder_matches_a_one_go_cache(tmp_path, capsys
 
     shot = tmp_path / "long.yaml"
     shot.write_text(LONG_SHOT)
+    (tmp_path / "rock.obj").write_text(ROCK_OBJ)
     base = ["--leaves", "60"]
     assert main(["cache", str(shot), "--out", str(tmp_path / "once"), *base]) == 0
     want = _samples_through(tmp_path / "once" / "tiny.usdc", range(1, 31))
@@ -284,6 +348,7 @@ def test_stale_root_is_refused_and_a_job_part_stitches_its_range(tmp_path, capsy
 
     shot = tmp_path / "long.yaml"
     shot.write_text(LONG_SHOT)
+    (tmp_path / "rock.obj").write_text(ROCK_OBJ)
     out = tmp_path / "c"
     for spec in ("1-4", "5-8"):
         assert main(["cache", str(shot), "--out", str(out), "--frames", spec, "--leaves", "60"]) == 0
@@ -353,6 +418,7 @@ def test_sigterm_unwinds_cleanly(tmp_path):
     """SIGTERM (a farm cancelling a task) unwinds like Ctrl-C: exit 143, no temporary files left."""
     shot = tmp_path / "s.yaml"
     shot.write_text(SHOT.replace("end: 6", "end: 40"))
+    (shot.parent / "rock.obj").write_text(ROCK_OBJ)
     out = tmp_path / "r"
     proc = subprocess.Popen([sys.executable, "-m", "leafpipe", "render", str(shot), "--out", str(out),
                              "--res", "160x90", "--spp", "2", "--leaves", "200"],
@@ -367,3 +433,19 @@ def test_sigterm_unwinds_cleanly(tmp_path):
     assert not [p.name for p in out.iterdir() if ".tmp-" in p.name]
     for p in out.glob("*.exr"):
         read_exr(p)                                   # every final path is whole
+
+
+@pytest.mark.slow
+def test_default_shot_reruns_bit_identical(tmp_path):
+    """Frame 1040 of the default shot as `make render` makes it, rendered twice in two processes:
+    bit-identical. (Before the render took one sample per pixel per Mitsuba call with a box filter,
+    2 of 2 reruns here differed by 1 half-float ulp in 3 pixels: Mitsuba's threads add a pixel's
+    film samples in an order that varies from run to run.)"""
+    from conftest import SCENES
+
+    outs = [tmp_path / f"r{k}" for k in (1, 2)]
+    procs = [subprocess.Popen(_leafpipe("render", str(SCENES / "default.yaml"), "--frames", "1040",
+                                        "--out", str(o)), stderr=subprocess.PIPE, text=True) for o in outs]
+    for p in procs:
+        assert p.wait(timeout=300) == 0, p.stderr.read()
+    _assert_same_pixels(outs[0] / "garden.1040.exr", outs[1] / "garden.1040.exr")
