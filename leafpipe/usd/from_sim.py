@@ -1,12 +1,6 @@
-"""USD caches of the simulated leaves for compositing (Houdini, Nuke, usdview).
-
-Each invocation simulates the requested frames and writes one value-clip layer per contiguous run
-of frames (``DIR/clips/<shot>.leaves.####.usdc``, named by its first frame), so farm chunks write in
-parallel; ``leafpipe cache --stitch DIR`` composes them under the shot's root layer
-``DIR/<shot>.usdc``. Without ``--frames`` the whole shot is written and stitched in one go, which
-gives the same stage as any chunking. The cache directory also holds ``leafpipe_cache.json`` (the
-shot and overrides that made it, so ``--stitch`` needs no other argument) and the leaf textures.
-"""
+"""The bridge from the simulation to the USD cache: shot facts (:func:`cache_meta`), set meshes,
+per-leaf constants and per-frame samples of a :class:`leafpipe.sim.LeafSim`, camera samples and
+the leaf textures, in the plain data classes of :mod:`leafpipe.usd.layers`."""
 
 from __future__ import annotations
 
