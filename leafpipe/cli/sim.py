@@ -89,7 +89,38 @@ def add_commands(sub) -> None:
     p.set_defaults(func=cmd_simulate)
 
 
+def cmd_bench_table2(args) -> int:
+    """The paper's Table 2 side by side (see leafpipe.bench.table2)."""
+    args.shot = args.shot or default_shot()
+    counts = [int(c) for c in args.counts.split(",")] if args.counts else None
+    if counts is not None and (not counts or min(counts) <= 0):
+        raise InputError(f"--counts: expected positive leaf counts separated by commas (got {args.counts!r})")
+    if args.frames <= 0:
+        raise InputError(f"--frames: must be > 0 (got {args.frames})")
+    load(args, "features")                      # the shot and -D are checked here, before any child runs
+    from leafpipe.bench.table2 import COUNTS, format_table, plot, run_table2
+
+    report = run_table2(args.shot, list(args.overrides), counts or COUNTS, frames=args.frames)
+    if args.plot:
+        plot(report, args.plot)
+    if args.json:
+        emit(report, True)
+    else:
+        print(format_table(report))
+    return 0
+
+
 def add_bench(bench_sub) -> None:
+    q = bench_sub.add_parser("table2", help="the paper's Table 2: stored trajectories (approach 1) vs leafpipe",
+                             allow_abbrev=False)
+    q.add_argument("shot", nargs="?", default=None, help="shot YAML (default: scenes/default.yaml of this checkout)")
+    define_option(q)
+    q.add_argument("--counts", metavar="N,N,...", help="leaf counts (default 1000,10000,50000,100000,1000000)")
+    q.add_argument("--frames", type=int, default=24, help="frames timed per row (default 24)")
+    q.add_argument("--json", action="store_true", help="print one JSON object (default: a Markdown table)")
+    q.add_argument("--plot", metavar="PNG", help="write the log-log plot of ms/frame and bytes/leaf")
+    q.set_defaults(func=cmd_bench_table2)
+
     q = bench_sub.add_parser("sim", help="simulation: Dr.Jit vs numpy, bandwidth, compile time",
                              allow_abbrev=False)
     q.add_argument("shot", nargs="?", default=None,
