@@ -11,6 +11,7 @@ import json
 import sys
 
 from leafpipe.cli.options import command_line, emit, frames_of, init, load, render_options, shot_options
+from leafpipe.errors import InputError
 
 
 def cmd_render(args) -> int:
@@ -44,8 +45,39 @@ def _log_line(report, done: int, total: int) -> None:
 def cmd_preview(args) -> int:
     from leafpipe.render.preview import preview
 
-    written = preview(args.src, args.output, exposure=args.exposure)
-    print(f"wrote {len(written) - 1} preview(s) and {written[-1]}")
+    if not args.output and not args.movie:
+        raise InputError("preview: give -o OUT_DIR (PNGs and a contact sheet) and/or --movie OUT.mp4")
+    if args.movie and not str(args.movie).lower().endswith(".mp4"):
+        raise InputError(f"--movie: expected an .mp4 file (got {args.movie!r})")
+    if args.output:
+        written = preview(args.src, args.output, exposure=args.exposure)
+        print(f"wrote {len(written) - 1} preview(s) and {written[-1]}")
+    if args.movie:
+        from leafpipe.render.flipbook import movie_from_exrs
+
+        path, n = movie_from_exrs(args.src, args.movie, exposure=args.exposure)
+        print(f"wrote {path} ({n} frames)")
+    return 0
+
+
+def cmd_flipbook(args) -> int:
+    """Phases: load the shot with the review settings (the user's -D, --res win), backend, render
+    straight into the movie."""
+    from leafpipe.render.flipbook import DEFAULT_RES, REVIEW_OVERRIDES, flipbook
+
+    out = args.output or f"{args.shot_name_hint}.mp4"
+    if not str(out).lower().endswith(".mp4"):
+        raise InputError(f"-o/--output: expected an .mp4 file (got {out!r})")
+    args.res = args.res or DEFAULT_RES
+    args.overrides = [*REVIEW_OVERRIDES, *args.overrides]
+    loaded = load(args)
+    frames = frames_of(args, loaded.shot)
+    init(args, loaded)
+    if out == f"{args.shot_name_hint}.mp4":
+        out = f"{loaded.shot.name}.mp4"
+    path = flipbook(loaded, frames, out, exposure=args.exposure, command_line=command_line(args),
+                    on_progress=None if sys.stderr.isatty() else _log_line)
+    print(f"wrote {path} ({len(frames)} frames)", file=sys.stderr)
     return 0
 
 
@@ -68,11 +100,21 @@ def add_commands(sub) -> None:
                    help="per-frame stage timings as JSON lines on stdout (default: <dir>/<shot>.render.jsonl)")
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("preview", help="sRGB PNGs and a contact sheet of an EXR sequence", allow_abbrev=False)
+    p = sub.add_parser("preview", help="sRGB PNGs and a contact sheet (and/or a movie) of an EXR sequence",
+                       allow_abbrev=False)
     p.add_argument("src", help="EXR directory, or the first file of a sequence")
-    p.add_argument("-o", "--output", required=True, metavar="OUT_DIR", help="directory for the PNGs")
+    p.add_argument("-o", "--output", metavar="OUT_DIR", help="directory for the PNGs and contact_sheet.png")
+    p.add_argument("--movie", metavar="OUT.mp4", help="also (or only) an H.264 movie, frame numbers burnt in")
     p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="exposure in stops")
     p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("flipbook", help="fast motion review: direct lighting, low spp, straight to an H.264 movie",
+                       allow_abbrev=False)
+    shot_options(p, frames=True)
+    render_options(p)
+    p.add_argument("-o", "--output", metavar="OUT.mp4", help="movie file (default: ./<shot>.mp4)")
+    p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="exposure in stops")
+    p.set_defaults(func=cmd_flipbook, shot_name_hint="<shot>")
 
 
 def add_bench(bench_sub) -> None:

@@ -1,0 +1,60 @@
+"""``leafpipe flipbook``: a fast motion review of a shot as an H.264 movie, before farm time is spent.
+
+The shot renders through the normal frame loop (same simulation, camera, leaves and set) with
+review settings, :data:`REVIEW_OVERRIDES` (applied before the user's ``-D``, which win): direct
+lighting only (``max_depth`` 2), 2 samples per pixel, one motion-blur sample, the beauty layer
+only. Frames go straight from the renderer to the movie (no EXRs), as display images through the
+preview's view transform, each with the shot and frame number burnt in.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+REVIEW_OVERRIDES = ("render.max_depth=2", "render.spp=2", "render.aov_spp=1", "render.motion_blur.samples=1",
+                    "outputs.exr.layers=[beauty]")
+DEFAULT_RES = "480x270"
+
+
+def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float = 0.0, command_line: str = "",
+             on_progress=None) -> Path:
+    """Render ``frames`` of the shot (loaded with :data:`REVIEW_OVERRIDES`) into the movie ``out``."""
+    from leafpipe.render.frame import render_frames
+    from leafpipe.render.movie import MovieWriter
+    from leafpipe.render.preview import to_display
+
+    shot = loaded.shot
+    with MovieWriter(out, shot.frames.rate) as movie, tempfile.TemporaryDirectory(prefix="leafpipe-flipbook-") as tmp:
+        def writer(path, channels, *, header, **_):
+            movie.add(to_display(channels, header, exposure), f"{shot.name}  {header['leafpipe/frame']}")
+
+        render_frames(loaded, frames, f"{tmp}/{shot.name}.####.exr", log_json=False, force=True,
+                      command_line=command_line, writer=writer, progress=on_progress is None,
+                      on_progress=on_progress)
+    return Path(out)
+
+
+def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float = 0.0) -> tuple[Path, int]:
+    """The same movie from a rendered EXR sequence (``leafpipe preview DIR --movie``)."""
+    from fractions import Fraction
+
+    from leafpipe.errors import InputError
+    from leafpipe.render.exr import read_exr
+    from leafpipe.render.movie import write_movie
+    from leafpipe.render.preview import sequence_files, to_display
+
+    files = sequence_files(src)
+    _, first = read_exr(files[0])
+    fps = Fraction(str(first.get("framesPerSecond", 24)))
+
+    def frames():
+        for f in files:
+            try:
+                channels, header = read_exr(f)
+            except Exception as e:  # noqa: BLE001 - OpenEXR raises RuntimeError on bad files
+                raise InputError(f"{f}: cannot read EXR: {e}") from None
+            label = f"{header.get('leafpipe/shot', f.stem)}  {header.get('leafpipe/frame', f.stem)}"
+            yield label, to_display(channels, header, exposure)
+
+    return Path(out), write_movie(out, frames(), fps)

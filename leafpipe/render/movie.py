@@ -1,0 +1,99 @@
+"""Review movies: H.264 MP4 from display images, one movie frame per shot frame, with the shot and
+frame number burnt in.
+
+Encoding is PyAV's (FFmpeg's libx264, ``yuv420p``, the shot's frame rate as the stream's exact
+rational rate, so editorial sees 24 or 24000/1001 fps); text is drawn with Pillow's bundled font.
+Odd image sizes are padded by one black row/column (4:2:0 needs even sizes). The movie is written
+to a temporary name and renamed when complete (:func:`leafpipe.atomic.atomic_output`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+
+def burn_in(img: np.ndarray, text: str) -> np.ndarray:
+    """``img`` (H, W, 3) uint8 with ``text`` in white on a dark box at the bottom left."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    im = Image.fromarray(np.ascontiguousarray(img, np.uint8))
+    draw = ImageDraw.Draw(im)
+    size = max(10, img.shape[0] // 18)
+    font = ImageFont.load_default(size=size)
+    x0, y0, x1, y1 = draw.textbbox((0, 0), text, font=font)
+    pad = max(2, size // 4)
+    top = img.shape[0] - (y1 - y0) - 3 * pad
+    draw.rectangle((0, top, x1 - x0 + 2 * pad, img.shape[0]), fill=(0, 0, 0))
+    draw.text((pad - x0, top + pad - y0), text, fill=(255, 255, 255), font=font)
+    return np.asarray(im)
+
+
+def _even(img: np.ndarray) -> np.ndarray:
+    h, w = img.shape[:2]
+    if h % 2 == 0 and w % 2 == 0:
+        return img
+    out = np.zeros((h + h % 2, w + w % 2, 3), np.uint8)
+    out[:h, :w] = img
+    return out
+
+
+class MovieWriter:
+    """Append display frames to an H.264 MP4, written atomically on :meth:`close`.
+
+    Use as a context manager: the file appears at ``path`` only when the block completes.
+    """
+
+    def __init__(self, path: str | Path, fps: Fraction, crf: int = 18):
+        from leafpipe.atomic import atomic_output
+
+        self._ctx = atomic_output(path)
+        self._fps, self._crf = Fraction(fps), int(crf)
+        self._container = self._stream = None
+        self.frames = 0
+
+    def __enter__(self) -> MovieWriter:
+        import av
+
+        tmp = self._ctx.__enter__()
+        self._container = av.open(str(tmp), mode="w", format="mp4")
+        return self
+
+    def add(self, img: np.ndarray, label: str | None = None) -> None:
+        """Encode one frame (H, W, 3) uint8, with ``label`` burnt in when given."""
+        import av
+
+        img = _even(burn_in(img, label) if label else np.ascontiguousarray(img, np.uint8))
+        if self._stream is None:
+            self._stream = self._container.add_stream("libx264", rate=self._fps)
+            cc = self._stream.codec_context
+            cc.width, cc.height, cc.pix_fmt = img.shape[1], img.shape[0], "yuv420p"
+            cc.options = {"crf": str(self._crf)}
+        frame = av.VideoFrame.from_ndarray(img, format="rgb24")
+        for packet in self._stream.encode(frame):
+            self._container.mux(packet)
+        self.frames += 1
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            if exc_type is None and self._stream is not None:
+                for packet in self._stream.encode():
+                    self._container.mux(packet)
+        finally:
+            self._container.close()
+        if exc_type is None and self.frames == 0:
+            exc_type, exc = ValueError, ValueError("a movie needs at least one frame")
+            self._ctx.__exit__(exc_type, exc, None)
+            raise exc
+        return bool(self._ctx.__exit__(exc_type, exc, tb))
+
+
+def write_movie(path: str | Path, frames: Iterable[tuple[str, np.ndarray]], fps: Fraction) -> int:
+    """Encode ``(label, image)`` pairs into ``path``; returns the number of frames."""
+    with MovieWriter(path, fps) as movie:
+        for label, img in frames:
+            movie.add(img, label)
+    return movie.frames
