@@ -13,7 +13,7 @@ import argparse
 import sys
 
 from leafpipe import __version__
-from leafpipe.cli import cache, core, farm, render, sim
+from leafpipe.cli import asset, cache, core, farm, render, sim
 from leafpipe.errors import InputError, LeafpipeError
 
 
@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_commands(sub)
     cache.add_commands(sub)
     farm.add_commands(sub)
+    asset.add_commands(sub)
     return parser
 
 

@@ -1,0 +1,63 @@
+"""`leafpipe asset tree`: deterministic procedural trees, read back with meshio."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from leafpipe.scene.tree import TREES, grow_tree, write_tree
+
+
+@pytest.mark.parametrize("species", sorted(TREES))
+def test_tree_geometry(species):
+    """Bark is closed rings of tapered cylinders standing on the ground; every card is a planar
+    rectangle of the species' leaf size (+-15 %), its stem end on or near a twig, above the ground."""
+    sp = TREES[species]
+    t = grow_tree(species, 7)
+    v = t.vertices.astype(np.float64)
+    assert v[:, 1].min() >= 0.0 and np.isclose(v[t.bark].reshape(-1, 3)[:, 1].min(), 0.0)
+    tips = sp.children ** sp.depth
+    assert len(t.cards) == tips * sp.leaves_per_tip
+    c = v[t.cards]                                              # (C, 4, 3)
+    width = np.linalg.norm(c[:, 1] - c[:, 0], axis=1)
+    length = np.linalg.norm(c[:, 3] - c[:, 0], axis=1)
+    assert np.all(np.abs(width / sp.leaf_size[0] - 1) <= 0.15 + 1e-6)
+    assert np.all(np.abs(length / sp.leaf_size[1] - 1) <= 0.15 + 1e-6)
+    assert np.allclose(c[:, 2] - c[:, 1], c[:, 3] - c[:, 0], atol=1e-5)            # parallelogram ...
+    assert np.allclose(np.einsum("ij,ij->i", c[:, 1] - c[:, 0], c[:, 3] - c[:, 0]), 0, atol=1e-5)  # ... right angles
+    assert np.all(t.bark < len(v)) and np.all(t.cards < len(v))
+    assert v[:, 1].max() > sp.trunk_height                      # the crown rises above the trunk
+
+
+def test_same_seed_same_tree_other_seed_other_tree(tmp_path):
+    a, b, c = grow_tree("oak", 3), grow_tree("oak", 3), grow_tree("oak", 4)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.cards, b.cards)
+    assert not np.array_equal(a.vertices, c.vertices)
+    p1, p2 = write_tree(a, tmp_path / "a.ply"), write_tree(b, tmp_path / "b.ply")
+    # the files differ only in meshio's header comment (it stamps the time of writing)
+    strip = [lambda p: b"\n".join(x for x in p.read_bytes().split(b"\n") if not x.startswith(b"comment"))]
+    assert strip[0](p1) == strip[0](p2)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj"])
+def test_cli_writes_a_mesh_meshio_reads_back(tmp_path, suffix):
+    import meshio
+
+    out = tmp_path / f"maple{suffix}"
+    r = subprocess.run([sys.executable, "-m", "leafpipe", "asset", "tree", "--species", "maple", "--seed", "2",
+                        "-o", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    m = meshio.read(out)
+    want = grow_tree("maple", 2)
+    cells = {c.type: c.data for c in m.cells}
+    assert np.allclose(m.points, want.vertices, atol=1e-5)
+    assert np.array_equal(cells["triangle"], want.bark) and np.array_equal(cells["quad"], want.cards)
+
+
+def test_unknown_format_is_refused(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "leafpipe", "asset", "tree", "--species", "oak", "-o",
+                        str(tmp_path / "t.fbx")], capture_output=True, text=True)
+    assert r.returncode == 2 and "expected one of: .ply, .obj" in r.stderr and not (tmp_path / "t.fbx").exists()
