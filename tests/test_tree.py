@@ -37,9 +37,12 @@ def test_same_seed_same_tree_other_seed_other_tree(tmp_path):
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.cards, b.cards)
     assert not np.array_equal(a.vertices, c.vertices)
     p1, p2 = write_tree(a, tmp_path / "a.ply"), write_tree(b, tmp_path / "b.ply")
-    # the files differ only in meshio's header comment (it stamps the time of writing)
-    strip = [lambda p: b"\n".join(x for x in p.read_bytes().split(b"\n") if not x.startswith(b"comment"))]
-    assert strip[0](p1) == strip[0](p2)
+    assert _without_comments(p1) == _without_comments(p2)
+
+
+def _without_comments(path) -> bytes:
+    """The file's bytes less meshio's header comment (it stamps the time of writing)."""
+    return b"\n".join(x for x in path.read_bytes().split(b"\n") if not x.startswith(b"comment"))
 
 
 @pytest.mark.parametrize("suffix", [".ply", ".obj"])
