@@ -81,6 +81,20 @@ def cmd_bench_sim(args) -> int:
     return 0
 
 
+def cmd_bench_motion(args) -> int:
+    if args.seconds <= 0:
+        raise InputError(f"--seconds: must be > 0 (got {args.seconds})")
+    from leafpipe.bench.motion import CALM, run_motion
+
+    loaded = load(args, "simulate")
+    init(args, loaded)
+    calm_args = type(args)(**{**vars(args), "overrides": list(args.overrides) + list(CALM)})
+    calm = load(calm_args, "simulate")
+    res = run_motion(loaded.shot, calm.shot, loaded.base_dir, args.seconds, args.plot)
+    emit(res, args.json)
+    return 0
+
+
 def add_commands(sub) -> None:
     p = sub.add_parser("simulate", help="simulate the leaves and write per-frame states (.npz)",
                        allow_abbrev=False)
@@ -103,3 +117,13 @@ def add_bench(bench_sub) -> None:
     backend_option(q)
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_sim)
+    r = bench_sub.add_parser("motion", help="motion figures (frequency, acceleration, orientation, wind) "
+                             "from the simulated arrays, wind on vs calm", allow_abbrev=False)
+    r.add_argument("shot", help="shot YAML")
+    define_option(r)
+    r.add_argument("--leaves", type=int, default=6000, help="leaf count (default 6000)")
+    r.add_argument("--seconds", type=float, default=15.0, help="seconds simulated from the first frame (default 15)")
+    r.add_argument("--plot", metavar="DIR", default=None, help="write PNG plots here (needs matplotlib)")
+    backend_option(r)
+    r.add_argument("--json", action="store_true", help="print one JSON object")
+    r.set_defaults(func=cmd_bench_motion)

@@ -206,6 +206,20 @@ class LeafSim:
             raise ValueError(f"to_numpy: order must be 'id' or 'sim' (got {order!r})")
         return out
 
+    def schedule(self) -> dict:
+        """Each leaf's release and stages, by leaf id (host copies): ``release_time`` (N,) seconds
+        after the shot start, ``stage_start`` (N, 5) seconds after the shot start at which each
+        stage begins, ``labels`` (N, 5) primitive of each stage (0..5, SD..PS)."""
+        t = self.traj
+        rel = np.asarray(self.cons.release_time, dtype=np.float64).reshape(self.n)
+        ends = [np.broadcast_to(np.asarray(e, dtype=np.float64), (self.n,)) for e in t.stage_end]
+        start = np.stack([rel] + [rel + e for e in ends], axis=1)
+        labels = np.stack([np.broadcast_to(np.asarray(x), (self.n,)) for x in t.labels], axis=1).astype(np.int64)
+        if self._id_order is None:
+            self._id_order = np.argsort(self._ids_np, kind="stable")
+        o = self._id_order
+        return {"release_time": rel[o], "stage_start": start[o], "labels": labels[o]}
+
     def reference_inputs(self) -> dict:
         """Numpy copies of the streams the numpy reference (:mod:`.reference`) needs."""
         def n(x):
