@@ -66,12 +66,12 @@ def test_dominant_frequency_in_range(ds):
             vx = ds.samples[IDX[name], v, :, 0].astype(np.float64)
             spec = np.abs(np.fft.rfft(vx - vx.mean()))
             f_peak = np.argmax(spec) / t_rec
-            assert 1.0 <= f_peak <= 3.0, (name, v, f_peak)
+            assert 0.6 <= f_peak <= 3.0, (name, v, f_peak)      # physical rates (TH/PS near 1 Hz)
             if name in ("PF", "PS"):    # exactly Omega / 2 pi
                 assert f_peak == pytest.approx(ds.frequency_hz[IDX[name], v], abs=1e-9)
     assert np.all(np.isnan(ds.frequency_hz[IDX["SD"]]))
     finite = ds.frequency_hz[1:]
-    assert finite.min() >= 1.0 and finite.max() <= 3.0
+    assert finite.min() >= 0.6 and finite.max() <= 3.0
 
 
 def test_pf_lateral_amplitude_and_alternation(ds, specs):
@@ -89,7 +89,7 @@ def test_pf_lateral_amplitude_and_alternation(ds, specs):
         x_ref = x0 + spec.seg_dir[j] * spec.seg_ax[j] / omega[j] * (1 - np.cos(omega[j] * tau))
         half_swing = spec.seg_ax.mean() / omega[0]
         # Trapezoid error ~ (Omega dt)^2 / 12 <= 2.5e-3 of the swing at 2.75 Hz, 120 Hz.
-        assert np.max(np.abs(x - x_ref)) < 5e-3 * half_swing
+        assert np.max(np.abs(x - x_ref)) < 1e-2 * half_swing     # 1 %: the 5 Hz band limit rounds the joints
         # Peak-to-peak / 2 of x over each swing = A_x / Omega (the nearest sample to a flat turning
         # point misses it by <= (Omega dt)^2 / 2 < 1.1e-2 of the swing at 2.75 Hz, 120 Hz).
         ends = np.append(spec.seg_start_s, ds.record_duration_s)
@@ -166,7 +166,7 @@ def test_ps_radius_and_pitch(ds, specs):
 def test_th_radius_spans_rose(ds, specs):
     dt = 1.0 / ds.rate_hz
     for v, spec in enumerate(specs[IDX["TH"]]):
-        assert spec.k == 4 and spec.eccentricity >= 0.8
+        assert spec.k == 2 and spec.eccentricity >= 0.8
         vel = ds.samples[IDX["TH"], v].astype(np.float64)
         x = spec.radius_m + _integrate(vel[:, 0], dt)
         z = _integrate(vel[:, 2], dt)
@@ -311,7 +311,7 @@ def test_corrupt_files_raise_dataset_error(tmp_path):
 
 
 def test_deterministic_and_seeded():
-    small = D.DatasetParams(variants=2, record_s=2.0, warmup_records=1, ode_substeps=2)
+    small = D.DatasetParams(variants=2, record_s=2.0, warmup_records=1, ode_substeps=2, th_frequency_hz=(0.5, 1.0))
     a, b = D.build_dataset(small), D.build_dataset(small)
     np.testing.assert_array_equal(a.samples, b.samples)
     c = D.build_dataset(small.model_copy(update={"seed": small.seed + 1}))

@@ -81,9 +81,14 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
 
     sim = sim_of(calm(), dataset)
     ri = sim.reference_inputs()
-    fall = sim.params.fall_time
+    # Each leaf's own fall (docs/motion-model.md): drop from its anchor to the ground (less half its
+    # larger side) over fall_scale * sum_i T_i U_i, U_i = the record's mean descent (dataset card).
+    u = dataset.mean_descent[ri["labels"], ri["variants"]]
+    drop = ri["anchor"][:, 1] - 0.0 - 0.5 * ri["size"].max(1)
+    fall = (drop / (ri["fall_scale"] * (ri["durations"] * u).sum(1)))[:, None]
+    assert fall.min() > 0.5 and fall.max() < 30
     ends = np.asarray([np.asarray(e) for e in sim.traj.stage_end]).T        # (N, 4) seconds after release
-    np.testing.assert_allclose(ends, np.cumsum(ri["durations"], 1)[:, :4] * fall, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(ends, np.cumsum(ri["durations"], 1)[:, :4] * fall, rtol=1e-5, atol=1e-5)
     m = sim._m
     import drjit as dr
 
@@ -105,10 +110,15 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
             got = np.stack([np.asarray(rec[j]) for j in range(4)], 1)
             # float32 record position (~1e-3 samples) vs float64: 1e-2 of a sample's change
             assert np.all(np.abs(got - want) <= 2e-3 * (1 + np.abs(want))), np.abs(got - want).max()
-    # After the fifth stage ends, the leaf stays in stage 5.
-    ts = m.Float(np.full(sim.n, 3 * fall, np.float32))
-    rec = pose.stage_record(sim.packed, sim.params, sim.n, ts)
-    dr.eval(rec)
+    # Long after the planned fall, the leaf still plays its fifth stage's record.
+    from leafpipe.motion.dataset import sample
+
+    late = (3 * fall[:, 0]).astype(np.float32)
+    rec = pose.stage_record(sim.packed, sim.params, sim.n, m.Float(late))
+    got = np.stack([np.asarray(rec[j]) for j in range(4)], 1)
+    want = sample(dataset, ri["labels"][:, 4], ri["variants"][:, 4],
+                  (late - ends[:, 3]) / dataset.record_duration_s + ri["phases"][:, 4])
+    assert np.all(np.abs(got - want) <= 2e-3 * (1 + np.abs(want))), np.abs(got - want).max()
 
 
 # ------------------------------------------------------------------------------------ physics
@@ -121,9 +131,19 @@ def test_descent_speed_without_wind(llvm, dataset):
     b = sim.to_numpy(sim.state_at(1 + 48 + 96), order="sim")   # t = 6 s
     assert rel.max() < 2.0 and not b["landed"].any()
     speed = (a["positions"][:, 1] - b["positions"][:, 1]) / 4.0
-    mean = speed.mean()
-    assert 0.3 <= mean <= 2.0, mean                               # m/s, real leaves 0.35-1.5
-    assert np.all(speed > 0.05)
+    # Prediction: fall_scale times the time-weighted mean descent U of the records the leaf plays
+    # between 2 s and 6 s (stage schedule from LeafSim.schedule, U from the dataset card).
+    sch = {k: v[np.argsort(sim.leaf_ids)] if False else v for k, v in sim.schedule().items()}
+    order = np.argsort(np.argsort(sim.leaf_ids))                  # id order -> sim order
+    start = sch["stage_start"][order]
+    stop = np.concatenate([start[:, 1:], np.full((sim.n, 1), np.inf)], 1)
+    overlap = np.clip(np.minimum(stop, 6.0) - np.maximum(start, 2.0), 0, None)
+    ri = sim.reference_inputs()
+    u = dataset.mean_descent[ri["labels"], ri["variants"]]
+    predict = ri["fall_scale"] * (overlap * u).sum(1) / 4.0
+    # within 4 % (records' vertical oscillation over partial periods)
+    np.testing.assert_allclose(speed, predict, rtol=0.04)
+    assert 0.5 <= speed.mean() <= 1.1, speed.mean()
 
 
 def test_wind_drift_matches_eq6(llvm, dataset):
@@ -152,12 +172,47 @@ def test_wind_drift_matches_eq6(llvm, dataset):
     for f in range(f0, f1 + 1, 3):
         p = windy.to_numpy(windy.state_at(f), order="sim")["positions"]
         ts.append(windy.time_of(f))
-        xs.append(p[:, 0] * d[0] + p[:, 2] * d[1])
+        xs.append(p[:, 1] + 0.618 * (p[:, 2] * d[0] - p[:, 0] * d[1]))   # gust position (docs/motion-model.md)
     ts, xs = np.asarray(ts), np.asarray(xs)
     vw = wind_speed_np(windy.params, ts[:, None], xs)
-    expect = np.trapezoid(vw, ts, axis=0)
+    # Drag: du/dt = (W_I V_W - u) / tau, so the drift is the integral of W_I V_W minus tau (u1 - u0);
+    # u is the windy minus calm velocity along the wind.
+    def u_at(f):
+        return ((windy.to_numpy(windy.state_at(f), order="sim")["velocities"]
+                 - still.to_numpy(still.state_at(f), order="sim")["velocities"])[:, [0, 2]] @ d)
+    tau = windy.params.response_time
+    expect = np.trapezoid(vw, ts, axis=0) - tau * (u_at(f1) - u_at(f0))
     np.testing.assert_allclose(along, expect, rtol=0.02, atol=0.01)   # 2% (path sampled every 3 frames)
-    assert along.mean() > 0                                          # Eq. (6) may reverse locally, not on average
+    assert along.mean() > 0                                          # F_W = 1 > base: gusts may reverse locally
+
+
+def test_wind_speed_hand_values(llvm):
+    """V_W = base + F [0.6 cos(2.4 + 0.2 t + x) sin(0.4 + 0.35 t + x) + 0.7 cos(0.3 + 0.1 t + x)
+    sin(1.2 + 0.35 x)] with x = 2 pi s / wavelength, worked out by hand at three points (base 0.5,
+    F 1, wavelength 4 m): (t, s) = (0, 0): 0.5 + 0.6 cos2.4 sin0.4 + 0.7 cos0.3 sin1.2;
+    (t, s) = (10, 1): x = pi/2; (t, s) = (0, 2): x = pi."""
+    import drjit as dr
+
+    from leafpipe import backend
+    from leafpipe.sim.params import SimParams
+    from leafpipe.sim.wind import wind_speed
+
+    m = backend.current().module
+    p = SimParams(dt=1 / 120, rate_hz=120.0, n_samples=960, wind_dir=(1.0, 0.0), wind_strength=1.0,
+                  wind_base=0.5, gust_amp=0.0, wind_k=2 * math.pi / 4.0)
+    # by hand (calculator): 0.6*cos(2.4)*sin(0.4) = 0.6*(-0.737394)*0.389418 = -0.172291;
+    # 0.7*cos(0.3)*sin(1.2) = 0.7*0.955336*0.932039 = 0.623291  -> 0.951000
+    # t=10, x=pi/2: 0.6*cos(4.4+1.570796)*sin(3.9+1.570796) = 0.6*0.951602*(-0.726866)... see below
+    hand = [0.5 - 0.172291 + 0.623291,
+            0.5 + 0.6 * math.cos(4.4 + math.pi / 2) * math.sin(3.9 + math.pi / 2)
+            + 0.7 * math.cos(1.3 + math.pi / 2) * math.sin(1.2 + 0.35 * math.pi / 2),
+            0.5 + 0.6 * math.cos(2.4 + math.pi) * math.sin(0.4 + math.pi) + 0.7 * math.cos(0.3 + math.pi) * math.sin(1.2 + 0.35 * math.pi)]
+    assert hand[0] == pytest.approx(0.951000, abs=2e-5)
+    # x = pi: cos(A + pi) sin(B + pi) = cos A sin B, so the first product is as at (0, 0); sin(1.2 + 0.35 pi) = 0.746000
+    assert hand[2] == pytest.approx(0.5 - 0.172291 - 0.7 * 0.955336 * 0.746000, abs=1e-5)
+    got = wind_speed(p, m.Float([0.0, 10.0, 0.0]), m.Float([0.0, 1.0, 2.0]) * p.wind_k)
+    dr.eval(got)
+    np.testing.assert_allclose(np.asarray(got), hand, atol=1e-5)
 
 
 def test_wind_drift_step_accuracy(llvm, dataset):

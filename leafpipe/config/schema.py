@@ -177,19 +177,42 @@ class Gust(StrictModel):
     wavelength_m: float = Field(8.0, gt=0, description="Spatial scale of gusts along the wind.")
 
 
-class Wind(StrictModel):
-    """Wind of Eq. (6), V_W as a function of time and position along the wind direction."""
+class WindKey(StrictModel):
+    """A wind keyframe: multipliers of the prevailing speed and of the gust strength at a time
+    (smoothstep-interpolated between keys, held before the first and after the last)."""
 
-    strength: float = Field(1.0, ge=0, description="F_W of Eq. (6): user wind strength.")
+    time_s: float = Field(ge=0, description="Seconds after the shot start.")
+    speed: float = Field(1.0, ge=0, description="Multiplier of wind.base_speed_mps at this time.")
+    strength: float = Field(1.0, ge=0, description="Multiplier of wind.strength at this time.")
+
+
+class Wind(StrictModel):
+    """Wind: a prevailing speed along a direction plus Eq. (6) as the gust term (docs/motion-model.md)."""
+
+    strength: float = Field(1.0, ge=0, description="F_W of Eq. (6): strength of the gust term.")
     base_speed_mps: float = Field(0.5, ge=0, description="Constant term of Eq. (6) (the paper's 0.5 m/s); 0 with strength 0 is calm.")
     direction: Vec3 = Field((1.0, 0.0, 0.0), description="Wind direction (projected to horizontal, normalised).")
     gust: Gust = Field(default_factory=Gust, description="Gust noise.")
+    wavelength_m: PosFloat = Field(4.0, description="Eq. (6)'s spatial argument is 2 pi s / wavelength_m, "
+                                   "s = height + 0.618 x cross-wind position, metres (divergence-free).")
+    response_time_s: PosFloat = Field(0.3, description="Drag time constant: a leaf's drift velocity "
+                                      "relaxes to W_I V_W with this time constant (starts from rest).")
+    keys: list[WindKey] = Field(default_factory=list, description="Wind keyframes over time, "
+                                "sorted by time_s (empty: constant speed and strength).")
 
     @field_validator("direction")
     @classmethod
     def _dir(cls, v):
         if abs(v[0]) + abs(v[2]) < 1e-6:
             raise ValueError("wind.direction must have a horizontal (x or z) component")
+        return v
+
+    @field_validator("keys")
+    @classmethod
+    def _keys(cls, v):
+        times = [k.time_s for k in v]
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError("wind.keys must be sorted by strictly increasing time_s")
         return v
 
 
@@ -327,7 +350,6 @@ class Simulation(StrictModel):
     wind_dt_s: PosFloat = Field(1.0 / 24.0, le=0.1, description="Step of the Eq. (6) wind-drift integration "
                                 "(explicit midpoint) on the absolute grid k wind_dt_s, seconds; 1/24 s stays "
                                 "within 1 mm of a fine integration after 5 s of flight (tests/test_sim.py).")
-    fall_time_s: PosFloat = Field(6.0, description="Nominal fall duration that the stage fractions T_i of Eq. (4) divide.")
     dataset: str | None = Field(None, description="Motion dataset file (default: the one shipped with leafpipe).")
 
 

@@ -141,6 +141,12 @@ class DatasetParams(StrictModel):
                        "coefficient (Tanabe & Kaneko 1994); sets w0 = V sqrt(3 pi rho / l).")
     leaf_length_m: float = Field(0.06, gt=0, description="l of Eq. (3), leaf length [m].")
     k_a_per_s: float = Field(25.0, ge=0, description="k_a of Eq. (3), rotational damping [1/s].")
+    tilt_gain: float = Field(0.6, gt=0, le=1, description="Eq. (3) target: the stable tilt is this "
+                             "fraction of the flow angle's deviation from vertical (1: broadside to the "
+                             "flow, as printed; < 1 keeps leaves closer to face down).")
+    band_limit_hz: float = Field(5.0, gt=0, description="Every record is low-passed (Fourier "
+                                 "truncation of the periodic record) to this frequency [Hz]: nothing "
+                                 "a 24 fps shot with motion-blur sub-frames cannot resolve.")
     # SD
     sd_descent_mps: Range = Field((0.8, 1.5), description="SD descent speed U [m/s].")
     sd_disturbance: float = Field(0.04, ge=0, description="SD disturbance RMS per velocity "
@@ -152,9 +158,9 @@ class DatasetParams(StrictModel):
     similar_length_tol: float = Field(0.08, gt=0, description="PF/PT: relative tolerance of "
                                       "'similar' segment path lengths.")
     pf_descent_mps: Range = Field((0.35, 0.65), description="PF mean descent U [m/s].")
-    pf_frequency_hz: Range = Field((1.5, 2.75), description="PF flutter frequency Omega/2pi [Hz].")
-    pf_ax_ratio: Range = Field((0.6, 1.2), description="PF lateral velocity amplitude A_x / U.")
-    pf_ay_ratio: Range = Field((0.2, 0.6), description="PF vertical velocity amplitude A_y / U (< 1: "
+    pf_frequency_hz: Range = Field((1.25, 2.25), description="PF flutter frequency Omega/2pi [Hz].")
+    pf_ax_ratio: Range = Field((0.6, 1.0), description="PF lateral velocity amplitude A_x / U.")
+    pf_ay_ratio: Range = Field((0.2, 0.5), description="PF vertical velocity amplitude A_y / U (< 1: "
                                "the leaf never rises).")
     pt_descent_mps: Range = Field((0.5, 1.0), description="PT mean descent U [m/s].")
     pt_frequency_hz: Range = Field((1.0, 2.5), description="PT tumbling rate = segment rate "
@@ -162,20 +168,20 @@ class DatasetParams(StrictModel):
     pt_ax_ratio: Range = Field((0.5, 1.0), description="PT lateral velocity amplitude A_x / U.")
     pt_ay_ratio: Range = Field((0.2, 0.6), description="PT vertical velocity amplitude A_y / U.")
     tc_descent_mps: Range = Field((0.4, 0.9), description="TC mean descent U [m/s].")
-    tc_frequency_hz: Range = Field((1.25, 2.5), description="TC mean flutter frequency "
+    tc_frequency_hz: Range = Field((1.0, 2.0), description="TC mean flutter frequency "
                                    "(half the segment rate) [Hz].")
-    tc_ax_ratio: Range = Field((0.4, 1.5), description="TC lateral velocity amplitude A_x / U.")
+    tc_ax_ratio: Range = Field((0.4, 1.0), description="TC lateral velocity amplitude A_x / U.")
     tc_ay_ratio: Range = Field((0.1, 0.6), description="TC vertical velocity amplitude A_y / U.")
     tc_duration_jitter: float = Field(0.3, ge=0, lt=1, description="TC segment durations vary by "
                                       "+- this fraction before rescaling to fill the record.")
     # Eq. (2)
     th_descent_mps: Range = Field((0.5, 1.0), description="TH descent speed U [m/s].")
-    th_frequency_hz: Range = Field((1.0, 1.5), description="TH rotation frequency Omega/2pi [Hz].")
+    th_frequency_hz: Range = Field((0.6, 0.9), description="TH rotation frequency Omega/2pi [Hz].")
     th_radius_m: Range = Field((0.03, 0.06), description="TH amplitude A_e [m].")
     th_eccentricity: Range = Field((0.8, 0.95), description="TH E_e (close to 1).")
-    th_k: int = Field(4, ge=1, description="TH k (ratio of elliptical to rotation frequency).")
+    th_k: int = Field(2, ge=1, description="TH k (ratio of elliptical to rotation frequency).")
     ps_descent_mps: Range = Field((0.6, 1.1), description="PS descent speed U [m/s].")
-    ps_frequency_hz: Range = Field((1.0, 1.75), description="PS rotation frequency Omega/2pi [Hz].")
+    ps_frequency_hz: Range = Field((0.75, 1.25), description="PS rotation frequency Omega/2pi [Hz].")
     ps_radius_m: Range = Field((0.05, 0.12), description="PS radius A_e [m].")
     ps_eccentricity: Range = Field((0.0, 0.02), description="PS E_e (close to 0).")
     ps_k: int = Field(1, ge=1, description="PS k.")
@@ -444,7 +450,7 @@ def integrate_angular(speed: np.ndarray, alpha: np.ndarray, dt_s: float, theta0,
     return theta, w
 
 
-def angular_drive(spec: RecordSpec, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def angular_drive(spec: RecordSpec, t_s: np.ndarray, tilt_gain: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Drive of Eq. (3) for a record: ``(V, α)`` at times ``t_s`` (see the module docstring)."""
     t = np.asarray(t_s, dtype=np.float64)
     vel = record_velocity(spec, t)
@@ -456,8 +462,9 @@ def angular_drive(spec: RecordSpec, t_s: np.ndarray) -> tuple[np.ndarray, np.nda
     else:
         speed = np.hypot(vel[:, 0], vel[:, 1])
         flow = np.arctan2(vel[:, 1], vel[:, 0])
-    # alpha + theta = 0 (stable) is broadside to the relative flow; PT adds its tumbling drift.
-    alpha = flow + 0.5 * np.pi - spec.tumble_rad_s * t
+    # alpha + theta = 0 (stable): tilted by tilt_gain of the flow's deviation from vertical
+    # (broadside to the flow at gain 1); PT adds its tumbling drift.
+    alpha = tilt_gain * (flow + 0.5 * np.pi) - spec.tumble_rad_s * t
     return speed, alpha
 
 
@@ -468,7 +475,7 @@ def _angular_records(specs: list[RecordSpec], p: DatasetParams) -> np.ndarray:
     dt = 1.0 / (p.rate_hz * sub)
     n_steps = (p.warmup_records + 1) * s * sub
     t = -p.warmup_records * p.record_s + np.arange(2 * n_steps + 1) * (0.5 * dt)
-    drives = [angular_drive(spec, t) for spec in specs]
+    drives = [angular_drive(spec, t, p.tilt_gain) for spec in specs]
     speed = np.stack([d[0] for d in drives], axis=1)
     alpha = np.stack([d[1] for d in drives], axis=1)
     w0 = np.array([spec.tumble_rad_s for spec in specs])
@@ -478,6 +485,15 @@ def _angular_records(specs: list[RecordSpec], p: DatasetParams) -> np.ndarray:
     ramp = np.arange(s + 1) / s
     window = window + (window[:, :1] - window[:, -1:]) * ramp[None, :]
     return window[:, :s]
+
+
+def band_limit(samples: np.ndarray, rate_hz: float, limit_hz: float) -> np.ndarray:
+    """Periodic records (..., S, 4) with every Fourier component above ``limit_hz`` removed (the
+    records loop exactly, so truncating their discrete Fourier series keeps them seamless)."""
+    spec = np.fft.rfft(samples, axis=-2)
+    freq = np.fft.rfftfreq(samples.shape[-2], 1.0 / rate_hz)
+    spec[..., freq > limit_hz, :] = 0.0
+    return np.fft.irfft(spec, n=samples.shape[-2], axis=-2)
 
 
 def build_dataset(params: DatasetParams = DatasetParams()) -> MotionDataset:
@@ -490,6 +506,7 @@ def build_dataset(params: DatasetParams = DatasetParams()) -> MotionDataset:
     for spec in flat:
         samples[PRIMITIVES.index(spec.label), spec.variant, :, :3] = record_velocity(spec, t)
     samples[..., 3] = _angular_records(flat, params).reshape(len(PRIMITIVES), nv, s)
+    samples = band_limit(samples, params.rate_hz, params.band_limit_hz)
     mean_descent = np.array([[spec.descent_mps for spec in row] for row in specs])
     frequency = np.array([[spec.frequency_hz for spec in row] for row in specs])
     return MotionDataset(samples=samples.astype(np.float32), rate_hz=float(params.rate_hz),

@@ -104,7 +104,7 @@ class LeafSim:
     def _streams(self, ids):
         """:func:`.streams.build_streams` of the leaves ``ids`` (UInt32) of this shot."""
         inp = self.inputs
-        return build_streams(inp.population, inp.emitters, inp.clock.fall_time, inp.ground.height, self.dataset, ids)
+        return build_streams(inp.population, inp.emitters, inp.ground.height, self.dataset, ids)
 
     @property
     def traj(self) -> TrajectoryStreams:

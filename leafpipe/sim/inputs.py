@@ -58,6 +58,9 @@ class WindParams:
     gust_amplitude: float
     gust_frequency_hz: float
     gust_wavelength_m: float
+    wavelength_m: float = 4.0                  # Eq. (6) spatial wavelength
+    response_time: float = 0.3                 # drag time constant of the drift velocity
+    keys: tuple = ()                           # ((time_s, speed, strength), ...) multipliers
 
 
 @dataclass(frozen=True)
@@ -66,7 +69,6 @@ class Clock:
 
     dt: float              # contact grid step (simulation.dt_s)
     wind_dt: float         # wind-drift grid step (simulation.wind_dt_s)
-    fall_time: float       # nominal fall duration (simulation.fall_time_s)
 
 
 @dataclass(frozen=True)
@@ -119,8 +121,10 @@ def sim_inputs(shot) -> SimInputs:
     w, g, sim = shot.wind, shot.wind.gust, shot.simulation
     wind = WindParams(direction=tuple(w.direction), strength=float(w.strength), base_speed=float(w.base_speed_mps),
                       gust_amplitude=float(g.amplitude), gust_frequency_hz=g.frequency_hz,
-                      gust_wavelength_m=g.wavelength_m)
-    clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s), fall_time=float(sim.fall_time_s))
+                      gust_wavelength_m=g.wavelength_m, wavelength_m=float(w.wavelength_m),
+                      response_time=float(w.response_time_s),
+                      keys=tuple((float(k.time_s), float(k.speed), float(k.strength)) for k in w.keys))
+    clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s))
     ground = Ground(height=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s))
     return SimInputs(population=_population(shot), emitters=_emitters(shot), wind=wind, clock=clock,
                      ground=ground)

@@ -20,9 +20,8 @@ if TYPE_CHECKING:
     from leafpipe.sim.params import SimParams
 
 AIR_FLOATS = 16    # 0 t_detect 1 W_I 2 fall_scale 3 lift 4-7 stage ends 1..4 8 cos psi 9 sin psi
-#                    10-11 size 12 landing time 13-15 -
-TREE_FLOATS = 8    # 0-2 anchor 3 sway phase 4 sway amplitude 5-6 along-wind primitive coordinate and
-#                    rate at the release 7 -; and the tree orientation q0 (4 floats, its own buffer)
+#                    10-11 size 12 landing time 13-15 release position
+TREE_FLOATS = 8    # 0-2 anchor 3 sway phase 4 sway amplitude 5 gust coordinate at the release 6-7 -; and the tree orientation q0 (4 floats, its own buffer)
 STAGE_VECS = 3     # per stage: 0 (B_x, B_y, B_z, Theta_start) 1 q_start (xyzw) 2 (u0, record base, helical, 0)
 STAGE_ROW = 3      # stage-major (plane s holds every leaf's stage s), so a frame streams one 48-byte row
 #                    per leaf rather than touching all five (padding rows to 64 bytes cost 80 MB at 1M)
@@ -103,6 +102,12 @@ class PackedLeaf:
         """(lift, landing time)."""
         g = self._air()
         return (g[3], g[12])
+
+    @property
+    def release_pos(self):
+        """Position at the release (x, y, z)."""
+        g = self._air()
+        return (g[13], g[14], g[15])
 
     @property
     def size(self):

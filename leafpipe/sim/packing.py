@@ -16,7 +16,7 @@ from leafpipe.sim.contact import landing_search
 from leafpipe.sim.layout import AIR_FLOATS, STAGE_ROW, TREE_FLOATS, PackedStreams, packed_leaf, table_eval
 from leafpipe.sim.pose import axis_angle, flutter_axis, primitive_pose, quat_mul, to_world
 from leafpipe.sim.streams import N_STAGES, SWAY_HZ, SWAY_VERTICAL
-from leafpipe.sim.wind import along_wind
+from leafpipe.sim.wind import gust_coordinate
 
 if TYPE_CHECKING:
     from leafpipe.sim.params import SimParams
@@ -139,14 +139,15 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     idx = dr.arange(m.UInt32, n)
     table = upload(m, kernel_table(table_np))
     q_tree = m.Array4f(q0)
-    stage = _stage_rows(table, cons, traj, q_tree, _release_position(cons, p), p, n, int(table_np.shape[1]))
+    r_pos = _release_position(cons, p)
+    stage = _stage_rows(table, cons, traj, q_tree, r_pos, p, n, int(table_np.shape[1]))
     ends, a = traj.stage_end, cons.anchor
     inf = dr.full(m.Float, math.inf, n)
     rel = m.Float(cons.release_time)
     dr.eval(rel)
     air = _interleave(m, idx, n, AIR_FLOATS, [inf, cons.wind_i, cons.fall_scale, cons.lift, ends[0], ends[1],
                                               ends[2], ends[3], cons.heading[0], cons.heading[1], geo.size[0],
-                                              geo.size[1], inf, None, None, None])
+                                              geo.size[1], inf, r_pos[0], r_pos[1], r_pos[2]])
     tree = _interleave(m, idx, n, TREE_FLOATS, [a[0], a[1], a[2], cons.sway_phase, cons.sway_amp, None, None, None])
     pk = PackedStreams(t_rel=rel, air=air, stage=stage, tree=tree, table=table,
                        q0=_interleave(m, idx, n, 4, list(q_tree)))
@@ -154,10 +155,9 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     dr.scatter(air, t_det, idx * AIR_FLOATS + 0)
     dr.scatter(air, t_land, idx * AIR_FLOATS + 12)
     dr.eval(air)
-    # The primitive's along-wind coordinate and rate at the release (the same traced code as in the
-    # frame kernels, so the same bits): the first air step of a leaf starts from them.
-    r_pos, r_vel = primitive_pose(packed_leaf(pk, n), p, rel, full=False)
-    dr.scatter(tree, along_wind(p, r_pos), idx * TREE_FLOATS + 5)
-    dr.scatter(tree, along_wind(p, r_vel), idx * TREE_FLOATS + 6)
+    # The gust coordinate at the release (the same traced code as in the frame kernels, so the same
+    # bits): the first air step of a leaf starts from it.
+    p_rel = primitive_pose(packed_leaf(pk, n), p, rel, full=False)[0]
+    dr.scatter(tree, gust_coordinate(p, p_rel), idx * TREE_FLOATS + 5)
     dr.eval(tree)
     return pk

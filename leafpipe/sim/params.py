@@ -14,7 +14,6 @@ class SimParams:
     """Shot-wide constants baked into the kernels as literals (same shot -> same kernel)."""
 
     dt: float                            # contact grid step (simulation.dt_s)
-    fall_time: float
     rate_hz: float
     n_samples: int
     wind_dir: tuple[float, float]        # horizontal unit (x, z)
@@ -27,6 +26,9 @@ class SimParams:
     ground: float = 0.0
     settle_time: float = 0.35
     wind_dt: float = 1.0 / 24.0          # wind-drift grid step (simulation.wind_dt_s)
+    wind_k: float = 2 * math.pi / 4.0    # rad/m: Eq. (6) spatial argument 2 pi s / wavelength_m
+    response_time: float = 0.3           # drag time constant of the drift velocity, s
+    wind_keys: tuple = ()                # ((time_s, speed, strength), ...) multipliers
 
     @staticmethod
     def build(wind: WindParams, clock: Clock, ground: Ground, dataset,
@@ -35,7 +37,7 @@ class SimParams:
 
         Args:
             wind: the shot's wind (direction projected to the horizontal and normalised here).
-            clock: contact and wind grid steps, fall time.
+            clock: contact and wind grid steps.
             ground: ground height and settle time.
             dataset: the motion dataset (``rate_hz``, ``samples`` (6, V, S, 4)).
             gust_phases: phase (rad) of each gust harmonic.
@@ -43,11 +45,12 @@ class SimParams:
         dx, dz = float(wind.direction[0]), float(wind.direction[2])
         norm = math.hypot(dx, dz)
         return SimParams(
-            dt=clock.dt, fall_time=clock.fall_time,
+            dt=clock.dt,
             rate_hz=float(dataset.rate_hz), n_samples=int(dataset.samples.shape[2]),
             wind_dir=(dx / norm, dz / norm), wind_strength=wind.strength,
             wind_base=wind.base_speed, gust_amp=wind.gust_amplitude,
             gust_omega=tuple(2 * math.pi * wind.gust_frequency_hz * f for f in GUST_FREQ),
             gust_k=tuple(2 * math.pi / (wind.gust_wavelength_m * f) for f in GUST_WAVE),
             gust_phase=tuple(float(p) for p in gust_phases),
-            ground=ground.height, settle_time=ground.settle_time, wind_dt=clock.wind_dt)
+            ground=ground.height, settle_time=ground.settle_time, wind_dt=clock.wind_dt,
+            wind_k=2 * math.pi / wind.wavelength_m, response_time=wind.response_time, wind_keys=wind.keys)

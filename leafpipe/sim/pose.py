@@ -20,6 +20,21 @@ if TYPE_CHECKING:
     from leafpipe.sim.params import SimParams
 
 AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
+RELEASE_BLEND_S = 0.4                # a released leaf eases into its primitive motion over this time
+
+
+def release_blend(lf: PackedLeaf, ts, pos, vel):
+    """Start from rest: position r(ts) (pos - p_release) + p_release with r the smoothstep over
+    :data:`RELEASE_BLEND_S`, velocity its derivative r v + r' (pos - p_release)."""
+    import drjit as dr
+
+    x = dr.clip(ts * (1.0 / RELEASE_BLEND_S), 0.0, 1.0)
+    r = x * x * (3.0 - 2.0 * x)
+    dr_ = (6.0 / RELEASE_BLEND_S) * x * (1.0 - x)
+    p0 = lf.release_pos
+    d = [pos[j] - p0[j] for j in range(3)]
+    return (tuple(dr.fma(r, d[j], p0[j]) for j in range(3)),
+            tuple(dr.fma(r, vel[j], dr_ * d[j]) for j in range(3)))
 
 
 def quat_mul(a, b):
@@ -78,8 +93,7 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
     v, c = table_eval(lf.pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)
     fs, ch, sh = lf.a[3], lf.g[0], lf.g[1]
     wx, wy, wz = to_world(ch, sh, fs, c[0], c[1], c[2])
-    pos = (b[0] + wx, b[1] + wy, b[2] + wz)
-    vel = to_world(ch, sh, fs, v[0], v[1], v[2])
+    pos, vel = release_blend(lf, ts, (b[0] + wx, b[1] + wy, b[2] + wz), to_world(ch, sh, fs, v[0], v[1], v[2]))
     if not full:
         return pos, vel
     q_start = dr.gather(m.Array4f, lf.pk.stage, sv + 1)

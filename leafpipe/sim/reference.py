@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from leafpipe.sim.params import SimParams
-from leafpipe.sim.pose import AXIS_EPS
+from leafpipe.sim.pose import AXIS_EPS, RELEASE_BLEND_S
 from leafpipe.sim.streams import SWAY_HZ, SWAY_VERTICAL
 from leafpipe.sim.wind import GUST_WEIGHT, W_A, W_B
 
@@ -41,17 +41,34 @@ def _ext(q, size):
     return 0.5 * (np.abs(2 * (x * y + w * z)) * size[:, 0] + np.abs(2 * (w * x - y * z)) * size[:, 1])
 
 
-def wind_speed_np(p: SimParams, t, xw):
-    """Eq. (6) (+ gust) in numpy."""
+def key_factors_np(p: SimParams, t):
+    """Wind keyframe multipliers (speed, strength) at t: smoothstep between keys, held outside."""
+    t = np.asarray(t, dtype=np.float64)
+    if not p.wind_keys:
+        return np.ones_like(t), np.ones_like(t)
+    times = np.array([k[0] for k in p.wind_keys])
+    vals = np.array([[k[1], k[2]] for k in p.wind_keys])
+    j = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 1)
+    j1 = np.minimum(j + 1, len(times) - 1)
+    span = np.where(j1 > j, times[j1] - times[j], 1.0)
+    x = np.clip((t - times[j]) / span, 0, 1)
+    w = (x * x * (3 - 2 * x))[..., None]
+    out = vals[j] * (1 - w) + vals[j1] * w
+    return out[..., 0], out[..., 1]
+
+
+def wind_speed_np(p: SimParams, t, s_m):
+    """V_W at time t and gust position s_m (metres: height + 0.618 cross-wind): the prevailing
+    speed plus Eq. (6)'s fluctuation, as printed, with x = 2 pi s_m / wavelength (+ gust)."""
     fw = p.wind_strength
-    a0, a1, a2, a3, a4 = W_A
-    b0, b1, b2, b3, b4 = W_B
-    v = (p.wind_base + a0 * fw * np.cos(a1 + a2 * t + xw) * np.sin(a3 + a4 * t + xw)
-         + b0 * fw * np.cos(b1 + b2 * t + xw) * np.sin(b3 + b4 * xw))
+    x = s_m * p.wind_k
+    g = (0.6 * fw * np.cos(2.4 + 0.2 * t + x) * np.sin(0.4 + 0.35 * t + x)
+         + 0.7 * fw * np.cos(0.3 + 0.1 * t + x) * np.sin(1.2 + 0.35 * x))
     if p.gust_amp > 0:
         for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
-            v = v + p.gust_amp * wgt * np.sin(om * t - k * xw + ph)
-    return v
+            g = g + p.gust_amp * wgt * np.sin(om * t - k * s_m + ph)
+    ks, kf = key_factors_np(p, t)
+    return p.wind_base * ks + kf * g
 
 
 class ReferenceSim:
@@ -66,7 +83,7 @@ class ReferenceSim:
         self.v = np.concatenate([data, data[:, :, :1]], axis=2)
         steps = (self.v[:, :, 1:] + self.v[:, :, :-1]) / 2 / p.rate_hz
         self.c = np.concatenate([np.zeros_like(self.v[:, :, :1]), np.cumsum(steps, axis=2)], axis=2)
-        fall = p.fall_time
+        fall = self._fall_time()[:, None]
         cum = np.cumsum(i["durations"], axis=1)
         self.stage_end = (cum[:, :4] * fall).astype(np.float32).astype(np.float64)
         self.stage_start = np.concatenate([np.zeros((len(cum), 1)), cum[:, :4] * fall], 1)
@@ -87,6 +104,16 @@ class ReferenceSim:
         self.t_land = np.full(n, np.inf)
         self.j_checked = 0
         self._restart()
+
+    def _fall_time(self):
+        """Each leaf's fall (docs/motion-model.md, stage lengths): the drop from its anchor to the
+        ground (less half its larger side, at least 5 cm) over fall_scale * sum_i T_i U_i, U_i the
+        mean of -v_y over the record stage i plays."""
+        i = self.i
+        u = -self.v[:, :, :-1, 1].mean(axis=2)                       # (6, V) descent of each record
+        speed = (i["durations"] * u[i["labels"], i["variants"]]).sum(1) * i["fall_scale"]
+        drop = np.maximum(i["anchor"][:, 1] - self.p.ground - 0.5 * i["size"].max(1), 0.05)
+        return drop / speed
 
     # ------------------------------------------------------------------ primitive motion
     def _record(self, s, ts):
@@ -132,7 +159,12 @@ class ReferenceSim:
     def _air(self, t):
         ts = t - self.i["release_time"]
         s = (ts[:, None] >= self.stage_end).sum(1)
-        return self._in_stage(ts, s)
+        pos, q, vel, om = self._in_stage(ts, s)
+        # Start from rest: smoothstep ease-in over RELEASE_BLEND_S from the release position.
+        x = np.clip(ts / RELEASE_BLEND_S, 0, 1)[:, None]
+        r, dr_ = x * x * (3 - 2 * x), 6 / RELEASE_BLEND_S * x * (1 - x)
+        p0 = self._hang(self.i["release_time"])[0]
+        return p0 + r * (pos - p0), q, r * vel + dr_ * (pos - p0), om
 
     def _hang(self, t):
         i, p = self.i, self.p
@@ -172,14 +204,15 @@ class ReferenceSim:
             self.j_checked = j
 
     # ------------------------------------------------------------------ wind drift
-    def _xw(self, pos):
+    def _xs(self, pos):
+        """Gust position: height + 0.618 x the horizontal coordinate across the wind, metres."""
         dx, dz = self.p.wind_dir
-        return pos[:, 0] * dx + pos[:, 2] * dz
+        return pos[:, 1] + 0.618 * (pos[:, 2] * dx - pos[:, 0] * dz)
 
     def _restart(self):
         self.k = 0
         self.drift = np.zeros(self.n)
-        self.slope = self.i["wind_i"] * wind_speed_np(self.p, 0.0, self._xw(self._hang(0.0)[0]))
+        self.slope = np.zeros(self.n)
 
     def _drift_step(self, t_k, t_end, drift, slope):
         """Midpoint rule over the part of [t_k, t_end] in the air; slope at t_end."""
@@ -190,17 +223,17 @@ class ReferenceSim:
         h = t1 - t0
         air = h > 0
         tm = t0 + h / 2
-        # The along-wind primitive coordinate at the midpoint: cubic Hermite from both ends.
-        pos0, _, vel0, _ = self._air(t0)
-        pos1, _, vel1, _ = self._air(t1)
-        xp = (self._xw(pos0) + self._xw(pos1)) / 2 + h / 8 * (self._xw(vel0) - self._xw(vel1))
-        xm = xp + drift + h / 2 * slope
-        new = np.where(air, drift + h * i["wind_i"] * wind_speed_np(p, tm, xm), drift)
-        hanging = t_end <= i["release_time"]
-        x_end = np.where(hanging, self._xw(self._hang(np.full(self.n, float(t_end)))[0]),
-                         self._xw(self._air(np.full(self.n, float(t_end)))[0]) + new)
-        f = i["wind_i"] * wind_speed_np(p, t_end, x_end)
-        return new, np.where(t_end >= self.t_detect, 0.0, f)
+        # Drag: du/dt = (g - u) / tau with g = W_I V_W at the step's midpoint (gust position the
+        # mean of its values at both ends), solved exactly; a leaf starts from u = 0 at release.
+        first = i["release_time"] >= t_k
+        slope = np.where(first, 0.0, slope)
+        sm = (self._xs(self._air(t0)[0]) + self._xs(self._air(t1)[0])) / 2
+        g = i["wind_i"] * wind_speed_np(p, tm, sm)
+        tau = p.response_time
+        e = np.exp(-np.maximum(h, 0) / tau)
+        new = np.where(air, drift + g * h + (slope - g) * tau * (1 - e), drift)
+        u = np.where(air, g + (slope - g) * e, slope)
+        return new, np.where((t_end >= self.t_detect) | (t_end <= i["release_time"]), 0.0, u)
 
     # ------------------------------------------------------------------ state
     def _state(self, t, drift, slope):

@@ -72,7 +72,7 @@ class TrajectoryStreams:
 
     labels: list     # 5 x UInt32 primitive 0..5
     variants: list   # 5 x UInt32
-    durations: list  # 5 x Float T_i (fractions of the fall, sum 1)
+    durations: list  # 5 x Float T_i (fractions of the leaf's own fall, sum 1)
     phases: list     # 5 x Float P_i in [0, 1)
     stage_end: list  # 4 x Float: seconds after release at which stages 1..4 end
     rec_base: list   # 5 x UInt32: index (in samples of 4 floats) of the stage's record start
@@ -226,8 +226,21 @@ def _geometry(m, pop: Population, ids) -> GeometricStreams:
     return GeometricStreams(size=m.Array2f(size), tint=_tint(m, seed, spc, ids, s_local), species=species)
 
 
-def _trajectory(m, pop: Population, dataset, fall: float, ids) -> TrajectoryStreams:
-    """Feature D of the leaves and the kernel's derived per-stage values."""
+def leaf_fall_time(m, f, dataset, drop, fall_scale):
+    """Each leaf's own fall duration (Eq. (4)'s T_i are fractions of it): the height ``drop`` it
+    falls over its mean descent speed ``fall_scale * sum_i T_i U_i``, U_i the descent speed of the
+    record stage i plays (``dataset.mean_descent``)."""
+    n_var = int(dataset.samples.shape[1])
+    u_table = np.asarray(dataset.mean_descent, dtype=np.float32).reshape(-1, 1)
+    speed = m.Float(0.0)
+    for i in range(N_STAGES):
+        speed = speed + f.durations[i] * _table_gather(m, u_table, f.labels[i] * n_var + f.variants[i], 1)
+    return drop / (fall_scale * speed)
+
+
+def _trajectory(m, pop: Population, dataset, drop, fall_scale, ids) -> TrajectoryStreams:
+    """Feature D of the leaves and the kernel's derived per-stage values; the stage lengths are
+    fractions of each leaf's own fall (:func:`leaf_fall_time`)."""
     import drjit as dr
 
     from leafpipe.motion.features import compute_features_dr
@@ -236,6 +249,7 @@ def _trajectory(m, pop: Population, dataset, fall: float, ids) -> TrajectoryStre
     n_samp = int(dataset.samples.shape[2])
     rate = float(dataset.rate_hz)
     f = compute_features_dr(pop.seed, ids, pop.features, n_variants=n_var)
+    fall = leaf_fall_time(m, f, dataset, drop, fall_scale)
     ends, acc = [], m.Float(0.0)
     starts = []
     for i in range(N_STAGES):
@@ -263,20 +277,19 @@ def _initial_orientation(m, psi, tilt):
     return m.Array4f(sh * st, sh * ct, ch * st, ch * ct)
 
 
-def build_streams(pop: Population, emitters: Emitters, fall_time: float, ground_height: float, dataset, leaf_ids):
+def build_streams(pop: Population, emitters: Emitters, ground_height: float, dataset, leaf_ids):
     """Per-leaf streams of the given leaves, evaluated.
 
     Args:
         pop: the leaves (seed, species, scalar ranges, feature settings).
         emitters: the canopies.
-        fall_time: nominal fall duration (simulation.fall_time_s) the stage fractions divide.
         ground_height: ground plane height; hanging leaves are kept above it.
         dataset: the motion dataset (its shape and rate).
         leaf_ids: backend UInt32 or array-like leaf ids.
 
     Returns:
         (GeometricStreams, TrajectoryStreams, MotionConstants, q0 Array4f). Each leaf's values are
-        a pure function of (population, emitters, fall time, ground, dataset shape, leaf id).
+        a pure function of (population, emitters, ground, dataset, leaf id).
     """
     import drjit as dr
 
@@ -304,7 +317,8 @@ def build_streams(pop: Population, emitters: Emitters, fall_time: float, ground_
     half = 0.5 * dr.maximum(geo.size[0], geo.size[1])
     anchor = m.Array3f(anchor[0], dr.maximum(anchor[1], ground_height + half + sway_amp * SWAY_VERTICAL + lift),
                        anchor[2])
-    traj = _trajectory(m, pop, dataset, fall_time, ids)
+    drop = dr.maximum(anchor[1] - ground_height - half, 0.05)
+    traj = _trajectory(m, pop, dataset, drop, fall_scale, ids)
     cons = MotionConstants(leaf_id=m.UInt32(ids), emitter=m.UInt32(e), anchor=anchor, release_time=release,
                            heading=m.Array2f(c_psi, s_psi), wind_i=wind_i, fall_scale=fall_scale,
                            sway_phase=2.0 * math.pi * usw, sway_amp=sway_amp, lift=lift)

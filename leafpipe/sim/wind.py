@@ -1,10 +1,12 @@
 """Wind (Eqs. (6)-(7)): the wind speed V_W(t, x) and the drift it adds along the wind direction.
 
-Wind is the only stepped term: V = V_T + V_W(t, x) W_I d adds a drift D along the horizontal wind
-direction d, ``dD/dt = W_I V_W(t, x_T(t) + D)``, integrated with the explicit midpoint rule on the
-absolute grid ``t_k = k wind_dt_s`` (:func:`drift_step`). The drift state per leaf
-(:class:`DriftState`) is (D, f) with f = W_I V_W at the grid point (the wind part of the velocity,
-and the midpoint's predictor slope), and the primitive motion's along-wind coordinate and rate.
+Wind is the only stepped term: it adds a drift D along the horizontal wind direction d whose rate
+u relaxes to W_I V_W with the drag time constant ``wind.response_time_s`` (``du/dt = (W_I V_W - u)
+/ tau``, a leaf starts from rest), stepped exactly for the wind at each step's midpoint on the
+absolute grid ``t_k = k wind_dt_s`` (:func:`drift_step`). V_W is the prevailing speed plus Eq. (6)
+as the gust term, its spatial argument the height and cross-wind position over a wavelength
+(:func:`gust_coordinate`), so the along-wind speed never varies along the wind (divergence-free).
+The drift state per leaf (:class:`DriftState`) is (D, u) and the gust coordinate at the grid point.
 """
 
 from __future__ import annotations
@@ -30,9 +32,9 @@ GUST_WEIGHT = (0.6, 0.3, 0.1)        # amplitude shares (sum 1: |gust| <= amplit
 
 @dataclass
 class DriftState:
-    """Wind drift of N leaves at a grid point: D (m along the wind), f = W_I V_W (m/s) there, and
-    the primitive motion's along-wind coordinate and rate there (for the next step's midpoint).
-    Zero for a leaf still on the tree (its step of release derives its start values)."""
+    """Wind drift of N leaves at a grid point: D (m along the wind), its rate u (m/s, ``slope``),
+    the gust coordinate of the primitive position there (``prim_x``; ``prim_rate`` is unused, kept
+    zero). Zero for a leaf still on the tree (its step of release derives its start values)."""
 
     drift: Any
     slope: Any
@@ -64,24 +66,51 @@ def sin_wind(x):
     return dr.select((m.Int32(k) & 1) != 0, -sv, sv)
 
 
-def wind_speed(p: SimParams, t, xw):
-    """Eq. (6) (+ optional gust noise) at time t and coordinate xw along the wind direction."""
+CROSS_MIX = 0.618                    # s = height + CROSS_MIX * cross-wind coordinate (Eq. (6)'s x)
+
+
+def key_factors(p: SimParams, t):
+    """(speed, strength) multipliers of the wind keyframes at t: smoothstep between keys (C1, a
+    pure function of t), 1 without keys, held before the first key and after the last."""
     import drjit as dr
 
+    if not p.wind_keys:
+        return 1.0, 1.0
+    (_, sp, st) = p.wind_keys[0]
+    speed, strength = sp + 0.0 * t, st + 0.0 * t
+    for (t0, s0, f0), (t1, s1, f1) in zip(p.wind_keys, p.wind_keys[1:]):
+        x = dr.clip((t - t0) * (1.0 / (t1 - t0)), 0.0, 1.0)
+        w = x * x * (3.0 - 2.0 * x)
+        speed, strength = dr.fma(w, s1 - s0, speed), dr.fma(w, f1 - f0, strength)
+    return speed, strength
+
+
+def gust_coordinate(p: SimParams, pos):
+    """Eq. (6)'s spatial argument, in radians: 2 pi (y + CROSS_MIX c) / wavelength_m, c the
+    horizontal coordinate across the wind. The along-wind speed does not vary along the wind, so
+    the wind field is divergence-free (it never squeezes leaves together)."""
+    dx, dz = p.wind_dir
+    return (pos[1] + CROSS_MIX * (pos[2] * dx - pos[0] * dz)) * p.wind_k
+
+
+def wind_speed(p: SimParams, t, xs):
+    """V_W at time t and gust coordinate xs (:func:`gust_coordinate`): the prevailing speed plus
+    Eq. (6)'s fluctuation (strength F_W) plus the optional gust harmonics, times the keyframes."""
+    import drjit as dr
+
+    k_speed, k_strength = key_factors(p, t)
     fw = p.wind_strength
     a0, a1, a2, a3, a4 = W_A
     b0, b1, b2, b3, b4 = W_B
     # Product to sum, cos A sin B = (sin(A + B) - sin(A - B)) / 2: three sines per leaf instead of
-    # two sines and two cosines; the fourth, sin(A - B) of the first product, depends on t only
-    # (hoisted out of the per-leaf loop where t is the step's grid time).
-    v = (p.wind_base
-         + (0.5 * a0 * fw) * (sin_wind(dr.fma(a2 + a4, t, a1 + a3) + 2.0 * xw) - sin_wind(dr.fma(a2 - a4, t, a1 - a3)))
-         + (0.5 * b0 * fw) * (sin_wind(dr.fma(b2, t, b1 + b3) + (1.0 + b4) * xw)
-                              - sin_wind(dr.fma(b2, t, b1 - b3) + (1.0 - b4) * xw)))
+    # two sines and two cosines.
+    g = ((0.5 * a0 * fw) * (sin_wind(dr.fma(a2 + a4, t, a1 + a3) + 2.0 * xs) - sin_wind(dr.fma(a2 - a4, t, a1 - a3)))
+         + (0.5 * b0 * fw) * (sin_wind(dr.fma(b2, t, b1 + b3) + (1.0 + b4) * xs)
+                              - sin_wind(dr.fma(b2, t, b1 - b3) + (1.0 - b4) * xs)))
     if p.gust_amp > 0.0:
         for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
-            v = v + (p.gust_amp * wgt) * sin_wind(om * t - k * xw + ph)
-    return v
+            g = g + (p.gust_amp * wgt) * sin_wind(om * t - (k / p.wind_k) * xs + ph)
+    return p.wind_base * k_speed + k_strength * g
 
 
 def along_wind(p: SimParams, pos):
@@ -98,26 +127,21 @@ def dr_if(cond, f_true, f_false, arg, label: str):
 
 
 def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
-    """Eqs. (6)-(7) for a leaf released before t_end: drift state from grid time t_k to t_end, by
-    the explicit midpoint rule over the part [t0, t1] of the step the leaf spends in the air
-    (t0 = max(t_k, release), t1 = min(t_end, detection)); the slope at t_end is W_I V_W there.
-
-    The along-wind primitive coordinate at the midpoint is the cubic Hermite interpolation of its
-    values and rates at t0 and t1 (error h^4 |x^(4)| / 384: micrometres at 1/24 s; a leaf on the
-    tree carries its values at the release). Returns (DriftState at t_end, primitive pose at t1).
-    """
+    """Eqs. (6)-(7) with drag for a leaf released before t_end: the drift velocity u relaxes to
+    the wind, du/dt = (W_I V_W(t, s(t)) - u) / tau, dD/dt = u, over the part [t0, t1] of the step
+    the leaf spends in the air (t0 = max(t_k, release), t1 = min(t_end, detection)), exactly for the
+    wind taken at the step's midpoint (time and gust coordinate, the mean of its values at t0 and
+    t1). A released leaf starts from u = 0. Returns (DriftState at t_end, primitive pose at t1)."""
     import drjit as dr
 
     m = backend.current().module
     t_rel, t_det, wi = lf.a[0], lf.a[1], lf.a[2]
 
     def f_first(s):
-        # Released in this step: a leaf on the tree carries a zero drift state (:func:`hang_step`);
-        # the step starts from the wind slope at the hanging position at t_k and the primitive's
-        # coordinate and rate at the release.
+        # Released in this step: the drift starts from rest at the release position.
         tr = lf.tree()
-        f0 = wi * wind_speed(p, t_k, along_wind(p, hang_pose(lf, p, t_k)[0]))
-        return DriftState(drift=m.Float(s.drift), slope=f0, prim_x=m.Float(tr[5]), prim_rate=m.Float(tr[6]))
+        return DriftState(drift=m.Float(s.drift), slope=m.Float(0.0) + 0.0 * s.slope, prim_x=m.Float(tr[5]),
+                          prim_rate=m.Float(tr[6]))
 
     def f_keep(s):
         return s
@@ -125,17 +149,17 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
     st = dr_if(t_rel >= t_k, f_first, f_keep, st, "first_air")
     t0 = dr.maximum(t_k, t_rel)
     t1 = dr.minimum(t_end, t_det)
-    h = t1 - t0
-    air = h > 0.0
+    h = dr.maximum(t1 - t0, 0.0)
     pose = primitive_pose(lf, p, t1, full=full)
-    pos, vel = (pose[0], pose[2]) if full else pose
-    x1, u1 = along_wind(p, pos), along_wind(p, vel)
-    xm = dr.fma(0.125 * h, st.prim_rate - u1, 0.5 * (st.prim_x + x1))
-    tm = dr.fma(0.5, h, t0)
-    fm = wi * wind_speed(p, tm, xm + dr.fma(0.5 * h, st.slope, st.drift))
-    d1 = dr.select(air, dr.fma(h, fm, st.drift), st.drift)
-    f1 = wi * wind_speed(p, t_end, x1 + d1)
-    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, f1), prim_x=x1, prim_rate=u1), pose
+    pos = pose[0]
+    s1 = gust_coordinate(p, pos)
+    g = wi * wind_speed(p, dr.fma(0.5, h, t0), 0.5 * (st.prim_x + s1))
+    tau = p.response_time
+    e = dr.exp(h * (-1.0 / tau))
+    du = st.slope - g
+    d1 = st.drift + dr.fma(g, h, du * (tau * (1.0 - e)))
+    u1 = dr.fma(du, e, g)
+    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, u1), prim_x=s1, prim_rate=st.prim_rate), pose
 
 
 def hang_step(lf: PackedLeaf, p: SimParams, t_end, st: DriftState) -> DriftState:
