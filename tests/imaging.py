@@ -103,9 +103,9 @@ def project(points, width, height, eye=(0.0, 1.0, 5.0)) -> np.ndarray:
     return np.stack([0.5 * width + f * p[..., 0] / depth, 0.5 * height - f * p[..., 1] / depth], -1)
 
 
-def rgb(ch, prefix="") -> np.ndarray:
-    """(H, W, 3) float64 of channels ``<prefix>R, G, B``."""
-    return np.stack([ch[f"{prefix}{c}"].astype(np.float64) for c in "RGB"], -1)
+def rgb(ch, prefix="", names="RGB") -> np.ndarray:
+    """(H, W, 3) float64 of channels ``<prefix>R, G, B`` (or the given component ``names``)."""
+    return np.stack([ch[f"{prefix}{c}"].astype(np.float64) for c in names], -1)
 
 
 # ----------------------------------------------------------------------------- Cryptomatte
