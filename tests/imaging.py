@@ -24,7 +24,8 @@ def write_shot(path: Path, *, res=(64, 36), spp=4, aov_spp=4, max_depth=3, shutt
                colour_space="rec709", compression="zip", fps="24", species="maple", emitters=None,
                extra="") -> Path:
     """A tiny shot: camera 5 m in front of the origin plane looking down -Z (image right = +X,
-    up = +Y), sky only (the ground far below and tiny) unless told otherwise."""
+    up = +Y), sky only (the ground far below and tiny) unless told otherwise; ``colour_space``
+    None leaves the shot's default (ACEScg)."""
     camera = camera or "{position: [0.0, 1.0, 5.0], target: [0.0, 1.0, 0.0], focal_length_mm: 35.0}"
     lighting = lighting or "{type: sunsky, sun_elevation_deg: 40.0, sun_azimuth_deg: 20.0}"
     emitters = emitters or "[{name: tree, center: [0.0, 3.0, -2.0], radii: [1.0, 1.0, 1.0], trunk: false}]"
@@ -38,7 +39,7 @@ ground: {ground}
 camera: {camera}
 lighting: {lighting}
 render: {{resolution: [{res[0]}, {res[1]}], spp: {spp}, aov_spp: {aov_spp}, max_depth: {max_depth}, motion_blur: {shutter}}}
-outputs: {{exr: {{colour_space: {colour_space}, compression: {compression}}}}}
+outputs: {{exr: {{{'' if colour_space is None else f'colour_space: {colour_space}, '}compression: {compression}}}}}
 {('set: ' + set_) if set_ else ''}
 {extra}
 """
