@@ -16,7 +16,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from imaging import (Quads, crypto_matte, facing_quad, focal_px, load, manifest, project, render_one, rgb,
+from imaging import (Quads, crypto_id, crypto_matte, facing_quad, focal_px, load, manifest, project, render_one, rgb,
                      srgb_decode, write_obj_quad, write_ply_quad, write_shot)
 from leafpipe import backend
 from leafpipe.render.frame import NoLeaves
@@ -129,8 +129,7 @@ def test_cryptomatte_mattes_of_ground_trunk_and_set_pieces(tmp_path):
                              emitters="[{name: oak, center: [-2.0, 3.0, 0.0], radii: [1.0, 1.0, 1.0], trunk: true}]"))
     ch, hd = render_one(loaded, tmp_path, NoLeaves())
     names = manifest(hd, "CryptoObject")
-    from imaging import crypto_id
-    assert {k: v for k, v in names.items()} == {n: f"{int(crypto_id(n)):08x}" for n in
+    assert names == {n: f"{int(crypto_id(n)):08x}" for n in
                                                 ("ground", "oak_trunk", "rock", "slab")}
     total = sum(crypto_matte(ch, n, "CryptoObject") for n in names)
     np.testing.assert_allclose(total, ch["A"].astype(np.float64), atol=2e-3)      # mattes partition alpha

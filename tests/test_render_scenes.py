@@ -12,13 +12,12 @@ many pixels (the tolerance of each test says what it covers).
 
 from __future__ import annotations
 
-import fractions  # noqa: F401
 import math
 
 import numpy as np
 import pytest
 
-from imaging import (Quads, disc_edge_spread, facing_quad, focal_px, load, render_one, rgb, srgb_decode,
+from imaging import (Quads, crypto_matte, disc_edge_spread, facing_quad, focal_px, load, render_one, rgb, srgb_decode,
                      write_constant_envmap, write_obj_quad, write_ply_quad, write_shot)
 from leafpipe import backend
 from leafpipe.render.frame import NoLeaves
@@ -138,8 +137,6 @@ def test_constant_envmap_lights_a_diffuse_plane_to_albedo_times_radiance(tmp_pat
     assert hd["leafpipe/colourSpace"] == (space or "acescg")
     albedo = srgb_decode(0x9a / 255.0)
     conv = acescg if space is None else (lambda x: np.asarray(x))
-    from imaging import crypto_matte
-
     plane = crypto_matte(ch, "plane", "CryptoObject") == 1.0
     from scipy.ndimage import binary_erosion
 
