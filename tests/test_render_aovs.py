@@ -160,7 +160,8 @@ def test_cryptomatte_mattes_of_ground_trunk_and_set_pieces(tmp_path):
     g = crypto_matte(ch, "ground", "CryptoObject")
     assert (clear & (frac == 1)).sum() > 500
     np.testing.assert_allclose(g[clear & (frac == 1)], 1.0, atol=1e-6)
-    assert g[frac == 0].max() == 0.0
+    # no ground above the horizon (beyond the square, below it, the horizon fix may extend the ground)
+    assert g[_ground_fraction(96, 54, eye, target, np.inf) == 0].max() == 0.0
 
 
 # ----------------------------------------------------------------------------- header values
