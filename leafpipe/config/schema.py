@@ -182,7 +182,7 @@ class Wind(StrictModel):
 
     strength: float = Field(1.0, ge=0, description="F_W of Eq. (6): user wind strength.")
     base_speed_mps: float = Field(0.5, ge=0, description="Constant term of Eq. (6) (the paper's 0.5 m/s); 0 with strength 0 is calm.")
-    direction: Vec3 = Field((1.0, 0.0, 0.0), description="Wind direction (projected to horizontal, normalised).")
+    direction: Vec3 = Field((1.0, 0.0, 0.0), description="Where the wind blows towards (not where it comes from): [1, 0, 0] carries leaves to +X. Projected to horizontal and normalised. See docs/images/conventions.png.")
     gust: Gust = Field(default_factory=Gust, description="Gust noise.")
 
     @field_validator("direction")
@@ -198,7 +198,7 @@ class Ground(StrictModel):
 
     height: float = Field(0.0, description="Ground plane height (y), metres.")
     size_m: PosFloat = Field(40.0, description="Width of the square ground in renders and caches.")
-    colour: Colour = Field("#4b5a2c", description="Ground albedo (sRGB hex or [r, g, b]).")
+    colour: Colour = Field("#4b5a2c", description="Ground albedo (sRGB hex or [r, g, b]); the USD cache gets it as linear Rec.709 (displayColor and a UsdPreviewSurface diffuseColor).")
     settle_time_s: PosFloat = Field(0.35, description="Time a landed leaf takes to settle flat.")
 
 
@@ -245,12 +245,12 @@ class Lighting(StrictModel):
 
     type: Literal["sunsky", "envmap"] = Field("sunsky", description="Light rig.")
     sun_elevation_deg: float = Field(18.0, ge=-10, le=90, description="Sun elevation above the horizon.")
-    sun_azimuth_deg: float = Field(235.0, description="Sun azimuth, degrees clockwise from +Z towards +X.")
+    sun_azimuth_deg: float = Field(235.0, description="Sun azimuth in degrees, measured in the ground plane from +Z towards +X (0 = sun towards +Z, 90 = towards +X; shadows point the opposite way). See docs/images/conventions.png.")
     turbidity: float = Field(3.0, ge=1, le=10, description="Atmospheric turbidity of the sky model.")
-    sun_scale: float = Field(1.0, ge=0, description="Sun radiance multiplier.")
-    sky_scale: float = Field(1.0, ge=0, description="Sky radiance multiplier.")
+    sun_scale: float = Field(1.0, ge=0, description="Sun radiance multiplier. The USD cache's normalized UsdLux DistantLight gets the sunsky sun's illuminance in lux (1 Mitsuba unit = 76 000 lux: a zenith sun at turbidity 3 and sun_scale 1 gives 100 000 lux), angle 0.53 deg.")
+    sky_scale: float = Field(1.0, ge=0, description="Sky radiance multiplier. The USD cache gets a uniform DomeLight whose luminance (nits) gives a horizontal surface the sky's irradiance.")
     envmap: str | None = Field(None, description="HDR environment map (path relative to the shot) when type is envmap.")
-    envmap_scale: float = Field(1.0, ge=0, description="Environment radiance multiplier.")
+    envmap_scale: float = Field(1.0, ge=0, description="Environment radiance multiplier (the USD cache's DomeLight, textured with the map, gets 76 000 nits per unit).")
 
     @model_validator(mode="after")
     def _env(self):
@@ -282,8 +282,10 @@ class SetMesh(StrictModel):
 
     name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="Object name (Cryptomatte, USD prim).")
     file: str = Field(description="PLY or OBJ file, relative to the shot file.")
-    colour: Colour = Field("#808080", description="Albedo.")
+    colour: Colour = Field("#808080", description="Albedo (sRGB); linear Rec.709 displayColor and material in the USD cache.")
     translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation, metres.")
+    rotate_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Rotation [rx, ry, rz], degrees: about world X, then Y, "
+                             "then Z (R = Rz Ry Rx), after scale and before translate; render and USD cache alike.")
     scale: PosFloat = Field(1.0, description="Uniform scale.")
 
     @field_validator("file")

@@ -7,6 +7,9 @@ import numpy as np
 
 from leafpipe.errors import AssetError
 
+#: Albedo of the procedural trunks (sRGB), in the render and the USD cache.
+BARK_SRGB = "#4a3b2e"
+
 
 def located_error(loaded, key_path: tuple, message: str) -> AssetError:
     file = str(loaded.path) if loaded.path else "<shot>"
@@ -58,13 +61,26 @@ def set_shape(loaded, i: int, bsdf: dict | None = None):
     if not path.is_file():
         raise located_error(loaded, ("set", i, "file"), f"mesh file {str(path)!r} not found")
     kind = "ply" if path.suffix.lower() == ".ply" else "obj"
-    to_world = mi.ScalarTransform4f().translate(list(s.translate)) @ mi.ScalarTransform4f().scale(float(s.scale))
-    d = {"type": kind, "filename": str(path), "to_world": to_world, "bsdf": bsdf or diffuse_bsdf(linear_rec709(s.colour))}
+    d = {"type": kind, "filename": str(path), "to_world": set_to_world(s), "bsdf": bsdf or diffuse_bsdf(linear_rec709(s.colour))}
     try:
         shape = mi.load_dict(d)
     except Exception as e:  # noqa: BLE001
         raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {first_line(e)}") from None
     return shape, linear_rec709(s.colour)
+
+
+def set_to_world(s):
+    """A set piece's ``to_world``: scale, then rotate (``rotate_deg``: about world X, then Y, then
+    Z, i.e. ``R = Rz @ Ry @ Rx``), then translate. No rotation is composed where all angles are 0."""
+    import mitsuba as mi
+
+    T = mi.ScalarTransform4f
+    angles = [float(a) for a in getattr(s, "rotate_deg", (0.0, 0.0, 0.0))]
+    out = T().translate(list(s.translate))
+    for axis, angle in reversed(list(zip(([1, 0, 0], [0, 1, 0], [0, 0, 1]), angles))):
+        if angle:
+            out = out @ T().rotate(axis, angle)
+    return out @ T().scale(float(s.scale))
 
 
 def diffuse_bsdf(rgb) -> dict:

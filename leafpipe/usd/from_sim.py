@@ -24,33 +24,50 @@ def cache_dir_of(loaded, out: str | None) -> Path:
 
 
 def cache_meta(loaded, command_line: str):
-    """Shot-level facts for the USD layers (shared by chunk writing and stitching)."""
-    from leafpipe.scene.lighting import sun_direction
+    """Shot-level facts for the USD layers (shared by chunk writing and stitching): colours in linear
+    Rec.709, the sun in lux and the dome in nits (:func:`leafpipe.scene.lighting.usd_light_rig`)."""
+    from leafpipe.scene.lighting import sun_direction, usd_light_rig
+    from leafpipe.scene.setpieces import linear_rec709
     from leafpipe.usd.layers import CacheMeta
 
     shot = loaded.shot
     mb = shot.render.motion_blur
     half = 0.5 * mb.shutter_deg / 360.0
+    lt = shot.lighting
+    rig = usd_light_rig(lt, str(loaded.resolve(lt.envmap)) if lt.type == "envmap" else None)
+    meshes, colours = set_meshes_and_colours(loaded)
     return CacheMeta(
         shot_name=shot.name, fps=shot.frames.rate, frame_start=shot.frames.start, frame_end=shot.frames.end,
         leafpipe_version=__version__, config_hash=loaded.config_hash(), command_line=command_line,
         shutter_open=-half, shutter_close=half,
-        sun_direction=tuple(sun_direction(shot.lighting.sun_elevation_deg, shot.lighting.sun_azimuth_deg)),
-        sun_intensity=float(shot.lighting.sun_scale), ground_size=float(shot.ground.size_m),
-        ground_height=float(shot.ground.height), set_meshes=set_meshes(loaded),
+        sun_direction=tuple(sun_direction(lt.sun_elevation_deg, lt.sun_azimuth_deg)),
+        sun_intensity=rig.sun_lux, sun_colour=rig.sun_colour, ground_size=float(shot.ground.size_m),
+        ground_height=float(shot.ground.height), set_meshes=meshes, set_colours=colours,
+        ground_colour=tuple(linear_rec709(shot.ground.colour)),
+        dome_intensity=rig.dome_nits, dome_colour=rig.dome_colour, dome_texture=rig.dome_texture,
         leaf_textures={s: f"textures/{s}.png" for s in SPECIES})
 
 
 def set_meshes(loaded) -> list:
-    """Set geometry for USD: trunks under emitters and the shot's PLY/OBJ meshes, world space."""
-    from leafpipe.scene.setpieces import set_mesh_arrays, trunks
+    """Set geometry for USD: trunks under emitters and the shot's PLY/OBJ meshes, world space
+    (each set piece's scale, rotation and translation applied, as in the render)."""
+    return set_meshes_and_colours(loaded)[0]
+
+
+def set_meshes_and_colours(loaded) -> tuple[list, dict]:
+    """:func:`set_meshes` and each piece's linear Rec.709 albedo by name (trunks: bark)."""
+    from leafpipe.scene.setpieces import BARK_SRGB, linear_rec709, set_mesh_arrays, trunks
 
     shot = loaded.shot
-    out = [(name, v, np.full(len(f), 3, np.int32), f.reshape(-1).astype(np.int32)) for name, v, f in trunks(shot)]
+    out, colours = [], {}
+    for name, v, f in trunks(shot):
+        out.append((name, v, np.full(len(f), 3, np.int32), f.reshape(-1).astype(np.int32)))
+        colours[name] = tuple(linear_rec709(BARK_SRGB))
     for i, s in enumerate(shot.set):
-        v, f, _ = set_mesh_arrays(loaded, i)
+        v, f, colour = set_mesh_arrays(loaded, i)
         out.append((s.name, v, np.full(len(f), 3, np.int32), f.reshape(-1)))
-    return out
+        colours[s.name] = tuple(colour)
+    return out, colours
 
 
 def instancer_static(sim):

@@ -85,11 +85,18 @@ class CacheMeta:
     shutter_open: float             # frames, relative to the frame (e.g. -0.25)
     shutter_close: float            # frames, relative to the frame (e.g. +0.25)
     sun_direction: Sequence[float]  # (3,) from the scene towards the sun
-    sun_intensity: float
+    sun_intensity: float            # lux (normalized UsdLux DistantLight); 0 = no sun
     ground_size: float              # metres, side of the square ground plane
     ground_height: float            # metres, y of the ground plane
     set_meshes: list = field(default_factory=list)  # [(name, points (P,3), counts, indices)]
     leaf_textures: dict = field(default_factory=dict)  # species -> texture path (rel. root) | None
+    # Colours are linear Rec.709 (USD's default lin_rec709_scene, stamped on /World).
+    ground_colour: Sequence[float] = (0.18, 0.16, 0.12)
+    set_colours: dict = field(default_factory=dict)  # set mesh name -> (r, g, b); absent: no colour
+    sun_colour: Sequence[float] = (1.0, 1.0, 1.0)    # unit luminance
+    dome_intensity: float = 0.0     # nits (UsdLux DomeLight); 0 = no dome
+    dome_colour: Sequence[float] = (1.0, 1.0, 1.0)
+    dome_texture: str | None = None  # absolute path of a lat-long environment map, or None
 
 
 # ------------------------------------------------------------------------------------------------

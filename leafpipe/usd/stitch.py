@@ -1,6 +1,27 @@
 """The shot's root layer over its chunk layers: finding and checking the clips, the value-clip
 metadata and manifest, the camera copied from the chunks, and the shot's static prims
-(prototypes, materials, per-leaf constants, ground, set, sun)."""
+(prototypes, materials, per-leaf constants, ground, set, sun, sky dome).
+
+The look (what Karma / Storm need to render the cache like leafpipe's frame):
+
+* Colours are linear Rec.709 (USD's default ``lin_rec709_scene``, stamped on ``/World`` with
+  ``ColorSpaceAPI``), converted from the shot's sRGB values as the render converts them.
+* Leaves: ``UsdPreviewSurface`` whose ``diffuseColor`` is the per-leaf tint, read by a
+  ``UsdPrimvarReader_float3`` from the instancer's per-instance ``primvars:displayColor``; its
+  ``opacity`` is the leaf texture's alpha (the atlas silhouette) with ``opacityThreshold`` 0.5, a
+  cut-out. The render multiplies the tint by the atlas' grey vein detail; UsdPreviewSurface has no
+  multiply node, and ``UsdUVTexture.inputs:scale`` (the only multiplier it has) is declared
+  ``connectability = "interfaceOnly"`` in usdShaders' ``shaderDefs.usda`` (MaterialX's
+  ``ND_UsdUVTexture`` makes it ``uniform``; Storm reads it as a constant parameter): it cannot take
+  a per-instance primvar reader, so a connected ``scale`` would render white in Storm. The tint
+  alone is therefore the diffuse colour: the hue of every leaf is right everywhere, the veins are
+  not drawn (the texture's grey RGB stays in the file for a MaterialX graph).
+* Ground and set pieces (trunks included): ``displayColor`` and a bound ``UsdPreviewSurface``
+  (roughness 1) of their albedo.
+* Lights (:mod:`leafpipe.scene.lighting` for the units): ``/World/Sun``, a normalized
+  ``DistantLight`` of the sun's illuminance in lux, angle 0.53 deg; ``/World/Sky``, a ``DomeLight``
+  (uniform, of the sky's luminance in nits, or textured with the lat-long environment map).
+"""
 
 from __future__ import annotations
 
@@ -36,6 +57,8 @@ QUAD_ST = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=np.fl
 
 _OPACITY_THRESHOLD = 0.5
 _SUN_ANGLE_DEG = 0.53
+_LEAF_ROUGHNESS = 0.6      # the render's principledthin roughness
+_FALLBACK_TINT = (0.3, 0.5, 0.1)
 
 
 @dataclass(frozen=True)
@@ -75,7 +98,8 @@ def write_root(path: str | os.PathLike, meta: CacheMeta, static: InstancerStatic
     Checks the chunks first (see :func:`find_clips`), writes ``clip_dir/<shot>.manifest.usda``,
     then the root: stage metadata, ``/World/Leaves`` (prototypes, static per-leaf data, value
     clips), ``/World/Looks``, ``/World/Camera`` (when the chunks carry one), ``/World/Ground``,
-    ``/World/Set/*`` and ``/World/Sun``.
+    ``/World/Set/*``, ``/World/Sun`` (when the sun has an intensity) and ``/World/Sky`` (when the
+    dome has one).
 
     Args:
         path: root layer path; ``.usdc``/``.usd`` (binary) or ``.usda`` (text).
@@ -106,7 +130,7 @@ def write_root(path: str | os.PathLike, meta: CacheMeta, static: InstancerStatic
     write_layer(manifest_path, lambda layer: layer.TransferContent(manifest), streamed=False)
 
     def fill_root(layer: Sdf.Layer) -> None:
-        _fill_root(layer, meta, static, clips, clip_layers)
+        _fill_root(layer, meta, static, clips, clip_layers, path.parent)
         record_clips(layer, path.parent, clips)
         # Clip metadata last, through Sdf: a live stage over the (anonymous) layer would try to
         # open the clips relative to nothing.
@@ -254,7 +278,7 @@ def _check_tiling(clip_dir: Path, clips: list[ClipInfo], meta: CacheMeta, frames
 # ------------------------------------------------------------------------------------------------
 
 def _fill_root(layer: Sdf.Layer, meta: CacheMeta, static: InstancerStatic,
-               clips: list[ClipInfo], clip_layers: list[Sdf.Layer]) -> None:
+               clips: list[ClipInfo], clip_layers: list[Sdf.Layer], root_dir: Path) -> None:
     """Everything of the root but the clip metadata, through a stage over ``layer``."""
     stage = Usd.Stage.Open(layer)
     try:
@@ -265,6 +289,7 @@ def _fill_root(layer: Sdf.Layer, meta: CacheMeta, static: InstancerStatic,
         stage.SetEndTimeCode(meta.frame_end)
         world = UsdGeom.Xform.Define(stage, WORLD_PATH)
         stage.SetDefaultPrim(world.GetPrim())
+        Usd.ColorSpaceAPI.Apply(world.GetPrim()).CreateColorSpaceNameAttr(Gf.ColorSpaceNames.LinearRec709)
         looks = _author_materials(stage, meta, static)
         _author_instancer(stage, static, looks)
         if any(_has_camera(cl) for cl in clip_layers):
@@ -273,6 +298,7 @@ def _fill_root(layer: Sdf.Layer, meta: CacheMeta, static: InstancerStatic,
         _author_ground(stage, meta)
         _author_set(stage, meta)
         _author_sun(stage, meta)
+        _author_dome(stage, meta, root_dir)
     finally:
         stage = None
 
@@ -296,30 +322,35 @@ def _anchored(asset: str) -> str:
 
 def _author_materials(stage: Usd.Stage, meta: CacheMeta,
                       static: InstancerStatic) -> dict[str, UsdShade.Material]:
-    """One UsdPreviewSurface material per species: texture colour + alpha cut-out when the
-    species has a texture, else the per-instance tint (``displayColor``)."""
+    """One UsdPreviewSurface material per species: diffuse colour from the per-instance tint
+    (``displayColor``), opacity cut-out from the species texture's alpha when it has one."""
     UsdGeom.Scope.Define(stage, LOOKS_PATH)
     looks = {}
     for species, name in zip(static.species, _prim_names(static.species, "species")):
-        mat = UsdShade.Material.Define(stage, LOOKS_PATH.AppendChild(name))
-        surf = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("PreviewSurface"))
-        surf.CreateIdAttr("UsdPreviewSurface")
-        surf.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.6)
-        surf.CreateInput("useSpecularWorkflow", Sdf.ValueTypeNames.Int).Set(0)
-        diffuse = surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
+        mat, surf = _preview_material(stage, LOOKS_PATH.AppendChild(name), _LEAF_ROUGHNESS)
+        _tint_network(stage, mat, surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f))
         texture = (meta.leaf_textures or {}).get(species)
         if texture:
-            _texture_network(stage, mat, surf, diffuse, texture)
-        else:
-            _tint_network(stage, mat, diffuse)
-        mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+            _opacity_network(stage, mat, surf, texture)
         looks[species] = mat
     return looks
 
 
-def _texture_network(stage: Usd.Stage, mat: UsdShade.Material, surf: UsdShade.Shader,
-                     diffuse: UsdShade.Input, texture: str) -> None:
-    """Diffuse colour and alpha cut-out from the leaf texture, read at the quad's ``st``."""
+def _preview_material(stage: Usd.Stage, path: Sdf.Path,
+                      roughness: float) -> tuple[UsdShade.Material, UsdShade.Shader]:
+    """A Material at ``path`` with a UsdPreviewSurface (metallic workflow) as its surface."""
+    mat = UsdShade.Material.Define(stage, path)
+    surf = UsdShade.Shader.Define(stage, path.AppendChild("PreviewSurface"))
+    surf.CreateIdAttr("UsdPreviewSurface")
+    surf.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(roughness))
+    surf.CreateInput("useSpecularWorkflow", Sdf.ValueTypeNames.Int).Set(0)
+    mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+    return mat, surf
+
+
+def _opacity_network(stage: Usd.Stage, mat: UsdShade.Material, surf: UsdShade.Shader,
+                     texture: str) -> None:
+    """Opacity cut-out from the leaf texture's alpha, read at the quad's ``st``."""
     st = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("stReader"))
     st.CreateIdAttr("UsdPrimvarReader_float2")
     st.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
@@ -331,7 +362,6 @@ def _texture_network(stage: Usd.Stage, mat: UsdShade.Material, surf: UsdShade.Sh
     tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
     tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
     tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st_out)
-    diffuse.ConnectToSource(tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
     surf.CreateInput("opacity", Sdf.ValueTypeNames.Float).ConnectToSource(
         tex.CreateOutput("a", Sdf.ValueTypeNames.Float))
     surf.CreateInput("opacityThreshold", Sdf.ValueTypeNames.Float).Set(_OPACITY_THRESHOLD)
@@ -342,8 +372,18 @@ def _tint_network(stage: Usd.Stage, mat: UsdShade.Material, diffuse: UsdShade.In
     tint = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("tintReader"))
     tint.CreateIdAttr("UsdPrimvarReader_float3")
     tint.CreateInput("varname", Sdf.ValueTypeNames.String).Set("displayColor")
-    tint.CreateInput("fallback", Sdf.ValueTypeNames.Float3).Set(Gf.Vec3f(0.3, 0.5, 0.1))
+    tint.CreateInput("fallback", Sdf.ValueTypeNames.Float3).Set(Gf.Vec3f(*_FALLBACK_TINT))
     diffuse.ConnectToSource(tint.CreateOutput("result", Sdf.ValueTypeNames.Float3))
+
+
+def _colour_look(stage: Usd.Stage, prim: Usd.Prim, look_name: str, rgb) -> None:
+    """``displayColor`` and a bound diffuse-only UsdPreviewSurface of the linear colour ``rgb``."""
+    rgb = Gf.Vec3f(*map(float, rgb))
+    UsdGeom.Gprim(prim).CreateDisplayColorAttr(Vt.Vec3fArray([rgb]))
+    UsdGeom.Scope.Define(stage, LOOKS_PATH)
+    mat, surf = _preview_material(stage, LOOKS_PATH.AppendChild(look_name), 1.0)
+    surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(rgb)
+    UsdShade.MaterialBindingAPI.Apply(prim).Bind(mat)
 
 
 def _author_instancer(stage: Usd.Stage, static: InstancerStatic,
@@ -440,7 +480,7 @@ def _author_ground(stage: Usd.Stage, meta: CacheMeta) -> None:
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray([0, 1, 2, 3]))
     mesh.CreateExtentAttr(_mesh_extent(pts))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-    mesh.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.18, 0.16, 0.12)]))
+    _colour_look(stage, mesh.GetPrim(), "GroundLook", meta.ground_colour)
 
 
 def _author_set(stage: Usd.Stage, meta: CacheMeta) -> None:
@@ -466,6 +506,9 @@ def _author_set(stage: Usd.Stage, meta: CacheMeta) -> None:
         mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(counts)))
         mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(indices)))
         mesh.CreateExtentAttr(_mesh_extent(points))
+        colour = (meta.set_colours or {}).get(name)
+        if colour is not None:
+            _colour_look(stage, mesh.GetPrim(), f"Set_{prim_name}", colour)
 
 
 def _author_sun(stage: Usd.Stage, meta: CacheMeta) -> None:
@@ -473,9 +516,29 @@ def _author_sun(stage: Usd.Stage, meta: CacheMeta) -> None:
     if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
         raise InputError(f"sun_direction must be a non-zero 3-vector (got {list(d.ravel())})")
     d /= np.linalg.norm(d)
+    if not meta.sun_intensity > 0:
+        return
     sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    # normalize: intensity is the illuminance (lux) on a surface facing the sun, whatever the angle.
+    sun.CreateNormalizeAttr(True)
     sun.CreateIntensityAttr(float(meta.sun_intensity))
+    sun.CreateColorAttr(Gf.Vec3f(*map(float, meta.sun_colour)))
     sun.CreateAngleAttr(_SUN_ANGLE_DEG)
     # The light travels along local -Z: aim local +Z at the sun.
     rot = Gf.Rotation(Gf.Vec3d(0.0, 0.0, 1.0), Gf.Vec3d(*d))
     sun.AddOrientOp().Set(Gf.Quatf(rot.GetQuat()))
+
+
+def _author_dome(stage: Usd.Stage, meta: CacheMeta, root_dir: Path) -> None:
+    """``/World/Sky``: a DomeLight of ``meta.dome_intensity`` nits, uniform in ``dome_colour`` or
+    textured with the lat-long ``dome_texture`` (written relative to the root's folder)."""
+    if not meta.dome_intensity > 0:
+        return
+    dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
+    dome.CreateIntensityAttr(float(meta.dome_intensity))
+    dome.CreateColorAttr(Gf.Vec3f(*map(float, meta.dome_colour)))
+    if meta.dome_texture:
+        texture = Path(meta.dome_texture)
+        rel = os.path.relpath(texture.resolve(), root_dir.resolve()) if texture.is_absolute() else str(texture)
+        dome.CreateTextureFileAttr(Sdf.AssetPath(_anchored(rel)))
+        dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
