@@ -105,12 +105,12 @@ def write_chunks(out_dir: Path, sizes, meta=None, static=None, first=0, cameras=
     return paths
 
 
-def build_shot(out_dir: Path, sizes=(2, 3, 1), root_format="usdc", texture=True) -> Path:
+def build_shot(out_dir: Path, sizes=(2, 3, 1), root_format="usdc", texture=True, meta=None) -> Path:
     if texture:
         (out_dir / "textures").mkdir(parents=True, exist_ok=True)
         (out_dir / "textures" / "maple.png").write_bytes(b"\x89PNG\r\n\x1a\n")
-    write_chunks(out_dir, sizes)
-    return stitch(out_dir, make_meta(), make_static(), root_format=root_format)
+    write_chunks(out_dir, sizes, meta=meta)
+    return stitch(out_dir, meta or make_meta(), make_static(), root_format=root_format)
 
 
 @pytest.fixture(scope="module")
@@ -290,6 +290,24 @@ def test_sun_ground_and_set(shot):
     np.testing.assert_array_equal(pts[:, 1], -0.5)
     assert np.ptp(pts[:, 0]) == 40.0
     assert UsdGeom.Mesh(stage.GetPrimAtPath("/World/Set/rock_1"))
+
+
+def test_colours_and_lights_from_the_meta(tmp_path):
+    from pxr import UsdShade
+
+    meta = make_meta(ground_colour=(0.1, 0.2, 0.3), set_colours={"rock 1": (0.5, 0.4, 0.3)},
+                     sun_intensity=0.0, dome_intensity=5000.0, dome_colour=(0.8, 0.9, 1.2))
+    stage = Usd.Stage.Open(str(build_shot(tmp_path, meta=meta)))
+    for path, rgb in (("/World/Ground", (0.1, 0.2, 0.3)), ("/World/Set/rock_1", (0.5, 0.4, 0.3))):
+        prim = stage.GetPrimAtPath(path)
+        np.testing.assert_allclose(UsdGeom.Gprim(prim).GetDisplayColorAttr().Get()[0], rgb, rtol=1e-7)
+        mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
+        np.testing.assert_allclose(mat.ComputeSurfaceSource()[0].GetInput("diffuseColor").Get(), rgb, rtol=1e-7)
+    assert not stage.GetPrimAtPath("/World/Sun")                     # no sun of intensity 0
+    dome = UsdLux.DomeLight(stage.GetPrimAtPath("/World/Sky"))
+    assert dome.GetIntensityAttr().Get() == 5000.0
+    np.testing.assert_allclose(dome.GetColorAttr().Get(), (0.8, 0.9, 1.2), rtol=1e-7)
+    assert validate(tmp_path / "sh010.usdc") == []
 
 
 @pytest.mark.parametrize("root_format", ["usdc", "usda"])
