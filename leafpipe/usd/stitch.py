@@ -15,7 +15,9 @@ The look (what Karma / Storm need to render the cache like leafpipe's frame):
   ``ND_UsdUVTexture`` makes it ``uniform``; Storm reads it as a constant parameter): it cannot take
   a per-instance primvar reader, so a connected ``scale`` would render white in Storm. The tint
   alone is therefore the diffuse colour: the hue of every leaf is right everywhere, the veins are
-  not drawn (the texture's grey RGB stays in the file for a MaterialX graph).
+  not drawn (the texture's grey RGB stays in the file for a MaterialX graph). Known differences
+  from the render: the detail map averages 0.85 over a leaf, so USD leaves are ~0.23 EV brighter;
+  UsdPreviewSurface has no diffuse transmission (the render's 0.45), so backlit leaves do not glow.
 * Ground and set pieces (trunks included): ``displayColor`` and a bound ``UsdPreviewSurface``
   (roughness 1) of their albedo.
 * Lights (:mod:`leafpipe.scene.lighting` for the units): ``/World/Sun``, a normalized
