@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, UsdGeom, UsdLux, UsdShade
+from pxr import Usd, UsdGeom, UsdLux, UsdShade
 from scipy.spatial.transform import Rotation
 
 from conftest import MINIMAL_SHOT
@@ -230,7 +230,8 @@ def test_render_shadow_falls_opposite_the_azimuth(tmp_path, llvm, azimuth, away)
     faces = [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
              [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
     write_ply(tmp_path / "pole.ply", box, np.array(faces))
-    text = (MINIMAL_SHOT.replace("count: 50", "count: 1").replace("radii: [1, 0.5, 1]}", "radii: [1, 0.5, 1], trunk: false}")
+    text = (MINIMAL_SHOT.replace("count: 50", "count: 1")
+            .replace("radii: [1, 0.5, 1]}", "radii: [1, 0.5, 1], trunk: false}")
             + "render: {resolution: [48, 48], spp: 16}\n"
             "camera: {position: [0, 9, 0.001], target: [0, 0, 0], up: [0, 0, -1], focal_length_mm: 30}\n"
             f"lighting: {{sun_elevation_deg: 30, sun_azimuth_deg: {azimuth}}}\n"

@@ -61,7 +61,8 @@ def set_shape(loaded, i: int, bsdf: dict | None = None):
     if not path.is_file():
         raise located_error(loaded, ("set", i, "file"), f"mesh file {str(path)!r} not found")
     kind = "ply" if path.suffix.lower() == ".ply" else "obj"
-    d = {"type": kind, "filename": str(path), "to_world": set_to_world(s), "bsdf": bsdf or diffuse_bsdf(linear_rec709(s.colour))}
+    d = {"type": kind, "filename": str(path), "to_world": set_to_world(s),
+         "bsdf": bsdf or diffuse_bsdf(linear_rec709(s.colour))}
     try:
         shape = mi.load_dict(d)
     except Exception as e:  # noqa: BLE001
