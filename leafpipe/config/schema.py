@@ -266,6 +266,9 @@ class MotionBlur(StrictModel):
     samples: int = Field(3, ge=1, le=64, description="Sub-frame times across the shutter interval.")
 
 
+CLAMP_DEFAULT = 10.0   # render.clamp: see benchmarks/README.md (frame) for how it was chosen
+
+
 class RenderSettings(StrictModel):
     """Path-tracing settings."""
 
@@ -273,7 +276,8 @@ class RenderSettings(StrictModel):
         (960, 540), description="Image width and height in pixels.")
     spp: int = Field(16, gt=0, le=65536, description="Samples per pixel (split across motion-blur samples).")
     max_depth: int = Field(6, ge=1, le=64, description="Maximum path depth.")
-    aov_spp: int = Field(16, gt=0, le=1024, description="Samples per pixel of the AOV/Cryptomatte pass.")
+    aov_spp: int = Field(16, gt=0, le=1024, description="Deprecated and ignored: the AOVs and Cryptomatte now come from the beauty's own samples (render.spp).")
+    clamp: float = Field(CLAMP_DEFAULT, ge=0, description="Firefly control: the largest channel value of a sample's indirect radiance (everything after its first scattering), like Arnold's indirect_sample_clamp; 0 disables it.")
     motion_blur: MotionBlur = Field(default_factory=MotionBlur, description="Motion blur.")
 
 

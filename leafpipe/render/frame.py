@@ -1,20 +1,24 @@
-"""The frame loop: simulate, update the leaf mesh, path trace, AOV pass, write one EXR per frame.
+"""The frame loop: simulate, update the leaf mesh, path trace beauty and AOVs in one pass, write one EXR.
 
 Built once per call of :func:`render_frames`: the leaf source (the simulation) and the Mitsuba
-scene. Per frame:
+scene with leafpipe's integrator (:mod:`.integrator`). Per frame:
 
 1. Motion blur from sub-frame samples (Mitsuba 3.9.1 shapes ignore the shutter): ``N =
    motion_blur.samples`` offsets evenly spaced across the shutter interval, ``shutter_deg / 360``
    of a frame centred on the frame (``offset_k = ((k + 1/2) / N - 1/2) * shutter``); shutter 0 is one
    sample at offset 0. Sample k gets ``spp // N`` samples (the first ``spp % N`` one more, at least
-   1), its own seed, and the images are averaged weighted by their spp, so the estimator is the
-   same as one render of ``spp`` samples. The offset-0 geometry is rendered last, so the AOV pass
-   (at the frame time itself) reuses its BVH when N is odd.
-2. The AOV / Cryptomatte pass (:mod:`.aovpass`) at offset 0.
+   1), its own seeds, and the images are averaged weighted by their spp, so the estimator is the
+   same as one render of ``spp`` samples.
+2. Each sub-frame's samples are traced in whole-pixel tiles by the integrator, which returns the
+   beauty and every AOV (Z, N, albedo, motion, the Cryptomatte IDs) of each sample from the same
+   camera ray; :class:`leafpipe.render.accumulate.FrameSums` reduces them per pixel in a fixed
+   order. The AOVs thus cover the shutter like the beauty (motion vectors of sub-frame k come from
+   the leaves' displacement at that sub-frame).
 3. One multi-layer EXR, written atomically by :func:`leafpipe.render.exr.write_exr`.
 
-Seeds: the sampler seed of (shot seed, frame, sub-sample) is a hash of the three, so re-rendering
-a frame gives the same pixels, independent of which other frames the job renders.
+Seeds: the sampler seed of (shot seed, frame, sub-sample, tile) is a hash of the four, so
+re-rendering a frame gives the same pixels, independent of which other frames the job renders.
+The ``aov`` stage of the report is now the host-side reduction of the AOV samples (no second pass).
 
 Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays in RGB with A 0),
 ``Z`` FLOAT, ``N.X/Y/Z`` HALF, ``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and
@@ -328,11 +332,14 @@ class _Job:
     leaf_ids: object              # render.aovpass.LeafIds, None without leaves
     types: dict                   # EXR channel -> HALF / FLOAT
     base_header: dict             # all but leafpipe/frame is constant
+    integrator: object = None     # the scene's render.integrator.LeafpipeIntegrator
+    context: object = None        # its render.integrator.FrameContext
 
 
 def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str) -> _Job:
     """Assets checked first (bad files fail before any work), then the leaf source and the scene."""
     from leafpipe.render.aovpass import LeafIds
+    from leafpipe.render.integrator import frame_context
     from leafpipe.render.scene import build_scene, check_assets
 
     check_assets(loaded_shot)
@@ -344,9 +351,12 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
         static = source.static
         ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
         leaf_ids = LeafIds(np.arange(n) if ids is None else np.asarray(ids))
+    integrator = scene.integrator()
+    integrator.context = frame_context(info, leaf_ids)
     return _Job(loaded_shot, source, scene, params, info, leaf_ids,
                 channel_types(list(loaded_shot.shot.outputs.exr.layers)),
-                header_for(loaded_shot, frames[0] if frames else 0, command_line))
+                header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
+                integrator.context)
 
 
 def _log_sink(stack: contextlib.ExitStack, log_json, paths: list[str], shot_name: str):
@@ -360,21 +370,17 @@ def _log_sink(stack: contextlib.ExitStack, log_json, paths: list[str], shot_name
 
 
 def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
-    """One frame: motion-blurred beauty, AOV / Cryptomatte pass at the frame time, atomic EXR write."""
-    from leafpipe.render.aovpass import aov_pass
+    """One frame: the motion-blurred beauty and AOVs in one pass, then the atomic EXR write."""
+    from leafpipe.render.accumulate import aov_result
 
     shot, info = job.loaded.shot, job.info
     clock = _Clock()
-    beauty, state0, pos0 = _render_beauty(job, frame, clock)
-    disp = job.source.displacement(state0, frame, pos0) if info.n_leaves else None
-    clock.lap("simulate")
-
-    cam, cam_next = info.camera(frame), info.camera(frame + 1)
-    aov = aov_pass(job.scene, info, cam, cam_next, spp=shot.render.aov_spp,
-                   seed=frame_seed(shot.seed, frame, "aov"), leaf_ids=job.leaf_ids, vertex_displacement=disp)
+    sums = _render_samples(job, frame, clock)
+    aov = aov_result(sums, info, job.leaf_ids, info.camera(frame).far)
     clock.lap("aov")
 
-    ch, header = _frame_channels(job, frame, beauty, aov)
+    cam = info.camera(frame)
+    ch, header = _frame_channels(job, frame, sums.beauty(info.height, info.width), aov)
     stats = writer(path, ch, half_channels={c for c, v in job.types.items() if v == HALF},
                    compression=shot.outputs.exr.compression, header=header,
                    world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
@@ -382,32 +388,34 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
     return FrameReport(frame, path, clock.t, _report_clamps(frame, stats))
 
 
-def _render_beauty(job: _Job, frame: int, clock: _Clock):
-    """The motion-blurred beauty of ``frame``: the spp-weighted mean of the sub-frame renders.
+def _render_samples(job: _Job, frame: int, clock: _Clock):
+    """The samples of ``frame``, reduced per pixel: a :class:`leafpipe.render.accumulate.FrameSums`.
 
-    Sub-frame ``k`` (see :func:`shutter_offsets`) gets ``split_spp(spp, N)[k]`` samples and the
-    seeds ``frame_seed(shot seed, frame, k, pass)``; offset 0 is rendered last, so the scene is left
-    at the frame time for the AOV pass (posed there afterwards when no sub-frame lies on it).
-
-    Returns:
-        ``(beauty, state, positions)``: linear Rec.709 RGB float64 (H, W, 3), and the leaf state and
-        vertex positions at the frame time.
+    Sub-frame ``k`` (see :func:`shutter_offsets`) gets ``split_spp(spp, N)[k]`` samples; its tile
+    ``t`` draws from the seed ``frame_seed(shot seed, frame, k, t)``. The offset-0 sub-frame is
+    traced last (the scene is then left at the frame time).
     """
+    from leafpipe.render.accumulate import FrameSums
+    from leafpipe.render.integrator import render_tile, set_frame, tiles
+
     shot, info = job.loaded.shot, job.info
     offsets = shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
     spps = split_spp(shot.render.spp, len(offsets))
-    accum = state0 = pos0 = None
+    sums = FrameSums(info.width * info.height, info.n_leaves)
+    want_motion = "motion.X" in job.types
     for k in sorted(range(len(offsets)), key=lambda k: (abs(offsets[k]) < 1e-12, k)):
+        t = frame + offsets[k]
         state, pos = _pose(job, frame, offsets[k], clock)
-        arr = render_passes(job.scene, spps[k], info.width * info.height,
-                            lambda part, k=k: frame_seed(shot.seed, frame, k, part))
-        accum = arr if accum is None else accum + arr
-        clock.lap("render")
-        if abs(offsets[k]) < 1e-12:
-            state0, pos0 = state, pos
-    if state0 is None:
-        state0, pos0 = _pose(job, frame, 0.0, clock)
-    return accum / float(sum(spps)), state0, pos0
+        disp = job.source.displacement(state, frame, pos) if info.n_leaves and want_motion else None
+        set_frame(job.context, info.camera(t), info.camera(t + 1.0), disp)
+        clock.lap("simulate")
+        for i, (p0, p1) in enumerate(tiles(info.width * info.height, spps[k])):
+            tile = render_tile(job.scene, job.integrator, info.width, info.height, p0, p1, spps[k],
+                               frame_seed(shot.seed, frame, k, i))
+            clock.lap("render")
+            sums.add(tile, p0, p1, spps[k])
+            clock.lap("aov")
+    return sums
 
 
 def _pose(job: _Job, frame: int, offset: float, clock: _Clock):

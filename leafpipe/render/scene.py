@@ -257,7 +257,8 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
 
     # 2. Integrator, sensor, light rig and the static geometry: ground, trunks, set.
     d: dict = {"type": "scene",
-               "integrator": {"type": "path", "max_depth": int(shot.render.max_depth)},
+               "integrator": {"type": "leafpipe", "max_depth": int(shot.render.max_depth),
+                              "clamp": float(shot.render.clamp)},
                "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp),
                "sky": emitter}
     objects = _static_objects(shot, set_shapes)
@@ -270,13 +271,41 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
     if leaf.mesh is not None:
         d[LEAF_KEY] = leaf.mesh
 
-    # 4. The scene, its parameters and what the frame loop and the AOV pass need to know.
+    # 4. The scene, its parameters and what the frame loop and the integrator need to know.
+    from leafpipe.render.integrator import register
+
+    register()
     scene = mi.load_dict(d)
+    if shot.lighting.type == "sunsky":
+        scene.integrator().horizon = horizon_radiance(scene, _linear(shot.ground.colour), shot.ground.height)
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
                      leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces)
     return scene, params, info
+
+
+def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):
+    """The radiance of the unshadowed ground far away: ``albedo / pi * E``, ``E`` the irradiance of
+    the scene's emitters on an upward-facing point (Monte Carlo, emitter sampling, fixed seed).
+
+    The integrator gives it to rays that leave the scene below the horizon (``sunsky`` is black
+    there), so the ground reaches the horizon whatever its size: no band between its edge (or the far
+    clip) and the horizon. Returns ``(height, Color3f)``.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    it = dr.zeros(mi.Interaction3f, samples)
+    it.p = mi.Point3f(0.0, float(height) + 1e-3, 0.0)
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(0x1EAF, samples)
+    total = mi.Color3f(0.0)
+    for emitter in scene.emitters():
+        ds, w = emitter.sample_direction(it, sampler.next_2d())
+        total += mi.Color3f(w) * dr.maximum(ds.d.y, 0.0)
+    e = np.asarray(total, np.float64).mean(axis=1)
+    return float(height), mi.Color3f(*(float(x) for x in np.asarray(albedo, np.float64) / np.pi * e))
 
 
 def _static_objects(shot, set_shapes) -> list[tuple[str, SceneObject]]:

@@ -1,0 +1,398 @@
+"""leafpipe's own path tracer: the beauty and every AOV from the same camera rays, in one pass.
+
+:class:`LeafpipeIntegrator` is a Python ``mi.SamplingIntegrator`` (registered as ``"leafpipe"``)
+whose ``sample`` is one symbolic Dr.Jit loop, written the way Mitsuba's own Python integrators
+(``prb.py``) are. The light transport is Mitsuba's ``path``: unidirectional path tracing with
+next-event estimation, MIS between emitter and BSDF sampling and Russian roulette from
+``rr_depth``; a null (``mask`` pass-through) interaction counts as a bounce, as in ``path``, so the
+two estimate the same image.
+
+On top of ``path``:
+
+* **AOVs of the sample's first surface.** The first vertex whose BSDF sample is not a null
+  pass-through (a leaf's mask decides it with the atlas opacity) is the surface the camera sees
+  through that sample; its camera depth, shading normal (facing the camera), albedo (leaf tint x
+  atlas detail, or the object's colour), screen motion and Cryptomatte IDs are the sample's AOVs. The
+  beauty's own random decision stops the AOV ray, so the AOVs match the beauty sample for sample. A
+  lane whose beauty path ended (depth cap) while its AOV ray is still passing through leaves goes
+  on for the AOVs only.
+* **The horizon.** With ``horizon = (height, radiance)`` set (the scene does it for ``sunsky``,
+  which is black below the horizon), a ray that leaves the scene downwards from above the ground
+  height sees the far, unshadowed ground (:func:`leafpipe.render.scene.horizon_radiance`) instead
+  of black: the ground reaches the horizon at any ground size and far clip.
+* **Firefly control.** ``clamp > 0`` scales the indirect part of a sample's radiance (everything
+  after its first real scattering) down to a maximum channel value of ``clamp``, like Arnold's
+  ``indirect_sample_clamp``; direct light and emission seen directly are never clamped.
+
+:func:`render_samples` traces whole-pixel tiles of a sensor with this integrator and returns the
+per-sample records (samples of a pixel consecutive) for a fixed-order reduction on the host
+(:mod:`.accumulate`): no film and no atomics, so a frame is bit-identical across reruns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import drjit as dr
+import numpy as np
+
+TILE_SAMPLES = 1 << 20      # samples traced per kernel launch: bounds memory at any resolution
+_registered: set[str] = set()
+
+
+@dataclass
+class FrameContext:
+    """What the AOVs of one (sub-)frame need, as Dr.Jit values (see :func:`frame_context`)."""
+
+    objects: list                   # [(ShapePtr, albedo Color3f, float id Float)] of the static shapes
+    leaf_ptr: object = None         # ShapePtr of the leaf mesh
+    leaf_mesh: object = None
+    leaf_tint: object = None        # mi.Vector3f of N leaf tints
+    leaf_ids: object = None         # mi.Float of N Cryptomatte float IDs
+    leaf_object_id: object = None   # mi.Float, the "leaves" object ID
+    detail: object = None           # atlas detail texture
+    displacement: object = None     # mi.Float (12N,) per-vertex displacement over one frame, or None
+    camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h (Float)
+    next_camera: tuple = ()
+    names: list = field(default_factory=list)
+
+
+def _opaque_vec(v):
+    import drjit as dr
+    import mitsuba as mi
+
+    return mi.Vector3f(*(dr.opaque(mi.Float, float(x)) for x in np.asarray(v, np.float64)))
+
+
+def camera_values(cam) -> tuple:
+    """A :class:`leafpipe.scene.camera.CameraState` as opaque Dr.Jit values (no recompilation when
+    the camera moves): ``(origin, right, up, forward, focal_px, width, height)``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    return (_opaque_vec(cam.origin), _opaque_vec(cam.right), _opaque_vec(cam.up), _opaque_vec(cam.forward),
+            dr.opaque(mi.Float, float(cam.focal_px)), dr.opaque(mi.Float, float(cam.width)),
+            dr.opaque(mi.Float, float(cam.height)))
+
+
+def _project(cam: tuple, p):
+    """Continuous pixel coordinates (x right, y down) of world points ``p`` (``CameraState.project``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    o, r, u, f, fpx, w, h = cam
+    d = p - o
+    z = dr.dot(d, f)
+    z = dr.select(dr.abs(z) < 1e-12, 1e-12, z)
+    return mi.Vector2f(0.5 * w + fpx * dr.dot(d, r) / z, 0.5 * h - fpx * dr.dot(d, u) / z)
+
+
+@dataclass
+class SampleAovs:
+    """Per-sample AOV records (Dr.Jit arrays, one entry per sample)."""
+
+    hit: object          # Bool: the sample stopped on a surface
+    depth: object        # Float: camera depth of that surface (0 where empty)
+    normal: object       # Vector3f: shading normal facing the camera (0 where empty)
+    albedo: object       # Color3f
+    motion: object       # Vector2f: pixels per frame, +Y up (0 where empty)
+    leaf_id: object      # Float: Cryptomatte ID of the leaf (0 off leaves)
+    object_id: object    # Float: Cryptomatte ID of the object (0 where empty)
+    leaf_index: object   # UInt32: the leaf (quad) index, 0 off leaves
+
+
+class LeafpipeIntegrator:
+    """Placeholder replaced by the Mitsuba subclass built in :func:`register` (needs a variant)."""
+
+
+def register():
+    """Define and register the ``"leafpipe"`` integrator for the current variant; returns its class."""
+    import mitsuba as mi
+
+    if mi.variant() in _registered:
+        return _CLASSES[mi.variant()]
+    cls = _make_class()
+    mi.register_integrator("leafpipe", lambda props: cls(props))
+    _registered.add(mi.variant())
+    _CLASSES[mi.variant()] = cls
+    return cls
+
+
+_CLASSES: dict = {}
+
+
+def _make_class():
+    import drjit as dr
+    import mitsuba as mi
+
+    class _Leafpipe(mi.SamplingIntegrator):
+        """Path tracing (Mitsuba's ``path``) with first-surface AOVs and an indirect clamp."""
+
+        def __init__(self, props):
+            mi.SamplingIntegrator.__init__(self, props)
+            self.max_depth = int(props.get("max_depth", 6))
+            self.rr_depth = int(props.get("rr_depth", 5))
+            self.clamp = float(props.get("clamp", 0.0))
+            self.context: FrameContext | None = None
+            self.horizon = None     # (ground height, radiance): rays leaving below it see the far ground
+
+        def aov_names(self):
+            return []
+
+        def to_string(self):
+            return f"LeafpipeIntegrator[max_depth={self.max_depth}, rr_depth={self.rr_depth}, clamp={self.clamp}]"
+
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            L, valid, _ = self.trace(scene, sampler, ray, active)
+            return L, valid, []
+
+        def trace(self, scene, sampler, ray, active=True):
+            """``(radiance, valid, SampleAovs or None)`` of the camera rays ``ray``."""
+            return _trace(self, scene, sampler, mi.Ray3f(ray), mi.Bool(active))
+
+    return _Leafpipe
+
+
+def _clamped(x, c: float):
+    """``x`` scaled so its largest channel is at most ``c`` (hue kept); ``c <= 0``: unchanged."""
+    import drjit as dr
+
+    if c <= 0.0:
+        return x
+    m = dr.max(x)
+    return x * dr.select(m > c, c / dr.maximum(m, 1e-30), 1.0)
+
+
+def _mis(a, b):
+    import drjit as dr
+
+    a2 = a * a
+    return dr.detach(dr.select(a > 0, a2 / (a2 + b * b), 0.0), True)
+
+
+def _null(bs):
+    import mitsuba as mi
+
+    return mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
+
+
+@dr.syntax
+def _trace(integ, scene, sampler, ray, active):
+    """The symbolic loop of :class:`LeafpipeIntegrator` (``path`` plus AOVs and the clamp)."""
+    import mitsuba as mi
+
+    ctx = integ.context
+    n = dr.width(ray.o)
+    max_depth, rr_depth = integ.max_depth, integ.rr_depth
+    bsdf_ctx = mi.BSDFContext()
+    depth = mi.UInt32(0)
+    L_direct = mi.Spectrum(0.0)
+    L_indirect = mi.Spectrum(0.0)
+    beta = mi.Spectrum(1.0)
+    eta = mi.Float(1.0)
+    alive = mi.Bool(active)              # the beauty path goes on
+    aov_open = mi.Bool(active)           # the AOV ray has not stopped on a surface yet
+    scattered = mi.Bool(False)           # a real (non-null) scattering happened: what follows is indirect
+    valid_ray = mi.Bool(False)
+    prev_si = dr.zeros(mi.SurfaceInteraction3f, n)
+    prev_pdf = mi.Float(1.0)
+    prev_delta = mi.Bool(True)
+    rec = _empty_record(n)
+    loop = mi.Bool(active)
+    while dr.hint(loop, max_iterations=-1, label="leafpipe_path"):
+        pi = scene.ray_intersect_preliminary(ray, coherent=(depth == 0), active=loop)
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, loop)
+        valid = loop & si.is_valid()
+        bsdf = si.bsdf(ray)
+
+        # Emission found by BSDF sampling (or seen directly), MIS-weighted against emitter sampling.
+        ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
+        em_pdf = scene.pdf_emitter_direction(prev_si, ds, alive & ~prev_delta)
+        Le = beta * _mis(prev_pdf, em_pdf) * ds.emitter.eval(si, alive & (prev_pdf > 0))
+        if dr.hint(integ.horizon is not None, mode="scalar"):
+            below = alive & ~si.is_valid() & (ray.d.y < 0.0) & (ray.o.y > integ.horizon[0])
+            Le = dr.select(below, beta * integ.horizon[1], Le)
+        L_direct += dr.select(alive & ~scattered, Le, 0.0)
+        L_indirect += dr.select(alive & scattered, Le, 0.0)
+
+        # Emitter sampling.
+        active_next = alive & valid & (depth + 1 < max_depth)
+        active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+        ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), True, active_em)
+        active_em &= ds.pdf != 0.0
+        wo = si.to_local(ds.d)
+        bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
+        mis_em = dr.select(ds.delta, 1.0, _mis(ds.pdf, bsdf_pdf))
+        Lr = dr.select(active_em, beta * mis_em * bsdf_val * em_weight, 0.0)
+        L_direct += dr.select(~scattered, Lr, 0.0)
+        L_indirect += dr.select(scattered, Lr, 0.0)
+
+        # BSDF sampling; its null-or-not decides where the AOV ray stops.
+        bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), valid)
+        null = _null(bs)
+        first = aov_open & valid & ~null
+        if dr.hint(ctx is not None, mode="scalar"):
+            rec = _record(ctx, rec, first, pi, si, ray)
+        valid_ray |= valid & ~null
+        aov_open &= valid & null
+
+        # Path state.
+        ray = si.spawn_ray(si.to_world(bs.wo))
+        beta *= bsdf_weight
+        eta *= bs.eta
+        scattered |= active_next & ~null
+        prev_si = dr.detach(si, True)
+        prev_pdf = bs.pdf
+        prev_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+        depth[loop] = depth + 1
+        beta_max = dr.max(mi.unpolarized_spectrum(beta))
+        active_next &= beta_max != 0.0
+        rr_prob = dr.minimum(beta_max * eta * eta, 0.95)
+        rr_active = depth >= rr_depth
+        beta[rr_active] *= dr.rcp(rr_prob)
+        active_next &= ~rr_active | (sampler.next_1d() < rr_prob)
+        alive = active_next
+        loop = alive | aov_open
+    L = L_direct + _clamped(L_indirect, integ.clamp)
+    return L, valid_ray, (_finish(rec) if ctx is not None else None)
+
+
+def _empty_record(n):
+    import mitsuba as mi
+
+    return (dr.zeros(mi.Bool, n), dr.zeros(mi.Float, n), dr.zeros(mi.Vector3f, n), dr.zeros(mi.Color3f, n),
+            dr.zeros(mi.Vector2f, n), dr.zeros(mi.Float, n), dr.zeros(mi.Float, n), dr.zeros(mi.UInt32, n))
+
+
+def _record(ctx: FrameContext, rec, first, pi, si, ray):
+    """``rec`` with the AOVs of the lanes ``first`` (their ray stopped on ``si`` now) filled in."""
+    import mitsuba as mi
+
+    hit, depth, normal, albedo, motion, leaf_id, object_id, leaf_index = rec
+    o, r, u, f = ctx.camera[:4]
+    d_cam = dr.dot(si.p - o, f)
+    nrm = mi.Vector3f(si.sh_frame.n)
+    nrm = dr.select(dr.dot(nrm, ray.d) > 0, -nrm, nrm)
+    alb, oid = mi.Color3f(0.0), mi.Float(0.0)
+    for ptr, a, fid in ctx.objects:
+        on = pi.shape == ptr
+        alb = dr.select(on, a, alb)
+        oid = dr.select(on, fid, oid)
+    p_next = mi.Vector3f(si.p)
+    lid, lidx = mi.Float(0.0), mi.UInt32(0)
+    if ctx.leaf_ptr is not None:
+        is_leaf = first & (pi.shape == ctx.leaf_ptr)
+        li = pi.prim_index // 2
+        tint = dr.gather(mi.Color3f, ctx.leaf_tint, li, is_leaf)
+        alb = dr.select(is_leaf, tint * ctx.detail.eval_1(si, is_leaf), alb)
+        oid = dr.select(is_leaf, ctx.leaf_object_id, oid)
+        lid = dr.select(is_leaf, dr.gather(mi.Float, ctx.leaf_ids, li, is_leaf), 0.0)
+        lidx = dr.select(is_leaf, li, 0)
+        if ctx.displacement is not None:
+            p_next += dr.select(is_leaf, _leaf_displacement(ctx, pi, is_leaf), 0.0)
+    mv = _project(ctx.next_camera, p_next) - _project(ctx.camera, si.p)
+    mv = mi.Vector2f(mv.x, -mv.y)               # +Y up (Nuke)
+    return (hit | first, dr.select(first, d_cam, depth), dr.select(first, nrm, normal),
+            dr.select(first, alb, albedo), dr.select(first, mv, motion), dr.select(first, lid, leaf_id),
+            dr.select(first, oid, object_id), dr.select(first, lidx, leaf_index))
+
+
+def _leaf_displacement(ctx: FrameContext, pi, active):
+    """The barycentric blend of the hit triangle's per-vertex displacements (exact for rigid motion)."""
+    import mitsuba as mi
+
+    fi = ctx.leaf_mesh.face_indices(pi.prim_index, active)
+    b1, b2 = pi.prim_uv.x, pi.prim_uv.y
+    d0 = dr.gather(mi.Vector3f, ctx.displacement, fi.x, active)
+    d1 = dr.gather(mi.Vector3f, ctx.displacement, fi.y, active)
+    d2 = dr.gather(mi.Vector3f, ctx.displacement, fi.z, active)
+    return (1.0 - b1 - b2) * d0 + b1 * d1 + b2 * d2
+
+
+def _finish(rec) -> SampleAovs:
+    import mitsuba as mi
+
+    hit, depth, normal, albedo, motion, leaf_id, object_id, leaf_index = rec
+    return SampleAovs(hit, depth, normal, albedo, mi.Vector2f(dr.select(hit, motion, 0.0)), leaf_id,
+                      object_id, leaf_index)
+
+
+# ----------------------------------------------------------------------------- tiles of samples
+def frame_context(info, leaf_ids=None) -> FrameContext:
+    """The constant part of the AOV context of a scene (shapes, albedos, Cryptomatte IDs).
+
+    Args:
+        info: the scene's :class:`leafpipe.render.scene.SceneInfo`.
+        leaf_ids: its :class:`leafpipe.render.aovpass.LeafIds` (None without leaves).
+    """
+    import mitsuba as mi
+
+    from leafpipe.render import cryptomatte as cm
+    from leafpipe.render.aovpass import LEAF_OBJECT
+
+    names = [o.name for o in info.objects] + [LEAF_OBJECT]
+    _, obj_ids = cm.name_hashes(names)
+    objects = [(mi.ShapePtr(o.shape), mi.Color3f(*(float(x) for x in np.asarray(o.albedo, np.float64))), mi.Float(float(obj_ids[j])))
+               for j, o in enumerate(info.objects)]
+    ctx = FrameContext(objects=objects, names=names)
+    if info.n_leaves:
+        ctx.leaf_ptr, ctx.leaf_mesh, ctx.detail = mi.ShapePtr(info.leaf_mesh), info.leaf_mesh, info.detail_texture
+        ctx.leaf_tint = mi.Color3f(*np.asarray(info.leaf_tint, np.float32).T)
+        ctx.leaf_ids = mi.Float(np.asarray(leaf_ids.ids, np.float32))
+        ctx.leaf_object_id = mi.Float(float(obj_ids[-1]))
+    return ctx
+
+
+def set_frame(ctx: FrameContext, camera, next_camera, displacement=None) -> None:
+    """Point the context at one (sub-)frame: its camera, the next frame's, the leaves' displacement."""
+    import mitsuba as mi
+
+    ctx.camera, ctx.next_camera = camera_values(camera), camera_values(next_camera)
+    ctx.displacement = None if displacement is None or ctx.leaf_ptr is None else (
+        displacement if isinstance(displacement, mi.Float)
+        else mi.Float(np.ascontiguousarray(displacement, np.float32).reshape(-1)))
+
+
+def tiles(n_pix: int, spp: int) -> list[tuple[int, int]]:
+    """Whole-pixel tiles ``(first pixel, end pixel)`` of about :data:`TILE_SAMPLES` samples each."""
+    step = max(1, TILE_SAMPLES // max(1, int(spp)))
+    return [(p0, min(n_pix, p0 + step)) for p0 in range(0, n_pix, step)]
+
+
+def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int, spp: int, seed: int) -> dict:
+    """Trace ``spp`` samples of pixels ``pix0 .. pix1-1`` (row-major), samples of a pixel consecutive.
+
+    Camera rays are jittered uniformly in the pixel (the box filter OIDN needs), with the lens sampled
+    when the sensor has one; ``seed`` fixes every random number (the sampler of lane ``i`` is seeded
+    from ``(seed, i)``), so a tile depends only on its arguments.
+
+    Returns:
+        numpy per-sample arrays: ``rgb`` (3, n), and with a frame context ``hit`` (n,), ``depth``,
+        ``normal`` (3, n), ``albedo`` (3, n), ``motion`` (2, n), ``leaf_id`` / ``object_id`` (float32
+        Cryptomatte IDs), ``leaf_index``.
+    """
+    import mitsuba as mi
+
+    n_pix, spp = pix1 - pix0, int(spp)
+    n = n_pix * spp
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(dr.opaque(mi.UInt32, int(seed) & 0xFFFFFFFF), n)
+    pix = dr.arange(mi.UInt32, n) // dr.opaque(mi.UInt32, spp) + dr.opaque(mi.UInt32, pix0)
+    jitter = sampler.next_2d()
+    pos = mi.Point2f((mi.Float(pix % width) + jitter.x) / width, (mi.Float(pix // width) + jitter.y) / height)
+    sensor = scene.sensors()[0]
+    aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
+    ray, weight = sensor.sample_ray(0.0, sampler.next_1d(), pos, aperture)
+    L, _, aovs = integrator.trace(scene, sampler, ray)
+    L = L * weight
+    out = {"rgb": L}
+    if aovs is not None:
+        out.update({k: getattr(aovs, k) for k in ("hit", "depth", "normal", "albedo", "motion", "leaf_id",
+                                                   "object_id", "leaf_index")})
+    dr.eval(*out.values())
+    return {k: _host(v) for k, v in out.items()}
+
+
+def _host(v) -> np.ndarray:
+    """A Dr.Jit array as numpy: (n,) for scalars, (k, n) for k-vectors."""
+    return np.asarray(v)
