@@ -21,7 +21,8 @@ On top of ``path``:
   height sees the far, unshadowed ground (:func:`leafpipe.render.scene.horizon_radiance`) instead
   of black: the ground reaches the horizon at any ground size and far clip.
 * **Firefly control.** ``clamp > 0`` scales the indirect part of a sample's radiance (everything
-  after its first real scattering) down to a maximum channel value of ``clamp``, like Arnold's
+  beyond direct light: emitter samples after its first real scattering, emission found after its
+  second) down to a maximum channel value of ``clamp``, like Arnold's
   ``indirect_sample_clamp``; direct light and emission seen directly are never clamped.
 
 :func:`render_samples` traces whole-pixel tiles of a sensor with this integrator and returns the
@@ -192,7 +193,7 @@ def _trace(integ, scene, sampler, ray, active):
     eta = mi.Float(1.0)
     alive = mi.Bool(active)              # the beauty path goes on
     aov_open = mi.Bool(active)           # the AOV ray has not stopped on a surface yet
-    scattered = mi.Bool(False)           # a real (non-null) scattering happened: what follows is indirect
+    scatters = mi.UInt32(0)              # real (non-null) scatterings so far
     valid_ray = mi.Bool(False)
     prev_si = dr.zeros(mi.SurfaceInteraction3f, n)
     prev_pdf = mi.Float(1.0)
@@ -212,8 +213,9 @@ def _trace(integ, scene, sampler, ray, active):
         if dr.hint(integ.horizon is not None, mode="scalar"):
             below = alive & ~si.is_valid() & (ray.d.y < 0.0) & (ray.o.y > integ.horizon[0])
             Le = dr.select(below, beta * integ.horizon[1], Le)
-        L_direct += dr.select(alive & ~scattered, Le, 0.0)
-        L_indirect += dr.select(alive & scattered, Le, 0.0)
+        # (found by BSDF sampling after one scattering, it is the MIS twin of direct light: direct)
+        L_direct += dr.select(alive & (scatters <= 1), Le, 0.0)
+        L_indirect += dr.select(alive & (scatters > 1), Le, 0.0)
 
         # Emitter sampling.
         active_next = alive & valid & (depth + 1 < max_depth)
@@ -224,8 +226,8 @@ def _trace(integ, scene, sampler, ray, active):
         bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
         mis_em = dr.select(ds.delta, 1.0, _mis(ds.pdf, bsdf_pdf))
         Lr = dr.select(active_em, beta * mis_em * bsdf_val * em_weight, 0.0)
-        L_direct += dr.select(~scattered, Lr, 0.0)
-        L_indirect += dr.select(scattered, Lr, 0.0)
+        L_direct += dr.select(scatters == 0, Lr, 0.0)
+        L_indirect += dr.select(scatters > 0, Lr, 0.0)
 
         # BSDF sampling; its null-or-not decides where the AOV ray stops.
         bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), valid)
@@ -240,7 +242,7 @@ def _trace(integ, scene, sampler, ray, active):
         ray = si.spawn_ray(si.to_world(bs.wo))
         beta *= bsdf_weight
         eta *= bs.eta
-        scattered |= active_next & ~null
+        scatters[active_next & ~null] = scatters + 1
         prev_si = dr.detach(si, True)
         prev_pdf = bs.pdf
         prev_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
