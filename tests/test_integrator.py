@@ -131,11 +131,12 @@ def test_clamp_limits_indirect_only(tmp_path):
     none = _render(scene, {"type": "leafpipe", "max_depth": 4, "clamp": 0.0}, 8, 7)
     huge = _render(scene, {"type": "leafpipe", "max_depth": 4, "clamp": 1e30}, 8, 7)
     low = _render(scene, {"type": "leafpipe", "max_depth": 4, "clamp": 0.05}, 8, 7)
-    direct = _render(scene, {"type": "leafpipe", "max_depth": 2, "clamp": 0.0}, 8, 7)
-    direct_low = _render(scene, {"type": "leafpipe", "max_depth": 2, "clamp": 1e-6}, 8, 7)
+    tiny = _render(scene, {"type": "leafpipe", "max_depth": 4, "clamp": 1e-12}, 8, 7)
     np.testing.assert_array_equal(none, huge)                 # a clamp above every value changes nothing
     assert np.all(low <= none + 1e-6) and low.mean() < none.mean()
-    np.testing.assert_array_equal(direct, direct_low)         # depth 2: direct light only, never clamped
+    assert np.all(tiny <= low + 1e-6)
+    # what is never clamped -- emitter samples of the first surface -- is most of the image
+    assert tiny.mean() > 0.5 * none.mean()
     assert mi.load_dict({"type": "leafpipe", "clamp": 3.0}).clamp == 3.0
 
 

@@ -1,4 +1,5 @@
-"""``bench frame``: one rendered frame's stage breakdown and peak memory."""
+"""``bench frame``: one rendered frame's stage breakdown and peak memory, and the one-pass
+integrator against the pipeline it replaced (Mitsuba's ``path`` plus a separate AOV pass)."""
 
 from __future__ import annotations
 
@@ -7,14 +8,22 @@ import tempfile
 import time
 
 
-def bench_frame(loaded, frame: int | None = None) -> dict:
+def bench_frame(loaded, frame: int | None = None, compare: bool = True) -> dict:
     """Render one frame twice (the first warms the JIT kernel cache) and report the second's stages.
+
+    Args:
+        loaded: the :class:`leafpipe.config.LoadedShot`.
+        frame: the frame (default: the shot's first).
+        compare: also time, in this run and on the same posed scene, leafpipe's one-pass
+            integrator against Mitsuba's ``path`` (one sample per pixel per call, as the old frame
+            loop did) plus the old AOV/Cryptomatte pass at ``render.aov_spp`` (key ``vs_path_aov``).
 
     Returns:
         ``{"frame", "resolution", "spp", "leaves", "build_s", "first_frame_s", "stages": {...},
-        "total_s", "non_render_share", "aov_share", "peak_rss_mib"}``. ``non_render_share`` is the
-        pipeline around the ray tracing (simulate, geometry, BVH update, write) over the frame total;
-        ``aov_share`` is our own AOV/Cryptomatte ray pass; the rest is Mitsuba's beauty render.
+        "total_s", "non_render_share", "aov_share", "peak_rss_mib"[, "vs_path_aov"]}``.
+        ``non_render_share`` is the pipeline around the ray tracing (simulate, geometry, BVH update,
+        write) over the frame total; ``aov_share`` is the host-side reduction of the AOV samples
+        (the integrator traces them with the beauty: no pass of its own); the rest is the render.
     """
     from leafpipe.render.frame import render_frames, shutter_offsets
 
@@ -27,14 +36,79 @@ def bench_frame(loaded, frame: int | None = None) -> dict:
         t1 = time.perf_counter()
         rep = render_frames(loaded, [frame], template, log_json=False, progress=False)[0]
     total = sum(rep.seconds.values())
-    return {"frame": frame, "resolution": list(shot.render.resolution), "spp": shot.render.spp,
-            "aov_spp": shot.render.aov_spp,
-            "motion_blur_samples": len(shutter_offsets(shot.render.motion_blur.shutter_deg,
-                                                       shot.render.motion_blur.samples)),
-            "leaves": shot.leaves.count, "first_call_s": round(t1 - t0, 3),
-            "first_frame_stages": {k: round(v, 4) for k, v in first.seconds.items()},
-            "stages": {k: round(v, 4) for k, v in rep.seconds.items()}, "total_s": round(total, 4),
-            "non_render_share": round((total - rep.seconds["render"] - rep.seconds["aov"]) / total, 4)
-            if total else 0.0,
-            "aov_share": round(rep.seconds["aov"] / total, 4) if total else 0.0,
-            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
+    out = {"frame": frame, "resolution": list(shot.render.resolution), "spp": shot.render.spp,
+           "aov_spp": shot.render.aov_spp, "clamp": shot.render.clamp,
+           "motion_blur_samples": len(shutter_offsets(shot.render.motion_blur.shutter_deg,
+                                                      shot.render.motion_blur.samples)),
+           "leaves": shot.leaves.count, "first_call_s": round(t1 - t0, 3),
+           "first_frame_stages": {k: round(v, 4) for k, v in first.seconds.items()},
+           "stages": {k: round(v, 4) for k, v in rep.seconds.items()}, "total_s": round(total, 4),
+           "non_render_share": round((total - rep.seconds["render"] - rep.seconds["aov"]) / total, 4)
+           if total else 0.0,
+           "aov_share": round(rep.seconds["aov"] / total, 4) if total else 0.0}
+    if compare:
+        out["vs_path_aov"] = compare_with_path(loaded, frame)
+    out["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+    return out
+
+
+def compare_with_path(loaded, frame: int, repeats: int = 2) -> dict:
+    """Seconds of the frame's tracing: leafpipe's integrator (beauty + AOVs, one pass) against
+    ``path`` + the old AOV pass, alternated ``repeats`` times after a warm-up of each, on one scene
+    posed at each sub-frame by the frame loop's own steps (posing excluded from both).
+
+    Returns:
+        ``{"leafpipe_s", "path_plus_aov_s", "path_s", "aov_pass_s", "ratio"}`` (the best of the repeats;
+        ``ratio`` = leafpipe / (path + AOV pass): below 1 is faster).
+    """
+    import mitsuba as mi
+
+    from leafpipe.render import frame as fr
+    from leafpipe.render.accumulate import FrameSums, aov_result
+    from leafpipe.render.aovpass import aov_pass
+    from leafpipe.render.integrator import render_tile, set_frame, tiles
+
+    job = fr._prepare(loaded, None, [frame], "")
+    shot, info = loaded.shot, job.info
+    offsets = fr.shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
+    spps = fr.split_spp(shot.render.spp, len(offsets))
+    path = mi.load_dict({"type": "path", "max_depth": int(shot.render.max_depth)})
+    n_pix = info.width * info.height
+
+    def timed_subframes(trace) -> float:
+        spent = 0.0
+        for k in sorted(range(len(offsets)), key=lambda k: (abs(offsets[k]) < 1e-12, k)):
+            state, pos = fr._pose(job, frame, offsets[k], fr._Clock())
+            disp = job.source.displacement(state, frame, pos) if info.n_leaves else None
+            t = time.perf_counter()
+            trace(k, disp)
+            spent += time.perf_counter() - t
+        return spent
+
+    def ours(k, disp):
+        t = frame + offsets[k]
+        set_frame(job.context, info.camera(t), info.camera(t + 1.0), disp)
+        sums = FrameSums(n_pix, info.n_leaves)
+        for i, (p0, p1) in enumerate(tiles(n_pix, spps[k])):
+            sums.add(render_tile(job.scene, job.integrator, info.width, info.height, p0, p1, spps[k],
+                                 fr.frame_seed(shot.seed, frame, k, i)), p0, p1, spps[k])
+        aov_result(sums, info, job.leaf_ids, info.camera(frame).far)
+
+    def path_only(k, disp):
+        fr.render_passes(job.scene, spps[k], n_pix, lambda p: fr.frame_seed(shot.seed, frame, k, p), path)
+
+    def aov_only(k, disp):
+        if abs(offsets[k]) < 1e-12 or k == len(offsets) - 1:
+            aov_pass(job.scene, info, info.camera(frame), info.camera(frame + 1), spp=shot.render.aov_spp,
+                     seed=fr.frame_seed(shot.seed, frame, "aov"), leaf_ids=job.leaf_ids, vertex_displacement=disp)
+
+    runs = {"leafpipe_s": ours, "path_s": path_only, "aov_pass_s": aov_only}
+    best = {k: float("inf") for k in runs}
+    for rep in range(repeats + 1):               # the first round warms the kernel caches
+        for key, fn in runs.items():
+            s = timed_subframes(fn)
+            if rep:
+                best[key] = min(best[key], s)
+    base = best["path_s"] + best["aov_pass_s"]
+    return {**{k: round(v, 4) for k, v in best.items()}, "path_plus_aov_s": round(base, 4),
+            "ratio": round(best["leafpipe_s"] / base, 4) if base else 0.0}

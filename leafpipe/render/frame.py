@@ -84,7 +84,7 @@ def frame_seed(shot_seed: int, frame: int, sub, part: int = 0) -> int:
     return int.from_bytes(hashlib.blake2b(key.encode(), digest_size=4).digest(), "little")
 
 
-def render_passes(scene, spp: int, n_pixels: int, seed_of) -> np.ndarray:
+def render_passes(scene, spp: int, n_pixels: int, seed_of, integrator=None) -> np.ndarray:
     """``mi.render`` ``spp`` samples per pixel, one sample per pixel per call, summed on the host.
 
     Returns the SUM over passes of the images, RGB float64 (H, W, 3); pass ``p`` uses ``seed_of(p)``.
@@ -93,12 +93,14 @@ def render_passes(scene, spp: int, n_pixels: int, seed_of) -> np.ndarray:
     their atomic film updates (several samples of a pixel, or a wider filter, are summed in an order
     that varies from run to run: 1 half-float ulp in a few pixels). The passes are then summed in
     a fixed order here; each call's wavefront is one sample per pixel, so memory stays bounded.
+    ``integrator`` replaces the scene's (the frame loop no longer uses this: ``bench frame``'s
+    baseline of Mitsuba's ``path`` does).
     """
     import mitsuba as mi
 
     total = None
     for part in range(int(spp)):
-        img = np.asarray(mi.render(scene, spp=1, seed=seed_of(part)), np.float64)[..., :3]
+        img = np.asarray(mi.render(scene, integrator=integrator, spp=1, seed=seed_of(part)), np.float64)[..., :3]
         total = img if total is None else total + img
     return total
 

@@ -21,9 +21,12 @@ On top of ``path``:
   height sees the far, unshadowed ground (:func:`leafpipe.render.scene.horizon_radiance`) instead
   of black: the ground reaches the horizon at any ground size and far clip.
 * **Firefly control.** ``clamp > 0`` scales the indirect part of a sample's radiance (everything
-  beyond direct light: emitter samples after its first real scattering, emission found after its
-  second) down to a maximum channel value of ``clamp``, like Arnold's
-  ``indirect_sample_clamp``; direct light and emission seen directly are never clamped.
+  after its first real scattering: what the emitter samples and BSDF samples of the later vertices
+  bring) down to a maximum channel value of ``clamp``, like Arnold's
+  ``indirect_sample_clamp``; the emitter sample of the first surface (direct sun and sky) and
+  emission seen directly are never clamped. The canopy's fireflies are the sun found by BSDF
+  sampling through the transparent part of a leaf (``path`` gives that path MIS weight 1, since the
+  mask's pass-through is a delta lobe, and its shadow rays stop at any leaf): the clamp caps them.
 
 :func:`render_samples` traces whole-pixel tiles of a sensor with this integrator and returns the
 per-sample records (samples of a pixel consecutive) for a fixed-order reduction on the host
@@ -213,9 +216,8 @@ def _trace(integ, scene, sampler, ray, active):
         if dr.hint(integ.horizon is not None, mode="scalar"):
             below = alive & ~si.is_valid() & (ray.d.y < 0.0) & (ray.o.y > integ.horizon[0])
             Le = dr.select(below, beta * integ.horizon[1], Le)
-        # (found by BSDF sampling after one scattering, it is the MIS twin of direct light: direct)
-        L_direct += dr.select(alive & (scatters <= 1), Le, 0.0)
-        L_indirect += dr.select(alive & (scatters > 1), Le, 0.0)
+        L_direct += dr.select(alive & (scatters == 0), Le, 0.0)
+        L_indirect += dr.select(alive & (scatters > 0), Le, 0.0)
 
         # Emitter sampling.
         active_next = alive & valid & (depth + 1 < max_depth)
