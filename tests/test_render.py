@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from leafpipe import backend
-from leafpipe.render.frame import LeafSource, NoLeaves, channel_types, render_frames
+from imaging import Quads, facing_quad, load  # noqa: F401 - shared with the image tests
+from leafpipe.render.frame import NoLeaves, channel_types, render_frames
 
 W, H = 64, 36
 ALPHA = 1e-3
@@ -56,36 +57,6 @@ outputs: {{exr: {{colour_space: rec709}}}}
 """
     path.write_text(text)
     return path
-
-
-def load(path, overrides=()):
-    from leafpipe.config import load_shot
-
-    return load_shot(path, list(overrides))
-
-
-class Quads(LeafSource):
-    """Leaves given as (N, 4, 3) corners (stem-left, stem-right, tip-right, tip-left), moving by a
-    constant world displacement per frame."""
-
-    def __init__(self, corners, species=0, tint=(0.5, 0.3, 0.1), displacement=(0.0, 0.0, 0.0)):
-        self.corners = np.asarray(corners, np.float64).reshape(-1, 4, 3)
-        self.n_leaves = len(self.corners)
-        self.d = np.asarray(displacement, np.float64)
-        self.static = {"species": np.full(self.n_leaves, species), "tint": np.tile(tint, (self.n_leaves, 1))}
-
-    def state(self, frame, offset):
-        return float(frame + offset)
-
-    def vertex_positions(self, t):
-        return (self.corners + self.d * (t - 1.0)).astype(np.float32).reshape(-1)
-
-    def displacement(self, state, frame, positions):
-        return np.tile(self.d, 4 * self.n_leaves).astype(np.float32)
-
-
-def facing_quad(cx, cy, half, z=0.0):
-    return [[cx - half, cy - half, z], [cx + half, cy - half, z], [cx + half, cy + half, z], [cx - half, cy + half, z]]
 
 
 def render_one(loaded, tmp_path, source, frame=1, name="out", **kw):
@@ -229,7 +200,6 @@ def test_rigid_vertex_displacement_closed_form():
 def test_beauty_matches_mitsuba_render_statistically(tmp_path):
     import mitsuba as mi
 
-    from leafpipe.render.frame import frame_seed  # noqa: F401 - the loop's seeds differ from ours below
     from leafpipe.render.scene import build_scene
 
     spp = 12
@@ -302,9 +272,6 @@ def test_bad_assets_exit_2_with_located_message(tmp_path, capsys, case):
 
 # ----------------------------------------------------------------------------- CLI end to end
 def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys):
-    pytest.importorskip("leafpipe.sim")
-    import sys
-
     from leafpipe.cli import main
 
     shot = write_shot(tmp_path / "s.yaml", camera="{position: [0.0, 2.0, 6.0], target: [0.0, 2.5, -2.0]}",
