@@ -22,9 +22,10 @@ if TYPE_CHECKING:
 AIR_FLOATS = 16    # 0 t_detect 1 W_I 2 fall_scale 3 lift 4-7 stage ends 1..4 8 cos psi 9 sin psi
 #                    10-11 size 12 landing time 13-15 release position
 TREE_FLOATS = 8    # 0-2 anchor 3 sway phase 4 sway amplitude 5 gust coordinate at the release 6-7 -; and the tree orientation q0 (4 floats, its own buffer)
-STAGE_VECS = 3     # per stage: 0 (B_x, B_y, B_z, Theta_start) 1 q_start (xyzw) 2 (u0, record base, helical, 0)
-STAGE_ROW = 3      # stage-major (plane s holds every leaf's stage s), so a frame streams one 48-byte row
-#                    per leaf rather than touching all five (padding rows to 64 bytes cost 80 MB at 1M)
+STAGE_VECS = 4     # per stage: 0 (B_x, B_y, B_z, Theta_start) 1 q_start (xyzw) 2 (u0, record base, helical,
+#                    dw_z) 3 (dv_x, dv_y, dv_z, dw_x): the velocity / angular velocity jump the switch blend absorbs
+STAGE_ROW = 4      # stage-major (plane s holds every leaf's stage s), so a frame streams one 64-byte row
+#                    (one cache line) per leaf rather than touching all five
 TABLE_FLOATS = 16  # per table entry: v_n, v_(n+1) - v_n, C(n) = (X, Y, Z, Theta)(n), C(S)
 
 
@@ -114,6 +115,13 @@ class PackedLeaf:
         """(width, length) Array2f, metres."""
         m = backend.current().module
         return m.Array2f(self.g[2], self.g[3])
+
+    def stage_start(self, s):
+        """Seconds after the release at which stage s (0..4) starts."""
+        import drjit as dr
+
+        e = self.ends
+        return dr.select(s == 0, 0.0, dr.select(s == 1, e[0], dr.select(s == 2, e[1], dr.select(s == 3, e[2], e[3]))))
 
     def stage_of(self, ts):
         """Stage index 0..4: the number of stage ends at or before ts."""

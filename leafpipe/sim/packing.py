@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING
 from leafpipe import backend
 from leafpipe.sim.contact import landing_search
 from leafpipe.sim.layout import AIR_FLOATS, STAGE_ROW, TREE_FLOATS, PackedStreams, packed_leaf, table_eval
-from leafpipe.sim.pose import axis_angle, flutter_axis, primitive_pose, quat_mul, to_world
+from leafpipe.sim.pose import (SWITCH_BLEND_S, axis_angle, flutter_axis, offset_rotation, primitive_pose, quat_mul,
+                               switch_blend, to_world)
 from leafpipe.sim.streams import N_STAGES, SWAY_HZ, SWAY_VERTICAL
 from leafpipe.sim.wind import gust_coordinate
 
@@ -88,7 +89,9 @@ def _stage_rows(table, cons, traj, q, pos, p: SimParams, n: int, n_var: int):
     and orientation at the release.
 
     Stage i starts at the end of stage i-1 (position and orientation continuous): B_i is chosen so
-    that ``B_i + fall_scale R(psi) C(u)`` is the leaf's position in stage i.
+    that ``B_i + fall_scale R(psi) C(u)`` is the leaf's position in stage i, and the jump (dv, dw)
+    of the velocity and angular velocity there (the previous stage's values at its end, its own
+    blend included, less this stage's) is what :func:`.pose.switch_blend` fades out.
     """
     import drjit as dr
 
@@ -96,26 +99,39 @@ def _stage_rows(table, cons, traj, q, pos, p: SimParams, n: int, n_var: int):
     idx = dr.arange(m.UInt32, n)
     fs, ch, sh = cons.fall_scale, cons.heading[0], cons.heading[1]
     stage = dr.zeros(m.Float, n * N_STAGES * STAGE_ROW * 4)
+    v_old = om_old = None
     for i in range(N_STAGES):
         base = (traj.labels[i] * n_var + traj.variants[i]) * (p.n_samples + 1)
         u_off = traj.rec_offset[i]
         ts0 = m.Float(0.0) if i == 0 else traj.stage_end[i - 1]
-        _, c0 = table_eval(table, base, dr.fma(ts0, p.rate_hz, u_off), p)
+        hel = m.Float(dr.select(((traj.helical >> i) & 1) != 0, 1.0, 0.0))
+        v0, c0 = table_eval(table, base, dr.fma(ts0, p.rate_hz, u_off), p)
         w0 = to_world(ch, sh, fs, c0[0], c0[1], c0[2])
         b = m.Array4f(pos[0] - w0[0], pos[1] - w0[1], pos[2] - w0[2], c0[3])
-        hel = m.Float(dr.select(((traj.helical >> i) & 1) != 0, 1.0, 0.0))
+        if v_old is None:
+            dv, dw = (m.Float(0.0),) * 3, (m.Float(0.0),) * 2
+        else:
+            vn = to_world(ch, sh, fs, v0[0], v0[1], v0[2])
+            ax0, az0 = flutter_axis(ch, sh, fs, v0, hel > 0.5)
+            dv = tuple(v_old[j] - vn[j] for j in range(3))
+            dw = (om_old[0] - ax0 * v0[3], om_old[1] - az0 * v0[3])
         sv = i * n + idx
         _scatter_vecs(stage, sv, STAGE_ROW, 0, b)
         _scatter_vecs(stage, sv, STAGE_ROW, 1, q)
-        _scatter_vecs(stage, sv, STAGE_ROW, 2, m.Array4f(u_off, m.Float(base), hel, 0.0))
+        _scatter_vecs(stage, sv, STAGE_ROW, 2, m.Array4f(u_off, m.Float(base), hel, dw[1]))
+        _scatter_vecs(stage, sv, STAGE_ROW, 3, m.Array4f(dv[0], dv[1], dv[2], dw[0]))
         if i < N_STAGES - 1:
             v1, c1 = table_eval(table, base, dr.fma(traj.stage_end[i], p.rate_hz, u_off), p)
+            f_w, off = switch_blend((traj.stage_end[i] - ts0) * (1.0 / SWITCH_BLEND_S))
             w1 = to_world(ch, sh, fs, c1[0], c1[1], c1[2])
-            pos = (b[0] + w1[0], b[1] + w1[1], b[2] + w1[2])
+            pos = tuple(b[j] + w1[j] + dv[j] * off for j in range(3))
             ax, az = flutter_axis(ch, sh, fs, v1, hel > 0.5)
-            q = quat_mul(axis_angle(ax, az, c1[3] - b[3]), q)
+            q = quat_mul(axis_angle(ax, az, c1[3] - b[3]), quat_mul(offset_rotation(dw[0], dw[1], off), q))
             q = q * dr.rsqrt(dr.squared_norm(q))
-        dr.eval(stage, pos, q)
+            vw = to_world(ch, sh, fs, v1[0], v1[1], v1[2])
+            v_old = tuple(vw[j] + dv[j] * f_w for j in range(3))
+            om_old = (ax * v1[3] + dw[0] * f_w, az * v1[3] + dw[1] * f_w)
+        dr.eval(stage, pos, q, v_old, om_old)
     return stage
 
 

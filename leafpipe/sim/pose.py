@@ -21,6 +21,37 @@ if TYPE_CHECKING:
 
 AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
 RELEASE_BLEND_S = 0.4                # a released leaf eases into its primitive motion over this time
+SWITCH_BLEND_S = 0.5                 # a stage switch blends the velocity / angular velocity over this time
+
+
+def switch_blend(x):
+    """Weights of the switch blend at x = (ts - stage start) / SWITCH_BLEND_S clipped to [0, 1].
+
+    Returns (f, W F): a jump (dv of the velocity, dw of the angular velocity) fades as ``dv f``,
+    f(x) = (1 - x)^2 (1 - 4x) (1 at the switch, 0 with zero slope at the window's end), with the
+    offset ``dv W F`` (position; rotation angle ``|dw| W F``), F(x) = x - 3x^2 + 3x^3 - x^4 = x (1 - x)^3,
+    f's integral: zero at both ends, so a blend leaves no net displacement or turn and the stages
+    keep the fall the stage lengths were derived for.
+    """
+    import drjit as dr
+
+    x = dr.clip(x, 0.0, 1.0)
+    y = 1.0 - x
+    y2 = y * y
+    return y2 * dr.fma(x, -4.0, 1.0), (SWITCH_BLEND_S * x) * (y2 * y)
+
+
+def offset_rotation(wx, wz, angle_per_rate):
+    """Quaternion of the rotation by |w| * angle_per_rate about the horizontal axis w / |w|."""
+    import drjit as dr
+
+    m = backend.current().module
+    n2 = wx * wx + wz * wz
+    ok = n2 > 1e-12
+    inv = dr.rsqrt(dr.select(ok, n2, 1.0))
+    s, c = dr.sincos((0.5 * angle_per_rate) * (n2 * inv))
+    s = dr.select(ok, s * inv, 0.0)
+    return m.Array4f(wx * s, 0.0, wz * s, dr.select(ok, c, 1.0))
 
 
 def release_blend(lf: PackedLeaf, ts, pos, vel):
@@ -90,16 +121,21 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
     sv = (s * lf.n + lf.idx) * STAGE_ROW
     b = dr.gather(m.Array4f, lf.pk.stage, sv)
     rec = dr.gather(m.Array4f, lf.pk.stage, sv + 2)
+    jump = dr.gather(m.Array4f, lf.pk.stage, sv + 3)
     v, c = table_eval(lf.pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)
     fs, ch, sh = lf.a[3], lf.g[0], lf.g[1]
+    f_w, off = switch_blend((ts - lf.stage_start(s)) * (1.0 / SWITCH_BLEND_S))
     wx, wy, wz = to_world(ch, sh, fs, c[0], c[1], c[2])
-    pos, vel = release_blend(lf, ts, (b[0] + wx, b[1] + wy, b[2] + wz), to_world(ch, sh, fs, v[0], v[1], v[2]))
+    vx, vy, vz = to_world(ch, sh, fs, v[0], v[1], v[2])
+    pos, vel = release_blend(lf, ts, (dr.fma(jump[0], off, b[0] + wx), dr.fma(jump[1], off, b[1] + wy),
+                                      dr.fma(jump[2], off, b[2] + wz)),
+                             (dr.fma(jump[0], f_w, vx), dr.fma(jump[1], f_w, vy), dr.fma(jump[2], f_w, vz)))
     if not full:
         return pos, vel
     q_start = dr.gather(m.Array4f, lf.pk.stage, sv + 1)
     ax, az = flutter_axis(ch, sh, fs, v, rec[2] > 0.5)
-    q = quat_mul(axis_angle(ax, az, c[3] - b[3]), q_start)
-    omega = (ax * v[3], dr.zeros(m.Float, dr.width(v[3])), az * v[3])
+    q = quat_mul(axis_angle(ax, az, c[3] - b[3]), quat_mul(offset_rotation(jump[3], rec[3], off), q_start))
+    omega = (dr.fma(jump[3], f_w, ax * v[3]), dr.zeros(m.Float, dr.width(v[3])), dr.fma(rec[3], f_w, az * v[3]))
     return pos, q, vel, omega
 
 

@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from leafpipe.sim.params import SimParams
-from leafpipe.sim.pose import AXIS_EPS, RELEASE_BLEND_S
+from leafpipe.sim.pose import AXIS_EPS, RELEASE_BLEND_S, SWITCH_BLEND_S
 from leafpipe.sim.streams import SWAY_HZ, SWAY_VERTICAL
 from leafpipe.sim.wind import GUST_WEIGHT, W_A, W_B
 
@@ -90,15 +90,22 @@ class ReferenceSim:
         n = len(i["release_time"])
         self.n = n
         # Stage-start positions and orientations: each stage starts where the previous one ended.
+        # The velocity / angular velocity jump at each switch (docs/motion-model.md, continuity) is
+        # faded out over SWITCH_BLEND_S: the previous stage's values at its end less this one's.
         self.pos0 = np.zeros((n, 5, 3))
         self.q0 = np.zeros((n, 5, 4))
+        self.dv = np.zeros((n, 5, 3))
+        self.dw = np.zeros((n, 5, 3))
         pos = self._hang(i["release_time"])[0]
         q = i["q0"].copy()
         for s in range(5):
             stage = np.full(n, s)
             self.pos0[:, s], self.q0[:, s] = pos, q
+            if s > 0:
+                _, _, v_new, w_new = self._in_stage(self.stage_end[:, s - 1], stage)
+                self.dv[:, s], self.dw[:, s] = vel - v_new, om - w_new
             if s < 4:
-                pos, q, _, _ = self._in_stage(self.stage_end[:, s], stage)
+                pos, q, vel, om = self._in_stage(self.stage_end[:, s], stage)
         # Contact detection so far (a pure function of each leaf, never undone).
         self.t_detect = np.full(n, np.inf)
         self.t_land = np.full(n, np.inf)
@@ -145,16 +152,25 @@ class ReferenceSim:
             a = a * fs
             return np.stack([ch * a[:, 0] + sh * a[:, 2], a[:, 1], ch * a[:, 2] - sh * a[:, 0]], 1)
 
-        pos = self.pos0[rows, s] + world(c[:, :3] - c0[:, :3])
+        # Switch blend: x = (ts - start) / W; a jump (dv, dw) fades as (1-x)^2 (1-4x), its integral
+        # W x (1-x)^3 the position offset (rotation angle |dw| times it): none left after the window.
+        x = np.clip((ts - start) / SWITCH_BLEND_S, 0, 1)[:, None]
+        fade = f_w = (1 - x) ** 2 * (1 - 4 * x)
+        shift = turn = SWITCH_BLEND_S * x * (1 - x) ** 3
+        dv, dw = self.dv[rows, s], self.dw[rows, s]
+        pos = self.pos0[rows, s] + world(c[:, :3] - c0[:, :3]) + dv * shift
         rv = v[:, :3] * fs
         vh = np.hypot(rv[:, 0], rv[:, 2])
         perp = (i["labels"][rows, s] >= 4) & (vh > AXIS_EPS)
         ax_l = np.where(perp, -rv[:, 2] / np.where(perp, vh, 1), 0.0)
         az_l = np.where(perp, rv[:, 0] / np.where(perp, vh, 1), 1.0)
         axis = np.stack([ch * ax_l + sh * az_l, np.zeros(self.n), ch * az_l - sh * ax_l], 1)
-        q = _qmul(_rot(axis, c[:, 3] - c0[:, 3]), self.q0[rows, s])
+        dw_n = np.linalg.norm(dw, axis=1)
+        dw_axis = dw / np.where(dw_n > 0, dw_n, 1)[:, None]
+        q_turn = _rot(dw_axis, dw_n * turn[:, 0])
+        q = _qmul(_rot(axis, c[:, 3] - c0[:, 3]), _qmul(q_turn, self.q0[rows, s]))
         q /= np.linalg.norm(q, axis=1, keepdims=True)
-        return pos, q, world(v[:, :3]), axis * v[:, 3:4]
+        return pos, q, world(v[:, :3]) + dv * fade, axis * v[:, 3:4] + dw * f_w
 
     def _air(self, t):
         ts = t - self.i["release_time"]
