@@ -187,9 +187,10 @@ def test_wind_drift_matches_eq6(llvm, dataset):
 
 
 def test_wind_speed_hand_values(llvm):
-    """V_W = base + F [0.6 cos(2.4 + 0.2 t + x) sin(0.4 + 0.35 t + x) + 0.7 cos(0.3 + 0.1 t + x)
-    sin(1.2 + 0.35 x)] with x = 2 pi s / wavelength, worked out by hand at three points (base 0.5,
-    F 1, wavelength 4 m): (t, s) = (0, 0): 0.5 + 0.6 cos2.4 sin0.4 + 0.7 cos0.3 sin1.2;
+    """V_W = base (1 + b(g / base)), g = F [0.6 cos(2.4 + 0.2 t + x) sin(0.4 + 0.35 t + x) + 0.7 cos(0.3
+    + 0.1 t + x) sin(1.2 + 0.35 x)] (Eq. (6)'s fluctuation, x = 2 pi s / wavelength), b(e) = e /
+    sqrt(1 + (e/0.8)^2) (docs/motion-model.md), worked out by hand at three points (base 0.5, F 1,
+    wavelength 4 m): (t, s) = (0, 0): g = 0.6 cos2.4 sin0.4 + 0.7 cos0.3 sin1.2;
     (t, s) = (10, 1): x = pi/2; (t, s) = (0, 2): x = pi."""
     import drjit as dr
 
@@ -210,9 +211,13 @@ def test_wind_speed_hand_values(llvm):
     assert hand[0] == pytest.approx(0.951000, abs=2e-5)
     # x = pi: cos(A + pi) sin(B + pi) = cos A sin B, so the first product is as at (0, 0); sin(1.2 + 0.35 pi) = 0.746000
     assert hand[2] == pytest.approx(0.5 - 0.172291 - 0.7 * 0.955336 * 0.746000, abs=1e-5)
+    # g = 0.451 at (0, 0): e = 0.902, e/0.8 = 1.1275, sqrt(1 + 1.27126) = 1.50707, b = 0.59851 -> 0.799255
+    vw = [0.5 * (1 + (e / 0.5) / math.sqrt(1 + (e / 0.5 / 0.8) ** 2)) for e in (h - 0.5 for h in hand)]
+    assert vw[0] == pytest.approx(0.799255, abs=2e-5)
     got = wind_speed(p, m.Float([0.0, 10.0, 0.0]), m.Float([0.0, 1.0, 2.0]) * p.wind_k)
     dr.eval(got)
-    np.testing.assert_allclose(np.asarray(got), hand, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(got), vw, atol=1e-5)
+    assert min(vw) >= 0.5 * 0.2                 # the bounded fluctuation never reverses the wind
 
 
 def test_wind_drift_step_accuracy(llvm, dataset):

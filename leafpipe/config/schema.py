@@ -189,8 +189,8 @@ class WindKey(StrictModel):
 class Wind(StrictModel):
     """Wind: a prevailing speed along a direction plus Eq. (6) as the gust term (docs/motion-model.md)."""
 
-    strength: float = Field(1.0, ge=0, description="F_W of Eq. (6): strength of the gust term.")
-    base_speed_mps: float = Field(0.5, ge=0, description="Constant term of Eq. (6) (the paper's 0.5 m/s); 0 with strength 0 is calm.")
+    strength: float = Field(1.0, ge=0, description="F_W of Eq. (6), m/s: amplitude of the gust fluctuation; relative to base_speed_mps it is soft-bounded below 0.8, so the wind never reverses.")
+    base_speed_mps: float = Field(0.5, ge=0, description="Prevailing (mean) speed along direction (Eq. (6)'s constant, the paper's 0.5 m/s); 0 is calm whatever strength.")
     direction: Vec3 = Field((1.0, 0.0, 0.0), description="Where the wind blows towards (not where it comes from): [1, 0, 0] carries leaves to +X. Projected to horizontal and normalised. See docs/images/conventions.png.")
     gust: Gust = Field(default_factory=Gust, description="Gust noise.")
     wavelength_m: PosFloat = Field(4.0, description="Eq. (6)'s spatial argument is 2 pi s / wavelength_m, "

@@ -21,7 +21,6 @@ import numpy as np
 from leafpipe.sim.params import SimParams
 from leafpipe.sim.pose import AXIS_EPS, RELEASE_BLEND_S, SWITCH_BLEND_S
 from leafpipe.sim.streams import SWAY_HZ, SWAY_VERTICAL
-from leafpipe.sim.wind import GUST_WEIGHT, W_A, W_B
 
 
 def _qmul(a, b):
@@ -58,17 +57,21 @@ def key_factors_np(p: SimParams, t):
 
 
 def wind_speed_np(p: SimParams, t, s_m):
-    """V_W at time t and gust position s_m (metres: height + 0.618 cross-wind): the prevailing
-    speed plus Eq. (6)'s fluctuation, as printed, with x = 2 pi s_m / wavelength (+ gust)."""
+    """V_W at time t and gust position s_m (metres: height + 0.618 cross-wind), docs/motion-model.md
+    Eq. (6): base k_speed (1 + b(e)), e = k_strength g / base, g Eq. (6)'s fluctuation as printed
+    (strength F_W, x = 2 pi s_m / wavelength) plus the gust harmonics, b(e) = e / sqrt(1 + (e/0.8)^2)."""
     fw = p.wind_strength
     x = s_m * p.wind_k
     g = (0.6 * fw * np.cos(2.4 + 0.2 * t + x) * np.sin(0.4 + 0.35 * t + x)
          + 0.7 * fw * np.cos(0.3 + 0.1 * t + x) * np.sin(1.2 + 0.35 * x))
     if p.gust_amp > 0:
-        for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
+        for wgt, om, k, ph in zip((0.6, 0.3, 0.1), p.gust_omega, p.gust_k, p.gust_phase):
             g = g + p.gust_amp * wgt * np.sin(om * t - k * s_m + ph)
     ks, kf = key_factors_np(p, t)
-    return p.wind_base * ks + kf * g
+    if p.wind_base <= 0:
+        return np.zeros_like(g)
+    e = kf * g / p.wind_base
+    return p.wind_base * ks * (1 + e / np.sqrt(1 + (e / 0.8) ** 2))
 
 
 class ReferenceSim:

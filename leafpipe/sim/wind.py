@@ -3,8 +3,8 @@
 Wind is the only stepped term: it adds a drift D along the horizontal wind direction d whose rate
 u relaxes to W_I V_W with the drag time constant ``wind.response_time_s`` (``du/dt = (W_I V_W - u)
 / tau``, a leaf starts from rest), stepped exactly for the wind at each step's midpoint on the
-absolute grid ``t_k = k wind_dt_s`` (:func:`drift_step`). V_W is the prevailing speed plus Eq. (6)
-as the gust term, its spatial argument the height and cross-wind position over a wavelength
+absolute grid ``t_k = k wind_dt_s`` (:func:`drift_step`). V_W is the prevailing speed times one
+plus a soft-bounded fluctuation, Eq. (6) as the gust term (:func:`wind_speed`), its spatial argument the height and cross-wind position over a wavelength
 (:func:`gust_coordinate`), so the along-wind speed never varies along the wind (divergence-free).
 The drift state per leaf (:class:`DriftState`) is (D, u) and the gust coordinate at the grid point.
 """
@@ -93,12 +93,26 @@ def gust_coordinate(p: SimParams, pos):
     return (pos[1] + CROSS_MIX * (pos[2] * dx - pos[0] * dz)) * p.wind_k
 
 
+GUST_BOUND = 0.8                     # soft bound of the relative fluctuation: V_W >= (1 - 0.8) base
+
+
+def soft_bound(e):
+    """e / sqrt(1 + (e / B)^2), B = :data:`GUST_BOUND`: e for small e, never beyond +-B."""
+    import drjit as dr
+
+    return e * dr.rsqrt(dr.fma(e * (1.0 / GUST_BOUND), e * (1.0 / GUST_BOUND), 1.0))
+
+
 def wind_speed(p: SimParams, t, xs):
-    """V_W at time t and gust coordinate xs (:func:`gust_coordinate`): the prevailing speed plus
-    Eq. (6)'s fluctuation (strength F_W) plus the optional gust harmonics, times the keyframes."""
+    """V_W at time t and gust coordinate xs (:func:`gust_coordinate`): the prevailing speed times
+    one plus a bounded fluctuation, ``base k_speed(t) (1 + b(k_strength(t) g / base))``, g Eq. (6)'s
+    fluctuation (strength F_W, m/s) plus the optional gust harmonics, b :func:`soft_bound`. The
+    wind always blows downwind (at least 0.2 of the keyed prevailing speed); no base speed, no wind."""
     import drjit as dr
 
     k_speed, k_strength = key_factors(p, t)
+    if p.wind_base <= 0.0:
+        return 0.0 * t + 0.0 * xs
     fw = p.wind_strength
     a0, a1, a2, a3, a4 = W_A
     b0, b1, b2, b3, b4 = W_B
@@ -110,7 +124,8 @@ def wind_speed(p: SimParams, t, xs):
     if p.gust_amp > 0.0:
         for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
             g = g + (p.gust_amp * wgt) * sin_wind(om * t - (k / p.wind_k) * xs + ph)
-    return p.wind_base * k_speed + k_strength * g
+    base = p.wind_base * k_speed
+    return dr.fma(base, soft_bound(k_strength * g * (1.0 / p.wind_base)), base)
 
 
 def along_wind(p: SimParams, pos):
