@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
 RELEASE_BLEND_S = 0.4                # a released leaf eases into its primitive motion over this time
-SWITCH_BLEND_S = 0.5                 # a stage switch blends the velocity / angular velocity over this time
+SWITCH_BLEND_S = 0.6                 # a stage switch blends the velocity / angular velocity over this time
 
 
 def switch_blend(x):
