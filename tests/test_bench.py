@@ -15,9 +15,10 @@ from leafpipe.cli import main
 
 # Per-leaf bytes of one frame, counted from the bench docstring (4-byte floats):
 # every leaf: release time 1 + drift state in 4 + out 4 + output 3 + 4 + 3 + 2 + 1 = 22 floats;
-# on the tree: + tree constants 8 + orientation 4; in the air: + air constants 16 + a 3 x float4 packet.
+# on the tree: + tree constants 8 + orientation 4; in the air: + air constants 16 + its stage's
+# packet of 4 x float4 (the 4th holds the switch blend's velocity and spin jumps).
 BYTES_ON_TREE = 4 * (22 + 8 + 4)                 # 136
-BYTES_IN_AIR = 4 * (22 + 16 + 12)                # 200
+BYTES_IN_AIR = 4 * (22 + 16 + 16)                # 216
 # Floor kernel: reads position 3, orientation 4, record position 1, record 1, W_I 1;
 # writes position 3, orientation 4, velocity 3.
 BYTES_FLOOR = 4 * (3 + 4 + 1 + 1 + 1 + 3 + 4 + 3)   # 80

@@ -9,7 +9,7 @@ velocity 3, angular velocity x and z 2, landing time 1 float; the angular veloci
 (always zero) and ``landed`` (= landing time < inf) are lazy expressions, not written by the
 frame kernel, so not counted); a leaf still on the tree at
 the frame time also reads its tree constants (8 floats) and orientation (4 floats), a released leaf
-its in-air constants (16 floats) and its current stage's packet (3 x float4)
+its in-air constants (16 floats) and its current stage's packet (4 x float4)
 (``released_fraction_timed``; a leaf released within the step also reads the tree constants, not
 counted). The motion table (3 MB, shared by all leaves) is cache-resident and not counted.
 ``measured_bandwidth_gbps`` is a Dr.Jit streaming copy (``y = x + 0.5``, read + write) of 32M
