@@ -14,10 +14,10 @@ from conftest import SCENES
 from leafpipe.cli import main
 
 # Per-leaf bytes of one frame, counted from the bench docstring (4-byte floats):
-# every leaf: release time 1 + drift state in 4 + out 4 + output 3 + 4 + 3 + 2 + 1 = 22 floats;
-# on the tree: + tree constants 8 + orientation 4; in the air: + air constants 16 + a 3 x float4 packet.
-BYTES_ON_TREE = 4 * (22 + 8 + 4)                 # 136
-BYTES_IN_AIR = 4 * (22 + 16 + 12)                # 200
+# every leaf: release time 1 + drift state in 4 + out 4 + output 3 + 4 + 3 + 3 + 1 = 23 floats;
+# on the tree: + tree constants 8 + orientation 4; in the air: + air constants 16 + a 4 x float4 packet.
+BYTES_ON_TREE = 4 * (23 + 8 + 4)                 # 140
+BYTES_IN_AIR = 4 * (23 + 16 + 16)                # 220
 # Floor kernel: reads position 3, orientation 4, record position 1, record 1, W_I 1;
 # writes position 3, orientation 4, velocity 3.
 BYTES_FLOOR = 4 * (3 + 4 + 1 + 1 + 1 + 3 + 4 + 3)   # 80

@@ -5,11 +5,10 @@ separately (``compile_ms``); later frames must compile nothing (``kernels_compil
 from ``dr.kernel_history``). ``bytes_per_leaf`` is what one frame's kernel reads and writes per leaf in
 DRAM-streamed buffers, averaged over the timed frames: every leaf reads its release time and the
 drift state (4 floats) and writes the drift state and the output state (position 3, orientation 4,
-velocity 3, angular velocity x and z 2, landing time 1 float; the angular velocity's y component
-(always zero) and ``landed`` (= landing time < inf) are lazy expressions, not written by the
-frame kernel, so not counted); a leaf still on the tree at
+velocity 3, angular velocity 3, landing time 1 float; ``landed`` (= landing time < inf) is a lazy
+expression, not written by the frame kernel, so not counted); a leaf still on the tree at
 the frame time also reads its tree constants (8 floats) and orientation (4 floats), a released leaf
-its in-air constants (16 floats) and its current stage's packet (3 x float4)
+its in-air constants (16 floats) and its current stage's packet (4 x float4)
 (``released_fraction_timed``; a leaf released within the step also reads the tree constants, not
 counted). The motion table (3 MB, shared by all leaves) is cache-resident and not counted.
 ``measured_bandwidth_gbps`` is a Dr.Jit streaming copy (``y = x + 0.5``, read + write) of 32M
@@ -36,7 +35,7 @@ import numpy as np
 from leafpipe.sim.layout import AIR_FLOATS, STAGE_ROW, TREE_FLOATS  # noqa: E402
 
 DRIFT_BYTES = 2 * 4 * 4
-OUTPUT_BYTES = 4 * (3 + 4 + 3 + 2 + 1)      # position, orientation, velocity, omega (x, z), landing time
+OUTPUT_BYTES = 4 * (3 + 4 + 3 + 3 + 1)      # position, orientation, velocity, angular velocity, landing time
 COMMON_BYTES = 4 + DRIFT_BYTES + OUTPUT_BYTES                  # release time, drift in/out, output
 BYTES_PER_LEAF_TREE = COMMON_BYTES + 4 * (TREE_FLOATS + 4)     # + tree constants and orientation
 BYTES_PER_LEAF = COMMON_BYTES + 4 * AIR_FLOATS + 16 * STAGE_ROW  # a released leaf

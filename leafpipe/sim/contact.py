@@ -71,12 +71,12 @@ def ground(lf: PackedLeaf, p: SimParams, t, air: KernelOut, ext, hit) -> KernelO
     import drjit as dr
 
     m = backend.current().module
-    zero3, zero2 = m.Array3f(0.0), m.Array2f(0.0)
+    zero3 = m.Array3f(0.0)
 
     def f_ground(s):
         r = lf.r
         return KernelOut(position=m.Array3f(s.position[0], p.ground + ext + r[0], s.position[2]),
-                         orientation=s.orientation, velocity=zero3, omega_xz=zero2,
+                         orientation=s.orientation, velocity=zero3, omega=zero3,
                          landing_time=dr.minimum(r[1], t))
 
     def f_keep_state(s):

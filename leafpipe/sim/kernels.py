@@ -16,7 +16,7 @@ The frame step composes the parts of the model, each in its own module:
 
 :func:`advance` runs wind steps k0 -> k1 in ONE kernel (a symbolic ``dr.while_loop`` with k0/k1
 opaque) and builds the output :class:`LeafState` at k1 in the same kernel (its :class:`KernelOut`
-part; the angular velocity's zero y component and ``landed`` stay lazy), so the state at grid
+part; ``landed`` stays lazy), so the state at grid
 point k is bit-identical however the interval was chunked and a new frame never recompiles.
 :func:`partial_step` does one step of length ``h < wind_dt_s`` for sub-frame times (opaque t: one
 kernel for every offset). Both are ``dr.freeze``-recorded, so a frame replays its kernel without
@@ -53,10 +53,8 @@ def to_state(o: KernelOut) -> LeafState:
     """The :class:`LeafState` of a kernel output (no kernel: the derived fields stay lazy)."""
     import drjit as dr
 
-    m = backend.current().module
-    n = dr.width(o.landing_time)
     return LeafState(position=o.position, orientation=o.orientation, velocity=o.velocity,
-                     angular_velocity=m.Array3f(o.omega_xz[0], dr.zeros(m.Float, n), o.omega_xz[1]),
+                     angular_velocity=o.omega,
                      landed=o.landing_time < math.inf, landing_time=o.landing_time)
 
 
@@ -80,8 +78,7 @@ def tree_state(lf: PackedLeaf, p: SimParams, t) -> KernelOut:
     m = backend.current().module
     h_pos, h_vel = hang_pose(lf, p, t)
     q0 = dr.gather(m.Array4f, lf.pk.q0, lf.idx)
-    zero2 = m.Array2f(dr.zeros(m.Float, lf.n))
-    return KernelOut(position=h_pos, orientation=q0, velocity=h_vel, omega_xz=zero2,
+    return KernelOut(position=h_pos, orientation=q0, velocity=h_vel, omega=m.Array3f(dr.zeros(m.Float, lf.n)),
                      landing_time=dr.full(m.Float, math.inf, lf.n))
 
 
@@ -104,7 +101,7 @@ def leaf_state(lf: PackedLeaf, p: SimParams, t, st: DriftState, pose) -> KernelO
     hit = landed | (released & (py - ext <= p.ground))
     air = KernelOut(position=m.Array3f(dr.fma(st.drift, dx, px), py, dr.fma(st.drift, dz, pz)), orientation=q,
                     velocity=m.Array3f(dr.fma(st.slope, dx, vel[0]), vel[1], dr.fma(st.slope, dz, vel[2])),
-                    omega_xz=m.Array2f(om[0], om[2]),
+                    omega=m.Array3f(om[0], om[1], om[2]),
                     landing_time=dr.full(m.Float, math.inf, dr.width(t_rel)))
     return contact.ground(lf, p, t, air, ext, hit)
 

@@ -22,8 +22,8 @@ if TYPE_CHECKING:
 AIR_FLOATS = 16    # 0 t_detect 1 W_I 2 fall_scale 3 lift 4-7 stage ends 1..4 8 cos psi 9 sin psi
 #                    10-11 size 12 landing time 13-15 release position
 TREE_FLOATS = 8    # 0-2 anchor 3 sway phase 4 sway amplitude 5 gust coordinate at the release 6-7 -; and the tree orientation q0 (4 floats, its own buffer)
-STAGE_VECS = 4     # per stage: 0 (B_x, B_y, B_z, Theta_start) 1 q_start (xyzw) 2 (u0, record base, helical,
-#                    dw_z) 3 (dv_x, dv_y, dv_z, dw_x): the velocity / angular velocity jump the switch blend absorbs
+STAGE_VECS = 4     # per stage: 0 (B_x, B_y, B_z, dw_y) 1 q_body = Q(start)^-1 q_start (xyzw) 2 (u0, record base,
+#                    Omega_h (0: planar), dw_z) 3 (dv_x, dv_y, dv_z, dw_x): the velocity / angular velocity jump the switch blend absorbs
 STAGE_ROW = 4      # stage-major (plane s holds every leaf's stage s), so a frame streams one 64-byte row
 #                    (one cache line) per leaf rather than touching all five
 TABLE_FLOATS = 16  # per table entry: v_n, v_(n+1) - v_n, C(n) = (X, Y, Z, Theta)(n), C(S)
@@ -43,16 +43,15 @@ class PackedStreams:
 
 @dataclass
 class KernelOut:
-    """What the frame kernels write per leaf: the :class:`LeafState` minus its derived fields. The
-    angular velocity's y component is zero in every regime (the flutter axis is horizontal) and
-    ``landed`` is exactly ``landing_time < inf`` (a leaf gets a finite landing time in the branch
-    that lands it, and only there), so neither is a kernel output: :func:`.kernels.to_state` makes them
-    lazy expressions, evaluated only by a consumer that reads them."""
+    """What the frame kernels write per leaf: the :class:`LeafState` minus ``landed``, which is
+    exactly ``landing_time < inf`` (a leaf gets a finite landing time in the branch that lands it,
+    and only there), so it is not a kernel output: :func:`.kernels.to_state` makes it a lazy
+    expression, evaluated only by a consumer that reads it."""
 
     position: Any
     orientation: Any
     velocity: Any
-    omega_xz: Any      # angular velocity (x, z)
+    omega: Any         # angular velocity (x, y, z), world
     landing_time: Any
 
 
@@ -142,12 +141,12 @@ def packed_leaf(pk: PackedStreams, n: int) -> PackedLeaf:
     return PackedLeaf(pk, dr.arange(m.UInt32, n))
 
 
-def table_eval(table, base, u, p: SimParams):
+def table_eval(table, base, u, p: SimParams, accel: bool = False):
     """Record values and cumulative integrals at record position u >= 0 (samples, unbounded).
 
     Returns (v, C), Array4f each: v linearly interpolated, C = k C(S) + C(i0) + the exact integral
     of the interpolated v from i0 to u (u = k S + i0 + frac). One packet gather of the 64-byte entry
-    i0 (:func:`.packing.kernel_table`).
+    i0 (:func:`.packing.kernel_table`). With ``accel``, also the rate of change of v (per second).
     """
     import drjit as dr
 
@@ -164,5 +163,7 @@ def table_eval(table, base, u, p: SimParams):
     c_loop = m.Array4f(g[12], g[13], g[14], g[15])
     v = dr.fma(m.Array4f(frac), dv, v0)
     c = dr.fma(m.Array4f(k), c_loop, c0) + (frac * (1.0 / p.rate_hz)) * dr.fma(m.Array4f(0.5 * frac), dv, v0)
+    if accel:
+        return v, c, dv * p.rate_hz
     return v, c
 

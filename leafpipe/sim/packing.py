@@ -11,12 +11,14 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from leafpipe import backend
 from leafpipe.sim.contact import landing_search
 from leafpipe.sim.layout import AIR_FLOATS, STAGE_ROW, TREE_FLOATS, PackedStreams, packed_leaf, table_eval
-from leafpipe.sim.pose import (SWITCH_BLEND_S, axis_angle, flutter_axis, offset_rotation, primitive_pose, quat_mul,
+from leafpipe.sim.pose import (SWITCH_BLEND_S, body_rotation, offset_rotation, primitive_pose, quat_conj, quat_mul,
                                switch_blend, to_world)
-from leafpipe.sim.streams import N_STAGES, SWAY_HZ, SWAY_VERTICAL
+from leafpipe.sim.streams import N_STAGES, PLANAR_LABELS, SWAY_HZ, SWAY_VERTICAL
 from leafpipe.sim.wind import gust_coordinate
 
 if TYPE_CHECKING:
@@ -84,14 +86,29 @@ def _release_position(cons, p: SimParams):
     return (a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw), a[2] + amp * s_sw * dz)
 
 
-def _stage_rows(table, cons, traj, q, pos, p: SimParams, n: int, n_var: int):
+def heading_rates(table_np, rate_hz: float):
+    """Mean heading rate Omega_h (rad/s) of every record (6, V): the winding of its horizontal
+    velocity's heading over one loop (an integer number of turns) over the loop's length; 0 for the
+    planar primitives (their orientation has no yaw)."""
+    import numpy as np
+
+    v = np.asarray(table_np, dtype=np.float64)[..., :3]
+    n_s = v.shape[2] - 1
+    heading = np.unwrap(np.arctan2(-v[..., 2], v[..., 0]), axis=2)
+    turns = np.round((heading[:, :, -1] - heading[:, :, 0]) / (2 * np.pi))
+    turns[list(PLANAR_LABELS)] = 0.0
+    return (2 * np.pi * rate_hz / n_s) * turns
+
+
+def _stage_rows(table, cons, traj, q, pos, p: SimParams, n: int, n_var: int, omega_h):
     """The stage planes (:data:`.layout.STAGE_ROW` vectors per leaf and stage), from the position
     and orientation at the release.
 
     Stage i starts at the end of stage i-1 (position and orientation continuous): B_i is chosen so
-    that ``B_i + fall_scale R(psi) C(u)`` is the leaf's position in stage i, and the jump (dv, dw)
-    of the velocity and angular velocity there (the previous stage's values at its end, its own
-    blend included, less this stage's) is what :func:`.pose.switch_blend` fades out.
+    that ``B_i + fall_scale R(psi) C(u)`` is the leaf's position in stage i, ``q_body = Q(start)^-1
+    q_start`` so that ``Q(t) q_body`` (:func:`.pose.body_rotation`) is its orientation, and the jump
+    (dv, dw) of the velocity and angular velocity there (the previous stage's values at its end, its
+    own blend included, less this stage's) is what :func:`.pose.switch_blend` fades out.
     """
     import drjit as dr
 
@@ -99,38 +116,43 @@ def _stage_rows(table, cons, traj, q, pos, p: SimParams, n: int, n_var: int):
     idx = dr.arange(m.UInt32, n)
     fs, ch, sh = cons.fall_scale, cons.heading[0], cons.heading[1]
     stage = dr.zeros(m.Float, n * N_STAGES * STAGE_ROW * 4)
+    om_table = m.Float(np.asarray(omega_h, dtype=np.float32).ravel())
     v_old = om_old = None
     for i in range(N_STAGES):
         base = (traj.labels[i] * n_var + traj.variants[i]) * (p.n_samples + 1)
+        om_h = dr.gather(m.Float, om_table, traj.labels[i] * n_var + traj.variants[i])
         u_off = traj.rec_offset[i]
         ts0 = m.Float(0.0) if i == 0 else traj.stage_end[i - 1]
-        hel = m.Float(dr.select(((traj.helical >> i) & 1) != 0, 1.0, 0.0))
-        v0, c0 = table_eval(table, base, dr.fma(ts0, p.rate_hz, u_off), p)
+        u0 = dr.fma(ts0, p.rate_hz, u_off)
+        v0, c0, a0 = table_eval(table, base, u0, p, accel=True)
         w0 = to_world(ch, sh, fs, c0[0], c0[1], c0[2])
-        b = m.Array4f(pos[0] - w0[0], pos[1] - w0[1], pos[2] - w0[2], c0[3])
+        q_s, om_s = body_rotation(ch, sh, fs, v0, a0, c0[3], u0, om_h, m.Float(0.0), p)
+        q_body = quat_mul(quat_conj(q_s), q)
         if v_old is None:
-            dv, dw = (m.Float(0.0),) * 3, (m.Float(0.0),) * 2
+            dv, dw = (m.Float(0.0),) * 3, (m.Float(0.0),) * 3
         else:
             vn = to_world(ch, sh, fs, v0[0], v0[1], v0[2])
-            ax0, az0 = flutter_axis(ch, sh, fs, v0, hel > 0.5)
             dv = tuple(v_old[j] - vn[j] for j in range(3))
-            dw = (om_old[0] - ax0 * v0[3], om_old[1] - az0 * v0[3])
+            dw = tuple(om_old[j] - om_s[j] for j in range(3))
         sv = i * n + idx
+        b = m.Array4f(pos[0] - w0[0], pos[1] - w0[1], pos[2] - w0[2], dw[1])
         _scatter_vecs(stage, sv, STAGE_ROW, 0, b)
-        _scatter_vecs(stage, sv, STAGE_ROW, 1, q)
-        _scatter_vecs(stage, sv, STAGE_ROW, 2, m.Array4f(u_off, m.Float(base), hel, dw[1]))
+        _scatter_vecs(stage, sv, STAGE_ROW, 1, q_body)
+        _scatter_vecs(stage, sv, STAGE_ROW, 2, m.Array4f(u_off, m.Float(base), om_h, dw[2]))
         _scatter_vecs(stage, sv, STAGE_ROW, 3, m.Array4f(dv[0], dv[1], dv[2], dw[0]))
         if i < N_STAGES - 1:
-            v1, c1 = table_eval(table, base, dr.fma(traj.stage_end[i], p.rate_hz, u_off), p)
-            f_w, off = switch_blend((traj.stage_end[i] - ts0) * (1.0 / SWITCH_BLEND_S))
+            u1 = dr.fma(traj.stage_end[i], p.rate_hz, u_off)
+            v1, c1, a1 = table_eval(table, base, u1, p, accel=True)
+            x_b = (traj.stage_end[i] - ts0) * (1.0 / SWITCH_BLEND_S)
+            f_w, off = switch_blend(x_b)
             w1 = to_world(ch, sh, fs, c1[0], c1[1], c1[2])
             pos = tuple(b[j] + w1[j] + dv[j] * off for j in range(3))
-            ax, az = flutter_axis(ch, sh, fs, v1, hel > 0.5)
-            q = quat_mul(axis_angle(ax, az, c1[3] - b[3]), quat_mul(offset_rotation(dw[0], dw[1], off), q))
+            q_e, om_e = body_rotation(ch, sh, fs, v1, a1, c1[3], u1, om_h, x_b, p)
+            q = quat_mul(offset_rotation(dw[0], dw[1], dw[2], off), quat_mul(q_e, q_body))
             q = q * dr.rsqrt(dr.squared_norm(q))
             vw = to_world(ch, sh, fs, v1[0], v1[1], v1[2])
             v_old = tuple(vw[j] + dv[j] * f_w for j in range(3))
-            om_old = (ax * v1[3] + dw[0] * f_w, az * v1[3] + dw[1] * f_w)
+            om_old = tuple(om_e[j] + dw[j] * f_w for j in range(3))
         dr.eval(stage, pos, q, v_old, om_old)
     return stage
 
@@ -156,7 +178,8 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     table = upload(m, kernel_table(table_np))
     q_tree = m.Array4f(q0)
     r_pos = _release_position(cons, p)
-    stage = _stage_rows(table, cons, traj, q_tree, r_pos, p, n, int(table_np.shape[1]))
+    stage = _stage_rows(table, cons, traj, q_tree, r_pos, p, n, int(table_np.shape[1]),
+                        heading_rates(table_np, p.rate_hz))
     ends, a = traj.stage_end, cons.anchor
     inf = dr.full(m.Float, math.inf, n)
     rel = m.Float(cons.release_time)

@@ -22,6 +22,8 @@ if TYPE_CHECKING:
 AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
 RELEASE_BLEND_S = 0.4                # a released leaf eases into its primitive motion over this time
 SWITCH_BLEND_S = 0.6                 # a stage switch blends the velocity / angular velocity over this time
+G = 9.81                             # m/s^2 (the bank of a turn)
+BANK_GAIN = 0.5                      # bank = atan(BANK_GAIN |v_h| Omega_h / g): less than a full coordinated turn
 
 
 def switch_blend(x):
@@ -41,17 +43,17 @@ def switch_blend(x):
     return y2 * dr.fma(x, -4.0, 1.0), (SWITCH_BLEND_S * x) * (y2 * y)
 
 
-def offset_rotation(wx, wz, angle_per_rate):
-    """Quaternion of the rotation by |w| * angle_per_rate about the horizontal axis w / |w|."""
+def offset_rotation(wx, wy, wz, angle_per_rate):
+    """Quaternion of the rotation by |w| * angle_per_rate about the axis w / |w|."""
     import drjit as dr
 
     m = backend.current().module
-    n2 = wx * wx + wz * wz
+    n2 = dr.fma(wx, wx, dr.fma(wy, wy, wz * wz))
     ok = n2 > 1e-12
     inv = dr.rsqrt(dr.select(ok, n2, 1.0))
     s, c = dr.sincos((0.5 * angle_per_rate) * (n2 * inv))
     s = dr.select(ok, s * inv, 0.0)
-    return m.Array4f(wx * s, 0.0, wz * s, dr.select(ok, c, 1.0))
+    return m.Array4f(wx * s, wy * s, wz * s, dr.select(ok, c, 1.0))
 
 
 def release_blend(lf: PackedLeaf, ts, pos, vel):
@@ -107,6 +109,71 @@ def axis_angle(ax, az, angle):
     return m.Array4f(ax * s, 0.0, az * s, c)
 
 
+def heading_angle(v, u, omega_h, p: SimParams):
+    """Unwrapped heading of the record's horizontal velocity at record position u (samples):
+    ``phi = Omega_h u / rate + delta``, delta the angle of (v_x, -v_z) rotated back by the linear
+    part (a helical record's deviation from its mean turn stays well inside (-pi, pi), so delta
+    never wraps); R_y(phi) maps local +x onto the horizontal velocity."""
+    import drjit as dr
+
+    lin = u * (omega_h * (1.0 / p.rate_hz))
+    sl, cl = dr.sincos(lin)
+    hx, hz = v[0], -v[2]
+    return lin + dr.atan2(dr.fma(hz, cl, -hx * sl), dr.fma(hx, cl, hz * sl))
+
+
+def bank_angle(fs, v, acc, omega_h, x_b):
+    """Bank about the horizontal velocity into the turn, ``-r(x) atan(B |v_h| Omega_h / g)`` (r the
+    smoothstep ramp over the switch window from the stage start), and its rate (needs dv/dt:
+    ``acc``, the record's acceleration). B = :data:`BANK_GAIN`: like Eq. (3)'s ``tilt_gain``, a leaf
+    turns its face less than a full coordinated turn would, so it stays mostly face down."""
+    import drjit as dr
+
+    x = dr.clip(x_b, 0.0, 1.0)
+    r = x * x * (3.0 - 2.0 * x)
+    r_dot = (6.0 / SWITCH_BLEND_S) * x * (1.0 - x)
+    vh2 = dr.fma(v[0], v[0], v[2] * v[2])
+    inv = dr.rsqrt(dr.maximum(vh2, AXIS_EPS * AXIS_EPS))
+    kk = (fs * omega_h * (BANK_GAIN / G)) * (vh2 * inv)
+    full = -dr.atan(kk)
+    vh_dot = dr.fma(v[0], acc[0], v[2] * acc[2]) * inv
+    full_dot = -(fs * omega_h * (BANK_GAIN / G)) * vh_dot / dr.fma(kk, kk, 1.0)
+    return r * full, dr.fma(r_dot, full, r * full_dot)
+
+
+def body_rotation(ch, sh, fs, v, acc, theta, u, omega_h, x_b, p: SimParams):
+    """The primitive's rotation ``Q = R_y(phi) R_x'(beta) R_z'(Theta)`` (x' = R_y(psi) x, z' =
+    R_y(psi) z: the planar primitive's plane normal is z') and its angular velocity (world).
+
+    Planar stages (``omega_h == 0``): phi = beta = 0, a flutter about z'. TH/PS: phi the heading of
+    the horizontal velocity (:func:`heading_angle`), beta the bank into the turn
+    (:func:`bank_angle`). ``v``, ``acc``: the record's value and its rate of change (local). A stage's
+    orientation is ``Q(t) q_body`` with ``q_body = Q(start)^-1 q_start``.
+    """
+    import drjit as dr
+
+    m = backend.current().module
+    hel = omega_h != 0.0
+    phi = dr.select(hel, heading_angle(v, u, omega_h, p), 0.0)
+    beta, beta_dot = bank_angle(fs, v, acc, omega_h, x_b)
+    beta, beta_dot = dr.select(hel, beta, 0.0), dr.select(hel, beta_dot, 0.0)
+    vh2 = dr.fma(v[0], v[0], v[2] * v[2])
+    phi_dot = dr.select(hel, dr.fma(v[2], acc[0], -v[0] * acc[2]) / dr.maximum(vh2, AXIS_EPS * AXIS_EPS), 0.0)
+    sp, cp = dr.sincos(0.5 * phi)
+    q = quat_mul(m.Array4f(0.0, sp, 0.0, cp), quat_mul(axis_angle(ch, -sh, beta), axis_angle(sh, ch, theta)))
+    ax, az = flutter_axis(ch, sh, fs, v, hel)            # side axis a = R_y(phi) z'; forward h = (a_z, -a_x)
+    sb, cb = dr.sincos(beta)
+    wc = v[3] * cb
+    om = (dr.fma(beta_dot, az, wc * ax), dr.fma(-v[3], sb, phi_dot), dr.fma(-beta_dot, ax, wc * az))
+    return q, om
+
+
+def quat_conj(q):
+    """Conjugate (inverse of a unit quaternion)."""
+    m = backend.current().module
+    return m.Array4f(-q[0], -q[1], -q[2], q[3])
+
+
 def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
     """Eq. (5) in closed form at time t (in the air, without the wind drift).
 
@@ -122,7 +189,7 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
     b = dr.gather(m.Array4f, lf.pk.stage, sv)
     rec = dr.gather(m.Array4f, lf.pk.stage, sv + 2)
     jump = dr.gather(m.Array4f, lf.pk.stage, sv + 3)
-    v, c = table_eval(lf.pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)
+    v, c, acc = table_eval(lf.pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p, accel=True)
     fs, ch, sh = lf.a[3], lf.g[0], lf.g[1]
     f_w, off = switch_blend((ts - lf.stage_start(s)) * (1.0 / SWITCH_BLEND_S))
     wx, wy, wz = to_world(ch, sh, fs, c[0], c[1], c[2])
@@ -132,10 +199,12 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
                              (dr.fma(jump[0], f_w, vx), dr.fma(jump[1], f_w, vy), dr.fma(jump[2], f_w, vz)))
     if not full:
         return pos, vel
-    q_start = dr.gather(m.Array4f, lf.pk.stage, sv + 1)
-    ax, az = flutter_axis(ch, sh, fs, v, rec[2] > 0.5)
-    q = quat_mul(axis_angle(ax, az, c[3] - b[3]), quat_mul(offset_rotation(jump[3], rec[3], off), q_start))
-    omega = (dr.fma(jump[3], f_w, ax * v[3]), dr.zeros(m.Float, dr.width(v[3])), dr.fma(rec[3], f_w, az * v[3]))
+    q_body = dr.gather(m.Array4f, lf.pk.stage, sv + 1)
+    x_b = (ts - lf.stage_start(s)) * (1.0 / SWITCH_BLEND_S)
+    q_prim, om = body_rotation(ch, sh, fs, v, acc, c[3], dr.fma(ts, p.rate_hz, rec[0]), rec[2], x_b, p)
+    turn = offset_rotation(jump[3], b[3], rec[3], off)
+    q = quat_mul(turn, quat_mul(q_prim, q_body))
+    omega = (dr.fma(jump[3], f_w, om[0]), dr.fma(b[3], f_w, om[1]), dr.fma(rec[3], f_w, om[2]))
     return pos, q, vel, omega
 
 

@@ -19,8 +19,17 @@ import math
 import numpy as np
 
 from leafpipe.sim.params import SimParams
-from leafpipe.sim.pose import AXIS_EPS, RELEASE_BLEND_S, SWITCH_BLEND_S
-from leafpipe.sim.streams import SWAY_HZ, SWAY_VERTICAL
+
+# Constants of docs/motion-model.md, written out here (not imported from the kernels).
+SWITCH_BLEND_S = 0.6     # Eq. (5): a stage switch fades the velocity / angular velocity jump over 0.6 s
+RELEASE_BLEND_S = 0.4    # Eq. (5): a released leaf eases in from rest over 0.4 s
+AXIS_EPS = 1e-6          # |v_h| (m/s) below which a helical stage has no heading (never, for TH/PS)
+SWAY_HZ, SWAY_VERTICAL = 0.8, 0.3   # prerelease sway: 0.8 Hz along the wind, vertical bob 0.3 x at 1.6 Hz
+BANK_GAIN, G = 0.5, 9.81  # Eq. (2) orientation: bank atan(0.5 |v_h| Omega_h / g) into the turn
+
+
+def _conj(q):
+    return q * np.array([-1.0, -1.0, -1.0, 1.0])
 
 
 def _qmul(a, b):
@@ -99,14 +108,20 @@ class ReferenceSim:
         self.q0 = np.zeros((n, 5, 4))
         self.dv = np.zeros((n, 5, 3))
         self.dw = np.zeros((n, 5, 3))
+        # Heading of each record's horizontal velocity, unwrapped over samples 0..S, and its winding.
+        self.heading = np.unwrap(np.arctan2(-self.v[..., 2], self.v[..., 0]), axis=2)
+        turn = self.heading[:, :, -1] - self.heading[:, :, 0]
+        self.omega_h = np.where(np.arange(6)[:, None] >= 4, turn * p.rate_hz / p.n_samples, 0.0)
         pos = self._hang(i["release_time"])[0]
         q = i["q0"].copy()
         for s in range(5):
             stage = np.full(n, s)
-            self.pos0[:, s], self.q0[:, s] = pos, q
+            start = np.zeros(n) if s == 0 else self.stage_end[:, s - 1]
+            q_s, w_s = self._body(start, stage)
+            self.pos0[:, s], self.q0[:, s] = pos, _qmul(_conj(q_s), q)
             if s > 0:
-                _, _, v_new, w_new = self._in_stage(self.stage_end[:, s - 1], stage)
-                self.dv[:, s], self.dw[:, s] = vel - v_new, om - w_new
+                _, _, v_new, _ = self._in_stage(start, stage)
+                self.dv[:, s], self.dw[:, s] = vel - v_new, om - w_s
             if s < 4:
                 pos, q, vel, om = self._in_stage(self.stage_end[:, s], stage)
         # Contact detection so far (a pure function of each leaf, never undone).
@@ -139,7 +154,12 @@ class ReferenceSim:
         v0, v1 = self.v[lab, var, i0], self.v[lab, var, i0 + 1]
         v = (1 - f) * v0 + f * v1
         c = loops[:, None] * self.c[lab, var, p.n_samples] + self.c[lab, var, i0] + f / p.rate_hz * (v0 + f / 2 * (v1 - v0))
-        return v, c
+        # Heading: unwrapped at sample i0, plus the turn from v(i0) to v(u), plus whole loops.
+        h0, h = v0[:, [0, 2]] * [1, -1], v[:, [0, 2]] * [1, -1]
+        turn = np.arctan2(h0[:, 0] * h[:, 1] - h0[:, 1] * h[:, 0], (h0 * h).sum(1))
+        hd = self.heading[lab, var]
+        phi = loops * (hd[:, -1] - hd[:, 0]) + hd[rows, i0] + turn
+        return v, c, phi, (v1 - v0) * p.rate_hz
 
     def _in_stage(self, ts, s):
         """Position (without wind drift), orientation, velocity, angular velocity in stage s at ts."""
@@ -148,8 +168,8 @@ class ReferenceSim:
         ch, sh = i["heading"].T
         fs = i["fall_scale"][:, None]
         start = np.where(s == 0, 0.0, self.stage_end[rows, np.maximum(s - 1, 0)])
-        v, c = self._record(s, ts)
-        _, c0 = self._record(s, start)
+        v, c = self._record(s, ts)[:2]
+        c0 = self._record(s, start)[1]
 
         def world(a):                        # local primitive frame -> world: scale, heading about +Y
             a = a * fs
@@ -162,18 +182,48 @@ class ReferenceSim:
         shift = turn = SWITCH_BLEND_S * x * (1 - x) ** 3
         dv, dw = self.dv[rows, s], self.dw[rows, s]
         pos = self.pos0[rows, s] + world(c[:, :3] - c0[:, :3]) + dv * shift
-        rv = v[:, :3] * fs
-        vh = np.hypot(rv[:, 0], rv[:, 2])
-        perp = (i["labels"][rows, s] >= 4) & (vh > AXIS_EPS)
-        ax_l = np.where(perp, -rv[:, 2] / np.where(perp, vh, 1), 0.0)
-        az_l = np.where(perp, rv[:, 0] / np.where(perp, vh, 1), 1.0)
-        axis = np.stack([ch * ax_l + sh * az_l, np.zeros(self.n), ch * az_l - sh * ax_l], 1)
         dw_n = np.linalg.norm(dw, axis=1)
         dw_axis = dw / np.where(dw_n > 0, dw_n, 1)[:, None]
         q_turn = _rot(dw_axis, dw_n * turn[:, 0])
-        q = _qmul(_rot(axis, c[:, 3] - c0[:, 3]), _qmul(q_turn, self.q0[rows, s]))
+        q_prim, w_prim = self._body(ts, s)
+        q = _qmul(q_turn, _qmul(q_prim, self.q0[rows, s]))
         q /= np.linalg.norm(q, axis=1, keepdims=True)
-        return pos, q, world(v[:, :3]) + dv * fade, axis * v[:, 3:4] + dw * f_w
+        return pos, q, world(v[:, :3]) + dv * fade, w_prim + dw * f_w
+
+    def _body(self, ts, s):
+        """The primitive's rotation Q = R_y(phi) R_x'(beta) R_z'(Theta) in stage s at ts and its
+        angular velocity (docs/motion-model.md, Eqs. (2)-(3)): x' = R_y(psi) x, z' = R_y(psi) z;
+        Theta the record's angle; TH/PS: phi the heading of the record's horizontal velocity, beta
+        the bank -r atan(0.5 |v_h| Omega_h / g), r the smoothstep over the switch window."""
+        i = self.i
+        rows = np.arange(self.n)
+        ch, sh = i["heading"].T
+        fs = i["fall_scale"]
+        start = np.where(s == 0, 0.0, self.stage_end[rows, np.maximum(s - 1, 0)])
+        v, c, phi, acc = self._record(s, ts)
+        hel = i["labels"][rows, s] >= 4
+        om_h = self.omega_h[i["labels"][rows, s], i["variants"][rows, s]]
+        vh = np.hypot(v[:, 0], v[:, 2])
+        x = np.clip((ts - start) / SWITCH_BLEND_S, 0, 1)
+        r, r_dot = x * x * (3 - 2 * x), 6 / SWITCH_BLEND_S * x * (1 - x)
+        kk = BANK_GAIN * fs * vh * om_h / G
+        vh_dot = (v[:, 0] * acc[:, 0] + v[:, 2] * acc[:, 2]) / np.maximum(vh, AXIS_EPS)
+        beta = np.where(hel, -r * np.arctan(kk), 0.0)
+        beta_dot = np.where(hel, -r_dot * np.arctan(kk) - r * BANK_GAIN * fs * om_h / G * vh_dot / (1 + kk * kk), 0.0)
+        phi = np.where(hel, phi, 0.0)
+        phi_dot = np.where(hel, (v[:, 2] * acc[:, 0] - v[:, 0] * acc[:, 2]) / np.maximum(vh, AXIS_EPS) ** 2, 0.0)
+        zero = np.zeros(self.n)
+        x_psi = np.stack([ch, zero, -sh], 1)
+        z_psi = np.stack([sh, zero, ch], 1)
+        y_ax = np.stack([zero, np.ones(self.n), zero], 1)
+        q = _qmul(_rot(y_ax, phi), _qmul(_rot(x_psi, beta), _rot(z_psi, c[:, 3])))
+        # World: forward h = R_y(phi) x', side a = R_y(phi) z'; w = phi' y + beta' h + Theta' R_h(beta) a.
+        cp, sp = np.cos(phi), np.sin(phi)
+        h = np.stack([cp * ch - sp * sh, zero, -(sp * ch + cp * sh)], 1)
+        a = np.stack([-h[:, 2], zero, h[:, 0]], 1)
+        w = v[:, 3]
+        om = (phi_dot - w * np.sin(beta))[:, None] * y_ax + beta_dot[:, None] * h + (w * np.cos(beta))[:, None] * a
+        return q, om
 
     def _air(self, t):
         ts = t - self.i["release_time"]
