@@ -69,3 +69,18 @@ def test_wind_carries_downwind_without_squeezing(runs):
     assert w["upwind_share"] <= 0.05
     assert w["spread_ratio"] >= 0.9
     assert w["downwind_offset_m"]["p50"] > 0.0
+
+
+def test_orientation_lives_and_stays_face_down(runs):
+    """At most 20 % of in-air frames nearly frozen (< 0.1 rad/s, from the output orientations);
+    apart from tumbling (PT), at most 15 % of in-air frames more than 60 degrees from broadside."""
+    from leafpipe.bench.motion import EDGE_DEG, FROZEN_RAD_S, _masks, frame_kinematics
+
+    a, _, fps = runs
+    _, air, _, label = _masks(a)
+    k = frame_kinematics(a, air, fps)
+    ok = k["r_ok"]
+    assert ok.sum() > 1000
+    assert (k["rate"][ok] < FROZEN_RAD_S).mean() <= 0.20
+    not_pt = ok & (label != 1)
+    assert (k["tilt"][not_pt] > EDGE_DEG).mean() <= 0.15

@@ -60,19 +60,27 @@ def test_matches_numpy_reference(backend_name, dataset):
 
     sim = sim_of(make_shot(), dataset)
     ref = ReferenceSim(sim.reference_inputs(), sim.params, dataset.samples)
+    landed_seen = 0
     for frame, off in ((13, 0.0), (49, 0.25), (49, 0.0), (200, -0.4)):
         a = sim.to_numpy(sim.state_at(frame, off), order="sim")
         b = ref.state_at_time(sim.time_of(frame, off))
         same = a["landed"] == b["landed"]
         assert same.mean() >= 0.95                       # landing within rounding of a step may differ
-        err = np.abs(a["positions"] - b["position"]).max(axis=1)[same & ~a["landed"]]
-        # positions within 1e-4 m after 2 s of flight (float32 vs float64)
-        tol = 1e-4 if frame <= 49 else 5e-4
-        assert err.size == 0 or err.max() < tol, (frame, off, err.max())
-        dots = np.abs((a["orientations"] * b["orientation"]).sum(axis=1))[same & ~a["landed"]]
-        assert dots.size == 0 or dots.min() > 1 - 1e-5
+        # Measured float32 vs float64 (64 leaves, LLVM): positions <= 1.9e-6 m in the air, 6.9e-6 m
+        # landed/resting (frame 200: 62 of 64 landed); 1 - |q.q_ref| <= 3e-7; angular velocity
+        # <= 4e-4 rad/s (the heading's atan2 and the record's float32 slope). Tolerances ~10x.
+        err = np.abs(a["positions"] - b["position"]).max(axis=1)
+        air, rest = same & ~a["landed"], same & a["landed"]
+        assert not air.any() or err[air].max() < 2e-5, (frame, off, err[air].max())
+        assert not rest.any() or err[rest].max() < 7e-5, (frame, off, err[rest].max())
+        dots = np.abs((a["orientations"] * b["orientation"]).sum(axis=1))[same]
+        assert dots.min() > 1 - 3e-6
+        w_err = np.abs(a["angular_velocities"] - b["angular_velocity"]).max(axis=1)[same]
+        assert w_err.max() < 4e-3
         v_err = np.abs(a["velocities"] - b["velocity"]).max(axis=1)[same]
         assert v_err.max() < 1e-3
+        landed_seen += int(rest.sum())
+    assert landed_seen >= 32                             # resting leaves are compared too
 
 
 # ------------------------------------------------------------------------------------ Eq. (5)
