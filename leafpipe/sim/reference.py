@@ -157,8 +157,8 @@ class ReferenceSim:
         # Heading: unwrapped at sample i0, plus the turn from v(i0) to v(u), plus whole loops.
         h0, h = v0[:, [0, 2]] * [1, -1], v[:, [0, 2]] * [1, -1]
         turn = np.arctan2(h0[:, 0] * h[:, 1] - h0[:, 1] * h[:, 0], (h0 * h).sum(1))
-        hd = self.heading[lab, var]
-        phi = loops * (hd[:, -1] - hd[:, 0]) + hd[rows, i0] + turn
+        hd = self.heading
+        phi = loops * (hd[lab, var, -1] - hd[lab, var, 0]) + hd[lab, var, i0] + turn
         return v, c, phi, (v1 - v0) * p.rate_hz
 
     def _in_stage(self, ts, s):
