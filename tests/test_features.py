@@ -40,11 +40,22 @@ def _reference(F, seed, ids, settings, n_variants=8):
 
 # --------------------------------------------------------------------------------------- constants
 
+# Table 1 of Li et al. 2015 as printed (row = current primitive SD, PT, TC, PF, TH, PS; column = next),
+# typed in here from the paper, independently of the code's copy.
+TABLE1_AS_PRINTED = np.array([
+    [0.1538, 0.3462, 0.0385, 0.0385, 0.3077, 0.1154],
+    [0.0, 0.3261, 0.0217, 0.0870, 0.3043, 0.2609],
+    [0.0, 0.0, 0.4444, 0.0833, 0.2500, 0.2222],
+    [0.0, 0.0, 0.0, 0.6957, 0.0870, 0.2174],
+    [0.0, 0.0, 0.0, 0.0, 0.9231, 0.0769],
+    [0.0, 0.0, 0.0, 0.0, 0.0, 1.0000],
+])
+
+
 def test_transition_is_table1(F):
     t = F.TRANSITION
     assert t.shape == (6, 6) and t.dtype == np.float64
-    assert t[0].tolist() == [0.1538, 0.3462, 0.0385, 0.0385, 0.3077, 0.1154]
-    assert t[3].tolist() == [0.0, 0.0, 0.0, 0.6957, 0.0870, 0.2174]
+    assert np.array_equal(t, TABLE1_AS_PRINTED)              # every row, every digit
     assert np.all(np.tril(t, -1) == 0.0)                   # upper triangular: labels never decrease
     np.testing.assert_allclose(t.sum(axis=1), 1.0, atol=1.5e-4)
     assert abs(t[0].sum() - 1.0001) < 1e-12                 # the paper's rounding, kept as printed
@@ -101,7 +112,7 @@ def big(F):
 
 
 def test_transition_frequencies_match_table1(F, big):
-    counts, pvals = _row_pvalues(big.labels, F.TRANSITION)
+    counts, pvals = _row_pvalues(big.labels, TABLE1_AS_PRINTED)    # the paper's table, not the code's
     # PS (row 5) is absorbing: checked exactly instead of by chi-square (df would be 0).
     assert counts[5].sum() > 1000 and counts[5, 5] == counts[5].sum()
     # Initial labels against the settings (df = 5); 6 hypotheses share ALPHA.
