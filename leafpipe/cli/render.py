@@ -1,4 +1,4 @@
-"""``leafpipe render``, ``leafpipe preview`` and ``leafpipe bench frame``.
+"""``leafpipe render``, ``leafpipe preview``, ``leafpipe bench frame`` and ``bench quality``.
 
 Each ``cmd_*`` reads as phases: parse, load and validate the shot (overrides applied), choose the
 backend, run, write outputs atomically. Bad input (shot values, missing assets, frame specs) exits 2
@@ -11,6 +11,7 @@ import json
 import sys
 
 from leafpipe.cli.options import command_line, emit, frames_of, init, load, render_options, shot_options
+from leafpipe.errors import InputError
 
 
 def cmd_render(args) -> int:
@@ -44,7 +45,7 @@ def _log_line(report, done: int, total: int) -> None:
 def cmd_preview(args) -> int:
     from leafpipe.render.preview import preview
 
-    written = preview(args.src, args.output, exposure=args.exposure)
+    written = preview(args.src, args.output, exposure=args.exposure, layer="beauty" if args.raw else "auto")
     print(f"wrote {len(written) - 1} preview(s) and {written[-1]}")
     return 0
 
@@ -55,6 +56,19 @@ def cmd_bench_frame(args) -> int:
     from leafpipe.bench.frame import bench_frame
 
     emit(bench_frame(loaded, args.frame), args.json)
+    return 0
+
+
+def cmd_bench_quality(args) -> int:
+    loaded = load(args)
+    init(args, loaded)
+    from leafpipe.bench.quality import bench_quality
+
+    for name in ("ref_spp", "max_spp", "target_spp"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')}: must be >= 1 (got {getattr(args, name)})")
+    emit(bench_quality(loaded, args.frame, ref_spp=args.ref_spp, max_spp=args.max_spp,
+                       target_spp=args.target_spp, target=args.target), args.json)
     return 0
 
 
@@ -72,6 +86,8 @@ def add_commands(sub) -> None:
     p.add_argument("src", help="EXR directory, or the first file of a sequence")
     p.add_argument("-o", "--output", required=True, metavar="OUT_DIR", help="directory for the PNGs")
     p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="exposure in stops")
+    p.add_argument("--raw", action="store_true",
+                   help="show the raw beauty (default: the denoised layer where the EXR has one)")
     p.set_defaults(func=cmd_preview)
 
 
@@ -82,3 +98,17 @@ def add_bench(bench_sub) -> None:
     q.add_argument("--frame", type=int, help="frame to render (default: the shot's first)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_frame)
+
+    q = bench_sub.add_parser("quality", help="relMSE against seconds, raw and denoised, vs a high-spp reference",
+                             allow_abbrev=False)
+    shot_options(q)
+    q.add_argument("--res", metavar="WxH", help="override render.resolution, e.g. 320x180")
+    q.add_argument("--frame", type=int, help="frame to render (default: the shot's first)")
+    q.add_argument("--ref-spp", type=int, default=1024, metavar="N", help="spp of the reference (default 1024)")
+    q.add_argument("--max-spp", type=int, default=256, metavar="N",
+                   help="the sweep is spp 1, 2, 4 ... up to N (default 256)")
+    q.add_argument("--target-spp", type=int, default=64, metavar="N",
+                   help="target relMSE = the raw beauty's at N spp (default 64)")
+    q.add_argument("--target", type=float, metavar="RELMSE", help="target relMSE (overrides --target-spp)")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=cmd_bench_quality)

@@ -275,6 +275,8 @@ class RenderSettings(StrictModel):
     max_depth: int = Field(6, ge=1, le=64, description="Maximum path depth.")
     aov_spp: int = Field(16, gt=0, le=1024, description="Samples per pixel of the AOV/Cryptomatte pass.")
     motion_blur: MotionBlur = Field(default_factory=MotionBlur, description="Motion blur.")
+    denoise: bool = Field(True, description="Write a `denoised` layer (Intel Open Image Denoise guided by the "
+                          "albedo and normal AOVs) beside the raw beauty; previews use it.")
 
 
 class SetMesh(StrictModel):

@@ -11,14 +11,16 @@ scene. Per frame:
    same as one render of ``spp`` samples. The offset-0 geometry is rendered last, so the AOV pass
    (at the frame time itself) reuses its BVH when N is odd.
 2. The AOV / Cryptomatte pass (:mod:`.aovpass`) at offset 0.
-3. One multi-layer EXR, written atomically by :func:`leafpipe.render.exr.write_exr`.
+3. The denoised beauty (:mod:`.denoise`, OIDN guided by the AOV pass's albedo and normal).
+4. One multi-layer EXR, written atomically by :func:`leafpipe.render.exr.write_exr`.
 
 Seeds: the sampler seed of (shot seed, frame, sub-sample) is a hash of the three, so re-rendering
 a frame gives the same pixels, independent of which other frames the job renders.
 
 Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays in RGB with A 0),
-``Z`` FLOAT, ``N.X/Y/Z`` HALF, ``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and
-``CryptoObject00..02`` ``.R/G/B/A`` FLOAT. Colour channels are in the shot's output space
+``denoised.R/G/B`` HALF (:mod:`.denoise`, when ``render.denoise``), ``Z`` FLOAT, ``N.X/Y/Z`` HALF,
+``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and ``CryptoObject00..02``
+``.R/G/B/A`` FLOAT. Colour channels are in the shot's output space
 (``outputs.exr.colour_space``, ACEScg by default), stamped in ``chromaticities``.
 """
 
@@ -37,14 +39,17 @@ import numpy as np
 
 from leafpipe import __version__
 
-STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "write")
+STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write")
 HALF = "half"
 FLOAT = "float"
 
 
-def channel_types(layers) -> dict[str, str]:
-    """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always)."""
+def channel_types(layers, denoise: bool = True) -> dict[str, str]:
+    """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always), and
+    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default)."""
     t = {c: HALF for c in "RGBA"}
+    if denoise:
+        t.update({f"denoised.{c}": HALF for c in "RGB"})
     if "depth" in layers:
         t["Z"] = FLOAT
     if "normal" in layers:
@@ -345,7 +350,7 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
         ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
         leaf_ids = LeafIds(np.arange(n) if ids is None else np.asarray(ids))
     return _Job(loaded_shot, source, scene, params, info, leaf_ids,
-                channel_types(list(loaded_shot.shot.outputs.exr.layers)),
+                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise),
                 header_for(loaded_shot, frames[0] if frames else 0, command_line))
 
 
@@ -373,8 +378,10 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
     aov = aov_pass(job.scene, info, cam, cam_next, spp=shot.render.aov_spp,
                    seed=frame_seed(shot.seed, frame, "aov"), leaf_ids=job.leaf_ids, vertex_displacement=disp)
     clock.lap("aov")
+    denoised = _denoised(job, beauty, aov)
+    clock.lap("denoise")
 
-    ch, header = _frame_channels(job, frame, beauty, aov)
+    ch, header = _frame_channels(job, frame, beauty, aov, denoised)
     stats = writer(path, ch, half_channels={c for c, v in job.types.items() if v == HALF},
                    compression=shot.outputs.exr.compression, header=header,
                    world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
@@ -425,7 +432,18 @@ def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
     return state, pos
 
 
-def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov) -> tuple[dict, dict]:
+def _denoised(job: _Job, beauty: np.ndarray, aov) -> np.ndarray | None:
+    """The denoised beauty (linear Rec.709, :func:`leafpipe.render.denoise.denoise`) guided by the
+    AOV pass's albedo and normal, or None when the ``denoised`` layer is off."""
+    if "denoised.R" not in job.types:
+        return None
+    from leafpipe.render.denoise import denoise
+
+    return denoise(beauty, aov.albedo, aov.normal)
+
+
+def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
+                    denoised: np.ndarray | None = None) -> tuple[dict, dict]:
     """The EXR channels (see the module docstring) and header of one frame.
 
     Args:
@@ -433,6 +451,7 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov) -> tuple[dic
         frame: the frame (``leafpipe/frame``).
         beauty: linear Rec.709 RGB (H, W, 3).
         aov: the frame's :class:`leafpipe.render.aovpass.AovResult`.
+        denoised: the denoised beauty, linear Rec.709 RGB (H, W, 3), or None (no layer).
 
     Returns:
         ``(channels, header)``: channel name -> (H, W) array in the output colour space where colour,
@@ -445,6 +464,9 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov) -> tuple[dic
     types, info, space = job.types, job.info, job.loaded.shot.outputs.exr.colour_space
     rgb = rec709_to_working(beauty, space)
     ch = {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": aov.alpha}
+    if denoised is not None:
+        den = rec709_to_working(denoised, space)
+        ch.update({f"denoised.{c}": den[..., i] for i, c in enumerate("RGB")})
     if "Z" in types:
         ch["Z"] = aov.depth
     if "N.X" in types:

@@ -1,6 +1,7 @@
 """sRGB PNG previews and a contact sheet of an EXR sequence (for dailies, not for grading).
 
-The EXR's RGB are linear in the space its ``chromaticities`` name (ACEScg or Rec.709, matched
+The picture is the EXR's ``denoised.R/G/B`` layer when present (see :mod:`.denoise`), else its
+raw beauty ``R/G/B``; ``layer="beauty"`` forces the raw one. Either is linear in the space its ``chromaticities`` name (ACEScg or Rec.709, matched
 against :func:`leafpipe.colour.chromaticities`); they are taken back to linear Rec.709 with the
 inverse of :func:`leafpipe.colour.rec709_to_working_matrix`, scaled by ``2**exposure``,
 clipped to [0, 1] and sRGB-encoded with colour-science's IEC 61966-2-1 curve. No tone mapping.
@@ -63,11 +64,20 @@ def srgb_encode(x: np.ndarray) -> np.ndarray:
     return np.asarray(_colour().cctf_encoding(np.clip(x, 0.0, 1.0), function="sRGB"), np.float64)
 
 
-def to_display(channels: dict, header: dict, exposure: float = 0.0) -> np.ndarray:
-    """The EXR's RGB as an 8-bit sRGB image (H, W, 3)."""
+def display_channels(channels, layer: str = "auto") -> list[str]:
+    """The three channels a preview shows: ``denoised.R/G/B`` when present (``layer="auto"``), or
+    the raw beauty ``R/G/B`` (``layer="beauty"``, or no denoised layer)."""
+    den = [f"denoised.{c}" for c in "RGB"]
+    if layer == "auto" and all(c in channels for c in den):
+        return den
+    return list("RGB")
+
+
+def to_display(channels: dict, header: dict, exposure: float = 0.0, layer: str = "auto") -> np.ndarray:
+    """The EXR's denoised (else raw) beauty as an 8-bit sRGB image (H, W, 3); see :func:`display_channels`."""
     from leafpipe.colour import rec709_to_working_matrix
 
-    rgb = np.stack([np.asarray(channels[c], np.float64) for c in "RGB"], axis=-1)
+    rgb = np.stack([np.asarray(channels[c], np.float64) for c in display_channels(channels, layer)], axis=-1)
     space = space_of(header)
     lin = rgb @ np.linalg.inv(rec709_to_working_matrix(space)).T
     lin = np.nan_to_num(lin * 2.0 ** float(exposure), nan=0.0, posinf=1.0, neginf=0.0)
@@ -107,8 +117,11 @@ def contact_sheet(images: list[np.ndarray], columns: int | None = None, thumb_wi
     return sheet
 
 
-def preview(src: str | Path, out_dir: str | Path, exposure: float = 0.0) -> list[Path]:
-    """Write ``out_dir/<name>.png`` per EXR and ``out_dir/contact_sheet.png``; return the paths."""
+def preview(src: str | Path, out_dir: str | Path, exposure: float = 0.0, layer: str = "auto") -> list[Path]:
+    """Write ``out_dir/<name>.png`` per EXR and ``out_dir/contact_sheet.png``; return the paths.
+
+    ``layer``: ``"auto"`` shows the denoised layer where a file has one, ``"beauty"`` the raw beauty.
+    """
     from leafpipe.render.exr import read_exr
 
     files = sequence_files(src)
@@ -123,7 +136,7 @@ def preview(src: str | Path, out_dir: str | Path, exposure: float = 0.0) -> list
         missing = [c for c in "RGB" if c not in channels]
         if missing:
             raise InputError(f"{f}: no {'/'.join(missing)} channel (expected a beauty R, G, B)")
-        img = to_display(channels, header, exposure)
+        img = to_display(channels, header, exposure, layer)
         p = out_dir / (f.stem + ".png")
         write_png(p, img)
         written.append(p)

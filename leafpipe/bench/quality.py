@@ -1,0 +1,116 @@
+"""``bench quality``: error against compute, raw beauty and denoised layer, on one frame.
+
+Renders the frame at a high-spp reference (``ref_spp``, 1024 by default), then at spp 1, 2, 4 ...
+``max_spp`` (256), each through the real frame loop (:func:`leafpipe.render.frame.render_frames`,
+denoise on) and read back from its EXR. Per spp it records the frame's seconds (all stages; the raw
+beauty's without the ``denoise`` stage), the samples actually rendered (each motion-blur sub-frame
+gets at least one, see :func:`leafpipe.render.frame.split_spp`) and the relMSE of ``R,G,B`` and ``denoised.R,G,B`` against
+the reference's ``R,G,B``:
+
+    relMSE = mean over pixels and channels of (x - ref)^2 / (ref^2 + 0.01)
+
+(the output colour space's linear values; 0.01 keeps dark pixels from dominating). The target is the
+raw beauty's relMSE at ``target_spp`` (64 by default, or ``target`` given); the time to reach it is
+interpolated in log-log between the two measured spp that straddle it (None where a curve never
+gets there), and ``speedup`` = raw time / denoised time.
+
+The reference and the sweep share their first samples (seeds are per frame and pass, see
+:func:`leafpipe.render.frame.frame_seed`), so a raw relMSE at ``s`` spp is the true one less the
+reference's own variance, ``s / ref_spp`` of it: a quarter at 256 against 1024, less below.
+A warm-up render (1 spp, discarded) comes first, so JIT compilation is in no measured time.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+
+import numpy as np
+
+EPS = 0.01
+
+
+def rel_mse(x: np.ndarray, ref: np.ndarray) -> float:
+    """Relative MSE of ``x`` against ``ref`` (same shape): mean of (x - ref)^2 / (ref^2 + 0.01)."""
+    x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
+    return float(np.mean((x - ref) ** 2 / (ref * ref + EPS)))
+
+
+def with_render(loaded, **fields):
+    """A copy of the :class:`leafpipe.config.LoadedShot` with ``render`` fields replaced."""
+    from leafpipe.config.loader import LoadedShot
+
+    shot = loaded.shot
+    shot = shot.model_copy(update={"render": shot.render.model_copy(update=fields)})
+    return LoadedShot(shot, loaded.path, loaded.raw, loaded.overrides, loaded.lines)
+
+
+def _render(loaded, frame: int, tmp: str, name: str) -> tuple[dict, dict]:
+    """Render ``frame`` to ``tmp/name.####.exr``; return (RGB layers read back, stage seconds)."""
+    from leafpipe.render.exr import read_exr
+    from leafpipe.render.frame import render_frames
+
+    rep = render_frames(loaded, [frame], f"{tmp}/{name}.####.exr", log_json=False, progress=False)[0]
+    ch, _ = read_exr(rep.path)
+    layers = {"beauty": np.stack([ch[c] for c in "RGB"], -1).astype(np.float64)}
+    if "denoised.R" in ch:
+        layers["denoised"] = np.stack([ch[f"denoised.{c}"] for c in "RGB"], -1).astype(np.float64)
+    return layers, rep.seconds
+
+
+def time_to_reach(seconds: list[float], errors: list[float], target: float) -> float | None:
+    """Seconds at which a (seconds, relMSE) curve first reaches ``target``, log-log interpolated
+    between the measured points around it; the first point's seconds if it starts below; None if
+    it never gets there."""
+    if errors[0] <= target:
+        return seconds[0]
+    for (t0, e0), (t1, e1) in zip(zip(seconds, errors), zip(seconds[1:], errors[1:])):
+        if e1 <= target < e0:
+            f = (math.log(e0) - math.log(target)) / (math.log(e0) - math.log(e1))
+            return math.exp(math.log(t0) + f * (math.log(t1) - math.log(t0)))
+    return None
+
+
+def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp: int = 256,
+                  target_spp: int = 64, target: float | None = None) -> dict:
+    """Render the reference and the spp sweep of ``frame`` and compare (see the module docstring).
+
+    Returns:
+        ``{"frame", "resolution", "leaves", "ref_spp", "ref_s", "rows": [{"spp", "spp_rendered", "seconds_raw",
+        "seconds_denoised", "relmse_raw", "relmse_denoised"}], "target_spp", "target_relmse",
+        "seconds_to_target_raw", "seconds_to_target_denoised", "speedup"}``.
+    """
+    from leafpipe.render.frame import shutter_offsets, split_spp
+
+    shot = loaded.shot
+    frame = shot.frames.start if frame is None else int(frame)
+    n_sub = len(shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples))
+    spps = [2 ** k for k in range(int(math.log2(max_spp)) + 1)]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="leafpipe-quality-") as tmp:
+        _render(with_render(loaded, spp=1, denoise=True), frame, tmp, "warmup")
+        ref, ref_t = _render(with_render(loaded, spp=ref_spp, denoise=False), frame, tmp, "ref")
+        for spp in spps:
+            layers, t = _render(with_render(loaded, spp=spp, denoise=True), frame, tmp, f"spp{spp}")
+            total = sum(t.values())
+            rows.append({"spp": spp, "spp_rendered": sum(split_spp(spp, n_sub)), "seconds_raw": round(total - t["denoise"], 4),
+                         "seconds_denoised": round(total, 4),
+                         "relmse_raw": rel_mse(layers["beauty"], ref["beauty"]),
+                         "relmse_denoised": rel_mse(layers["denoised"], ref["beauty"])})
+    return {"frame": frame, "resolution": list(shot.render.resolution), "leaves": shot.leaves.count,
+            "ref_spp": ref_spp, "ref_s": round(sum(ref_t.values()), 3), "rows": rows,
+            **_target(rows, target_spp, target)}
+
+
+def _target(rows: list[dict], target_spp: int, target: float | None) -> dict:
+    """The target relMSE, the times to reach it raw and denoised, and their ratio."""
+    if target is None:
+        at = [r for r in rows if r["spp"] == target_spp] or rows[-1:]
+        target_spp, target = at[0]["spp"], at[0]["relmse_raw"]
+    else:
+        target_spp = None
+    t_raw = time_to_reach([r["seconds_raw"] for r in rows], [r["relmse_raw"] for r in rows], target)
+    t_den = time_to_reach([r["seconds_denoised"] for r in rows], [r["relmse_denoised"] for r in rows], target)
+    return {"target_spp": target_spp, "target_relmse": target, "seconds_to_target_raw": t_raw,
+            "seconds_to_target_denoised": t_den,
+            "speedup": round(t_raw / t_den, 3) if t_raw and t_den else None}
