@@ -87,7 +87,7 @@ def test_bench_frame_json(capsys, llvm):
                  "--leaves", "200", "-D", "render.aov_spp=1", "--json"]) == 0
     r = _json(capsys)
     st = r["stages"]
-    assert set(st) == {"simulate", "geometry", "bvh_update", "render", "aov", "write"}
+    assert set(st) == {"simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write"}
     assert r["total_s"] == pytest.approx(sum(st.values()), abs=2e-3)
     assert r["non_render_share"] == pytest.approx((r["total_s"] - st["render"] - st["aov"]) / r["total_s"], abs=2e-3)
     assert r["aov_share"] == pytest.approx(st["aov"] / r["total_s"], abs=2e-3)

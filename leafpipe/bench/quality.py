@@ -114,3 +114,38 @@ def _target(rows: list[dict], target_spp: int, target: float | None) -> dict:
     return {"target_spp": target_spp, "target_relmse": target, "seconds_to_target_raw": t_raw,
             "seconds_to_target_denoised": t_den,
             "speedup": round(t_raw / t_den, 3) if t_raw and t_den else None}
+
+
+def plot(report: dict, path) -> None:
+    """Log-log plot of relMSE against seconds, raw and denoised, with the target (PNG at ``path``).
+
+    Needs matplotlib (the ``plot`` extra: ``pip install 'leafpipe[plot]'``).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from leafpipe.atomic import atomic_output
+
+    rows = report["rows"]
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for key, label, marker in (("raw", "raw beauty", "o"), ("denoised", "denoised (OIDN)", "s")):
+        t, e = [r[f"seconds_{key}"] for r in rows], [r[f"relmse_{key}"] for r in rows]
+        ax.loglog(t, e, marker=marker, label=label)
+        for r, x, y in zip(rows, t, e):
+            ax.annotate(str(r["spp"]), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.axhline(report["target_relmse"], color="grey", linestyle="--", linewidth=1,
+               label=f"target relMSE {report['target_relmse']:.3g}")
+    w, h = report["resolution"]
+    sp = report.get("speedup")
+    ax.set_title(f"{w}x{h}, {report['leaves']:,} leaves, frame {report['frame']}, reference "
+                 f"{report['ref_spp']} spp" + (f"; speedup {sp:.1f}x" if sp else ""), fontsize=9)
+    ax.set_xlabel("seconds per frame")
+    ax.set_ylabel("relMSE vs reference")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)

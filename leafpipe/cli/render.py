@@ -67,8 +67,18 @@ def cmd_bench_quality(args) -> int:
     for name in ("ref_spp", "max_spp", "target_spp"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1 (got {getattr(args, name)})")
-    emit(bench_quality(loaded, args.frame, ref_spp=args.ref_spp, max_spp=args.max_spp,
-                       target_spp=args.target_spp, target=args.target), args.json)
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise InputError("--plot: needs matplotlib (pip install 'leafpipe[plot]')") from None
+    report = bench_quality(loaded, args.frame, ref_spp=args.ref_spp, max_spp=args.max_spp,
+                           target_spp=args.target_spp, target=args.target)
+    if args.plot:
+        from leafpipe.bench.quality import plot
+
+        plot(report, args.plot)
+    emit(report, args.json)
     return 0
 
 
@@ -110,5 +120,6 @@ def add_bench(bench_sub) -> None:
     q.add_argument("--target-spp", type=int, default=64, metavar="N",
                    help="target relMSE = the raw beauty's at N spp (default 64)")
     q.add_argument("--target", type=float, metavar="RELMSE", help="target relMSE (overrides --target-spp)")
+    q.add_argument("--plot", metavar="PNG", help="also write the log-log plot of relMSE against seconds")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_quality)
