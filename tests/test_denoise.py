@@ -132,6 +132,17 @@ def test_time_to_reach_interpolates_log_log():
     assert time_to_reach([1.0, 2.0], [0.5, 0.4], 0.1) is None             # never reaches it
 
 
+def test_rel_mse_leaves_out_the_worst_pixels():
+    from leafpipe.bench.quality import rel_mse
+
+    ref = np.full((40, 50, 3), 0.3)
+    x = ref * 1.1                                   # every pixel 10 % off: 0.03^2 / (0.09 + 0.01)
+    x[3, 4] = 100.0                                 # one firefly among 2000 pixels
+    clean = 0.03 ** 2 / (0.09 + 0.01)
+    assert rel_mse(x, ref, trim=1e-3) == pytest.approx(clean)            # the firefly is left out
+    assert rel_mse(x, ref, trim=0.0) == pytest.approx((1999 * clean + (99.7 ** 2 / 0.1)) / 2000)
+
+
 def test_bench_quality_json(capsys, llvm):
     assert main(["bench", "quality", str(SCENES / "default.yaml"), "--res", "32x18", "--leaves", "60",
                  "-D", "render.motion_blur.shutter_deg=0", "-D", "render.aov_spp=1", "--frame", "1060",
@@ -141,7 +152,9 @@ def test_bench_quality_json(capsys, llvm):
     assert [row["spp"] for row in r["rows"]] == [1, 2, 4] == [row["spp_rendered"] for row in r["rows"]]
     for row in r["rows"]:
         assert 0 < row["seconds_raw"] < row["seconds_denoised"]
-        assert row["relmse_raw"] > 0 and row["relmse_denoised"] > 0
+        assert 0 < row["relmse_raw"] <= row["relmse_raw_all"]
+        assert 0 < row["relmse_denoised"] <= row["relmse_denoised_all"]
+    assert r["trim"] == 1e-3 and set(r["speedup_by_target_spp"]) == {"1", "2", "4"}
     assert r["target_spp"] == 2 and r["target_relmse"] == r["rows"][1]["relmse_raw"]
     assert r["seconds_to_target_raw"] == pytest.approx(r["rows"][1]["seconds_raw"])
     if r["seconds_to_target_denoised"] is not None:

@@ -4,20 +4,28 @@ Renders the frame at a high-spp reference (``ref_spp``, 1024 by default), then a
 ``max_spp`` (256), each through the real frame loop (:func:`leafpipe.render.frame.render_frames`,
 denoise on) and read back from its EXR. Per spp it records the frame's seconds (all stages; the raw
 beauty's without the ``denoise`` stage), the samples actually rendered (each motion-blur sub-frame
-gets at least one, see :func:`leafpipe.render.frame.split_spp`) and the relMSE of ``R,G,B`` and ``denoised.R,G,B`` against
-the reference's ``R,G,B``:
+gets at least one, see :func:`leafpipe.render.frame.split_spp`) and the relMSE of ``R,G,B`` and of
+``denoised.R,G,B`` against the reference's ``R,G,B``:
 
-    relMSE = mean over pixels and channels of (x - ref)^2 / (ref^2 + 0.01)
+    relMSE = mean over pixels of the channel mean of (x - ref)^2 / (ref^2 + 0.01)
 
-(the output colour space's linear values; 0.01 keeps dark pixels from dominating). The target is the
-raw beauty's relMSE at ``target_spp`` (64 by default, or ``target`` given); the time to reach it is
-interpolated in log-log between the two measured spp that straddle it (None where a curve never
-gets there), and ``speedup`` = raw time / denoised time.
+over all but the 0.1 % of pixels with the largest error (the output colour space's linear values;
+0.01 keeps dark pixels from dominating). The trim is the usual one: until firefly control lands, a
+few isolated pixels hundreds of times too bright make the plain mean jump with the spp (measured at
+320x180: 0.0048 at 64 spp against 0.0017 at 32); the rows also carry the untrimmed means
+(``relmse_*_all``).
+
+The target is the raw beauty's relMSE at ``target_spp`` (16 by default, the default
+``render.spp``), or ``target`` given. The time to reach it is interpolated in log-log between the
+two measured spp that straddle it (None where a curve never gets there), and ``speedup`` = raw
+time / denoised time; ``speedup_by_target_spp`` gives it for every spp of the sweep as target.
 
 The reference and the sweep share their first samples (seeds are per frame and pass, see
 :func:`leafpipe.render.frame.frame_seed`), so a raw relMSE at ``s`` spp is the true one less the
 reference's own variance, ``s / ref_spp`` of it: a quarter at 256 against 1024, less below.
-A warm-up render (1 spp, discarded) comes first, so JIT compilation is in no measured time.
+A warm-up render (1 spp, discarded) comes first, so JIT compilation is in no measured time. On a
+shared machine the seconds of the short low-spp frames vary by 2x from run to run, so every spp up
+to 16 is rendered ``repeats`` times (3) and its least seconds kept (the pixels are the same bits).
 """
 
 from __future__ import annotations
@@ -28,12 +36,16 @@ import tempfile
 import numpy as np
 
 EPS = 0.01
+TRIM = 1e-3          # fraction of pixels (largest errors) left out of the mean
 
 
-def rel_mse(x: np.ndarray, ref: np.ndarray) -> float:
-    """Relative MSE of ``x`` against ``ref`` (same shape): mean of (x - ref)^2 / (ref^2 + 0.01)."""
+def rel_mse(x: np.ndarray, ref: np.ndarray, trim: float = TRIM) -> float:
+    """Relative MSE of ``x`` against ``ref`` (H, W, 3): the mean over pixels of the channel mean
+    of (x - ref)^2 / (ref^2 + 0.01), leaving out the ``trim`` fraction of pixels with the largest."""
     x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
-    return float(np.mean((x - ref) ** 2 / (ref * ref + EPS)))
+    per_pixel = np.sort(((x - ref) ** 2 / (ref * ref + EPS)).reshape(-1, x.shape[-1]).mean(axis=1))
+    keep = per_pixel.size - int(per_pixel.size * float(trim))
+    return float(per_pixel[:max(keep, 1)].mean())
 
 
 def with_render(loaded, **fields):
@@ -72,13 +84,14 @@ def time_to_reach(seconds: list[float], errors: list[float], target: float) -> f
 
 
 def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp: int = 256,
-                  target_spp: int = 64, target: float | None = None) -> dict:
+                  target_spp: int = 16, target: float | None = None, repeats: int = 3) -> dict:
     """Render the reference and the spp sweep of ``frame`` and compare (see the module docstring).
 
     Returns:
         ``{"frame", "resolution", "leaves", "ref_spp", "ref_s", "rows": [{"spp", "spp_rendered", "seconds_raw",
-        "seconds_denoised", "relmse_raw", "relmse_denoised"}], "target_spp", "target_relmse",
-        "seconds_to_target_raw", "seconds_to_target_denoised", "speedup"}``.
+        "seconds_denoised", "relmse_raw", "relmse_denoised", "relmse_raw_all", "relmse_denoised_all"}],
+        "trim", "target_spp", "target_relmse", "seconds_to_target_raw", "seconds_to_target_denoised",
+        "speedup", "speedup_by_target_spp": {spp: speedup or None}}``.
     """
     from leafpipe.render.frame import shutter_offsets, split_spp
 
@@ -91,15 +104,24 @@ def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp
         _render(with_render(loaded, spp=1, denoise=True), frame, tmp, "warmup")
         ref, ref_t = _render(with_render(loaded, spp=ref_spp, denoise=False), frame, tmp, "ref")
         for spp in spps:
-            layers, t = _render(with_render(loaded, spp=spp, denoise=True), frame, tmp, f"spp{spp}")
-            total = sum(t.values())
-            rows.append({"spp": spp, "spp_rendered": sum(split_spp(spp, n_sub)), "seconds_raw": round(total - t["denoise"], 4),
-                         "seconds_denoised": round(total, 4),
-                         "relmse_raw": rel_mse(layers["beauty"], ref["beauty"]),
-                         "relmse_denoised": rel_mse(layers["denoised"], ref["beauty"])})
+            row = _sweep_row(with_render(loaded, spp=spp, denoise=True), frame, tmp, ref["beauty"],
+                             repeats if spp <= 16 else 1)
+            rows.append({"spp": spp, "spp_rendered": sum(split_spp(spp, n_sub)), **row})
     return {"frame": frame, "resolution": list(shot.render.resolution), "leaves": shot.leaves.count,
-            "ref_spp": ref_spp, "ref_s": round(sum(ref_t.values()), 3), "rows": rows,
-            **_target(rows, target_spp, target)}
+            "ref_spp": ref_spp, "ref_s": round(sum(ref_t.values()), 3), "trim": TRIM, "rows": rows,
+            **_target(rows, target_spp, target),
+            "speedup_by_target_spp": {str(r["spp"]): _target(rows, r["spp"], None)["speedup"] for r in rows}}
+
+
+def _sweep_row(loaded, frame: int, tmp: str, ref: np.ndarray, repeats: int) -> dict:
+    """Seconds (least of ``repeats`` renders) and relMSE (trimmed and not) of one spp of the sweep."""
+    runs = [_render(loaded, frame, tmp, f"spp{loaded.shot.render.spp}") for _ in range(repeats)]
+    layers = runs[0][0]
+    return {"seconds_raw": round(min(sum(t.values()) - t["denoise"] for _, t in runs), 4),
+            "seconds_denoised": round(min(sum(t.values()) for _, t in runs), 4),
+            "relmse_raw": rel_mse(layers["beauty"], ref), "relmse_denoised": rel_mse(layers["denoised"], ref),
+            "relmse_raw_all": rel_mse(layers["beauty"], ref, 0.0),
+            "relmse_denoised_all": rel_mse(layers["denoised"], ref, 0.0)}
 
 
 def _target(rows: list[dict], target_spp: int, target: float | None) -> dict:

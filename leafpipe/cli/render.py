@@ -109,16 +109,17 @@ def add_bench(bench_sub) -> None:
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_frame)
 
-    q = bench_sub.add_parser("quality", help="relMSE against seconds, raw and denoised, vs a high-spp reference",
-                             allow_abbrev=False)
+    q = bench_sub.add_parser("quality", allow_abbrev=False,
+                             help="relMSE against seconds, raw and denoised, vs a high-spp reference")
     shot_options(q)
     q.add_argument("--res", metavar="WxH", help="override render.resolution, e.g. 320x180")
     q.add_argument("--frame", type=int, help="frame to render (default: the shot's first)")
-    q.add_argument("--ref-spp", type=int, default=1024, metavar="N", help="spp of the reference (default 1024)")
+    q.add_argument("--ref-spp", type=int, default=1024, metavar="N",
+                   help="spp of the reference (default 1024)")
     q.add_argument("--max-spp", type=int, default=256, metavar="N",
                    help="the sweep is spp 1, 2, 4 ... up to N (default 256)")
-    q.add_argument("--target-spp", type=int, default=64, metavar="N",
-                   help="target relMSE = the raw beauty's at N spp (default 64)")
+    q.add_argument("--target-spp", type=int, default=16, metavar="N",
+                   help="target relMSE = the raw beauty's at N spp (default 16)")
     q.add_argument("--target", type=float, metavar="RELMSE", help="target relMSE (overrides --target-spp)")
     q.add_argument("--plot", metavar="PNG", help="also write the log-log plot of relMSE against seconds")
     q.add_argument("--json", action="store_true", help="print one JSON object")

@@ -1,8 +1,8 @@
 """sRGB PNG previews and a contact sheet of an EXR sequence (for dailies, not for grading).
 
 The picture is the EXR's ``denoised.R/G/B`` layer when present (see :mod:`.denoise`), else its
-raw beauty ``R/G/B``; ``layer="beauty"`` forces the raw one. Either is linear in the space its ``chromaticities`` name (ACEScg or Rec.709, matched
-against :func:`leafpipe.colour.chromaticities`); they are taken back to linear Rec.709 with the
+raw beauty ``R/G/B``; ``layer="beauty"`` forces the raw one. Either is linear in the space its
+``chromaticities`` name (ACEScg or Rec.709, matched against :func:`leafpipe.colour.chromaticities`); they are taken back to linear Rec.709 with the
 inverse of :func:`leafpipe.colour.rec709_to_working_matrix`, scaled by ``2**exposure``,
 clipped to [0, 1] and sRGB-encoded with colour-science's IEC 61966-2-1 curve. No tone mapping.
 PNGs (8-bit RGB, tagged sRGB) are written synchronously by Mitsuba's :class:`mitsuba.Bitmap`
