@@ -9,13 +9,17 @@ so :func:`denoise` works in **linear Rec.709**, the renderer's own space and the
 comes in; the frame loop converts its result to the output space (ACEScg by default) afterwards,
 as it does the raw beauty. Inputs want the box pixel filter (unfiltered pixels): the sensor uses it.
 
-Determinism (bit-identical frames under any chunking, rerun or backend):
+Determinism (bit-identical frames under any chunking, rerun or backend) and safety:
 
 * Always OIDN's CPU device, never a GPU, even when the render runs on CUDA (numpy inputs would
   otherwise pick "the fastest physical device").
-* A private pool of a fixed :data:`THREADS` threads. OIDN's output bits depend on its thread count
-  (measured: 1, 2 and 5 threads give one result, 3, 4 and 8 another, 16 a third; about 3e-6
-  relative), so the machine's core count must not choose it.
+* A fixed :data:`THREADS` threads. OIDN's output bits depend on its thread count (measured: 1, 2
+  and 5 threads give one result, 3, 4 and 8 another, 16 a third; about 3e-6 relative), so the
+  machine's core count must not choose it: OIDN gets a private pool of that many threads
+  (``Device.num_threads``; the default, 0, would use Dr.Jit's pool, sized by the machine).
+* ``gc.collect()`` right after the call: without it the binding's cyclic garbage was collected
+  later inside the simulation's frozen Dr.Jit function and aborted the process (``RecordThreadState::
+  enqueue_host_func(): this function cannot be recorded!``; 4 of 5 runs of the render tests).
 * Same input twice in one process, or in two processes, gives the same bits (measured).
 * **Not** guaranteed across CPU instruction sets: OIDN picks its kernels by ISA (AVX-512 here,
   AVX2 or NEON elsewhere), which may round differently. A farm whose machines mix ISAs may see
@@ -26,6 +30,7 @@ Determinism (bit-identical frames under any chunking, rerun or backend):
 from __future__ import annotations
 
 import functools
+import gc
 
 import numpy as np
 
@@ -35,7 +40,7 @@ _HALF_MAX = float(np.finfo(np.float16).max)
 
 @functools.lru_cache(maxsize=1)
 def _device():
-    """The process's OIDN CPU device with :data:`THREADS` private threads."""
+    """The process's OIDN CPU device with a private pool of :data:`THREADS` threads."""
     import mitsuba_oidn as oidn
 
     dev = oidn.Device(oidn.DeviceType.CPU)
@@ -65,6 +70,8 @@ def denoise(beauty: np.ndarray, albedo: np.ndarray, normal: np.ndarray) -> np.nd
     import mitsuba_oidn as oidn
 
     color = _image(beauty, 0.0, _HALF_MAX)
-    out = oidn.denoise(color, _image(albedo, 0.0, 1.0), _image(normal, -1.0, 1.0), hdr=True,
-                       quality=oidn.Quality.High, device=_device())
-    return np.asarray(out, np.float64)
+    out = np.empty_like(color)     # filled in place: OIDN shares host arrays, no buffers of its own
+    oidn.denoise(color, _image(albedo, 0.0, 1.0), _image(normal, -1.0, 1.0), hdr=True,
+                 quality=oidn.Quality.High, device=_device(), output=out)
+    gc.collect()    # the binding's cyclic garbage now, not inside a later frozen Dr.Jit function
+    return out.astype(np.float64)
