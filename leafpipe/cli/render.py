@@ -1,4 +1,4 @@
-"""``leafpipe render``, ``leafpipe preview`` and ``leafpipe bench frame``.
+"""``leafpipe render``, ``leafpipe preview``, ``leafpipe bench frame`` and ``bench quality``.
 
 Each ``cmd_*`` reads as phases: parse, load and validate the shot (overrides applied), choose the
 backend, run, write outputs atomically. Bad input (shot values, missing assets, frame specs) exits 2
@@ -50,12 +50,13 @@ def cmd_preview(args) -> int:
     if args.movie and not str(args.movie).lower().endswith(".mp4"):
         raise InputError(f"--movie: expected an .mp4 file (got {args.movie!r})")
     if args.output:
-        written = preview(args.src, args.output, exposure=args.exposure)
+        written = preview(args.src, args.output, exposure=args.exposure, layer="beauty" if args.raw else "auto")
         print(f"wrote {len(written) - 1} preview(s) and {written[-1]}")
     if args.movie:
         from leafpipe.render.flipbook import movie_from_exrs
 
-        path, n = movie_from_exrs(args.src, args.movie, exposure=args.exposure)
+        path, n = movie_from_exrs(args.src, args.movie, exposure=args.exposure,
+                                  layer="beauty" if args.raw else "auto")
         print(f"wrote {path} ({n} frames)")
     return 0
 
@@ -90,6 +91,29 @@ def cmd_bench_frame(args) -> int:
     return 0
 
 
+def cmd_bench_quality(args) -> int:
+    loaded = load(args)
+    init(args, loaded)
+    from leafpipe.bench.quality import bench_quality
+
+    for name in ("ref_spp", "max_spp", "target_spp"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')}: must be >= 1 (got {getattr(args, name)})")
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise InputError("--plot: needs matplotlib (pip install 'leafpipe[plot]')") from None
+    report = bench_quality(loaded, args.frame, ref_spp=args.ref_spp, max_spp=args.max_spp,
+                           target_spp=args.target_spp, target=args.target)
+    if args.plot:
+        from leafpipe.bench.quality import plot
+
+        plot(report, args.plot)
+    emit(report, args.json)
+    return 0
+
+
 def add_commands(sub) -> None:
     p = sub.add_parser("render", help="path trace frames to multi-layer EXRs", allow_abbrev=False)
     shot_options(p, frames=True)
@@ -106,6 +130,8 @@ def add_commands(sub) -> None:
     p.add_argument("-o", "--output", metavar="OUT_DIR", help="directory for the PNGs and contact_sheet.png")
     p.add_argument("--movie", metavar="OUT.mp4", help="also (or only) an H.264 movie, frame numbers burnt in")
     p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="exposure in stops")
+    p.add_argument("--raw", action="store_true",
+                   help="show the raw beauty (default: the denoised layer where the EXR has one)")
     p.set_defaults(func=cmd_preview)
 
     p = sub.add_parser("flipbook", help="fast motion review: direct lighting, low spp, straight to an H.264 movie",
@@ -124,3 +150,19 @@ def add_bench(bench_sub) -> None:
     q.add_argument("--frame", type=int, help="frame to render (default: the shot's first)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_frame)
+
+    q = bench_sub.add_parser("quality", allow_abbrev=False,
+                             help="relMSE against seconds, raw and denoised, vs a high-spp reference")
+    shot_options(q)
+    q.add_argument("--res", metavar="WxH", help="override render.resolution, e.g. 320x180")
+    q.add_argument("--frame", type=int, help="frame to render (default: the shot's first)")
+    q.add_argument("--ref-spp", type=int, default=1024, metavar="N",
+                   help="spp of the reference (default 1024)")
+    q.add_argument("--max-spp", type=int, default=256, metavar="N",
+                   help="the sweep is spp 1, 2, 4 ... up to N (default 256)")
+    q.add_argument("--target-spp", type=int, default=16, metavar="N",
+                   help="target relMSE = the raw beauty's at N spp (default 16)")
+    q.add_argument("--target", type=float, metavar="RELMSE", help="target relMSE (overrides --target-spp)")
+    q.add_argument("--plot", metavar="PNG", help="also write the log-log plot of relMSE against seconds")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=cmd_bench_quality)

@@ -302,6 +302,8 @@ class RenderSettings(StrictModel):
     aov_spp: int = Field(16, gt=0, le=1024, description="Deprecated and ignored: the AOVs and Cryptomatte now come from the beauty's own samples (render.spp).")
     clamp: float = Field(CLAMP_DEFAULT, ge=0, description="Firefly control: the largest channel value of a sample's indirect radiance (everything after its first scattering), like Arnold's indirect_sample_clamp; 0 disables it.")
     motion_blur: MotionBlur = Field(default_factory=MotionBlur, description="Motion blur.")
+    denoise: bool = Field(True, description="Write a `denoised` layer (Intel Open Image Denoise guided by the "
+                          "albedo and normal AOVs) beside the raw beauty; previews use it.")
 
 
 class SetMesh(StrictModel):

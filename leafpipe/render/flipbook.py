@@ -2,8 +2,8 @@
 
 The shot renders through the normal frame loop (same simulation, camera, leaves and set) with
 review settings, :data:`REVIEW_OVERRIDES` (applied before the user's ``-D``, which win): direct
-lighting only (``max_depth`` 2), 2 samples per pixel, one motion-blur sample, the beauty layer
-only. Frames go straight from the renderer to the movie (no EXRs), as display images through the
+lighting only (``max_depth`` 2), 2 samples per pixel, one motion-blur sample, no denoising, the
+beauty layer only. Frames go straight from the renderer to the movie (no EXRs), as display images through the
 preview's view transform, each with the shot and frame number burnt in.
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-REVIEW_OVERRIDES = ("render.max_depth=2", "render.spp=2", "render.aov_spp=1", "render.motion_blur.samples=1",
+REVIEW_OVERRIDES = ("render.max_depth=2", "render.spp=2", "render.motion_blur.samples=1", "render.denoise=false",
                     "outputs.exr.layers=[beauty]")
 DEFAULT_RES = "480x270"
 
@@ -35,8 +35,10 @@ def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float = 0.
     return Path(out)
 
 
-def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float = 0.0) -> tuple[Path, int]:
-    """The same movie from a rendered EXR sequence (``leafpipe preview DIR --movie``)."""
+def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float = 0.0,
+                    layer: str = "auto") -> tuple[Path, int]:
+    """The same movie from a rendered EXR sequence (``leafpipe preview DIR --movie``); ``layer`` as
+    in :func:`leafpipe.render.preview.to_display` (the denoised layer where present)."""
     from fractions import Fraction
 
     from leafpipe.errors import InputError
@@ -55,6 +57,6 @@ def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float = 0.0) 
             except Exception as e:  # noqa: BLE001 - OpenEXR raises RuntimeError on bad files
                 raise InputError(f"{f}: cannot read EXR: {e}") from None
             label = f"{header.get('leafpipe/shot', f.stem)}  {header.get('leafpipe/frame', f.stem)}"
-            yield label, to_display(channels, header, exposure)
+            yield label, to_display(channels, header, exposure, layer)
 
     return Path(out), write_movie(out, frames(), fps)

@@ -14,15 +14,17 @@ scene with leafpipe's integrator (:mod:`.integrator`). Per frame:
    camera ray; :class:`leafpipe.render.accumulate.FrameSums` reduces them per pixel in a fixed
    order. The AOVs thus cover the shutter like the beauty (motion vectors of sub-frame k come from
    the leaves' displacement at that sub-frame).
-3. One multi-layer EXR, written atomically by :func:`leafpipe.render.exr.write_exr`.
+3. The denoised beauty (:mod:`.denoise`, OIDN guided by the same samples' albedo and normal).
+4. One multi-layer EXR, written atomically by :func:`leafpipe.render.exr.write_exr`.
 
 Seeds: the sampler seed of (shot seed, frame, sub-sample, tile) is a hash of the four, so
 re-rendering a frame gives the same pixels, independent of which other frames the job renders.
 The ``aov`` stage of the report is now the host-side reduction of the AOV samples (no second pass).
 
 Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays in RGB with A 0),
-``Z`` FLOAT, ``N.X/Y/Z`` HALF, ``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and
-``CryptoObject00..02`` ``.R/G/B/A`` FLOAT. Colour channels are in the shot's output space
+``denoised.R/G/B`` HALF (:mod:`.denoise`, when ``render.denoise``), ``Z`` FLOAT, ``N.X/Y/Z`` HALF,
+``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and ``CryptoObject00..02``
+``.R/G/B/A`` FLOAT. Colour channels are in the shot's output space
 (``outputs.exr.colour_space``, ACEScg by default), stamped in ``chromaticities``.
 """
 
@@ -41,14 +43,17 @@ import numpy as np
 
 from leafpipe import __version__
 
-STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "write")
+STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write")
 HALF = "half"
 FLOAT = "float"
 
 
-def channel_types(layers) -> dict[str, str]:
-    """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always)."""
+def channel_types(layers, denoise: bool = True) -> dict[str, str]:
+    """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always), and
+    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default)."""
     t = {c: HALF for c in "RGBA"}
+    if denoise:
+        t.update({f"denoised.{c}": HALF for c in "RGB"})
     if "depth" in layers:
         t["Z"] = FLOAT
     if "normal" in layers:
@@ -356,7 +361,7 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     integrator = scene.integrator()
     integrator.context = frame_context(info, leaf_ids)
     return _Job(loaded_shot, source, scene, params, info, leaf_ids,
-                channel_types(list(loaded_shot.shot.outputs.exr.layers)),
+                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise),
                 header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
                 integrator.context)
 
@@ -379,10 +384,13 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
     clock = _Clock()
     sums = _render_samples(job, frame, clock)
     aov = aov_result(sums, info, job.leaf_ids, info.camera(frame).far)
+    beauty = sums.beauty(info.height, info.width)
     clock.lap("aov")
+    denoised = _denoised(job, beauty, aov)
+    clock.lap("denoise")
 
     cam = info.camera(frame)
-    ch, header = _frame_channels(job, frame, sums.beauty(info.height, info.width), aov)
+    ch, header = _frame_channels(job, frame, beauty, aov, denoised)
     stats = writer(path, ch, half_channels={c for c, v in job.types.items() if v == HALF},
                    compression=shot.outputs.exr.compression, header=header,
                    world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
@@ -435,7 +443,18 @@ def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
     return state, pos
 
 
-def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov) -> tuple[dict, dict]:
+def _denoised(job: _Job, beauty: np.ndarray, aov) -> np.ndarray | None:
+    """The denoised beauty (linear Rec.709, :func:`leafpipe.render.denoise.denoise`) guided by the
+    AOV pass's albedo and normal, or None when the ``denoised`` layer is off."""
+    if "denoised.R" not in job.types:
+        return None
+    from leafpipe.render.denoise import denoise
+
+    return denoise(beauty, aov.albedo, aov.normal)
+
+
+def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
+                    denoised: np.ndarray | None = None) -> tuple[dict, dict]:
     """The EXR channels (see the module docstring) and header of one frame.
 
     Args:
@@ -443,6 +462,7 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov) -> tuple[dic
         frame: the frame (``leafpipe/frame``).
         beauty: linear Rec.709 RGB (H, W, 3).
         aov: the frame's :class:`leafpipe.render.aovpass.AovResult`.
+        denoised: the denoised beauty, linear Rec.709 RGB (H, W, 3), or None (no layer).
 
     Returns:
         ``(channels, header)``: channel name -> (H, W) array in the output colour space where colour,
@@ -455,6 +475,9 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov) -> tuple[dic
     types, info, space = job.types, job.info, job.loaded.shot.outputs.exr.colour_space
     rgb = rec709_to_working(beauty, space)
     ch = {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": aov.alpha}
+    if denoised is not None:
+        den = rec709_to_working(denoised, space)
+        ch.update({f"denoised.{c}": den[..., i] for i, c in enumerate("RGB")})
     if "Z" in types:
         ch["Z"] = aov.depth
     if "N.X" in types:

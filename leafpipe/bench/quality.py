@@ -1,0 +1,173 @@
+"""``bench quality``: error against compute, raw beauty and denoised layer, on one frame.
+
+Renders the frame at a high-spp reference (``ref_spp``, 1024 by default), then at spp 1, 2, 4 ...
+``max_spp`` (256), each through the real frame loop (:func:`leafpipe.render.frame.render_frames`,
+denoise on) and read back from its EXR. Per spp it records the frame's seconds (all stages; the raw
+beauty's without the ``denoise`` stage), the samples actually rendered (each motion-blur sub-frame
+gets at least one, see :func:`leafpipe.render.frame.split_spp`) and the relMSE of ``R,G,B`` and of
+``denoised.R,G,B`` against the reference's ``R,G,B``:
+
+    relMSE = mean over pixels of the channel mean of (x - ref)^2 / (ref^2 + 0.01)
+
+over all but the 0.1 % of pixels with the largest error (the output colour space's linear values;
+0.01 keeps dark pixels from dominating). The trim is the usual one: until firefly control lands, a
+few isolated pixels hundreds of times too bright make the plain mean jump with the spp (measured at
+320x180: 0.0048 at 64 spp against 0.0017 at 32); the rows also carry the untrimmed means
+(``relmse_*_all``).
+
+The target is the raw beauty's relMSE at ``target_spp`` (16 by default, the default
+``render.spp``), or ``target`` given. The time to reach it is interpolated in log-log between the
+two measured spp that straddle it (None where a curve never gets there), and ``speedup`` = raw
+time / denoised time; ``speedup_by_target_spp`` gives it for every spp of the sweep as target.
+
+The reference and the sweep share their first samples (seeds are per frame and pass, see
+:func:`leafpipe.render.frame.frame_seed`), so a raw relMSE at ``s`` spp is the true one less the
+reference's own variance, ``s / ref_spp`` of it: a quarter at 256 against 1024, less below.
+A warm-up render (1 spp, discarded) comes first, so JIT compilation is in no measured time. On a
+shared machine the seconds of the short low-spp frames vary by 2x from run to run, so every spp up
+to 16 is rendered ``repeats`` times (3) and its least seconds kept (the pixels are the same bits).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+
+import numpy as np
+
+EPS = 0.01
+TRIM = 1e-3          # fraction of pixels (largest errors) left out of the mean
+
+
+def rel_mse(x: np.ndarray, ref: np.ndarray, trim: float = TRIM) -> float:
+    """Relative MSE of ``x`` against ``ref`` (H, W, 3): the mean over pixels of the channel mean
+    of (x - ref)^2 / (ref^2 + 0.01), leaving out the ``trim`` fraction of pixels with the largest."""
+    x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
+    per_pixel = np.sort(((x - ref) ** 2 / (ref * ref + EPS)).reshape(-1, x.shape[-1]).mean(axis=1))
+    keep = per_pixel.size - int(per_pixel.size * float(trim))
+    return float(per_pixel[:max(keep, 1)].mean())
+
+
+def with_render(loaded, **fields):
+    """A copy of the :class:`leafpipe.config.LoadedShot` with ``render`` fields replaced."""
+    from leafpipe.config.loader import LoadedShot
+
+    shot = loaded.shot
+    shot = shot.model_copy(update={"render": shot.render.model_copy(update=fields)})
+    return LoadedShot(shot, loaded.path, loaded.raw, loaded.overrides, loaded.lines)
+
+
+def _render(loaded, frame: int, tmp: str, name: str) -> tuple[dict, dict]:
+    """Render ``frame`` to ``tmp/name.####.exr``; return (RGB layers read back, stage seconds)."""
+    from leafpipe.render.exr import read_exr
+    from leafpipe.render.frame import render_frames
+
+    rep = render_frames(loaded, [frame], f"{tmp}/{name}.####.exr", log_json=False, progress=False)[0]
+    ch, _ = read_exr(rep.path)
+    layers = {"beauty": np.stack([ch[c] for c in "RGB"], -1).astype(np.float64)}
+    if "denoised.R" in ch:
+        layers["denoised"] = np.stack([ch[f"denoised.{c}"] for c in "RGB"], -1).astype(np.float64)
+    return layers, rep.seconds
+
+
+def time_to_reach(seconds: list[float], errors: list[float], target: float) -> float | None:
+    """Seconds at which a (seconds, relMSE) curve first reaches ``target``, log-log interpolated
+    between the measured points around it; the first point's seconds if it starts below; None if
+    it never gets there."""
+    if errors[0] <= target:
+        return seconds[0]
+    for (t0, e0), (t1, e1) in zip(zip(seconds, errors), zip(seconds[1:], errors[1:])):
+        if e1 <= target < e0:
+            f = (math.log(e0) - math.log(target)) / (math.log(e0) - math.log(e1))
+            return math.exp(math.log(t0) + f * (math.log(t1) - math.log(t0)))
+    return None
+
+
+def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp: int = 256,
+                  target_spp: int = 16, target: float | None = None, repeats: int = 3) -> dict:
+    """Render the reference and the spp sweep of ``frame`` and compare (see the module docstring).
+
+    Returns:
+        ``{"frame", "resolution", "leaves", "ref_spp", "ref_s", "rows": [{"spp", "spp_rendered", "seconds_raw",
+        "seconds_denoised", "relmse_raw", "relmse_denoised", "relmse_raw_all", "relmse_denoised_all"}],
+        "trim", "target_spp", "target_relmse", "seconds_to_target_raw", "seconds_to_target_denoised",
+        "speedup", "speedup_by_target_spp": {spp: speedup or None}}``.
+    """
+    from leafpipe.render.frame import shutter_offsets, split_spp
+
+    shot = loaded.shot
+    frame = shot.frames.start if frame is None else int(frame)
+    n_sub = len(shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples))
+    spps = [2 ** k for k in range(int(math.log2(max_spp)) + 1)]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="leafpipe-quality-") as tmp:
+        _render(with_render(loaded, spp=1, denoise=True), frame, tmp, "warmup")
+        ref, ref_t = _render(with_render(loaded, spp=ref_spp, denoise=False), frame, tmp, "ref")
+        for spp in spps:
+            row = _sweep_row(with_render(loaded, spp=spp, denoise=True), frame, tmp, ref["beauty"],
+                             repeats if spp <= 16 else 1)
+            rows.append({"spp": spp, "spp_rendered": sum(split_spp(spp, n_sub)), **row})
+    return {"frame": frame, "resolution": list(shot.render.resolution), "leaves": shot.leaves.count,
+            "ref_spp": ref_spp, "ref_s": round(sum(ref_t.values()), 3), "trim": TRIM, "rows": rows,
+            **_target(rows, target_spp, target),
+            "speedup_by_target_spp": {str(r["spp"]): _target(rows, r["spp"], None)["speedup"] for r in rows}}
+
+
+def _sweep_row(loaded, frame: int, tmp: str, ref: np.ndarray, repeats: int) -> dict:
+    """Seconds (least of ``repeats`` renders) and relMSE (trimmed and not) of one spp of the sweep."""
+    runs = [_render(loaded, frame, tmp, f"spp{loaded.shot.render.spp}") for _ in range(repeats)]
+    layers = runs[0][0]
+    return {"seconds_raw": round(min(sum(t.values()) - t["denoise"] for _, t in runs), 4),
+            "seconds_denoised": round(min(sum(t.values()) for _, t in runs), 4),
+            "relmse_raw": rel_mse(layers["beauty"], ref), "relmse_denoised": rel_mse(layers["denoised"], ref),
+            "relmse_raw_all": rel_mse(layers["beauty"], ref, 0.0),
+            "relmse_denoised_all": rel_mse(layers["denoised"], ref, 0.0)}
+
+
+def _target(rows: list[dict], target_spp: int, target: float | None) -> dict:
+    """The target relMSE, the times to reach it raw and denoised, and their ratio."""
+    if target is None:
+        at = [r for r in rows if r["spp"] == target_spp] or rows[-1:]
+        target_spp, target = at[0]["spp"], at[0]["relmse_raw"]
+    else:
+        target_spp = None
+    t_raw = time_to_reach([r["seconds_raw"] for r in rows], [r["relmse_raw"] for r in rows], target)
+    t_den = time_to_reach([r["seconds_denoised"] for r in rows], [r["relmse_denoised"] for r in rows], target)
+    return {"target_spp": target_spp, "target_relmse": target, "seconds_to_target_raw": t_raw,
+            "seconds_to_target_denoised": t_den,
+            "speedup": round(t_raw / t_den, 3) if t_raw and t_den else None}
+
+
+def plot(report: dict, path) -> None:
+    """Log-log plot of relMSE against seconds, raw and denoised, with the target (PNG at ``path``).
+
+    Needs matplotlib (the ``plot`` extra: ``pip install 'leafpipe[plot]'``).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from leafpipe.atomic import atomic_output
+
+    rows = report["rows"]
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for key, label, marker in (("raw", "raw beauty", "o"), ("denoised", "denoised (OIDN)", "s")):
+        t, e = [r[f"seconds_{key}"] for r in rows], [r[f"relmse_{key}"] for r in rows]
+        ax.loglog(t, e, marker=marker, label=label)
+        for r, x, y in zip(rows, t, e):
+            ax.annotate(str(r["spp"]), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.axhline(report["target_relmse"], color="grey", linestyle="--", linewidth=1,
+               label=f"target relMSE {report['target_relmse']:.3g}")
+    w, h = report["resolution"]
+    sp = report.get("speedup")
+    ax.set_title(f"{w}x{h}, {report['leaves']:,} leaves, frame {report['frame']}, reference "
+                 f"{report['ref_spp']} spp" + (f"; speedup {sp:.1f}x" if sp else ""), fontsize=9)
+    ax.set_xlabel("seconds per frame")
+    ax.set_ylabel("relMSE vs reference")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
