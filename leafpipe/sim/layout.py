@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from leafpipe.sim.params import SimParams
 
 AIR_FLOATS = 16    # 0 t_detect 1 W_I 2 fall_scale 3 lift 4-7 stage ends 1..4 8 cos psi 9 sin psi
-#                    10-11 size 12 landing time 13-15 release position
+#                    10-11 size 12 landing time 13-15 -
 TREE_FLOATS = 8    # 0-2 anchor 3 sway phase 4 sway amplitude 5 gust coordinate at the release 6-7 -; and the tree orientation q0 (4 floats, its own buffer)
 STAGE_VECS = 4     # per stage: 0 (B_x, B_y, B_z, dw_y) 1 q_body = Q(start)^-1 q_start (xyzw) 2 (u0, record base,
 #                    Omega_h (0: planar), dw_z) 3 (dv_x, dv_y, dv_z, dw_x): the velocity / angular velocity jump the switch blend absorbs
@@ -102,12 +102,6 @@ class PackedLeaf:
         """(lift, landing time)."""
         g = self._air()
         return (g[3], g[12])
-
-    @property
-    def release_pos(self):
-        """Position at the release (x, y, z)."""
-        g = self._air()
-        return (g[13], g[14], g[15])
 
     @property
     def size(self):

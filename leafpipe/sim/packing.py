@@ -74,8 +74,9 @@ def _interleave(m, idx, n: int, w: int, cols):
     return buf
 
 
-def _release_position(cons, p: SimParams):
-    """Each leaf's position at its release: the hanging position then."""
+def _release_state(cons, p: SimParams):
+    """Each leaf's position and velocity at its release: the hanging pose then (the sway of
+    :func:`.pose.hang_pose`)."""
     import drjit as dr
 
     dx, dz = p.wind_dir
@@ -83,7 +84,9 @@ def _release_position(cons, p: SimParams):
     s_sw, c_sw = dr.sincos(ws * cons.release_time + cons.sway_phase)
     amp = cons.sway_amp
     a = cons.anchor
-    return (a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw), a[2] + amp * s_sw * dz)
+    pos = (a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw), a[2] + amp * s_sw * dz)
+    v_y = (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw)
+    return pos, (amp * ws * c_sw * dx, v_y, amp * ws * c_sw * dz)
 
 
 def heading_rates(table_np, rate_hz: float):
@@ -100,15 +103,18 @@ def heading_rates(table_np, rate_hz: float):
     return (2 * np.pi * rate_hz / n_s) * turns
 
 
-def _stage_rows(table, cons, traj, q, pos, p: SimParams, n: int, n_var: int, omega_h):
-    """The stage planes (:data:`.layout.STAGE_ROW` vectors per leaf and stage), from the position
-    and orientation at the release.
+def _stage_rows(table, cons, traj, q, release, p: SimParams, n: int, n_var: int, omega_h):
+    """The stage planes (:data:`.layout.STAGE_ROW` vectors per leaf and stage), from the position,
+    velocity (``release``) and orientation at the release.
 
     Stage i starts at the end of stage i-1 (position and orientation continuous): B_i is chosen so
     that ``B_i + fall_scale R(psi) C(u)`` is the leaf's position in stage i, ``q_body = Q(start)^-1
     q_start`` so that ``Q(t) q_body`` (:func:`.pose.body_rotation`) is its orientation, and the jump
     (dv, dw) of the velocity and angular velocity there (the previous stage's values at its end, its
-    own blend included, less this stage's) is what :func:`.pose.switch_blend` fades out.
+    own blend included, less this stage's) is what :func:`.pose.switch_blend` fades out. The
+    release is the first switch: from the hanging leaf's velocity and its zero angular velocity to
+    stage 0's, so a released leaf starts from (nearly) rest and takes up its primitive motion with
+    the blend's time constant W/6.
     """
     import drjit as dr
 
@@ -117,7 +123,8 @@ def _stage_rows(table, cons, traj, q, pos, p: SimParams, n: int, n_var: int, ome
     fs, ch, sh = cons.fall_scale, cons.heading[0], cons.heading[1]
     stage = dr.zeros(m.Float, n * N_STAGES * STAGE_ROW * 4)
     om_table = m.Float(np.asarray(omega_h, dtype=np.float32).ravel())
-    v_old = om_old = None
+    pos, v_old = release
+    om_old = (m.Float(0.0),) * 3
     for i in range(N_STAGES):
         base = (traj.labels[i] * n_var + traj.variants[i]) * (p.n_samples + 1)
         om_h = dr.gather(m.Float, om_table, traj.labels[i] * n_var + traj.variants[i])
@@ -128,12 +135,9 @@ def _stage_rows(table, cons, traj, q, pos, p: SimParams, n: int, n_var: int, ome
         w0 = to_world(ch, sh, fs, c0[0], c0[1], c0[2])
         q_s, om_s = body_rotation(ch, sh, fs, v0, a0, c0[3], u0, om_h, m.Float(0.0), p)
         q_body = quat_mul(quat_conj(q_s), q)
-        if v_old is None:
-            dv, dw = (m.Float(0.0),) * 3, (m.Float(0.0),) * 3
-        else:
-            vn = to_world(ch, sh, fs, v0[0], v0[1], v0[2])
-            dv = tuple(v_old[j] - vn[j] for j in range(3))
-            dw = tuple(om_old[j] - om_s[j] for j in range(3))
+        vn = to_world(ch, sh, fs, v0[0], v0[1], v0[2])
+        dv = tuple(v_old[j] - vn[j] for j in range(3))
+        dw = tuple(om_old[j] - om_s[j] for j in range(3))
         sv = i * n + idx
         b = m.Array4f(pos[0] - w0[0], pos[1] - w0[1], pos[2] - w0[2], dw[1])
         _scatter_vecs(stage, sv, STAGE_ROW, 0, b)
@@ -177,8 +181,8 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     idx = dr.arange(m.UInt32, n)
     table = upload(m, kernel_table(table_np))
     q_tree = m.Array4f(q0)
-    r_pos = _release_position(cons, p)
-    stage = _stage_rows(table, cons, traj, q_tree, r_pos, p, n, int(table_np.shape[1]),
+    r_pos, r_vel = _release_state(cons, p)
+    stage = _stage_rows(table, cons, traj, q_tree, (r_pos, r_vel), p, n, int(table_np.shape[1]),
                         heading_rates(table_np, p.rate_hz))
     ends, a = traj.stage_end, cons.anchor
     inf = dr.full(m.Float, math.inf, n)
@@ -186,7 +190,7 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     dr.eval(rel)
     air = _interleave(m, idx, n, AIR_FLOATS, [inf, cons.wind_i, cons.fall_scale, cons.lift, ends[0], ends[1],
                                               ends[2], ends[3], cons.heading[0], cons.heading[1], geo.size[0],
-                                              geo.size[1], inf, r_pos[0], r_pos[1], r_pos[2]])
+                                              geo.size[1], inf])
     tree = _interleave(m, idx, n, TREE_FLOATS, [a[0], a[1], a[2], cons.sway_phase, cons.sway_amp, None, None, None])
     pk = PackedStreams(t_rel=rel, air=air, stage=stage, tree=tree, table=table,
                        q0=_interleave(m, idx, n, 4, list(q_tree)))

@@ -4,6 +4,8 @@ A leaf's primitive displacement in stage i is ``fall_scale R(psi) (C(u) - C(u_st
 flutter angle ``Theta(u) - Theta(u_start,i)`` (:func:`primitive_pose`); the orientation is
 ``rot(axis(t), Delta Theta) * q_start,i`` with the flutter axis local z (planar primitives) or, for
 TH/PS, the horizontal axis perpendicular to the primitive's horizontal velocity (:func:`flutter_axis`).
+Every stage start, the release included (from the hanging leaf's velocity and zero angular
+velocity), fades the jump of the velocity and angular velocity out (:func:`switch_blend`).
 A leaf still on the tree sways about its anchor (:func:`hang_pose`).
 """
 
@@ -20,8 +22,7 @@ if TYPE_CHECKING:
     from leafpipe.sim.params import SimParams
 
 AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
-RELEASE_BLEND_S = 0.4                # a released leaf eases into its primitive motion over this time
-SWITCH_BLEND_S = 0.6                 # a stage switch blends the velocity / angular velocity over this time
+SWITCH_BLEND_S = 0.6                 # a stage switch (the release too) blends the velocity / angular velocity over this time
 G = 9.81                             # m/s^2 (the bank of a turn)
 BANK_GAIN = 0.5                      # bank = atan(BANK_GAIN |v_h| Omega_h / g): less than a full coordinated turn
 
@@ -54,20 +55,6 @@ def offset_rotation(wx, wy, wz, angle_per_rate):
     s, c = dr.sincos((0.5 * angle_per_rate) * (n2 * inv))
     s = dr.select(ok, s * inv, 0.0)
     return m.Array4f(wx * s, wy * s, wz * s, dr.select(ok, c, 1.0))
-
-
-def release_blend(lf: PackedLeaf, ts, pos, vel):
-    """Start from rest: position r(ts) (pos - p_release) + p_release with r the smoothstep over
-    :data:`RELEASE_BLEND_S`, velocity its derivative r v + r' (pos - p_release)."""
-    import drjit as dr
-
-    x = dr.clip(ts * (1.0 / RELEASE_BLEND_S), 0.0, 1.0)
-    r = x * x * (3.0 - 2.0 * x)
-    dr_ = (6.0 / RELEASE_BLEND_S) * x * (1.0 - x)
-    p0 = lf.release_pos
-    d = [pos[j] - p0[j] for j in range(3)]
-    return (tuple(dr.fma(r, d[j], p0[j]) for j in range(3)),
-            tuple(dr.fma(r, vel[j], dr_ * d[j]) for j in range(3)))
 
 
 def quat_mul(a, b):
@@ -194,9 +181,8 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
     f_w, off = switch_blend((ts - lf.stage_start(s)) * (1.0 / SWITCH_BLEND_S))
     wx, wy, wz = to_world(ch, sh, fs, c[0], c[1], c[2])
     vx, vy, vz = to_world(ch, sh, fs, v[0], v[1], v[2])
-    pos, vel = release_blend(lf, ts, (dr.fma(jump[0], off, b[0] + wx), dr.fma(jump[1], off, b[1] + wy),
-                                      dr.fma(jump[2], off, b[2] + wz)),
-                             (dr.fma(jump[0], f_w, vx), dr.fma(jump[1], f_w, vy), dr.fma(jump[2], f_w, vz)))
+    pos = (dr.fma(jump[0], off, b[0] + wx), dr.fma(jump[1], off, b[1] + wy), dr.fma(jump[2], off, b[2] + wz))
+    vel = (dr.fma(jump[0], f_w, vx), dr.fma(jump[1], f_w, vy), dr.fma(jump[2], f_w, vz))
     if not full:
         return pos, vel
     q_body = dr.gather(m.Array4f, lf.pk.stage, sv + 1)

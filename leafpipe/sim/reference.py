@@ -21,8 +21,7 @@ import numpy as np
 from leafpipe.sim.params import SimParams
 
 # Constants of docs/motion-model.md, written out here (not imported from the kernels).
-SWITCH_BLEND_S = 0.6     # Eq. (5): a stage switch fades the velocity / angular velocity jump over 0.6 s
-RELEASE_BLEND_S = 0.4    # Eq. (5): a released leaf eases in from rest over 0.4 s
+SWITCH_BLEND_S = 0.6     # Eq. (5): a stage switch, and the release, fade the velocity / angular velocity jump over 0.6 s
 AXIS_EPS = 1e-6          # |v_h| (m/s) below which a helical stage has no heading (never, for TH/PS)
 SWAY_HZ, SWAY_VERTICAL = 0.8, 0.3   # prerelease sway: 0.8 Hz along the wind, vertical bob 0.3 x at 1.6 Hz
 BANK_GAIN, G = 0.5, 9.81  # Eq. (2) orientation: bank atan(0.5 |v_h| Omega_h / g) into the turn
@@ -103,7 +102,8 @@ class ReferenceSim:
         self.n = n
         # Stage-start positions and orientations: each stage starts where the previous one ended.
         # The velocity / angular velocity jump at each switch (docs/motion-model.md, continuity) is
-        # faded out over SWITCH_BLEND_S: the previous stage's values at its end less this one's.
+        # faded out over SWITCH_BLEND_S: the previous stage's values at its end less this one's;
+        # the release is the first switch, from the hanging leaf (its sway velocity, no rotation).
         self.pos0 = np.zeros((n, 5, 3))
         self.q0 = np.zeros((n, 5, 4))
         self.dv = np.zeros((n, 5, 3))
@@ -112,16 +112,16 @@ class ReferenceSim:
         self.heading = np.unwrap(np.arctan2(-self.v[..., 2], self.v[..., 0]), axis=2)
         turn = self.heading[:, :, -1] - self.heading[:, :, 0]
         self.omega_h = np.where(np.arange(6)[:, None] >= 4, turn * p.rate_hz / p.n_samples, 0.0)
-        pos = self._hang(i["release_time"])[0]
+        pos, vel = self._hang(i["release_time"])
+        om = np.zeros((n, 3))
         q = i["q0"].copy()
         for s in range(5):
             stage = np.full(n, s)
             start = np.zeros(n) if s == 0 else self.stage_end[:, s - 1]
             q_s, w_s = self._body(start, stage)
             self.pos0[:, s], self.q0[:, s] = pos, _qmul(_conj(q_s), q)
-            if s > 0:
-                _, _, v_new, _ = self._in_stage(start, stage)
-                self.dv[:, s], self.dw[:, s] = vel - v_new, om - w_s
+            _, _, v_new, _ = self._in_stage(start, stage)
+            self.dv[:, s], self.dw[:, s] = vel - v_new, om - w_s
             if s < 4:
                 pos, q, vel, om = self._in_stage(self.stage_end[:, s], stage)
         # Contact detection so far (a pure function of each leaf, never undone).
@@ -228,12 +228,7 @@ class ReferenceSim:
     def _air(self, t):
         ts = t - self.i["release_time"]
         s = (ts[:, None] >= self.stage_end).sum(1)
-        pos, q, vel, om = self._in_stage(ts, s)
-        # Start from rest: smoothstep ease-in over RELEASE_BLEND_S from the release position.
-        x = np.clip(ts / RELEASE_BLEND_S, 0, 1)[:, None]
-        r, dr_ = x * x * (3 - 2 * x), 6 / RELEASE_BLEND_S * x * (1 - x)
-        p0 = self._hang(self.i["release_time"])[0]
-        return p0 + r * (pos - p0), q, r * vel + dr_ * (pos - p0), om
+        return self._in_stage(ts, s)
 
     def _hang(self, t):
         i, p = self.i, self.p
