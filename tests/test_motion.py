@@ -8,6 +8,8 @@ the 6000-leaf benchmark reports (docs/motion-model.md).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -84,3 +86,83 @@ def test_orientation_lives_and_stays_face_down(runs):
     assert (k["rate"][ok] < FROZEN_RAD_S).mean() <= 0.20
     not_pt = ok & (label != 1)
     assert (k["tilt"][not_pt] > EDGE_DEG).mean() <= 0.15
+
+
+# ------------------------------------------------------------------------------------ wind direction keys
+TURN_KEYS = [{"time_s": 2.5, "direction": [1.0, 0.0, 0.0]}, {"time_s": 3.5, "direction": [0.0, 0.0, 1.0]}]
+
+
+def _turn_shot(tmp_path):
+    """A shot whose wind turns from +X to +Z between 2.5 s and 3.5 s (keys; speed and strength held)."""
+    import json
+
+    raw = {"version": 1, "name": "turn", "seed": 5, "frames": {"start": 1, "end": 168, "fps": 24},
+           "leaves": {"count": 300, "species": [{"name": "birch", "size_m": [0.05, 0.07], "colours": ["#e6c23a"]}]},
+           "emitters": [{"name": "a", "center": [0.0, 7.0, 0.0], "radii": [1.0, 0.5, 1.0],
+                         "release": {"start_s": 0.0, "end_s": 0.5}}],
+           "wind": {"strength": 0.3, "base_speed_mps": 1.5, "direction": [1.0, 0.0, 0.0], "keys": TURN_KEYS}}
+    path = tmp_path / "turn.yaml"
+    path.write_text(json.dumps(raw))
+    return path
+
+
+def test_direction_keys_turn_the_shortest_way(llvm):
+    """Between keys at 170 and -170 degrees the wind passes through 180 (not 0), at the smoothstep
+    midpoint exactly; before the first key and after the last it holds."""
+    import drjit as dr
+
+    from leafpipe import backend
+    from leafpipe.sim.params import key_angles
+    from leafpipe.sim.wind import wind_direction
+
+    class P:                                  # the only SimParams fields wind_direction reads
+        wind_dir = (1.0, 0.0)
+        wind_keys = key_angles([(1.0, 1.0, 1.0, (math.cos(math.radians(170)), 0.0, math.sin(math.radians(170)))),
+                                (3.0, 1.0, 1.0, (math.cos(math.radians(-170)), 0.0, math.sin(math.radians(-170))))],
+                               0.0)
+
+    m = backend.current().module
+    dx, dz = wind_direction(P, m.Float([0.0, 2.0, 2.5, 9.0]))
+    ang = np.degrees(np.arctan2(np.asarray(dz), np.asarray(dx)))
+    # smoothstep(0.75) = 0.84375 of the 20-degree turn from 170 towards 190
+    np.testing.assert_allclose(np.mod(ang, 360), [170.0, 180.0, 170.0 + 20 * 0.84375, 190.0], atol=1e-4)
+    assert dr.width(dx) == 4
+
+
+def test_direction_keys_simulate_in_chunks_bit_for_bit(tmp_path, llvm):
+    """``leafpipe simulate --frames`` in two calls (the second starts cold at frame 41, inside the
+    turn's run-up) gives the bits of one call over the whole range."""
+    from leafpipe.cli import main
+
+    shot = _turn_shot(tmp_path)
+    outs = {}
+    for name, spec in (("all", "1:96"), ("a", "1:40"), ("b", "41:96")):
+        outs[name] = tmp_path / f"{name}.npz"
+        assert main(["simulate", str(shot), "--frames", spec, "-o", str(outs[name])]) == 0
+    one, a, b = (np.load(outs[k]) for k in ("all", "a", "b"))
+    for key in ("positions", "orientations", "velocities", "angular_velocities", "landed"):
+        assert np.array_equal(one[key], np.concatenate([a[key], b[key]])), key
+    assert np.array_equal(one["frames"], np.arange(1, 97))
+
+
+def test_drift_follows_the_keyed_direction(tmp_path, llvm):
+    """The leaves' drift velocity (windy less calm output velocity, same leaves in the air) points
+    along the keyed direction before the turn (+X, 0 deg) and after it (+Z, 90 deg), within 15 deg."""
+    from leafpipe.bench.motion import CALM, _masks, simulate_arrays
+    from leafpipe.config.loader import load_shot
+
+    shot = _turn_shot(tmp_path)
+    windy = load_shot(shot, [], workload="simulate")
+    calm = load_shot(shot, list(CALM), workload="simulate")
+    a = simulate_arrays(windy.shot, windy.path.parent, 7.0)
+    c = simulate_arrays(calm.shot, calm.path.parent, 7.0)
+    _, air, _, _ = _masks(a)
+    both = air & ~c["landed"]
+    dv = a["velocities"].astype(np.float64) - c["velocities"].astype(np.float64)
+    for (t0, t1), expect in (((1.5, 2.5), 0.0), ((4.5, 6.0), 90.0)):
+        sel = both & ((a["t"] >= t0) & (a["t"] < t1))[:, None]
+        assert sel.sum() > 1000
+        mean = dv[sel].mean(0)
+        ang = math.degrees(math.atan2(mean[2], mean[0]))
+        assert abs(ang - expect) <= 15.0, (t0, t1, ang)
+        assert math.hypot(mean[0], mean[2]) > 0.5              # W_I V_W ~ 1.5 m/s carries them

@@ -83,6 +83,29 @@ def test_matches_numpy_reference(backend_name, dataset):
     assert landed_seen >= 32                             # resting leaves are compared too
 
 
+def test_matches_numpy_reference_with_direction_keys(llvm, dataset):
+    """Wind keys that turn the wind (and change its speed) while the leaves fall: the 2-D drift
+    agrees with the reference's to the same tolerances as above."""
+    from leafpipe.sim.reference import ReferenceSim
+
+    keys = [{"time_s": 0.5, "direction": [1.0, 0.0, 0.5]},
+            {"time_s": 2.0, "speed": 2.0, "direction": [-0.3, 0.0, 1.0]},
+            {"time_s": 3.0, "direction": [-1.0, 0.0, -0.2]}]
+    sim = sim_of(make_shot(wind__keys=keys), dataset)
+    ref = ReferenceSim(sim.reference_inputs(), sim.params, dataset.samples)
+    for frame, off in ((30, 0.0), (61, 0.25), (90, -0.4)):
+        a = sim.to_numpy(sim.state_at(frame, off), order="sim")
+        b = ref.state_at_time(sim.time_of(frame, off))
+        same = a["landed"] == b["landed"]
+        assert same.mean() >= 0.95
+        air = same & ~a["landed"]
+        assert air.sum() >= 16
+        err = np.abs(a["positions"] - b["position"]).max(axis=1)
+        assert err[air].max() < 2e-5, (frame, off, err[air].max())
+        v_err = np.abs(a["velocities"] - b["velocity"]).max(axis=1)[same]
+        assert v_err.max() < 1e-3
+
+
 # ------------------------------------------------------------------------------------ Eq. (5)
 def test_stage_switches_at_cumulative_durations(llvm, dataset):
     from leafpipe.sim import pose

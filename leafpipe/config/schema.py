@@ -178,12 +178,23 @@ class Gust(StrictModel):
 
 
 class WindKey(StrictModel):
-    """A wind keyframe: multipliers of the prevailing speed and of the gust strength at a time
-    (smoothstep-interpolated between keys, held before the first and after the last)."""
+    """A wind keyframe: multipliers of the prevailing speed and of the gust strength, and the
+    direction, at a time (smoothstep-interpolated between keys, held before the first and after the
+    last)."""
 
     time_s: float = Field(ge=0, description="Seconds after the shot start.")
     speed: float = Field(1.0, ge=0, description="Multiplier of wind.base_speed_mps at this time.")
     strength: float = Field(1.0, ge=0, description="Multiplier of wind.strength at this time.")
+    direction: Vec3 | None = Field(None, description="Where the wind blows towards at this time (as "
+                                   "wind.direction; default wind.direction). Its horizontal angle is "
+                                   "interpolated the shortest way round.")
+
+    @field_validator("direction")
+    @classmethod
+    def _dir(cls, v):
+        if v is not None and abs(v[0]) + abs(v[2]) < 1e-6:
+            raise ValueError("wind.keys[].direction must have a horizontal (x or z) component")
+        return v
 
 
 class Wind(StrictModel):

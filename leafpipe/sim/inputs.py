@@ -60,7 +60,7 @@ class WindParams:
     gust_wavelength_m: float
     wavelength_m: float = 4.0                  # Eq. (6) spatial wavelength
     response_time: float = 0.3                 # drag time constant of the drift velocity
-    keys: tuple = ()                           # ((time_s, speed, strength), ...) multipliers
+    keys: tuple = ()                           # ((time_s, speed, strength, direction or None), ...)
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,9 @@ def sim_inputs(shot) -> SimInputs:
                       gust_amplitude=float(g.amplitude), gust_frequency_hz=g.frequency_hz,
                       gust_wavelength_m=g.wavelength_m, wavelength_m=float(w.wavelength_m),
                       response_time=float(w.response_time_s),
-                      keys=tuple((float(k.time_s), float(k.speed), float(k.strength)) for k in w.keys))
+                      keys=tuple((float(k.time_s), float(k.speed), float(k.strength),
+                                  None if k.direction is None else tuple(float(c) for c in k.direction))
+                                 for k in w.keys))
     clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s))
     ground = Ground(height=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s))
     return SimInputs(population=_population(shot), emitters=_emitters(shot), wind=wind, clock=clock,

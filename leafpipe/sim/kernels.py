@@ -88,7 +88,6 @@ def leaf_state(lf: PackedLeaf, p: SimParams, t, st: DriftState, pose) -> KernelO
     import drjit as dr
 
     m = backend.current().module
-    dx, dz = p.wind_dir
     t_rel, t_det = lf.a[0], lf.a[1]
     released = t - t_rel > 0.0
     landed = t >= t_det
@@ -99,8 +98,8 @@ def leaf_state(lf: PackedLeaf, p: SimParams, t, st: DriftState, pose) -> KernelO
     # (sub-frame times) a leaf that reaches the ground is landed there.
     ext = contact.half_extent_y(q, size)
     hit = landed | (released & (py - ext <= p.ground))
-    air = KernelOut(position=m.Array3f(dr.fma(st.drift, dx, px), py, dr.fma(st.drift, dz, pz)), orientation=q,
-                    velocity=m.Array3f(dr.fma(st.slope, dx, vel[0]), vel[1], dr.fma(st.slope, dz, vel[2])),
+    air = KernelOut(position=m.Array3f(px + st.drift_x, py, pz + st.drift_z), orientation=q,
+                    velocity=m.Array3f(vel[0] + st.slope_x, vel[1], vel[2] + st.slope_z),
                     omega=m.Array3f(om[0], om[1], om[2]),
                     landing_time=dr.full(m.Float, math.inf, dr.width(t_rel)))
     return contact.ground(lf, p, t, air, ext, hit)
@@ -181,7 +180,8 @@ def initial(pk: PackedStreams, p: SimParams, n: int):
         lf = packed_leaf(pk, n)
         t0 = dr.opaque(m.Float, 0.0)
         zero = dr.zeros(m.Float, n)
-        s, out = step_state(lf, p, t0, t0, DriftState(drift=zero, slope=zero, prim_x=zero, prim_rate=zero))
+        s, out = step_state(lf, p, t0, t0, DriftState(drift_x=zero, drift_z=zero, slope_x=zero, slope_z=zero,
+                                                        prim_x=zero))
         dr.make_opaque(s)
         dr.eval(s, out)
     return s, to_state(out)

@@ -201,6 +201,6 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     # The gust coordinate at the release (the same traced code as in the frame kernels, so the same
     # bits): the first air step of a leaf starts from it.
     p_rel = primitive_pose(packed_leaf(pk, n), p, rel, full=False)[0]
-    dr.scatter(tree, gust_coordinate(p, p_rel), idx * TREE_FLOATS + 5)
+    dr.scatter(tree, gust_coordinate(p, p_rel, rel), idx * TREE_FLOATS + 5)
     dr.eval(tree)
     return pk

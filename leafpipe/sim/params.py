@@ -28,7 +28,8 @@ class SimParams:
     wind_dt: float = 1.0 / 24.0          # wind-drift grid step (simulation.wind_dt_s)
     wind_k: float = 2 * math.pi / 4.0    # rad/m: Eq. (6) spatial argument 2 pi s / wavelength_m
     response_time: float = 0.3           # drag time constant of the drift velocity, s
-    wind_keys: tuple = ()                # ((time_s, speed, strength), ...) multipliers
+    wind_keys: tuple = ()                # ((time_s, speed, strength, angle), ...): multipliers and the
+    #                                      horizontal direction's angle atan2(z, x), unwrapped key to key
 
     @staticmethod
     def build(wind: WindParams, clock: Clock, ground: Ground, dataset,
@@ -53,4 +54,20 @@ class SimParams:
             gust_k=tuple(2 * math.pi / (wind.gust_wavelength_m * f) for f in GUST_WAVE),
             gust_phase=tuple(float(p) for p in gust_phases),
             ground=ground.height, settle_time=ground.settle_time, wind_dt=clock.wind_dt,
-            wind_k=2 * math.pi / wind.wavelength_m, response_time=wind.response_time, wind_keys=wind.keys)
+            wind_k=2 * math.pi / wind.wavelength_m, response_time=wind.response_time,
+            wind_keys=key_angles(wind.keys, math.atan2(dz, dx)))
+
+
+def key_angles(keys, base_angle: float) -> tuple:
+    """Wind keys ``(time_s, speed, strength, direction or None)`` as ``(time_s, speed, strength,
+    angle)``: the horizontal direction's angle atan2(z, x) (``base_angle``, wind.direction's, where
+    a key has none), each key's within pi of the previous one's, so that interpolating the angles
+    turns the wind the shortest way round."""
+    out, prev = [], None
+    for t, sp, st, d in keys:
+        a = base_angle if d is None else math.atan2(float(d[2]), float(d[0]))
+        if prev is not None:
+            a = prev + math.remainder(a - prev, 2 * math.pi)
+        out.append((t, sp, st, a))
+        prev = a
+    return tuple(out)

@@ -48,20 +48,36 @@ def _ext(q, size):
     return 0.5 * (np.abs(2 * (x * y + w * z)) * size[:, 0] + np.abs(2 * (w * x - y * z)) * size[:, 1])
 
 
-def key_factors_np(p: SimParams, t):
-    """Wind keyframe multipliers (speed, strength) at t: smoothstep between keys, held outside."""
-    t = np.asarray(t, dtype=np.float64)
-    if not p.wind_keys:
-        return np.ones_like(t), np.ones_like(t)
+def _key_blend_np(p: SimParams, t, vals):
+    """Smoothstep interpolation of per-key values (K, c) at t, held outside the keys."""
     times = np.array([k[0] for k in p.wind_keys])
-    vals = np.array([[k[1], k[2]] for k in p.wind_keys])
     j = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 1)
     j1 = np.minimum(j + 1, len(times) - 1)
     span = np.where(j1 > j, times[j1] - times[j], 1.0)
     x = np.clip((t - times[j]) / span, 0, 1)
     w = (x * x * (3 - 2 * x))[..., None]
-    out = vals[j] * (1 - w) + vals[j1] * w
+    return vals[j] * (1 - w) + vals[j1] * w
+
+
+def key_factors_np(p: SimParams, t):
+    """Wind keyframe multipliers (speed, strength) at t: smoothstep between keys, held outside."""
+    t = np.asarray(t, dtype=np.float64)
+    if not p.wind_keys:
+        return np.ones_like(t), np.ones_like(t)
+    out = _key_blend_np(p, t, np.array([[k[1], k[2]] for k in p.wind_keys]))
     return out[..., 0], out[..., 1]
+
+
+def wind_direction_np(p: SimParams, t):
+    """Horizontal wind direction (..., 2) = (x, z) at t: the keys' horizontal angles, unwrapped so
+    that each turn is the shortest way round, smoothstep-interpolated; wind.direction without keys."""
+    t = np.asarray(t, dtype=np.float64)
+    if not p.wind_keys:
+        return np.broadcast_to(np.array(p.wind_dir), t.shape + (2,))
+    a = np.array([k[3] for k in p.wind_keys])
+    a = np.unwrap(np.arctan2(np.sin(a), np.cos(a)))
+    ang = _key_blend_np(p, t, a[:, None])[..., 0]
+    return np.stack([np.cos(ang), np.sin(ang)], -1)
 
 
 def wind_speed_np(p: SimParams, t, s_m):
@@ -268,15 +284,15 @@ class ReferenceSim:
             self.j_checked = j
 
     # ------------------------------------------------------------------ wind drift
-    def _xs(self, pos):
-        """Gust position: height + 0.618 x the horizontal coordinate across the wind, metres."""
-        dx, dz = self.p.wind_dir
-        return pos[:, 1] + 0.618 * (pos[:, 2] * dx - pos[:, 0] * dz)
+    def _xs(self, pos, t):
+        """Gust position at t: height + 0.618 x the horizontal coordinate across the wind then, metres."""
+        d = wind_direction_np(self.p, t)
+        return pos[:, 1] + 0.618 * (pos[:, 2] * d[..., 0] - pos[:, 0] * d[..., 1])
 
     def _restart(self):
         self.k = 0
-        self.drift = np.zeros(self.n)
-        self.slope = np.zeros(self.n)
+        self.drift = np.zeros((self.n, 2))      # horizontal drift (x, z), m
+        self.slope = np.zeros((self.n, 2))      # its rate, m/s
 
     def _drift_step(self, t_k, t_end, drift, slope):
         """Midpoint rule over the part of [t_k, t_end] in the air; slope at t_end."""
@@ -287,28 +303,29 @@ class ReferenceSim:
         h = t1 - t0
         air = h > 0
         tm = t0 + h / 2
-        # Drag: du/dt = (g - u) / tau with g = W_I V_W at the step's midpoint (gust position the
-        # mean of its values at both ends), solved exactly; a leaf starts from u = 0 at release.
-        first = i["release_time"] >= t_k
+        # Drag: du/dt = (g - u) / tau with g = W_I V_W d at the step's midpoint (gust position the
+        # mean of its values at both ends, d the wind direction then), solved exactly per axis; a
+        # leaf starts from u = 0 at release.
+        first = (i["release_time"] >= t_k)[:, None]
         slope = np.where(first, 0.0, slope)
-        sm = (self._xs(self._air(t0)[0]) + self._xs(self._air(t1)[0])) / 2
-        g = i["wind_i"] * wind_speed_np(p, tm, sm)
+        sm = (self._xs(self._air(t0)[0], t0) + self._xs(self._air(t1)[0], t1)) / 2
+        g = (i["wind_i"] * wind_speed_np(p, tm, sm))[:, None] * wind_direction_np(p, tm)
         tau = p.response_time
-        e = np.exp(-np.maximum(h, 0) / tau)
-        new = np.where(air, drift + g * h + (slope - g) * tau * (1 - e), drift)
-        u = np.where(air, g + (slope - g) * e, slope)
-        return new, np.where((t_end >= self.t_detect) | (t_end <= i["release_time"]), 0.0, u)
+        e = np.exp(-np.maximum(h, 0) / tau)[:, None]
+        a = air[:, None]
+        new = np.where(a, drift + g * h[:, None] + (slope - g) * tau * (1 - e), drift)
+        u = np.where(a, g + (slope - g) * e, slope)
+        return new, np.where(((t_end >= self.t_detect) | (t_end <= i["release_time"]))[:, None], 0.0, u)
 
     # ------------------------------------------------------------------ state
     def _state(self, t, drift, slope):
         i, p = self.i, self.p
-        dx, dz = p.wind_dir
         rel = i["release_time"]
         released = t - rel > 0
         landed = t >= self.t_detect
         t_eval = np.where(landed, self.t_detect, t)
         pos, q, vel, om = self._air(t_eval)
-        pos = pos + drift[:, None] * np.array([dx, 0.0, dz])
+        pos = pos + np.stack([drift[:, 0], np.zeros(self.n), drift[:, 1]], 1)
         # Settling: rotate the normal to +-Y at a constant rate, flat at t_land + settle_time.
         x_, y_, z_, w_ = q.T
         nx, ny, nz = 2 * (x_ * y_ - w_ * z_), 1 - 2 * (x_ * x_ + z_ * z_), 2 * (y_ * z_ + w_ * x_)
@@ -326,7 +343,7 @@ class ReferenceSim:
         ext = _ext(q, i["size"])
         hit = landed | (released & (pos[:, 1] - ext <= p.ground))
         pos[:, 1] = np.where(hit, p.ground + ext + i["lift"], pos[:, 1])
-        vel = vel + slope[:, None] * np.array([dx, 0.0, dz])
+        vel = vel + np.stack([slope[:, 0], np.zeros(self.n), slope[:, 1]], 1)
         h_pos, h_vel = self._hang(t)
         r = released[:, None]
         return {"position": np.where(r, pos, h_pos), "orientation": np.where(r, q, i["q0"]),

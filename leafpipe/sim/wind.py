@@ -1,12 +1,14 @@
 """Wind (Eqs. (6)-(7)): the wind speed V_W(t, x) and the drift it adds along the wind direction.
 
-Wind is the only stepped term: it adds a drift D along the horizontal wind direction d whose rate
-u relaxes to W_I V_W with the drag time constant ``wind.response_time_s`` (``du/dt = (W_I V_W - u)
-/ tau``, a leaf starts from rest), stepped exactly for the wind at each step's midpoint on the
-absolute grid ``t_k = k wind_dt_s`` (:func:`drift_step`). V_W is the prevailing speed times one
-plus a soft-bounded fluctuation, Eq. (6) as the gust term (:func:`wind_speed`), its spatial argument the height and cross-wind position over a wavelength
-(:func:`gust_coordinate`), so the along-wind speed never varies along the wind (divergence-free).
-The drift state per leaf (:class:`DriftState`) is (D, u) and the gust coordinate at the grid point.
+Wind is the only stepped term: it adds a horizontal drift D whose rate u relaxes to W_I V_W d(t),
+d(t) the horizontal wind direction (keyed: :func:`wind_direction`), with the drag time constant
+``wind.response_time_s`` (``du/dt = (W_I V_W d - u) / tau``, a leaf starts from rest), stepped
+exactly for the wind at each step's midpoint on the absolute grid ``t_k = k wind_dt_s``
+(:func:`drift_step`). V_W is the prevailing speed times one plus a soft-bounded fluctuation, Eq. (6)
+as the gust term (:func:`wind_speed`), its spatial argument the height and cross-wind position
+over a wavelength (:func:`gust_coordinate`), so the along-wind speed never varies along the wind
+(divergence-free). The drift state per leaf (:class:`DriftState`) is (D, u) in x and z and the gust
+coordinate at the grid point.
 """
 
 from __future__ import annotations
@@ -32,14 +34,16 @@ GUST_WEIGHT = (0.6, 0.3, 0.1)        # amplitude shares (sum 1: |gust| <= amplit
 
 @dataclass
 class DriftState:
-    """Wind drift of N leaves at a grid point: D (m along the wind), its rate u (m/s, ``slope``),
-    the gust coordinate of the primitive position there (``prim_x``; ``prim_rate`` is unused, kept
-    zero). Zero for a leaf still on the tree (its step of release derives its start values)."""
+    """Wind drift of N leaves at a grid point: the horizontal drift D (m, ``drift_x``, ``drift_z``),
+    its rate u (m/s, ``slope_x``, ``slope_z``) and the gust coordinate of the primitive position
+    there (``prim_x``). Zero for a leaf still on the tree (its step of release derives its start
+    values)."""
 
-    drift: Any
-    slope: Any
+    drift_x: Any
+    drift_z: Any
+    slope_x: Any
+    slope_z: Any
     prim_x: Any
-    prim_rate: Any
 
 
 # sin on [-pi/2, pi/2]: r + r^3 P(r^2), an iteratively reweighted least-squares (near-minimax) fit;
@@ -69,6 +73,17 @@ def sin_wind(x):
 CROSS_MIX = 0.618                    # s = height + CROSS_MIX * cross-wind coordinate (Eq. (6)'s x)
 
 
+def _key_weights(p: SimParams, t):
+    """Smoothstep weight of each pair of consecutive keys at t (0 before, 1 after the pair)."""
+    import drjit as dr
+
+    out = []
+    for k0, k1 in zip(p.wind_keys, p.wind_keys[1:]):
+        x = dr.clip((t - k0[0]) * (1.0 / (k1[0] - k0[0])), 0.0, 1.0)
+        out.append(x * x * (3.0 - 2.0 * x))
+    return out
+
+
 def key_factors(p: SimParams, t):
     """(speed, strength) multipliers of the wind keyframes at t: smoothstep between keys (C1, a
     pure function of t), 1 without keys, held before the first key and after the last."""
@@ -76,20 +91,40 @@ def key_factors(p: SimParams, t):
 
     if not p.wind_keys:
         return 1.0, 1.0
-    (_, sp, st) = p.wind_keys[0]
+    sp, st = p.wind_keys[0][1:3]
     speed, strength = sp + 0.0 * t, st + 0.0 * t
-    for (t0, s0, f0), (t1, s1, f1) in zip(p.wind_keys, p.wind_keys[1:]):
-        x = dr.clip((t - t0) * (1.0 / (t1 - t0)), 0.0, 1.0)
-        w = x * x * (3.0 - 2.0 * x)
-        speed, strength = dr.fma(w, s1 - s0, speed), dr.fma(w, f1 - f0, strength)
+    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:]):
+        speed, strength = dr.fma(w, k1[1] - k0[1], speed), dr.fma(w, k1[2] - k0[2], strength)
     return speed, strength
 
 
-def gust_coordinate(p: SimParams, pos):
-    """Eq. (6)'s spatial argument, in radians: 2 pi (y + CROSS_MIX c) / wavelength_m, c the
-    horizontal coordinate across the wind. The along-wind speed does not vary along the wind, so
-    the wind field is divergence-free (it never squeezes leaves together)."""
-    dx, dz = p.wind_dir
+def keyed_direction(p: SimParams) -> bool:
+    """Whether the keys turn the wind (some key's direction differs from another's)."""
+    return len({k[3] for k in p.wind_keys}) > 1
+
+
+def wind_direction(p: SimParams, t):
+    """Horizontal unit wind direction (x, z) at t: ``p.wind_dir`` (Python floats) unless the keys
+    turn the wind, then (cos a, sin a) of the keys' angles (:func:`.params.key_angles`: the shortest
+    way round) smoothstep-interpolated as :func:`key_factors`, a pure function of t."""
+    import drjit as dr
+
+    if not keyed_direction(p):
+        return p.wind_dir
+    a = p.wind_keys[0][3] + 0.0 * t
+    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:]):
+        if k1[3] != k0[3]:
+            a = dr.fma(w, k1[3] - k0[3], a)
+    s, c = dr.sincos(a)
+    return c, s
+
+
+def gust_coordinate(p: SimParams, pos, t):
+    """Eq. (6)'s spatial argument at time t, in radians: 2 pi (y + CROSS_MIX c) / wavelength_m, c
+    the horizontal coordinate across the wind d(t) (:func:`wind_direction`). The along-wind speed
+    does not vary along the wind, so the wind field is divergence-free (it never squeezes leaves
+    together)."""
+    dx, dz = wind_direction(p, t)
     return (pos[1] + CROSS_MIX * (pos[2] * dx - pos[0] * dz)) * p.wind_k
 
 
@@ -128,12 +163,6 @@ def wind_speed(p: SimParams, t, xs):
     return dr.fma(base, soft_bound(k_strength * g * (1.0 / p.wind_base)), base)
 
 
-def along_wind(p: SimParams, pos):
-    """Coordinate (or rate, for a velocity) of ``pos`` (x, y, z) along the horizontal wind direction."""
-    dx, dz = p.wind_dir
-    return pos[0] * dx + pos[2] * dz
-
-
 def dr_if(cond, f_true, f_false, arg, label: str):
     """``dr.if_stmt`` on one PyTree argument."""
     import drjit as dr
@@ -143,10 +172,11 @@ def dr_if(cond, f_true, f_false, arg, label: str):
 
 def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
     """Eqs. (6)-(7) with drag for a leaf released before t_end: the drift velocity u relaxes to
-    the wind, du/dt = (W_I V_W(t, s(t)) - u) / tau, dD/dt = u, over the part [t0, t1] of the step
-    the leaf spends in the air (t0 = max(t_k, release), t1 = min(t_end, detection)), exactly for the
-    wind taken at the step's midpoint (time and gust coordinate, the mean of its values at t0 and
-    t1). A released leaf starts from u = 0. Returns (DriftState at t_end, primitive pose at t1)."""
+    the wind, du/dt = (W_I V_W(t, s(t)) d(t) - u) / tau, dD/dt = u, over the part [t0, t1] of the
+    step the leaf spends in the air (t0 = max(t_k, release), t1 = min(t_end, detection)), exactly for
+    the wind taken at the step's midpoint (time, direction and gust coordinate, the mean of its
+    values at t0 and t1), per horizontal axis. A released leaf starts from u = 0. Returns
+    (DriftState at t_end, primitive pose at t1)."""
     import drjit as dr
 
     m = backend.current().module
@@ -155,8 +185,8 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
     def f_first(s):
         # Released in this step: the drift starts from rest at the release position.
         tr = lf.tree()
-        return DriftState(drift=m.Float(s.drift), slope=m.Float(0.0) + 0.0 * s.slope, prim_x=m.Float(tr[5]),
-                          prim_rate=m.Float(tr[6]))
+        return DriftState(drift_x=m.Float(s.drift_x), drift_z=m.Float(s.drift_z), slope_x=m.Float(0.0) + 0.0 * s.slope_x,
+                          slope_z=m.Float(0.0) + 0.0 * s.slope_z, prim_x=m.Float(tr[5]))
 
     def f_keep(s):
         return s
@@ -167,14 +197,21 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
     h = dr.maximum(t1 - t0, 0.0)
     pose = primitive_pose(lf, p, t1, full=full)
     pos = pose[0]
-    s1 = gust_coordinate(p, pos)
-    g = wi * wind_speed(p, dr.fma(0.5, h, t0), 0.5 * (st.prim_x + s1))
+    s1 = gust_coordinate(p, pos, t1)
+    tm = dr.fma(0.5, h, t0)
+    g = wi * wind_speed(p, tm, 0.5 * (st.prim_x + s1))
+    dx, dz = wind_direction(p, tm)
     tau = p.response_time
     e = dr.exp(h * (-1.0 / tau))
-    du = st.slope - g
-    d1 = st.drift + dr.fma(g, h, du * (tau * (1.0 - e)))
-    u1 = dr.fma(du, e, g)
-    return DriftState(drift=d1, slope=dr.select(t_end >= t_det, 0.0, u1), prim_x=s1, prim_rate=st.prim_rate), pose
+    landed = t_end >= t_det
+
+    def relax(d0, u0, gj):                 # exact over h for the constant target gj
+        du = u0 - gj
+        return d0 + dr.fma(gj, h, du * (tau * (1.0 - e))), dr.select(landed, 0.0, dr.fma(du, e, gj))
+
+    d_x, u_x = relax(st.drift_x, st.slope_x, g * dx)
+    d_z, u_z = relax(st.drift_z, st.slope_z, g * dz)
+    return DriftState(drift_x=d_x, drift_z=d_z, slope_x=u_x, slope_z=u_z, prim_x=s1), pose
 
 
 def hang_step(lf: PackedLeaf, p: SimParams, t_end, st: DriftState) -> DriftState:
