@@ -105,7 +105,7 @@ def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(tmp_path):
     src = Quads([facing_quad(-0.2, 1.1, 0.5)])
     ch, _ = render_one(loaded, tmp_path, src)
     alpha = ch["A"].astype(np.float64)
-    scene, params, info = build_scene(loaded, 1, src.static)
+    scene, params, info = build_scene(loaded, 1, src.static, leaf_instance=False)  # aov_pass tests pi.shape
     set_leaf_positions(params, info, src.vertex_positions(1.0))
     params.update()
     ref = aov_pass(scene, info, info.camera(1), info.camera(2), spp=256, seed=9)

@@ -8,7 +8,7 @@ import tempfile
 import time
 
 
-def bench_frame(loaded, frame: int | None = None, compare: bool = True) -> dict:
+def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence: bool = True) -> dict:
     """Render one frame twice (the first warms the JIT kernel cache) and report the second's stages.
 
     Args:
@@ -17,13 +17,17 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True) -> dict:
         compare: also time, in this run and on the same posed scene, leafpipe's one-pass
             integrator against Mitsuba's ``path`` (one sample per pixel per call, as the old frame
             loop did) plus the old AOV/Cryptomatte pass at ``render.aov_spp`` (key ``vs_path_aov``).
+        sequence: also render frames ``frame - 1`` and ``frame`` in one call and report the second
+            (key ``sequence``): the steady state of a farm chunk, where the simulation steps on from
+            the previous frame instead of seeking from the shot start (the single-frame ``stages``).
 
     Returns:
         ``{"frame", "resolution", "spp", "leaves", "build_s", "first_frame_s", "stages": {...},
-        "total_s", "non_render_share", "aov_share", "peak_rss_mib"[, "vs_path_aov"]}``.
+        "total_s", "non_render_share", "aov_share", "peak_rss_mib"[, "sequence"][, "vs_path_aov"]}``.
         ``non_render_share`` is the pipeline around the ray tracing (simulate, geometry, BVH update,
         write) over the frame total; ``aov_share`` is the host-side reduction of the AOV samples
         (the integrator traces them with the beauty: no pass of its own); the rest is the render.
+        ``sequence`` holds ``frames``, ``stages``, ``total_s`` and both shares of its last frame.
     """
     from leafpipe.render.frame import render_frames, shutter_offsets
 
@@ -35,21 +39,29 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True) -> dict:
         first = render_frames(loaded, [frame], template, log_json=False, progress=False)[0]
         t1 = time.perf_counter()
         rep = render_frames(loaded, [frame], template, log_json=False, progress=False)[0]
-    total = sum(rep.seconds.values())
+        frames = [frame - 1, frame] if frame > shot.frames.start else [frame, frame + 1]
+        seq = render_frames(loaded, frames, template, log_json=False, progress=False)[-1] if sequence else None
     out = {"frame": frame, "resolution": list(shot.render.resolution), "spp": shot.render.spp,
            "aov_spp": shot.render.aov_spp, "clamp": shot.render.clamp,
            "motion_blur_samples": len(shutter_offsets(shot.render.motion_blur.shutter_deg,
                                                       shot.render.motion_blur.samples)),
            "leaves": shot.leaves.count, "first_call_s": round(t1 - t0, 3),
            "first_frame_stages": {k: round(v, 4) for k, v in first.seconds.items()},
-           "stages": {k: round(v, 4) for k, v in rep.seconds.items()}, "total_s": round(total, 4),
-           "non_render_share": round((total - rep.seconds["render"] - rep.seconds["aov"]) / total, 4)
-           if total else 0.0,
-           "aov_share": round(rep.seconds["aov"] / total, 4) if total else 0.0}
+           **_stage_shares(rep.seconds)}
+    if seq is not None:
+        out["sequence"] = {"frames": frames, **_stage_shares(seq.seconds)}
     if compare:
         out["vs_path_aov"] = compare_with_path(loaded, frame)
     out["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     return out
+
+
+def _stage_shares(seconds: dict) -> dict:
+    """``{"stages", "total_s", "non_render_share", "aov_share"}`` of one frame's stage seconds."""
+    total = sum(seconds.values())
+    return {"stages": {k: round(v, 4) for k, v in seconds.items()}, "total_s": round(total, 4),
+            "non_render_share": round((total - seconds["render"] - seconds["aov"]) / total, 4) if total else 0.0,
+            "aov_share": round(seconds["aov"] / total, 4) if total else 0.0}
 
 
 def compare_with_path(loaded, frame: int, repeats: int = 2) -> dict:
@@ -68,7 +80,7 @@ def compare_with_path(loaded, frame: int, repeats: int = 2) -> dict:
     from leafpipe.render.aovpass import aov_pass
     from leafpipe.render.integrator import render_tile, set_frame, tiles
 
-    job = fr._prepare(loaded, None, [frame], "")
+    job = fr._prepare(loaded, None, [frame], "", leaf_instance=False)   # the old AOV pass tests pi.shape
     shot, info = loaded.shot, job.info
     offsets = fr.shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
     spps = fr.split_spp(shot.render.spp, len(offsets))

@@ -1,9 +1,11 @@
 """Per-pixel reduction of the integrator's per-sample records, in a fixed order.
 
-Every sample of a tile (:func:`leafpipe.render.integrator.render_tile`) is one row of its pixel's
-block (samples of a pixel consecutive), so each pixel's sums are numpy reductions along a
-contiguous axis and the tiles and sub-frames are added in a fixed order: the frame does not
-depend on thread scheduling (no film, no atomic scatter of several samples into one pixel).
+Every sample of a tile (:func:`leafpipe.render.integrator.render_tile`) is one entry of its
+pixel's block (samples of a pixel consecutive), so each pixel's sums are Dr.Jit block reductions
+(``dr.block_reduce`` in its evaluated mode: a reduction kernel, no atomics; sums in float64, as the
+host reduction they replace) and only the per-pixel results and the Cryptomatte IDs come to the
+host; the tiles and sub-frames are added in a fixed order there. The frame thus does not depend on
+thread scheduling (no film, no atomic scatter of several samples into one pixel).
 
 :class:`FrameSums` gathers, over all the sub-frames of a frame:
 
@@ -23,12 +25,36 @@ import numpy as np
 from leafpipe.render import cryptomatte as cm
 
 
-def _block_sum(a: np.ndarray, n_pix: int, spp: int) -> np.ndarray:
-    """(k, n_pix*spp) or (n_pix*spp,) -> per-pixel sums (n_pix, k) / (n_pix,) in float64."""
-    a = np.asarray(a, np.float64)
-    if a.ndim == 1:
-        return a.reshape(n_pix, spp).sum(axis=1)
-    return a.reshape(a.shape[0], n_pix, spp).sum(axis=2).T
+def _block_sum(a, spp: int) -> np.ndarray:
+    """A Dr.Jit k-vector of ``n_pix * spp`` samples -> per-pixel float64 sums (n_pix, k)."""
+    import drjit as dr
+
+    t = dr.float64_array_t(type(a))
+    return np.asarray(dr.block_reduce(dr.ReduceOp.Add, t(a), spp, mode="evaluated")).T
+
+
+def _block_count(mask, spp: int) -> np.ndarray:
+    """Per-pixel counts (n_pix,) int64 of a Dr.Jit Bool of ``n_pix * spp`` samples."""
+    import drjit as dr
+
+    u = dr.uint32_array_t(type(mask))
+    return np.asarray(dr.block_reduce(dr.ReduceOp.Add, dr.select(mask, u(1), u(0)), spp,
+                                      mode="evaluated")).astype(np.int64)
+
+
+def _block_min_hit(depth, hit, spp: int) -> np.ndarray:
+    """Per-pixel minimum (n_pix,) float64 of ``depth`` over the hit samples (inf where none)."""
+    import drjit as dr
+
+    z = dr.select(hit, depth, float("inf"))
+    return np.asarray(dr.block_reduce(dr.ReduceOp.Min, z, spp, mode="evaluated"), np.float64)
+
+
+def _leaves_hit(leaf_index, leaf_id) -> np.ndarray:
+    """The leaf indices of the samples that hit a leaf (``leaf_id != 0``), in sample order."""
+    import drjit as dr
+
+    return np.asarray(dr.gather(type(leaf_index), leaf_index, dr.compress(leaf_id != 0)), np.int64)
 
 
 def id_groups(ids: np.ndarray, pix0: int, n_pix: int, spp: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -39,6 +65,45 @@ def id_groups(ids: np.ndarray, pix0: int, n_pix: int, spp: int) -> tuple[np.ndar
     flat = np.flatnonzero(new.reshape(-1))
     counts = np.diff(np.append(flat, bits.size))
     return flat // spp + pix0, bits.reshape(-1)[flat], counts
+
+
+def id_groups_dr(ids, pix0: int, spp: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`id_groups` in Dr.Jit (only the groups come to the host), groups in another order.
+
+    Each sample counts the samples of its pixel with the same ID bits (a symbolic loop over the
+    ``spp`` samples of its block) and is its group's representative when none before it in the
+    block has its ID; the representatives are compressed in sample order. Per pixel the groups
+    come in first-appearance order, not sorted by ID: :func:`leafpipe.render.cryptomatte.
+    encode_layers` sorts them itself, and their weights are integer counts, so it gives the same
+    ranks either way.
+
+    Args:
+        ids: evaluated Dr.Jit Float of ``n_pix * spp`` float32 Cryptomatte IDs (0 included).
+        pix0: the tile's first pixel.
+        spp: samples per pixel (consecutive).
+
+    Returns:
+        ``(pixel, ID bits, sample count)`` numpy arrays, one entry per (pixel, ID) group.
+    """
+    import drjit as dr
+
+    u32 = dr.uint32_array_t(type(ids))
+    bits = dr.reinterpret_array(u32, ids)
+    i = dr.arange(u32, dr.width(bits))
+    n_spp = dr.opaque(u32, int(spp))
+    base = i - i % n_spp
+
+    def body(j, count, first):
+        same = dr.gather(u32, bits, base + j) == bits
+        return j + 1, count + dr.select(same, u32(1), u32(0)), first & ~(same & (base + j < i))
+
+    _, count, first = dr.while_loop((u32(0), dr.zeros(u32, dr.width(bits)), dr.full(dr.mask_t(u32), True,
+                                    dr.width(bits))), lambda j, c, f: j < n_spp, body)
+    rep = dr.compress(first)
+    out = (rep // n_spp + dr.opaque(u32, int(pix0)), dr.gather(u32, bits, rep), dr.gather(u32, count, rep))
+    dr.eval(*out)
+    pix, gbits, counts = (np.asarray(x) for x in out)
+    return pix.astype(np.int64), gbits, counts.astype(np.int64)
 
 
 class FrameSums:
@@ -57,24 +122,22 @@ class FrameSums:
         self.seen = np.zeros(int(n_leaves), bool)
 
     def add(self, tile: dict, pix0: int, pix1: int, spp: int) -> None:
-        """Add a tile's per-sample records (:func:`leafpipe.render.integrator.render_tile`)."""
+        """Add a tile's per-sample records (the Dr.Jit arrays of
+        :func:`leafpipe.render.integrator.render_tile`)."""
         n, sl = pix1 - pix0, slice(pix0, pix1)
-        self.rgb[sl] += _block_sum(tile["rgb"], n, spp)
+        self.rgb[sl] += _block_sum(tile["rgb"], spp)
         self.samples[sl] += spp
         if not self.aovs or "hit" not in tile:
             return
-        hit = np.asarray(tile["hit"], bool)
-        self.hits[sl] += hit.reshape(n, spp).sum(axis=1)
-        z = np.where(hit, tile["depth"], np.inf).reshape(n, spp).min(axis=1)
-        self.zmin[sl] = np.minimum(self.zmin[sl], z)
-        self.normal[sl] += _block_sum(tile["normal"], n, spp)
-        self.albedo[sl] += _block_sum(tile["albedo"], n, spp)
-        self.motion[sl] += _block_sum(tile["motion"], n, spp)
-        for key, ids in (("leaf", tile["leaf_id"]), ("object", tile["object_id"])):
-            self.groups[key].append(id_groups(ids, pix0, n, spp))
+        self.hits[sl] += _block_count(tile["hit"], spp)
+        self.zmin[sl] = np.minimum(self.zmin[sl], _block_min_hit(tile["depth"], tile["hit"], spp))
+        self.normal[sl] += _block_sum(tile["normal"], spp)
+        self.albedo[sl] += _block_sum(tile["albedo"], spp)
+        self.motion[sl] += _block_sum(tile["motion"], spp)
+        for key in ("leaf", "object"):
+            self.groups[key].append(id_groups_dr(tile[f"{key}_id"], pix0, spp))
         if self.seen.size:
-            on_leaf = np.asarray(tile["leaf_id"]) != 0
-            self.seen[np.asarray(tile["leaf_index"], np.int64)[on_leaf]] = True
+            self.seen[_leaves_hit(tile["leaf_index"], tile["leaf_id"])] = True
 
     def beauty(self, height: int, width: int) -> np.ndarray:
         """Mean radiance, linear Rec.709 float64 (H, W, 3)."""

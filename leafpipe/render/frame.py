@@ -174,11 +174,45 @@ class SimLeafSource(LeafSource):
         return self.sim.quads(state, normals=False).vertex_positions
 
     def displacement(self, state, frame, positions):
-        """Rigid motion over one frame from the state's velocity and angular velocity."""
-        from leafpipe.render.aovpass import rigid_vertex_displacement
+        """Rigid motion over one frame from the state's velocity and angular velocity, computed in
+        Dr.Jit (:func:`rigid_displacement`) when the positions are a Dr.Jit array."""
+        if isinstance(positions, np.ndarray):
+            from leafpipe.render.aovpass import rigid_vertex_displacement
 
-        return rigid_vertex_displacement(_np(positions), _np(state.position, 3), _np(state.velocity, 3),
-                                         _np(state.angular_velocity, 3), 1.0 / self.fps)
+            return rigid_vertex_displacement(positions, _np(state.position, 3), _np(state.velocity, 3),
+                                             _np(state.angular_velocity, 3), 1.0 / self.fps)
+        return rigid_displacement(positions, state.position, state.velocity, state.angular_velocity,
+                                  1.0 / self.fps)
+
+
+def rigid_displacement(positions, centre, velocity, angular_velocity, dt: float):
+    """``(v + omega x (p - c)) dt`` per quad corner, in Dr.Jit (float64 inside, as the numpy
+    :func:`leafpipe.render.aovpass.rigid_vertex_displacement`, with the cross product written out
+    so no fused multiply-add changes its rounding).
+
+    Args:
+        positions: flat Dr.Jit Float (12N,) quad corners (4 per leaf).
+        centre, velocity, angular_velocity: Dr.Jit 3-vectors of N leaves (m, m/s, rad/s).
+        dt: seconds.
+
+    Returns:
+        flat Dr.Jit Float (12N,) displacement in metres.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    idx = dr.arange(mi.UInt32, dr.width(positions) // 3)
+    leaf = idx // 4
+    f64 = dr.float64_array_t(mi.Vector3f)
+    p = f64(dr.gather(mi.Vector3f, positions, idx))
+    c, v, w = (f64(dr.gather(type(a), a, leaf)) for a in (centre, velocity, angular_velocity))
+    r = p - c
+    cross = f64(w.y * r.z - w.z * r.y, w.z * r.x - w.x * r.z, w.x * r.y - w.y * r.x)
+    d = mi.Vector3f((v + cross) * dt)
+    out = dr.empty(mi.Float, 3 * dr.width(idx))
+    for k in range(3):
+        dr.scatter(out, d[k], 3 * idx + k)
+    return out
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -338,8 +372,10 @@ class _Job:
     context: object = None        # its render.integrator.FrameContext
 
 
-def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str) -> _Job:
-    """Assets checked first (bad files fail before any work), then the leaf source and the scene."""
+def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str,
+             leaf_instance: bool = True) -> _Job:
+    """Assets checked first (bad files fail before any work), then the leaf source and the scene
+    (``leaf_instance``: see :func:`leafpipe.render.scene.build_scene`)."""
     from leafpipe.render.aovpass import LeafIds
     from leafpipe.render.integrator import frame_context
     from leafpipe.render.scene import build_scene, check_assets
@@ -347,7 +383,7 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     check_assets(loaded_shot)
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
-    scene, params, info = build_scene(loaded_shot, n, source.static)
+    scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance)
     leaf_ids = None
     if n:
         static = source.static
@@ -494,6 +530,7 @@ def _evaluated(x):
         import drjit as dr
 
         dr.eval(x)
+        dr.sync_thread()        # LLVM kernels run asynchronously
     return x
 
 

@@ -29,7 +29,7 @@ On top of ``path``:
   mask's pass-through is a delta lobe, and its shadow rays stop at any leaf): the clamp caps them.
 
 :func:`render_samples` traces whole-pixel tiles of a sensor with this integrator and returns the
-per-sample records (samples of a pixel consecutive) for a fixed-order reduction on the host
+per-sample records (samples of a pixel consecutive) for a fixed-order per-pixel reduction
 (:mod:`.accumulate`): no film and no atomics, so a frame is bit-identical across reruns.
 """
 
@@ -49,7 +49,8 @@ class FrameContext:
     """What the AOVs of one (sub-)frame need, as Dr.Jit values (see :func:`frame_context`)."""
 
     objects: list                   # [(ShapePtr, albedo Color3f, float id Float)] of the static shapes
-    leaf_ptr: object = None         # ShapePtr of the leaf mesh
+    leaf_ptr: object = None         # ShapePtr of the leaf mesh, or of its instance (``leaf_instanced``)
+    leaf_instanced: bool = False    # leaf hits are ``pi.instance == leaf_ptr`` (else ``pi.shape``)
     leaf_mesh: object = None
     leaf_tint: object = None        # mi.Vector3f of N leaf tints
     leaf_ids: object = None         # mi.Float of N Cryptomatte float IDs
@@ -285,7 +286,7 @@ def _record(ctx: FrameContext, rec, first, pi, si, ray):
     p_next = mi.Vector3f(si.p)
     lid, lidx = mi.Float(0.0), mi.UInt32(0)
     if ctx.leaf_ptr is not None:
-        is_leaf = first & (pi.shape == ctx.leaf_ptr)
+        is_leaf = first & ((pi.instance if ctx.leaf_instanced else pi.shape) == ctx.leaf_ptr)
         li = pi.prim_index // 2
         tint = dr.gather(mi.Color3f, ctx.leaf_tint, li, is_leaf)
         alb = dr.select(is_leaf, tint * ctx.detail.eval_1(si, is_leaf), alb)
@@ -340,7 +341,10 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
                for j, o in enumerate(info.objects)]
     ctx = FrameContext(objects=objects, names=names)
     if info.n_leaves:
-        ctx.leaf_ptr, ctx.leaf_mesh, ctx.detail = mi.ShapePtr(info.leaf_mesh), info.leaf_mesh, info.detail_texture
+        inst = getattr(info, "leaf_instance", None)
+        ctx.leaf_instanced = inst is not None
+        ctx.leaf_ptr = mi.ShapePtr(inst if ctx.leaf_instanced else info.leaf_mesh)
+        ctx.leaf_mesh, ctx.detail = info.leaf_mesh, info.detail_texture
         ctx.leaf_tint = mi.Color3f(*np.asarray(info.leaf_tint, np.float32).T)
         ctx.leaf_ids = mi.Float(np.asarray(leaf_ids.ids, np.float32))
         ctx.leaf_object_id = mi.Float(float(obj_ids[-1]))
@@ -371,9 +375,11 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
     from ``(seed, i)``), so a tile depends only on its arguments.
 
     Returns:
-        numpy per-sample arrays: ``rgb`` (3, n), and with a frame context ``hit`` (n,), ``depth``,
-        ``normal`` (3, n), ``albedo`` (3, n), ``motion`` (2, n), ``leaf_id`` / ``object_id`` (float32
-        Cryptomatte IDs), ``leaf_index``.
+        evaluated Dr.Jit per-sample arrays (``n = (pix1 - pix0) * spp`` entries): ``rgb``
+        (Color3f), and with a frame context ``hit`` (Bool), ``depth``, ``normal`` (Vector3f),
+        ``albedo`` (Color3f), ``motion`` (Vector2f), ``leaf_id`` / ``object_id`` (float32
+        Cryptomatte IDs), ``leaf_index`` (UInt32); :class:`leafpipe.render.accumulate.FrameSums`
+        reduces them per pixel.
     """
     import mitsuba as mi
 
@@ -394,9 +400,5 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
         out.update({k: getattr(aovs, k) for k in ("hit", "depth", "normal", "albedo", "motion", "leaf_id",
                                                    "object_id", "leaf_index")})
     dr.eval(*out.values())
-    return {k: _host(v) for k, v in out.items()}
-
-
-def _host(v) -> np.ndarray:
-    """A Dr.Jit array as numpy: (n,) for scalars, (k, n) for k-vectors."""
-    return np.asarray(v)
+    dr.sync_thread()            # LLVM kernels run asynchronously: the tracing ends here, not in the reduction
+    return out

@@ -5,6 +5,17 @@ trunks, set meshes and the leaves -- *one* :class:`mitsuba.Mesh` of ``N`` quads 
 ``2N`` triangles) whose ``vertex_positions`` are replaced every (sub-)frame through
 ``mi.traverse`` + ``update()`` (which rebuilds the BVH). Never one shape per leaf.
 
+The leaf mesh sits in a ``shapegroup`` (key :data:`LEAF_GROUP`) referenced by one identity
+``instance``: Mitsuba 3.9.1's ``Scene::parameters_changed`` rebuilds the whole Embree scene when
+any shape is dirty, the top level at ``RTC_BUILD_QUALITY_HIGH`` (spatial splits), a shape group's
+nested scene at Embree's default (binned SAH); for a million small quads the nested build is about
+3x faster and tracing is as fast (``benchmarks/README.md``). A ray that hits a leaf then has
+``pi.instance`` set and ``pi.shape`` null (the integrator tests the instance, and ``prim_index`` is
+the leaf mesh's). ``build_scene(..., leaf_instance=False)`` keeps the plain top-level mesh. The
+instance's bounding box is the group's at build time (placeholder positions at the origin), so the
+scene's box -- which only ``envmap``'s bounding sphere reads -- no longer follows the leaves: it
+is the same for every frame and every chunking.
+
 Leaf material: ``mask(principledthin)``. The mask's opacity is the atlas silhouette as its own
 1-channel ``bitmap`` (bilinear, ``raw``), since ``bitmap`` drops alpha. The base colour is the
 product of the leaf's tint, stored as the face attribute ``face_tint`` (read by a ``mesh_attribute``
@@ -37,6 +48,8 @@ from leafpipe.scene.setpieces import set_shape as _set_shape
 from leafpipe.scene.setpieces import trunks
 
 LEAF_KEY = "leaves"
+LEAF_GROUP = "leaf_group"
+LEAF_INSTANCE = "leaf_instance"
 LEAF_ROUGHNESS = 0.6
 LEAF_DIFF_TRANS = 0.45
 BARK_SRGB = "#4a3b2e"
@@ -69,7 +82,8 @@ class SceneInfo:
     leaf_tint: np.ndarray               # (N, 3) linear Rec.709
     objects: list[SceneObject] = field(default_factory=list)
     leaf_faces: np.ndarray | None = None  # (2N, 3) int64 host copy of the leaf mesh's (constant) faces
-    leaf_key: str = LEAF_KEY
+    leaf_key: str = LEAF_KEY              # the mesh's key prefix in the scene's parameters
+    leaf_instance: object | None = None   # the instance whose hits are leaf hits (None: plain mesh)
 
     @property
     def sensor_key(self) -> str:
@@ -227,7 +241,7 @@ def check_assets(loaded_shot) -> None:
         _set_shape(loaded_shot, i)
 
 
-def build_scene(loaded_shot, n_leaves: int, sim_static=None):
+def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool = True):
     """Build the shot's Mitsuba scene once.
 
     Args:
@@ -236,6 +250,8 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
         sim_static: per-leaf statics of the simulation (object or dict with ``species`` -- (N,) atlas
             index or names -- and ``tint`` -- (N, 3) linear Rec.709); optional ``faces`` (6N) and
             ``vertex_texcoords`` (8N) replace the default quad layout (see :func:`default_texcoords`).
+        leaf_instance: put the leaf mesh in a shape group referenced by an instance (module
+            docstring: a faster BVH rebuild per update); False: a plain top-level mesh.
 
     Returns:
         ``(scene, params, info)``: the Mitsuba scene, its ``mi.traverse`` parameters and a
@@ -268,7 +284,10 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
     # 3. The leaves: one mesh of N quads.
     species, tint = _static_arrays(sim_static, n, shot)
     leaf = _leaf_mesh(n, species, tint, sim_static) if n > 0 else _LeafMesh()
-    if leaf.mesh is not None:
+    if leaf.mesh is not None and leaf_instance:
+        d[LEAF_GROUP] = {"type": "shapegroup", LEAF_KEY: leaf.mesh}
+        d[LEAF_INSTANCE] = {"type": "instance", "shapegroup": {"type": "ref", "id": LEAF_GROUP}}
+    elif leaf.mesh is not None:
         d[LEAF_KEY] = leaf.mesh
 
     # 4. The scene, its parameters and what the frame loop and the integrator need to know.
@@ -282,6 +301,9 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None):
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
                      leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces)
+    if leaf.mesh is not None and leaf_instance:
+        info.leaf_key = f"{LEAF_GROUP}.{LEAF_KEY}"
+        info.leaf_instance = next(s for s in scene.shapes() if s.id() == LEAF_INSTANCE)
     return scene, params, info
 
 
