@@ -92,3 +92,7 @@ def test_bench_frame_json(capsys, llvm):
     assert r["non_render_share"] == pytest.approx((r["total_s"] - st["render"] - st["aov"]) / r["total_s"], abs=2e-3)
     assert r["aov_share"] == pytest.approx(st["aov"] / r["total_s"], abs=2e-3)
     assert r["peak_rss_mib"] > 0 and r["resolution"] == [32, 18] and r["leaves"] == 200
+    seq = r["sequence"]                    # the steady state: the second of two consecutive frames
+    assert seq["frames"] == [r["frame"], r["frame"] + 1] and set(seq["stages"]) == set(st)
+    assert seq["total_s"] == pytest.approx(sum(seq["stages"].values()), abs=2e-3)
+    assert seq["aov_share"] == pytest.approx(seq["stages"]["aov"] / seq["total_s"], abs=2e-3)

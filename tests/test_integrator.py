@@ -174,3 +174,67 @@ def test_frame_bit_identical_alone_and_in_a_range(tmp_path):
     b, _ = read_exr(tmp_path / "b" / "t.0002.exr")
     for c in a:
         assert np.array_equal(a[c], b[c]), c
+
+
+def test_leaf_instance_matches_the_plain_mesh(tmp_path):
+    # The leaves in a shape group + instance (the faster BVH rebuild) are the same scene as the plain
+    # top-level mesh: beauty and AOVs equal up to the instance's float rounding, Cryptomatte exactly.
+    from leafpipe.render import scene as sc
+    from leafpipe.render.exr import read_exr
+    from leafpipe.render.frame import render_frames
+
+    loaded = load(write_shot(tmp_path / "s.yaml", render=f"{{resolution: [{W}, {H}], spp: 4, max_depth: 3, "
+                             "motion_blur: {shutter_deg: 180, samples: 2}}"))
+    src = Quads(_canopy(80), displacement=(0.05, -0.02, 0.0))
+    build, out = sc.build_scene, {}
+    try:
+        for inst in (True, False):
+            sc.build_scene = lambda *a, leaf_instance=True, _i=inst, **k: build(*a, leaf_instance=_i, **k)
+            render_frames(loaded, [2], str(tmp_path / f"{inst}" / "t.####.exr"), leaf_source=src, log_json=False,
+                          progress=False)
+            out[inst], _ = read_exr(tmp_path / f"{inst}" / "t.0002.exr")
+        sc.build_scene = lambda *a, leaf_instance=True, **k: build(*a, leaf_instance=True, **k)
+        render_frames(loaded, [1, 2], str(tmp_path / "range" / "t.####.exr"), leaf_source=src, log_json=False,
+                      progress=False)                    # instanced: bit-identical in a range too
+        ranged, _ = read_exr(tmp_path / "range" / "t.0002.exr")
+    finally:
+        sc.build_scene = build
+    a, b = out[True], out[False]
+    assert all(np.array_equal(a[c], ranged[c]) for c in a)
+    assert set(a) == set(b)
+    for c in a:
+        x, y = a[c].astype(np.float64), b[c].astype(np.float64)
+        if c.startswith("Crypto") or c == "A":
+            assert np.array_equal(x, y), c
+        else:
+            assert np.mean(np.abs(x - y) > 1e-3 * (np.abs(y) + 1e-2)) < 0.01, c
+
+
+def test_rigid_displacement_in_drjit_is_the_numpy_one_bit_for_bit():
+    import mitsuba as mi
+
+    from leafpipe.render.aovpass import rigid_vertex_displacement
+    from leafpipe.render.frame import rigid_displacement
+
+    rng = np.random.default_rng(3)
+    n = 5000
+    c, v, w = (rng.normal(0, s, (n, 3)).astype(np.float32) for s in (3.0, 1.0, 4.0))
+    p = (c[:, None, :] + rng.normal(0, 0.05, (n, 4, 3))).astype(np.float32).reshape(-1)
+    ref = rigid_vertex_displacement(p, c, v, w, 1 / 24)
+    vec = lambda a: mi.Vector3f(*a.T)  # noqa: E731
+    got = np.asarray(rigid_displacement(mi.Float(p), vec(c), vec(v), vec(w), 1 / 24))
+    assert np.array_equal(got.view(np.uint32), ref.view(np.uint32))
+
+
+@pytest.mark.parametrize("spp", [1, 3, 7])
+def test_cryptomatte_groups_in_drjit_are_the_sorted_ones(spp):
+    import mitsuba as mi
+
+    from leafpipe.render.accumulate import id_groups, id_groups_dr
+
+    rng = np.random.default_rng(spp)
+    n_pix = 300
+    ids = rng.choice(np.array([0.0, 1.5, -2.25, 3e-5, 7.0], np.float32), n_pix * spp)
+    ref = sorted(zip(*(x.tolist() for x in id_groups(ids, 17, n_pix, spp))))
+    got = sorted(zip(*(x.tolist() for x in id_groups_dr(mi.Float(ids), 17, spp))))
+    assert got == ref and sum(g[2] for g in got) == n_pix * spp

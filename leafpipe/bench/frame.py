@@ -17,9 +17,10 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence
         compare: also time, in this run and on the same posed scene, leafpipe's one-pass
             integrator against Mitsuba's ``path`` (one sample per pixel per call, as the old frame
             loop did) plus the old AOV/Cryptomatte pass at ``render.aov_spp`` (key ``vs_path_aov``).
-        sequence: also render frames ``frame - 1`` and ``frame`` in one call and report the second
-            (key ``sequence``): the steady state of a farm chunk, where the simulation steps on from
-            the previous frame instead of seeking from the shot start (the single-frame ``stages``).
+        sequence: also render frames ``frame - 1`` and ``frame`` (at the shot's first frame: it and the
+            next) in one call and report the second (key ``sequence``): the steady state of a farm
+            chunk, consecutive frames of one job, where the single-frame ``stages`` (a fresh call
+            per frame) also pay seeking the simulation from the shot start.
 
     Returns:
         ``{"frame", "resolution", "spp", "leaves", "build_s", "first_frame_s", "stages": {...},

@@ -373,16 +373,22 @@ class _Job:
 
 
 def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str,
-             leaf_instance: bool = True) -> _Job:
+             leaf_instance: bool | None = None) -> _Job:
     """Assets checked first (bad files fail before any work), then the leaf source and the scene
-    (``leaf_instance``: see :func:`leafpipe.render.scene.build_scene`)."""
+    (``leaf_instance``: see :func:`leafpipe.render.scene.build_scene`; None: where it pays,
+    :func:`leafpipe.render.scene.leaf_instance_pays`)."""
     from leafpipe.render.aovpass import LeafIds
     from leafpipe.render.integrator import frame_context
-    from leafpipe.render.scene import build_scene, check_assets
+    from leafpipe.render.scene import build_scene, check_assets, leaf_instance_pays
 
     check_assets(loaded_shot)
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
+    if leaf_instance is None:
+        r = loaded_shot.shot.render
+        w, h = r.resolution
+        updates = len(shutter_offsets(r.motion_blur.shutter_deg, r.motion_blur.samples))
+        leaf_instance = leaf_instance_pays(n, updates, int(w) * int(h) * max(int(r.spp), updates))
     scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance)
     leaf_ids = None
     if n:

@@ -12,6 +12,8 @@ nested scene at Embree's default (binned SAH); for a million small quads the nes
 3x faster and tracing is as fast (``benchmarks/README.md``). A ray that hits a leaf then has
 ``pi.instance`` set and ``pi.shape`` null (the integrator tests the instance, and ``prim_index`` is
 the leaf mesh's). ``build_scene(..., leaf_instance=False)`` keeps the plain top-level mesh. The
+nested BVH is a little slower to trace (about 10 % at 1M leaves), so the frame loop instances the
+leaves only where the rebuilds outweigh that (:func:`leaf_instance_pays`). The
 instance's bounding box is the group's at build time (placeholder positions at the origin), so the
 scene's box -- which only ``envmap``'s bounding sphere reads -- no longer follows the leaves: it
 is the same for every frame and every chunking.
@@ -231,6 +233,19 @@ def emitter_dict(loaded) -> dict:
     return {"type": "sunsky", "sun_direction": sun_direction(lt.sun_elevation_deg, lt.sun_azimuth_deg),
             "turbidity": float(lt.turbidity), "sun_scale": float(lt.sun_scale), "sky_scale": float(lt.sky_scale),
             "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)}
+
+
+# Measured at 1M leaves, 480x270, 16 spp (benchmarks/README.md): one rebuild saves ~1.37 s per 1M
+# leaves, tracing the instanced leaves costs ~0.13 us more per camera sample.
+INSTANCE_BREAK_EVEN_SAMPLES_PER_LEAF_UPDATE = 10.5
+
+
+def leaf_instance_pays(n_leaves: int, updates_per_frame: int, samples_per_frame: int) -> bool:
+    """Whether a frame is faster with the leaves instanced (:func:`build_scene`'s ``leaf_instance``):
+    the BVH rebuilds it saves (``n_leaves`` x ``updates_per_frame``) outweigh its slower tracing of
+    ``samples_per_frame`` camera samples. Depends only on the shot's settings, so every chunk of a
+    job makes the same choice (frames stay bit-identical across chunkings)."""
+    return n_leaves * updates_per_frame * INSTANCE_BREAK_EVEN_SAMPLES_PER_LEAF_UPDATE > samples_per_frame
 
 
 def check_assets(loaded_shot) -> None:
