@@ -124,7 +124,7 @@ class FrameSums:
     def add(self, tile: dict, pix0: int, pix1: int, spp: int) -> None:
         """Add a tile's per-sample records (the Dr.Jit arrays of
         :func:`leafpipe.render.integrator.render_tile`)."""
-        n, sl = pix1 - pix0, slice(pix0, pix1)
+        sl = slice(pix0, pix1)
         self.rgb[sl] += _block_sum(tile["rgb"], spp)
         self.samples[sl] += spp
         if not self.aovs or "hit" not in tile:
