@@ -30,7 +30,6 @@ def _canopy(n=300, seed=4):
 
 
 def _scene(tmp_path, source, max_depth=4, lighting=None):
-    from leafpipe.render.frame import _evaluated  # noqa: F401 - the scene below is posed by hand
     from leafpipe.render.scene import build_scene, set_leaf_positions
 
     loaded = load(write_shot(tmp_path / "s.yaml", camera="{position: [0.0, 2.5, 5.0], target: [0.0, 0.6, 0.0]}",

@@ -12,7 +12,6 @@ many pixels (the tolerance of each test says what it covers).
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

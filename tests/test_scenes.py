@@ -5,7 +5,6 @@ areas predict, and the stitched USD cache holds exactly the arrays `leafpipe sim
 the same frames.
 """
 
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -121,7 +121,6 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
     ends = np.asarray([np.asarray(e) for e in sim.traj.stage_end]).T        # (N, 4) seconds after release
     np.testing.assert_allclose(ends, np.cumsum(ri["durations"], 1)[:, :4] * fall, rtol=1e-5, atol=1e-5)
     m = sim._m
-    import drjit as dr
 
     # The record lookup picks stage i's record exactly when ts crosses the end of stage i-1.
     for i in range(4):

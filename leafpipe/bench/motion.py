@@ -26,7 +26,6 @@ released and until it has landed):
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

@@ -127,7 +127,6 @@ _CLASSES: dict = {}
 
 
 def _make_class():
-    import drjit as dr
     import mitsuba as mi
 
     class _Leafpipe(mi.SamplingIntegrator):

@@ -51,8 +51,6 @@ SIM_WIDTH = 16                       # LLVM packet width of the frame kernels (b
 
 def to_state(o: KernelOut) -> LeafState:
     """The :class:`LeafState` of a kernel output (no kernel: the derived fields stay lazy)."""
-    import drjit as dr
-
     return LeafState(position=o.position, orientation=o.orientation, velocity=o.velocity,
                      angular_velocity=o.omega,
                      landed=o.landing_time < math.inf, landing_time=o.landing_time)

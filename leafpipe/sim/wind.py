@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 from leafpipe import backend
 from leafpipe.sim.layout import PackedLeaf
-from leafpipe.sim.pose import hang_pose, primitive_pose
+from leafpipe.sim.pose import primitive_pose
 
 if TYPE_CHECKING:
     from leafpipe.sim.params import SimParams
