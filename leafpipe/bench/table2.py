@@ -13,7 +13,9 @@ Li et al. 2015 compare two ways of animating N falling leaves:
   15-value features by the Dr.Jit kernels (:class:`leafpipe.sim.LeafSim.state_at`).
 
 Each (approach, leaf count) runs in a fresh child process, so its peak memory (``ru_maxrss``) is
-its own. Per row: ms per frame (mean over the timed frames; Dr.Jit timed with ``dr.sync_thread``),
+its own. Per row: ms per frame (mean over the timed frames, at least ``frames`` consecutive ones
+from the frame the last leaf is released and at least a second of them; Dr.Jit timed with
+``dr.sync_thread``),
 fps equivalent, bytes held per leaf (resident memory grown by building the approach, over N),
 peak RSS and CPU use (process CPU time over wall time, as a share of this machine's cores, during
 the timed frames). An approach-1 row whose estimated memory (its bytes per leaf measured at the
@@ -58,14 +60,18 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _timed(step, frames) -> tuple[float, float]:
-    """(mean ms per frame, CPU use in % of all cores) of ``step(frame)`` over ``frames``."""
+def _timed(step, first: int, frames: int, min_s: float = 1.0) -> tuple[float, float]:
+    """(mean ms per frame, CPU use in % of all cores) of ``step(frame)`` over at least ``frames``
+    consecutive frames from ``first``, and on until ``min_s`` seconds have passed (CPU time is
+    counted in scheduler ticks: a window of a few milliseconds would read as noise)."""
     c0, t0 = _cpu_s(), time.perf_counter()
-    for f in frames:
+    f = first
+    while f < first + frames or time.perf_counter() - t0 < min_s:
         step(f)
+        f += 1
     wall = time.perf_counter() - t0
     cpu = (_cpu_s() - c0) / wall / (os.cpu_count() or 1) * 100.0
-    return wall / len(frames) * 1e3, cpu
+    return wall / (f - first) * 1e3, cpu
 
 
 def _row(ms: float, bytes_per_leaf: float, cpu: float, extra: dict) -> dict:
@@ -138,7 +144,7 @@ def _approach1(shot_path: str, overrides: list[str], n: int, frames: int) -> dic
     held = _rss_bytes() - base
     out = np.empty((n, 7), np.float32)
     f0 = start + int(rel.max())                    # every leaf released: all in the air or landed
-    ms, cpu = _timed(lambda f: approach1_update(traj, rel, start, f, out), range(f0, f0 + frames))
+    ms, cpu = _timed(lambda f: approach1_update(traj, rel, start, f, out), f0, frames)
     return _row(ms, max(held, traj.nbytes + rel.nbytes) / n, cpu,
                 {"precompute_s": round(pre_s, 2), "trajectory_frames": int(traj.shape[0]),
                  "trajectory_bytes_per_leaf": round((traj.nbytes + rel.nbytes) / n, 1)})
@@ -162,7 +168,7 @@ def _approach2(shot_path: str, overrides: list[str], n: int, frames: int) -> dic
         sim.state_at(f)
         dr.sync_thread()
 
-    ms, cpu = _timed(step, range(f0 + 1, f0 + 1 + frames))
+    ms, cpu = _timed(step, f0 + 1, frames)
     return _row(ms, held / n, cpu, {"backend": loaded.shot.backend})
 
 
