@@ -38,8 +38,9 @@ for n in 1000000 10000000; do
 done
 
 step "render one frame on CUDA"
+# -D render.denoise=false: the device bundle does not carry mitsuba-oidn (48 MB; the carry is 64 MiB)
 "$PY" -m leafpipe render scenes/default.yaml --backend cuda --frames 1040 --res 160x90 --spp 4 \
-    --out "$OUT/render_cuda" 2>&1 | tee "$OUT/render.txt" || status=1
+    -D render.denoise=false --out "$OUT/render_cuda" 2>&1 | tee "$OUT/render.txt" || status=1
 
 echo "== status $status"
 exit $status
