@@ -1,9 +1,11 @@
-"""Preview PNGs read back with Mitsuba's Bitmap and compared with an independent numpy sRGB formula."""
+"""Preview PNGs read back with Mitsuba's Bitmap and compared with an independent numpy sRGB formula
+(the ``standard`` view) and with OpenColorIO's own ACES processor built here (the ``aces`` view)."""
 
 import struct
 
 import mitsuba as mi
 import numpy as np
+import PyOpenColorIO as ocio
 import pytest
 
 from leafpipe.render.exr import write_exr
@@ -69,7 +71,7 @@ def _png_chunks(path) -> dict[bytes, bytes]:
 
 
 @pytest.mark.parametrize("space, ev", [("acescg", 0.0), ("acescg", 1.5), ("rec709", -1.0)])
-def test_pngs_are_srgb_of_the_exposed_linear_rec709(tmp_path, space, ev):
+def test_standard_view_pngs_are_srgb_of_the_exposed_linear_rec709(tmp_path, space, ev):
     src, out = tmp_path / "render", tmp_path / "preview"
     src.mkdir()
     frames = [_frame(1), _frame(2)]
@@ -80,7 +82,7 @@ def test_pngs_are_srgb_of_the_exposed_linear_rec709(tmp_path, space, ev):
                   header=header)
     (src / ".f.1003.tmp-otherhost-12.exr").write_bytes(b"a writer's temporary file")
 
-    written = preview(src, out, exposure=ev)
+    written = preview(src, out, exposure=ev, view="standard")
 
     assert [p.name for p in written] == ["f.1001.png", "f.1002.png", "contact_sheet.png"]
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in written)  # no temps left
@@ -90,9 +92,63 @@ def test_pngs_are_srgb_of_the_exposed_linear_rec709(tmp_path, space, ev):
         assert b"sRGB" in _png_chunks(p)
         got = _read_png(p)
         assert np.abs(got - _expected_codes(rgb, to_709, ev)).max() <= 1, p.name
-    # Thumbnails at full size (W <= 320) on black, 4 px gaps, two columns.
+    # Thumbnails at full size (W <= 320) on black, 4 px gaps, two columns, a 16 px label strip under each.
     sheet = _read_png(written[-1])
-    assert sheet.shape == (H + 8, 2 * W + 12, 3)
+    assert sheet.shape == (H + 16 + 8, 2 * W + 12, 3)
     np.testing.assert_array_equal(sheet[4:4 + H, 4:4 + W], _read_png(written[0]))
     np.testing.assert_array_equal(sheet[4:4 + H, 8 + W:8 + 2 * W], _read_png(written[1]))
     assert sheet[:4].max() == 0 and sheet[:, :4].max() == 0
+
+
+def _write_frames(src, frames, header):
+    src.mkdir()
+    for i, rgb in enumerate(frames):
+        write_exr(src / f"f.{1001 + i:04d}.exr", {c: rgb[..., k] for k, c in enumerate("RGB")}, header=header)
+
+
+@pytest.mark.parametrize("space, ev", [("acescg", 0.0), ("acescg", 1.0), ("rec709", -0.5)])
+def test_aces_view_pngs_are_ocios_display_view_of_the_exposed_linear(tmp_path, space, ev):
+    frames = [_frame(3) * 4.0]                      # up to 6: highlights that the tone scale rolls off
+    header = {"chromaticities": (*sum(AP1, ()), *ACES_WHITE)} if space == "acescg" else {}
+    _write_frames(tmp_path / "render", frames, header)
+    config = ocio.Config.CreateFromBuiltinConfig("studio-config-v2.2.0_aces-v1.3_ocio-v2.4")
+    src_space = {"acescg": "ACEScg", "rec709": "Linear Rec.709 (sRGB)"}[space]
+    proc = config.getProcessor(src_space, "sRGB - Display", "ACES 1.0 - SDR Video",
+                               ocio.TRANSFORM_DIR_FORWARD).getDefaultCPUProcessor()
+    want = np.ascontiguousarray(frames[0] * np.float32(2.0 ** ev), np.float32).reshape(-1, 3)
+    proc.applyRGB(want)
+    want = np.round(np.clip(want.reshape(frames[0].shape), 0.0, 1.0) * 255.0)
+
+    written = preview(tmp_path / "render", tmp_path / "preview", exposure=ev)   # aces is the default view
+
+    got = _read_png(written[0])
+    assert np.abs(got - want).max() <= 1
+    assert np.abs(got - _expected_codes(frames[0], _ap1_to_rec709() if space == "acescg" else np.eye(3), ev)).max() > 8   # not the sRGB clip
+
+
+def test_header_preview_settings_apply_unless_given(tmp_path):
+    frames = [_frame(4)]
+    _write_frames(tmp_path / "render", frames, {"leafpipe/previewExposure": 1.0, "leafpipe/previewView": "standard"})
+    from_header = _read_png(preview(tmp_path / "render", tmp_path / "a")[0])
+    assert np.abs(from_header - _expected_codes(frames[0], np.eye(3), 1.0)).max() <= 1
+    given = _read_png(preview(tmp_path / "render", tmp_path / "b", exposure=0.0, view="standard")[0])
+    assert np.abs(given - _expected_codes(frames[0], np.eye(3), 0.0)).max() <= 1
+
+
+def test_contact_sheet_labels_each_thumbnail_with_its_frame_number(tmp_path):
+    black = np.zeros((H, W, 3), np.float32)
+    _write_frames(tmp_path / "render", [black, black, black], {})
+    sheet = _read_png(preview(tmp_path / "render", tmp_path / "preview")[-1])
+    # Two columns, two rows of (H thumbnail + 16 px label strip), 4 px gaps.
+    assert sheet.shape == (2 * (H + 16) + 12, 2 * W + 12, 3)
+    strips = []
+    for r, c in ((0, 0), (0, 1), (1, 0)):
+        y, x = 4 + r * (H + 16 + 4), 4 + c * (W + 4)
+        assert sheet[y:y + H, x:x + W].max() == 0                     # the (black) picture untouched
+        strip = sheet[y + H:y + H + 16, x:x + W]
+        cols = np.nonzero(strip.max(axis=(0, 2)) > 100)[0]
+        assert cols.size, (r, c)                                      # light text drawn
+        assert abs((cols[0] + cols[-1]) / 2 - (W - 1) / 2) <= 2       # centred under its thumbnail
+        strips.append(strip)
+    assert not np.array_equal(strips[0], strips[1]) and not np.array_equal(strips[1], strips[2])
+    assert sheet[4 + H + 16 + 4:, 4 + W + 4:].max() == 0             # the empty fourth cell stays black

@@ -50,13 +50,14 @@ def cmd_preview(args) -> int:
     if args.movie and not str(args.movie).lower().endswith(".mp4"):
         raise InputError(f"--movie: expected an .mp4 file (got {args.movie!r})")
     if args.output:
-        written = preview(args.src, args.output, exposure=args.exposure, layer="beauty" if args.raw else "auto")
+        written = preview(args.src, args.output, exposure=args.exposure, layer="beauty" if args.raw else "auto",
+                          view=args.view)
         print(f"wrote {len(written) - 1} preview(s) and {written[-1]}")
     if args.movie:
         from leafpipe.render.flipbook import movie_from_exrs
 
         path, n = movie_from_exrs(args.src, args.movie, exposure=args.exposure,
-                                  layer="beauty" if args.raw else "auto")
+                                  layer="beauty" if args.raw else "auto", view=args.view)
         print(f"wrote {path} ({n} frames)")
     return 0
 
@@ -76,7 +77,7 @@ def cmd_flipbook(args) -> int:
     init(args, loaded)
     if out == f"{args.shot_name_hint}.mp4":
         out = f"{loaded.shot.name}.mp4"
-    path = flipbook(loaded, frames, out, exposure=args.exposure, command_line=command_line(args),
+    path = flipbook(loaded, frames, out, exposure=args.exposure, view=args.view, command_line=command_line(args),
                     on_progress=None if sys.stderr.isatty() else _log_line)
     print(f"wrote {path} ({len(frames)} frames)", file=sys.stderr)
     return 0
@@ -114,6 +115,15 @@ def cmd_bench_quality(args) -> int:
     return 0
 
 
+def _view_options(p) -> None:
+    """--exposure and --view (default: the EXR header's, i.e. the shot's outputs.preview)."""
+    p.add_argument("--exposure", type=float, default=None, metavar="EV",
+                   help="exposure in stops (default: the shot's outputs.preview.exposure_ev, else 0)")
+    p.add_argument("--view", choices=("aces", "standard"), default=None,
+                   help="view transform: aces (OpenColorIO ACES 1.0 SDR Video) or standard (sRGB, clipped); "
+                        "default: the shot's outputs.preview.view, else aces")
+
+
 def add_commands(sub) -> None:
     p = sub.add_parser("render", help="path trace frames to multi-layer EXRs", allow_abbrev=False)
     shot_options(p, frames=True)
@@ -129,7 +139,7 @@ def add_commands(sub) -> None:
     p.add_argument("src", help="EXR directory, or the first file of a sequence")
     p.add_argument("-o", "--output", metavar="OUT_DIR", help="directory for the PNGs and contact_sheet.png")
     p.add_argument("--movie", metavar="OUT.mp4", help="also (or only) an H.264 movie, frame numbers burnt in")
-    p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="exposure in stops")
+    _view_options(p)
     p.add_argument("--raw", action="store_true",
                    help="show the raw beauty (default: the denoised layer where the EXR has one)")
     p.set_defaults(func=cmd_preview)
@@ -139,7 +149,7 @@ def add_commands(sub) -> None:
     shot_options(p, frames=True)
     render_options(p)
     p.add_argument("-o", "--output", metavar="OUT.mp4", help="movie file (default: ./<shot>.mp4)")
-    p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="exposure in stops")
+    _view_options(p)
     p.set_defaults(func=cmd_flipbook, shot_name_hint="<shot>")
 
 

@@ -354,11 +354,22 @@ class UsdOutput(StrictModel):
     format: Literal["usdc", "usda"] = Field("usdc", description="Layer format.")
 
 
+class PreviewOutput(StrictModel):
+    """How ``leafpipe preview`` and ``flipbook`` show the shot (stamped into the EXR header)."""
+
+    exposure_ev: float = Field(0.0, ge=-20, le=20, description="Exposure of previews and review movies, stops "
+                               "(header leafpipe/previewExposure; --exposure wins).")
+    view: Literal["aces", "standard"] = Field("aces", description="View transform: 'aces' (OpenColorIO's ACES 1.0 "
+                                              "SDR Video, sRGB display), 'standard' (sRGB curve, clipped); "
+                                              "header leafpipe/previewView; --view wins.")
+
+
 class Outputs(StrictModel):
     """Where results go (relative paths are relative to the current directory)."""
 
     exr: ExrOutput = Field(default_factory=ExrOutput, description="EXR sequence.")
     usd: UsdOutput = Field(default_factory=UsdOutput, description="USD cache.")
+    preview: PreviewOutput = Field(default_factory=PreviewOutput, description="Previews and review movies.")
 
 
 class Simulation(StrictModel):

@@ -4,7 +4,9 @@ The shot renders through the normal frame loop (same simulation, camera, leaves 
 review settings, :data:`REVIEW_OVERRIDES` (applied before the user's ``-D``, which win): direct
 lighting only (``max_depth`` 2), 2 samples per pixel, one motion-blur sample, no denoising, the
 beauty layer only. Frames go straight from the renderer to the movie (no EXRs), as display images through the
-preview's view transform, each with the shot and frame number burnt in.
+preview's view transform (:func:`leafpipe.render.preview.to_display`: the shot's ``outputs.preview``
+exposure and view, which the frame header carries, unless ``exposure``/``view`` are given), each
+with the shot and frame number burnt in.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ REVIEW_OVERRIDES = ("render.max_depth=2", "render.spp=2", "render.motion_blur.sa
 DEFAULT_RES = "480x270"
 
 
-def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float = 0.0, command_line: str = "",
-             on_progress=None) -> Path:
+def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float | None = None,
+             view: str | None = None, command_line: str = "", on_progress=None) -> Path:
     """Render ``frames`` of the shot (loaded with :data:`REVIEW_OVERRIDES`) into the movie ``out``."""
     from leafpipe.render.frame import render_frames
     from leafpipe.render.movie import MovieWriter
@@ -27,7 +29,7 @@ def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float = 0.
     shot = loaded.shot
     with MovieWriter(out, shot.frames.rate) as movie, tempfile.TemporaryDirectory(prefix="leafpipe-flipbook-") as tmp:
         def writer(path, channels, *, header, **_):
-            movie.add(to_display(channels, header, exposure), f"{shot.name}  {header['leafpipe/frame']}")
+            movie.add(to_display(channels, header, exposure, view=view), f"{shot.name}  {header['leafpipe/frame']}")
 
         render_frames(loaded, frames, f"{tmp}/{shot.name}.####.exr", log_json=False, force=True,
                       command_line=command_line, writer=writer, progress=on_progress is None,
@@ -35,10 +37,11 @@ def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float = 0.
     return Path(out)
 
 
-def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float = 0.0,
-                    layer: str = "auto") -> tuple[Path, int]:
-    """The same movie from a rendered EXR sequence (``leafpipe preview DIR --movie``); ``layer`` as
-    in :func:`leafpipe.render.preview.to_display` (the denoised layer where present)."""
+def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float | None = None,
+                    layer: str = "auto", view: str | None = None) -> tuple[Path, int]:
+    """The same movie from a rendered EXR sequence (``leafpipe preview DIR --movie``); ``layer``,
+    ``exposure`` and ``view`` as in :func:`leafpipe.render.preview.to_display` (the denoised layer
+    where present; each header's preview exposure and view unless given)."""
     from fractions import Fraction
 
     from leafpipe.errors import InputError
@@ -57,6 +60,6 @@ def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float = 0.0,
             except Exception as e:  # noqa: BLE001 - OpenEXR raises RuntimeError on bad files
                 raise InputError(f"{f}: cannot read EXR: {e}") from None
             label = f"{header.get('leafpipe/shot', f.stem)}  {header.get('leafpipe/frame', f.stem)}"
-            yield label, to_display(channels, header, exposure, layer)
+            yield label, to_display(channels, header, exposure, layer, view)
 
     return Path(out), write_movie(out, frames(), fps)

@@ -264,7 +264,9 @@ def header_for(loaded, frame: int, command_line: str) -> dict:
             "leafpipe/version": __version__, "leafpipe/shot": shot.name, "leafpipe/frame": int(frame),
             "leafpipe/seed": str(shot.seed), "leafpipe/configHash": loaded.config_hash(),
             "leafpipe/commandLine": command_line,
-            "leafpipe/colourSpace": shot.outputs.exr.colour_space}
+            "leafpipe/colourSpace": shot.outputs.exr.colour_space,
+            "leafpipe/previewExposure": float(shot.outputs.preview.exposure_ev),
+            "leafpipe/previewView": shot.outputs.preview.view}
 
 
 def frame_is_complete(path, config_hash: str) -> bool:

@@ -1,16 +1,27 @@
-"""sRGB PNG previews and a contact sheet of an EXR sequence (for dailies, not for grading).
+"""sRGB PNG previews and a labelled contact sheet of an EXR sequence (for dailies, not for grading).
 
 The picture is the EXR's ``denoised.R/G/B`` layer when present (see :mod:`.denoise`), else its
 raw beauty ``R/G/B``; ``layer="beauty"`` forces the raw one. Either is linear in the space its
-``chromaticities`` name (ACEScg or Rec.709, matched against :func:`leafpipe.colour.chromaticities`); they are taken back to linear Rec.709 with the
-inverse of :func:`leafpipe.colour.rec709_to_working_matrix`, scaled by ``2**exposure``,
-clipped to [0, 1] and sRGB-encoded with colour-science's IEC 61966-2-1 curve. No tone mapping.
-PNGs (8-bit RGB, tagged sRGB) are written synchronously by Mitsuba's :class:`mitsuba.Bitmap`
-through :func:`leafpipe.atomic.atomic_output`.
+``chromaticities`` name (ACEScg or Rec.709, matched against :func:`leafpipe.colour.chromaticities`),
+and is scaled by ``2**exposure``. Two views (:data:`VIEWS`):
+
+- ``"aces"`` (default): OpenColorIO's built-in ACES studio config (:data:`OCIO_CONFIG`, pinned so
+  that a newer OpenColorIO shows the same picture), from ``ACEScg`` or ``Linear Rec.709 (sRGB)`` to
+  the display ``sRGB - Display``, view ``ACES 1.0 - SDR Video`` (the ACES 1.0 output transform: a
+  filmic tone scale, highlights roll off instead of clipping).
+- ``"standard"``: no tone mapping: back to linear Rec.709 with the inverse of
+  :func:`leafpipe.colour.rec709_to_working_matrix`, clipped to [0, 1] and sRGB-encoded with
+  colour-science's IEC 61966-2-1 curve.
+
+Exposure and view come from the arguments, else from the EXR header's ``leafpipe/previewExposure``
+and ``leafpipe/previewView`` (written by ``leafpipe render`` from the shot's ``outputs.preview``),
+else 0 EV and ``"aces"``. PNGs (8-bit RGB, tagged sRGB) are written synchronously by Mitsuba's
+:class:`mitsuba.Bitmap` through :func:`leafpipe.atomic.atomic_output`.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 from pathlib import Path
 
@@ -18,6 +29,10 @@ import numpy as np
 
 from leafpipe.errors import InputError
 
+VIEWS = ("aces", "standard")
+OCIO_CONFIG = "studio-config-v2.2.0_aces-v1.3_ocio-v2.4"
+OCIO_DISPLAY, OCIO_VIEW = "sRGB - Display", "ACES 1.0 - SDR Video"
+OCIO_SOURCE = {"acescg": "ACEScg", "rec709": "Linear Rec.709 (sRGB)"}   # our space -> OCIO colour space
 _FRAME = re.compile(r"^(?P<head>.*?)(?P<num>-?\d+)(?P<tail>\.exr)$", re.IGNORECASE)
 
 
@@ -73,14 +88,47 @@ def display_channels(channels, layer: str = "auto") -> list[str]:
     return list("RGB")
 
 
-def to_display(channels: dict, header: dict, exposure: float = 0.0, layer: str = "auto") -> np.ndarray:
-    """The EXR's denoised (else raw) beauty as an 8-bit sRGB image (H, W, 3); see :func:`display_channels`."""
+def preview_settings(header: dict, exposure: float | None = None, view: str | None = None) -> tuple[float, str]:
+    """The exposure (EV) and view to show: the arguments, else the header's ``leafpipe/previewExposure``
+    and ``leafpipe/previewView``, else 0 and ``"aces"``."""
+    exposure = header.get("leafpipe/previewExposure", 0.0) if exposure is None else exposure
+    view = header.get("leafpipe/previewView", "aces") if view is None else view
+    if view not in VIEWS:
+        raise InputError(f"unknown preview view {view!r} (expected one of: {', '.join(VIEWS)})")
+    return float(exposure), str(view)
+
+
+@functools.lru_cache(maxsize=None)
+def _ocio_processor(space: str):
+    """OpenColorIO's CPU processor from our working ``space`` through the ACES 1.0 SDR sRGB view."""
+    import PyOpenColorIO as ocio
+
+    config = ocio.Config.CreateFromBuiltinConfig(OCIO_CONFIG)
+    transform = ocio.DisplayViewTransform(src=OCIO_SOURCE[space], display=OCIO_DISPLAY, view=OCIO_VIEW)
+    return config.getProcessor(transform).getDefaultCPUProcessor()
+
+
+def aces_view(rgb: np.ndarray, space: str) -> np.ndarray:
+    """Linear ``space`` RGB (..., 3) -> display-referred sRGB [0, 1] through OCIO's ACES view."""
+    img = np.ascontiguousarray(rgb, np.float32).reshape(-1, 3)
+    _ocio_processor(space).applyRGB(img)
+    return np.clip(img.reshape(rgb.shape), 0.0, 1.0)
+
+
+def to_display(channels: dict, header: dict, exposure: float | None = None, layer: str = "auto",
+               view: str | None = None) -> np.ndarray:
+    """The EXR's denoised (else raw) beauty as an 8-bit sRGB image (H, W, 3) through ``view``;
+    see :func:`display_channels` and :func:`preview_settings`."""
     from leafpipe.colour import rec709_to_working_matrix
 
+    exposure, view = preview_settings(header, exposure, view)
     rgb = np.stack([np.asarray(channels[c], np.float64) for c in display_channels(channels, layer)], axis=-1)
     space = space_of(header)
+    if view == "aces":
+        rgb = np.nan_to_num(rgb * 2.0 ** exposure, nan=0.0, posinf=65504.0, neginf=0.0)
+        return np.round(aces_view(rgb, space) * 255.0).astype(np.uint8)
     lin = rgb @ np.linalg.inv(rec709_to_working_matrix(space)).T
-    lin = np.nan_to_num(lin * 2.0 ** float(exposure), nan=0.0, posinf=1.0, neginf=0.0)
+    lin = np.nan_to_num(lin * 2.0 ** exposure, nan=0.0, posinf=1.0, neginf=0.0)
     return np.round(srgb_encode(lin) * 255.0).astype(np.uint8)
 
 
@@ -95,39 +143,73 @@ def write_png(path: str | Path, img: np.ndarray) -> None:
         bitmap.write(str(tmp), mi.Bitmap.FileFormat.PNG)
 
 
+LABEL_SIZE = 12    # px, the contact sheet's frame-number font (Pillow's bundled font)
+
+
+def _thumbnail(img: np.ndarray, thumb_width: int) -> np.ndarray:
+    """Integer box downsampling to at most ``thumb_width`` wide."""
+    k = max(1, -(-img.shape[1] // thumb_width))      # ceil: thumbnails at most thumb_width wide
+    h, w = img.shape[0] // k * k, img.shape[1] // k * k
+    return np.round(img[:h, :w].reshape(h // k, k, w // k, k, 3).mean(axis=(1, 3))).astype(np.uint8)
+
+
+def _draw_labels(sheet: np.ndarray, cells: list[tuple[int, int]], labels: list[str], width: int) -> np.ndarray:
+    """``labels`` in light grey, centred at each cell's (top y, left x) over ``width`` px."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    im = Image.fromarray(sheet)
+    draw = ImageDraw.Draw(im)
+    font = ImageFont.load_default(size=LABEL_SIZE)
+    for (y, x), text in zip(cells, labels):
+        x0, y0, x1, _ = draw.textbbox((0, 0), text, font=font)
+        draw.text((x + (width - (x1 - x0)) // 2 - x0, y + 2 - y0), text, fill=(220, 220, 220), font=font)
+    return np.asarray(im).copy()
+
+
 def contact_sheet(images: list[np.ndarray], columns: int | None = None, thumb_width: int = 320,
-                  gap: int = 4) -> np.ndarray:
-    """Thumbnails (integer box downsampling) laid out in a grid on black."""
+                  gap: int = 4, labels: list[str] | None = None) -> np.ndarray:
+    """Thumbnails (integer box downsampling) laid out in a grid on black, each with its label
+    (e.g. the frame number) centred in a strip of ``LABEL_SIZE + 4`` px under it when ``labels``."""
     n = len(images)
     columns = columns or int(np.ceil(np.sqrt(n)))
     rows = int(np.ceil(n / columns))
-    thumbs = []
-    for img in images:
-        k = max(1, -(-img.shape[1] // thumb_width))      # ceil: thumbnails at most thumb_width wide
-        h, w = img.shape[0] // k * k, img.shape[1] // k * k
-        t = img[:h, :w].reshape(h // k, k, w // k, k, 3).mean(axis=(1, 3))
-        thumbs.append(np.round(t).astype(np.uint8))
+    thumbs = [_thumbnail(img, thumb_width) for img in images]
     th = max(t.shape[0] for t in thumbs)
     tw = max(t.shape[1] for t in thumbs)
-    sheet = np.zeros((rows * th + (rows + 1) * gap, columns * tw + (columns + 1) * gap, 3), np.uint8)
+    strip = LABEL_SIZE + 4 if labels else 0
+    ch = th + strip
+    sheet = np.zeros((rows * ch + (rows + 1) * gap, columns * tw + (columns + 1) * gap, 3), np.uint8)
+    cells = []
     for i, t in enumerate(thumbs):
         r, c = divmod(i, columns)
-        y, x = gap + r * (th + gap), gap + c * (tw + gap)
+        y, x = gap + r * (ch + gap), gap + c * (tw + gap)
         sheet[y:y + t.shape[0], x:x + t.shape[1]] = t
-    return sheet
+        cells.append((y + th, x))
+    return _draw_labels(sheet, cells, labels, tw) if labels else sheet
 
 
-def preview(src: str | Path, out_dir: str | Path, exposure: float = 0.0, layer: str = "auto") -> list[Path]:
-    """Write ``out_dir/<name>.png`` per EXR and ``out_dir/contact_sheet.png``; return the paths.
+def frame_label(path: Path, header: dict) -> str:
+    """A frame's label: the header's ``leafpipe/frame``, else the number in the file name, else its stem."""
+    if "leafpipe/frame" in header:
+        return str(header["leafpipe/frame"])
+    m = _FRAME.match(path.name)
+    return str(int(m.group("num"))) if m else path.stem
+
+
+def preview(src: str | Path, out_dir: str | Path, exposure: float | None = None, layer: str = "auto",
+            view: str | None = None) -> list[Path]:
+    """Write ``out_dir/<name>.png`` per EXR and ``out_dir/contact_sheet.png`` (frame numbers under
+    the thumbnails); return the paths.
 
     ``layer``: ``"auto"`` shows the denoised layer where a file has one, ``"beauty"`` the raw beauty.
+    ``exposure``, ``view``: see :func:`preview_settings` (``None``: each file's header, else 0 EV, ACES).
     """
     from leafpipe.render.exr import read_exr
 
     files = sequence_files(src)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    written, images = [], []
+    written, images, labels = [], [], []
     for f in files:
         try:
             channels, header = read_exr(f)
@@ -136,12 +218,13 @@ def preview(src: str | Path, out_dir: str | Path, exposure: float = 0.0, layer: 
         missing = [c for c in "RGB" if c not in channels]
         if missing:
             raise InputError(f"{f}: no {'/'.join(missing)} channel (expected a beauty R, G, B)")
-        img = to_display(channels, header, exposure, layer)
+        img = to_display(channels, header, exposure, layer, view)
         p = out_dir / (f.stem + ".png")
         write_png(p, img)
         written.append(p)
         images.append(img)
+        labels.append(frame_label(f, header))
     sheet = out_dir / "contact_sheet.png"
-    write_png(sheet, contact_sheet(images))
+    write_png(sheet, contact_sheet(images, labels=labels))
     written.append(sheet)
     return written
