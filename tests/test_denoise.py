@@ -117,7 +117,8 @@ def test_preview_comes_from_the_denoised_layer(renders, tmp_path):
     ch = _read(renders["on"])                        # rec709: the preview is sRGB(linear) directly
     for raw, want in ((False, _rgb(ch, "denoised.")), (True, _rgb(ch))):
         out = tmp_path / f"raw{raw}"
-        assert main(["preview", str(renders["on"]), "-o", str(out), *(["--raw"] if raw else [])]) == 0
+        assert main(["preview", str(renders["on"]), "-o", str(out), "--view", "standard", "--exposure", "0",
+                     *(["--raw"] if raw else [])]) == 0
         got = np.array(mi.Bitmap(str(out / "garden.1060.png"))).astype(np.int64)
         assert np.abs(got - _srgb8(want)).max() <= 1, raw
     assert not np.array_equal(_srgb8(_rgb(ch, "denoised.")), _srgb8(_rgb(ch)))
