@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 
 render: setup
 	$(VENV)/bin/leafpipe render $(SHOT) --out $(RENDER_DIR) $(RENDER_ARGS)
-	$(VENV)/bin/leafpipe preview $(RENDER_DIR) -o $(RENDER_DIR)/preview --exposure 1
+	$(VENV)/bin/leafpipe preview $(RENDER_DIR) -o $(RENDER_DIR)/preview
 
 test: setup
 	$(PY) -m pytest -n 2 -q

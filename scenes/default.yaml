@@ -31,3 +31,4 @@ render:
 outputs:
   exr: {path: "renders/{shot}/{shot}.####.exr"}
   usd: {dir: "cache/{shot}"}
+  preview: {exposure_ev: 1.5, view: aces}

@@ -127,6 +127,10 @@ def test_config_hash_tracks_content(shot_file):
     b = load_shot(shot_file(MINIMAL_SHOT.replace("seed: 3", "seed: 4"), "b.yaml")).config_hash()
     c = load_shot(shot_file("# comment only changes\n" + MINIMAL_SHOT, "c.yaml")).config_hash()
     assert a != b and a == c
+    # the preview's view settings change no pixel: frames stay complete when only they change
+    d = load_shot(shot_file(MINIMAL_SHOT, "d.yaml"), ["outputs.preview.exposure_ev=1.5"]).config_hash()
+    e = load_shot(shot_file(MINIMAL_SHOT, "e.yaml"), ["outputs.exr.compression=dwaa"]).config_hash()
+    assert d == a and e != a
 
 
 @pytest.mark.parametrize("scene", sorted(p.name for p in SCENES.glob("*.yaml")))

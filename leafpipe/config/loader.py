@@ -37,8 +37,13 @@ class LoadedShot:
         return p if p.is_absolute() else self.base_dir / p
 
     def config_hash(self) -> str:
-        """sha256 of the validated shot (canonical JSON): equal shots, equal hash."""
-        text = json.dumps(self.shot.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        """sha256 of the validated shot (canonical JSON) less ``outputs.preview``: equal shots,
+        equal hash. The preview's view settings change no pixel of a frame or sample of a cache, so
+        changing them keeps complete frames and layers (a kept frame's header keeps the preview
+        settings it was rendered with; ``leafpipe preview --exposure/--view`` override them)."""
+        data = self.shot.model_dump(mode="json")
+        data.get("outputs", {}).pop("preview", None)
+        text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 
 
