@@ -96,17 +96,26 @@ def axis_angle(ax, az, angle):
     return m.Array4f(ax * s, 0.0, az * s, c)
 
 
-def heading_angle(v, u, omega_h, p: SimParams):
-    """Unwrapped heading of the record's horizontal velocity at record position u (samples):
-    ``phi = Omega_h u / rate + delta``, delta the angle of (v_x, -v_z) rotated back by the linear
-    part (a helical record's deviation from its mean turn stays well inside (-pi, pi), so delta
-    never wraps); R_y(phi) maps local +x onto the horizontal velocity."""
+def heading_half(v, u, omega_h, p: SimParams):
+    """(sin, cos) of half the unwrapped heading of the record's horizontal velocity at record
+    position u (samples): ``phi = Omega_h u / rate + delta``, delta the angle of (v_x, -v_z)
+    rotated back by the linear part (a helical record's deviation from its mean turn stays well
+    inside (-pi, pi), so delta never wraps); R_y(phi) maps local +x onto the horizontal velocity.
+    Half of delta is the direction of ``(|w| + w_x, w_y)`` (w the rotated velocity: no atan2), the
+    linear part's full angle from its half by the double-angle formulas: one sincos in all."""
     import drjit as dr
 
     lin = u * (omega_h * (1.0 / p.rate_hz))
-    sl, cl = dr.sincos(lin)
+    sh, chh = dr.sincos(0.5 * lin)
+    sl, cl = 2.0 * sh * chh, dr.fma(-2.0 * sh, sh, 1.0)
     hx, hz = v[0], -v[2]
-    return lin + dr.atan2(dr.fma(hz, cl, -hx * sl), dr.fma(hx, cl, hz * sl))
+    y, x = dr.fma(hz, cl, -hx * sl), dr.fma(hx, cl, hz * sl)
+    hx2 = dr.sqrt(dr.fma(x, x, y * y)) + x           # (|(x, y)| + x, y) points at delta / 2
+    n2 = dr.fma(hx2, hx2, y * y)
+    ok = n2 > 0.0
+    inv = dr.rsqrt(dr.select(ok, n2, 1.0))
+    cd, sd = dr.select(ok, hx2 * inv, 1.0), dr.select(ok, y * inv, 0.0)
+    return dr.fma(sh, cd, chh * sd), dr.fma(chh, cd, -sh * sd)
 
 
 def bank_angle(fs, v, acc, omega_h, x_b):
@@ -133,7 +142,7 @@ def body_rotation(ch, sh, fs, v, acc, theta, u, omega_h, x_b, p: SimParams):
     R_y(psi) z: the planar primitive's plane normal is z') and its angular velocity (world).
 
     Planar stages (``omega_h == 0``): phi = beta = 0, a flutter about z'. TH/PS: phi the heading of
-    the horizontal velocity (:func:`heading_angle`), beta the bank into the turn
+    the horizontal velocity (:func:`heading_half`), beta the bank into the turn
     (:func:`bank_angle`). ``v``, ``acc``: the record's value and its rate of change (local). A stage's
     orientation is ``Q(t) q_body`` with ``q_body = Q(start)^-1 q_start``.
     """
@@ -141,15 +150,16 @@ def body_rotation(ch, sh, fs, v, acc, theta, u, omega_h, x_b, p: SimParams):
 
     m = backend.current().module
     hel = omega_h != 0.0
-    phi = dr.select(hel, heading_angle(v, u, omega_h, p), 0.0)
     beta, beta_dot = bank_angle(fs, v, acc, omega_h, x_b)
     beta, beta_dot = dr.select(hel, beta, 0.0), dr.select(hel, beta_dot, 0.0)
     vh2 = dr.fma(v[0], v[0], v[2] * v[2])
     phi_dot = dr.select(hel, dr.fma(v[2], acc[0], -v[0] * acc[2]) / dr.maximum(vh2, AXIS_EPS * AXIS_EPS), 0.0)
-    sp, cp = dr.sincos(0.5 * phi)
+    sp, cp = heading_half(v, u, omega_h, p)
+    sp, cp = dr.select(hel, sp, 0.0), dr.select(hel, cp, 1.0)
     q = quat_mul(m.Array4f(0.0, sp, 0.0, cp), quat_mul(axis_angle(ch, -sh, beta), axis_angle(sh, ch, theta)))
     ax, az = flutter_axis(ch, sh, fs, v, hel)            # side axis a = R_y(phi) z'; forward h = (a_z, -a_x)
-    sb, cb = dr.sincos(beta)
+    sbh, cbh = dr.sincos(0.5 * beta)                     # beta's full angle from its half (axis_angle's)
+    sb, cb = 2.0 * sbh * cbh, dr.fma(-2.0 * sbh, sbh, 1.0)
     wc = v[3] * cb
     om = (dr.fma(beta_dot, az, wc * ax), dr.fma(-v[3], sb, phi_dot), dr.fma(-beta_dot, ax, wc * az))
     return q, om
