@@ -101,3 +101,13 @@ def test_cuda_without_a_gpu_is_one_line():
     if dr.has_backend(dr.JitBackend.CUDA):
         pytest.skip("this machine has CUDA")
     assert "cuda" in refused("validate", DEFAULT, "--backend", "cuda").lower()
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["bench", "quality", DEFAULT, "--frame", "5"], "--frame: frame 5 is outside the shot's range 1001:1072"),
+    (["bench", "frame", DEFAULT, "--frame", "99999"], "--frame: frame 99999 is outside"),
+    (["bench", "table2", "--counts", "0,a"], "--counts: expected positive leaf counts"),
+    (["asset", "tree", "--species", "oak", "--seed", "-1", "-o", "t.ply"], "--seed: must be >= 0"),
+])
+def test_bench_and_asset_options_refused(args, fragment):
+    assert fragment in refused(*args)

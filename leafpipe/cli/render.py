@@ -36,6 +36,15 @@ def cmd_render(args) -> int:
     return 0
 
 
+def _bench_frame_of(args, shot) -> int | None:
+    """``--frame``, refused (exit 2) outside the shot's range like any --frames."""
+    if args.frame is None:
+        return None
+    from leafpipe.frames import parse_frame_spec
+
+    return parse_frame_spec(str(args.frame), lo=shot.frames.start, hi=shot.frames.end, what="--frame")[0]
+
+
 def _log_line(report, done: int, total: int) -> None:
     """Without a terminal (a farm log) one line per frame as it completes; a terminal gets the bar."""
     print(f"leafpipe: frame {report.frame} done ({done}/{total}, {sum(report.seconds.values()):.1f} s): "
@@ -88,7 +97,7 @@ def cmd_bench_frame(args) -> int:
     init(args, loaded)
     from leafpipe.bench.frame import bench_frame
 
-    emit(bench_frame(loaded, args.frame), args.json)
+    emit(bench_frame(loaded, _bench_frame_of(args, loaded.shot)), args.json)
     return 0
 
 
@@ -105,7 +114,7 @@ def cmd_bench_quality(args) -> int:
             import matplotlib  # noqa: F401
         except ImportError:
             raise InputError("--plot: needs matplotlib (pip install 'leafpipe[plot]')") from None
-    report = bench_quality(loaded, args.frame, ref_spp=args.ref_spp, max_spp=args.max_spp,
+    report = bench_quality(loaded, _bench_frame_of(args, loaded.shot), ref_spp=args.ref_spp, max_spp=args.max_spp,
                            target_spp=args.target_spp, target=args.target)
     if args.plot:
         from leafpipe.bench.quality import plot

@@ -106,15 +106,16 @@ def add_commands(sub) -> None:
 def cmd_bench_table2(args) -> int:
     """The paper's Table 2 side by side (see leafpipe.bench.table2)."""
     args.shot = args.shot or default_shot()
-    counts = [int(c) for c in args.counts.split(",")] if args.counts else None
-    if counts is not None and (not counts or min(counts) <= 0):
+    items = args.counts.split(",") if args.counts else None
+    if items is not None and not all(c.strip().isdigit() and int(c) > 0 for c in items):
         raise InputError(f"--counts: expected positive leaf counts separated by commas (got {args.counts!r})")
     if args.frames <= 0:
         raise InputError(f"--frames: must be > 0 (got {args.frames})")
     load(args, "features")                      # the shot and -D are checked here, before any child runs
     from leafpipe.bench.table2 import COUNTS, format_table, plot, run_table2
 
-    report = run_table2(args.shot, list(args.overrides), counts or COUNTS, frames=args.frames)
+    counts = [int(c) for c in items] if items else COUNTS
+    report = run_table2(args.shot, list(args.overrides), counts, frames=args.frames)
     if args.plot:
         plot(report, args.plot)
     if args.json:
