@@ -89,6 +89,25 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("leafpipe: interrupted", file=sys.stderr)
         return 130
+    except RuntimeError as e:      # Dr.Jit re-raises an interrupt in a traced loop as RuntimeError
+        stop = _interrupt_in(e)
+        if stop is None:
+            raise
+        terminated = isinstance(stop, Terminated)
+        print("leafpipe: terminated (SIGTERM); no partial output left" if terminated else "leafpipe: interrupted",
+              file=sys.stderr)
+        return 143 if terminated else 130
+
+
+def _interrupt_in(e: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM behind ``e`` (its chain of causes), if there is one."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
 
 
 if __name__ == "__main__":
