@@ -161,18 +161,12 @@ def aov_result(sums: FrameSums, info, leaf_ids, far: float):
         leaf_ids: its :class:`leafpipe.render.aovpass.LeafIds` (None without leaves).
         far: the camera's far clip (``Z`` of pixels no sample hit).
     """
-    from leafpipe.render.aovpass import LEAF_OBJECT, AovResult, leaf_name
+    from leafpipe.render.aovpass import LEAF_OBJECT, AovResult
 
     h, w = info.height, info.width
     n = np.maximum(sums.samples, 1)
     seen = np.flatnonzero(sums.seen)
-    if seen.size:
-        ids_of_seen = leaf_ids.leaf_ids[seen]
-        order = np.argsort(ids_of_seen, kind="stable")
-        seen, ids_of_seen = seen[order], ids_of_seen[order]
-        names, float_ids = [leaf_name(i) for i in ids_of_seen], leaf_ids.ids[seen]
-    else:
-        names, float_ids = [], np.zeros(0, np.float32)
+    names, float_ids = leaf_ids.manifest_of(seen) if leaf_ids is not None else ([], np.zeros(0, np.float32))
     objects = [o.name for o in info.objects] + ([LEAF_OBJECT] if info.n_leaves else [])
     return AovResult(alpha=(sums.hits / n).reshape(h, w).astype(np.float32),
                      depth=np.where(sums.hits > 0, sums.zmin, far).reshape(h, w).astype(np.float32),

@@ -91,6 +91,16 @@ class LeafIds:
         self.leaf_ids = np.asarray(leaf_ids, np.int64)
         _, self.ids = cm.name_hashes(leaf_name(i) for i in self.leaf_ids)
 
+    def manifest_of(self, seen: np.ndarray) -> tuple[list[str], np.ndarray]:
+        """Names and float IDs of the leaves at simulation indices ``seen``, in leaf-id order (the
+        Cryptomatte manifest's order)."""
+        if not len(seen):
+            return [], np.zeros(0, np.float32)
+        seen = np.asarray(seen)
+        ids_of_seen = self.leaf_ids[seen]
+        order = np.argsort(ids_of_seen, kind="stable")
+        return [leaf_name(i) for i in ids_of_seen[order]], self.ids[seen[order]]
+
 
 AOV_TILE_SAMPLES = 1 << 20   # samples traced per tile: bounds the pass's memory at any resolution
 
@@ -134,13 +144,7 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
 
     # The leaves seen, in leaf-id order, with the float IDs hashed once per scene (LeafIds).
     seen = np.unique(cat("seen")) if tiles else np.zeros(0, np.int64)
-    if seen.size:
-        ids_of_seen = leaf_ids.leaf_ids[seen]
-        order = np.argsort(ids_of_seen, kind="stable")
-        seen, ids_of_seen = seen[order], ids_of_seen[order]
-        names, float_ids = [leaf_name(i) for i in ids_of_seen], leaf_ids.ids[seen]
-    else:
-        names, float_ids = [], np.zeros(0, np.float32)
+    names, float_ids = leaf_ids.manifest_of(seen)
 
     return AovResult(alpha=cat("alpha").reshape(h, w).astype(np.float32),
                      depth=cat("depth").reshape(h, w).astype(np.float32),
