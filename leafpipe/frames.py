@@ -137,6 +137,8 @@ def frame_path(template: str, frame: int) -> str:
     return template[:m.start()] + num + template[m.end():]
 
 
-def frame_time(frame: int, frame_start: int, fps: Fraction, offset: float = 0.0) -> float:
-    """Seconds since the shot start of ``frame`` (+ sub-frame ``offset`` in frames)."""
-    return float(Fraction(frame - frame_start) / fps) + float(offset) / float(fps)
+def frame_time(frame: int, frame_start: int, fps: Fraction, offset: float = 0.0, preroll_s: float = 0.0) -> float:
+    """Seconds since the shot start of ``frame`` (+ sub-frame ``offset`` in frames), plus ``preroll_s``
+    (the simulation clock, which starts that long before the first frame), summed exactly: frame
+    ``s + k`` with preroll ``P`` has the time of frame ``s + k + P fps`` without (P fps whole)."""
+    return float(Fraction(frame - frame_start) / fps + Fraction(preroll_s)) + float(offset) / float(fps)

@@ -43,6 +43,15 @@ def _check_colour(value):
 Colour = Annotated[str | tuple[float, float, float], AfterValidator(_check_colour)]
 
 
+def _located_error(loc: tuple, value, message: str):
+    """A ValidationError at ``loc`` (a check across sections, located at the value it refuses)."""
+    from pydantic import ValidationError
+    from pydantic_core import InitErrorDetails, PydanticCustomError
+
+    err = PydanticCustomError("value_error", "{m}", {"m": message})
+    return ValidationError.from_exception_data("Shot", [InitErrorDetails(type=err, loc=loc, input=value)])
+
+
 DEFAULT_INITIAL_LABEL_PROBS = tuple(w / 21.0 for w in (6, 5, 4, 3, 2, 1))
 
 class FeatureSettings(StrictModel):
@@ -145,11 +154,16 @@ class Leaves(StrictModel):
 class Release(StrictModel):
     """When an emitter lets its leaves go (defoliation)."""
 
-    start_s: float = Field(0.0, ge=0, description="Seconds after the shot start when the first leaf falls.")
-    end_s: float = Field(4.0, ge=0, description="Seconds after the shot start when the last leaf falls.")
+    start_s: float = Field(0.0, allow_inf_nan=False, description="Seconds after the shot's first frame when the first leaf falls; "
+                           "negative (down to -simulation.preroll_s) for leaves that fall before the shot.")
+    end_s: float = Field(4.0, allow_inf_nan=False, description="Seconds after the shot's first frame when the last leaf falls "
+                         "(>= -simulation.preroll_s).")
     profile: Literal["uniform", "ramp_up", "ramp_down"] = Field(
         "uniform", description="Release-time density over the window: constant, rising or falling linearly.")
     prerelease_sway_m: float = Field(0.01, ge=0, description="Amplitude of the sway of attached leaves, metres.")
+    fraction: float = Field(1.0, ge=0, le=1, description="Share of the emitter's leaves that fall in the window "
+                            "(each leaf decides from the shot seed and its id); the rest stay on the tree, "
+                            "swaying, all shot long.")
 
     @model_validator(mode="after")
     def _order(self):
@@ -182,7 +196,7 @@ class WindKey(StrictModel):
     direction, at a time (smoothstep-interpolated between keys, held before the first and after the
     last)."""
 
-    time_s: float = Field(ge=0, description="Seconds after the shot start.")
+    time_s: float = Field(allow_inf_nan=False, description="Seconds after the shot's first frame (>= -simulation.preroll_s).")
     speed: float = Field(1.0, ge=0, description="Multiplier of wind.base_speed_mps at this time.")
     strength: float = Field(1.0, ge=0, description="Multiplier of wind.strength at this time.")
     direction: Vec3 | None = Field(None, description="Where the wind blows towards at this time (as "
@@ -372,6 +386,9 @@ class Outputs(StrictModel):
     preview: PreviewOutput = Field(default_factory=PreviewOutput, description="Previews and review movies.")
 
 
+PREROLL_MAX_S = 600.0
+
+
 class Simulation(StrictModel):
     """Numerical settings of the leaf simulation."""
 
@@ -381,6 +398,10 @@ class Simulation(StrictModel):
                                 "(explicit midpoint) on the absolute grid k wind_dt_s, seconds; 1/24 s stays "
                                 "within 1 mm of a fine integration after 5 s of flight (tests/test_sim.py).")
     dataset: str | None = Field(None, description="Motion dataset file (default: the one shipped with leafpipe).")
+    preroll_s: float = Field(0.0, ge=0, le=PREROLL_MAX_S, description="Seconds the simulation runs before the "
+                             "shot's first frame, so leaves released earlier (release and wind key times "
+                             "down to -preroll_s) lie on the ground from the first frame. Seeking to a frame "
+                             "integrates the wind drift from the simulation start: cost grows with preroll_s.")
 
 
 class Shot(StrictModel):
@@ -410,6 +431,18 @@ class Shot(StrictModel):
             if e.center[1] + e.radii[1] <= self.ground.height:
                 raise ValueError(f"emitters[{i}] ({e.name}): the canopy (top at y = {e.center[1] + e.radii[1]:g} m) "
                                  f"lies entirely below the ground (y = {self.ground.height:g} m)")
+        return self
+
+    @model_validator(mode="after")
+    def _times_after_preroll(self):
+        lo = -self.simulation.preroll_s
+        times = [(("emitters", i, "release", k), getattr(e.release, k)) for i, e in enumerate(self.emitters)
+                 for k in ("start_s", "end_s")]
+        times += [(("wind", "keys", i, "time_s"), k.time_s) for i, k in enumerate(self.wind.keys)]
+        for loc, t in times:
+            if t < lo:
+                raise _located_error(loc, t, f"{t:g} s is before the simulation starts (-simulation.preroll_s = "
+                                     f"{lo:g} s): raise simulation.preroll_s or move it later")
         return self
 
     @model_validator(mode="after")

@@ -116,15 +116,18 @@ class LeafSim:
 
     # ------------------------------------------------------------------ time
     def time_of(self, frame: int, offset: float = 0.0) -> float:
-        """Seconds since the shot start of ``frame`` + sub-frame ``offset``."""
-        return frame_time(frame, self.shot.frames.start, self.fps, offset)
+        """Simulation time of ``frame`` + sub-frame ``offset``: seconds since the simulation start,
+        ``simulation.preroll_s`` before the shot's first frame (summed exactly: a shot with preroll P
+        and one without whose frames start P earlier give the same time to the same frame)."""
+        return frame_time(frame, self.shot.frames.start, self.fps, offset, self.inputs.clock.preroll)
 
     def state_at_time(self, t: float) -> LeafState:
-        """State at ``t`` seconds after the shot start (t >= 0)."""
+        """State at ``t`` seconds after the simulation start (t >= 0; the shot's first frame is at
+        ``simulation.preroll_s``)."""
         if t < 0:
             from leafpipe.errors import InputError
 
-            raise InputError(f"simulation: time {t} s is before the shot start")
+            raise InputError(f"simulation: time {t} s is before the simulation start")
         k, h = grid_index(t, self.params.wind_dt)
         base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, (self._initial, None))
         if k > base_k:
@@ -207,9 +210,10 @@ class LeafSim:
         return out
 
     def schedule(self) -> dict:
-        """Each leaf's release and stages, by leaf id (host copies): ``release_time`` (N,) seconds
-        after the shot start, ``stage_start`` (N, 5) seconds after the shot start at which each
-        stage begins, ``labels`` (N, 5) primitive of each stage (0..5, SD..PS)."""
+        """Each leaf's release and stages, by leaf id (host copies): ``release_time`` (N,) simulation
+        time (:meth:`time_of`; +inf for a leaf that stays on the tree), ``stage_start`` (N, 5)
+        simulation time at which each stage begins, ``labels`` (N, 5) primitive of each stage
+        (0..5, SD..PS)."""
         t = self.traj
         rel = np.asarray(self.cons.release_time, dtype=np.float64).reshape(self.n)
         ends = [np.broadcast_to(np.asarray(e, dtype=np.float64), (self.n,)) for e in t.stage_end]

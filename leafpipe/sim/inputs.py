@@ -43,9 +43,10 @@ class Emitters:
     weights: tuple[float, ...]
     centres: tuple[tuple[float, float, float], ...]
     radii: tuple[tuple[float, float, float], ...]
-    windows: tuple[tuple[float, float], ...]   # release (start_s, end_s)
+    windows: tuple[tuple[float, float], ...]   # release (start_s, end_s) + preroll: simulation time
     profiles: tuple[str, ...]                  # release profile: uniform, ramp_up, ramp_down
     sway: tuple[float, ...]                    # prerelease_sway_m
+    fractions: tuple[float, ...] = ()          # release.fraction (empty: every leaf falls)
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,7 @@ class WindParams:
     gust_wavelength_m: float
     wavelength_m: float = 4.0                  # Eq. (6) spatial wavelength
     response_time: float = 0.3                 # drag time constant of the drift velocity
-    keys: tuple = ()                           # ((time_s, speed, strength, direction or None), ...)
+    keys: tuple = ()                           # ((time_s + preroll, speed, strength, direction or None), ...)
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,7 @@ class Clock:
 
     dt: float              # contact grid step (simulation.dt_s)
     wind_dt: float         # wind-drift grid step (simulation.wind_dt_s)
+    preroll: float = 0.0   # simulation.preroll_s: simulation time of the shot's first frame
 
 
 @dataclass(frozen=True)
@@ -101,10 +103,12 @@ def _population(shot) -> Population:
 
 
 def _emitters(shot) -> Emitters:
-    ems = shot.emitters
+    ems, pre = shot.emitters, float(shot.simulation.preroll_s)
+    fractions = tuple(float(x.release.fraction) for x in ems)
     return Emitters(weights=tuple(x.weight for x in ems), centres=tuple(tuple(x.center) for x in ems),
                     radii=tuple(tuple(x.radii) for x in ems),
-                    windows=tuple((x.release.start_s, x.release.end_s) for x in ems),
+                    windows=tuple((x.release.start_s + pre, x.release.end_s + pre) for x in ems),
+                    fractions=fractions if min(fractions) < 1.0 else (),
                     profiles=tuple(x.release.profile for x in ems),
                     sway=tuple(x.release.prerelease_sway_m for x in ems))
 
@@ -119,14 +123,15 @@ def sim_inputs(shot) -> SimInputs:
         :class:`SimInputs`: population, emitters, wind, clock and ground, frozen.
     """
     w, g, sim = shot.wind, shot.wind.gust, shot.simulation
+    pre = float(sim.preroll_s)       # shot times (first frame = 0) -> simulation times (start = 0)
     wind = WindParams(direction=tuple(w.direction), strength=float(w.strength), base_speed=float(w.base_speed_mps),
                       gust_amplitude=float(g.amplitude), gust_frequency_hz=g.frequency_hz,
                       gust_wavelength_m=g.wavelength_m, wavelength_m=float(w.wavelength_m),
                       response_time=float(w.response_time_s),
-                      keys=tuple((float(k.time_s), float(k.speed), float(k.strength),
+                      keys=tuple((float(k.time_s) + pre, float(k.speed), float(k.strength),
                                   None if k.direction is None else tuple(float(c) for c in k.direction))
                                  for k in w.keys))
-    clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s))
+    clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s), preroll=pre)
     ground = Ground(height=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s))
     return SimInputs(population=_population(shot), emitters=_emitters(shot), wind=wind, clock=clock,
                      ground=ground)

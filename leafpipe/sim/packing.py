@@ -179,6 +179,7 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
 
     m = backend.current().module
     idx = dr.arange(m.UInt32, n)
+    cons, never = _finite_release(m, cons)
     table = upload(m, kernel_table(table_np))
     q_tree = m.Array4f(q0)
     r_pos, r_vel = _release_state(cons, p)
@@ -203,4 +204,32 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     p_rel = primitive_pose(packed_leaf(pk, n), p, rel, full=False)[0]
     dr.scatter(tree, gust_coordinate(p, p_rel, rel), idx * TREE_FLOATS + 5)
     dr.eval(tree)
+    if never is not None:
+        _never_release(m, pk, never, idx)
     return pk
+
+
+def _finite_release(m, cons):
+    """(cons, never): the leaves that never release (release time +inf, ``release.fraction``) get a
+    stand-in release time 0 for the set-up (stage rows, landing search: finite, never read), and
+    ``never`` marks them (None when every leaf releases: nothing changes)."""
+    import dataclasses
+
+    import drjit as dr
+
+    rel = m.Float(cons.release_time)
+    never = ~dr.isfinite(rel)
+    if not dr.any(never):
+        return cons, None
+    return dataclasses.replace(cons, release_time=dr.select(never, 0.0, rel)), never
+
+
+def _never_release(m, pk: PackedStreams, never, idx) -> None:
+    """Release, detection and landing times +inf for the leaves ``never``: the frame kernels keep
+    them on the tree's branch (``t_rel >= t``) at every time, and they never land."""
+    import drjit as dr
+
+    pk.t_rel = dr.select(never, math.inf, pk.t_rel)
+    for col in (0, 12):
+        dr.scatter(pk.air, math.inf, idx * AIR_FLOATS + col, never)
+    dr.eval(pk.t_rel, pk.air)

@@ -30,6 +30,7 @@ class SimParams:
     response_time: float = 0.3           # drag time constant of the drift velocity, s
     wind_keys: tuple = ()                # ((time_s, speed, strength, angle), ...): multipliers and the
     #                                      horizontal direction's angle atan2(z, x), unwrapped key to key
+    preroll: float = 0.0                 # simulation time of the shot's first frame: Eq. (6) reads shot time
 
     @staticmethod
     def build(wind: WindParams, clock: Clock, ground: Ground, dataset,
@@ -55,7 +56,7 @@ class SimParams:
             gust_phase=tuple(float(p) for p in gust_phases),
             ground=ground.height, settle_time=ground.settle_time, wind_dt=clock.wind_dt,
             wind_k=2 * math.pi / wind.wavelength_m, response_time=wind.response_time,
-            wind_keys=key_angles(wind.keys, math.atan2(dz, dx)))
+            wind_keys=key_angles(wind.keys, math.atan2(dz, dx)), preroll=clock.preroll)
 
 
 def key_angles(keys, base_angle: float) -> tuple:

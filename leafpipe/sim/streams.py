@@ -20,7 +20,10 @@ Choices where the paper is silent (all documented in the report / docs):
   emitter chosen by weight (inverse CDF); anchors are lifted above the ground if a canopy dips
   into it.
 * release time: inverse CDF on the emitter's window: uniform ``a + (b-a) u``; ``ramp_up`` (density
-  rising linearly from 0) ``a + (b-a) sqrt(u)``; ``ramp_down`` ``a + (b-a)(1 - sqrt(1-u))``.
+  rising linearly from 0) ``a + (b-a) sqrt(u)``; ``ramp_down`` ``a + (b-a)(1 - sqrt(1-u))``, in
+  simulation time (the window plus ``simulation.preroll_s``); +inf (never) for the leaves that
+  ``release.fraction`` keeps on the tree: those whose ``sim.release_fraction`` uniform is at or
+  above it.
 * heading psi ~ U[0, 2 pi): the vertical plane the planar primitive plays in (record +x maps to
   ``(cos psi, 0, -sin psi)``, a rotation by psi about +Y); initial tilt about the flutter axis
   ~ U[-30, 30] degrees (hanging leaves are not all level).
@@ -54,7 +57,7 @@ SWAY_VERTICAL = 0.3                           # vertical bob amplitude relative 
 LIFT_MIN_M, LIFT_RANGE_M = 0.0005, 0.002     # per-leaf rest height above the ground (no z-fighting)
 
 STREAMS = ("sim.emitter", "sim.position", "sim.release", "sim.heading", "sim.species", "sim.size",
-           "sim.tint", "sim.wind_i", "sim.fall_speed", "sim.sway")
+           "sim.tint", "sim.wind_i", "sim.fall_speed", "sim.sway", "sim.release_fraction")
 
 
 @dataclass
@@ -87,7 +90,7 @@ class MotionConstants:
     leaf_id: Any      # UInt32
     emitter: Any      # UInt32
     anchor: Any       # Array3f canopy position (before sway)
-    release_time: Any  # Float seconds after the shot start
+    release_time: Any  # Float seconds after the simulation start (+inf: stays on the tree)
     heading: Any      # Array2f (cos psi, sin psi)
     wind_i: Any       # Float W_I of Eq. (7)
     fall_scale: Any   # Float
@@ -166,7 +169,13 @@ def _release_time(m, seed: int, emitters: Emitters, ids, e):
     win = _table_gather(m, emitters.windows, e, 2)
     prof = _table_gather(m, [[{"uniform": 0.0, "ramp_up": 1.0, "ramp_down": 2.0}[x]] for x in emitters.profiles], e, 1)
     frac = dr.select(prof == 1.0, dr.sqrt(ur), dr.select(prof == 2.0, 1.0 - dr.sqrt(1.0 - ur), ur))
-    return win[0] + (win[1] - win[0]) * frac
+    t = win[0] + (win[1] - win[0]) * frac
+    if not emitters.fractions:                 # every leaf falls (release.fraction 1 everywhere)
+        return t
+    # release.fraction: a leaf falls if its own uniform is below its emitter's fraction; the rest
+    # never release (+inf: the frame kernels keep them on the tree's branch, swaying, forever).
+    keep = rng.leaf_uniforms(seed, ids, "sim.release_fraction", 1)[0]
+    return dr.select(keep < _table_gather(m, [[x] for x in emitters.fractions], e, 1), t, math.inf)
 
 
 def release_times(seed: int, emitters: Emitters, leaf_ids):

@@ -148,6 +148,8 @@ def wind_speed(p: SimParams, t, xs):
     k_speed, k_strength = key_factors(p, t)
     if p.wind_base <= 0.0:
         return 0.0 * t + 0.0 * xs
+    if p.preroll:                    # Eq. (6) and the gusts run on shot time (first frame = 0), so a
+        t = t - p.preroll            # preroll does not change the wind the shot sees
     fw = p.wind_strength
     a0, a1, a2, a3, a4 = W_A
     b0, b1, b2, b3, b4 = W_B
