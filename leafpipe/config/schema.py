@@ -441,8 +441,8 @@ class Shot(StrictModel):
         times += [(("wind", "keys", i, "time_s"), k.time_s) for i, k in enumerate(self.wind.keys)]
         for loc, t in times:
             if t < lo:
-                raise _located_error(loc, t, f"{t:g} s is before the simulation starts (-simulation.preroll_s = "
-                                     f"{lo:g} s): raise simulation.preroll_s or move it later")
+                raise _located_error(loc, t, f"{t:g} s is before the simulation starts, {-lo:g} s before the "
+                                     f"first frame (simulation.preroll_s): raise preroll_s or move it later")
         return self
 
     @model_validator(mode="after")
