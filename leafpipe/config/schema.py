@@ -168,7 +168,8 @@ class Release(StrictModel):
     @model_validator(mode="after")
     def _order(self):
         if self.end_s < self.start_s:
-            raise ValueError(f"release.end_s ({self.end_s}) is before release.start_s ({self.start_s})")
+            raise _located_error(("end_s",), self.end_s, f"release.end_s ({self.end_s}) is before release.start_s "
+                                 f"({self.start_s})")
         return self
 
 
