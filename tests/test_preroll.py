@@ -148,8 +148,8 @@ def test_usd_cache_covers_only_the_shot(shot_file, tmp_path, capsys, llvm):
 
     from leafpipe.cli import main
 
-    p = shot_file(MINIMAL_SHOT.replace("radii: [1, 0.5, 1]}", "radii: [1, 0.5, 1],\n     release: {start_s: -3, end_s: 1}}")
-                  + "simulation: {preroll_s: 3}\n")
+    released = "radii: [1, 0.5, 1],\n     release: {start_s: -3, end_s: 1}}"
+    p = shot_file(MINIMAL_SHOT.replace("radii: [1, 0.5, 1]}", released) + "simulation: {preroll_s: 3}\n")
     assert main(["cache", str(p), "--out", str(tmp_path / "c")]) == 0
     capsys.readouterr()
     stage = Usd.Stage.Open(str(tmp_path / "c" / "tiny.usdc"))

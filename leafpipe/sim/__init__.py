@@ -3,10 +3,11 @@
 :class:`LeafSim` owns the packed per-leaf constants of one shot and the last on-grid drift state.
 Its ``state_at(frame, offset)`` is a pure function of (shot, time): the primitive motion, ground
 contact and settling are closed forms of the time (:mod:`.kernels`); only the wind drift is
-integrated, on the absolute grid ``t_k = k wind_dt_s`` from the shot start, by the same compiled
+integrated, on the absolute grid ``t_k = k wind_dt_s`` from the simulation start (the shot's first
+frame less ``simulation.preroll_s``), by the same compiled
 step for every k, so a frame computed alone, after the previous frame, or inside any chunk is
 bit-identical. Requests later than the cached grid point integrate forward from it; earlier ones
-restart from the shot start. Times between grid points take one partial step from the grid point
+restart from the simulation start. Times between grid points take one partial step from the grid point
 below without touching the cache. Nothing is kept per frame.
 """
 

@@ -4,7 +4,8 @@
 per-leaf draws (:mod:`.streams`) read the :class:`Population` and the :class:`Emitters`, the
 kernel constants (:class:`.params.SimParams`) the :class:`WindParams`, the :class:`Clock` and the
 :class:`Ground`. Values are copied as they are (Python floats), so everything derived from them
-is the same, bit for bit, as when it read the shot.
+is the same, bit for bit, as when it read the shot. Shot times (release windows, wind keys; first
+frame = 0) become simulation times here: plus ``simulation.preroll_s`` (:class:`Clock`).
 """
 
 from __future__ import annotations
