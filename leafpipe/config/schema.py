@@ -113,6 +113,34 @@ class Distribution(StrictModel):
         return self
 
 
+def _check_texture_suffix(value):
+    if value is not None and Path(value).suffix.lower() not in (".png", ".exr"):
+        raise ValueError(f"unsupported texture file {value!r}: expected a .png or .exr file")
+    return value
+
+
+TexturePath = Annotated[str | None, AfterValidator(_check_texture_suffix)]
+
+
+class LeafTextures(StrictModel):
+    """Scanned leaf textures of a species (files relative to the shot; each optional), resampled
+    into the species' column of the leaf atlas. The leaf stands upright in the image: stem at the
+    bottom edge, tip at the top, the image spanning the whole leaf card."""
+
+    albedo: TexturePath = Field(None, description=(
+        "Leaf colour, RGB or RGBA: a PNG is sRGB-encoded, an EXR linear Rec.709 (premultiplied "
+        "alpha). It replaces the procedural vein detail; the leaf's colour is the per-leaf tint x "
+        "albedo, and with an albedo the species' colours default to white, so the tint is a "
+        "+-15 % variation around the scan's own colour."))
+    opacity: TexturePath = Field(None, description=(
+        "Cut-out, one channel (linear, 0 = see-through). Default: the albedo's alpha when it has "
+        "one, else the species' procedural silhouette."))
+    translucency: TexturePath = Field(None, description=(
+        "Backlit transmission, one channel (linear) or RGB (PNG sRGB-encoded; its Rec.709 "
+        "luminance is used): the share of the leaf's diffuse light that passes through, 0..1 (the "
+        "procedural leaf's is 0.225); the transmitted light takes the leaf's colour."))
+
+
 class Species(StrictModel):
     """One leaf species of the population."""
 
@@ -121,7 +149,20 @@ class Species(StrictModel):
     size_m: tuple[PosFloat, PosFloat] = Field((0.08, 0.08), description="Mean leaf size (width, length) in metres.")
     size_jitter: float = Field(0.2, ge=0, lt=1, description="Relative per-leaf size variation (uniform +- this fraction).")
     colours: list[Colour] = Field(default_factory=lambda: ["#c8581e"], min_length=1,
-                                  description="Tints (sRGB hex or [r, g, b] in 0..1); each leaf picks one and varies it slightly.")
+                                  description="Tints (sRGB hex or [r, g, b] in 0..1); each leaf picks one and varies it slightly. Default ['#c8581e'], or ['#ffffff'] with textures.albedo.")
+    textures: LeafTextures = Field(default_factory=LeafTextures,
+                                   description="Leaf textures from files, in place of the procedural atlas.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _white_under_albedo(cls, data):
+        """A scanned albedo shows as it is: the tint defaults to white (a variation around 1)."""
+        if isinstance(data, dict) and "colours" not in data:
+            tx = data.get("textures")
+            albedo = tx.get("albedo") if isinstance(tx, dict) else getattr(tx, "albedo", None)
+            if albedo:
+                data = {**data, "colours": ["#ffffff"]}
+        return data
 
 
 class Leaves(StrictModel):
@@ -139,6 +180,12 @@ class Leaves(StrictModel):
     def _weights(self):
         if sum(s.weight for s in self.species) <= 0:
             raise ValueError("species weights must have a positive sum (all are 0)")
+        first = {}
+        for i, s in enumerate(self.species):
+            j = first.setdefault(s.name, i)
+            if s.textures != self.species[j].textures:
+                raise ValueError(f"species[{i}] ({s.name}) names other textures than species[{j}]: "
+                                 "the leaf atlas holds one set of textures per species name")
         return self
 
 

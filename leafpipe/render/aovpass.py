@@ -212,7 +212,7 @@ def _intersect_layers(scene, info, idx, ray, seed: int, max_layers: int) -> tupl
     body = _layer_step(scene, info, idx, seed, max_layers)
     state = (mi.UInt32(0), dr.full(mi.Bool, True, n), ray, dr.zeros(mi.Bool, n), dr.zeros(mi.Point3f, n),
              dr.zeros(mi.Vector3f, n), dr.zeros(mi.UInt32, n), dr.zeros(mi.Point2f, n),
-             dr.full(mi.Int32, -1, n), dr.zeros(mi.Float, n))
+             dr.full(mi.Int32, -1, n), dr.zeros(mi.Color3f, n))
     _, _, _, hit, p, nrm, prim, bary, obj, detail = dr.while_loop(
         state, lambda layer, active, *rest: active, body, label="leafpipe_aov_layers")
     dr.eval(hit, p, nrm, prim, bary, obj, detail)
@@ -236,14 +236,14 @@ def _layer_step(scene, info, idx, seed: int, max_layers: int):
         si = pi.compute_surface_interaction(ray, flags, active)
         valid = active & si.is_valid()
         through = dr.zeros(mi.Bool, n)
-        det = mi.Float(1.0)
+        det = mi.Color3f(1.0)
         is_leaf = dr.zeros(mi.Bool, n)
         if leaf_ptr is not None:
             is_leaf = valid & (pi.shape == leaf_ptr)
             opacity = info.opacity_texture.eval_1(si, is_leaf)
             u = mi.sample_tea_float32(idx, seed_u + layer, 4)
             through = is_leaf & (u >= opacity)
-            det = info.detail_texture.eval_1(si, is_leaf & ~through)
+            det = info.detail_texture.eval(si, is_leaf & ~through)     # grey or RGB detail
         stop = valid & ~through
         kind = mi.Int32(-1)
         for j, ptr in enumerate(shapes):
@@ -276,7 +276,7 @@ class _Samples:
     prim: np.ndarray         # (n,) triangle index in its shape
     bary: np.ndarray         # (n, 2) barycentrics (prim_uv)
     obj: np.ndarray          # (n,) object index (see _intersect_layers)
-    detail: np.ndarray       # (n,) atlas detail
+    detail: np.ndarray       # (n, 3) atlas detail
     is_leaf: np.ndarray      # (n,) bool: stopped on a leaf
     leaf_index: np.ndarray   # (n,) leaf (quad) index, 0 off leaves
 
@@ -291,7 +291,7 @@ class _Samples:
         prim_np = np.asarray(prim, np.int64)
         b_np = _rows(bary)
         obj_np = np.asarray(obj, np.int64)
-        det_np = np.asarray(detail, np.float64)
+        det_np = _rows(detail).astype(np.float64)
         is_leaf_np = hit_np & (obj_np == n_obj)
         leaf_index = np.where(is_leaf_np, prim_np // 2, 0)
         flip = np.einsum("ij,ij->i", n_np, d_np) > 0
@@ -304,7 +304,7 @@ def _sample_albedo(s: _Samples, info) -> np.ndarray:
     """(n, 3) albedo per sample: leaf tint x atlas detail, or the object's albedo; 0 where empty."""
     alb = np.zeros((s.hit.shape[0], 3))
     if info.n_leaves:
-        alb[s.is_leaf] = info.leaf_tint[s.leaf_index[s.is_leaf]] * s.detail[s.is_leaf, None]
+        alb[s.is_leaf] = info.leaf_tint[s.leaf_index[s.is_leaf]] * s.detail[s.is_leaf]
     for j, o in enumerate(info.objects):
         alb[s.hit & (s.obj == j)] = o.albedo
     return alb

@@ -55,7 +55,7 @@ class FrameContext:
     leaf_tint: object = None        # mi.Vector3f of N leaf tints
     leaf_ids: object = None         # mi.Float of N Cryptomatte float IDs
     leaf_object_id: object = None   # mi.Float, the "leaves" object ID
-    detail: object = None           # atlas detail texture
+    detail: object = None           # atlas detail texture (1 channel, or RGB with leaf textures)
     displacement: object = None     # mi.Float (12N,) per-vertex displacement over one frame, or None
     camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h (Float)
     next_camera: tuple = ()
@@ -288,7 +288,7 @@ def _record(ctx: FrameContext, rec, first, pi, si, ray):
         is_leaf = first & ((pi.instance if ctx.leaf_instanced else pi.shape) == ctx.leaf_ptr)
         li = pi.prim_index // 2
         tint = dr.gather(mi.Color3f, ctx.leaf_tint, li, is_leaf)
-        alb = dr.select(is_leaf, tint * ctx.detail.eval_1(si, is_leaf), alb)
+        alb = dr.select(is_leaf, tint * ctx.detail.eval(si, is_leaf), alb)   # grey or RGB detail
         oid = dr.select(is_leaf, ctx.leaf_object_id, oid)
         lid = dr.select(is_leaf, dr.gather(mi.Float, ctx.leaf_ids, li, is_leaf), 0.0)
         lidx = dr.select(is_leaf, li, 0)

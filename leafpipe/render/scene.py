@@ -23,7 +23,10 @@ Leaf material: ``mask(principledthin)``. The mask's opacity is the atlas silhoue
 product of the leaf's tint, stored as the face attribute ``face_tint`` (read by a ``mesh_attribute``
 texture), and the atlas detail map (greyscale vein/mottle multiplier); Mitsuba has no texture
 product, so :class:`_ProductTexture` (a small Python ``mi.Texture``, traced into the kernel like any
-plugin) multiplies the two. ``diff_trans`` 0.45 makes backlit leaves glow; roughness 0.6.
+plugin) multiplies the two. ``diff_trans`` 0.45 makes backlit leaves glow; roughness 0.6. A
+species with ``textures`` (:mod:`leafpipe.scene.leaftextures`) has its files resampled into its
+atlas column: its albedo replaces the detail (the detail map is then RGB), its opacity the
+silhouette, and a translucency map makes ``diff_trans`` a bitmap of the same atlas.
 
 Conventions: world Y up, metres. Colours in the scene are linear Rec.709 (the ``*_rgb`` variants'
 working space); the EXR writer converts to the output space. Mitsuba's ``sunsky`` is Z-up, so it
@@ -39,7 +42,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from leafpipe.scene.atlas import SPECIES, atlas_images, species_uv_rect
+from leafpipe.scene.atlas import SPECIES, species_uv_rect
+from leafpipe.scene.leaftextures import load_shot_textures, textured_atlas_images
 from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
 from leafpipe.scene.lighting import sun_direction
 from leafpipe.scene.setpieces import diffuse_bsdf as _diffuse
@@ -250,10 +254,11 @@ def leaf_instance_pays(n_leaves: int, updates_per_frame: int, samples_per_frame:
 
 def check_assets(loaded_shot) -> None:
     """Raise the located :class:`AssetError` of the first missing or unreadable file the shot names
-    (environment map, set meshes), before any simulation or rendering work."""
+    (environment map, set meshes, leaf textures), before any simulation or rendering work."""
     emitter_dict(loaded_shot)
     for i in range(len(loaded_shot.shot.set)):
         _set_shape(loaded_shot, i)
+    load_shot_textures(loaded_shot, ATLAS_SIZE)
 
 
 def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool = True):
@@ -285,6 +290,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     # 1. Assets first, so a bad file fails before any heavy work.
     emitter = emitter_dict(loaded_shot)
     set_shapes = [_set_shape(loaded_shot, i) for i in range(len(shot.set))]
+    leaf_textures = load_shot_textures(loaded_shot, ATLAS_SIZE)
 
     # 2. Integrator, sensor, light rig and the static geometry: ground, trunks, set.
     d: dict = {"type": "scene",
@@ -298,7 +304,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
 
     # 3. The leaves: one mesh of N quads.
     species, tint = _static_arrays(sim_static, n, shot)
-    leaf = _leaf_mesh(n, species, tint, sim_static) if n > 0 else _LeafMesh()
+    leaf = _leaf_mesh(n, species, tint, sim_static, leaf_textures) if n > 0 else _LeafMesh()
     if leaf.mesh is not None and leaf_instance:
         d[LEAF_GROUP] = {"type": "shapegroup", LEAF_KEY: leaf.mesh}
         d[LEAF_INSTANCE] = {"type": "instance", "shapegroup": {"type": "ref", "id": LEAF_GROUP}}
@@ -375,13 +381,17 @@ class _LeafMesh:
     faces: np.ndarray | None = None        # (2N, 3) int64 host copy of the faces
 
 
-def _leaf_mesh(n: int, species: np.ndarray, tint: np.ndarray, sim_static) -> _LeafMesh:
+def _leaf_mesh(n: int, species: np.ndarray, tint: np.ndarray, sim_static, textures=None) -> _LeafMesh:
     """The merged leaf mesh of ``n`` quads (faces and texcoords from ``sim_static`` or the default
-    layout, degenerate placeholder positions, ``face_tint``) with its material (module docstring)."""
+    layout, degenerate placeholder positions, ``face_tint``) with its material (module docstring);
+    ``textures`` (species -> :class:`leafpipe.scene.leaftextures.SpeciesTextures`) fill their
+    species' atlas columns."""
     import mitsuba as mi
 
     _register_product()
-    images = atlas_images(ATLAS_SIZE)
+    images = textured_atlas_images(textures or {}, ATLAS_SIZE, LEAF_DIFF_TRANS)
+    diff_trans = LEAF_DIFF_TRANS if "diff_trans" not in images else mi.load_dict(
+        {"type": "bitmap", "bitmap": mi.Bitmap(images["diff_trans"]), "filter_type": "bilinear", "raw": True})
     opacity_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["opacity"]),
                                 "filter_type": "bilinear", "raw": True})
     detail_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["detail"]),
@@ -401,7 +411,7 @@ def _leaf_mesh(n: int, species: np.ndarray, tint: np.ndarray, sim_static) -> _Le
     mesh.add_attribute("face_tint", 3, mi.Float(np.repeat(tint, 2, axis=0).reshape(-1)))
     mesh.set_bsdf(mi.load_dict({
         "type": "mask", "opacity": opacity_tex,
-        "bsdf": {"type": "principledthin", "roughness": LEAF_ROUGHNESS, "diff_trans": LEAF_DIFF_TRANS,
+        "bsdf": {"type": "principledthin", "roughness": LEAF_ROUGHNESS, "diff_trans": diff_trans,
                  "base_color": {"type": "leafpipe_product",
                                 "a": {"type": "mesh_attribute", "name": "face_tint"},
                                 "b": detail_tex}}}))

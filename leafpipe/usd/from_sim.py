@@ -39,7 +39,24 @@ def cache_meta(loaded, command_line: str):
         ground_height=float(shot.ground.height), set_meshes=meshes, set_colours=colours,
         ground_colour=tuple(linear_rec709(shot.ground.colour)),
         dome_intensity=rig.dome_nits, dome_colour=rig.dome_colour, dome_texture=rig.dome_texture,
-        leaf_textures={s: f"textures/{s}.png" for s in SPECIES})
+        leaf_textures={s: f"textures/{s}.png" for s in SPECIES}, leaf_looks=leaf_looks(loaded))
+
+
+def leaf_looks(loaded) -> dict:
+    """:attr:`CacheMeta.leaf_looks` of the shot's ``leaves.species[].textures`` (checked first:
+    a missing or unreadable file is a located error). Translucency has no UsdPreviewSurface input."""
+    from leafpipe.scene.leaftextures import check_shot_textures, has_alpha, texture_files
+    from leafpipe.scene.setpieces import linear_rec709
+
+    check_shot_textures(loaded)
+    out = {}
+    for name, files in texture_files(loaded).items():
+        cols = [linear_rec709(c) for sp in loaded.shot.leaves.species if sp.name == name for c in sp.colours]
+        look = {role: str(path.resolve()) for role, path in files.items() if role in ("albedo", "opacity")}
+        look["alpha"] = "albedo" in files and has_alpha(files["albedo"])
+        look["tint"] = tuple(float(x) for x in np.mean(cols, axis=0))
+        out[name] = look
+    return out
 
 
 def set_meshes(loaded) -> list:

@@ -90,6 +90,9 @@ class CacheMeta:
     ground_height: float            # metres, y of the ground plane
     set_meshes: list = field(default_factory=list)  # [(name, points (P,3), counts, indices)]
     leaf_textures: dict = field(default_factory=dict)  # species -> texture path (rel. root) | None
+    # species -> the shot's texture files: {"albedo"/"opacity": absolute path, "alpha": the
+    # albedo has alpha, "tint": the species' mean linear tint}; absent: the procedural look
+    leaf_looks: dict = field(default_factory=dict)
     # Colours are linear Rec.709 (USD's default lin_rec709_scene, stamped on /World).
     ground_colour: Sequence[float] = (0.18, 0.16, 0.12)
     set_colours: dict = field(default_factory=dict)  # set mesh name -> (r, g, b); absent: no colour

@@ -292,7 +292,7 @@ def _fill_root(layer: Sdf.Layer, meta: CacheMeta, static: InstancerStatic,
         world = UsdGeom.Xform.Define(stage, WORLD_PATH)
         stage.SetDefaultPrim(world.GetPrim())
         Usd.ColorSpaceAPI.Apply(world.GetPrim()).CreateColorSpaceNameAttr(Gf.ColorSpaceNames.LinearRec709)
-        looks = _author_materials(stage, meta, static)
+        looks = _author_materials(stage, meta, static, root_dir)
         _author_instancer(stage, static, looks)
         if any(_has_camera(cl) for cl in clip_layers):
             cam_attrs = define_camera(stage, meta)
@@ -322,20 +322,76 @@ def _anchored(asset: str) -> str:
     return "./" + asset
 
 
-def _author_materials(stage: Usd.Stage, meta: CacheMeta,
-                      static: InstancerStatic) -> dict[str, UsdShade.Material]:
+def _author_materials(stage: Usd.Stage, meta: CacheMeta, static: InstancerStatic,
+                      root_dir: Path) -> dict[str, UsdShade.Material]:
     """One UsdPreviewSurface material per species: diffuse colour from the per-instance tint
-    (``displayColor``), opacity cut-out from the species texture's alpha when it has one."""
+    (``displayColor``), opacity cut-out from the species texture's alpha when it has one; a species
+    with texture files (``meta.leaf_looks``) reads them instead (:func:`_file_look`)."""
     UsdGeom.Scope.Define(stage, LOOKS_PATH)
     looks = {}
     for species, name in zip(static.species, _prim_names(static.species, "species")):
         mat, surf = _preview_material(stage, LOOKS_PATH.AppendChild(name), _LEAF_ROUGHNESS)
-        _tint_network(stage, mat, surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f))
+        look = (meta.leaf_looks or {}).get(species) or {}
+        if not look.get("albedo"):
+            _tint_network(stage, mat, surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f))
         texture = (meta.leaf_textures or {}).get(species)
-        if texture:
+        if look:
+            _file_look(stage, mat, surf, look, texture, root_dir)
+        elif texture:
             _opacity_network(stage, mat, surf, texture)
         looks[species] = mat
     return looks
+
+
+def _file_look(stage: Usd.Stage, mat: UsdShade.Material, surf: UsdShade.Shader, look: dict,
+               texture: str | None, root_dir: Path) -> None:
+    """The shot's own leaf files, referenced relative to the root's folder (as the dome's map).
+
+    ``diffuseColor`` is the albedo file (PNG: sRGB, EXR: raw) times the species' mean tint through
+    ``inputs:scale`` (a constant: UsdPreviewSurface cannot multiply by the per-leaf primvar, so the
+    per-leaf +-15 % variation is not drawn); ``opacity`` is the opacity file's red channel, else the
+    albedo's alpha, else the procedural ``texture``'s alpha."""
+    def rel(path: str) -> str:
+        return _anchored(os.path.relpath(Path(path).resolve(), root_dir.resolve()))
+
+    diffuse = surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
+    albedo = None
+    if look.get("albedo"):
+        srgb = Path(look["albedo"]).suffix.lower() == ".png"
+        albedo = _uv_texture(stage, mat, "albedoTexture", rel(look["albedo"]), "sRGB" if srgb else "raw")
+        tint = tuple(float(x) for x in look.get("tint", (1.0, 1.0, 1.0)))
+        if any(abs(x - 1.0) > 1e-6 for x in tint):
+            albedo.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*tint, 1.0))
+        diffuse.ConnectToSource(albedo.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
+    if look.get("opacity"):
+        src, channel = _uv_texture(stage, mat, "opacityTexture", rel(look["opacity"]), "raw"), "r"
+    elif albedo is not None and look.get("alpha"):
+        src, channel = albedo, "a"
+    elif texture:
+        _opacity_network(stage, mat, surf, texture)
+        return
+    else:
+        return
+    surf.CreateInput("opacity", Sdf.ValueTypeNames.Float).ConnectToSource(
+        src.CreateOutput(channel, Sdf.ValueTypeNames.Float))
+    surf.CreateInput("opacityThreshold", Sdf.ValueTypeNames.Float).Set(_OPACITY_THRESHOLD)
+
+
+def _uv_texture(stage: Usd.Stage, mat: UsdShade.Material, name: str, file: str,
+                colour_space: str) -> UsdShade.Shader:
+    """A clamped UsdUVTexture of ``file`` read at the quad's ``st`` (one ``stReader`` per material)."""
+    st = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("stReader"))
+    st.CreateIdAttr("UsdPrimvarReader_float2")
+    st.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+    tex = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild(name))
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(file))
+    tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set(colour_space)
+    tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
+    tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
+        st.CreateOutput("result", Sdf.ValueTypeNames.Float2))
+    return tex
 
 
 def _preview_material(stage: Usd.Stage, path: Sdf.Path,

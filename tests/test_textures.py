@@ -1,0 +1,212 @@
+"""Leaf textures from files (``leaves.species[].textures``): the albedo reaches the albedo AOV (times
+the tint), opacity 0 is see-through, the file's top is the leaf's tip, bad files are refused by
+``validate`` with one located line, and the USD cache's material references the same files.
+
+References are independent of the code under test: the textures are 16 x 16 images the tests write
+with Pillow / OpenEXR, the sRGB decoding curve is written out (``imaging.srgb_decode``), and pixel
+classes come from the closed-form projection of the leaf quad (``imaging.project``).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from pxr import Usd, UsdShade
+
+from conftest import MINIMAL_SHOT
+from imaging import Quads, facing_quad, load, project, render_one, rgb, srgb_decode, write_shot
+from leafpipe import backend
+
+W, H = 64, 48
+HALF = 1.2                       # one square leaf of side 2.4 m at z = 0, 5 m from the camera
+SRGB = (200, 120, 40)            # the albedo texture's colour, 8-bit sRGB
+TINT = (0.9, 1.0, 1.1)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _llvm():
+    backend.init_backend("llvm")
+
+
+def png(path: Path, pixels: np.ndarray) -> Path:
+    """A PNG of uint8 pixels: (16, 16) greyscale, (16, 16, 3) RGB or (16, 16, 4) RGBA."""
+    mode = {2: "L", 3: "RGB", 4: "RGBA"}[pixels.ndim if pixels.ndim == 2 else pixels.shape[-1]]
+    Image.fromarray(np.ascontiguousarray(pixels, np.uint8), mode=mode).save(path)
+    return path
+
+
+def solid(rgb8, alpha=None) -> np.ndarray:
+    img = np.broadcast_to(np.asarray(rgb8, np.uint8), (16, 16, 3))
+    return img if alpha is None else np.concatenate([img, np.asarray(alpha, np.uint8)[..., None]], -1)
+
+
+def quad_pixels(margin=3.0):
+    """(inside, upper, lower, left, right) pixel masks of the leaf quad's projection, each at least
+    ``margin`` px inside its region (the bilinear filter and pixel footprints stay clear of edges)."""
+    (x0, y1), (x1, y0) = project([[-HALF, 1.0 - HALF, 0.0], [HALF, 1.0 + HALF, 0.0]], W, H)
+    ys, xs = np.mgrid[0:H, 0:W] + 0.5
+    inside = (xs > x0 + margin) & (xs < x1 - margin) & (ys > y0 + margin) & (ys < y1 - margin)
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    return (inside, inside & (ys < cy - margin), inside & (ys > cy + margin),
+            inside & (xs < cx - margin), inside & (xs > cx + margin))
+
+
+def textured_shot(tmp_path: Path, textures: str, **kw) -> Path:
+    return write_shot(tmp_path / "s.yaml", res=(W, H), spp=4, aov_spp=8,
+                      species=f"maple, textures: {{{textures}}}", **kw)
+
+
+def leaf(tint=TINT):
+    return Quads([facing_quad(0.0, 1.0, HALF)], species=0, tint=tint)
+
+
+# ----------------------------------------------------------------------------- render
+def test_solid_albedo_is_the_texture_times_the_tint(tmp_path):
+    """A solid-colour RGBA albedo (alpha 255 everywhere): every pixel of the quad is leaf, and its
+    albedo AOV is the tint x the texture's sRGB-decoded colour (not the procedural detail)."""
+    png(tmp_path / "a.png", solid(SRGB, np.full((16, 16), 255)))
+    loaded = load(textured_shot(tmp_path, "albedo: a.png"))
+    ch, _ = render_one(loaded, tmp_path, leaf())
+    inside = quad_pixels()[0]
+    assert inside.sum() > 300
+    want = np.asarray(TINT) * srgb_decode(np.asarray(SRGB) / 255.0)
+    albedo = rgb(ch, "albedo.")[inside]
+    np.testing.assert_allclose(albedo, np.broadcast_to(want, albedo.shape), rtol=2e-3)
+    # the alpha channel (opacity) is 1 everywhere: the whole square is leaf, no procedural silhouette
+    np.testing.assert_array_equal(ch["A"][inside], 1.0)
+
+
+def test_colours_default_to_white_under_an_albedo(tmp_path):
+    """With an albedo and no colours, the tint is a variation around 1 (the scan shows as it is);
+    colours given still tint it; without textures the old default stays."""
+    png(tmp_path / "a.png", solid(SRGB))
+    sp = load(textured_shot(tmp_path, "albedo: a.png")).shot.leaves.species[0]
+    assert sp.colours == ["#ffffff"]
+    given = write_shot(tmp_path / "g.yaml", species="maple, colours: ['#ff0000'], textures: {albedo: a.png}")
+    assert load(given).shot.leaves.species[0].colours == ["#ff0000"]
+    assert load(write_shot(tmp_path / "p.yaml")).shot.leaves.species[0].colours == ["#c8581e"]
+
+
+def test_opacity_zero_is_see_through_and_the_file_top_is_the_tip(tmp_path):
+    """An opacity map 0 in its top half: the upper half of the leaf (towards its tip, world +Y) shows
+    the sky (alpha 0), the lower half is leaf (alpha 1). The same from an RGBA albedo's alpha when
+    no opacity map is given."""
+    half = np.zeros((16, 16), np.uint8)
+    half[8:] = 255                                      # image rows 8..15: the bottom half
+    png(tmp_path / "o.png", half)
+    png(tmp_path / "a.png", solid(SRGB, half))
+    _, upper, lower, _, _ = quad_pixels()
+    for i, textures in enumerate(("albedo: a.png", "opacity: o.png")):
+        sub = tmp_path / str(i)
+        sub.mkdir()
+        for f in ("o.png", "a.png"):
+            (sub / f).write_bytes((tmp_path / f).read_bytes())
+        ch, _ = render_one(load(textured_shot(sub, textures)), sub, leaf())
+        alpha = ch["A"].astype(np.float64)
+        np.testing.assert_array_equal(alpha[upper], 0.0)
+        np.testing.assert_array_equal(alpha[lower], 1.0)
+
+
+def test_opacity_map_drops_leaf_coverage(tmp_path):
+    """A checker opacity (half its texels 0) halves the leaf's coverage of its square against a
+    fully opaque map."""
+    checker = np.where((np.add.outer(np.arange(16) // 4, np.arange(16) // 4) % 2) == 0, 255, 0)
+    png(tmp_path / "full.png", np.full((16, 16), 255))
+    png(tmp_path / "half.png", checker)
+    inside = quad_pixels()[0]
+    cover = {}
+    for name in ("full", "half"):
+        ch, _ = render_one(load(textured_shot(tmp_path, f"opacity: {name}.png")), tmp_path, leaf(), name=name)
+        cover[name] = ch["A"].astype(np.float64)[inside].mean()
+    assert cover["full"] == 1.0
+    assert 0.4 < cover["half"] < 0.6, cover
+
+
+def test_exr_albedo_is_linear(tmp_path):
+    """An EXR albedo is used as stored (linear Rec.709), no sRGB decoding."""
+    import OpenEXR
+
+    lin = (0.3, 0.2, 0.05)
+    chans = {c: np.full((16, 16), v, np.float32) for c, v in zip("RGB", lin)}
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 chans).write(str(tmp_path / "a.exr"))
+    png(tmp_path / "o.png", np.full((16, 16), 255))
+    ch, _ = render_one(load(textured_shot(tmp_path, "albedo: a.exr, opacity: o.png")), tmp_path, leaf())
+    inside = quad_pixels()[0]
+    albedo = rgb(ch, "albedo.")[inside]
+    np.testing.assert_allclose(albedo, np.broadcast_to(np.asarray(TINT) * lin, albedo.shape), rtol=2e-3)
+
+
+# ----------------------------------------------------------------------------- validate
+def leafpipe(*args, cwd=None):
+    r = subprocess.run([sys.executable, "-W", "default", "-m", "leafpipe", *args], capture_output=True,
+                       text=True, cwd=cwd, timeout=120)
+    return r.returncode, r.stdout, r.stderr
+
+
+def refused(*args) -> str:
+    rc, out, err = leafpipe(*args)
+    assert rc == 2, (rc, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("leafpipe: "), err
+    return lines[0]
+
+
+@pytest.mark.parametrize("role, name, make, fragment", [
+    ("albedo", "missing.png", None, "not found"),
+    ("albedo", "junk.png", lambda p: p.write_bytes(b"\x89PNG not really"), "cannot read image"),
+    ("opacity", "rgb.png", lambda p: png(p, solid(SRGB)), "has 3 channels, expected one channel"),
+    ("albedo", "grey.png", lambda p: png(p, np.full((16, 16), 9)), "has 1 channel, expected RGB or RGBA"),
+    ("translucency", "t.jpg", lambda p: p.write_bytes(b""), "expected a .png or .exr file"),
+])
+def test_validate_refuses_bad_textures(tmp_path, role, name, make, fragment):
+    """One located line naming the shot file, the key and the value; exit 2; nothing rendered."""
+    if make:
+        make(tmp_path / name)
+    shot = tmp_path / "s.yaml"
+    shot.write_text(MINIMAL_SHOT.replace("  count: 50\n", f"  count: 50\n  species: [{{name: oak, textures: "
+                                         f"{{{role}: {name}}}}}]\n"))
+    msg = refused("validate", str(shot))
+    assert str(shot) in msg and f"leaves.species[0].textures.{role}" in msg and name in msg, msg
+    assert fragment in msg, msg
+    out = tmp_path / "frames"
+    msg = refused("render", str(shot), "--frames", "1", "--out", str(out))
+    assert fragment in msg and not any(out.rglob("*")), msg       # no frame, log or sidecar written
+
+
+# ----------------------------------------------------------------------------- USD
+def test_usd_material_references_the_shot_files(tmp_path):
+    """The cache's maple material reads the shot's albedo (sRGB) for diffuseColor and its opacity
+    file's red channel for the cut-out; the other species keep the tint and the procedural alpha."""
+    from leafpipe.cli import main
+
+    png(tmp_path / "a.png", solid(SRGB))
+    png(tmp_path / "o.png", np.full((16, 16), 255))
+    shot = tmp_path / "s.yaml"
+    shot.write_text(MINIMAL_SHOT.replace("  count: 50\n", "  count: 6\n  species: [{name: maple, textures: "
+                                         "{albedo: a.png, opacity: o.png}}, {name: oak}]\n")
+                    + "render: {resolution: [32, 18]}\n")
+    assert main(["cache", str(shot), "--out", str(tmp_path / "c")]) == 0
+    stage = Usd.Stage.Open(str(tmp_path / "c" / "tiny.usdc"))
+
+    def source(inp):
+        (src,) = inp.GetConnectedSources()[0]
+        return UsdShade.Shader(src.source.GetPrim()), src.sourceName
+
+    surf = UsdShade.Material(stage.GetPrimAtPath("/World/Looks/maple")).ComputeSurfaceSource()[0]
+    tex, out = source(surf.GetInput("diffuseColor"))
+    assert tex.GetIdAttr().Get() == "UsdUVTexture" and out == "rgb"
+    assert Path(tex.GetInput("file").Get().resolvedPath).samefile(tmp_path / "a.png")
+    assert tex.GetInput("sourceColorSpace").Get() == "sRGB"
+    assert not tex.GetInput("scale")               # white colours: the scan as it is
+    op, out = source(surf.GetInput("opacity"))
+    assert out == "r" and Path(op.GetInput("file").Get().resolvedPath).samefile(tmp_path / "o.png")
+    assert op.GetInput("sourceColorSpace").Get() == "raw"
+    oak = UsdShade.Material(stage.GetPrimAtPath("/World/Looks/oak")).ComputeSurfaceSource()[0]
+    reader, _ = source(oak.GetInput("diffuseColor"))
+    assert reader.GetIdAttr().Get() == "UsdPrimvarReader_float3"
