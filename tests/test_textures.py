@@ -210,3 +210,38 @@ def test_usd_material_references_the_shot_files(tmp_path):
     oak = UsdShade.Material(stage.GetPrimAtPath("/World/Looks/oak")).ComputeSurfaceSource()[0]
     reader, _ = source(oak.GetInput("diffuseColor"))
     assert reader.GetIdAttr().Get() == "UsdPrimvarReader_float3"
+
+
+# ----------------------------------------------------------------------------- atlas
+def test_translucency_and_atlas_columns(tmp_path):
+    """A translucency map lands in its species' column as principledthin's diff_trans (twice the
+    share; an RGB PNG by its Rec.709 luminance of the decoded colour); other columns keep the
+    procedural 0.45, silhouette and detail; no textures gives the procedural atlas unchanged."""
+    from leafpipe.scene.atlas import atlas_images
+    from leafpipe.scene.leaftextures import load_shot_textures, textured_atlas_images
+
+    size = 32
+    png(tmp_path / "t.png", solid((90, 200, 30)))
+    loaded = load(write_shot(tmp_path / "s.yaml", species="oak, textures: {translucency: t.png}"))
+    images = textured_atlas_images(load_shot_textures(loaded, size), size, 0.45)
+    plain = atlas_images(size)
+    share = srgb_decode(np.array([90, 200, 30]) / 255.0) @ [0.2126, 0.7152, 0.0722]
+    oak = slice(size, 2 * size)                                   # SPECIES order: maple, oak, birch
+    np.testing.assert_allclose(images["diff_trans"][:, oak], 2 * share, rtol=1e-5)
+    np.testing.assert_array_equal(images["diff_trans"][:, :size], np.float32(0.45))
+    for k in ("opacity", "detail"):
+        np.testing.assert_array_equal(images[k], plain[k])        # no albedo or opacity given
+    bare = textured_atlas_images({}, size, 0.45)
+    assert set(bare) == {"opacity", "detail"}
+    for k in bare:
+        np.testing.assert_array_equal(bare[k], plain[k])
+
+
+def test_one_texture_set_per_species_name(tmp_path):
+    """Two entries of one species naming different textures are refused (one atlas column each)."""
+    from leafpipe.errors import ConfigError
+
+    png(tmp_path / "a.png", solid(SRGB))
+    shot = write_shot(tmp_path / "s.yaml", species="maple, textures: {albedo: a.png}}, {name: maple")
+    with pytest.raises(ConfigError, match=r"species\[1\] \(maple\) names other textures than species\[0\]"):
+        load(shot)

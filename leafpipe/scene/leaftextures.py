@@ -34,6 +34,7 @@ background colour at the leaf's edge), and texels of zero alpha take the leaf's 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -125,12 +126,21 @@ def read_texture(path: Path, role: str) -> np.ndarray:
     return _linearise(img, role, suffix == ".png")
 
 
-def _linearise(img: np.ndarray, role: str, png: bool) -> np.ndarray:
+@functools.lru_cache(maxsize=1)
+def _srgb_lut() -> np.ndarray:
+    """Linear values of the 256 8-bit sRGB codes (colour-science's decoding, once: decoding a 2k
+    scan pixel by pixel through it takes seconds)."""
     from leafpipe.colour import srgb_to_working
 
+    ramp = np.repeat(np.arange(256, dtype=np.float64)[:, None] / 255.0, 3, axis=1)
+    return srgb_to_working(ramp, "rec709")[:, 0]
+
+
+def _linearise(img: np.ndarray, role: str, png: bool) -> np.ndarray:
     img = np.clip(img, 0.0, None) if role == "albedo" and not png else np.clip(img, 0.0, 1.0)
-    if img.shape[-1] >= 3 and png:
-        img = np.concatenate([srgb_to_working(img[..., :3], "rec709"), img[..., 3:]], axis=-1)
+    if img.shape[-1] >= 3 and png:      # Pillow's RGB(A) modes are 8-bit: code = value x 255 exactly
+        codes = np.rint(img[..., :3] * 255.0).astype(np.uint8)
+        img = np.concatenate([_srgb_lut()[codes], img[..., 3:]], axis=-1)
     if role == "albedo" and img.shape[-1] == 4 and not png:      # EXR: premultiplied alpha
         a = img[..., 3:]
         img = np.concatenate([np.where(a > 0, img[..., :3] / np.maximum(a, 1e-12), 0.0), a], axis=-1)

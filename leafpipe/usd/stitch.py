@@ -18,6 +18,12 @@ The look (what Karma / Storm need to render the cache like leafpipe's frame):
   not drawn (the texture's grey RGB stays in the file for a MaterialX graph). Known differences
   from the render: the detail map averages 0.85 over a leaf, so USD leaves are ~0.23 EV brighter;
   UsdPreviewSurface has no diffuse transmission (the render's 0.45), so backlit leaves do not glow.
+* Leaves of a species with texture files (``leaves.species[].textures``, see
+  :mod:`leafpipe.scene.leaftextures`): the material references the shot's own files (relative to
+  the root's folder): ``diffuseColor`` is the albedo (``sourceColorSpace`` sRGB for a PNG, raw for
+  an EXR) scaled by the species' mean tint (white by default, then no ``scale``), as the render's
+  tint x albedo less the per-leaf +-15 % variation; ``opacity`` is the opacity file's ``r``, else
+  the albedo's ``a``, else the procedural alpha. The translucency map has no UsdPreviewSurface input.
 * Ground and set pieces (trunks included): ``displayColor`` and a bound ``UsdPreviewSurface``
   (roughness 1) of their albedo.
 * Lights (:mod:`leafpipe.scene.lighting` for the units): ``/World/Sun``, a normalized
