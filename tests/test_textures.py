@@ -176,7 +176,7 @@ def test_validate_refuses_bad_textures(tmp_path, role, name, make, fragment):
     assert fragment in msg, msg
     out = tmp_path / "frames"
     msg = refused("render", str(shot), "--frames", "1", "--out", str(out))
-    assert fragment in msg and not any(out.rglob("*")), msg       # no frame, log or sidecar written
+    assert fragment in msg and not out.exists(), msg       # nothing written, not even the folder
 
 
 # ----------------------------------------------------------------------------- USD

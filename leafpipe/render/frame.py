@@ -311,10 +311,10 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     if not frames and not force:
         return []
     writer = writer or write_exr
+    # 2. Assets, simulation and scene, once (bad assets are refused here, before any folder is made).
+    job = _prepare(loaded_shot, leaf_source, frames, command_line or "")
     for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
         os.makedirs(d, exist_ok=True)
-    # 2. Assets, simulation and scene, once.
-    job = _prepare(loaded_shot, leaf_source, frames, command_line or "")
     # 3. Per frame: render, write, report.
     reports: list[FrameReport] = []
     with contextlib.ExitStack() as stack:
