@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from leafpipe.errors import ConfigError
 from leafpipe.config.base import StrictModel
+from leafpipe.config.assets import check_emitter_assets
 from leafpipe.config.resources import check_resources
 from leafpipe.config.schema import SCHEMA_VERSION, Shot
 
@@ -322,5 +323,6 @@ def load_shot(path: str | os.PathLike, overrides: list[str] = (), workload: str 
         override_paths[parts] = text_ov
     shot = validate_dict(raw, file=file, lines=lines, override_paths=override_paths)
     loaded = LoadedShot(shot, path, raw, list(overrides), lines)
+    check_emitter_assets(loaded)
     check_resources(loaded, workload, memory_bytes)
     return loaded

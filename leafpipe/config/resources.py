@@ -22,11 +22,31 @@ WORKLOADS = {                        # name: (bytes per leaf, fixed bytes)
 }
 
 
-def memory_estimate_bytes(shot, *, workload: str = "render") -> int:
+# Asset files (set meshes, from_mesh trees): the host copies read from them plus the Mitsuba mesh
+# and its BVH, per byte of the file on disk (see asset_bytes).
+ASSET_BYTES_PER_FILE_BYTE = 12
+
+
+def memory_estimate_bytes(shot, *, workload: str = "render", assets: int = 0) -> int:
     """Peak memory of a workload ('features', 'simulate' or 'render') on the shot's leaves, from
-    the figures measured above."""
+    the figures measured above, plus ``assets`` bytes (:func:`asset_bytes`)."""
     per, base = WORKLOADS[workload]
-    return shot.leaves.count * per + base
+    return shot.leaves.count * per + base + assets
+
+
+def asset_bytes(loaded) -> int:
+    """Memory the shot's mesh files take: :data:`ASSET_BYTES_PER_FILE_BYTE` times the size on disk of
+    every ``set[].file`` and ``emitters[].from_mesh.file`` (a missing file counts 0; the asset
+    checks report it)."""
+    shot = loaded.shot
+    files = [s.file for s in shot.set] + [e.from_mesh.file for e in shot.emitters if e.from_mesh is not None]
+    total = 0
+    for f in files:
+        try:
+            total += loaded.resolve(f).stat().st_size
+        except OSError:
+            pass
+    return ASSET_BYTES_PER_FILE_BYTE * total
 
 
 def machine_memory_bytes() -> int:
@@ -40,7 +60,8 @@ def check_resources(loaded, workload: str = "render", memory_bytes: int | None =
     """Values that validate but cannot work on this machine (memory) are errors too: the leaf count
     the command's workload (:data:`WORKLOADS`) cannot hold in 80% of this machine's memory."""
     shot = loaded.shot
-    need = memory_estimate_bytes(shot, workload=workload)
+    assets = asset_bytes(loaded)
+    need = memory_estimate_bytes(shot, workload=workload, assets=assets)
     per, base = WORKLOADS[workload]
     have = memory_bytes or machine_memory_bytes()
     whose = "the worker's" if memory_bytes else "this machine's"
@@ -52,6 +73,7 @@ def check_resources(loaded, workload: str = "render", memory_bytes: int | None =
             where, line = f"{where} (-D {ov[-1]})", None
         raise ConfigError(
             f"leaf count needs about {need / 2**30:.1f} GiB to {workload} ({per} bytes/leaf"
-            f" + {base >> 20} MiB), more than 80% of {whose} {have / 2**30:.1f} GiB",
+            f" + {base >> 20} MiB{f' + {assets >> 20} MiB of mesh assets' if assets else ''}), "
+            f"more than 80% of {whose} {have / 2**30:.1f} GiB",
             file=where, line=line, key="leaves.count", got=shot.leaves.count,
-            expected=f"at most {int((0.8 * have - base) / per)}")
+            expected=f"at most {max(0, int((0.8 * have - base - assets) / per))}")

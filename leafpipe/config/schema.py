@@ -173,15 +173,67 @@ class Release(StrictModel):
         return self
 
 
+ASSET_SUFFIXES = (".ply", ".obj", ".usd", ".usda", ".usdc")
+
+
+class FromMesh(StrictModel):
+    """A tree asset whose leaf cards become the emitter's leaves; the rest of it is set geometry."""
+
+    file: str = Field(description="PLY, OBJ or USD (.usd/.usda/.usdc) file, relative to the shot file.")
+    cards: str | None = Field(None, description="Which faces are leaf cards. PLY/OBJ: the quad faces (unset "
+                              "or 'quads'; triangles and other polygons are bark). USD (required): the path of "
+                              "a Mesh prim whose faces (quads) are cards, or of a PointInstancer whose points are "
+                              "cards (each the unit quad +-0.5 in local x, y through the instance's transform); "
+                              "every other Mesh prim is bark. Card corners: stem-left, stem-right, tip-right, "
+                              "tip-left (as `leafpipe asset tree` writes them).")
+    colour: Colour = Field("#4a3b2e", description="Albedo (sRGB) of the bark (the asset's non-card geometry, "
+                           "object `<name>_bark` in renders and the USD cache).")
+    translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation, metres.")
+    rotate_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Rotation [rx, ry, rz], degrees, as set[].rotate_deg "
+                             "(R = Rz Ry Rx, after scale and before translate).")
+    scale: PosFloat = Field(1.0, description="Uniform scale (the asset's units to metres).")
+
+    @model_validator(mode="after")
+    def _kind(self):
+        suffix = Path(self.file).suffix.lower()
+        if suffix not in ASSET_SUFFIXES:
+            raise ValueError(f"from_mesh.file must be one of {', '.join(ASSET_SUFFIXES)} (got {suffix or 'no suffix'})")
+        if suffix in (".ply", ".obj") and self.cards not in (None, "quads"):
+            raise ValueError(f"from_mesh.cards must be unset or 'quads' for a {suffix} file (got {self.cards!r})")
+        if suffix not in (".ply", ".obj") and not (self.cards or "").startswith("/"):
+            raise ValueError(f"from_mesh.cards must be a USD prim path (/...) for a {suffix} file "
+                             f"(got {self.cards!r})")
+        return self
+
+
 class Emitter(StrictModel):
-    """A tree canopy: an ellipsoid volume where leaves hang before release."""
+    """A tree canopy: an ellipsoid volume where leaves hang before release, or the leaf cards of an
+    asset (``from_mesh``). Exactly one of (``center`` and ``radii``) or ``from_mesh``."""
 
     name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="Identifier (letters, digits, underscore).")
-    center: Vec3 = Field(description="Centre of the canopy ellipsoid, metres (Y up).")
-    radii: tuple[PosFloat, PosFloat, PosFloat] = Field(description="Semi-axes of the canopy ellipsoid, metres.")
-    weight: float = Field(1.0, gt=0, description="Relative share of the leaves this canopy holds.")
+    center: Vec3 | None = Field(None, description="Centre of the canopy ellipsoid, metres (Y up); with radii, "
+                                "unless from_mesh.")
+    radii: tuple[PosFloat, PosFloat, PosFloat] | None = Field(None, description="Semi-axes of the canopy "
+                                                               "ellipsoid, metres; with center, unless from_mesh.")
+    from_mesh: FromMesh | None = Field(None, description="Leaves from an asset's leaf cards instead of an "
+                                       "ellipsoid: each card is one leaf (its centre, orientation and size on "
+                                       "the tree). Such an emitter holds exactly its card count of leaves (leaf "
+                                       "ids 0.. go to the cards of these emitters in shot order; weight does not "
+                                       "apply) and draws no trunk.")
+    weight: float = Field(1.0, gt=0, description="Relative share of the leaves this canopy holds (ellipsoids: "
+                          "of the leaves left after the from_mesh cards).")
     release: Release = Field(default_factory=Release, description="Release window and profile.")
-    trunk: bool = Field(True, description="Draw a procedural trunk under the canopy in renders.")
+    trunk: bool = Field(True, description="Draw a procedural trunk under the canopy in renders (ellipsoids only).")
+
+    @model_validator(mode="after")
+    def _one_shape(self):
+        has_ellipsoid = self.center is not None or self.radii is not None
+        if self.from_mesh is not None and has_ellipsoid:
+            raise ValueError(f"emitter {self.name}: give either center and radii or from_mesh, not both")
+        if self.from_mesh is None and (self.center is None or self.radii is None):
+            missing = "center" if self.center is None else "radii"
+            raise ValueError(f"emitter {self.name}: {missing} is required (or from_mesh instead of center and radii)")
+        return self
 
 
 class Gust(StrictModel):
@@ -429,7 +481,7 @@ class Shot(StrictModel):
     @model_validator(mode="after")
     def _canopies_above_ground(self):
         for i, e in enumerate(self.emitters):
-            if e.center[1] + e.radii[1] <= self.ground.height:
+            if e.from_mesh is None and e.center[1] + e.radii[1] <= self.ground.height:
                 raise ValueError(f"emitters[{i}] ({e.name}): the canopy (top at y = {e.center[1] + e.radii[1]:g} m) "
                                  f"lies entirely below the ground (y = {self.ground.height:g} m)")
         return self

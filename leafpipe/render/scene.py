@@ -47,7 +47,7 @@ from leafpipe.scene.setpieces import first_line as _first_line
 from leafpipe.scene.setpieces import linear_rec709 as _linear
 from leafpipe.scene.setpieces import located_error as _located
 from leafpipe.scene.setpieces import set_shape as _set_shape
-from leafpipe.scene.setpieces import trunks
+from leafpipe.scene.setpieces import bark_meshes, trunks
 
 LEAF_KEY = "leaves"
 LEAF_GROUP = "leaf_group"
@@ -254,6 +254,7 @@ def check_assets(loaded_shot) -> None:
     emitter_dict(loaded_shot)
     for i in range(len(loaded_shot.shot.set)):
         _set_shape(loaded_shot, i)
+    bark_meshes(loaded_shot)
 
 
 def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool = True):
@@ -292,7 +293,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
                               "clamp": float(shot.render.clamp)},
                "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp),
                "sky": emitter}
-    objects = _static_objects(shot, set_shapes)
+    objects = _static_objects(shot, set_shapes, bark_meshes(loaded_shot))
     for key, o in objects:
         d[key] = o.shape
 
@@ -345,9 +346,10 @@ def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):
     return float(height), mi.Color3f(*(float(x) for x in np.asarray(albedo, np.float64) / np.pi * e))
 
 
-def _static_objects(shot, set_shapes) -> list[tuple[str, SceneObject]]:
-    """(scene dict key, :class:`SceneObject`) of the ground, the procedural trunks and the set
-    pieces (``set_shapes``: their loaded (shape, albedo)), in that order."""
+def _static_objects(shot, set_shapes, barks=()) -> list[tuple[str, SceneObject]]:
+    """(scene dict key, :class:`SceneObject`) of the ground, the procedural trunks, the set
+    pieces (``set_shapes``: their loaded (shape, albedo)) and the from_mesh assets' bark
+    (``barks``: :func:`~leafpipe.scene.setpieces.bark_meshes`), in that order."""
     import mitsuba as mi
 
     g = shot.ground
@@ -362,6 +364,8 @@ def _static_objects(shot, set_shapes) -> list[tuple[str, SceneObject]]:
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(bark)), np.asarray(bark))))
     for s, (shape, albedo) in zip(shot.set, set_shapes):
         objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))
+    for name, verts, faces, albedo in barks:
+        objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(albedo)), np.asarray(albedo))))
     return objects
 
 

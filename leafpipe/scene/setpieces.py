@@ -38,6 +38,8 @@ def trunks(shot) -> list[tuple[str, np.ndarray, np.ndarray]]:
     Shared by the render and the USD cache, so both show the same set."""
     out = []
     for e in shot.emitters:
+        if e.from_mesh is not None:          # the asset's own bark instead (bark_meshes)
+            continue
         top = np.array(e.center, np.float64)
         height = top[1] - shot.ground.height
         if not e.trunk or height <= 0.05:
@@ -45,6 +47,26 @@ def trunks(shot) -> list[tuple[str, np.ndarray, np.ndarray]]:
         r0 = float(np.clip(0.035 * height + 0.04 * min(e.radii[0], e.radii[2]), 0.06, 0.5))
         verts, faces = trunk_mesh_arrays([top[0], shot.ground.height, top[2]], top, r0, 0.45 * r0)
         out.append((f"{e.name}_trunk", verts, faces))
+    return out
+
+
+def bark_meshes(loaded) -> list[tuple[str, np.ndarray, np.ndarray, list[float]]]:
+    """The non-card geometry of the ``from_mesh`` emitters' assets (:mod:`.asset`), world space:
+    ``(name '<emitter>_bark', vertices (V, 3) float32, triangles (F, 3) uint32, linear colour)``
+    of each asset with any. Shared by the render and the USD cache."""
+    from leafpipe.scene.asset import AssetReadError, emitter_asset
+
+    out = []
+    for i, e in enumerate(loaded.shot.emitters):
+        if e.from_mesh is None:
+            continue
+        try:
+            a = emitter_asset(e.from_mesh, loaded.base_dir)
+        except AssetReadError as exc:
+            raise located_error(loaded, ("emitters", i, "from_mesh", exc.key), str(exc)) from None
+        if len(a.bark_faces):
+            out.append((f"{e.name}_bark", a.bark_vertices.astype(np.float32), a.bark_faces.astype(np.uint32),
+                        linear_rec709(e.from_mesh.colour)))
     return out
 
 

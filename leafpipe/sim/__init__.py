@@ -62,7 +62,7 @@ class LeafSim:
         import drjit as dr
 
         self.shot = shot
-        self.inputs = inp = sim_inputs(shot)
+        self.inputs = inp = sim_inputs(shot, base_dir)
         self.dataset = dataset if dataset is not None else load_shot_dataset(shot.simulation.dataset, base_dir)
         m = backend.current().module
         self._m = m

@@ -13,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class SpeciesRow:
@@ -37,9 +39,24 @@ class Population:
     features: Any                              # :class:`leafpipe.config.schema.FeatureSettings`
 
 
+@dataclass(frozen=True, eq=False)
+class Cards:
+    """The leaf cards of the ``from_mesh`` emitters, in shot order: card ``k`` is leaf id ``k``."""
+
+    emitter: np.ndarray    # (C,) int: the card's emitter (index into the shot's emitters)
+    centres: np.ndarray    # (C, 3) float64 world, metres
+    frames: np.ndarray     # (C, 3, 3) float64 columns Tan (width), Nor, Lup (stem -> tip)
+    sizes: np.ndarray      # (C, 2) float64 (width, length), metres
+
+    @property
+    def count(self) -> int:
+        return len(self.emitter)
+
+
 @dataclass(frozen=True)
 class Emitters:
-    """The canopies, one entry per emitter in the shot's order."""
+    """The canopies, one entry per emitter in the shot's order (a ``from_mesh`` emitter's centre and
+    radii are zeros: its leaves sit on its :class:`Cards`)."""
 
     weights: tuple[float, ...]
     centres: tuple[tuple[float, float, float], ...]
@@ -48,6 +65,8 @@ class Emitters:
     profiles: tuple[str, ...]                  # release profile: uniform, ramp_up, ramp_down
     sway: tuple[float, ...]                    # prerelease_sway_m
     fractions: tuple[float, ...] = ()          # release.fraction (empty: every leaf falls)
+    cards: Cards | None = None                 # None: no from_mesh emitter
+    ellipsoids: tuple[int, ...] | None = None  # the ellipsoid emitters' indices (None: all)
 
 
 @dataclass(frozen=True)
@@ -103,22 +122,48 @@ def _population(shot) -> Population:
                       features=shot.features)
 
 
-def _emitters(shot) -> Emitters:
+def _cards(shot, base_dir) -> Cards | None:
+    """The cards of the shot's ``from_mesh`` emitters (None if it has none)."""
+    from leafpipe.errors import InputError
+    from leafpipe.scene.asset import AssetReadError, emitter_asset
+
+    rows = []
+    for i, e in enumerate(shot.emitters):
+        if e.from_mesh is not None:
+            try:
+                rows.append((i, emitter_asset(e.from_mesh, base_dir)))
+            except AssetReadError as exc:
+                raise InputError(f"emitters[{i}].from_mesh.file: {exc}") from None
+    if not rows:
+        return None
+    return Cards(emitter=np.concatenate([np.full(a.card_count, i) for i, a in rows]),
+                 centres=np.concatenate([a.centres for _, a in rows]),
+                 frames=np.concatenate([a.frames for _, a in rows]),
+                 sizes=np.concatenate([a.sizes for _, a in rows]))
+
+
+def _emitters(shot, base_dir=None) -> Emitters:
     ems, pre = shot.emitters, float(shot.simulation.preroll_s)
     fractions = tuple(float(x.release.fraction) for x in ems)
-    return Emitters(weights=tuple(x.weight for x in ems), centres=tuple(tuple(x.center) for x in ems),
-                    radii=tuple(tuple(x.radii) for x in ems),
+    zero = (0.0, 0.0, 0.0)
+    cards = _cards(shot, base_dir)
+    return Emitters(weights=tuple(x.weight for x in ems),
+                    centres=tuple(zero if x.center is None else tuple(x.center) for x in ems),
+                    radii=tuple(zero if x.radii is None else tuple(x.radii) for x in ems),
                     windows=tuple((x.release.start_s + pre, x.release.end_s + pre) for x in ems),
                     fractions=fractions if min(fractions) < 1.0 else (),
                     profiles=tuple(x.release.profile for x in ems),
-                    sway=tuple(x.release.prerelease_sway_m for x in ems))
+                    sway=tuple(x.release.prerelease_sway_m for x in ems), cards=cards,
+                    ellipsoids=None if cards is None else tuple(i for i, x in enumerate(ems) if x.from_mesh is None))
 
 
-def sim_inputs(shot) -> SimInputs:
+def sim_inputs(shot, base_dir=None) -> SimInputs:
     """The simulation's parts of a validated :class:`leafpipe.config.Shot`.
 
     Args:
         shot: the validated shot.
+        base_dir: the directory ``emitters[].from_mesh.file`` paths are relative to (the shot
+            file's; default the current directory).
 
     Returns:
         :class:`SimInputs`: population, emitters, wind, clock and ground, frozen.
@@ -134,5 +179,5 @@ def sim_inputs(shot) -> SimInputs:
                                  for k in w.keys))
     clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s), preroll=pre)
     ground = Ground(height=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s))
-    return SimInputs(population=_population(shot), emitters=_emitters(shot), wind=wind, clock=clock,
+    return SimInputs(population=_population(shot), emitters=_emitters(shot, base_dir), wind=wind, clock=clock,
                      ground=ground)

@@ -158,7 +158,47 @@ def _as_ids(m, leaf_ids):
 
 
 def _emitter_index(m, seed: int, emitters: Emitters, ids):
-    return _inverse_cdf_index(m, rng.leaf_uniforms(seed, ids, "sim.emitter", 1)[0], emitters.weights)
+    """The leaf's emitter: leaf ids below the card count sit on the ``from_mesh`` cards (card k is
+    leaf k); the rest are drawn by weight among the ellipsoid emitters (all of them without cards)."""
+    import drjit as dr
+
+    u = rng.leaf_uniforms(seed, ids, "sim.emitter", 1)[0]
+    cards = emitters.cards
+    if cards is None:
+        return _inverse_cdf_index(m, u, emitters.weights)
+    ell = emitters.ellipsoids
+    e_ell = m.UInt32(0)
+    if ell:
+        local = _inverse_cdf_index(m, u, [emitters.weights[j] for j in ell])
+        e_ell = m.UInt32(_table_gather(m, np.asarray(ell, np.float32)[:, None], local, 1))
+    e_card = m.UInt32(_table_gather(m, cards.emitter.astype(np.float32)[:, None], _card_row(m, cards, ids), 1))
+    return dr.select(ids < cards.count, e_card, e_ell)
+
+
+def _card_row(m, cards, ids):
+    """The leaves' card index, clamped into the table (only leaves with ``id < count`` use it)."""
+    import drjit as dr
+
+    return dr.minimum(ids, m.UInt32(cards.count - 1))
+
+
+def _on_cards(m, cards, ids, anchor, size, q0):
+    """(anchor, size, q0) with the leaves on ``from_mesh`` cards (``id < count``) set from their card:
+    its centre, its size and the rotation taking the leaf frame (:mod:`.quads`: local x = Tan, y = Nor,
+    -z = Lup) onto the card's frame."""
+    import drjit as dr
+
+    if cards is None:
+        return anchor, size, q0
+    f = cards.frames
+    rot = np.stack([f[:, :, 0], f[:, :, 1], -f[:, :, 2]], axis=2)          # columns: local x, y, z
+    mat = m.Matrix3f(*[m.Float(rot[:, i, j].astype(np.float32)) for i in range(3) for j in range(3)])
+    quat = dr.matrix_to_quat(mat)
+    qtab = np.stack([np.asarray(quat[k], np.float32) for k in range(4)], axis=1)
+    row, on = _card_row(m, cards, ids), ids < cards.count
+    return (dr.select(on, _table_gather(m, cards.centres, row, 3), anchor),
+            dr.select(on, _table_gather(m, cards.sizes, row, 2), size),
+            dr.select(on, _table_gather(m, qtab, row, 4), q0))
 
 
 def _release_time(m, seed: int, emitters: Emitters, ids, e):
@@ -322,6 +362,7 @@ def build_streams(pop: Population, emitters: Emitters, ground_height: float, dat
     fall_scale = fs_min + (fs_max - fs_min) * U("sim.fall_speed", 1)[0]
     usw = U("sim.sway", 1)[0]
     lift = LIFT_MIN_M + LIFT_RANGE_M * usw
+    anchor, geo.size, q0 = _on_cards(m, emitters.cards, ids, anchor, geo.size, _initial_orientation(m, psi, tilt))
     # Hanging leaves stay above the ground even if a canopy dips into it.
     half = 0.5 * dr.maximum(geo.size[0], geo.size[1])
     anchor = m.Array3f(anchor[0], dr.maximum(anchor[1], ground_height + half + sway_amp * SWAY_VERTICAL + lift),
@@ -331,7 +372,6 @@ def build_streams(pop: Population, emitters: Emitters, ground_height: float, dat
     cons = MotionConstants(leaf_id=m.UInt32(ids), emitter=m.UInt32(e), anchor=anchor, release_time=release,
                            heading=m.Array2f(c_psi, s_psi), wind_i=wind_i, fall_scale=fall_scale,
                            sway_phase=2.0 * math.pi * usw, sway_amp=sway_amp, lift=lift)
-    q0 = _initial_orientation(m, psi, tilt)
     dr.eval(geo, traj, cons, q0)
     return geo, traj, cons, q0
 

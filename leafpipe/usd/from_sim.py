@@ -43,14 +43,14 @@ def cache_meta(loaded, command_line: str):
 
 
 def set_meshes(loaded) -> list:
-    """Set geometry for USD: trunks under emitters and the shot's PLY/OBJ meshes, world space
-    (each set piece's scale, rotation and translation applied, as in the render)."""
+    """Set geometry for USD: trunks under emitters, the shot's PLY/OBJ meshes and the from_mesh
+    assets' bark, world space (each piece's scale, rotation and translation applied, as in the render)."""
     return set_meshes_and_colours(loaded)[0]
 
 
 def set_meshes_and_colours(loaded) -> tuple[list, dict]:
     """:func:`set_meshes` and each piece's linear Rec.709 albedo by name (trunks: bark)."""
-    from leafpipe.scene.setpieces import BARK_SRGB, linear_rec709, set_mesh_arrays, trunks
+    from leafpipe.scene.setpieces import BARK_SRGB, bark_meshes, linear_rec709, set_mesh_arrays, trunks
 
     shot = loaded.shot
     out, colours = [], {}
@@ -61,6 +61,9 @@ def set_meshes_and_colours(loaded) -> tuple[list, dict]:
         v, f, colour = set_mesh_arrays(loaded, i)
         out.append((s.name, v, np.full(len(f), 3, np.int32), f.reshape(-1)))
         colours[s.name] = tuple(colour)
+    for name, v, f, colour in bark_meshes(loaded):           # the from_mesh assets' non-card geometry
+        out.append((name, v, np.full(len(f), 3, np.int32), f.reshape(-1).astype(np.int32)))
+        colours[name] = tuple(colour)
     return out, colours
 
 

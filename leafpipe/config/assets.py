@@ -1,0 +1,59 @@
+"""Pre-flight of the tree assets of ``emitters[].from_mesh``: each file is read (so a missing or
+unreadable file, a mesh without cards or an unknown prim fails before any work), and the leaf
+count is checked against the cards.
+
+Leaf ids ``0 .. C-1`` sit on the ``C`` cards of the from_mesh emitters (in shot order), the rest
+are shared by weight among the ellipsoid emitters. So ``leaves.count`` must be at least ``C``;
+with no ellipsoid emitter it must be exactly ``C``.
+"""
+
+from __future__ import annotations
+
+from leafpipe.errors import ConfigError
+
+
+def emitter_assets(loaded) -> dict:
+    """``{emitter index: TreeAsset}`` of the shot's from_mesh emitters, read (and cached).
+
+    Raises:
+        AssetError: a file is missing or unreadable, holds no cards, or names an unknown prim
+            (``FILE:LINE: emitters[i].from_mesh.KEY: message``).
+    """
+    from leafpipe.scene.asset import AssetReadError, emitter_asset
+    from leafpipe.scene.setpieces import located_error
+
+    out = {}
+    for i, e in enumerate(loaded.shot.emitters):
+        if e.from_mesh is None:
+            continue
+        try:
+            out[i] = emitter_asset(e.from_mesh, loaded.base_dir)
+        except AssetReadError as exc:
+            raise located_error(loaded, ("emitters", i, "from_mesh", exc.key), str(exc)) from None
+    return out
+
+
+def _count_location(loaded) -> tuple[str, int | None]:
+    ov = [o for o in loaded.overrides if o.replace(" ", "").startswith("leaves.count=")]
+    if ov:
+        return f"{loaded.path} (-D {ov[-1]})", None
+    return str(loaded.path), loaded.line_of("leaves", "count")
+
+
+def check_emitter_assets(loaded) -> dict:
+    """Read the from_mesh assets (:func:`emitter_assets`) and check ``leaves.count`` against their
+    cards (module docstring). Returns the assets by emitter index."""
+    assets = emitter_assets(loaded)
+    if not assets:
+        return assets
+    shot = loaded.shot
+    cards = sum(a.card_count for a in assets.values())
+    n = shot.leaves.count
+    all_cards = len(assets) == len(shot.emitters)
+    if n < cards or (all_cards and n > cards):
+        file, line = _count_location(loaded)
+        why = ("fewer leaves than the from_mesh emitters' cards" if n < cards else
+               "more leaves than cards, and no ellipsoid emitter to hold the rest")
+        raise ConfigError(why, file=file, line=line, key="leaves.count", got=n,
+                          expected=f"exactly {cards}" if all_cards else f"at least {cards}")
+    return assets
