@@ -7,8 +7,9 @@ placement) into a :class:`TreeAsset` in world space (metres, Y up):
   (fan-triangulated) are bark.
 * USD (through pxr): ``cards`` names a ``Mesh`` prim whose faces (all quads) are the cards, or a
   ``PointInstancer`` whose points are: each the unit quad ``(-0.5, -0.5, 0) .. (0.5, 0.5, 0)``
-  (leafpipe's cache prototype: width along local x, stem at -y, tip at +y) through the instance's
-  transform (``ComputeInstanceTransformsAtTime``). Every other ``Mesh`` prim outside the named
+  (leafpipe's cache prototype: width along local x, stem at -y, tip at +y) through the point's
+  ``scales``, normalised ``orientations`` and ``positions`` (prototypes and their transforms are
+  not read). Every other ``Mesh`` prim outside the named
   prim is bark. Prims are read at their earliest time sample, through their world transforms.
 
 Card corners are in the order stem-left, stem-right, tip-right, tip-left (``leafpipe asset tree``).
@@ -112,8 +113,9 @@ def _read_meshio(path: Path):
     """(card corners (C, 4, 3), bark vertices (V, 3), bark triangles (F, 3)) of a PLY/OBJ file."""
     import meshio
 
+    reader = meshio.ply.read if path.suffix.lower() == ".ply" else meshio.obj.read   # (meshio.read exits on errors)
     try:
-        mesh = meshio.read(str(path))
+        mesh = reader(str(path))
     except Exception as e:  # noqa: BLE001 - meshio raises many kinds on a corrupt file
         raise AssetReadError(f"cannot read mesh: {_first_line(e)}") from None
     pts = np.asarray(mesh.points, np.float64)[:, :3]
@@ -155,15 +157,30 @@ def _usd_triangles(counts: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, 3), np.int64)
 
 
+def _instance_transforms(inst, time) -> list:
+    """Each point's ``scale * rotate * translate`` (Gf, row vectors), its orientation normalised:
+    ``ComputeInstanceTransformsAtTime`` takes half-precision quaternions as they are, whose norm
+    is off 1 by up to 2e-4, which would skew the card."""
+    from pxr import Gf
+
+    pos = inst.GetPositionsAttr().Get(time) or []
+    ori = inst.GetOrientationsAttr().Get(time) or [Gf.Quath(1.0)] * len(pos)
+    scl = inst.GetScalesAttr().Get(time) or [Gf.Vec3f(1.0)] * len(pos)
+    if not (len(pos) == len(ori) == len(scl)):
+        raise AssetReadError(f"prim {inst.GetPath()}: positions, orientations and scales differ in length "
+                             f"({len(pos)}, {len(ori)}, {len(scl)})", "cards")
+    return [Gf.Matrix4d().SetScale(Gf.Vec3d(s)) * Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Quatd(q).GetNormalized()))
+            * Gf.Matrix4d().SetTranslate(Gf.Vec3d(p)) for p, q, s in zip(pos, ori, scl)]
+
+
 def _usd_cards(prim, time) -> np.ndarray:
     """Card corners (C, 4, 3) of a Mesh prim (quad faces) or a PointInstancer (its points)."""
     from pxr import UsdGeom
 
     if prim.IsA(UsdGeom.PointInstancer):
-        inst = UsdGeom.PointInstancer(prim)
-        xfs = inst.ComputeInstanceTransformsAtTime(time, time, UsdGeom.PointInstancer.ExcludeProtoXform)
         world = _gf_rows(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time))
-        mats = np.array([world @ _gf_rows(x) for x in xfs]).reshape(-1, 4, 4)
+        mats = np.array([world @ _gf_rows(x) for x in _instance_transforms(UsdGeom.PointInstancer(prim), time)])
+        mats = mats.reshape(-1, 4, 4)
         return np.einsum("cij,kj->cki", mats[:, :3, :3], UNIT_CARD) + mats[:, None, :3, 3]
     if not prim.IsA(UsdGeom.Mesh):
         raise AssetReadError(f"prim {prim.GetPath()} is a {prim.GetTypeName() or 'typeless prim'}, "

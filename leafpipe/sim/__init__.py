@@ -49,7 +49,8 @@ class LeafSim:
     Args:
         shot: a validated :class:`leafpipe.config.Shot`.
         dataset: the :class:`leafpipe.dataset.MotionDataset` (``samples`` (6, V, S, 4), ``rate_hz``).
-        base_dir: directory relative dataset paths are resolved against (unused when ``dataset`` is given).
+        base_dir: directory relative dataset paths (unless ``dataset`` is given) and
+            ``emitters[].from_mesh`` files are resolved against (default: the current directory).
         leaf_ids: optional subset of leaf ids (default ``0..leaves.count-1``); a leaf's motion
             does not depend on which other leaves are simulated.
         order: ``"release"`` (default) keeps the leaves sorted by release time internally (faster on
