@@ -23,8 +23,11 @@ WORKLOADS = {                        # name: (bytes per leaf, fixed bytes)
 
 
 # Asset files (set meshes, from_mesh trees): the host copies read from them plus the Mitsuba mesh
-# and its BVH, per byte of the file on disk (see asset_bytes).
-ASSET_BYTES_PER_FILE_BYTE = 12
+# and its BVH, per byte of the file on disk (see asset_bytes). Measured here (`/usr/bin/time -v`,
+# a binary PLY of 977k triangles, 18.6 MB, as from_mesh bark, against one of 1 triangle): peak
+# +64 MB to render a frame, +75 MB to simulate, i.e. about 4x the file; 6x leaves headroom (an
+# ASCII OBJ is ~3x larger per triangle, so it is overestimated).
+ASSET_BYTES_PER_FILE_BYTE = 6
 
 
 def memory_estimate_bytes(shot, *, workload: str = "render", assets: int = 0) -> int:
