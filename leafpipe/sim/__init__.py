@@ -49,7 +49,8 @@ class LeafSim:
     Args:
         shot: a validated :class:`leafpipe.config.Shot`.
         dataset: the :class:`leafpipe.dataset.MotionDataset` (``samples`` (6, V, S, 4), ``rate_hz``).
-        base_dir: directory relative dataset paths are resolved against (unused when ``dataset`` is given).
+        base_dir: directory relative dataset paths (unless ``dataset`` is given) and
+            ``emitters[].from_mesh`` files are resolved against (default: the current directory).
         leaf_ids: optional subset of leaf ids (default ``0..leaves.count-1``); a leaf's motion
             does not depend on which other leaves are simulated.
         order: ``"release"`` (default) keeps the leaves sorted by release time internally (faster on
@@ -62,7 +63,7 @@ class LeafSim:
         import drjit as dr
 
         self.shot = shot
-        self.inputs = inp = sim_inputs(shot)
+        self.inputs = inp = sim_inputs(shot, base_dir)
         self.dataset = dataset if dataset is not None else load_shot_dataset(shot.simulation.dataset, base_dir)
         m = backend.current().module
         self._m = m
