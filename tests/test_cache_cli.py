@@ -149,3 +149,30 @@ def test_stitched_root_equals_usdutils_stitchclips(shot, tmp_path, capsys, llvm)
     for f in (1, 4, 5, 7.5, 9):
         _, ours = read_positions(out / "tiny.usdc", f)
         np.testing.assert_array_equal(ours, np.asarray(inst.GetPositionsAttr().Get(f)))
+
+
+def test_cached_leaves_are_the_rendered_quads(shot, tmp_path, capsys, llvm):
+    """Each PointInstancer instance, through USD's own instance transforms and the prototype's
+    points as authored, lies on the quad the render builds from the simulation (sim.quads): same
+    corners, stem and tip, so a leaf in Solaris faces where it faces in leafpipe's frame."""
+    from pxr import Usd, UsdGeom
+
+    from leafpipe.config import load_shot
+    from leafpipe.sim import LeafSim
+
+    out = tmp_path / "c"
+    assert main(["cache", str(shot), "--out", str(out)]) == 0
+    capsys.readouterr()
+    loaded = load_shot(str(shot))
+    sim = LeafSim(loaded.shot, base_dir=loaded.base_dir, order="id")
+    stage = Usd.Stage.Open(str(out / "tiny.usdc"))
+    inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Leaves"))
+    protos = [UsdGeom.Mesh(stage.GetPrimAtPath(p)) for p in inst.GetPrototypesRel().GetTargets()]
+    proto_idx = np.asarray(inst.GetProtoIndicesAttr().Get())
+    for f in (1, 5, 9):
+        want = np.asarray(sim.quads(sim.state_at(f), normals=False).vertex_positions, np.float64).reshape(-1, 4, 3)
+        mats = inst.ComputeInstanceTransformsAtTime(f, f)
+        got = np.array([[np.array(m.Transform(p)) for p in protos[k].GetPointsAttr().Get()]
+                        for m, k in zip(mats, proto_idx)])
+        # float16 quaternions (<= 1e-3 per component, not renormalised) times the leaf size
+        np.testing.assert_allclose(got, want, rtol=0, atol=3e-3 * 0.15)

@@ -192,7 +192,7 @@ def _usd_asset(path, kind: str, extras: bool = False):
     inst.CreatePositionsAttr(Vt.Vec3fArray.FromNumpy(rng.uniform(-1, 1, (n, 3)).astype(np.float32) + [0, 2, 0]))
     quats = Rotation.random(n, random_state=1).as_quat()                         # x, y, z, w
     inst.CreateOrientationsAttr(Vt.QuathArray([Gf.Quath(float(q[3]), *map(float, q[:3])) for q in quats]))
-    inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(np.c_[rng.uniform(0.04, 0.1, (n, 2)), np.ones(n)].astype(np.float32)))
+    inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(np.c_[rng.uniform(0.04, 0.1, n), np.ones(n), rng.uniform(0.04, 0.1, n)].astype(np.float32)))
     inst.CreateProtoIndicesAttr([0] * n)
     stage.Save()
     i2 = inst
@@ -200,7 +200,7 @@ def _usd_asset(path, kind: str, extras: bool = False):
     ori = np.array([[q.GetImaginary()[0], q.GetImaginary()[1], q.GetImaginary()[2], q.GetReal()]
                     for q in i2.GetOrientationsAttr().Get()], np.float64)   # as stored (half precision)
     sc = np.array(i2.GetScalesAttr().Get(), np.float64)
-    unit = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
+    unit = np.array([[-0.5, 0.0, 0.5], [0.5, 0.0, 0.5], [0.5, 0.0, -0.5], [-0.5, 0.0, -0.5]])
     rot = Rotation.from_quat(ori).as_matrix()
     return np.einsum("nij,nkj->nki", rot, unit[None] * sc[:, None, :]) + pos[:, None] + shift
 

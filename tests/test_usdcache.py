@@ -35,7 +35,7 @@ ROT_Y_90 = np.array([0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4)], np
 def make_static() -> InstancerStatic:
     rng = np.random.default_rng(7)
     scales = np.ones((N, 3), np.float32)
-    scales[:, :2] = rng.uniform(0.04, 0.12, (N, 2))
+    scales[:, [0, 2]] = rng.uniform(0.04, 0.12, (N, 2))        # (width, 1, length): the quad spans x and z
     return InstancerStatic(
         leaf_id=np.array([5, 17, 3, 42, 8, 1000, 77], np.uint32),  # not sorted, not contiguous
         proto_index=np.array([0, 1, 2, 0, 1, 2, 0], np.int32),
@@ -198,7 +198,7 @@ def test_instance_transforms_match_scipy_reference(shot):
     stage = Usd.Stage.Open(str(shot))
     inst = instancer(stage)
     static = make_static()
-    corners = np.array([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]])
+    corners = np.array([[-0.5, 0, 0.5], [0.5, 0, 0.5], [0.5, 0, -0.5], [-0.5, 0, -0.5]])
     for s in make_samples():
         mats = inst.ComputeInstanceTransformsAtTime(s.frame, s.frame)
         rot = Rotation.from_quat(s.orientations.astype(np.float64))  # scipy: scalar last

@@ -230,7 +230,7 @@ class FromMesh(StrictModel):
     cards: str | None = Field(None, description="Which faces are leaf cards. PLY/OBJ: the quad faces (unset "
                               "or 'quads'; triangles and other polygons are bark). USD (required): the path of "
                               "a Mesh prim whose faces (quads) are cards, or of a PointInstancer whose points are "
-                              "cards (each the unit quad +-0.5 in local x, y through the point's scales, "
+                              "cards (each the unit quad +-0.5 in local x and z, normal +y, stem at +z, as leafpipe's cache writes it, through the point's scales, "
                               "orientations and positions); every other Mesh prim is bark. Card corners: stem-left, stem-right, tip-right, "
                               "tip-left (as `leafpipe asset tree` writes them).")
     colour: Colour = Field("#4a3b2e", description="Albedo (sRGB) of the bark (the asset's non-card geometry, "

@@ -6,8 +6,9 @@ placement) into a :class:`TreeAsset` in world space (metres, Y up):
 * PLY / OBJ (through meshio): the ``quad`` cells are the cards; triangles and other polygons
   (fan-triangulated) are bark.
 * USD (through pxr): ``cards`` names a ``Mesh`` prim whose faces (all quads) are the cards, or a
-  ``PointInstancer`` whose points are: each the unit quad ``(-0.5, -0.5, 0) .. (0.5, 0.5, 0)``
-  (leafpipe's cache prototype: width along local x, stem at -y, tip at +y) through the point's
+  ``PointInstancer`` whose points are: each the unit quad ``(-0.5, 0, 0.5) .. (0.5, 0, -0.5)``
+  (leafpipe's cache prototype: width along local x, normal +y, stem at z = +0.5, tip at z = -0.5,
+  so ``scales = (width, 1, length)``) through the point's
   ``scales``, normalised ``orientations`` and ``positions`` (prototypes and their transforms are
   not read). Every other ``Mesh`` prim outside the named
   prim is bark. Prims are read at their earliest time sample, through their world transforms.
@@ -31,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-UNIT_CARD = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
+UNIT_CARD = np.array([[-0.5, 0.0, 0.5], [0.5, 0.0, 0.5], [0.5, 0.0, -0.5], [-0.5, 0.0, -0.5]])
 MIN_CARD_EDGE_M = 1e-6
 
 

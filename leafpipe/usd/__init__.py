@@ -18,8 +18,9 @@ Contracts (tested in ``tests/test_usdcache.py``):
 
 * Units and axes: metres (``metersPerUnit = 1``), Y up, time codes are frame numbers,
   ``timeCodesPerSecond = framesPerSecond = float(fps)`` (24000/1001 -> 23.976...).
-* Leaf local frame: the prototype is a unit quad in the XY plane, x in [-0.5, 0.5] along the leaf's
-  width, y in [-0.5, 0.5] along its length, normal +Z; ``scales = (size_x, size_y, 1)``.
+* Leaf local frame: the simulation's (:mod:`leafpipe.sim.quads`): the prototype is a unit quad in
+  the XZ plane, x in [-0.5, 0.5] along the leaf's width, its length along -z (stem at z = +0.5,
+  tip at z = -0.5), normal +Y; ``scales = (size_x, 1, size_y)``. An instance is the render's quad.
 * Orientations: the simulation's quaternions are ``(x, y, z, w)``; ``GfQuath`` stores
   ``(i, j, k, real)`` in memory, i.e. the same order, so the array is handed to USD unchanged
   (as float16, ~5e-4 absolute error per component). ``Gf.Quath(real, i, j, k)`` is only the

@@ -90,7 +90,7 @@ def instancer_static(sim):
     st = sim.static_numpy(order="id")     # the same leaf order as to_numpy(order="id")
     return InstancerStatic(
         leaf_id=st["leaf_id"], proto_index=st["species"],
-        scales=np.c_[st["size"], np.ones(len(st["size"]), np.float32)].astype(np.float32), tint=st["tint"],
+        scales=np.c_[st["size"][:, 0], np.ones(len(st["size"]), np.float32), st["size"][:, 1]].astype(np.float32), tint=st["tint"],
         species=SPECIES)
 
 

@@ -41,7 +41,7 @@ class InstancerStatic:
 
     leaf_id: np.ndarray        # (N,) uint32 stable ids -> ``ids`` (int64)
     proto_index: np.ndarray    # (N,) int32 index into ``species``
-    scales: np.ndarray         # (N, 3) float32 (size_x, size_y, 1) in metres
+    scales: np.ndarray         # (N, 3) float32 (size_x, 1, size_y) in metres (the quad spans local x and z)
     tint: np.ndarray           # (N, 3) float32 linear RGB -> per-instance primvars:displayColor
     species: tuple[str, ...]   # prototype names, e.g. ("maple", "oak", "birch")
 
@@ -246,15 +246,15 @@ def _instances_extent(positions: np.ndarray, orientations: np.ndarray,
     """Axis-aligned bounds of all instanced leaf quads, (2, 3) float32.
 
     Uses the stored float16 orientations, as ``UsdGeomPointInstancer.ComputeExtentAtTime`` does.
-    The prototype quad (:data:`leafpipe.usd.stitch.QUAD_POINTS`) spans +-0.5 along local x and y,
-    so an instance's half-widths per world axis are ``0.5 * (|R e_x| * size_x + |R e_y| * size_y)``:
+    The prototype quad (:data:`leafpipe.usd.stitch.QUAD_POINTS`) spans +-0.5 along local x and z,
+    so an instance's half-widths per world axis are ``0.5 * (|R e_x| * scale_x + |R e_z| * scale_z)``:
     exact, without forming the 4 corners.
     """
     q = orientations.astype(np.float16).astype(np.float32)
     x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     col_x = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=1)
-    col_y = np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], axis=1)
-    half = 0.5 * (np.abs(col_x) * np.abs(scales[:, 0:1]) + np.abs(col_y) * np.abs(scales[:, 1:2]))
+    col_z = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
+    half = 0.5 * (np.abs(col_x) * np.abs(scales[:, 0:1]) + np.abs(col_z) * np.abs(scales[:, 2:3]))
     return np.stack([(positions - half).min(axis=0),
                      (positions + half).max(axis=0)]).astype(np.float32)
 

@@ -56,10 +56,12 @@ LOOKS_PATH = Sdf.Path("/World/Looks")
 
 ROOT_FORMATS = ("usdc", "usda")
 
-#: Unit leaf quad (normal +Z, counter-clockwise seen from +Z) and its texture coordinates.
-#: The chunk layers' extents (``leafpipe.usd.layers._instances_extent``) rely on it spanning
-#: +-0.5 in x and y.
-QUAD_POINTS = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]],
+#: Unit leaf quad in the simulation's leaf frame (:mod:`leafpipe.sim.quads`): width along x,
+#: normal +Y, stem (v = 0) at z = +0.5 and tip (v = 1) at z = -0.5 (the length runs along -z),
+#: counter-clockwise seen from +Y; with ``scales = (size_x, 1, size_y)`` an instance is exactly the
+#: render's quad. The chunk layers' extents (``leafpipe.usd.layers._instances_extent``) rely on it
+#: spanning +-0.5 in x and z.
+QUAD_POINTS = np.array([[-0.5, 0.0, 0.5], [0.5, 0.0, 0.5], [0.5, 0.0, -0.5], [-0.5, 0.0, -0.5]],
                        dtype=np.float32)
 QUAD_ST = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=np.float32)
 
