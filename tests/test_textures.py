@@ -245,3 +245,18 @@ def test_one_texture_set_per_species_name(tmp_path):
     shot = write_shot(tmp_path / "s.yaml", species="maple, textures: {albedo: a.png}}, {name: maple")
     with pytest.raises(ConfigError, match=r"species\[1\] \(maple\) names other textures than species\[0\]"):
         load(shot)
+
+
+def test_memory_check_counts_the_largest_texture(tmp_path):
+    """The pre-flight's asset memory counts the largest texture's pixels (PNG and EXR headers)."""
+    import OpenEXR
+
+    from leafpipe.config.resources import TEXTURE_BYTES_PER_PIXEL, asset_bytes
+
+    png(tmp_path / "a.png", np.full((40, 30, 3), 128))
+    chans = {"R": np.zeros((64, 50), np.float32)}
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 chans).write(str(tmp_path / "o.exr"))
+    assert asset_bytes(load(textured_shot(tmp_path, "albedo: a.png"))) == TEXTURE_BYTES_PER_PIXEL * 40 * 30
+    assert asset_bytes(load(textured_shot(tmp_path, "albedo: a.png, opacity: o.exr"))) == \
+        TEXTURE_BYTES_PER_PIXEL * 64 * 50

@@ -23,8 +23,10 @@ def cmd_validate(args) -> int:
     check_assets(loaded)
     # 3. the summary
     from leafpipe.config import memory_estimate_bytes
+    from leafpipe.config.resources import asset_bytes
 
-    mib = {w: memory_estimate_bytes(shot, workload=w) / 2**20 for w in ("render", "simulate")}
+    assets = asset_bytes(loaded)
+    mib = {w: memory_estimate_bytes(shot, workload=w, assets=assets) / 2**20 for w in ("render", "simulate")}
     print(f"{args.shot}: ok (shot {shot.name!r}, frames {shot.frames.start}:{shot.frames.end} at "
           f"{shot.frames.rate} fps, {shot.leaves.count} leaves, ~{mib['render']:.0f} MiB to render, "
           f"~{mib['simulate']:.0f} MiB to simulate or cache)")

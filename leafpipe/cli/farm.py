@@ -157,8 +157,10 @@ def cmd_openjd(args) -> int:
     header = f"# written by {json.dumps(command_line(args))}\n"
     write_bundle(Path(args.output), template, values, header)
     from leafpipe.config import memory_estimate_bytes
+    from leafpipe.config.resources import asset_bytes
 
-    need = {w: memory_estimate_bytes(shot, workload=w) / 2**30 for w in ("render", "simulate")}
+    assets = asset_bytes(loaded)
+    need = {w: memory_estimate_bytes(shot, workload=w, assets=assets) / 2**30 for w in ("render", "simulate")}
     print(f"wrote {args.output}/{TEMPLATE_NAME} and {VALUES_NAME} (shot {shot.name!r}, "
           f"{len(frames)} frames in {len(chunks)} chunks; steps {', '.join(STEPS)}); a task needs "
           f"~{need['render']:.1f} GiB to render, ~{need['simulate']:.1f} GiB to cache, of the worker's "

@@ -28,6 +28,9 @@ WORKLOADS = {                        # name: (bytes per leaf, fixed bytes)
 # +64 MB to render a frame, +75 MB to simulate, i.e. about 4x the file; 6x leaves headroom (an
 # ASCII OBJ is ~3x larger per triangle, so it is overestimated).
 ASSET_BYTES_PER_FILE_BYTE = 6
+# A leaf texture is decoded to float64 (up to 4 channels) and converted once before it is
+# resampled into the atlas: about three such copies at the peak, per pixel of the file.
+TEXTURE_BYTES_PER_PIXEL = 3 * 4 * 8
 
 
 def memory_estimate_bytes(shot, *, workload: str = "render", assets: int = 0) -> int:
@@ -38,10 +41,14 @@ def memory_estimate_bytes(shot, *, workload: str = "render", assets: int = 0) ->
 
 
 def asset_bytes(loaded) -> int:
-    """Memory the shot's mesh files take: :data:`ASSET_BYTES_PER_FILE_BYTE` times the size on disk of
-    every ``set[].file`` and ``emitters[].from_mesh.file`` (a missing file counts 0; the asset
-    checks report it)."""
+    """Memory the shot's asset files take: :data:`ASSET_BYTES_PER_FILE_BYTE` times the size on disk of
+    every ``set[].file`` and ``emitters[].from_mesh.file``, plus the largest leaf texture's decoded
+    copies (:data:`TEXTURE_BYTES_PER_PIXEL`; textures are read one at a time). A missing file
+    counts 0; the asset checks report it."""
+    from leafpipe.scene.leaftextures import texture_files, texture_pixels
+
     shot = loaded.shot
+    pixels = [texture_pixels(p) for roles in texture_files(loaded).values() for p in roles.values()]
     files = [s.file for s in shot.set] + [e.from_mesh.file for e in shot.emitters if e.from_mesh is not None]
     total = 0
     for f in files:
@@ -49,7 +56,7 @@ def asset_bytes(loaded) -> int:
             total += loaded.resolve(f).stat().st_size
         except OSError:
             pass
-    return ASSET_BYTES_PER_FILE_BYTE * total
+    return ASSET_BYTES_PER_FILE_BYTE * total + TEXTURE_BYTES_PER_PIXEL * max(pixels, default=0)
 
 
 def machine_memory_bytes() -> int:

@@ -203,6 +203,22 @@ def species_textures(files: dict[str, np.ndarray], size: int) -> SpeciesTextures
 
 
 # ----------------------------------------------------------------------------- the shot
+def texture_pixels(path: Path) -> int:
+    """Pixels of an image file, from its header only (0 when it cannot be read: the checks say why)."""
+    try:
+        if path.suffix.lower() == ".exr":
+            import OpenEXR
+
+            (x0, y0), (x1, y1) = OpenEXR.File(str(path), header_only=True).header()["dataWindow"]
+            return (int(x1) - int(x0) + 1) * (int(y1) - int(y0) + 1)
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return int(im.size[0]) * int(im.size[1])
+    except Exception:  # noqa: BLE001 - unreadable files are reported by the texture checks
+        return 0
+
+
 def texture_files(loaded) -> dict[str, dict[str, Path]]:
     """Species name -> {role: resolved path} of the shot's textures (species without none left out;
     entries of one name carry the same textures, the schema checks it)."""
