@@ -260,3 +260,15 @@ def test_memory_check_counts_the_largest_texture(tmp_path):
     assert asset_bytes(load(textured_shot(tmp_path, "albedo: a.png"))) == TEXTURE_BYTES_PER_PIXEL * 40 * 30
     assert asset_bytes(load(textured_shot(tmp_path, "albedo: a.png, opacity: o.exr"))) == \
         TEXTURE_BYTES_PER_PIXEL * 64 * 50
+
+
+def test_config_hash_follows_the_texture_contents(tmp_path):
+    """Repainting a scan changes the config hash (so kept frames re-render); rewriting the same
+    bytes does not."""
+    png(tmp_path / "a.png", np.full((8, 8, 3), 128))
+    shot = textured_shot(tmp_path, "albedo: a.png")
+    h0 = load(shot).config_hash()
+    png(tmp_path / "a.png", np.full((8, 8, 3), 128))
+    assert load(shot).config_hash() == h0
+    png(tmp_path / "a.png", np.full((8, 8, 3), 129))
+    assert load(shot).config_hash() != h0

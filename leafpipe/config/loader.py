@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -38,14 +39,54 @@ class LoadedShot:
         return p if p.is_absolute() else self.base_dir / p
 
     def config_hash(self) -> str:
-        """sha256 of the validated shot (canonical JSON) less ``outputs.preview``: equal shots,
-        equal hash. The preview's view settings change no pixel of a frame or sample of a cache, so
-        changing them keeps complete frames and layers (a kept frame's header keeps the preview
-        settings it was rendered with; ``leafpipe preview --exposure/--view`` override them)."""
+        """sha256 of the validated shot (canonical JSON) less ``outputs.preview``, and of the
+        contents of every file it names (:meth:`asset_files`): equal shots and assets, equal hash,
+        so re-exporting a tree or repainting a scan re-renders the frames that used it. The
+        preview's view settings change no pixel of a frame or sample of a cache, so changing them
+        keeps complete frames and layers (a kept frame's header keeps the preview settings it was
+        rendered with; ``leafpipe preview --exposure/--view`` override them)."""
         data = self.shot.model_dump(mode="json")
         data.get("outputs", {}).pop("preview", None)
+        data["_asset_sha256"] = {key: _file_sha256(self.resolve(f)) for key, f in self.asset_files()}
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
+
+    def asset_files(self) -> list[tuple[str, str]]:
+        """(key, file as written) of every file the shot names: set meshes, from_mesh assets, leaf
+        textures, the environment map and a motion dataset."""
+        s = self.shot
+        out = [(f"set[{i}].file", x.file) for i, x in enumerate(s.set)]
+        out += [(f"emitters[{i}].from_mesh.file", e.from_mesh.file) for i, e in enumerate(s.emitters)
+                if e.from_mesh is not None]
+        for i, sp in enumerate(s.leaves.species):
+            tx = getattr(sp, "textures", None)
+            out += [(f"leaves.species[{i}].textures.{r}", getattr(tx, r)) for r in ("albedo", "opacity", "translucency")
+                    if tx is not None and getattr(tx, r, None)]
+        out += [(k, f) for k, f in (("lighting.envmap", s.lighting.envmap), ("simulation.dataset", s.simulation.dataset))
+                if f]
+        return out
+
+
+def _file_sha256(path: Path) -> str | None:
+    """sha256 of a file's bytes, cached by (path, size, mtime); None for a file that cannot be read
+    (the asset checks refuse it where it matters)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return _sha256_cached(str(path), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=256)
+def _sha256_cached(path: str, size: int, mtime_ns: int) -> str | None:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return None
+    return h.hexdigest()
 
 
 class _Loader(yaml.SafeLoader):
