@@ -63,8 +63,9 @@ def step_state(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState):
         return hang_step(lf, p, t_end, s), tree_state(lf, p, t_end)
 
     def f_air(s):
-        out, pose = air_step(lf, p, t_k, t_end, s, full=True)
-        return out, leaf_state(lf, p, t_end, out, pose)
+        la = lf.in_air()
+        out, pose = air_step(la, p, t_k, t_end, s, full=True)
+        return out, leaf_state(la, p, t_end, out, pose)
 
     return dr_if(lf.t_rel >= t_end, f_hang, f_air, st, "hang_state")
 

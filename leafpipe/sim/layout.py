@@ -65,12 +65,35 @@ class PackedLeaf:
 
         self.pk, self.idx, self.n = pk, idx, dr.width(idx)
         self.t_rel = pk.t_rel
+        self._air_rows = None
+
+    def in_air(self) -> "PackedLeaf":
+        """A view of these leaves whose in-air constants are gathered once, here: made at the top
+        of the branch of the released leaves, so the branches nested in it (first step, settling,
+        ground) reuse the loads instead of gathering the row again (Dr.Jit merges repeated gathers
+        only within one branch)."""
+        if self._air_rows is not None:
+            return self
+        out = PackedLeaf(self.pk, self.idx)
+        out._air_rows = self._air()
+        return out
 
     def _air(self):
         import drjit as dr
 
+        if self._air_rows is not None:
+            return self._air_rows
         m = backend.current().module
         return dr.gather(m.ArrayXf, self.pk.air, self.idx, shape=(AIR_FLOATS, self.n))
+
+    def stage_row(self, s):
+        """The 4 x float4 stage row of stage s (per leaf), as one packet gather of its 64 bytes:
+        (B, dw_y), q_body, (u0, record base, Omega_h, dw_z), (dv, dw_x) (:data:`STAGE_VECS`)."""
+        import drjit as dr
+
+        m = backend.current().module
+        g = dr.gather(m.ArrayXf, self.pk.stage, s * self.n + self.idx, shape=(4 * STAGE_ROW, self.n))
+        return tuple(m.Array4f(g[4 * j], g[4 * j + 1], g[4 * j + 2], g[4 * j + 3]) for j in range(STAGE_ROW))
 
     def tree(self):
         """(anchor x, y, z, sway phase, sway amplitude, release coordinate, release rate, -)."""

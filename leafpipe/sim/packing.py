@@ -17,7 +17,7 @@ from leafpipe import backend
 from leafpipe.sim.contact import landing_search
 from leafpipe.sim.layout import AIR_FLOATS, STAGE_ROW, TREE_FLOATS, PackedStreams, packed_leaf, table_eval
 from leafpipe.sim.pose import (SWITCH_BLEND_S, body_rotation, offset_rotation, primitive_pose, quat_conj, quat_mul,
-                               switch_blend, to_world)
+                               sincos, switch_blend, to_world)
 from leafpipe.sim.streams import N_STAGES, PLANAR_LABELS, SWAY_HZ, SWAY_VERTICAL
 from leafpipe.sim.wind import gust_coordinate
 
@@ -81,7 +81,7 @@ def _release_state(cons, p: SimParams):
 
     dx, dz = p.wind_dir
     ws = 2.0 * math.pi * SWAY_HZ
-    s_sw, c_sw = dr.sincos(ws * cons.release_time + cons.sway_phase)
+    s_sw, c_sw = sincos(ws * cons.release_time + cons.sway_phase)
     amp = cons.sway_amp
     a = cons.anchor
     pos = (a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw), a[2] + amp * s_sw * dz)

@@ -27,6 +27,32 @@ G = 9.81                             # m/s^2 (the bank of a turn)
 BANK_GAIN = 0.5                      # bank = atan(BANK_GAIN |v_h| Omega_h / g): less than a full coordinated turn
 
 
+# sin / cos on [-pi/4, pi/4] (Cephes sinf / cosf); pi/2 in two float32 parts (Cody-Waite).
+SIN_Q = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
+COS_Q = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+HALF_PI_HI, HALF_PI_LO = 1.5707963705062866, -4.371138828673793e-08
+
+
+def sincos(x):
+    """(sin x, cos x) for the rotation angles: one reduction by the nearest multiple of pi/2 and
+    both quarter-period polynomials, about half the operations of ``dr.sincos`` (its extra
+    reduction part and special cases are not needed here); absolute error below 1e-7 for
+    |x| <= 300 rad (the angles here are at most tens of rad)."""
+    import drjit as dr
+
+    m = backend.current().module
+    k = dr.round(x * (2.0 / math.pi))
+    r = dr.fma(k, -HALF_PI_HI, x)
+    r = dr.fma(k, -HALF_PI_LO, r)
+    r2 = r * r
+    s0 = dr.fma(r * r2, dr.fma(dr.fma(SIN_Q[2], r2, SIN_Q[1]), r2, SIN_Q[0]), r)
+    c0 = dr.fma(r2 * r2, dr.fma(dr.fma(COS_Q[2], r2, COS_Q[1]), r2, COS_Q[0]), dr.fma(r2, -0.5, 1.0))
+    q = m.Int32(k)
+    swap = (q & 1) != 0
+    sv, cv = dr.select(swap, c0, s0), dr.select(swap, s0, c0)
+    return dr.select((q & 2) != 0, -sv, sv), dr.select(((q + 1) & 2) != 0, -cv, cv)
+
+
 def switch_blend(x):
     """Weights of the switch blend at x = (ts - stage start) / SWITCH_BLEND_S clipped to [0, 1].
 
@@ -52,7 +78,7 @@ def offset_rotation(wx, wy, wz, angle_per_rate):
     n2 = dr.fma(wx, wx, dr.fma(wy, wy, wz * wz))
     ok = n2 > 1e-12
     inv = dr.rsqrt(dr.select(ok, n2, 1.0))
-    s, c = dr.sincos((0.5 * angle_per_rate) * (n2 * inv))
+    s, c = sincos((0.5 * angle_per_rate) * (n2 * inv))
     s = dr.select(ok, s * inv, 0.0)
     return m.Array4f(wx * s, wy * s, wz * s, dr.select(ok, c, 1.0))
 
@@ -92,7 +118,7 @@ def axis_angle(ax, az, angle):
     import drjit as dr
 
     m = backend.current().module
-    s, c = dr.sincos(0.5 * angle)
+    s, c = sincos(0.5 * angle)
     return m.Array4f(ax * s, 0.0, az * s, c)
 
 
@@ -106,7 +132,7 @@ def heading_half(v, u, omega_h, p: SimParams):
     import drjit as dr
 
     lin = u * (omega_h * (1.0 / p.rate_hz))
-    sh, chh = dr.sincos(0.5 * lin)
+    sh, chh = sincos(0.5 * lin)
     sl, cl = 2.0 * sh * chh, dr.fma(-2.0 * sh, sh, 1.0)
     hx, hz = v[0], -v[2]
     y, x = dr.fma(hz, cl, -hx * sl), dr.fma(hx, cl, hz * sl)
@@ -158,7 +184,7 @@ def body_rotation(ch, sh, fs, v, acc, theta, u, omega_h, x_b, p: SimParams):
     sp, cp = dr.select(hel, sp, 0.0), dr.select(hel, cp, 1.0)
     q = quat_mul(m.Array4f(0.0, sp, 0.0, cp), quat_mul(axis_angle(ch, -sh, beta), axis_angle(sh, ch, theta)))
     ax, az = flutter_axis(ch, sh, fs, v, hel)            # side axis a = R_y(phi) z'; forward h = (a_z, -a_x)
-    sbh, cbh = dr.sincos(0.5 * beta)                     # beta's full angle from its half (axis_angle's)
+    sbh, cbh = sincos(0.5 * beta)                     # beta's full angle from its half (axis_angle's)
     sb, cb = 2.0 * sbh * cbh, dr.fma(-2.0 * sbh, sbh, 1.0)
     wc = v[3] * cb
     om = (dr.fma(beta_dot, az, wc * ax), dr.fma(-v[3], sb, phi_dot), dr.fma(-beta_dot, ax, wc * az))
@@ -182,10 +208,7 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
     m = backend.current().module
     ts = t - lf.t_rel
     s = lf.stage_of(ts)
-    sv = (s * lf.n + lf.idx) * STAGE_ROW
-    b = dr.gather(m.Array4f, lf.pk.stage, sv)
-    rec = dr.gather(m.Array4f, lf.pk.stage, sv + 2)
-    jump = dr.gather(m.Array4f, lf.pk.stage, sv + 3)
+    b, q_body, rec, jump = lf.stage_row(s)
     v, c, acc = table_eval(lf.pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p, accel=True)
     fs, ch, sh = lf.a[3], lf.g[0], lf.g[1]
     f_w, off = switch_blend((ts - lf.stage_start(s)) * (1.0 / SWITCH_BLEND_S))
@@ -195,7 +218,6 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
     vel = (dr.fma(jump[0], f_w, vx), dr.fma(jump[1], f_w, vy), dr.fma(jump[2], f_w, vz))
     if not full:
         return pos, vel
-    q_body = dr.gather(m.Array4f, lf.pk.stage, sv + 1)
     x_b = (ts - lf.stage_start(s)) * (1.0 / SWITCH_BLEND_S)
     q_prim, om = body_rotation(ch, sh, fs, v, acc, c[3], dr.fma(ts, p.rate_hz, rec[0]), rec[2], x_b, p)
     turn = offset_rotation(jump[3], b[3], rec[3], off)
@@ -225,7 +247,7 @@ def hang_pose(lf: PackedLeaf, p: SimParams, t):
     dx, dz = p.wind_dir
     ws = 2.0 * math.pi * SWAY_HZ
     a = lf.tree()
-    s_sw, c_sw = dr.sincos(ws * t + a[3])
+    s_sw, c_sw = sincos(ws * t + a[3])
     amp = a[4]
     pos = m.Array3f(a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
                     a[2] + amp * s_sw * dz)

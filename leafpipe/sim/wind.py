@@ -180,6 +180,7 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
     import drjit as dr
 
     m = backend.current().module
+    lf = lf.in_air()
     t_rel, t_det, wi = lf.a[0], lf.a[1], lf.a[2]
 
     def f_first(s):
