@@ -84,14 +84,40 @@ def offset_rotation(wx, wy, wz, angle_per_rate):
 
 
 def quat_mul(a, b):
-    """Hamilton product of Array4f quaternions stored (x, y, z, w)."""
+    """Hamilton product of Array4f quaternions stored (x, y, z, w), each component one product
+    and three fused multiply-adds."""
+    import drjit as dr
+
     m = backend.current().module
     ax, ay, az, aw = a
     bx, by, bz, bw = b
-    return m.Array4f(aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz)
+    return m.Array4f(dr.fma(aw, bx, dr.fma(ax, bw, dr.fma(ay, bz, -az * by))),
+                     dr.fma(aw, by, dr.fma(-ax, bz, dr.fma(ay, bw, az * bx))),
+                     dr.fma(aw, bz, dr.fma(ax, by, dr.fma(-ay, bx, az * bw))),
+                     dr.fma(aw, bw, dr.fma(-ax, bx, dr.fma(-ay, by, -az * bz))))
+
+
+def quat_mul_horizontal(b, c):
+    """Hamilton product ``b c`` of two rotations about horizontal axes (quaternions with y = 0):
+    :func:`quat_mul` without the terms that vanish."""
+    import drjit as dr
+
+    m = backend.current().module
+    bx, _, bz, bw = b
+    cx, _, cz, cw = c
+    return m.Array4f(dr.fma(bw, cx, bx * cw), dr.fma(bz, cx, -bx * cz), dr.fma(bw, cz, bz * cw),
+                     dr.fma(bw, cw, dr.fma(-bx, cx, -bz * cz)))
+
+
+def quat_yaw_mul(sp, cp, d):
+    """Hamilton product ``(0, sp, 0, cp) d``: the rotation about +Y by the angle whose half has
+    sine sp and cosine cp, then d."""
+    import drjit as dr
+
+    m = backend.current().module
+    dx, dy, dz, dw = d
+    return m.Array4f(dr.fma(cp, dx, sp * dz), dr.fma(cp, dy, sp * dw), dr.fma(cp, dz, -sp * dx),
+                     dr.fma(cp, dw, -sp * dy))
 
 
 def to_world(ch, sh, fs, x, y, z):
@@ -182,7 +208,7 @@ def body_rotation(ch, sh, fs, v, acc, theta, u, omega_h, x_b, p: SimParams):
     phi_dot = dr.select(hel, dr.fma(v[2], acc[0], -v[0] * acc[2]) / dr.maximum(vh2, AXIS_EPS * AXIS_EPS), 0.0)
     sp, cp = heading_half(v, u, omega_h, p)
     sp, cp = dr.select(hel, sp, 0.0), dr.select(hel, cp, 1.0)
-    q = quat_mul(m.Array4f(0.0, sp, 0.0, cp), quat_mul(axis_angle(ch, -sh, beta), axis_angle(sh, ch, theta)))
+    q = quat_yaw_mul(sp, cp, quat_mul_horizontal(axis_angle(ch, -sh, beta), axis_angle(sh, ch, theta)))
     ax, az = flutter_axis(ch, sh, fs, v, hel)            # side axis a = R_y(phi) z'; forward h = (a_z, -a_x)
     sbh, cbh = sincos(0.5 * beta)                     # beta's full angle from its half (axis_angle's)
     sb, cb = 2.0 * sbh * cbh, dr.fma(-2.0 * sbh, sbh, 1.0)
