@@ -271,6 +271,9 @@ class Emitter(StrictModel):
                           "of the leaves left after the from_mesh cards).")
     release: Release = Field(default_factory=Release, description="Release window and profile.")
     trunk: bool = Field(True, description="Draw a procedural trunk under the canopy in renders (ellipsoids only).")
+    species: list[str] | None = Field(None, min_length=1, description="Names of the leaves.species this "
+                                      "canopy bears (drawn by their weights among themselves), e.g. [maple] for a "
+                                      "maple tree; unset: every species by weight.")
 
     @model_validator(mode="after")
     def _one_shape(self):
@@ -543,6 +546,16 @@ class Shot(StrictModel):
             if t < lo:
                 raise _located_error(loc, t, f"{t:g} s is before the simulation starts, {-lo:g} s before the "
                                      f"first frame (simulation.preroll_s): raise preroll_s or move it later")
+        return self
+
+    @model_validator(mode="after")
+    def _emitter_species(self):
+        known = [s.name for s in self.leaves.species]
+        for i, e in enumerate(self.emitters):
+            for j, name in enumerate(e.species or []):
+                if name not in known:
+                    raise _located_error(("emitters", i, "species", j), name, f"no species {name!r} in "
+                                         f"leaves.species (there are: {', '.join(dict.fromkeys(known))})")
         return self
 
     @model_validator(mode="after")

@@ -67,6 +67,8 @@ class Emitters:
     fractions: tuple[float, ...] = ()          # release.fraction (empty: every leaf falls)
     cards: Cards | None = None                 # None: no from_mesh emitter
     ellipsoids: tuple[int, ...] | None = None  # the ellipsoid emitters' indices (None: all)
+    species_weights: tuple[tuple[float, ...], ...] = ()  # per emitter, the species' weights (0 where it
+    #                                                      bears none); empty: every emitter bears all species
 
 
 @dataclass(frozen=True)
@@ -154,7 +156,18 @@ def _emitters(shot, base_dir=None) -> Emitters:
                     fractions=fractions if min(fractions) < 1.0 else (),
                     profiles=tuple(x.release.profile for x in ems),
                     sway=tuple(x.release.prerelease_sway_m for x in ems), cards=cards,
-                    ellipsoids=None if cards is None else tuple(i for i, x in enumerate(ems) if x.from_mesh is None))
+                    ellipsoids=None if cards is None else tuple(i for i, x in enumerate(ems) if x.from_mesh is None),
+                    species_weights=_species_weights(shot))
+
+
+def _species_weights(shot) -> tuple[tuple[float, ...], ...]:
+    """Per emitter, the leaves.species weights it draws from (its ``species`` only); () when no
+    emitter restricts them."""
+    spc = shot.leaves.species
+    if all(e.species is None for e in shot.emitters):
+        return ()
+    return tuple(tuple(float(s.weight) if e.species is None or s.name in e.species else 0.0 for s in spc)
+                 for e in shot.emitters)
 
 
 def sim_inputs(shot, base_dir=None) -> SimInputs:

@@ -262,10 +262,31 @@ def _tint(m, seed: int, species, ids, s_local):
                      base_col[2] * bright * (0.96 + 0.08 * ut[3]))
 
 
-def _geometry(m, pop: Population, ids) -> GeometricStreams:
-    """Species by weight, size (species mean times one jitter factor) and tint."""
+def _species_index(m, pop: Population, emitters: Emitters, ids, e):
+    """The leaf's species entry: by weight, among the species its emitter bears
+    (``emitters.species_weights``; every species when that is empty)."""
+    import drjit as dr
+
+    u = rng.leaf_uniforms(pop.seed, ids, "sim.species", 1)[0]
+    if not emitters.species_weights:
+        return _inverse_cdf_index(m, u, [x.weight for x in pop.species])
+    thresholds = []          # per emitter the float32 thresholds _inverse_cdf_index would use
+    for w in emitters.species_weights:
+        w = np.asarray(w, dtype=np.float64)
+        # a species the emitter does not bear (weight 0) has an empty interval: equal thresholds
+        thresholds.append(np.cumsum(w / w.sum())[:-1].astype(np.float32))
+    table = np.asarray(thresholds, np.float32)
+    idx = dr.zeros(m.UInt32, dr.width(u))
+    for j in range(table.shape[1]):
+        idx = idx + dr.select(u >= _table_gather(m, table[:, j:j + 1], e, 1), m.UInt32(1), m.UInt32(0))
+    return idx
+
+
+def _geometry(m, pop: Population, emitters: Emitters, ids, e) -> GeometricStreams:
+    """Species by weight (among those the leaf's emitter bears), size (species mean times one
+    jitter factor) and tint."""
     seed, spc = pop.seed, pop.species
-    s_local = _inverse_cdf_index(m, rng.leaf_uniforms(seed, ids, "sim.species", 1)[0], [x.weight for x in spc])
+    s_local = _species_index(m, pop, emitters, ids, e)
     atlas_col = np.array([SPECIES_ORDER.index(x.name) for x in spc], dtype=np.float32)[:, None]
     species = m.UInt32(_table_gather(m, atlas_col, s_local, 1))
     us = rng.leaf_uniforms(seed, ids, "sim.size", 1)[0]
@@ -355,7 +376,7 @@ def build_streams(pop: Population, emitters: Emitters, ground_height: float, dat
     psi = 2.0 * math.pi * uh[0]
     s_psi, c_psi = dr.sincos(psi)
     tilt = (2.0 * uh[1] - 1.0) * TILT_MAX_RAD
-    geo = _geometry(m, pop, ids)
+    geo = _geometry(m, pop, emitters, ids, e)
     # W_I, fall-speed scale, sway phase, rest lift.
     (wi_min, wi_max), (fs_min, fs_max) = pop.wind_susceptibility, pop.fall_speed_scale
     wind_i = wi_min + (wi_max - wi_min) * U("sim.wind_i", 1)[0]
