@@ -8,7 +8,7 @@ SHOT ?= scenes/default.yaml
 RENDER_DIR ?= renders/garden
 RENDER_ARGS ?=
 
-.PHONY: setup render test test-fast docs bench device-bundle clean
+.PHONY: setup render test test-fast docs bench assets device-bundle clean
 
 setup: $(STAMP)
 	@bash tools/ensure_llvm.sh
@@ -29,6 +29,11 @@ test: setup
 
 docs: setup
 	$(VENV)/bin/leafpipe docs --out docs/config-reference.md
+
+assets: setup
+	$(VENV)/bin/leafpipe asset tree --species maple --seed 3 --depth 6 --leaves-per-tip 12 -o scenes/assets/maple.ply
+	$(VENV)/bin/leafpipe asset tree --species oak --seed 3 --depth 6 --leaves-per-tip 12 -o scenes/assets/oak.ply
+	$(VENV)/bin/leafpipe asset tree --species birch --seed 3 --depth 8 --leaves-per-tip 14 -o scenes/assets/birch.ply
 
 bench: setup
 	$(VENV)/bin/leafpipe bench sim --leaves 1000000 --frames 48 --json

@@ -1,34 +1,46 @@
-# leafpipe default shot: a small garden, three trees shedding 100k leaves in low autumn sun.
-# Preview settings (what `make render` renders); production settings are in the README.
+# leafpipe default shot: a garden in late autumn, low sun behind the trees. Three trees from
+# `leafpipe asset tree` (scenes/assets) shed part of their leaves; a tree overhanging the camera,
+# out of frame, sends a flurry across it; 20 s of pre-roll lay a carpet of earlier leaves on the
+# lawn before the first frame. Preview settings (what `make render` renders); production settings
+# are in the README.
 version: 1
 name: garden
 seed: 20151020
 frames: {start: 1001, end: 1072, fps: 24}
 leaves:
-  count: 100000
+  count: 70000
   species:
     - {name: maple, weight: 0.5, size_m: [0.10, 0.10], colours: ["#c4471b", "#e0921f", "#9c2a14", "#d8b02a"]}
     - {name: oak, weight: 0.3, size_m: [0.07, 0.11], colours: ["#8a5a22", "#a8742c", "#6e4a1c"]}
     - {name: birch, weight: 0.2, size_m: [0.05, 0.07], colours: ["#e6c23a", "#d9a826", "#b9a032"]}
   wind_susceptibility: {min: 0.5, max: 1.1}
 emitters:
-  - {name: maple_tree, center: [-3.2, 4.6, -2.0], radii: [2.2, 1.6, 2.2], weight: 0.45,
-     release: {start_s: 0.0, end_s: 3.0, profile: ramp_up}}
-  - {name: oak_tree, center: [3.4, 5.0, -3.5], radii: [2.6, 1.8, 2.4], weight: 0.35,
-     release: {start_s: 0.0, end_s: 3.0}}
-  - {name: birch_tree, center: [0.6, 4.0, -6.5], radii: [1.6, 1.8, 1.6], weight: 0.20,
-     release: {start_s: 0.5, end_s: 3.0}}
-wind: {strength: 0.6, base_speed_mps: 0.3, direction: [1.0, 0.0, 0.3]}
+  # the trees: every leaf card of the asset is a leaf; 30 % of them fall between 20 s before the
+  # first frame and 3 s into the shot, the rest stay on the tree and sway
+  - {name: maple_tree, from_mesh: {file: assets/maple.ply, translate: [-4.0, 0.0, -1.5]}, species: [maple],
+     release: {start_s: -20.0, end_s: 3.0, fraction: 0.3}}
+  - {name: oak_tree, from_mesh: {file: assets/oak.ply, translate: [2.6, 0.0, -3.5]}, species: [oak],
+     release: {start_s: -20.0, end_s: 3.0, fraction: 0.3}}
+  - {name: birch_tree, from_mesh: {file: assets/birch.ply, translate: [-1.0, 0.0, -7.5]}, species: [birch],
+     release: {start_s: -20.0, end_s: 3.0, fraction: 0.3}}
+  # out of frame, above the camera: the flurry that crosses the frame in the wind
+  - {name: overhang, center: [-3.0, 7.2, 0.5], radii: [5.0, 0.8, 2.5], trunk: false, weight: 0.25,
+     release: {start_s: -10.0, end_s: 3.0}}
+  # leaves shed before the shot: all of them lie on the lawn by the first frame
+  - {name: carpet, center: [0.0, 1.5, -5.0], radii: [13.0, 1.0, 10.0], trunk: false, weight: 0.75,
+     release: {start_s: -20.0, end_s: -12.0}}
+wind: {strength: 0.6, base_speed_mps: 0.6, direction: [1.0, 0.0, 0.3]}
 ground: {height: 0.0, size_m: 400.0, colour: "#4b5a2c"}
-camera: {position: [0.0, 1.7, 9.5], target: [0.0, 2.6, -2.5], focal_length_mm: 30.0}
-lighting: {type: sunsky, sun_elevation_deg: 26.0, sun_azimuth_deg: 70.0, turbidity: 3.0}
+camera: {position: [0.0, 1.7, 9.5], target: [0.0, 1.9, -2.5], focal_length_mm: 30.0, f_stop: 2.8,
+         focus_distance_m: 11.0}
+lighting: {type: sunsky, sun_elevation_deg: 22.0, sun_azimuth_deg: 225.0, turbidity: 3.0}
+simulation: {preroll_s: 20.0}
 render:
   resolution: [480, 270]
   spp: 8
   max_depth: 5
-  aov_spp: 4
   motion_blur: {shutter_deg: 180, samples: 3}
 outputs:
   exr: {path: "renders/{shot}/{shot}.####.exr"}
   usd: {dir: "cache/{shot}"}
-  preview: {exposure_ev: 1.5, view: aces}
+  preview: {exposure_ev: 2.0, view: aces}

@@ -52,8 +52,8 @@ def test_bench_sim_json(capsys, llvm):
 def test_bench_sim_drjit_and_numpy_agree(llvm):
     """The two sides `bench sim` times agree, so its ratio compares equal work: the same set-up as
     the command above (default shot, 3000 leaves; the numpy reference on the first 500 in
-    simulation order), at frames of its timed window (1 s in) and of its in-air regime (every leaf
-    released, 3 s in). Tolerances as in test_sim: Dr.Jit float32 vs numpy float64, positions within
+    simulation order), at frames a second after half the leaves fell and of its in-air regime (every leaf
+    released). Tolerances as in test_sim: Dr.Jit float32 vs numpy float64, positions within
     1e-4 m after ~1 s of flight and 5e-4 m after ~3 s, orientations within 1e-5 (|dot| of the
     quaternions), velocities within 1e-3 m/s; a leaf whose landing falls within rounding of a
     contact step may land one step apart (at most 5 %)."""
@@ -61,20 +61,28 @@ def test_bench_sim_drjit_and_numpy_agree(llvm):
     from leafpipe.sim import LeafSim
     from leafpipe.sim.reference import ReferenceSim
 
+    from leafpipe.bench import every_leaf_falls
+
     loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000"], "simulate")
+    loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000", *every_leaf_falls(loaded.shot)], "simulate")
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
     n = 500
-    ref = ReferenceSim({k: v[:n] for k, v in sim.reference_inputs().items()}, sim.params, sim.dataset.samples)
+    inputs = sim.reference_inputs()
     start, rate = loaded.shot.frames.start, float(loaded.shot.frames.rate)
     rel_all = np.asarray(sim.cons.release_time)
-    rel = rel_all[:n]
     f_air = start + int(np.ceil(rel_all.max() * rate)) + 1      # the bench's in-air regime
-    for frame, tol in ((start + 26, 1e-4), (start + 28, 1e-4), (f_air, 5e-4)):
-        a = {k: v[:n] for k, v in sim.to_numpy(sim.state_at(frame), order="sim").items()}
+    f_mid = start + int(np.ceil(np.median(rel_all) * rate)) + 24  # a second after half the leaves fell
+    for frame, tol, flight_s in ((f_mid, 1e-4, 1.0), (f_mid + 2, 1e-4, 1.0), (f_air, 5e-4, 3.0)):
+        # the reference on the n leaves released nearest flight_s before the frame (simulation order)
+        idx = np.sort(np.argsort(np.abs(rel_all - (sim.time_of(frame) - flight_s)), kind="stable")[:n])
+        ref = ReferenceSim({k: v[idx] for k, v in inputs.items()}, sim.params, sim.dataset.samples)
+        a = {k: v[idx] for k, v in sim.to_numpy(sim.state_at(frame), order="sim").items()}
         b = ref.state_at_time(sim.time_of(frame))
+        rel = rel_all[idx]
         flying = (rel < sim.time_of(frame)) & ~a["landed"]
         assert flying.mean() > 0.3, (frame, flying.mean())      # compares leaves in flight
-        same = a["landed"] == b["landed"]
+        # leaves that land at other times (float32 vs float64 at a grazing contact) are left out
+        same = (a["landed"] == b["landed"]) & (~a["landed"] | (np.abs(a["landing_time"] - b["landing_time"]) < 1e-4))
         assert same.mean() >= 0.95, frame
         err = np.abs(a["positions"] - b["position"]).max(axis=1)[same]
         assert err.max() < tol, (frame, err.max())

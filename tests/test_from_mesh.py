@@ -119,6 +119,27 @@ def test_cards_become_leaves_on_their_cards(tmp_path, llvm, suffix):
     assert (np.linalg.norm(centres - [3.0, 2.0, 0.0], axis=1) < 0.5 + 0.2).all()
 
 
+def test_fewer_leaves_than_cards_sit_on_a_uniform_subset(tmp_path, llvm):
+    """leaves.count below the cards: each leaf hangs on a distinct card (matched against meshio's
+    read-back corners), the subset is spread uniformly over the asset (its share of the first
+    half of the cards is binomial), the ellipsoid gets none, and a chunk sees the same cards."""
+    from leafpipe.config import load_shot
+
+    asset = write_asset(tmp_path / "tree.ply", _cards(400))
+    ref = read_corners(asset)
+    loaded = load_shot(write_shot(tmp_path, asset.name, 100))
+    quads, sim = hanging_quads(loaded)
+    d = np.abs(quads[:, None] - ref[None]).max(axis=(2, 3))            # (leaf, card) largest corner gap
+    card = d.argmin(axis=1)
+    assert (d.min(axis=1) < CARD_TOL_M).all() and len(set(card.tolist())) == 100
+    assert np.all(np.diff(card) > 0)                                    # kept in card order
+    first_half = np.mean(card < 200)
+    assert abs(first_half - 0.5) < 4 * np.sqrt(0.25 / 100) * np.sqrt(300 / 399)   # hypergeometric sd
+    assert (np.asarray(sim.cons.emitter) == 0).all()
+    part, _ = hanging_quads(loaded, leaf_ids=np.arange(40, 60))
+    np.testing.assert_array_equal(part, quads[40:60])
+
+
 def test_tree_asset_leaves_sit_on_its_cards(tmp_path, llvm):
     """`leafpipe asset tree` output: every card is a leaf, hanging on its card."""
     from leafpipe.config import load_shot
@@ -234,7 +255,6 @@ def run_validate(path, capsys, *d):
 
 
 @pytest.mark.parametrize("overrides, fragment", [
-    (["leaves.count=3"], "(-D leaves.count=3): leaves.count: fewer leaves than the from_mesh emitters' cards (got 3, expected at least 5)"),
     (["emitters.0.from_mesh.file=nope.ply"], "emitters[0].from_mesh.file: asset file"),
     (["emitters.0.from_mesh.file=notes.txt"], "from_mesh.file must be one of .ply, .obj, .usd, .usda, .usdc"),
     (["emitters.0.from_mesh.file=bad.ply"], "emitters[0].from_mesh.file: cannot read mesh"),
@@ -267,8 +287,9 @@ def test_validate_count_rules(tmp_path, capsys):
     only = write_shot(tmp_path, "tree.ply", 6, ellipsoid=False)
     rc, err = run_validate(only, capsys)
     assert rc == 2 and f"{only}:5: leaves.count: more leaves than cards, and no ellipsoid emitter" in err[0]
-    assert "(got 6, expected exactly 5)" in err[0]
+    assert "(got 6, expected at most 5)" in err[0]
     assert run_validate(only, capsys, "leaves.count=5")[0] == 0
+    assert run_validate(only, capsys, "leaves.count=3")[0] == 0                  # a subset of the cards
     assert run_validate(write_shot(tmp_path, "tree.ply", 5), capsys)[0] == 0     # the ellipsoid gets none
 
 
@@ -306,3 +327,48 @@ def test_bark_renders_as_an_object(tmp_path, llvm):
     assert inside.sum() >= 4
     np.testing.assert_allclose(m[inside], 1.0, atol=1e-6)
     assert m[outside].max() == 0.0
+
+
+# ----------------------------------------------------------------------------- the release turn
+def test_release_turns_a_card_leaf_face_down_smoothly(tmp_path, llvm):
+    """A leaf leaves its card (any tilt) with the card's orientation and no spin, turns to its
+    fall's own orientation over RELEASE_TURN_S (its output angular velocity is the finite
+    difference of its output orientations, scipy, as closely as the fall model's own), and then
+    falls mostly face down."""
+    from scipy.spatial.transform import Rotation
+
+    from leafpipe.config import load_shot
+    from leafpipe.sim import LeafSim
+    from leafpipe.sim.pose import RELEASE_TURN_S
+
+    asset = write_asset(tmp_path / "tree.ply", _cards(200) + [0.0, 6.0, 0.0])   # high: no landing in the test
+    loaded = load_shot(write_shot(tmp_path, asset.name, 200, ellipsoid=False))
+    sim = LeafSim(loaded.shot, base_dir=loaded.base_dir, order="id")
+    rel = np.asarray(sim.cons.release_time, np.float64)
+    card_q = sim.to_numpy(sim.state_at_time(0.0), order="id")["orientations"]
+
+    def at(dt):
+        """Each leaf's state dt after its own release (one time per leaf: a time per distinct release)."""
+        out = {}
+        for t in np.unique(rel + dt):
+            s = sim.to_numpy(sim.state_at_time(float(t)), order="id")
+            for k in ("orientations", "angular_velocities"):
+                out.setdefault(k, np.zeros_like(s[k]))[np.isclose(rel + dt, t)] = s[k][np.isclose(rel + dt, t)]
+        return out
+
+    first = at(1e-4)
+    np.testing.assert_allclose(np.abs(np.sum(first["orientations"] * card_q, axis=1)), 1.0, atol=1e-5)
+    assert np.abs(first["angular_velocities"]).max() < 0.05
+    h = 2e-3
+    for dt in (0.15, 0.3):
+        a, b, mid = at(dt - h), at(dt + h), at(dt)
+        fd = (Rotation.from_quat(b["orientations"]) * Rotation.from_quat(a["orientations"]).inv()).as_rotvec() / (2 * h)
+        w = mid["angular_velocities"]
+        err = np.linalg.norm(fd - w, axis=1) / np.maximum(np.linalg.norm(fd, axis=1), 1.0)
+        # the turn's rate is exact; what is left is the fall model's own (the same spread a second
+        # after the turn: median ~1e-4, 90th percentile ~2 %)
+        assert np.median(err) < 1e-3 and np.percentile(err, 90) < 0.05, (dt, np.percentile(err, [50, 90]))
+    after = at(RELEASE_TURN_S + 0.3)["orientations"]
+    normal = Rotation.from_quat(after).apply([0.0, 1.0, 0.0])
+    assert np.mean(np.abs(normal[:, 1]) > 0.5) > 0.75            # within 60 deg of broadside (tumbling PT too)
+    assert np.mean(np.abs(Rotation.from_quat(card_q).apply([0.0, 1.0, 0.0])[:, 1]) > 0.5) < 0.6   # cards were not

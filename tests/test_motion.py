@@ -22,7 +22,10 @@ def _arrays(shot: str, extra=()):
     from leafpipe.bench.motion import CALM, simulate_arrays
     from leafpipe.config.loader import load_shot
 
+    from leafpipe.bench import every_leaf_falls
+
     over = [f"leaves.count={LEAVES}", *extra]
+    over += every_leaf_falls(load_shot(SCENES / shot, over, workload="simulate").shot)   # as bench motion runs it
     windy = load_shot(SCENES / shot, over, workload="simulate")
     calm = load_shot(SCENES / shot, over + list(CALM), workload="simulate")
     return (simulate_arrays(windy.shot, windy.path.parent, SECONDS),

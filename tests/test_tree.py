@@ -36,13 +36,37 @@ def test_same_seed_same_tree_other_seed_other_tree(tmp_path):
     a, b, c = grow_tree("oak", 3), grow_tree("oak", 3), grow_tree("oak", 4)
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.cards, b.cards)
     assert not np.array_equal(a.vertices, c.vertices)
-    p1, p2 = write_tree(a, tmp_path / "a.ply"), write_tree(b, tmp_path / "b.ply")
-    assert _without_comments(p1) == _without_comments(p2)
+    for suffix in (".ply", ".obj"):     # the same bytes (meshio's time stamp is dropped)
+        p1, p2 = write_tree(a, tmp_path / f"a{suffix}"), write_tree(b, tmp_path / f"b{suffix}")
+        assert p1.read_bytes() == p2.read_bytes()
 
 
-def _without_comments(path) -> bytes:
-    """The file's bytes less meshio's header comment (it stamps the time of writing)."""
-    return b"\n".join(x for x in path.read_bytes().split(b"\n") if not x.startswith(b"comment"))
+# The default shot's trees (scenes/assets/README.md): species -> (seed, depth, leaves per tip).
+DEFAULT_ASSETS = {"maple": (3, 6, 12), "oak": (3, 6, 12), "birch": (3, 8, 14)}
+
+
+@pytest.mark.parametrize("species", sorted(DEFAULT_ASSETS))
+def test_default_shot_trees_are_asset_tree_output(tmp_path, species):
+    """scenes/assets/*.ply are what `leafpipe asset tree` writes with the documented arguments,
+    byte for byte; depth and leaves per tip set the card count (children^depth twigs)."""
+    from pathlib import Path
+
+    seed, depth, per_tip = DEFAULT_ASSETS[species]
+    out = tmp_path / f"{species}.ply"
+    r = subprocess.run([sys.executable, "-m", "leafpipe", "asset", "tree", "--species", species, "--seed", str(seed),
+                        "--depth", str(depth), "--leaves-per-tip", str(per_tip), "-o", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    committed = Path(__file__).resolve().parents[1] / "scenes" / "assets" / f"{species}.ply"
+    assert out.read_bytes() == committed.read_bytes()
+    assert f"{TREES[species].children ** depth * per_tip} leaf cards" in r.stdout
+
+
+def test_bad_depth_is_refused(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "leafpipe", "asset", "tree", "--species", "oak", "--depth", "0", "-o",
+                        str(tmp_path / "t.ply")], capture_output=True, text=True)
+    assert r.returncode == 2 and "--depth" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "t.ply").exists()
 
 
 @pytest.mark.parametrize("suffix", [".ply", ".obj"])

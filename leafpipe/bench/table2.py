@@ -121,25 +121,13 @@ def approach1_update(traj: np.ndarray, rel: np.ndarray, start: int, frame: int, 
     return out
 
 
-def _paper_experiment(shot) -> list[str]:
-    """Overrides that make every leaf fall and start the shot at the simulation start: the paper's
-    experiment (no leaves kept on the tree; a pre-roll becomes part of the shot, so the shot's
-    times move later by it)."""
-    p = float(shot.simulation.preroll_s)
-    out = ["simulation.preroll_s=0"]
-    for i, e in enumerate(shot.emitters):
-        out += [f"emitters.{i}.release.fraction=1", f"emitters.{i}.release.start_s={e.release.start_s + p!r}",
-                f"emitters.{i}.release.end_s={e.release.end_s + p!r}"]
-    out += [f"wind.keys.{j}.time_s={k.time_s + p!r}" for j, k in enumerate(shot.wind.keys)]
-    return out
-
-
 def _load(shot_path: str, overrides: list[str], n: int):
     from leafpipe.backend import init_backend
+    from leafpipe.bench import every_leaf_falls
     from leafpipe.config import load_shot
 
     loaded = load_shot(shot_path, [*overrides, f"leaves.count={n}"], "simulate")
-    loaded = load_shot(shot_path, [*overrides, f"leaves.count={n}", *_paper_experiment(loaded.shot)], "simulate")
+    loaded = load_shot(shot_path, [*overrides, f"leaves.count={n}", *every_leaf_falls(loaded.shot)], "simulate")
     init_backend(loaded.shot.backend)
     return loaded
 

@@ -6,14 +6,20 @@ import time
 
 from leafpipe.errors import InputError
 
+MAX_DEPTH = 8      # 3 children a generation: 3^8 = 6561 twigs, about 1 s and 0.6 M triangles
+
 
 def cmd_asset_tree(args) -> int:
     from leafpipe.scene.tree import grow_tree, write_tree
 
     if args.seed < 0:
         raise InputError(f"--seed: must be >= 0 (got {args.seed})")
+    if args.depth is not None and not 1 <= args.depth <= MAX_DEPTH:
+        raise InputError(f"--depth: must be 1..{MAX_DEPTH} (got {args.depth})")
+    if args.leaves_per_tip is not None and not 0 <= args.leaves_per_tip <= 1000:
+        raise InputError(f"--leaves-per-tip: must be 0..1000 (got {args.leaves_per_tip})")
     t0 = time.perf_counter()
-    tree = grow_tree(args.species, args.seed)
+    tree = grow_tree(args.species, args.seed, depth=args.depth, leaves_per_tip=args.leaves_per_tip)
     path = write_tree(tree, args.output)
     print(f"wrote {path} ({args.species}, seed {args.seed}: {len(tree.bark)} bark triangles, "
           f"{len(tree.cards)} leaf cards, {time.perf_counter() - t0:.2f} s)")
@@ -29,5 +35,8 @@ def add_commands(sub) -> None:
                         allow_abbrev=False)
     q.add_argument("--species", required=True, choices=sorted(TREES), help="tree shape and leaf size")
     q.add_argument("--seed", type=int, default=0, help="random seed (same species and seed: same tree)")
+    q.add_argument("--depth", type=int, metavar="N", help="branch generations (default: the species'; "
+                   "each adds a generation of twigs)")
+    q.add_argument("--leaves-per-tip", type=int, metavar="N", help="leaf cards per twig (default: the species')")
     q.add_argument("-o", "--output", required=True, metavar="PATH.ply", help="output mesh (.ply or .obj)")
     q.set_defaults(func=cmd_asset_tree)

@@ -67,12 +67,21 @@ def default_shot() -> str:
     raise InputError("bench sim: no shot given and no scenes/default.yaml found; pass a shot file")
 
 
+def falling_shot(args):
+    """The shot as the simulation benchmarks run it: every leaf falls, from the simulation start
+    (:func:`leafpipe.bench.every_leaf_falls`); ``args.overrides`` gains those overrides."""
+    from leafpipe.bench import every_leaf_falls
+
+    args.overrides = list(args.overrides) + every_leaf_falls(load(args, "simulate").shot)
+    return load(args, "simulate")
+
+
 def cmd_bench_sim(args) -> int:
     args.shot = args.shot or default_shot()
     if args.frames <= 0:
         raise InputError(f"--frames: must be > 0 (got {args.frames})")
     # the same phases as every command: load (with --leaves, -D), then the backend
-    loaded = load(args, "simulate")
+    loaded = falling_shot(args)
     init(args, loaded)
     from leafpipe.bench.sim import run_bench
 
@@ -86,7 +95,7 @@ def cmd_bench_motion(args) -> int:
         raise InputError(f"--seconds: must be > 0 (got {args.seconds})")
     from leafpipe.bench.motion import CALM, run_motion
 
-    loaded = load(args, "simulate")
+    loaded = falling_shot(args)
     init(args, loaded)
     calm_args = type(args)(**{**vars(args), "overrides": list(args.overrides) + list(CALM)})
     calm = load(calm_args, "simulate")

@@ -3,8 +3,9 @@ unreadable file, a mesh without cards or an unknown prim fails before any work),
 count is checked against the cards.
 
 Leaf ids ``0 .. C-1`` sit on the ``C`` cards of the from_mesh emitters (in shot order), the rest
-are shared by weight among the ellipsoid emitters. So ``leaves.count`` must be at least ``C``;
-with no ellipsoid emitter it must be exactly ``C``.
+are shared by weight among the ellipsoid emitters. With fewer leaves than cards, a uniform subset
+of the cards holds them and the ellipsoids hold none (:func:`leafpipe.sim.inputs.card_subset`);
+with no ellipsoid emitter, ``leaves.count`` can be at most ``C``.
 """
 
 from __future__ import annotations
@@ -50,10 +51,8 @@ def check_emitter_assets(loaded) -> dict:
     cards = sum(a.card_count for a in assets.values())
     n = shot.leaves.count
     all_cards = len(assets) == len(shot.emitters)
-    if n < cards or (all_cards and n > cards):
+    if all_cards and n > cards:
         file, line = _count_location(loaded)
-        why = ("fewer leaves than the from_mesh emitters' cards" if n < cards else
-               "more leaves than cards, and no ellipsoid emitter to hold the rest")
-        raise ConfigError(why, file=file, line=line, key="leaves.count", got=n,
-                          expected=f"exactly {cards}" if all_cards else f"at least {cards}")
+        raise ConfigError("more leaves than cards, and no ellipsoid emitter to hold the rest", file=file,
+                          line=line, key="leaves.count", got=n, expected=f"at most {cards}")
     return assets

@@ -266,7 +266,9 @@ class Emitter(StrictModel):
                                        "ellipsoid: each card is one leaf (its centre, orientation and size on "
                                        "the tree). Such an emitter holds exactly its card count of leaves (leaf "
                                        "ids 0.. go to the cards of these emitters in shot order; weight does not "
-                                       "apply) and draws no trunk.")
+                                       "apply) and draws no trunk. With leaves.count below all the cards' count "
+                                       "(a light preview), a uniform subset of the cards holds the leaves and "
+                                       "the ellipsoid emitters hold none.")
     weight: float = Field(1.0, gt=0, description="Relative share of the leaves this canopy holds (ellipsoids: "
                           "of the leaves left after the from_mesh cards).")
     release: Release = Field(default_factory=Release, description="Release window and profile.")

@@ -17,6 +17,7 @@ through meshio (bark as ``triangle`` cells, cards as ``quad`` cells), the form
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,9 +125,12 @@ def _cards(twig: _Branch, sp: TreeSpecies, rng: np.random.Generator) -> np.ndarr
     return np.asarray(quads)
 
 
-def grow_tree(species: str, seed: int) -> TreeMesh:
-    """The tree of ``species`` (:data:`TREES`) grown from ``seed``."""
+def grow_tree(species: str, seed: int, *, depth: int | None = None, leaves_per_tip: int | None = None) -> TreeMesh:
+    """The tree of ``species`` (:data:`TREES`) grown from ``seed``; ``depth`` (branch generations)
+    and ``leaves_per_tip`` replace the species' own when given."""
     sp = TREES[species]
+    sp = dataclasses.replace(sp, depth=sp.depth if depth is None else int(depth),
+                             leaves_per_tip=sp.leaves_per_tip if leaves_per_tip is None else int(leaves_per_tip))
     rng = np.random.Generator(np.random.PCG64(int(seed)))
     trunk = _Branch(np.zeros(3), np.array([0.0, 1.0, 0.0]), sp.trunk_height, sp.trunk_radius, 0)
     verts, tris, cards = [], [], []
@@ -162,4 +166,19 @@ def write_tree(tree: TreeMesh, path: str | Path) -> Path:
     mesh = meshio.Mesh(tree.vertices, [("triangle", tree.bark), ("quad", tree.cards)])
     with atomic_output(path) as tmp:
         meshio.write(tmp, mesh, file_format=fmt, **({"binary": True} if fmt == "ply" else {}))
+        _drop_timestamp(Path(tmp))
     return path
+
+
+def _drop_timestamp(path: Path) -> None:
+    """meshio stamps the time into its header comment ("Created by meshio vX, <date>"); without it
+    the same tree writes the same bytes (assets are hashed into the shot's config hash)."""
+    data = path.read_bytes()
+    head, sep, rest = data.partition(b"\n")
+    if sep and head.startswith(b"# ") and b"Created by meshio" in head:                 # OBJ
+        path.write_bytes(b"# Created by leafpipe asset tree (meshio)\n" + rest)
+        return
+    start = data.find(b"comment Created by meshio")                                   # PLY header
+    if 0 <= start < data.find(b"end_header"):
+        end = data.index(b"\n", start)
+        path.write_bytes(data[:start] + b"comment Created by leafpipe asset tree (meshio)" + data[end:])

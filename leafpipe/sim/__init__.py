@@ -90,7 +90,8 @@ class LeafSim:
         self.geo, traj, self.cons, q0 = self._streams(ids)
         gust = rng.leaf_uniforms(pop.seed, m.UInt32(0), "sim.gust.phase", 3)
         phases = tuple(2.0 * math.pi * float(g[0]) for g in gust)
-        self.params = SimParams.build(inp.wind, inp.clock, inp.ground, self.dataset, phases)
+        self.params = SimParams.build(inp.wind, inp.clock, inp.ground, self.dataset, phases,
+                                      release_turn=inp.emitters.cards is not None)
         self.table = motion_table(samples, self.params.rate_hz)
         self.packed = kernels.build_packed(self.cons, traj, self.geo, q0, self.table, self.params, self.n)
         # The frame kernels read only the packed streams: the 35 trajectory arrays (140 MB at 1M
@@ -245,4 +246,6 @@ class LeafSim:
             "durations": np.stack([n(x) for x in t.durations], 1).astype(np.float64),
             "phases": np.stack([n(x) for x in t.phases], 1).astype(np.float64),
             "q0": np.stack([n(self._q0[i]) for i in range(4)], 1).astype(np.float64),
+            **({} if c.flight_q is None else
+               {"flight_q": np.stack([n(c.flight_q[i]) for i in range(4)], 1).astype(np.float64)}),
         }

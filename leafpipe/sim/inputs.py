@@ -138,10 +138,28 @@ def _cards(shot, base_dir) -> Cards | None:
                 raise InputError(f"emitters[{i}].from_mesh.file: {exc}") from None
     if not rows:
         return None
-    return Cards(emitter=np.concatenate([np.full(a.card_count, i) for i, a in rows]),
-                 centres=np.concatenate([a.centres for _, a in rows]),
-                 frames=np.concatenate([a.frames for _, a in rows]),
-                 sizes=np.concatenate([a.sizes for _, a in rows]))
+    cards = Cards(emitter=np.concatenate([np.full(a.card_count, i) for i, a in rows]),
+                  centres=np.concatenate([a.centres for _, a in rows]),
+                  frames=np.concatenate([a.frames for _, a in rows]),
+                  sizes=np.concatenate([a.sizes for _, a in rows]))
+    return card_subset(cards, int(shot.seed), int(shot.leaves.count))
+
+
+def card_subset(cards: Cards, seed: int, count: int) -> Cards:
+    """The cards that hold leaves: all of them, or with fewer leaves than cards (a light preview of
+    a heavy asset) a uniform subset of ``count`` cards, kept in card order: those with the smallest
+    keys of the stream ``sim.card_subset`` (a function of the seed and the card's index, so the
+    same for every chunk and process)."""
+    if count >= cards.count:
+        return cards
+    from leafpipe import backend, rng
+
+    m = backend.current().module
+    keys = np.asarray(rng.leaf_uniforms(seed, m.UInt32(np.arange(cards.count, dtype=np.uint32)),
+                                        "sim.card_subset", 1)[0])
+    keep = np.sort(np.argsort(keys, kind="stable")[:count])
+    return Cards(emitter=cards.emitter[keep], centres=cards.centres[keep], frames=cards.frames[keep],
+                 sizes=cards.sizes[keep])
 
 
 def _emitters(shot, base_dir=None) -> Emitters:

@@ -183,7 +183,8 @@ def pack_streams(cons, traj, geo, q0, table_np, p: SimParams, n: int) -> PackedS
     table = upload(m, kernel_table(table_np))
     q_tree = m.Array4f(q0)
     r_pos, r_vel = _release_state(cons, p)
-    stage = _stage_rows(table, cons, traj, q_tree, (r_pos, r_vel), p, n, int(table_np.shape[1]),
+    q_start = m.Array4f(cons.flight_q) if p.release_turn else q_tree    # where the fall's orientation starts
+    stage = _stage_rows(table, cons, traj, q_start, (r_pos, r_vel), p, n, int(table_np.shape[1]),
                         heading_rates(table_np, p.rate_hz))
     ends, a = traj.stage_end, cons.anchor
     inf = dr.full(m.Float, math.inf, n)

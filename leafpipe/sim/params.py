@@ -31,10 +31,12 @@ class SimParams:
     wind_keys: tuple = ()                # ((time_s, speed, strength, angle), ...): multipliers and the
     #                                      horizontal direction's angle atan2(z, x), unwrapped key to key
     preroll: float = 0.0                 # simulation time of the shot's first frame: Eq. (6) reads shot time
+    release_turn: bool = False           # leaves on from_mesh cards: the fall starts from the flight
+    #                                      orientation and the release turns them from the card to it
 
     @staticmethod
     def build(wind: WindParams, clock: Clock, ground: Ground, dataset,
-              gust_phases=(0.0, 0.0, 0.0)) -> "SimParams":
+              gust_phases=(0.0, 0.0, 0.0), release_turn: bool = False) -> "SimParams":
         """The kernels' constants of a shot.
 
         Args:
@@ -43,6 +45,7 @@ class SimParams:
             ground: ground height and settle time.
             dataset: the motion dataset (``rate_hz``, ``samples`` (6, V, S, 4)).
             gust_phases: phase (rad) of each gust harmonic.
+            release_turn: the shot has leaves on from_mesh cards (:func:`.pose.release_turn`).
         """
         dx, dz = float(wind.direction[0]), float(wind.direction[2])
         norm = math.hypot(dx, dz)
@@ -56,7 +59,8 @@ class SimParams:
             gust_phase=tuple(float(p) for p in gust_phases),
             ground=ground.height, settle_time=ground.settle_time, wind_dt=clock.wind_dt,
             wind_k=2 * math.pi / wind.wavelength_m, response_time=wind.response_time,
-            wind_keys=key_angles(wind.keys, math.atan2(dz, dx)), preroll=clock.preroll)
+            wind_keys=key_angles(wind.keys, math.atan2(dz, dx)), preroll=clock.preroll,
+            release_turn=bool(release_turn))
 
 
 def key_angles(keys, base_angle: float) -> tuple:

@@ -22,6 +22,7 @@ if TYPE_CHECKING:
     from leafpipe.sim.params import SimParams
 
 AXIS_EPS = 1e-6                      # |v_h| below which a helical stage uses the local z axis
+RELEASE_TURN_S = 0.5                 # a leaf released from a from_mesh card turns to its flight orientation over this time
 SWITCH_BLEND_S = 0.6                 # a stage switch (the release too) blends the velocity / angular velocity over this time
 G = 9.81                             # m/s^2 (the bank of a turn)
 BANK_GAIN = 0.5                      # bank = atan(BANK_GAIN |v_h| Omega_h / g): less than a full coordinated turn
@@ -249,7 +250,32 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
     turn = offset_rotation(jump[3], b[3], rec[3], off)
     q = quat_mul(turn, quat_mul(q_prim, q_body))
     omega = (dr.fma(jump[3], f_w, om[0]), dr.fma(b[3], f_w, om[1]), dr.fma(rec[3], f_w, om[2]))
+    if p.release_turn:
+        q, omega = release_turn(dr.gather(m.Array4f, lf.pk.q0, lf.idx), q, omega, ts)
     return pos, q, vel, omega
+
+
+def release_turn(q_card, q, omega, ts):
+    """A leaf released from a from_mesh card: its orientation turns from the card's (``q_card``,
+    any tilt) to the fall's own (``q``, which starts from the flight orientation), eased over
+    :data:`RELEASE_TURN_S`: ``q_out = nlerp(q_card, q, w)``, w = smoothstep(ts / RELEASE_TURN_S),
+    and its exact angular velocity ``2 (dq_out/dt) q_out^-1`` (with ``dq/dt = omega q / 2``): no
+    spin at the release, the fall's own at the end, continuous at both."""
+    import drjit as dr
+
+    m = backend.current().module
+    x = dr.clip(ts * (1.0 / RELEASE_TURN_S), 0.0, 1.0)
+    w = x * x * dr.fma(x, -2.0, 3.0)
+    w_rate = (6.0 / RELEASE_TURN_S) * x * (1.0 - x)
+    qa = dr.select(dr.dot(q_card, q) < 0.0, -q_card, q_card)            # the short way round
+    mix = dr.fma(m.Array4f(w), q - qa, qa)
+    inv_len = dr.rsqrt(dr.squared_norm(mix))
+    q_out = mix * inv_len
+    dq = quat_mul(m.Array4f(0.5 * omega[0], 0.5 * omega[1], 0.5 * omega[2], 0.0), q)
+    dmix = dr.fma(m.Array4f(w_rate), q - qa, m.Array4f(w) * dq)
+    dq_out = (dmix - q_out * dr.dot(q_out, dmix)) * inv_len
+    r = quat_mul(dq_out, quat_conj(q_out))
+    return q_out, (2.0 * r[0], 2.0 * r[1], 2.0 * r[2])
 
 
 def stage_record(pk: PackedStreams, p: SimParams, n: int, ts):

@@ -21,6 +21,7 @@ import numpy as np
 from leafpipe.sim.params import SimParams
 
 # Constants of docs/motion-model.md, written out here (not imported from the kernels).
+RELEASE_TURN_S = 0.5     # docs/motion-model.md: a leaf leaves its from_mesh card and turns to its flight orientation
 SWITCH_BLEND_S = 0.6     # Eq. (5): a stage switch, and the release, fade the velocity / angular velocity jump over 0.6 s
 AXIS_EPS = 1e-6          # |v_h| (m/s) below which a helical stage has no heading (never, for TH/PS)
 SWAY_HZ, SWAY_VERTICAL = 0.8, 0.3   # prerelease sway: 0.8 Hz along the wind, vertical bob 0.3 x at 1.6 Hz
@@ -130,16 +131,17 @@ class ReferenceSim:
         self.omega_h = np.where(np.arange(6)[:, None] >= 4, turn * p.rate_hz / p.n_samples, 0.0)
         pos, vel = self._hang(i["release_time"])
         om = np.zeros((n, 3))
-        q = i["q0"].copy()
+        # A leaf on a from_mesh card falls from its flight orientation (the release turns it there).
+        q = i.get("flight_q", i["q0"]).copy()
         for s in range(5):
             stage = np.full(n, s)
             start = np.zeros(n) if s == 0 else self.stage_end[:, s - 1]
             q_s, w_s = self._body(start, stage)
             self.pos0[:, s], self.q0[:, s] = pos, _qmul(_conj(q_s), q)
-            _, _, v_new, _ = self._in_stage(start, stage)
+            _, _, v_new, _ = self._in_stage(start, stage, with_turn=False)
             self.dv[:, s], self.dw[:, s] = vel - v_new, om - w_s
-            if s < 4:
-                pos, q, vel, om = self._in_stage(self.stage_end[:, s], stage)
+            if s < 4:       # the chain is the fall's own orientation (the release turn is on top of it)
+                pos, q, vel, om = self._in_stage(self.stage_end[:, s], stage, with_turn=False)
         # Contact detection so far (a pure function of each leaf, never undone).
         self.t_detect = np.full(n, np.inf)
         self.t_land = np.full(n, np.inf)
@@ -177,7 +179,7 @@ class ReferenceSim:
         phi = loops * (hd[lab, var, -1] - hd[lab, var, 0]) + hd[lab, var, i0] + turn
         return v, c, phi, (v1 - v0) * p.rate_hz
 
-    def _in_stage(self, ts, s):
+    def _in_stage(self, ts, s, with_turn: bool = True):
         """Position (without wind drift), orientation, velocity, angular velocity in stage s at ts."""
         i = self.i
         rows = np.arange(self.n)
@@ -204,7 +206,26 @@ class ReferenceSim:
         q_prim, w_prim = self._body(ts, s)
         q = _qmul(q_turn, _qmul(q_prim, self.q0[rows, s]))
         q /= np.linalg.norm(q, axis=1, keepdims=True)
-        return pos, q, world(v[:, :3]) + dv * fade, w_prim + dw * f_w
+        w = w_prim + dw * f_w
+        if with_turn and "flight_q" in i:
+            q, w = self._release_turn(ts, q, w)
+        return pos, q, world(v[:, :3]) + dv * fade, w
+
+    def _release_turn(self, ts, q, w):
+        """From the card's orientation to the fall's: q(ts) = normalise(q_card + a (q - q_card)),
+        a = 3y^2 - 2y^3, y = ts / RELEASE_TURN_S in [0, 1] (the card's sign taken nearer q), and
+        the angular velocity of that path, 2 q'(ts) q(ts)^-1, with q' = w q / 2 for the fall's q."""
+        card = self.i["q0"]
+        card = np.where((np.sum(card * q, axis=1) < 0)[:, None], -card, card)
+        y = np.clip(ts / RELEASE_TURN_S, 0.0, 1.0)[:, None]
+        a, a_dot = 3 * y ** 2 - 2 * y ** 3, 6 * y * (1 - y) / RELEASE_TURN_S
+        mix = card + a * (q - card)
+        length = np.linalg.norm(mix, axis=1, keepdims=True)
+        out = mix / length
+        q_dot = 0.5 * _qmul(np.concatenate([w, np.zeros((len(w), 1))], axis=1), q)
+        mix_dot = a_dot * (q - card) + a * q_dot
+        out_dot = (mix_dot - out * np.sum(out * mix_dot, axis=1, keepdims=True)) / length
+        return out, 2.0 * _qmul(out_dot, _conj(out))[:, :3]
 
     def _body(self, ts, s):
         """The primitive's rotation Q = R_y(phi) R_x'(beta) R_z'(Theta) in stage s at ts and its

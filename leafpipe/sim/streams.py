@@ -97,6 +97,8 @@ class MotionConstants:
     sway_phase: Any   # Float radians
     sway_amp: Any     # Float metres (the emitter's prerelease_sway_m)
     lift: Any         # Float metres: rest height of the leaf's centre above the ground when flat
+    flight_q: Any = None  # Array4f: the orientation its fall starts from (heading, tilt); on a
+    #                       from_mesh card it differs from the card's (q0): the release turns it over
 
 
 @dataclass
@@ -383,7 +385,8 @@ def build_streams(pop: Population, emitters: Emitters, ground_height: float, dat
     fall_scale = fs_min + (fs_max - fs_min) * U("sim.fall_speed", 1)[0]
     usw = U("sim.sway", 1)[0]
     lift = LIFT_MIN_M + LIFT_RANGE_M * usw
-    anchor, geo.size, q0 = _on_cards(m, emitters.cards, ids, anchor, geo.size, _initial_orientation(m, psi, tilt))
+    q_flight = _initial_orientation(m, psi, tilt)
+    anchor, geo.size, q0 = _on_cards(m, emitters.cards, ids, anchor, geo.size, q_flight)
     # Hanging leaves stay above the ground even if a canopy dips into it.
     half = 0.5 * dr.maximum(geo.size[0], geo.size[1])
     anchor = m.Array3f(anchor[0], dr.maximum(anchor[1], ground_height + half + sway_amp * SWAY_VERTICAL + lift),
@@ -392,7 +395,8 @@ def build_streams(pop: Population, emitters: Emitters, ground_height: float, dat
     traj = _trajectory(m, pop, dataset, drop, fall_scale, ids)
     cons = MotionConstants(leaf_id=m.UInt32(ids), emitter=m.UInt32(e), anchor=anchor, release_time=release,
                            heading=m.Array2f(c_psi, s_psi), wind_i=wind_i, fall_scale=fall_scale,
-                           sway_phase=2.0 * math.pi * usw, sway_amp=sway_amp, lift=lift)
+                           sway_phase=2.0 * math.pi * usw, sway_amp=sway_amp, lift=lift,
+                           flight_q=None if emitters.cards is None else q_flight)
     dr.eval(geo, traj, cons, q0)
     return geo, traj, cons, q0
 
