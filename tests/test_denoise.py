@@ -158,6 +158,11 @@ def test_bench_quality_json(capsys, llvm):
     assert r["trim"] == 1e-3 and set(r["speedup_by_target_spp"]) == {"1", "2", "4"}
     assert r["target_spp"] == 2 and r["target_relmse"] == r["rows"][1]["relmse_raw"]
     assert r["seconds_to_target_raw"] == pytest.approx(r["rows"][1]["seconds_raw"])
+    # the ceiling: the raw time to the target over the cheapest denoised frame (rounded in the JSON)
+    cheapest = min(row["seconds_denoised"] for row in r["rows"])
+    assert r["speedup_ceiling"] == pytest.approx(r["seconds_to_target_raw"] / cheapest, rel=2e-2)
+    if r["speedup"] is not None:
+        assert r["speedup"] <= r["speedup_ceiling"] * 1.02
     if r["seconds_to_target_denoised"] is not None:
         # the JSON rounds each figure to 3 decimals, so the ratio of the rounded times agrees to ~1 %
         assert r["speedup"] == pytest.approx(r["seconds_to_target_raw"] / r["seconds_to_target_denoised"], rel=2e-2)

@@ -20,9 +20,15 @@ The target is the raw beauty's relMSE at ``target_spp`` (16 by default, the defa
 two measured spp that straddle it (None where a curve never gets there), and ``speedup`` = raw
 time / denoised time; ``speedup_by_target_spp`` gives it for every spp of the sweep as target.
 
-The reference and the sweep share their first samples (seeds are per frame and pass, see
-:func:`leafpipe.render.frame.frame_seed`), so a raw relMSE at ``s`` spp is the true one less the
-reference's own variance, ``s / ref_spp`` of it: a quarter at 256 against 1024, less below.
+``speedup_ceiling`` = the raw time to the target / the cheapest denoised frame's seconds: the
+speedup of a denoiser that reached the target from the sweep's fewest samples. A frame's fixed costs
+(simulate, BVH updates, write, denoise) bound it, whatever the denoiser does.
+
+The reference and the sweep draw independent samples (a tile's sampler lanes are seeded from
+``(seed, lane)`` and a lane is ``pixel * spp + sample``, so a pixel's samples differ with the spp),
+so every relMSE carries the reference's own variance on top, about ``ref_spp``/``s`` times smaller
+than the raw one at ``s`` spp; measured with a second, independent 1024-spp reference at 320x180:
+4.7e-5, 1.6 % of the 16-spp raw relMSE (``benchmarks/README.md``).
 A warm-up render (1 spp, discarded) comes first, so JIT compilation is in no measured time. On a
 shared machine the seconds of the short low-spp frames vary by 2x from run to run, so every spp up
 to 16 is rendered ``repeats`` times (3) and its least seconds kept (the pixels are the same bits).
@@ -91,7 +97,7 @@ def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp
         ``{"frame", "resolution", "leaves", "ref_spp", "ref_s", "rows": [{"spp", "spp_rendered", "seconds_raw",
         "seconds_denoised", "relmse_raw", "relmse_denoised", "relmse_raw_all", "relmse_denoised_all"}],
         "trim", "target_spp", "target_relmse", "seconds_to_target_raw", "seconds_to_target_denoised",
-        "speedup", "speedup_by_target_spp": {spp: speedup or None}}``.
+        "speedup", "speedup_ceiling", "speedup_by_target_spp": {spp: speedup or None}}``.
     """
     from leafpipe.render.frame import shutter_offsets, split_spp
 
@@ -133,9 +139,11 @@ def _target(rows: list[dict], target_spp: int, target: float | None) -> dict:
         target_spp = None
     t_raw = time_to_reach([r["seconds_raw"] for r in rows], [r["relmse_raw"] for r in rows], target)
     t_den = time_to_reach([r["seconds_denoised"] for r in rows], [r["relmse_denoised"] for r in rows], target)
+    cheapest = min(r["seconds_denoised"] for r in rows)
     return {"target_spp": target_spp, "target_relmse": target, "seconds_to_target_raw": t_raw,
             "seconds_to_target_denoised": t_den,
-            "speedup": round(t_raw / t_den, 3) if t_raw and t_den else None}
+            "speedup": round(t_raw / t_den, 3) if t_raw and t_den else None,
+            "speedup_ceiling": round(t_raw / cheapest, 3) if t_raw else None}
 
 
 def plot(report: dict, path) -> None:
@@ -160,9 +168,10 @@ def plot(report: dict, path) -> None:
     ax.axhline(report["target_relmse"], color="grey", linestyle="--", linewidth=1,
                label=f"target relMSE {report['target_relmse']:.3g}")
     w, h = report["resolution"]
-    sp = report.get("speedup")
+    sp, ceil = report.get("speedup"), report.get("speedup_ceiling")
     ax.set_title(f"{w}x{h}, {report['leaves']:,} leaves, frame {report['frame']}, reference "
-                 f"{report['ref_spp']} spp" + (f"; speedup {sp:.1f}x" if sp else ""), fontsize=9)
+                 f"{report['ref_spp']} spp" + (f"; speedup {sp:.2f}x" if sp else "")
+                 + (f" (ceiling {ceil:.2f}x)" if ceil else ""), fontsize=9)
     ax.set_xlabel("seconds per frame")
     ax.set_ylabel("relMSE vs reference")
     ax.grid(True, which="both", alpha=0.3)
