@@ -10,10 +10,10 @@ gets at least one, see :func:`leafpipe.render.frame.split_spp`) and the relMSE o
     relMSE = mean over pixels of the channel mean of (x - ref)^2 / (ref^2 + 0.01)
 
 over all but the 0.1 % of pixels with the largest error (the output colour space's linear values;
-0.01 keeps dark pixels from dominating). The trim is the usual one: until firefly control lands, a
-few isolated pixels hundreds of times too bright make the plain mean jump with the spp (measured at
-320x180: 0.0048 at 64 spp against 0.0017 at 32); the rows also carry the untrimmed means
-(``relmse_*_all``).
+0.01 keeps dark pixels from dominating). The trim is the usual one: before the firefly clamp
+(``render.clamp``), a few isolated pixels hundreds of times too bright made the plain mean jump with
+the spp (measured at 320x180: 0.0048 at 64 spp against 0.0017 at 32); with it the trim moves the
+mean by ~5 %. The rows also carry the untrimmed means (``relmse_*_all``).
 
 The target is the raw beauty's relMSE at ``target_spp`` (16 by default, the default
 ``render.spp``), or ``target`` given. The time to reach it is interpolated in log-log between the
@@ -25,7 +25,8 @@ speedup of a denoiser that reached the target from the sweep's fewest samples. A
 (simulate, BVH updates, write, denoise) bound it, whatever the denoiser does.
 
 The reference and the sweep draw independent samples (a tile's sampler lanes are seeded from
-``(seed, lane)`` and a lane is ``pixel * spp + sample``, so a pixel's samples differ with the spp),
+``(seed, lane)``, a lane is ``(pixel - tile start) * spp + sample`` and the tiles depend on the spp,
+see :func:`leafpipe.render.integrator.render_tile`, so a pixel's samples differ with the spp),
 so every relMSE carries the reference's own variance on top, about ``ref_spp``/``s`` times smaller
 than the raw one at ``s`` spp; measured with a second, independent 1024-spp reference at 320x180:
 4.7e-5, 1.6 % of the 16-spp raw relMSE (``benchmarks/README.md``).
