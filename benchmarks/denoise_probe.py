@@ -1,41 +1,45 @@
 """Why the denoiser gains little on the default shot: offline OIDN experiments on captured inputs.
 
-    PYTHONPATH=$PWD python benchmarks/denoise_probe.py render DIR    # ~10 min at 320x180 on 2 cores
+    PYTHONPATH=$PWD python benchmarks/denoise_probe.py render DIR [WxH REF_SPP SPP,SPP,...]
+                                                                     # ~10 min at 320x180 on 2 cores
     PYTHONPATH=$PWD python benchmarks/denoise_probe.py analyse DIR   # the tables in benchmarks/README.md
     PYTHONPATH=$PWD python benchmarks/denoise_probe.py figure DIR PNG
 
-``render`` runs the real frame loop (default shot, frame 1060, 320x180, 100k leaves) at 1 ... 256 spp
-and twice at 1024 spp with independent seeds, and saves the denoiser's float inputs (linear Rec.709
-beauty, albedo, normal; coverage) per render as ``DIR/NAME.npz``. ``analyse`` denoises them with
-OIDN variants (guides, prefiltered guides + ``cleanAux``, the 1024-spp guides, quality, input
+``render`` runs the real frame loop (default shot, frame 1060, 100k leaves; 320x180 at 1 ... 256 spp
+unless given) and twice at the reference spp (1024) with independent seeds, and saves the
+denoiser's float inputs (linear Rec.709 beauty, albedo, normal; coverage) per render as
+``DIR/NAME.npz``. ``analyse`` denoises them with
+OIDN variants (guides, prefiltered guides + ``cleanAux``, the reference's guides, quality, input
 scale) and prints relMSE against the first reference (trimmed, as ``bench quality``), against the
-mean of both (2048 spp), and that less the references' own variance ((a - b)^2 / 4 per pixel);
+mean of both, and that less the references' own variance ((a - b)^2 / 4 per pixel);
 then where the error is (by the references' coverage). ``figure`` writes raw | denoised |
 reference | raw error | denoised error at 4, 16 and 64 spp.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import tempfile
 
 import numpy as np
 
-SHOT = ("scenes/default.yaml", ["leaves.count=100000", "render.resolution=[320, 180]"])
+SHOT = ("scenes/default.yaml", ["leaves.count=100000"])
 FRAME = 1060
 SPPS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 EPS = 0.01
 CROP = np.s_[0:120, 0:176]     # the left tree, its canopy against the sky, and the ground
 
 
-def render(out: str) -> None:
+def render(out: str, res: str = "320x180", ref_spp: str = "1024", spps: str = ",".join(map(str, SPPS))) -> None:
     """Capture the denoiser's inputs of the sweep and of two independent references in ``out``."""
     import leafpipe.render.frame as frame
     from leafpipe.backend import init_backend
     from leafpipe.bench.quality import with_render
     from leafpipe.config import load_shot
 
-    loaded = load_shot(*SHOT)
+    w, h = (int(v) for v in res.split("x"))
+    loaded = load_shot(SHOT[0], [*SHOT[1], f"render.resolution=[{w}, {h}]"])
     init_backend(loaded.shot.backend)
     cap, denoised, seed = {}, frame._denoised, frame.frame_seed
 
@@ -44,7 +48,8 @@ def render(out: str) -> None:
         return denoised(job, beauty, aov)
 
     frame._denoised = grab
-    for spp, salt, name in [(s, "", f"spp{s}") for s in SPPS] + [(1024, "", "ref_a"), (1024, ":b", "ref_b")]:
+    runs = [(int(s), "", f"spp{s}") for s in spps.split(",")]
+    for spp, salt, name in runs + [(int(ref_spp), "", "ref_a"), (int(ref_spp), ":b", "ref_b")]:
         frame.frame_seed = (lambda s, f, k, p=0, salt=salt: seed(s, f, f"{k}{salt}", p)) if salt else seed
         with tempfile.TemporaryDirectory() as tmp:
             frame.render_frames(with_render(loaded, spp=spp, denoise=True), [FRAME], f"{tmp}/x.####.exr",
@@ -88,7 +93,7 @@ def _variants(s, ref):
             "no guides": _oidn(s["beauty"]), "albedo only": _oidn(s["beauty"], s["albedo"]),
             "prefiltered + cleanAux": _oidn(s["beauty"], _prefilter("albedo", s["albedo"]),
                                             _prefilter("normal", s["normal"]), True),
-            "1024-spp guides + cleanAux": _oidn(s["beauty"], ref["albedo"], ref["normal"], True),
+            "reference guides + cleanAux": _oidn(s["beauty"], ref["albedo"], ref["normal"], True),
             "quality balanced": _oidn(s["beauty"], s["albedo"], s["normal"], quality="Balanced"),
             "input_scale 1": _oidn(s["beauty"], s["albedo"], s["normal"], scale=1.0)}
 
@@ -102,20 +107,20 @@ def analyse(d: str) -> None:
     ref2, var2 = 0.5 * (a + b), (a - b) ** 2 / 4
     cov = 0.5 * (ra["alpha"] + rb["alpha"])
     regions = {"sky": cov <= 1e-3, "partial": (cov > 1e-3) & (cov < 0.999), "covered": cov >= 0.999}
-    print(f"reference noise: relMSE(ref_a, ref_b) = {rel_mse(a, b, 0):.3g} (twice one 1024-spp reference's)")
+    print(f"reference noise: relMSE(ref_a, ref_b) = {rel_mse(a, b, 0):.3g} (twice one reference's)")
     print("pixels:", {k: round(float(m.mean()), 3) for k, m in regions.items()})
-    for spp in SPPS:
+    for spp in [s for s in SPPS if os.path.exists(f"{d}/spp{s}.npz")]:
         s = dict(np.load(f"{d}/spp{spp}.npz"))
         for name, x in _variants(s, ra).items():
             pp = _per_pixel(x, ref2)
             top = np.sort(pp.ravel())[::-1]
             where = " ".join(f"{k} {pp[m].sum() / pp.sum():.2f}" for k, m in regions.items())
             less = float((((x - ref2) ** 2 - var2) / (ref2 ** 2 + EPS)).mean())
-            print(f"{spp:4d} spp {name:28s} trimmed {rel_mse(x, a):.5f}  vs 2048 {pp.mean():.5f}  "
+            print(f"{spp:4d} spp {name:28s} trimmed {rel_mse(x, a):.5f}  vs both refs {pp.mean():.5f}  "
                   f"less ref var {less:.5f}  top 10 % of pixels {top[:top.size // 10].sum() / pp.sum():.2f}  "
                   f"share: {where}", flush=True)
     dn = _oidn(a, ra["albedo"], ra["normal"])
-    print(f"denoising a 1024-spp reference: relMSE to the other {rel_mse(a, b, 0):.3g} -> {rel_mse(dn, b, 0):.3g}")
+    print(f"denoising a reference: relMSE to the other {rel_mse(a, b, 0):.3g} -> {rel_mse(dn, b, 0):.3g}")
 
 
 def figure(d: str, png: str) -> None:
