@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -72,3 +74,20 @@ leaves:
 emitters:
   - {name: tree, center: [0, 3, 0], radii: [1, 0.5, 1]}
 """
+
+
+def leafpipe(*args, cwd=None):
+    """``python -m leafpipe ARGS`` as a user runs it (warnings shown): (status, stdout, stderr)."""
+    r = subprocess.run([sys.executable, "-W", "default", "-m", "leafpipe", *args], capture_output=True,
+                       text=True, cwd=cwd, timeout=120)
+    return r.returncode, r.stdout, r.stderr
+
+
+def refused(*args) -> str:
+    """The one line of a refusal: exit 2, one ``leafpipe: ...`` line, no traceback or warning."""
+    rc, out, err = leafpipe(*args)
+    assert rc == 2, (rc, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("leafpipe: "), err
+    assert "Traceback" not in err and "Warning" not in err
+    return lines[0]

@@ -4,43 +4,27 @@ visible (-W default), so a stray numpy/pydantic warning would show up on stderr.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 
 import pytest
 
-from conftest import SCENES
+from conftest import SCENES, leafpipe, refused
 
 DEFAULT = str(SCENES / "default.yaml")
-
-
-def leafpipe(*args, cwd=None):
-    r = subprocess.run([sys.executable, "-W", "default", "-m", "leafpipe", *args], capture_output=True,
-                       text=True, cwd=cwd, timeout=120)
-    return r.returncode, r.stdout, r.stderr
-
-
-def refused(*args) -> str:
-    rc, out, err = leafpipe(*args)
-    assert rc == 2, (rc, out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("leafpipe: "), err       # one line, no warning/traceback
-    assert "Traceback" not in err and "Warning" not in err
-    return lines[0]
 
 
 @pytest.mark.parametrize("overrides, fragment", [
     (["-D", "set=[{name: rock, file: no_such_rock.ply}]"], "set[0].file: mesh file"),
     (["-D", "lighting.type=envmap", "-D", "lighting.envmap=no_such_sky.exr"], "lighting.envmap: environment map"),
     (["-D", "simulation.dataset=no_such_dataset.npz"], "no_such_dataset.npz"),
-    (["-D", "ground.height=10"], "emitters[0] (maple_tree): the canopy (top at y = 6.2 m) lies entirely below"),
+    (["-D", "ground.height=10"], "emitters[3] (overhang): the canopy (top at y = 8 m) lies entirely below"),
     (["-D", "leaves.species.0.weight=0", "-D", "leaves.species.1.weight=0", "-D", "leaves.species.2.weight=0"],
      "leaves: species weights must have a positive sum"),
     (["-D", "wind.strength=.nan"], "wind.strength: Input should be a finite number"),
-    (["-D", "camera.position=[0, 2.6, -2.5]"], "equals its target"),
-    (["-D", "camera.up=[0, 0.075, -1]"], "parallel to the view direction"),
+    (["-D", "camera.position=[0, 1.9, -2.5]"], "equals its target"),
+    (["-D", "camera.up=[0, 0.2, -12]"], "parallel to the view direction"),
     (["-D", "wind.direction=[0, 1, 0]"], "horizontal"),
-    (["-D", "emitters.0.release.end_s=-1"], "emitters[0].release.end_s"),
+    (["-D", "emitters.0.release.end_s=-21"], "emitters[0].release.end_s: release.end_s (-21.0) is before release.start_s"),
+    (["-D", "emitters.0.release.start_s=-21"], "emitters[0].release.start_s: -21 s is before the simulation starts"),
     (["-D", "render.spp", "4"], "-D render.spp: expected KEY.PATH=VALUE"),
 ])
 def test_validate_refuses(overrides, fragment):
@@ -81,7 +65,7 @@ def test_validate_summary():
     rc, out, err = leafpipe("validate", DEFAULT, "--leaves", "1000")
     assert rc == 0 and err == ""
     assert out.strip() == (f"{DEFAULT}: ok (shot 'garden', frames 1001:1072 at 24 fps, 1000 leaves, "
-                           "~602 MiB to render, ~201 MiB to simulate or cache)")
+                           "~613 MiB to render, ~212 MiB to simulate or cache)")   # the tree assets' 11 MiB included
 
 
 def test_farm_memory_is_the_workers(tmp_path):

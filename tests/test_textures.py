@@ -9,8 +9,6 @@ classes come from the closed-form projection of the leaf quad (``imaging.project
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +16,7 @@ import pytest
 from PIL import Image
 from pxr import Usd, UsdShade
 
-from conftest import MINIMAL_SHOT
+from conftest import MINIMAL_SHOT, refused
 from imaging import Quads, facing_quad, load, project, render_one, rgb, srgb_decode, write_shot
 from leafpipe import backend
 
@@ -143,20 +141,6 @@ def test_exr_albedo_is_linear(tmp_path):
 
 
 # ----------------------------------------------------------------------------- validate
-def leafpipe(*args, cwd=None):
-    r = subprocess.run([sys.executable, "-W", "default", "-m", "leafpipe", *args], capture_output=True,
-                       text=True, cwd=cwd, timeout=120)
-    return r.returncode, r.stdout, r.stderr
-
-
-def refused(*args) -> str:
-    rc, out, err = leafpipe(*args)
-    assert rc == 2, (rc, out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("leafpipe: "), err
-    return lines[0]
-
-
 @pytest.mark.parametrize("role, name, make, fragment", [
     ("albedo", "missing.png", None, "not found"),
     ("albedo", "junk.png", lambda p: p.write_bytes(b"\x89PNG not really"), "cannot read image"),
