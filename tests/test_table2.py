@@ -15,11 +15,13 @@ from conftest import SCENES
 def test_stored_trajectories_replay_the_simulation(llvm):
     """Approach 1 (precompute, store aligned at release, gather per frame) gives, at every frame,
     exactly the positions and orientations LeafSim computes for that frame."""
+    from leafpipe.bench import every_leaf_falls
     from leafpipe.bench.table2 import approach1_update, precompute_trajectories
     from leafpipe.config import load_shot
     from leafpipe.sim import LeafSim
 
     loaded = load_shot(SCENES / "default.yaml", ["leaves.count=300"])
+    loaded = load_shot(SCENES / "default.yaml", ["leaves.count=300", *every_leaf_falls(loaded.shot)])   # as bench table2
     fps = float(loaded.shot.frames.rate)
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
     traj, rel, start = precompute_trajectories(sim, fps)

@@ -91,6 +91,9 @@ def precompute_trajectories(sim, fps: float, max_fall_s: float = 60.0) -> tuple[
     leaf ``i`` (simulation order) ``k`` frames after its release frame; ``K`` covers the longest fall.
     """
     start, n = int(sim.shot.frames.start), sim.n
+    if sim.shot.simulation.preroll_s or not np.all(np.isfinite(np.asarray(sim.cons.release_time))):
+        raise ValueError("approach 1 needs every leaf to fall from the shot start: load the shot with "
+                         "leafpipe.bench.every_leaf_falls")
     rel = np.floor(np.asarray(sim.cons.release_time, np.float64) * fps).astype(np.int64)
     last = start + int(rel.max()) + int(math.ceil(max_fall_s * fps))
     f = start + int(rel.max())
