@@ -176,14 +176,8 @@ def encode_layers(pixel_index, ids, weights, n_pixels: int, ranks: int = DEFAULT
     w = w.astype(np.float64)
     if not np.all(np.isfinite(w)) or w.min() < 0.0:
         raise ValueError("weights must be finite and >= 0")
-    key = idv.view(np.uint32)
-
-    # 1. Group samples by (pixel, id): sort, then sum each run of equal keys.
-    order = np.lexsort((key, pix))
-    p, k, ws = pix[order], key[order], w[order]
-    starts = np.flatnonzero(np.concatenate(([True], (p[1:] != p[:-1]) | (k[1:] != k[:-1]))))
-    cov = np.add.reduceat(ws, starts)
-    gp, gk = p[starts], k[starts]
+    # 1. Group samples by (pixel, id) and sum their weights.
+    gp, gk, cov = _group_sums(pix, idv.view(np.uint32), w)
 
     # 2. Normalise by the pixel's total weight (background samples included).
     total = np.bincount(pix, weights=w, minlength=n_pixels)
@@ -193,13 +187,38 @@ def encode_layers(pixel_index, ids, weights, n_pixels: int, ranks: int = DEFAULT
     # 3. Drop "no object" (ID bits 0) and empty groups, rank the rest within each pixel.
     keep = (gk != 0) & (cov > 0.0)
     gp, gk, cov = gp[keep], gk[keep], cov[keep]
-    order = np.lexsort((gk, -cov, gp))
+    order = _rank_order(gp, cov)
     gp, gk, cov = gp[order], gk[order], cov[order]
     rank = np.arange(gp.size) - np.searchsorted(gp, gp, side="left")
     top = rank < ranks
     out[gp[top], rank[top], 0] = gk[top].view(np.float32)
     out[gp[top], rank[top], 1] = cov[top]
     return out
+
+
+def _group_sums(pix: np.ndarray, key: np.ndarray, w: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (pixel, ID bits, summed weight) of each (pixel, ID) group, sorted by pixel then ID bits.
+
+    One stable sort of the 64-bit key ``pixel << 32 | ID bits`` (equal keys keep the samples'
+    order, so each group's weights are summed in input order, as a ``lexsort`` by (pixel, ID) did).
+    """
+    comp = (pix.astype(np.uint64) << np.uint64(32)) | key.astype(np.uint64)
+    order = np.argsort(comp, kind="stable")
+    c = comp[order]
+    starts = np.flatnonzero(np.concatenate(([True], c[1:] != c[:-1])))
+    gc = c[starts]
+    return ((gc >> np.uint64(32)).astype(np.int64), (gc & np.uint64(0xFFFFFFFF)).astype(np.uint32),
+            np.add.reduceat(w[order], starts))
+
+
+def _rank_order(gp: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """The order of groups sorted by (pixel, ID bits) that ranks them by (pixel, coverage
+    descending, ID bits): a stable sort of ``pixel << 32 | descending dense rank of the coverage``
+    (equal coverages keep their ID order)."""
+    levels, inv = np.unique(cov, return_inverse=True)
+    desc = np.uint64(levels.size - 1) - inv.reshape(-1).astype(np.uint64)
+    return np.argsort((gp.astype(np.uint64) << np.uint64(32)) | desc, kind="stable")
 
 
 def layer_channels(typename: str, ranked: np.ndarray, width: int, height: int,
