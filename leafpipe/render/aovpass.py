@@ -99,7 +99,7 @@ class LeafIds:
         seen = np.asarray(seen)
         ids_of_seen = self.leaf_ids[seen]
         order = np.argsort(ids_of_seen, kind="stable")
-        return [leaf_name(i) for i in ids_of_seen[order]], self.ids[seen[order]]
+        return list(map(leaf_name, ids_of_seen[order].tolist())), self.ids[seen[order]]
 
 
 AOV_TILE_SAMPLES = 1 << 20   # samples traced per tile: bounds the pass's memory at any resolution

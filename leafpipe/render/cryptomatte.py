@@ -107,19 +107,29 @@ def manifest(names: Iterable[str], float_ids=None) -> str:
     bits = np.asarray(float_ids, dtype=np.float32).reshape(-1).view(np.uint32)
     if bits.size != len(names):
         raise ValueError(f"manifest: {len(names)} names but {bits.size} float IDs")
-    return json.dumps({n: _hex8(b) for n, b in zip(names, bits)}, sort_keys=True,
-                      separators=(",", ":"))
+    return json.dumps(dict(zip(names, _hex8_all(bits))), sort_keys=True, separators=(",", ":"))
 
 
-def metadata(typename: str, manifest_json: str) -> dict[str, str]:
+def _hex8_all(bits: np.ndarray) -> list[str]:
+    """:func:`_hex8` of many uint32 values: their big-endian bytes in hex, cut every 8 digits."""
+    digits = np.asarray(bits, np.uint32).astype(">u4").tobytes().hex()
+    return [digits[i:i + 8] for i in range(0, len(digits), 8)]
+
+
+def metadata(typename: str, manifest_json: str, *, validate: bool = True) -> dict[str, str]:
     """The four header attributes describing one Cryptomatte type.
+
+    ``validate``: parse ``manifest_json`` first and refuse it if it is not JSON (False where it
+    comes from :func:`manifest`, which writes it with ``json.dumps``: parsing a million-leaf
+    manifest again costs about as much as writing it).
 
     Returns:
         ``{"cryptomatte/<key>/name": typename, ".../hash": "MurmurHash3_32",
         ".../conversion": "uint32_to_float32", ".../manifest": manifest_json}``.
     """
     _check_typename(typename)
-    json.loads(manifest_json)  # refuse to stamp a manifest no decoder could read
+    if validate:
+        json.loads(manifest_json)  # refuse to stamp a manifest no decoder could read
     key = layer_key(typename)
     prefix = f"cryptomatte/{key}/"
     return {prefix + "name": typename, prefix + "hash": HASH_NAME,

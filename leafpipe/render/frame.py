@@ -537,7 +537,7 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
                                     ("CryptoObject", aov.crypto_object, object_names, None)):
         if f"{typ}00.R" in types:
             ch.update(cm.layer_channels(typ, ranked, info.width, info.height))
-            header.update(cm.metadata(typ, cm.manifest(names, ids)))
+            header.update(cm.metadata(typ, cm.manifest(names, ids), validate=False))
     return ch, header
 
 
