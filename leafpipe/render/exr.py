@@ -262,8 +262,20 @@ def _exr_file(layout, pixels: dict[str, np.ndarray], extra: dict, dwaa_level: fl
                          for pname, c, chans in layout])
 
 
+def _compression_threads() -> None:
+    """Let OpenEXR compress line blocks on every core this process may use (its global thread
+    pool, off by default), unless the caller set a thread count already. The file's bytes do not
+    change: the blocks are compressed independently and written in order."""
+    import OpenEXR
+
+    if OpenEXR.global_thread_count() == 0:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        OpenEXR.set_global_thread_count(max(1, int(cores or 1)))
+
+
 def _write_atomically(path: str, exr) -> int:
     """Write ``exr`` through :func:`leafpipe.atomic.atomic_output`; returns the file's size."""
+    _compression_threads()
     with atomic_output(path) as tmp:
         with open(tmp, "wb") as fh:
             try:
