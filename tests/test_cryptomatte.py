@@ -159,3 +159,46 @@ def test_bad_inputs():
         cm.encode_layers(np.array([0]), np.ones(1), np.ones(1), 3)
     with pytest.raises(ValueError, match="type name"):
         cm.metadata("Crypto.Leaf", "{}")
+
+
+def _reference_ranks(pix, ids, weights, n_pixels, ranks):
+    """encode_layers written plainly: per pixel a dict of ID bits -> summed weight (in sample order),
+    coverage = sum / pixel total, ranked by coverage descending then ID bits, ID 0 dropped."""
+    out = np.zeros((n_pixels, ranks, 2), np.float32)
+    bits = ids.view(np.uint32)
+    for p in range(n_pixels):
+        sel = np.flatnonzero(pix == p)
+        total = float(sum(float(weights[i]) for i in sel))
+        sums: dict[int, float] = {}
+        for i in sel:
+            sums[int(bits[i])] = sums.get(int(bits[i]), 0.0) + float(weights[i])
+        cov = {b: (s / total if total > 0 else 0.0) for b, s in sums.items() if b != 0}
+        cov = {b: c for b, c in cov.items() if c > 0}
+        for r, (b, c) in enumerate(sorted(cov.items(), key=lambda bc: (-bc[1], bc[0]))[:ranks]):
+            out[p, r] = (np.array([b], np.uint32).view(np.float32)[0], c)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_encode_matches_a_plain_per_pixel_reference(seed):
+    # Random samples with equal coverages (ties go by ID bits), weights that are counts, fractions
+    # or all zero, the largest and smallest ID bits, and pixels with only background.
+    rng = np.random.default_rng(seed)
+    n_pix, n = 7, 400
+    pool = np.array([0, 1, 7, 0x3F800000, 0x80000001, 0xFFFFFFFE], np.uint32)[: 2 + seed % 5]
+    pix = rng.integers(0, n_pix - 1, n)                          # the last pixel gets no sample
+    ids = rng.choice(pool, n).view(np.float32)
+    weights = [rng.integers(0, 4, n).astype(np.float64), rng.random(n), np.full(n, 0.1), np.zeros(n)][seed % 4]
+    ranks = 1 + seed % 4
+    got = cm.encode_layers(pix, ids, weights, n_pix, ranks=ranks)
+    assert got.tobytes() == _reference_ranks(pix, ids, weights, n_pix, ranks).tobytes()
+    only_background = cm.encode_layers(pix, np.zeros(n, np.float32), weights, n_pix, ranks=ranks)
+    assert not only_background.any()
+
+
+def test_manifest_hex_of_every_id():
+    # The manifest's hex digits are the float ID's bits, zero-padded, for the bits a float32 may hold.
+    bits = np.array([0, 1, 0x00800000, 0x3F800000, 0x7F7FFFFF, 0xFFFFFFFF, 0x0ABCDEF0], np.uint32)
+    names = [f"n{i}" for i in range(len(bits))]
+    man = json.loads(cm.manifest(names, bits.view(np.float32)))
+    assert man == {n: format(int(b), "08x") for n, b in zip(names, bits)}

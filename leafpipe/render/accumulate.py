@@ -33,6 +33,22 @@ def _block_sum(a, spp: int) -> np.ndarray:
     return np.asarray(dr.block_reduce(dr.ReduceOp.Add, t(a), spp, mode="evaluated")).T
 
 
+def _block_sums(arrays: list, spp: int) -> list[np.ndarray]:
+    """:func:`_block_sum` of several Dr.Jit k-vectors of ``n_pix * spp`` samples in one reduction
+    kernel: their components cast to float64 and concatenated (each a whole number of blocks, so
+    no block spans two), reduced once and split on the host. Returns (n_pix, k) float64 each."""
+    import drjit as dr
+
+    parts = [dr.float64_array_t(type(a[k]))(a[k]) for a in arrays for k in range(len(a))]
+    flat = np.asarray(dr.block_reduce(dr.ReduceOp.Add, dr.concat(parts), spp, mode="evaluated"))
+    rows = flat.reshape(len(parts), -1)
+    out, k = [], 0
+    for a in arrays:
+        out.append(rows[k:k + len(a)].T)
+        k += len(a)
+    return out
+
+
 def _block_count(mask, spp: int) -> np.ndarray:
     """Per-pixel counts (n_pix,) int64 of a Dr.Jit Bool of ``n_pix * spp`` samples."""
     import drjit as dr
@@ -85,25 +101,36 @@ def id_groups_dr(ids, pix0: int, spp: int) -> tuple[np.ndarray, np.ndarray, np.n
     Returns:
         ``(pixel, ID bits, sample count)`` numpy arrays, one entry per (pixel, ID) group.
     """
+    return id_groups_dr_layers([ids], pix0, spp)[0]
+
+
+def id_groups_dr_layers(layers: list, pix0: int, spp: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`id_groups_dr` of several ID layers of the same samples (leaf and object IDs) in one
+    symbolic loop and one evaluation; returns one ``(pixel, ID bits, sample count)`` per layer."""
     import drjit as dr
 
-    u32 = dr.uint32_array_t(type(ids))
-    bits = dr.reinterpret_array(u32, ids)
-    i = dr.arange(u32, dr.width(bits))
+    u32 = dr.uint32_array_t(type(layers[0]))
+    bits = [dr.reinterpret_array(u32, ids) for ids in layers]
+    n = dr.width(bits[0])
+    i = dr.arange(u32, n)
     n_spp = dr.opaque(u32, int(spp))
     base = i - i % n_spp
 
-    def body(j, count, first):
-        same = dr.gather(u32, bits, base + j) == bits
-        return j + 1, count + dr.select(same, u32(1), u32(0)), first & ~(same & (base + j < i))
+    def body(j, counts, firsts):
+        later = base + j < i
+        same = [dr.gather(u32, b, base + j) == b for b in bits]
+        return (j + 1, [c + dr.select(m, u32(1), u32(0)) for c, m in zip(counts, same)],
+                [f & ~(m & later) for f, m in zip(firsts, same)])
 
-    _, count, first = dr.while_loop((u32(0), dr.zeros(u32, dr.width(bits)), dr.full(dr.mask_t(u32), True,
-                                    dr.width(bits))), lambda j, c, f: j < n_spp, body)
-    rep = dr.compress(first)
-    out = (rep // n_spp + dr.opaque(u32, int(pix0)), dr.gather(u32, bits, rep), dr.gather(u32, count, rep))
-    dr.eval(*out)
-    pix, gbits, counts = (np.asarray(x) for x in out)
-    return pix.astype(np.int64), gbits, counts.astype(np.int64)
+    _, counts, firsts = dr.while_loop((u32(0), [dr.zeros(u32, n) for _ in bits],
+                                       [dr.full(dr.mask_t(u32), True, n) for _ in bits]),
+                                      lambda j, c, f: j < n_spp, body)
+    outs = []
+    for b, count, first in zip(bits, counts, firsts):
+        rep = dr.compress(first)
+        outs.append((rep // n_spp + dr.opaque(u32, int(pix0)), dr.gather(u32, b, rep), dr.gather(u32, count, rep)))
+    dr.eval(outs)
+    return [(np.asarray(p).astype(np.int64), np.asarray(g), np.asarray(c).astype(np.int64)) for p, g, c in outs]
 
 
 class FrameSums:
@@ -125,17 +152,20 @@ class FrameSums:
         """Add a tile's per-sample records (the Dr.Jit arrays of
         :func:`leafpipe.render.integrator.render_tile`)."""
         sl = slice(pix0, pix1)
-        self.rgb[sl] += _block_sum(tile["rgb"], spp)
         self.samples[sl] += spp
         if not self.aovs or "hit" not in tile:
+            self.rgb[sl] += _block_sum(tile["rgb"], spp)
             return
+        rgb, normal, albedo, motion = _block_sums([tile[k] for k in ("rgb", "normal", "albedo", "motion")], spp)
+        self.rgb[sl] += rgb
         self.hits[sl] += _block_count(tile["hit"], spp)
         self.zmin[sl] = np.minimum(self.zmin[sl], _block_min_hit(tile["depth"], tile["hit"], spp))
-        self.normal[sl] += _block_sum(tile["normal"], spp)
-        self.albedo[sl] += _block_sum(tile["albedo"], spp)
-        self.motion[sl] += _block_sum(tile["motion"], spp)
-        for key in ("leaf", "object"):
-            self.groups[key].append(id_groups_dr(tile[f"{key}_id"], pix0, spp))
+        self.normal[sl] += normal
+        self.albedo[sl] += albedo
+        self.motion[sl] += motion
+        keys = ("leaf", "object")
+        for key, groups in zip(keys, id_groups_dr_layers([tile[f"{k}_id"] for k in keys], pix0, spp)):
+            self.groups[key].append(groups)
         if self.seen.size:
             self.seen[_leaves_hit(tile["leaf_index"], tile["leaf_id"])] = True
 

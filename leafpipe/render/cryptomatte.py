@@ -226,6 +226,8 @@ def _rank_order(gp: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """The order of groups sorted by (pixel, ID bits) that ranks them by (pixel, coverage
     descending, ID bits): a stable sort of ``pixel << 32 | descending dense rank of the coverage``
     (equal coverages keep their ID order)."""
+    if cov.size == 0:
+        return np.zeros(0, np.intp)
     levels, inv = np.unique(cov, return_inverse=True)
     desc = np.uint64(levels.size - 1) - inv.reshape(-1).astype(np.uint64)
     return np.argsort((gp.astype(np.uint64) << np.uint64(32)) | desc, kind="stable")
