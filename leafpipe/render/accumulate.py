@@ -33,22 +33,6 @@ def _block_sum(a, spp: int) -> np.ndarray:
     return np.asarray(dr.block_reduce(dr.ReduceOp.Add, t(a), spp, mode="evaluated")).T
 
 
-def _block_sums(arrays: list, spp: int) -> list[np.ndarray]:
-    """:func:`_block_sum` of several Dr.Jit k-vectors of ``n_pix * spp`` samples in one reduction
-    kernel: their components cast to float64 and concatenated (each a whole number of blocks, so
-    no block spans two), reduced once and split on the host. Returns (n_pix, k) float64 each."""
-    import drjit as dr
-
-    parts = [dr.float64_array_t(type(a[k]))(a[k]) for a in arrays for k in range(len(a))]
-    flat = np.asarray(dr.block_reduce(dr.ReduceOp.Add, dr.concat(parts), spp, mode="evaluated"))
-    rows = flat.reshape(len(parts), -1)
-    out, k = [], 0
-    for a in arrays:
-        out.append(rows[k:k + len(a)].T)
-        k += len(a)
-    return out
-
-
 def _block_count(mask, spp: int) -> np.ndarray:
     """Per-pixel counts (n_pix,) int64 of a Dr.Jit Bool of ``n_pix * spp`` samples."""
     import drjit as dr
@@ -152,17 +136,15 @@ class FrameSums:
         """Add a tile's per-sample records (the Dr.Jit arrays of
         :func:`leafpipe.render.integrator.render_tile`)."""
         sl = slice(pix0, pix1)
+        self.rgb[sl] += _block_sum(tile["rgb"], spp)
         self.samples[sl] += spp
         if not self.aovs or "hit" not in tile:
-            self.rgb[sl] += _block_sum(tile["rgb"], spp)
             return
-        rgb, normal, albedo, motion = _block_sums([tile[k] for k in ("rgb", "normal", "albedo", "motion")], spp)
-        self.rgb[sl] += rgb
         self.hits[sl] += _block_count(tile["hit"], spp)
         self.zmin[sl] = np.minimum(self.zmin[sl], _block_min_hit(tile["depth"], tile["hit"], spp))
-        self.normal[sl] += normal
-        self.albedo[sl] += albedo
-        self.motion[sl] += motion
+        self.normal[sl] += _block_sum(tile["normal"], spp)
+        self.albedo[sl] += _block_sum(tile["albedo"], spp)
+        self.motion[sl] += _block_sum(tile["motion"], spp)
         keys = ("leaf", "object")
         for key, groups in zip(keys, id_groups_dr_layers([tile[f"{k}_id"] for k in keys], pix0, spp)):
             self.groups[key].append(groups)

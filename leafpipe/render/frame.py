@@ -429,6 +429,7 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
     sums = _render_samples(job, frame, clock)
     aov = aov_result(sums, info, job.leaf_ids, info.camera(frame).far)
     beauty = sums.beauty(info.height, info.width)
+    del sums                    # the sample groups: not kept through the write (the frame's memory peak)
     clock.lap("aov")
     denoised = _denoised(job, beauty, aov)
     clock.lap("denoise")
