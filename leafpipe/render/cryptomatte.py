@@ -107,19 +107,29 @@ def manifest(names: Iterable[str], float_ids=None) -> str:
     bits = np.asarray(float_ids, dtype=np.float32).reshape(-1).view(np.uint32)
     if bits.size != len(names):
         raise ValueError(f"manifest: {len(names)} names but {bits.size} float IDs")
-    return json.dumps({n: _hex8(b) for n, b in zip(names, bits)}, sort_keys=True,
-                      separators=(",", ":"))
+    return json.dumps(dict(zip(names, _hex8_all(bits))), sort_keys=True, separators=(",", ":"))
 
 
-def metadata(typename: str, manifest_json: str) -> dict[str, str]:
+def _hex8_all(bits: np.ndarray) -> list[str]:
+    """:func:`_hex8` of many uint32 values: their big-endian bytes in hex, cut every 8 digits."""
+    digits = np.asarray(bits, np.uint32).astype(">u4").tobytes().hex()
+    return [digits[i:i + 8] for i in range(0, len(digits), 8)]
+
+
+def metadata(typename: str, manifest_json: str, *, validate: bool = True) -> dict[str, str]:
     """The four header attributes describing one Cryptomatte type.
+
+    ``validate``: parse ``manifest_json`` first and refuse it if it is not JSON (False where it
+    comes from :func:`manifest`, which writes it with ``json.dumps``: parsing a million-leaf
+    manifest again costs about as much as writing it).
 
     Returns:
         ``{"cryptomatte/<key>/name": typename, ".../hash": "MurmurHash3_32",
         ".../conversion": "uint32_to_float32", ".../manifest": manifest_json}``.
     """
     _check_typename(typename)
-    json.loads(manifest_json)  # refuse to stamp a manifest no decoder could read
+    if validate:
+        json.loads(manifest_json)  # refuse to stamp a manifest no decoder could read
     key = layer_key(typename)
     prefix = f"cryptomatte/{key}/"
     return {prefix + "name": typename, prefix + "hash": HASH_NAME,
@@ -176,14 +186,8 @@ def encode_layers(pixel_index, ids, weights, n_pixels: int, ranks: int = DEFAULT
     w = w.astype(np.float64)
     if not np.all(np.isfinite(w)) or w.min() < 0.0:
         raise ValueError("weights must be finite and >= 0")
-    key = idv.view(np.uint32)
-
-    # 1. Group samples by (pixel, id): sort, then sum each run of equal keys.
-    order = np.lexsort((key, pix))
-    p, k, ws = pix[order], key[order], w[order]
-    starts = np.flatnonzero(np.concatenate(([True], (p[1:] != p[:-1]) | (k[1:] != k[:-1]))))
-    cov = np.add.reduceat(ws, starts)
-    gp, gk = p[starts], k[starts]
+    # 1. Group samples by (pixel, id) and sum their weights.
+    gp, gk, cov = _group_sums(pix, idv.view(np.uint32), w)
 
     # 2. Normalise by the pixel's total weight (background samples included).
     total = np.bincount(pix, weights=w, minlength=n_pixels)
@@ -193,13 +197,40 @@ def encode_layers(pixel_index, ids, weights, n_pixels: int, ranks: int = DEFAULT
     # 3. Drop "no object" (ID bits 0) and empty groups, rank the rest within each pixel.
     keep = (gk != 0) & (cov > 0.0)
     gp, gk, cov = gp[keep], gk[keep], cov[keep]
-    order = np.lexsort((gk, -cov, gp))
+    order = _rank_order(gp, cov)
     gp, gk, cov = gp[order], gk[order], cov[order]
     rank = np.arange(gp.size) - np.searchsorted(gp, gp, side="left")
     top = rank < ranks
     out[gp[top], rank[top], 0] = gk[top].view(np.float32)
     out[gp[top], rank[top], 1] = cov[top]
     return out
+
+
+def _group_sums(pix: np.ndarray, key: np.ndarray, w: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (pixel, ID bits, summed weight) of each (pixel, ID) group, sorted by pixel then ID bits.
+
+    One stable sort of the 64-bit key ``pixel << 32 | ID bits`` (equal keys keep the samples'
+    order, so each group's weights are summed in input order, as a ``lexsort`` by (pixel, ID) did).
+    """
+    comp = (pix.astype(np.uint64) << np.uint64(32)) | key.astype(np.uint64)
+    order = np.argsort(comp, kind="stable")
+    c = comp[order]
+    starts = np.flatnonzero(np.concatenate(([True], c[1:] != c[:-1])))
+    gc = c[starts]
+    return ((gc >> np.uint64(32)).astype(np.int64), (gc & np.uint64(0xFFFFFFFF)).astype(np.uint32),
+            np.add.reduceat(w[order], starts))
+
+
+def _rank_order(gp: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """The order of groups sorted by (pixel, ID bits) that ranks them by (pixel, coverage
+    descending, ID bits): a stable sort of ``pixel << 32 | descending dense rank of the coverage``
+    (equal coverages keep their ID order)."""
+    if cov.size == 0:
+        return np.zeros(0, np.intp)
+    levels, inv = np.unique(cov, return_inverse=True)
+    desc = np.uint64(levels.size - 1) - inv.reshape(-1).astype(np.uint64)
+    return np.argsort((gp.astype(np.uint64) << np.uint64(32)) | desc, kind="stable")
 
 
 def layer_channels(typename: str, ranked: np.ndarray, width: int, height: int,

@@ -429,6 +429,7 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
     sums = _render_samples(job, frame, clock)
     aov = aov_result(sums, info, job.leaf_ids, info.camera(frame).far)
     beauty = sums.beauty(info.height, info.width)
+    del sums                    # the sample groups: not kept through the write (the frame's memory peak)
     clock.lap("aov")
     denoised = _denoised(job, beauty, aov)
     clock.lap("denoise")
@@ -537,7 +538,7 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
                                     ("CryptoObject", aov.crypto_object, object_names, None)):
         if f"{typ}00.R" in types:
             ch.update(cm.layer_channels(typ, ranked, info.width, info.height))
-            header.update(cm.metadata(typ, cm.manifest(names, ids)))
+            header.update(cm.metadata(typ, cm.manifest(names, ids), validate=False))
     return ch, header
 
 
