@@ -44,7 +44,7 @@ from leafpipe.sim.packing import pack_streams
 from leafpipe.sim.params import SimParams
 from leafpipe.sim.pose import hang_pose
 from leafpipe.sim.streams import LeafState
-from leafpipe.sim.wind import DriftState, air_step, dr_if, drift_step, hang_step
+from leafpipe.sim.wind import DriftState, air_step, dr_if, drift_step, drift_xz, hang_step, rest_state
 
 SIM_WIDTH = 16                       # LLVM packet width of the frame kernels (backend.llvm_packet_width)
 
@@ -97,8 +97,9 @@ def leaf_state(lf: PackedLeaf, p: SimParams, t, st: DriftState, pose) -> KernelO
     # (sub-frame times) a leaf that reaches the ground is landed there.
     ext = contact.half_extent_y(q, size)
     hit = landed | (released & (py - ext <= p.ground))
-    air = KernelOut(position=m.Array3f(px + st.drift_x, py, pz + st.drift_z), orientation=q,
-                    velocity=m.Array3f(vel[0] + st.slope_x, vel[1], vel[2] + st.slope_z),
+    (d_x, d_z), (u_x, u_z) = drift_xz(p, st)
+    air = KernelOut(position=m.Array3f(px + d_x, py, pz + d_z), orientation=q,
+                    velocity=m.Array3f(vel[0] + u_x, vel[1], vel[2] + u_z),
                     omega=m.Array3f(om[0], om[1], om[2]),
                     landing_time=dr.full(m.Float, math.inf, dr.width(t_rel)))
     return contact.ground(lf, p, t, air, ext, hit)
@@ -178,9 +179,7 @@ def initial(pk: PackedStreams, p: SimParams, n: int):
     with backend.llvm_packet_width(SIM_WIDTH):
         lf = packed_leaf(pk, n)
         t0 = dr.opaque(m.Float, 0.0)
-        zero = dr.zeros(m.Float, n)
-        s, out = step_state(lf, p, t0, t0, DriftState(drift_x=zero, drift_z=zero, slope_x=zero, slope_z=zero,
-                                                        prim_x=zero))
+        s, out = step_state(lf, p, t0, t0, rest_state(p, n))
         dr.make_opaque(s)
         dr.eval(s, out)
     return s, to_state(out)

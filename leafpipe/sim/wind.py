@@ -37,13 +37,37 @@ class DriftState:
     """Wind drift of N leaves at a grid point: the horizontal drift D (m, ``drift_x``, ``drift_z``),
     its rate u (m/s, ``slope_x``, ``slope_z``) and the gust coordinate of the primitive position
     there (``prim_x``). Zero for a leaf still on the tree (its step of release derives its start
-    values)."""
+    values).
+
+    Unless the keys turn the wind (:func:`keyed_direction`), d is constant and u, which starts
+    from rest, stays parallel to it: then ``drift_x`` / ``slope_x`` hold D and u along d and
+    ``drift_z`` / ``slope_z`` are None (:func:`rest_state`), two streams fewer read and written per
+    leaf and frame (:func:`drift_xz`)."""
 
     drift_x: Any
     drift_z: Any
     slope_x: Any
     slope_z: Any
     prim_x: Any
+
+
+def rest_state(p: SimParams, n: int) -> DriftState:
+    """The drift state of n leaves at rest (every leaf on the tree): zero, along the wind unless
+    the keys turn it (:class:`DriftState`)."""
+    import drjit as dr
+
+    m = backend.current().module
+    zero = dr.zeros(m.Float, n)
+    side = zero if keyed_direction(p) else None
+    return DriftState(drift_x=zero, drift_z=side, slope_x=zero, slope_z=side, prim_x=zero)
+
+
+def drift_xz(p: SimParams, st: DriftState):
+    """((D_x, D_z), (u_x, u_z)): the drift and its rate in world x and z (:class:`DriftState`)."""
+    if st.drift_z is not None:
+        return (st.drift_x, st.drift_z), (st.slope_x, st.slope_z)
+    dx, dz = p.wind_dir
+    return (st.drift_x * dx, st.drift_x * dz), (st.slope_x * dx, st.slope_x * dz)
 
 
 # sin on [-pi/2, pi/2]: r + r^3 P(r^2), an iteratively reweighted least-squares (near-minimax) fit;
@@ -188,8 +212,10 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
     def f_first(s):
         # Released in this step: the drift starts from rest at the release position.
         tr = lf.tree()
-        return DriftState(drift_x=m.Float(s.drift_x), drift_z=m.Float(s.drift_z), slope_x=m.Float(0.0) + 0.0 * s.slope_x,
-                          slope_z=m.Float(0.0) + 0.0 * s.slope_z, prim_x=m.Float(tr[5]))
+        side = s.drift_z is not None
+        return DriftState(drift_x=m.Float(s.drift_x), drift_z=m.Float(s.drift_z) if side else None,
+                          slope_x=m.Float(0.0) + 0.0 * s.slope_x,
+                          slope_z=m.Float(0.0) + 0.0 * s.slope_z if side else None, prim_x=m.Float(tr[5]))
 
     def f_keep(s):
         return s
@@ -212,6 +238,9 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
         du = u0 - gj
         return d0 + dr.fma(gj, h, du * (tau * (1.0 - e))), dr.select(landed, 0.0, dr.fma(du, e, gj))
 
+    if st.drift_z is None:                 # along the constant wind direction
+        d_a, u_a = relax(st.drift_x, st.slope_x, g)
+        return DriftState(drift_x=d_a, drift_z=None, slope_x=u_a, slope_z=None, prim_x=s1), pose
     d_x, u_x = relax(st.drift_x, st.slope_x, g * dx)
     d_z, u_z = relax(st.drift_z, st.slope_z, g * dz)
     return DriftState(drift_x=d_x, drift_z=d_z, slope_x=u_x, slope_z=u_z, prim_x=s1), pose
