@@ -171,22 +171,21 @@ def heading_half(v, u, omega_h, p: SimParams):
     return dr.fma(sh, cd, chh * sd), dr.fma(chh, cd, -sh * sd)
 
 
-def bank_angle(fs, v, acc, omega_h, x_b):
+def bank_angle(fs, v, acc, omega_h, x_b, vh2, inv):
     """Bank about the horizontal velocity into the turn, ``-r(x) atan(B |v_h| Omega_h / g)`` (r the
     smoothstep ramp over the switch window from the stage start), and its rate (needs dv/dt:
     ``acc``, the record's acceleration). B = :data:`BANK_GAIN`: like Eq. (3)'s ``tilt_gain``, a leaf
-    turns its face less than a full coordinated turn would, so it stays mostly face down."""
+    turns its face less than a full coordinated turn would, so it stays mostly face down.
+    ``vh2`` = |v_h|^2 and ``inv`` = 1 / max(|v_h|, AXIS_EPS) (shared with :func:`body_rotation`)."""
     import drjit as dr
 
     x = dr.clip(x_b, 0.0, 1.0)
     r = x * x * (3.0 - 2.0 * x)
     r_dot = (6.0 / SWITCH_BLEND_S) * x * (1.0 - x)
-    vh2 = dr.fma(v[0], v[0], v[2] * v[2])
-    inv = dr.rsqrt(dr.maximum(vh2, AXIS_EPS * AXIS_EPS))
     kk = (fs * omega_h * (BANK_GAIN / G)) * (vh2 * inv)
     full = -dr.atan(kk)
     vh_dot = dr.fma(v[0], acc[0], v[2] * acc[2]) * inv
-    full_dot = -(fs * omega_h * (BANK_GAIN / G)) * vh_dot / dr.fma(kk, kk, 1.0)
+    full_dot = -(fs * omega_h * (BANK_GAIN / G)) * vh_dot * dr.rcp(dr.fma(kk, kk, 1.0))
     return r * full, dr.fma(r_dot, full, r * full_dot)
 
 
@@ -203,10 +202,11 @@ def body_rotation(ch, sh, fs, v, acc, theta, u, omega_h, x_b, p: SimParams):
 
     m = backend.current().module
     hel = omega_h != 0.0
-    beta, beta_dot = bank_angle(fs, v, acc, omega_h, x_b)
-    beta, beta_dot = dr.select(hel, beta, 0.0), dr.select(hel, beta_dot, 0.0)
     vh2 = dr.fma(v[0], v[0], v[2] * v[2])
-    phi_dot = dr.select(hel, dr.fma(v[2], acc[0], -v[0] * acc[2]) / dr.maximum(vh2, AXIS_EPS * AXIS_EPS), 0.0)
+    inv = dr.rsqrt(dr.maximum(vh2, AXIS_EPS * AXIS_EPS))
+    beta, beta_dot = bank_angle(fs, v, acc, omega_h, x_b, vh2, inv)
+    beta, beta_dot = dr.select(hel, beta, 0.0), dr.select(hel, beta_dot, 0.0)
+    phi_dot = dr.select(hel, dr.fma(v[2], acc[0], -v[0] * acc[2]) * (inv * inv), 0.0)
     sp, cp = heading_half(v, u, omega_h, p)
     sp, cp = dr.select(hel, sp, 0.0), dr.select(hel, cp, 1.0)
     q = quat_yaw_mul(sp, cp, quat_mul_horizontal(axis_angle(ch, -sh, beta), axis_angle(sh, ch, theta)))
@@ -247,12 +247,28 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
         return pos, vel
     x_b = (ts - lf.stage_start(s)) * (1.0 / SWITCH_BLEND_S)
     q_prim, om = body_rotation(ch, sh, fs, v, acc, c[3], dr.fma(ts, p.rate_hz, rec[0]), rec[2], x_b, p)
-    turn = offset_rotation(jump[3], b[3], rec[3], off)
-    q = quat_mul(turn, quat_mul(q_prim, q_body))
+    q = blend_turn(m.Array3f(jump[3], b[3], rec[3]), off, quat_mul(q_prim, q_body))
     omega = (dr.fma(jump[3], f_w, om[0]), dr.fma(b[3], f_w, om[1]), dr.fma(rec[3], f_w, om[2]))
     if p.release_turn:
         q, omega = release_turn(dr.gather(m.Array4f, lf.pk.q0, lf.idx), q, omega, ts)
     return pos, q, vel, omega
+
+
+def blend_turn(dw, off, q):
+    """``offset_rotation(dw, off) q``: the switch blend's turn, under ``dr.if_stmt`` on off != 0
+    (past the blend window off is exactly 0, the turn the identity), so SIMD packets whose leaves
+    are all past their window skip it."""
+    import drjit as dr
+
+    m = backend.current().module
+
+    def f_turn(dw, off, q):
+        return quat_mul(offset_rotation(dw[0], dw[1], dw[2], off), q)
+
+    def f_keep(dw, off, q):
+        return m.Array4f(q)
+
+    return dr.if_stmt((dw, off, q), off != 0.0, f_turn, f_keep, label="blend_turn")
 
 
 def release_turn(q_card, q, omega, ts):
