@@ -247,28 +247,12 @@ def primitive_pose(lf: PackedLeaf, p: SimParams, t, full: bool = True):
         return pos, vel
     x_b = (ts - lf.stage_start(s)) * (1.0 / SWITCH_BLEND_S)
     q_prim, om = body_rotation(ch, sh, fs, v, acc, c[3], dr.fma(ts, p.rate_hz, rec[0]), rec[2], x_b, p)
-    q = blend_turn(m.Array3f(jump[3], b[3], rec[3]), off, quat_mul(q_prim, q_body))
+    turn = offset_rotation(jump[3], b[3], rec[3], off)
+    q = quat_mul(turn, quat_mul(q_prim, q_body))
     omega = (dr.fma(jump[3], f_w, om[0]), dr.fma(b[3], f_w, om[1]), dr.fma(rec[3], f_w, om[2]))
     if p.release_turn:
         q, omega = release_turn(dr.gather(m.Array4f, lf.pk.q0, lf.idx), q, omega, ts)
     return pos, q, vel, omega
-
-
-def blend_turn(dw, off, q):
-    """``offset_rotation(dw, off) q``: the switch blend's turn, under ``dr.if_stmt`` on off != 0
-    (past the blend window off is exactly 0, the turn the identity), so SIMD packets whose leaves
-    are all past their window skip it."""
-    import drjit as dr
-
-    m = backend.current().module
-
-    def f_turn(dw, off, q):
-        return quat_mul(offset_rotation(dw[0], dw[1], dw[2], off), q)
-
-    def f_keep(dw, off, q):
-        return m.Array4f(q)
-
-    return dr.if_stmt((dw, off, q), off != 0.0, f_turn, f_keep, label="blend_turn")
 
 
 def release_turn(q_card, q, omega, ts):

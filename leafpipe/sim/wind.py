@@ -196,28 +196,6 @@ def dr_if(cond, f_true, f_false, arg, label: str):
     return dr.if_stmt((arg,), cond, f_true, f_false, label=label)
 
 
-# 1 - exp(-x) = x (1 - x/2 + x^2/6 - ...): Taylor terms up to x^7 (error below x^8 / 8!: 4e-10 at
-# x = 0.25, 2e-9 relative); used where a step is at most DECAY_POLY_MAX drag time constants long.
-DECAY_POLY_MAX = 0.25
-_EXPM1_TERMS = tuple((-1.0) ** k / math.factorial(k + 1) for k in range(7))
-
-
-def decay(x, x_max: float):
-    """(exp(-x), 1 - exp(-x)) for 0 <= x <= x_max: a polynomial (no ``dr.exp``: range reduction,
-    exponent scaling and special cases) when x_max <= :data:`DECAY_POLY_MAX`, else ``dr.exp``."""
-    import drjit as dr
-
-    if x_max > DECAY_POLY_MAX:
-        e = dr.exp(-x)
-        return e, 1.0 - e
-    c = _EXPM1_TERMS
-    poly = c[-1]
-    for ck in reversed(c[:-1]):
-        poly = dr.fma(poly, x, ck)
-    one_minus_e = x * poly
-    return 1.0 - one_minus_e, one_minus_e
-
-
 def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
     """Eqs. (6)-(7) with drag for a leaf released before t_end: the drift velocity u relaxes to
     the wind, du/dt = (W_I V_W(t, s(t)) d(t) - u) / tau, dD/dt = u, over the part [t0, t1] of the
@@ -253,12 +231,12 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
     g = wi * wind_speed(p, tm, 0.5 * (st.prim_x + s1))
     dx, dz = wind_direction(p, tm)
     tau = p.response_time
-    e, one_minus_e = decay(h * (1.0 / tau), p.wind_dt / tau)
+    e = dr.exp(h * (-1.0 / tau))
     landed = t_end >= t_det
 
     def relax(d0, u0, gj):                 # exact over h for the constant target gj
         du = u0 - gj
-        return d0 + dr.fma(gj, h, du * (tau * one_minus_e)), dr.select(landed, 0.0, dr.fma(du, e, gj))
+        return d0 + dr.fma(gj, h, du * (tau * (1.0 - e))), dr.select(landed, 0.0, dr.fma(du, e, gj))
 
     if st.drift_z is None:                 # along the constant wind direction
         d_a, u_a = relax(st.drift_x, st.slope_x, g)
