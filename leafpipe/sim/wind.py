@@ -7,8 +7,8 @@ exactly for the wind at each step's midpoint on the absolute grid ``t_k = k wind
 (:func:`drift_step`). V_W is the prevailing speed times one plus a soft-bounded fluctuation, Eq. (6)
 as the gust term (:func:`wind_speed`), its spatial argument the height and cross-wind position
 over a wavelength (:func:`gust_coordinate`), so the along-wind speed never varies along the wind
-(divergence-free). The drift state per leaf (:class:`DriftState`) is (D, u) in x and z and the gust
-coordinate at the grid point.
+(divergence-free). The drift state per leaf (:class:`DriftState`) is (D, u) in x and z (or along the
+wind, when the keys do not turn it) and the gust coordinate at the grid point.
 """
 
 from __future__ import annotations
