@@ -82,7 +82,7 @@ def test_bench_sim_drjit_and_numpy_agree(llvm):
         flying = (rel < sim.time_of(frame)) & ~a["landed"]
         assert flying.mean() > 0.3, (frame, flying.mean())      # compares leaves in flight
         # leaves that land at other times (float32 vs float64 at a grazing contact) are left out
-        same = (a["landed"] == b["landed"]) & (~a["landed"] | (np.abs(a["landing_time"] - b["landing_time"]) < 1e-4))
+        same = (a["landed"] == b["landed"]) & np.isclose(a["landing_time"], b["landing_time"], rtol=0, atol=1e-4)
         assert same.mean() >= 0.95, frame
         err = np.abs(a["positions"] - b["position"]).max(axis=1)[same]
         assert err.max() < tol, (frame, err.max())
