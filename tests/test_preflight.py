@@ -95,3 +95,15 @@ def test_cuda_without_a_gpu_is_one_line():
 ])
 def test_bench_and_asset_options_refused(args, fragment):
     assert fragment in refused(*args)
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["render", DEFAULT, "--spp", "x"], "leafpipe render: argument --spp: invalid int value: 'x'"),
+    (["asset", "tree", "--species", "elm", "-o", "t.ply"], "leafpipe asset tree: argument --species: invalid choice"),
+    (["bench"], "leafpipe bench: the following arguments are required: ACTION"),
+])
+def test_option_errors_are_one_line(tmp_path, args, fragment):
+    """argparse's own refusals keep the contract too: one line (no usage block), exit 2."""
+    rc, out, err = leafpipe(*args, cwd=tmp_path)
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1 and fragment in err, err
+    assert not any(tmp_path.iterdir())

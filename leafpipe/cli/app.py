@@ -17,8 +17,17 @@ from leafpipe.cli import asset, cache, core, farm, render, sim
 from leafpipe.errors import InputError, LeafpipeError
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's bad-input contract: one line on stderr naming the command and
+    the option (``leafpipe render: argument --spp: invalid int value: 'x' (see --help)``), exit 2,
+    instead of argparse's usage block followed by the error. Subcommand parsers inherit it."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="leafpipe", allow_abbrev=False,
         description="Falling leaves for film: simulate (Li et al. 2015 on Dr.Jit), path trace (Mitsuba 3) "
                     "to multi-layer EXRs, cache to USD, and split shots into render-farm jobs.",
