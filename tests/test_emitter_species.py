@@ -58,3 +58,11 @@ def test_unknown_species_is_refused(tmp_path, capsys):
     assert main(["validate", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "emitters[0].species[0]" in err and "'elm'" in err, err
+
+
+def test_species_of_zero_weight_are_refused(tmp_path, capsys):
+    path = tmp_path / "zero.yaml"
+    path.write_text(SHOT.replace("SP_A", ", species: [oak]").replace("SP_B", "").replace("oak, weight: 0.3", "oak, weight: 0"))
+    assert main(["validate", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "emitters[0].species" in err and "weight 0" in err, err

@@ -558,6 +558,9 @@ class Shot(StrictModel):
                 if name not in known:
                     raise _located_error(("emitters", i, "species", j), name, f"no species {name!r} in "
                                          f"leaves.species (there are: {', '.join(dict.fromkeys(known))})")
+            if e.species and sum(s.weight for s in self.leaves.species if s.name in e.species) <= 0:
+                raise _located_error(("emitters", i, "species"), e.species, "the species this canopy bears "
+                                     "all have weight 0 in leaves.species")
         return self
 
     @model_validator(mode="after")
