@@ -351,3 +351,16 @@ def test_dataset_card_matches_file():
     assert f"({len(data):,} bytes" in card
     assert "leafpipe dataset build --out dataset/" in card
     assert all(f"**{name}**" in card for name in D.PRIMITIVES)
+
+
+def test_non_positive_descent_is_refused(tmp_path):
+    """mean_descent divides each leaf's fall time: a zero (not covered by the samples' checksum)
+    is refused at load with one line naming the file."""
+    data = dict(np.load(D.DEFAULT_PATH))
+    data["mean_descent"] = data["mean_descent"].copy()
+    data["mean_descent"][2, 0] = 0.0
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **data)
+    with pytest.raises(DatasetError, match="mean_descent must be > 0") as info:
+        D.load_dataset(bad)
+    assert str(bad) in str(info.value) and "\n" not in str(info.value)

@@ -20,6 +20,7 @@ DEFAULT = str(SCENES / "default.yaml")
     (["-D", "leaves.species.0.weight=0", "-D", "leaves.species.1.weight=0", "-D", "leaves.species.2.weight=0"],
      "leaves: species weights must have a positive sum"),
     (["-D", "wind.strength=.nan"], "wind.strength: Input should be a finite number"),
+    (["-D", "leaves.fall_speed_scale={min: 0, max: 1}"], "leaves.fall_speed_scale.min: must be > 0"),
     (["-D", "camera.position=[0, 1.9, -2.5]"], "equals its target"),
     (["-D", "camera.up=[0, 0.2, -12]"], "parallel to the view direction"),
     (["-D", "wind.direction=[0, 1, 0]"], "horizontal"),

@@ -187,6 +187,9 @@ class Leaves(StrictModel):
 
     @model_validator(mode="after")
     def _weights(self):
+        if self.fall_speed_scale.min <= 0:
+            raise _located_error(("fall_speed_scale", "min"), self.fall_speed_scale.min,
+                                 "must be > 0 (a leaf's fall lasts its drop over its descent speed)")
         if sum(s.weight for s in self.species) <= 0:
             raise ValueError("species weights must have a positive sum (all are 0)")
         first = {}

@@ -634,6 +634,8 @@ def load_dataset(path: Path | str | None = None) -> MotionDataset:
     for name in ("mean_descent", "frequency_hz"):
         if data[name].shape != expect:
             raise DatasetError(f"{path}: {name} has shape {data[name].shape} (expected {expect})")
+    if not np.all(np.asarray(data["mean_descent"]) > 0):
+        raise DatasetError(f"{path}: mean_descent must be > 0 everywhere (each leaf's fall time divides by it)")
     try:
         params = DatasetParams.model_validate_json(str(data["params_json"]))
     except ValueError as exc:
