@@ -13,27 +13,6 @@ from __future__ import annotations
 from leafpipe.errors import ConfigError
 
 
-def emitter_assets(loaded) -> dict:
-    """``{emitter index: TreeAsset}`` of the shot's from_mesh emitters, read (and cached).
-
-    Raises:
-        AssetError: a file is missing or unreadable, holds no cards, or names an unknown prim
-            (``FILE:LINE: emitters[i].from_mesh.KEY: message``).
-    """
-    from leafpipe.scene.asset import AssetReadError, emitter_asset
-    from leafpipe.scene.setpieces import located_error
-
-    out = {}
-    for i, e in enumerate(loaded.shot.emitters):
-        if e.from_mesh is None:
-            continue
-        try:
-            out[i] = emitter_asset(e.from_mesh, loaded.base_dir)
-        except AssetReadError as exc:
-            raise located_error(loaded, ("emitters", i, "from_mesh", exc.key), str(exc)) from None
-    return out
-
-
 def _count_location(loaded) -> tuple[str, int | None]:
     ov = [o for o in loaded.overrides if o.replace(" ", "").startswith("leaves.count=")]
     if ov:
@@ -44,6 +23,8 @@ def _count_location(loaded) -> tuple[str, int | None]:
 def check_emitter_assets(loaded) -> dict:
     """Read the from_mesh assets (:func:`emitter_assets`) and check ``leaves.count`` against their
     cards (module docstring). Returns the assets by emitter index."""
+    from leafpipe.scene.setpieces import emitter_assets
+
     assets = emitter_assets(loaded)
     if not assets:
         return assets

@@ -24,6 +24,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, Field, field_validator, model_validator
 
 from leafpipe.frames import parse_fps
+from leafpipe.scene.setpieces import BARK_SRGB
 from leafpipe.scene.species import SPECIES
 from leafpipe.config.base import StrictModel
 
@@ -236,7 +237,7 @@ class FromMesh(StrictModel):
                               "cards (each the unit quad +-0.5 in local x and z, normal +y, stem at +z, as leafpipe's cache writes it, through the point's scales, "
                               "orientations and positions); every other Mesh prim is bark. Card corners: stem-left, stem-right, tip-right, "
                               "tip-left (as `leafpipe asset tree` writes them).")
-    colour: Colour = Field("#4a3b2e", description="Albedo (sRGB) of the bark (the asset's non-card geometry, "
+    colour: Colour = Field(BARK_SRGB, description="Albedo (sRGB) of the bark (the asset's non-card geometry, "
                            "object `<name>_bark` in renders and the USD cache).")
     translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation, metres.")
     rotate_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Rotation [rx, ry, rz], degrees, as set[].rotate_deg "

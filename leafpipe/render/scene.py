@@ -43,9 +43,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from leafpipe.scene.atlas import SPECIES, species_uv_rect
-from leafpipe.scene.leaftextures import load_shot_textures, textured_atlas_images
+from leafpipe.scene.leaftextures import check_shot_textures, load_shot_textures, textured_atlas_images
 from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
 from leafpipe.scene.lighting import sun_direction
+from leafpipe.scene.setpieces import BARK_SRGB
 from leafpipe.scene.setpieces import diffuse_bsdf as _diffuse
 from leafpipe.scene.setpieces import first_line as _first_line
 from leafpipe.scene.setpieces import linear_rec709 as _linear
@@ -58,7 +59,6 @@ LEAF_GROUP = "leaf_group"
 LEAF_INSTANCE = "leaf_instance"
 LEAF_ROUGHNESS = 0.6
 LEAF_DIFF_TRANS = 0.45
-BARK_SRGB = "#4a3b2e"
 ATLAS_SIZE = 256
 _registered: set[str] = set()
 
@@ -258,7 +258,7 @@ def check_assets(loaded_shot) -> None:
     emitter_dict(loaded_shot)
     for i in range(len(loaded_shot.shot.set)):
         _set_shape(loaded_shot, i)
-    load_shot_textures(loaded_shot, ATLAS_SIZE)
+    check_shot_textures(loaded_shot)                # read and checked; build_scene resamples them
     bark_meshes(loaded_shot)
 
 

@@ -162,7 +162,7 @@ def has_alpha(path: Path) -> bool:
 def _exr_channel_names(path: Path) -> list[str]:
     import OpenEXR
 
-    return list(OpenEXR.File(str(path), separate_channels=True).parts[0].channels)
+    return [c.name for c in OpenEXR.File(str(path), header_only=True).header()["channels"]]
 
 
 # ----------------------------------------------------------------------------- resampling

@@ -50,20 +50,33 @@ def trunks(shot) -> list[tuple[str, np.ndarray, np.ndarray]]:
     return out
 
 
-def bark_meshes(loaded) -> list[tuple[str, np.ndarray, np.ndarray, list[float]]]:
-    """The non-card geometry of the ``from_mesh`` emitters' assets (:mod:`.asset`), world space:
-    ``(name '<emitter>_bark', vertices (V, 3) float32, triangles (F, 3) uint32, linear colour)``
-    of each asset with any. Shared by the render and the USD cache."""
+def emitter_assets(loaded) -> dict:
+    """``{emitter index: TreeAsset}`` of the shot's from_mesh emitters, read (and cached).
+
+    Raises:
+        AssetError: a file is missing or unreadable, holds no cards, or names an unknown prim
+            (``FILE:LINE: emitters[i].from_mesh.KEY: message``).
+    """
     from leafpipe.scene.asset import AssetReadError, emitter_asset
 
-    out = []
+    out = {}
     for i, e in enumerate(loaded.shot.emitters):
         if e.from_mesh is None:
             continue
         try:
-            a = emitter_asset(e.from_mesh, loaded.base_dir)
+            out[i] = emitter_asset(e.from_mesh, loaded.base_dir)
         except AssetReadError as exc:
             raise located_error(loaded, ("emitters", i, "from_mesh", exc.key), str(exc)) from None
+    return out
+
+
+def bark_meshes(loaded) -> list[tuple[str, np.ndarray, np.ndarray, list[float]]]:
+    """The non-card geometry of the ``from_mesh`` emitters' assets (:mod:`.asset`), world space:
+    ``(name '<emitter>_bark', vertices (V, 3) float32, triangles (F, 3) uint32, linear colour)``
+    of each asset with any. Shared by the render and the USD cache."""
+    out = []
+    for i, a in emitter_assets(loaded).items():
+        e = loaded.shot.emitters[i]
         if len(a.bark_faces):
             out.append((f"{e.name}_bark", a.bark_vertices.astype(np.float32), a.bark_faces.astype(np.uint32),
                         linear_rec709(e.from_mesh.colour)))
