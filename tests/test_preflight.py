@@ -21,6 +21,7 @@ DEFAULT = str(SCENES / "default.yaml")
      "leaves: species weights must have a positive sum"),
     (["-D", "wind.strength=.nan"], "wind.strength: Input should be a finite number"),
     (["-D", "leaves.fall_speed_scale={min: 0, max: 1}"], "leaves.fall_speed_scale.min: must be > 0"),
+    (["-D", "set=[{name: oak_tree_bark, file: rock.ply}]"], "set[0].name: 'oak_tree_bark' is the name of an object leafpipe makes"),
     (["-D", "camera.position=[0, 1.9, -2.5]"], "equals its target"),
     (["-D", "camera.up=[0, 0.2, -12]"], "parallel to the view direction"),
     (["-D", "wind.direction=[0, 1, 0]"], "horizontal"),

@@ -573,4 +573,10 @@ class Shot(StrictModel):
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ValueError(f"emitter/set names must be unique (duplicated: {', '.join(sorted(dup))})")
+        # the objects leafpipe names itself (Cryptomatte objects, USD prims): a set piece may not take one
+        taken = {"ground", "leaves"} | {f"{e.name}_{part}" for e in self.emitters for part in ("trunk", "bark")}
+        for i, s in enumerate(self.set):
+            if s.name in taken:
+                raise _located_error(("set", i, "name"), s.name, f"{s.name!r} is the name of an object leafpipe "
+                                     "makes (the ground, the leaves, an emitter's trunk or bark): choose another")
         return self
