@@ -109,3 +109,19 @@ def test_option_errors_are_one_line(tmp_path, args, fragment):
     rc, out, err = leafpipe(*args, cwd=tmp_path)
     assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1 and fragment in err, err
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("movie", [False, True])
+def test_preview_of_exrs_without_a_beauty_is_refused(tmp_path, movie):
+    """`preview` (PNGs or --movie) of EXRs that hold no R, G, B: one line naming the file, exit 2,
+    nothing written."""
+    import numpy as np
+    import OpenEXR
+
+    src = tmp_path / "src"
+    src.mkdir()
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 {"Z": np.zeros((4, 4), np.float32)}).write(str(src / "s.1001.exr"))
+    out = ["--movie", str(tmp_path / "m.mp4")] if movie else ["-o", str(tmp_path / "png")]
+    assert "s.1001.exr: no R/G/B channel" in refused("preview", str(src), *out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]

@@ -7,7 +7,9 @@ def every_leaf_falls(shot) -> list[str]:
     """``-D`` overrides that make every leaf of ``shot`` fall within the shot and start it at the
     simulation start: the experiment the simulation benchmarks measure (every leaf hangs at the
     first frame, falls and lands). Leaves kept on the tree (``release.fraction``) fall too, and a
-    pre-roll becomes part of the shot: every time in it moves later by ``preroll_s``."""
+    pre-roll becomes part of the shot: the release windows and wind keys move later by
+    ``preroll_s``. The Eq. (6) gust field is not shifted with them (it reads shot time), so the
+    result is the same population in the same wind statistics, not the shot's exact motion."""
     p = float(shot.simulation.preroll_s)
     out = ["simulation.preroll_s=0"]
     for i, e in enumerate(shot.emitters):

@@ -23,8 +23,9 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence
             per frame) also pay seeking the simulation from the shot start.
 
     Returns:
-        ``{"frame", "resolution", "spp", "leaves", "build_s", "first_frame_s", "stages": {...},
-        "total_s", "non_render_share", "aov_share", "peak_rss_mib"[, "sequence"][, "vs_path_aov"]}``.
+        ``{"frame", "resolution", "spp", "aov_spp", "clamp", "motion_blur_samples", "leaves",
+        "first_call_s", "first_frame_stages", "stages": {...}, "total_s", "non_render_share",
+        "aov_share", "peak_rss_mib"[, "sequence"][, "vs_path_aov"]}``.
         ``non_render_share`` is the pipeline around the ray tracing (simulate, geometry, BVH update,
         write) over the frame total; ``aov_share`` is the host-side reduction of the AOV samples
         (the integrator traces them with the beauty: no pass of its own); the rest is the render.

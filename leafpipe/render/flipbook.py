@@ -44,21 +44,16 @@ def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float | None 
     where present; each header's preview exposure and view unless given)."""
     from fractions import Fraction
 
-    from leafpipe.errors import InputError
-    from leafpipe.render.exr import read_exr
     from leafpipe.render.movie import write_movie
-    from leafpipe.render.preview import sequence_files, to_display
+    from leafpipe.render.preview import read_beauty, sequence_files, to_display
 
     files = sequence_files(src)
-    _, first = read_exr(files[0])
+    _, first = read_beauty(files[0])
     fps = Fraction(str(first.get("framesPerSecond", 24)))
 
     def frames():
         for f in files:
-            try:
-                channels, header = read_exr(f)
-            except Exception as e:  # noqa: BLE001 - OpenEXR raises RuntimeError on bad files
-                raise InputError(f"{f}: cannot read EXR: {e}") from None
+            channels, header = read_beauty(f)
             label = f"{header.get('leafpipe/shot', f.stem)}  {header.get('leafpipe/frame', f.stem)}"
             yield label, to_display(channels, header, exposure, layer, view)
 

@@ -28,14 +28,14 @@ On top of ``path``:
   sampling through the transparent part of a leaf (``path`` gives that path MIS weight 1, since the
   mask's pass-through is a delta lobe, and its shadow rays stop at any leaf): the clamp caps them.
 
-:func:`render_samples` traces whole-pixel tiles of a sensor with this integrator and returns the
+:func:`render_tile` traces whole-pixel tiles of a sensor with this integrator and returns the
 per-sample records (samples of a pixel consecutive) for a fixed-order per-pixel reduction
 (:mod:`.accumulate`): no film and no atomics, so a frame is bit-identical across reruns.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import drjit as dr
 import numpy as np
@@ -59,7 +59,6 @@ class FrameContext:
     displacement: object = None     # mi.Float (12N,) per-vertex displacement over one frame, or None
     camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h (Float)
     next_camera: tuple = ()
-    names: list = field(default_factory=list)
 
 
 def _opaque_vec(v):
@@ -338,7 +337,7 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
     _, obj_ids = cm.name_hashes(names)
     objects = [(mi.ShapePtr(o.shape), mi.Color3f(*(float(x) for x in np.asarray(o.albedo, np.float64))), mi.Float(float(obj_ids[j])))
                for j, o in enumerate(info.objects)]
-    ctx = FrameContext(objects=objects, names=names)
+    ctx = FrameContext(objects=objects)
     if info.n_leaves:
         inst = getattr(info, "leaf_instance", None)
         ctx.leaf_instanced = inst is not None

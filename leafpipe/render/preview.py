@@ -196,6 +196,21 @@ def frame_label(path: Path, header: dict) -> str:
     return str(int(m.group("num"))) if m else path.stem
 
 
+def read_beauty(f: Path) -> tuple[dict, dict]:
+    """(channels, header) of one EXR of a sequence that has a beauty; an unreadable file or one
+    without R, G, B is bad input (one line naming the file)."""
+    from leafpipe.render.exr import read_exr
+
+    try:
+        channels, header = read_exr(f)
+    except Exception as e:  # noqa: BLE001 - OpenEXR raises RuntimeError on bad files
+        raise InputError(f"{f}: cannot read EXR: {e}") from None
+    missing = [c for c in "RGB" if c not in channels]
+    if missing:
+        raise InputError(f"{f}: no {'/'.join(missing)} channel (expected a beauty R, G, B)")
+    return channels, header
+
+
 def preview(src: str | Path, out_dir: str | Path, exposure: float | None = None, layer: str = "auto",
             view: str | None = None) -> list[Path]:
     """Write ``out_dir/<name>.png`` per EXR and ``out_dir/contact_sheet.png`` (frame numbers under
@@ -204,21 +219,13 @@ def preview(src: str | Path, out_dir: str | Path, exposure: float | None = None,
     ``layer``: ``"auto"`` shows the denoised layer where a file has one, ``"beauty"`` the raw beauty.
     ``exposure``, ``view``: see :func:`preview_settings` (``None``: each file's header, else 0 EV, ACES).
     """
-    from leafpipe.render.exr import read_exr
-
     files = sequence_files(src)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     written, images, labels = [], [], []
     for f in files:
-        try:
-            channels, header = read_exr(f)
-        except Exception as e:  # noqa: BLE001 - OpenEXR raises RuntimeError on bad files
-            raise InputError(f"{f}: cannot read EXR: {e}") from None
-        missing = [c for c in "RGB" if c not in channels]
-        if missing:
-            raise InputError(f"{f}: no {'/'.join(missing)} channel (expected a beauty R, G, B)")
+        channels, header = read_beauty(f)
         img = to_display(channels, header, exposure, layer, view)
+        out_dir.mkdir(parents=True, exist_ok=True)       # once the first frame reads as a beauty
         p = out_dir / (f.stem + ".png")
         write_png(p, img)
         written.append(p)

@@ -52,10 +52,8 @@ class TreeAsset:
     centres: np.ndarray        # (C, 3) card centres, metres
     frames: np.ndarray         # (C, 3, 3) columns Tan (width), Nor (normal), Lup (stem -> tip)
     sizes: np.ndarray          # (C, 2) width, length, metres
-    corners: np.ndarray        # (C, 4, 3) the card corners as read (placed)
     bark_vertices: np.ndarray  # (V, 3)
     bark_faces: np.ndarray     # (F, 3) int32
-    file_bytes: int            # size of the file on disk
 
     @property
     def card_count(self) -> int:
@@ -259,9 +257,9 @@ def _read_cached(path: str, _mtime: int, size: int, cards, scale, rotate_deg, tr
     m = placement(scale, rotate_deg, translate)
     corners = _apply(m, corners.reshape(-1, 3)).reshape(-1, 4, 3)
     centres, frames, sizes = card_frames(corners)
-    for a in (centres, frames, sizes, corners):
+    for a in (centres, frames, sizes):
         a.setflags(write=False)
-    return TreeAsset(centres, frames, sizes, corners, _apply(m, verts), np.asarray(faces, np.int32), int(size))
+    return TreeAsset(centres, frames, sizes, _apply(m, verts), np.asarray(faces, np.int32))
 
 
 def emitter_asset(from_mesh, base_dir) -> TreeAsset:

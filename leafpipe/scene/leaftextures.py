@@ -220,8 +220,8 @@ def texture_pixels(path: Path) -> int:
 
 
 def texture_files(loaded) -> dict[str, dict[str, Path]]:
-    """Species name -> {role: resolved path} of the shot's textures (species without none left out;
-    entries of one name carry the same textures, the schema checks it)."""
+    """Species name -> {role: resolved path} of the shot's textures (species without textures are
+    left out; entries of one name carry the same textures, the schema checks it)."""
     out: dict[str, dict[str, Path]] = {}
     for sp in loaded.shot.leaves.species:
         tx = getattr(sp, "textures", None)

@@ -5,12 +5,14 @@ The frame step composes the parts of the model, each in its own module:
 * :mod:`.pose` -- closed-form primitive motion (Eq. (5)). The records are played at their physical
   rate from the record position ``u = (ts - t_s,i) rate + P_i S`` samples (ts = time since release;
   the paper's ``(t - t_s) / T_i`` would stretch a record over a whole stage, so T_i only sets when
-  stage i switches, at ``t_release + (T_1 + ... + T_i) fall_time_s``). Every record is stored with
+  stage i switches, at ``t_release + (T_1 + ... + T_i)`` times the leaf's own fall time,
+  :func:`.streams.leaf_fall_time`). Every record is stored with
   its cumulative integrals ``C(u) = (X, Y, Z, Theta)(u)`` (:func:`.streams.motion_table`, the exact
   integral of the linearly interpolated velocity), so a leaf's pose is exact at any time: no
   substeps, no quaternion integration.
-* :mod:`.wind` -- Eqs. (6)-(7), the only stepped term: the drift along the wind direction,
-  integrated with the explicit midpoint rule on the absolute grid ``t_k = k wind_dt_s``.
+* :mod:`.wind` -- Eqs. (6)-(7), the only stepped term: the drift velocity relaxing towards the
+  wind (drag time constant ``wind.response_time_s``), stepped exactly over each interval of the
+  absolute grid ``t_k = k wind_dt_s``: two numbers along the wind, or x and z when keys turn it.
 * :mod:`.contact` -- ground contact (found once per leaf at set-up) and settling flat.
 * :mod:`.layout` / :mod:`.packing` -- the packed per-leaf tables the kernels read, and their set-up.
 

@@ -38,7 +38,9 @@ def sincos(x):
     """(sin x, cos x) for the rotation angles: one reduction by the nearest multiple of pi/2 and
     both quarter-period polynomials, about half the operations of ``dr.sincos`` (its extra
     reduction part and special cases are not needed here); absolute error below 1e-7 for
-    |x| <= 300 rad (the angles here are at most tens of rad)."""
+    |x| <= 300 rad (the flutter and bank angles are at most tens of rad), growing with |x| as the
+    float32 reduction loses bits (about 3e-4 rad at the 3000 rad a 10-minute pre-roll gives the
+    0.8 Hz sway phase: 3 micrometres of a centimetre sway)."""
     import drjit as dr
 
     m = backend.current().module

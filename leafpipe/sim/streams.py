@@ -50,7 +50,6 @@ N_STAGES = 5
 SPECIES_ORDER = ATLAS_SPECIES                # atlas columns: species s covers u in [s/3, (s+1)/3]
 N_SPECIES_ATLAS = len(SPECIES_ORDER)
 PLANAR_LABELS = (0, 1, 2, 3)                  # SD, PT, TC, PF: flutter axis = local z
-HELICAL_LABELS = (4, 5)                       # TH, PS: axis perpendicular to the horizontal velocity
 TILT_MAX_RAD = math.radians(30.0)
 SWAY_HZ = 0.8                                 # prerelease sway frequency (vertical bob at 2x)
 SWAY_VERTICAL = 0.3                           # vertical bob amplitude relative to horizontal sway
@@ -80,7 +79,6 @@ class TrajectoryStreams:
     stage_end: list  # 4 x Float: seconds after release at which stages 1..4 end
     rec_base: list   # 5 x UInt32: index (in samples of 4 floats) of the stage's record start
     rec_offset: list  # 5 x Float: P_i * S - start_i * rate_hz (record position = ts * rate + this)
-    helical: Any     # UInt32 bit mask: bit i set if stage i plays TH or PS
 
 
 @dataclass
@@ -313,8 +311,6 @@ def leaf_fall_time(m, f, dataset, drop, fall_scale):
 def _trajectory(m, pop: Population, dataset, drop, fall_scale, ids) -> TrajectoryStreams:
     """Feature D of the leaves and the kernel's derived per-stage values; the stage lengths are
     fractions of each leaf's own fall (:func:`leaf_fall_time`)."""
-    import drjit as dr
-
     from leafpipe.motion.features import compute_features_dr
 
     n_var = int(dataset.samples.shape[1])
@@ -331,12 +327,8 @@ def _trajectory(m, pop: Population, dataset, drop, fall_scale, ids) -> Trajector
             ends.append(m.Float(acc * fall))
     rec_base = [(f.labels[i] * n_var + f.variants[i]) * n_samp for i in range(N_STAGES)]
     rec_off = [f.phases[i] * float(n_samp) - starts[i] * rate for i in range(N_STAGES)]
-    helical = m.UInt32(0)
-    for i in range(N_STAGES):
-        helical = helical | dr.select(f.labels[i] >= HELICAL_LABELS[0], m.UInt32(1 << i), m.UInt32(0))
     return TrajectoryStreams(labels=list(f.labels), variants=list(f.variants), durations=list(f.durations),
-                             phases=list(f.phases), stage_end=ends, rec_base=rec_base,
-                             rec_offset=rec_off, helical=helical)
+                             phases=list(f.phases), stage_end=ends, rec_base=rec_base, rec_offset=rec_off)
 
 
 def _initial_orientation(m, psi, tilt):

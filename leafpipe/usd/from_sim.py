@@ -59,12 +59,6 @@ def leaf_looks(loaded) -> dict:
     return out
 
 
-def set_meshes(loaded) -> list:
-    """Set geometry for USD: trunks under emitters, the shot's PLY/OBJ meshes and the from_mesh
-    assets' bark, world space (each piece's scale, rotation and translation applied, as in the render)."""
-    return set_meshes_and_colours(loaded)[0]
-
-
 def set_meshes_and_colours(loaded) -> tuple[list, dict]:
     """:func:`set_meshes` and each piece's linear Rec.709 albedo by name (trunks: bark)."""
     from leafpipe.scene.setpieces import BARK_SRGB, bark_meshes, linear_rec709, set_mesh_arrays, trunks
