@@ -17,8 +17,8 @@ from leafpipe import backend
 from leafpipe.sim.contact import landing_search
 from leafpipe.sim.layout import AIR_FLOATS, STAGE_ROW, TREE_FLOATS, PackedStreams, packed_leaf, table_eval
 from leafpipe.sim.pose import (SWITCH_BLEND_S, body_rotation, offset_rotation, primitive_pose, quat_conj, quat_mul,
-                               sincos, switch_blend, to_world)
-from leafpipe.sim.streams import N_STAGES, PLANAR_LABELS, SWAY_HZ, SWAY_VERTICAL
+                               sway, switch_blend, to_world)
+from leafpipe.sim.streams import N_STAGES, PLANAR_LABELS
 from leafpipe.sim.wind import gust_coordinate
 
 if TYPE_CHECKING:
@@ -75,18 +75,8 @@ def _interleave(m, idx, n: int, w: int, cols):
 
 
 def _release_state(cons, p: SimParams):
-    """Each leaf's position and velocity at its release: the hanging pose then (the sway of
-    :func:`.pose.hang_pose`)."""
-    import drjit as dr
-
-    dx, dz = p.wind_dir
-    ws = 2.0 * math.pi * SWAY_HZ
-    s_sw, c_sw = sincos(ws * cons.release_time + cons.sway_phase)
-    amp = cons.sway_amp
-    a = cons.anchor
-    pos = (a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw), a[2] + amp * s_sw * dz)
-    v_y = (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw)
-    return pos, (amp * ws * c_sw * dx, v_y, amp * ws * c_sw * dz)
+    """Each leaf's position and velocity at its release: the hanging pose then (:func:`.pose.sway`)."""
+    return sway(cons.anchor, cons.sway_phase, cons.sway_amp, p, cons.release_time)
 
 
 def heading_rates(table_np, rate_hz: float):

@@ -144,8 +144,6 @@ def flutter_axis(ch, sh, fs, v, helical):
 
 def axis_angle(ax, az, angle):
     """Quaternion of a rotation by angle about the horizontal unit axis (ax, 0, az)."""
-    import drjit as dr
-
     m = backend.current().module
     s, c = sincos(0.5 * angle)
     return m.Array4f(ax * s, 0.0, az * s, c)
@@ -202,7 +200,6 @@ def body_rotation(ch, sh, fs, v, acc, theta, u, omega_h, x_b, p: SimParams):
     """
     import drjit as dr
 
-    m = backend.current().module
     hel = omega_h != 0.0
     vh2 = dr.fma(v[0], v[0], v[2] * v[2])
     inv = dr.rsqrt(dr.maximum(vh2, AXIS_EPS * AXIS_EPS))
@@ -292,19 +289,21 @@ def stage_record(pk: PackedStreams, p: SimParams, n: int, ts):
     return table_eval(pk.table, m.UInt32(rec[1]), dr.fma(ts, p.rate_hz, rec[0]), p)[0]
 
 
-def hang_pose(lf: PackedLeaf, p: SimParams, t):
-    """A leaf still on the tree: anchor + smooth periodic sway (horizontal along the wind, vertical
-    bob at twice the frequency); its velocity the sway's derivative."""
-    import drjit as dr
-
-    m = backend.current().module
+def sway(anchor, phase, amp, p: SimParams, t):
+    """A hanging leaf's pose at t: anchor + smooth periodic sway (horizontal along the wind, vertical
+    bob at twice the frequency), and its velocity, the sway's derivative: ((x, y, z), (vx, vy, vz))."""
     dx, dz = p.wind_dir
     ws = 2.0 * math.pi * SWAY_HZ
-    a = lf.tree()
-    s_sw, c_sw = sincos(ws * t + a[3])
-    amp = a[4]
-    pos = m.Array3f(a[0] + amp * s_sw * dx, a[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
-                    a[2] + amp * s_sw * dz)
-    vel = m.Array3f(amp * ws * c_sw * dx, (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw),
-                    amp * ws * c_sw * dz)
+    s_sw, c_sw = sincos(ws * t + phase)
+    pos = (anchor[0] + amp * s_sw * dx, anchor[1] + (amp * SWAY_VERTICAL) * (2.0 * s_sw * c_sw),
+           anchor[2] + amp * s_sw * dz)
+    vel = (amp * ws * c_sw * dx, (amp * SWAY_VERTICAL * 2.0 * ws) * (c_sw * c_sw - s_sw * s_sw), amp * ws * c_sw * dz)
     return pos, vel
+
+
+def hang_pose(lf: PackedLeaf, p: SimParams, t):
+    """A leaf still on the tree at t (:func:`sway` of its tree constants), as Array3f."""
+    m = backend.current().module
+    a = lf.tree()
+    pos, vel = sway((a[0], a[1], a[2]), a[3], a[4], p, t)
+    return m.Array3f(*pos), m.Array3f(*vel)
