@@ -10,14 +10,8 @@ with no ellipsoid emitter, ``leaves.count`` can be at most ``C``.
 
 from __future__ import annotations
 
+from leafpipe.config.resources import count_location
 from leafpipe.errors import ConfigError
-
-
-def _count_location(loaded) -> tuple[str, int | None]:
-    ov = [o for o in loaded.overrides if o.replace(" ", "").startswith("leaves.count=")]
-    if ov:
-        return f"{loaded.path} (-D {ov[-1]})", None
-    return str(loaded.path), loaded.line_of("leaves", "count")
 
 
 def check_emitter_assets(loaded) -> dict:
@@ -33,7 +27,7 @@ def check_emitter_assets(loaded) -> dict:
     n = shot.leaves.count
     all_cards = len(assets) == len(shot.emitters)
     if all_cards and n > cards:
-        file, line = _count_location(loaded)
+        file, line = count_location(loaded)
         raise ConfigError("more leaves than cards, and no ellipsoid emitter to hold the rest", file=file,
                           line=line, key="leaves.count", got=n, expected=f"at most {cards}")
     return assets

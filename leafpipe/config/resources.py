@@ -66,6 +66,15 @@ def machine_memory_bytes() -> int:
         return 16 << 30
 
 
+def count_location(loaded) -> tuple[str, int | None]:
+    """(file, line) to name in an error about ``leaves.count``: its ``-D`` override (no line) if
+    the command line set it (``--leaves`` too), else its line in the shot."""
+    ov = [o for o in loaded.overrides if o.replace(" ", "").startswith("leaves.count=")]
+    if ov:
+        return f"{loaded.path} (-D {ov[-1]})", None
+    return str(loaded.path), loaded.line_of("leaves", "count")
+
+
 def check_resources(loaded, workload: str = "render", memory_bytes: int | None = None) -> None:
     """Values that validate but cannot work on this machine (memory) are errors too: the leaf count
     the command's workload (:data:`WORKLOADS`) cannot hold in 80% of this machine's memory."""
@@ -76,11 +85,7 @@ def check_resources(loaded, workload: str = "render", memory_bytes: int | None =
     have = memory_bytes or machine_memory_bytes()
     whose = "the worker's" if memory_bytes else "this machine's"
     if need > 0.8 * have:
-        line = loaded.line_of("leaves", "count")
-        where = str(loaded.path)
-        ov = [o for o in loaded.overrides if o.replace(" ", "").startswith("leaves.count=")]
-        if ov:
-            where, line = f"{where} (-D {ov[-1]})", None
+        where, line = count_location(loaded)
         raise ConfigError(
             f"leaf count needs about {need / 2**30:.1f} GiB to {workload} ({per} bytes/leaf"
             f" + {base >> 20} MiB{f' + {assets >> 20} MiB of mesh assets' if assets else ''}), "
