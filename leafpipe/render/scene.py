@@ -45,7 +45,7 @@ import numpy as np
 from leafpipe.scene.atlas import SPECIES, species_uv_rect
 from leafpipe.scene.leaftextures import check_shot_textures, load_shot_textures, textured_atlas_images
 from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
-from leafpipe.scene.lighting import sun_direction
+from leafpipe.scene.lighting import sunsky_dict
 from leafpipe.scene.setpieces import BARK_SRGB
 from leafpipe.scene.setpieces import diffuse_bsdf as _diffuse
 from leafpipe.scene.setpieces import first_line as _first_line
@@ -234,9 +234,7 @@ def emitter_dict(loaded) -> dict:
             raise _located(loaded, ("lighting", "envmap"),
                            f"cannot read environment map {str(path)!r}: {_first_line(e)}") from None
         return d
-    return {"type": "sunsky", "sun_direction": sun_direction(lt.sun_elevation_deg, lt.sun_azimuth_deg),
-            "turbidity": float(lt.turbidity), "sun_scale": float(lt.sun_scale), "sky_scale": float(lt.sky_scale),
-            "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)}
+    return sunsky_dict(lt, lt.sun_scale, lt.sky_scale)
 
 
 # Measured at 1M leaves, 480x270, 16 spp (benchmarks/README.md): one rebuild saves ~1.37 s per 1M

@@ -66,14 +66,21 @@ def sunsky_irradiance(lighting) -> tuple[np.ndarray, np.ndarray]:
     return sun, sky
 
 
+def sunsky_dict(lighting, sun_scale: float, sky_scale: float) -> dict:
+    """Mitsuba's ``sunsky`` for ``lighting`` (a config ``Lighting``) at the given scales, rotated
+    from its Z up to the shot's Y up: the render's light and the one the USD rig is measured on."""
+    import mitsuba as mi
+
+    return {"type": "sunsky", "sun_direction": sun_direction(lighting.sun_elevation_deg, lighting.sun_azimuth_deg),
+            "turbidity": float(lighting.turbidity), "sun_scale": float(sun_scale), "sky_scale": float(sky_scale),
+            "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)}
+
+
 def _irradiance(lighting, sun_scale: float, sky_scale: float, normal: np.ndarray) -> np.ndarray:
     import drjit as dr
     import mitsuba as mi
 
-    em = mi.load_dict({"type": "sunsky", "turbidity": float(lighting.turbidity),
-                       "sun_direction": sun_direction(lighting.sun_elevation_deg, lighting.sun_azimuth_deg),
-                       "sun_scale": sun_scale, "sky_scale": sky_scale,
-                       "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)})
+    em = mi.load_dict(sunsky_dict(lighting, sun_scale, sky_scale))
     u = (np.arange(_GRID) + 0.5) / _GRID
     uu, vv = (a.ravel() for a in np.meshgrid(u, u))
     it = dr.zeros(mi.Interaction3f, uu.size)
