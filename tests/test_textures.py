@@ -256,3 +256,20 @@ def test_config_hash_follows_the_texture_contents(tmp_path):
     assert load(shot).config_hash() == h0
     png(tmp_path / "a.png", np.full((8, 8, 3), 129))
     assert load(shot).config_hash() != h0
+
+
+def test_multi_part_exr_albedo_reads_every_part(tmp_path):
+    """An albedo EXR whose alpha lies in another part (as a DWAA beauty is split from the rest):
+    the channels of every part are read, and has_alpha sees the A."""
+    import OpenEXR
+
+    from leafpipe.scene.leaftextures import has_alpha, read_texture
+
+    head = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    rgb = {c: np.full((4, 4), v, np.float32) for c, v in zip("RGB", (0.5, 0.4, 0.3))}
+    parts = [OpenEXR.Part(dict(head, name="beauty"), rgb),
+             OpenEXR.Part(dict(head, name="rest"), {"A": np.full((4, 4), 1.0, np.float32)})]
+    OpenEXR.File(parts).write(str(tmp_path / "a.exr"))
+    img = read_texture(tmp_path / "a.exr", "albedo")
+    assert has_alpha(tmp_path / "a.exr") and img.shape == (4, 4, 4)
+    np.testing.assert_allclose(img[0, 0], [0.5, 0.4, 0.3, 1.0], rtol=1e-6)

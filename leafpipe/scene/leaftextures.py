@@ -88,7 +88,8 @@ def _read_exr(path: Path) -> np.ndarray:
     import OpenEXR
 
     try:
-        chans = OpenEXR.File(str(path), separate_channels=True).parts[0].channels
+        parts = OpenEXR.File(str(path), separate_channels=True).parts
+        chans = {name: c for part in parts for name, c in part.channels.items()}   # every part (a DWAA beauty has its own)
     except Exception as e:  # noqa: BLE001 - OpenEXR raises RuntimeError / OSError
         raise TextureError(f"cannot read EXR: {first_line(e)}") from None
     names = list(chans)
@@ -162,7 +163,7 @@ def has_alpha(path: Path) -> bool:
 def _exr_channel_names(path: Path) -> list[str]:
     import OpenEXR
 
-    return [c.name for c in OpenEXR.File(str(path), header_only=True).header()["channels"]]
+    return [c.name for part in OpenEXR.File(str(path), header_only=True).parts for c in part.header["channels"]]
 
 
 # ----------------------------------------------------------------------------- resampling
