@@ -133,6 +133,10 @@ class LeafSource:
         """(12N,) per-vertex displacement over one frame after ``state`` (metres), or None."""
         return None
 
+    def held(self) -> np.ndarray | None:
+        """(N,) bool: the leaves that do not move from the shot's first frame on, or None (unknown)."""
+        return None
+
 
 class NoLeaves(LeafSource):
     """A shot rendered without leaves (set, ground and trunks only)."""
@@ -177,6 +181,15 @@ class SimLeafSource(LeafSource):
 
     def vertex_positions(self, state):
         return self.sim.quads(state, normals=False).vertex_positions
+
+    def held(self) -> np.ndarray:
+        """(N,) bool: the leaves that stand still from the shot's first frame on: landed and settled
+        (``ground.settle_time_s``) a frame before it. A function of the shot alone, so every chunk
+        of a job holds the same leaves."""
+        st = self.sim.state_at(self.frame_start, 0.0)
+        t0 = self.sim.time_of(self.frame_start)
+        land = np.asarray(st.landing_time, np.float64).reshape(-1)
+        return np.isfinite(land) & (land + float(self.sim.params.settle_time) + 1.0 / self.fps <= t0)
 
     def displacement(self, state, frame, positions):
         """Rigid motion over one frame from the state's velocity and angular velocity, computed in
@@ -284,7 +297,7 @@ def frame_is_complete(path, config_hash: str) -> bool:
 
 def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, leaf_source: LeafSource | None = None,
                   log_json=None, force: bool = True, command_line: str | None = None, writer=None,
-                  progress: bool = True) -> list[FrameReport]:
+                  progress: bool = True, hold: bool | None = None) -> list[FrameReport]:
     """Render ``frames`` of the shot to ``out_template`` (``####`` = frame number).
 
     Args:
@@ -300,6 +313,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
         command_line: the command line stamped into the header (``leafpipe/commandLine``).
         writer: replaces :func:`leafpipe.render.exr.write_exr` (tests).
         progress: show a rich progress bar on stderr when it is a terminal.
+        hold: the leaves that stand still all shot in a scene of their own
+            (:class:`leafpipe.render.scene.HeldLeaves`); None: where it pays (the default).
 
     Returns:
         One :class:`FrameReport` per frame, with the seconds of each stage.
@@ -312,7 +327,7 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
         return []
     writer = writer or write_exr
     # 2. Assets, simulation and scene, once (bad assets are refused here, before any folder is made).
-    job = _prepare(loaded_shot, leaf_source, frames, command_line or "")
+    job = _prepare(loaded_shot, leaf_source, frames, command_line or "", hold=hold)
     for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
         os.makedirs(d, exist_ok=True)
     # 3. Per frame: render, write, report.
@@ -380,23 +395,31 @@ class _Job:
 
 
 def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str,
-             leaf_instance: bool | None = None) -> _Job:
+             leaf_instance: bool | None = None, hold: bool | None = None) -> _Job:
     """Assets checked first (bad files fail before any work), then the leaf source and the scene
     (``leaf_instance``: see :func:`leafpipe.render.scene.build_scene`; None: where it pays,
-    :func:`leafpipe.render.scene.leaf_instance_pays`)."""
+    :func:`leafpipe.render.scene.leaf_instance_pays`; ``hold``: the leaves that stand still all
+    shot in a scene of their own, :class:`leafpipe.render.scene.HeldLeaves`; None: where it pays,
+    :func:`leafpipe.render.scene.held_pays`)."""
     from leafpipe.render.aovpass import LeafIds
     from leafpipe.render.integrator import frame_context
-    from leafpipe.render.scene import build_scene, check_assets, leaf_instance_pays
+    from leafpipe.render.scene import build_scene, check_assets, held_pays, leaf_instance_pays, set_held_positions
 
     check_assets(loaded_shot)
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
-    if leaf_instance is None:
-        r = loaded_shot.shot.render
-        w, h = r.resolution
-        updates = len(shutter_offsets(r.motion_blur.shutter_deg, r.motion_blur.samples))
-        leaf_instance = leaf_instance_pays(n, updates, int(w) * int(h) * max(int(r.spp), updates))
-    scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance)
+    r = loaded_shot.shot.render
+    w, h = r.resolution
+    updates = len(shutter_offsets(r.motion_blur.shutter_deg, r.motion_blur.samples))
+    samples = int(w) * int(h) * max(int(r.spp), updates)
+    held = source.held() if n and hold is not False else None
+    if held is not None and hold is None and not held_pays(n, int(held.sum()), updates, samples):
+        held = None
+    if leaf_instance is None:           # the leaves that move are the ones rebuilt
+        leaf_instance = leaf_instance_pays(n - (0 if held is None else int(held.sum())), updates, samples)
+    scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
+    if info.held is not None:
+        set_held_positions(info, _evaluated(source.vertex_positions(_evaluated(source.state(int(loaded_shot.shot.frames.start), 0.0)))))
     leaf_ids = None
     if n:
         static = source.static
@@ -404,6 +427,7 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
         leaf_ids = LeafIds(np.arange(n) if ids is None else np.asarray(ids))
     integrator = scene.integrator()
     integrator.context = frame_context(info, leaf_ids)
+    integrator.held_scene = info.held.scene if info.held is not None else None
     return _Job(loaded_shot, source, scene, params, info, leaf_ids,
                 channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise),
                 header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,

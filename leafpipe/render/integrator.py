@@ -56,7 +56,11 @@ class FrameContext:
     leaf_ids: object = None         # mi.Float of N Cryptomatte float IDs
     leaf_object_id: object = None   # mi.Float, the "leaves" object ID
     detail: object = None           # atlas detail texture (1 channel, or RGB with leaf textures)
-    displacement: object = None     # mi.Float (12N,) per-vertex displacement over one frame, or None
+    displacement: object = None     # mi.Float (12M,) per-vertex displacement of the leaf mesh over one frame, or None
+    leaf_order: object = None       # mi.UInt32: the leaf of each of the mesh's quads (None: quad i is leaf i)
+    leaf_coords: object = None      # mi.UInt32: their 12 coordinates in a (12N,) buffer (.scene.quad_coordinates)
+    held_ptr: object = None         # ShapePtr of the held leaves' mesh (plain) in ``held_scene``
+    held_order: object = None       # mi.UInt32: the leaf of each held quad
     camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h (Float)
     next_camera: tuple = ()
 
@@ -138,6 +142,7 @@ def _make_class():
             self.clamp = float(props.get("clamp", 0.0))
             self.context: FrameContext | None = None
             self.horizon = None     # (ground height, radiance): rays leaving below it see the far ground
+            self.held_scene = None  # a second scene (the held leaves, :class:`.scene.HeldLeaves`) traced too
 
         def aov_names(self):
             return []
@@ -184,7 +189,7 @@ def _trace(integ, scene, sampler, ray, active):
     """The symbolic loop of :class:`LeafpipeIntegrator` (``path`` plus AOVs and the clamp)."""
     import mitsuba as mi
 
-    ctx = integ.context
+    ctx, held = integ.context, integ.held_scene
     n = dr.width(ray.o)
     max_depth, rr_depth = integ.max_depth, integ.rr_depth
     bsdf_ctx = mi.BSDFContext()
@@ -204,6 +209,11 @@ def _trace(integ, scene, sampler, ray, active):
     loop = mi.Bool(active)
     while dr.hint(loop, max_iterations=-1, label="leafpipe_path"):
         pi = scene.ray_intersect_preliminary(ray, coherent=(depth == 0), active=loop)
+        if dr.hint(held is not None, mode="scalar"):      # the nearer of the two scenes' hits
+            near = mi.Ray3f(ray)
+            near.maxt = dr.minimum(ray.maxt, pi.t)       # only a hit before the main scene's counts
+            pi_held = held.ray_intersect_preliminary(near, coherent=(depth == 0), active=loop)
+            pi = dr.select(pi_held.t < pi.t, pi_held, pi)
         si = pi.compute_surface_interaction(ray, mi.RayFlags.All, loop)
         valid = loop & si.is_valid()
         bsdf = si.bsdf(ray)
@@ -221,7 +231,12 @@ def _trace(integ, scene, sampler, ray, active):
         # Emitter sampling.
         active_next = alive & valid & (depth + 1 < max_depth)
         active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-        ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), True, active_em)
+        ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), held is None, active_em)
+        if dr.hint(held is not None, mode="scalar"):      # the shadow ray, as Mitsuba's, in both scenes
+            shadow = si.spawn_ray_to(ds.p)
+            blocked = scene.ray_test(shadow, active_em)
+            blocked |= held.ray_test(shadow, active_em & ~blocked)
+            em_weight[blocked] = 0.0
         active_em &= ds.pdf != 0.0
         wo = si.to_local(ds.d)
         bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
@@ -284,15 +299,23 @@ def _record(ctx: FrameContext, rec, first, pi, si, ray):
     p_next = mi.Vector3f(si.p)
     lid, lidx = mi.Float(0.0), mi.UInt32(0)
     if ctx.leaf_ptr is not None:
-        is_leaf = first & ((pi.instance if ctx.leaf_instanced else pi.shape) == ctx.leaf_ptr)
+        hit_ptr = pi.instance if ctx.leaf_instanced else pi.shape
+        on_mesh = first & (hit_ptr == ctx.leaf_ptr)
         li = pi.prim_index // 2
+        if ctx.leaf_order is not None:
+            li = dr.gather(mi.UInt32, ctx.leaf_order, li, on_mesh)
+        is_leaf = on_mesh
+        if ctx.held_ptr is not None:
+            on_held = first & (pi.shape == ctx.held_ptr)      # a plain mesh in its own scene
+            li = dr.select(on_held, dr.gather(mi.UInt32, ctx.held_order, pi.prim_index // 2, on_held), li)
+            is_leaf = on_mesh | on_held
         tint = dr.gather(mi.Color3f, ctx.leaf_tint, li, is_leaf)
         alb = dr.select(is_leaf, tint * ctx.detail.eval(si, is_leaf), alb)   # grey or RGB detail
         oid = dr.select(is_leaf, ctx.leaf_object_id, oid)
         lid = dr.select(is_leaf, dr.gather(mi.Float, ctx.leaf_ids, li, is_leaf), 0.0)
         lidx = dr.select(is_leaf, li, 0)
-        if ctx.displacement is not None:
-            p_next += dr.select(is_leaf, _leaf_displacement(ctx, pi, is_leaf), 0.0)
+        if ctx.displacement is not None:            # the held leaves do not move
+            p_next += dr.select(on_mesh, _leaf_displacement(ctx, pi, on_mesh), 0.0)
     mv = _project(ctx.next_camera, p_next) - _project(ctx.camera, si.p)
     mv = mi.Vector2f(mv.x, -mv.y)               # +Y up (Nuke)
     return (hit | first, dr.select(first, d_cam, depth), dr.select(first, nrm, normal),
@@ -346,6 +369,14 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
         ctx.leaf_tint = mi.Color3f(*np.asarray(info.leaf_tint, np.float32).T)
         ctx.leaf_ids = mi.Float(np.asarray(leaf_ids.ids, np.float32))
         ctx.leaf_object_id = mi.Float(float(obj_ids[-1]))
+        order, held = getattr(info, "leaf_order", None), getattr(info, "held", None)
+        if order is not None:
+            from leafpipe.render.scene import quad_coordinates
+
+            ctx.leaf_order, ctx.leaf_coords = mi.UInt32(np.asarray(order, np.uint32)), quad_coordinates(order)
+        if held is not None:
+            ctx.held_ptr = mi.ShapePtr(held.mesh)
+            ctx.held_order = mi.UInt32(np.asarray(held.order, np.uint32))
     return ctx
 
 
@@ -353,10 +384,16 @@ def set_frame(ctx: FrameContext, camera, next_camera, displacement=None) -> None
     """Point the context at one (sub-)frame: its camera, the next frame's, the leaves' displacement."""
     import mitsuba as mi
 
+    from leafpipe.render.scene import gather_quads
+
     ctx.camera, ctx.next_camera = camera_values(camera), camera_values(next_camera)
-    ctx.displacement = None if displacement is None or ctx.leaf_ptr is None else (
-        displacement if isinstance(displacement, mi.Float)
-        else mi.Float(np.ascontiguousarray(displacement, np.float32).reshape(-1)))
+    if displacement is None or ctx.leaf_ptr is None:
+        ctx.displacement = None
+    elif ctx.leaf_order is not None:            # the leaf mesh's quads of the (12N,) displacement
+        ctx.displacement = gather_quads(displacement, ctx.leaf_coords)
+    else:
+        ctx.displacement = displacement if isinstance(displacement, mi.Float) \
+            else mi.Float(np.ascontiguousarray(displacement, np.float32).reshape(-1))
 
 
 def tiles(n_pix: int, spp: int) -> list[tuple[int, int]]:

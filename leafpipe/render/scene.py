@@ -90,6 +90,9 @@ class SceneInfo:
     leaf_faces: np.ndarray | None = None  # (2N, 3) int64 host copy of the leaf mesh's (constant) faces
     leaf_key: str = LEAF_KEY              # the mesh's key prefix in the scene's parameters
     leaf_instance: object | None = None   # the instance whose hits are leaf hits (None: plain mesh)
+    leaf_order: np.ndarray | None = None  # (M,) the leaves of the mesh's quads when it holds a subset
+    held: "HeldLeaves | None" = None      # the leaves that stand still all shot, in a scene of their own
+    leaf_coords: object = None            # quad_coordinates(leaf_order), made on first use
 
     @property
     def sensor_key(self) -> str:
@@ -103,6 +106,20 @@ class SceneInfo:
 
         c = self.camera(frame)
         return mi.ScalarTransform4f().look_at(c.origin.tolist(), (c.origin + c.forward).tolist(), c.up.tolist())
+
+
+@dataclass
+class HeldLeaves:
+    """Leaves that stand still for the whole shot (landed and settled before its first frame), as a
+    leaf mesh in a Mitsuba scene of their own whose BVH is built once (:func:`set_held_positions`):
+    Mitsuba 3.9.1 rebuilds every geometry of a scene when one shape changes, so leaves that do not
+    move are rebuilt with the others in one scene. The integrator traces both scenes and keeps the
+    nearer hit (:mod:`leafpipe.render.integrator`)."""
+
+    scene: object
+    params: object
+    mesh: object                          # a plain mesh (key LEAF_KEY)
+    order: np.ndarray                     # (H,) the leaves of its quads (simulation order)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -250,6 +267,32 @@ def leaf_instance_pays(n_leaves: int, updates_per_frame: int, samples_per_frame:
     return n_leaves * updates_per_frame * INSTANCE_BREAK_EVEN_SAMPLES_PER_LEAF_UPDATE > samples_per_frame
 
 
+# The leaves' share of a frame, per leaf rebuilt and per camera sample (1M leaves, 2 cores,
+# benchmarks/README.md): a plain mesh's rebuild, what instancing saves of it and costs in tracing,
+# and what tracing the held leaves' second scene costs.
+REBUILD_US_PER_LEAF = 2.5
+INSTANCE_SAVES_US_PER_LEAF = 1.37
+INSTANCE_TRACE_US_PER_SAMPLE = 0.13
+HELD_TRACE_US_PER_SAMPLE = 0.15
+
+
+def _leaf_bvh_us(n: int, updates: int, samples: int) -> float:
+    """Microseconds a frame spends on the BVH of ``n`` moving leaves: rebuilt ``updates`` times as
+    a plain mesh, or instanced (a faster rebuild, a slower trace), whichever is less."""
+    plain = n * updates * REBUILD_US_PER_LEAF
+    return min(plain, plain - n * updates * INSTANCE_SAVES_US_PER_LEAF + samples * INSTANCE_TRACE_US_PER_SAMPLE)
+
+
+def held_pays(n_leaves: int, n_held: int, updates_per_frame: int, samples_per_frame: int) -> bool:
+    """Whether a frame is faster with the ``n_held`` leaves that stand still in a scene of their own
+    (:class:`HeldLeaves`): the rebuilds of the others only, plus a second scene traced by every
+    camera sample, against the rebuilds of all. Depends only on the shot, so every chunk of a job
+    makes the same choice (frames stay bit-identical across chunkings)."""
+    split = _leaf_bvh_us(n_leaves - n_held, updates_per_frame, samples_per_frame) \
+        + samples_per_frame * HELD_TRACE_US_PER_SAMPLE
+    return n_held > 0 and split < _leaf_bvh_us(n_leaves, updates_per_frame, samples_per_frame)
+
+
 def check_assets(loaded_shot) -> None:
     """Raise the located :class:`AssetError` of the first missing or unreadable file the shot names
     (environment map, set meshes, leaf textures), before any simulation or rendering work."""
@@ -260,7 +303,7 @@ def check_assets(loaded_shot) -> None:
     bark_meshes(loaded_shot)
 
 
-def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool = True):
+def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool = True, held=None):
     """Build the shot's Mitsuba scene once.
 
     Args:
@@ -271,6 +314,9 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
             ``vertex_texcoords`` (8N) replace the default quad layout (see :func:`default_texcoords`).
         leaf_instance: put the leaf mesh in a shape group referenced by an instance (module
             docstring: a faster BVH rebuild per update); False: a plain top-level mesh.
+        held: (N,) bool, the leaves that stand still for the whole shot (:class:`HeldLeaves`), or
+            None; with any, the main mesh holds the others (``info.leaf_order``), both in the
+            default quad layout, and their positions are set once (:func:`set_held_positions`).
 
     Returns:
         ``(scene, params, info)``: the Mitsuba scene, its ``mi.traverse`` parameters and a
@@ -303,12 +349,11 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
 
     # 3. The leaves: one mesh of N quads.
     species, tint = _static_arrays(sim_static, n, shot)
-    leaf = _leaf_mesh(n, species, tint, sim_static, leaf_textures) if n > 0 else _LeafMesh()
-    if leaf.mesh is not None and leaf_instance:
-        d[LEAF_GROUP] = {"type": "shapegroup", LEAF_KEY: leaf.mesh}
-        d[LEAF_INSTANCE] = {"type": "instance", "shapegroup": {"type": "ref", "id": LEAF_GROUP}}
-    elif leaf.mesh is not None:
-        d[LEAF_KEY] = leaf.mesh
+    held = None if held is None or n == 0 or not np.any(held) else np.asarray(held, bool).reshape(n)
+    order = None if held is None else np.flatnonzero(~held)
+    leaf = _leaf_mesh(n, species, tint, sim_static, leaf_textures, order) if n > 0 else _LeafMesh()
+    if leaf.mesh is not None:
+        d.update(_leaf_entries(leaf.mesh, leaf_instance))
 
     # 4. The scene, its parameters and what the frame loop and the integrator need to know.
     from leafpipe.render.integrator import register
@@ -320,11 +365,66 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
-                     leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces)
+                     leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces, leaf_order=order)
     if leaf.mesh is not None and leaf_instance:
         info.leaf_key = f"{LEAF_GROUP}.{LEAF_KEY}"
-        info.leaf_instance = next(s for s in scene.shapes() if s.id() == LEAF_INSTANCE)
+        info.leaf_instance = _instance_of(scene)
+    if held is not None:
+        info.held = _held_leaves(np.flatnonzero(held), species, tint, sim_static, leaf.mesh.bsdf())
     return scene, params, info
+
+
+def _leaf_entries(mesh, instanced: bool) -> dict:
+    """The scene-dict entries of a leaf mesh: in a shape group with an identity instance, or plain."""
+    if not instanced:
+        return {LEAF_KEY: mesh}
+    return {LEAF_GROUP: {"type": "shapegroup", LEAF_KEY: mesh},
+            LEAF_INSTANCE: {"type": "instance", "shapegroup": {"type": "ref", "id": LEAF_GROUP}}}
+
+
+def _instance_of(scene):
+    return next(s for s in scene.shapes() if s.id() == LEAF_INSTANCE)
+
+
+def _held_leaves(order: np.ndarray, species, tint, sim_static, bsdf) -> HeldLeaves:
+    """The :class:`HeldLeaves` scene of the leaves ``order``: the main mesh's material, a plain mesh
+    (its BVH is built once, so a shape group's faster rebuild buys nothing and it traces faster).
+    The held leaves are a function of the shot, so a leaf is in the same scene in every chunk."""
+    import mitsuba as mi
+
+    mesh = _quad_mesh(order, tint, _texcoords(sim_static, species, order), bsdf)
+    scene = mi.load_dict({"type": "scene", LEAF_KEY: mesh})
+    return HeldLeaves(scene=scene, params=mi.traverse(scene), mesh=mesh, order=order)
+
+
+def set_held_positions(info: SceneInfo, vertex_positions) -> None:
+    """Put the held leaves (``info.held``) at their quads of ``vertex_positions`` (12N, simulation
+    order; any time of the shot: they do not move) and build their BVH, once."""
+    import mitsuba as mi
+
+    h = info.held
+    if h is None:
+        return
+    h.params[f"{LEAF_KEY}.vertex_positions"] = gather_quads(vertex_positions, quad_coordinates(h.order))
+    h.params.update()
+
+
+def quad_coordinates(order: np.ndarray):
+    """The indices (mi.UInt32, 12 per quad) of the coordinates of the quads ``order`` in a flat
+    (12N,) vertex buffer (:func:`gather_quads`)."""
+    import mitsuba as mi
+
+    return mi.UInt32((12 * np.asarray(order, np.uint32)[:, None] + np.arange(12, dtype=np.uint32)[None]).reshape(-1))
+
+
+def gather_quads(vertex_positions, coords):
+    """The coordinates ``coords`` (:func:`quad_coordinates`) of a flat (12N,) buffer, as an mi.Float."""
+    import drjit as dr
+    import mitsuba as mi
+
+    v = vertex_positions if isinstance(vertex_positions, mi.Float) else \
+        mi.Float(np.ascontiguousarray(vertex_positions, np.float32).reshape(-1))
+    return dr.gather(mi.Float, v, coords)
 
 
 def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):
@@ -383,11 +483,12 @@ class _LeafMesh:
     faces: np.ndarray | None = None        # (2N, 3) int64 host copy of the faces
 
 
-def _leaf_mesh(n: int, species: np.ndarray, tint: np.ndarray, sim_static, textures=None) -> _LeafMesh:
-    """The merged leaf mesh of ``n`` quads (faces and texcoords from ``sim_static`` or the default
-    layout, degenerate placeholder positions, ``face_tint``) with its material (module docstring);
-    ``textures`` (species -> :class:`leafpipe.scene.leaftextures.SpeciesTextures`) fill their
-    species' atlas columns."""
+def _leaf_mesh(n: int, species: np.ndarray, tint: np.ndarray, sim_static, textures=None,
+               order: np.ndarray | None = None) -> _LeafMesh:
+    """The merged leaf mesh of the ``n`` leaves, or of the subset ``order`` (default quad layout), with
+    faces and texcoords from ``sim_static`` or the default layout, degenerate placeholder positions
+    and ``face_tint``, and its material (module docstring); ``textures`` (species ->
+    :class:`leafpipe.scene.leaftextures.SpeciesTextures`) fill their species' atlas columns."""
     import mitsuba as mi
 
     _register_product()
@@ -398,26 +499,46 @@ def _leaf_mesh(n: int, species: np.ndarray, tint: np.ndarray, sim_static, textur
                                 "filter_type": "bilinear", "raw": True})
     detail_tex = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(images["detail"]),
                                "filter_type": "bilinear", "raw": True})
-    mesh = mi.Mesh(LEAF_KEY, vertex_count=4 * n, face_count=2 * n, has_vertex_normals=False,
-                   has_vertex_texcoords=True)
-    mp = mi.traverse(mesh)
-    faces = _get(sim_static, "faces")
-    tex = _get(sim_static, "vertex_texcoords")
-    faces = default_faces(n) if faces is None else np.asarray(faces, np.uint32).reshape(-1)
-    mp["faces"] = mi.UInt32(faces)
-    mp["vertex_texcoords"] = mi.Float(default_texcoords(species) if tex is None
-                                      else np.asarray(tex, np.float32).reshape(-1))
-    # placeholder positions (degenerate quads at the canopy centre) until the first frame
-    mp["vertex_positions"] = mi.Float(np.zeros(12 * n, np.float32))
-    mp.update()
-    mesh.add_attribute("face_tint", 3, mi.Float(np.repeat(tint, 2, axis=0).reshape(-1)))
-    mesh.set_bsdf(mi.load_dict({
+    bsdf = mi.load_dict({
         "type": "mask", "opacity": opacity_tex,
         "bsdf": {"type": "principledthin", "roughness": LEAF_ROUGHNESS, "diff_trans": diff_trans,
                  "base_color": {"type": "leafpipe_product",
                                 "a": {"type": "mesh_attribute", "name": "face_tint"},
-                                "b": detail_tex}}}))
+                                "b": detail_tex}}})
+    faces = _get(sim_static, "faces")
+    if order is None and faces is not None:
+        faces = np.asarray(faces, np.uint32).reshape(-1)
+    else:
+        faces = default_faces(n if order is None else len(order))
+    sel = np.arange(n) if order is None else order
+    mesh = _quad_mesh(sel, tint, _texcoords(sim_static, species, sel), bsdf, faces)
     return _LeafMesh(mesh, opacity_tex, detail_tex, faces.astype(np.int64).reshape(-1, 3))
+
+
+def _texcoords(sim_static, species: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """The (8 per quad) texcoords of the leaves ``order``: ``sim_static``'s or the default layout."""
+    tex = _get(sim_static, "vertex_texcoords")
+    if tex is None:
+        return default_texcoords(species[order])
+    return np.asarray(tex, np.float32).reshape(-1, 8)[order].reshape(-1)
+
+
+def _quad_mesh(order: np.ndarray, tint: np.ndarray, texcoords: np.ndarray, bsdf, faces=None):
+    """A leaf mesh of the quads of the leaves ``order`` (placeholder positions at the origin until
+    the first frame), their tints as ``face_tint`` and the leaf material ``bsdf``."""
+    import mitsuba as mi
+
+    m = len(order)
+    mesh = mi.Mesh(LEAF_KEY, vertex_count=4 * m, face_count=2 * m, has_vertex_normals=False,
+                   has_vertex_texcoords=True)
+    mp = mi.traverse(mesh)
+    mp["faces"] = mi.UInt32(default_faces(m) if faces is None else faces)
+    mp["vertex_texcoords"] = mi.Float(np.ascontiguousarray(texcoords, np.float32))
+    mp["vertex_positions"] = mi.Float(np.zeros(12 * m, np.float32))
+    mp.update()
+    mesh.add_attribute("face_tint", 3, mi.Float(np.repeat(np.asarray(tint, np.float32)[order], 2, axis=0).reshape(-1)))
+    mesh.set_bsdf(bsdf)
+    return mesh
 
 
 def _get(obj, name):
@@ -438,6 +559,11 @@ def set_leaf_positions(params, info: SceneInfo, vertex_positions) -> None:
     import mitsuba as mi
 
     if info.n_leaves == 0:
+        return
+    if info.leaf_order is not None:             # the main mesh holds the leaves that move
+        if info.leaf_coords is None:
+            info.leaf_coords = quad_coordinates(info.leaf_order)
+        params[f"{info.leaf_key}.vertex_positions"] = gather_quads(vertex_positions, info.leaf_coords)
         return
     v = vertex_positions if isinstance(vertex_positions, mi.Float) else \
         mi.Float(np.ascontiguousarray(vertex_positions, np.float32).reshape(-1))
