@@ -12,10 +12,15 @@ import pytest
 from conftest import MINIMAL_SHOT
 
 
-def _run(args, env_extra, tmp_path):
+def _run(args, env_extra, tmp_path, tries: int = 1):
     env = dict(os.environ, **env_extra)
-    return subprocess.run([sys.executable, "-m", "leafpipe", *args], capture_output=True, text=True,
-                          env=env, cwd=tmp_path, timeout=120)
+    for i in range(tries):
+        try:
+            return subprocess.run([sys.executable, "-m", "leafpipe", *args], capture_output=True, text=True,
+                                  env=env, cwd=tmp_path, timeout=120)
+        except subprocess.TimeoutExpired:
+            if i == tries - 1:
+                raise
 
 
 def test_missing_libllvm_is_a_clear_error(tmp_path):
@@ -35,8 +40,10 @@ def test_missing_libllvm_is_a_clear_error(tmp_path):
 def test_old_libllvm_is_refused(tmp_path):
     shot = tmp_path / "s.yaml"
     shot.write_text(MINIMAL_SHOT)
+    # Dr.Jit's start-up with libLLVM 14 has hung (over 120 s) about once in ten full runs of the
+    # suite on two loaded cores, while it refuses in about a second otherwise: one more try.
     out = _run(["features", str(shot), "-o", str(tmp_path / "f.npz")],
-               {"DRJIT_LIBLLVM_PATH": "/usr/lib/llvm-14/lib/libLLVM-14.so"}, tmp_path)
+               {"DRJIT_LIBLLVM_PATH": "/usr/lib/llvm-14/lib/libLLVM-14.so"}, tmp_path, tries=2)
     assert out.returncode == 2, out.stderr
     last = out.stderr.strip().splitlines()[-1]
     assert last.startswith("leafpipe: backend llvm:") and "libllvm19" in last
