@@ -110,6 +110,8 @@ def test_held_pays_cost_model_by_hand():
     # 1M leaves, 3/4 held, 960x540 at 16 spp, 3 sub-frames: all instanced 3M x 1.13 us + 8.29M x 0.13 us
     # = 4.47 s, against the 250k others plain 1.88 s (instanced: 2.93 s) + 8.29M x 0.15 us = 3.12 s.
     assert held_pays(1_000_000, 750_000, 3, 960 * 540 * 16)
-    # 70k leaves, 38k held, 480x270 at 8 spp: 0.37 s against 0.40 s: one scene.
-    assert not held_pays(70_000, 38_000, 3, 480 * 270 * 8)
+    # The 70k make-render shot, 41k held, 480x270 at 8 spp: 0.371 s against 0.372 s, not the 10 %
+    # the split must save: one scene. 250k others at 480x270 16 spp: 0.91 s against 3.57 s.
+    assert not held_pays(70_000, 41_263, 3, 480 * 270 * 8)
+    assert held_pays(1_000_000, 750_000, 3, 480 * 270 * 16)
     assert not held_pays(1_000_000, 0, 3, 960 * 540 * 16)

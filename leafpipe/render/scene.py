@@ -18,6 +18,11 @@ instance's bounding box is the group's at build time (placeholder positions at t
 scene's box -- which only ``envmap``'s bounding sphere reads -- no longer follows the leaves: it
 is the same for every frame and every chunking.
 
+Leaves that stand still all shot (landed and settled before its first frame: a pre-roll's carpet)
+can go in a second Mitsuba scene, :class:`HeldLeaves`, whose BVH is built once per job; the leaf
+mesh then holds only the others (``info.leaf_order``) and the integrator traces both scenes. It
+is used where the rebuilds it saves outweigh tracing a second scene (:func:`held_pays`).
+
 Leaf material: ``mask(principledthin)``. The mask's opacity is the atlas silhouette as its own
 1-channel ``bitmap`` (bilinear, ``raw``), since ``bitmap`` drops alpha. The base colour is the
 product of the leaf's tint, stored as the face attribute ``face_tint`` (read by a ``mesh_attribute``
@@ -274,6 +279,7 @@ REBUILD_US_PER_LEAF = 2.5
 INSTANCE_SAVES_US_PER_LEAF = 1.37
 INSTANCE_TRACE_US_PER_SAMPLE = 0.13
 HELD_TRACE_US_PER_SAMPLE = 0.15
+HELD_MARGIN = 0.9                    # split only for a clear gain (the constants are rough)
 
 
 def _leaf_bvh_us(n: int, updates: int, samples: int) -> float:
@@ -286,11 +292,11 @@ def _leaf_bvh_us(n: int, updates: int, samples: int) -> float:
 def held_pays(n_leaves: int, n_held: int, updates_per_frame: int, samples_per_frame: int) -> bool:
     """Whether a frame is faster with the ``n_held`` leaves that stand still in a scene of their own
     (:class:`HeldLeaves`): the rebuilds of the others only, plus a second scene traced by every
-    camera sample, against the rebuilds of all. Depends only on the shot, so every chunk of a job
+    camera sample, against the rebuilds of all, by :data:`HELD_MARGIN` at least. Depends only on the shot, so every chunk of a job
     makes the same choice (frames stay bit-identical across chunkings)."""
     split = _leaf_bvh_us(n_leaves - n_held, updates_per_frame, samples_per_frame) \
         + samples_per_frame * HELD_TRACE_US_PER_SAMPLE
-    return n_held > 0 and split < _leaf_bvh_us(n_leaves, updates_per_frame, samples_per_frame)
+    return n_held > 0 and split < HELD_MARGIN * _leaf_bvh_us(n_leaves, updates_per_frame, samples_per_frame)
 
 
 def check_assets(loaded_shot) -> None:
