@@ -401,12 +401,33 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     :func:`leafpipe.render.scene.leaf_instance_pays`; ``hold``: the leaves that stand still all
     shot in a scene of their own, :class:`leafpipe.render.scene.HeldLeaves`; None: where it pays,
     :func:`leafpipe.render.scene.held_pays`)."""
-    from leafpipe.render.aovpass import LeafIds
     from leafpipe.render.integrator import frame_context
-    from leafpipe.render.scene import build_scene, check_assets, held_pays, leaf_instance_pays, set_held_positions
+    from leafpipe.render.scene import build_scene, check_assets, set_held_positions
 
     check_assets(loaded_shot)
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
+    n = int(source.n_leaves)
+    leaf_instance, held = _leaf_layout(loaded_shot, source, leaf_instance, hold)
+    scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
+    if info.held is not None:           # they stand still: their quads at the first frame, once
+        start = int(loaded_shot.shot.frames.start)
+        set_held_positions(info, _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0)))))
+    leaf_ids = _leaf_ids(source) if n else None
+    integrator = scene.integrator()
+    integrator.context = frame_context(info, leaf_ids)
+    integrator.held_scene = info.held.scene if info.held is not None else None
+    return _Job(loaded_shot, source, scene, params, info, leaf_ids,
+                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise),
+                header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
+                integrator.context)
+
+
+def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, hold: bool | None):
+    """(leaf_instance, held): whether the moving leaves are instanced, and the (N,) mask of the
+    leaves held in a scene of their own (or None); None arguments: where it pays, from the shot's
+    settings alone (:func:`leafpipe.render.scene.held_pays`, :func:`~leafpipe.render.scene.leaf_instance_pays`)."""
+    from leafpipe.render.scene import held_pays, leaf_instance_pays
+
     n = int(source.n_leaves)
     r = loaded_shot.shot.render
     w, h = r.resolution
@@ -417,21 +438,16 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
         held = None
     if leaf_instance is None:           # the leaves that move are the ones rebuilt
         leaf_instance = leaf_instance_pays(n - (0 if held is None else int(held.sum())), updates, samples)
-    scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
-    if info.held is not None:
-        set_held_positions(info, _evaluated(source.vertex_positions(_evaluated(source.state(int(loaded_shot.shot.frames.start), 0.0)))))
-    leaf_ids = None
-    if n:
-        static = source.static
-        ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
-        leaf_ids = LeafIds(np.arange(n) if ids is None else np.asarray(ids))
-    integrator = scene.integrator()
-    integrator.context = frame_context(info, leaf_ids)
-    integrator.held_scene = info.held.scene if info.held is not None else None
-    return _Job(loaded_shot, source, scene, params, info, leaf_ids,
-                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise),
-                header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
-                integrator.context)
+    return leaf_instance, held
+
+
+def _leaf_ids(source: LeafSource):
+    """The :class:`leafpipe.render.aovpass.LeafIds` of the source's leaves (0..N-1 unless it names them)."""
+    from leafpipe.render.aovpass import LeafIds
+
+    static = source.static
+    ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
+    return LeafIds(np.arange(int(source.n_leaves)) if ids is None else np.asarray(ids))
 
 
 def _log_sink(stack: contextlib.ExitStack, log_json, paths: list[str], shot_name: str):
