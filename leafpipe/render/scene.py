@@ -406,8 +406,6 @@ def _held_leaves(order: np.ndarray, species, tint, sim_static, bsdf) -> HeldLeav
 def set_held_positions(info: SceneInfo, vertex_positions) -> None:
     """Put the held leaves (``info.held``) at their quads of ``vertex_positions`` (12N, simulation
     order; any time of the shot: they do not move) and build their BVH, once."""
-    import mitsuba as mi
-
     h = info.held
     if h is None:
         return
