@@ -115,3 +115,20 @@ def test_held_pays_cost_model_by_hand():
     assert not held_pays(70_000, 41_263, 3, 480 * 270 * 8)
     assert held_pays(1_000_000, 750_000, 3, 480 * 270 * 16)
     assert not held_pays(1_000_000, 0, 3, 960 * 540 * 16)
+
+
+@pytest.mark.parametrize("mask, hold, split", [("some", True, True), ("all", True, False), ("none", True, False),
+                                               ("some", False, False)])
+def test_split_needs_leaves_on_both_sides(loaded, mask, hold, split):
+    from leafpipe.render.frame import LeafSource, _leaf_layout
+
+    class Stub(LeafSource):
+        n_leaves = 10
+
+        def held(self):
+            return {"some": np.arange(10) < 4, "all": np.ones(10, bool), "none": np.zeros(10, bool)}[mask]
+
+    _, held = _leaf_layout(loaded, Stub(), None, hold)
+    assert (held is not None) == split
+    if split:
+        assert held.sum() == 4

@@ -424,8 +424,8 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
 
 def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, hold: bool | None):
     """(leaf_instance, held): whether the moving leaves are instanced, and the (N,) mask of the
-    leaves held in a scene of their own (or None); None arguments: where it pays, from the shot's
-    settings alone (:func:`leafpipe.render.scene.held_pays`, :func:`~leafpipe.render.scene.leaf_instance_pays`)."""
+    leaves held in a scene of their own (or None: also when none or all of them stand still);
+    None arguments: where it pays, from the shot's settings alone (:func:`leafpipe.render.scene.held_pays`, :func:`~leafpipe.render.scene.leaf_instance_pays`)."""
     from leafpipe.render.scene import held_pays, leaf_instance_pays
 
     n = int(source.n_leaves)
@@ -434,6 +434,8 @@ def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, ho
     updates = len(shutter_offsets(r.motion_blur.shutter_deg, r.motion_blur.samples))
     samples = int(w) * int(h) * max(int(r.spp), updates)
     held = source.held() if n and hold is not False else None
+    if held is not None and (held.all() or not held.any()):     # the split needs leaves on both sides
+        held = None
     if held is not None and hold is None and not held_pays(n, int(held.sum()), updates, samples):
         held = None
     if leaf_instance is None:           # the leaves that move are the ones rebuilt
