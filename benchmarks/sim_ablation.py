@@ -111,6 +111,12 @@ def main(argv=None) -> int:
         print(json.dumps(run_variant(a.child, a.shot, a.leaves, a.frames)))
         return 0
     variants = a.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or not os.path.isfile(a.shot):
+        why = (f"--variants: unknown {', '.join(unknown)} (known: {', '.join(VARIANTS)})" if unknown
+               else f"{a.shot}: no such shot file")
+        print(f"sim_ablation: {why}", file=sys.stderr)
+        return 2
     variants = variants if "base" in variants else ["base"] + variants
     rows: dict[str, list[float]] = {v: [] for v in variants}
     for r in range(a.rounds):

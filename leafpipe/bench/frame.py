@@ -82,8 +82,8 @@ def compare_with_path(loaded, frame: int, repeats: int = 2) -> dict:
     from leafpipe.render.aovpass import aov_pass
     from leafpipe.render.integrator import render_tile, set_frame, tiles
 
-    job = fr._prepare(loaded, None, [frame], "", leaf_instance=False, hold=False)   # the old AOV pass and
-    # Mitsuba's path see one scene, whose shapes are tested with pi.shape
+    # one plain scene: the old AOV pass tests pi.shape, and Mitsuba's path traces a single scene
+    job = fr._prepare(loaded, None, [frame], "", leaf_instance=False, hold=False)
     shot, info = loaded.shot, job.info
     offsets = fr.shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
     spps = fr.split_spp(shot.render.spp, len(offsets))

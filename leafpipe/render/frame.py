@@ -424,8 +424,9 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
 
 def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, hold: bool | None):
     """(leaf_instance, held): whether the moving leaves are instanced, and the (N,) mask of the
-    leaves held in a scene of their own (or None: also when none or all of them stand still);
-    None arguments: where it pays, from the shot's settings alone (:func:`leafpipe.render.scene.held_pays`, :func:`~leafpipe.render.scene.leaf_instance_pays`)."""
+    leaves held in a scene of their own (or None: also when none or all of them stand still).
+    None arguments: where it pays, from the shot's settings alone
+    (:func:`leafpipe.render.scene.held_pays`, :func:`~leafpipe.render.scene.leaf_instance_pays`)."""
     from leafpipe.render.scene import held_pays, leaf_instance_pays
 
     n = int(source.n_leaves)

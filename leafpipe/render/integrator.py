@@ -58,7 +58,7 @@ class FrameContext:
     detail: object = None           # atlas detail texture (1 channel, or RGB with leaf textures)
     displacement: object = None     # mi.Float (12M,) per-vertex displacement of the leaf mesh over one frame, or None
     leaf_order: object = None       # mi.UInt32: the leaf of each of the mesh's quads (None: quad i is leaf i)
-    leaf_coords: object = None      # mi.UInt32: their 12 coordinates in a (12N,) buffer (.scene.quad_coordinates)
+    leaf_coords: object = None      # mi.UInt32: their 12 coordinates in a (12N,) buffer, or None (SceneInfo's)
     held_ptr: object = None         # ShapePtr of the held leaves' mesh (plain) in ``held_scene``
     held_order: object = None       # mi.UInt32: the leaf of each held quad
     camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h (Float)
@@ -371,9 +371,7 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
         ctx.leaf_object_id = mi.Float(float(obj_ids[-1]))
         order, held = getattr(info, "leaf_order", None), getattr(info, "held", None)
         if order is not None:
-            from leafpipe.render.scene import quad_coordinates
-
-            ctx.leaf_order, ctx.leaf_coords = mi.UInt32(np.asarray(order, np.uint32)), quad_coordinates(order)
+            ctx.leaf_order, ctx.leaf_coords = mi.UInt32(np.asarray(order, np.uint32)), info.leaf_coords
         if held is not None:
             ctx.held_ptr = mi.ShapePtr(held.mesh)
             ctx.held_order = mi.UInt32(np.asarray(held.order, np.uint32))
@@ -382,18 +380,12 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
 
 def set_frame(ctx: FrameContext, camera, next_camera, displacement=None) -> None:
     """Point the context at one (sub-)frame: its camera, the next frame's, the leaves' displacement."""
-    import mitsuba as mi
-
     from leafpipe.render.scene import gather_quads
 
     ctx.camera, ctx.next_camera = camera_values(camera), camera_values(next_camera)
-    if displacement is None or ctx.leaf_ptr is None:
-        ctx.displacement = None
-    elif ctx.leaf_order is not None:            # the leaf mesh's quads of the (12N,) displacement
-        ctx.displacement = gather_quads(displacement, ctx.leaf_coords)
-    else:
-        ctx.displacement = displacement if isinstance(displacement, mi.Float) \
-            else mi.Float(np.ascontiguousarray(displacement, np.float32).reshape(-1))
+    # the leaf mesh's quads of the (12N,) displacement of all leaves
+    ctx.displacement = None if displacement is None or ctx.leaf_ptr is None else \
+        gather_quads(displacement, ctx.leaf_coords)
 
 
 def tiles(n_pix: int, spp: int) -> list[tuple[int, int]]:

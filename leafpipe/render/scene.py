@@ -96,8 +96,8 @@ class SceneInfo:
     leaf_key: str = LEAF_KEY              # the mesh's key prefix in the scene's parameters
     leaf_instance: object | None = None   # the instance whose hits are leaf hits (None: plain mesh)
     leaf_order: np.ndarray | None = None  # (M,) the leaves of the mesh's quads when it holds a subset
+    leaf_coords: object = None            # quad_coordinates(leaf_order), or None (the mesh holds all)
     held: "HeldLeaves | None" = None      # the leaves that stand still all shot, in a scene of their own
-    leaf_coords: object = None            # quad_coordinates(leaf_order), made on first use
 
     @property
     def sensor_key(self) -> str:
@@ -292,8 +292,9 @@ def _leaf_bvh_us(n: int, updates: int, samples: int) -> float:
 def held_pays(n_leaves: int, n_held: int, updates_per_frame: int, samples_per_frame: int) -> bool:
     """Whether a frame is faster with the ``n_held`` leaves that stand still in a scene of their own
     (:class:`HeldLeaves`): the rebuilds of the others only, plus a second scene traced by every
-    camera sample, against the rebuilds of all, by :data:`HELD_MARGIN` at least. Depends only on the shot, so every chunk of a job
-    makes the same choice (frames stay bit-identical across chunkings)."""
+    camera sample, against the rebuilds of all, by :data:`HELD_MARGIN` at least. Depends only on
+    the shot, so every chunk of a job makes the same choice (frames stay bit-identical across
+    chunkings)."""
     split = _leaf_bvh_us(n_leaves - n_held, updates_per_frame, samples_per_frame) \
         + samples_per_frame * HELD_TRACE_US_PER_SAMPLE
     return n_held > 0 and split < HELD_MARGIN * _leaf_bvh_us(n_leaves, updates_per_frame, samples_per_frame)
@@ -320,9 +321,9 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
             ``vertex_texcoords`` (8N) replace the default quad layout (see :func:`default_texcoords`).
         leaf_instance: put the leaf mesh in a shape group referenced by an instance (module
             docstring: a faster BVH rebuild per update); False: a plain top-level mesh.
-        held: (N,) bool, the leaves that stand still for the whole shot (:class:`HeldLeaves`), or
-            None; with any, the main mesh holds the others (``info.leaf_order``), both in the
-            default quad layout, and their positions are set once (:func:`set_held_positions`).
+        held: (N,) bool, the leaves that stand still for the whole shot (:class:`HeldLeaves`; some,
+            not all), or None; the main mesh then holds the others (``info.leaf_order``), both in
+            the default quad layout, and the held positions are set once (:func:`set_held_positions`).
 
     Returns:
         ``(scene, params, info)``: the Mitsuba scene, its ``mi.traverse`` parameters and a
@@ -355,7 +356,9 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
 
     # 3. The leaves: one mesh of N quads.
     species, tint = _static_arrays(sim_static, n, shot)
-    held = None if held is None or n == 0 or not np.any(held) else np.asarray(held, bool).reshape(n)
+    held = None if held is None else np.asarray(held, bool).reshape(n)
+    if held is not None and (held.all() or not held.any()):
+        raise ValueError("build_scene: held leaves need moving leaves beside them (some held, not all)")
     order = None if held is None else np.flatnonzero(~held)
     leaf = _leaf_mesh(n, species, tint, sim_static, leaf_textures, order) if n > 0 else _LeafMesh()
     if leaf.mesh is not None:
@@ -371,7 +374,8 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
-                     leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces, leaf_order=order)
+                     leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces, leaf_order=order,
+                     leaf_coords=None if order is None else quad_coordinates(order))
     if leaf.mesh is not None and leaf_instance:
         info.leaf_key = f"{LEAF_GROUP}.{LEAF_KEY}"
         info.leaf_instance = _instance_of(scene)
@@ -422,13 +426,14 @@ def quad_coordinates(order: np.ndarray):
 
 
 def gather_quads(vertex_positions, coords):
-    """The coordinates ``coords`` (:func:`quad_coordinates`) of a flat (12N,) buffer, as an mi.Float."""
+    """The coordinates ``coords`` (:func:`quad_coordinates`; None: all of them) of a flat (12N,)
+    numpy or Dr.Jit buffer, as an mi.Float."""
     import drjit as dr
     import mitsuba as mi
 
     v = vertex_positions if isinstance(vertex_positions, mi.Float) else \
         mi.Float(np.ascontiguousarray(vertex_positions, np.float32).reshape(-1))
-    return dr.gather(mi.Float, v, coords)
+    return v if coords is None else dr.gather(mi.Float, v, coords)
 
 
 def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):
@@ -559,17 +564,8 @@ def set_camera(params, info: SceneInfo, frame: float) -> None:
 
 
 def set_leaf_positions(params, info: SceneInfo, vertex_positions) -> None:
-    """Replace the leaf mesh's 12N vertex coordinates (flat Dr.Jit or numpy buffer)."""
-    import mitsuba as mi
-
+    """Replace the leaf mesh's vertex coordinates from the 12N of all leaves (flat Dr.Jit or numpy
+    buffer; the mesh's own quads when it holds the moving leaves only)."""
     if info.n_leaves == 0:
         return
-    if info.leaf_order is not None:             # the main mesh holds the leaves that move
-        if info.leaf_coords is None:
-            info.leaf_coords = quad_coordinates(info.leaf_order)
-        params[f"{info.leaf_key}.vertex_positions"] = gather_quads(vertex_positions, info.leaf_coords)
-        return
-    v = vertex_positions if isinstance(vertex_positions, mi.Float) else \
-        mi.Float(np.ascontiguousarray(vertex_positions, np.float32).reshape(-1))
-    params[f"{info.leaf_key}.vertex_positions"] = v
-
+    params[f"{info.leaf_key}.vertex_positions"] = gather_quads(vertex_positions, info.leaf_coords)

@@ -107,16 +107,14 @@ def set_shape(loaded, i: int, bsdf: dict | None = None):
 
 def set_to_world(s):
     """A set piece's ``to_world``: scale, then rotate (``rotate_deg``: about world X, then Y, then
-    Z, i.e. ``R = Rz @ Ry @ Rx``), then translate. No rotation is composed where all angles are 0."""
+    Z, i.e. ``R = Rz @ Ry @ Rx``), then translate: :func:`leafpipe.scene.asset.placement`, the
+    matrix the from_mesh assets are placed with, as a Mitsuba transform."""
     import mitsuba as mi
 
-    T = mi.ScalarTransform4f
-    angles = [float(a) for a in getattr(s, "rotate_deg", (0.0, 0.0, 0.0))]
-    out = T().translate(list(s.translate))
-    for axis, angle in reversed(list(zip(([1, 0, 0], [0, 1, 0], [0, 0, 1]), angles))):
-        if angle:
-            out = out @ T().rotate(axis, angle)
-    return out @ T().scale(float(s.scale))
+    from leafpipe.scene.asset import placement
+
+    m = placement(float(s.scale), getattr(s, "rotate_deg", (0.0, 0.0, 0.0)), s.translate)
+    return mi.ScalarTransform4f(m.tolist())
 
 
 def diffuse_bsdf(rgb) -> dict:
