@@ -12,3 +12,8 @@ run() { taskset -c 0 "$@"; }
 run $lp render scenes/default.yaml --frames 1001,1040 --res 160x90 --spp 4 --leaves 20000 --out "$out/render" >/dev/null
 run $lp simulate scenes/default.yaml --frames 1001,1040,1072 --leaves 20000 -o "$out/sim/garden.npz" >/dev/null
 run $lp simulate scenes/windy_birch.yaml --frames 1:3 --leaves 5000 -o "$out/sim/windy.npz" >/dev/null
+run $lp cache scenes/default.yaml --frames 1001:1003 --leaves 20000 --out "$out/cache" --format usda >/dev/null
+run $lp cache --stitch "$out/cache" --frames 1001:1003 >/dev/null
+rm -f "$out"/render/*.jsonl "$out"/cache/leafpipe_cache.json
+.venv/bin/python tools/fingerprint.py "$out" > "$out/fingerprint.txt"
+wc -l "$out/fingerprint.txt"
