@@ -3,7 +3,7 @@
 # out of frame, sends a flurry across it; 20 s of pre-roll lay a carpet of earlier leaves on the
 # lawn before the first frame. Preview settings (what `make render` renders); production settings
 # are in the README.
-version: 1
+version: 2
 name: garden
 seed: 20151020
 frames: {start: 1001, end: 1072, fps: 24}

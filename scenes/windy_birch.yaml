@@ -1,5 +1,5 @@
 # A single birch in a strong gusty wind, 23.976 fps, ACEScg EXRs with DWAA beauty.
-version: 1
+version: 2
 name: windy_birch
 seed: 7
 frames: {start: 1, end: 48, fps: "24000/1001"}

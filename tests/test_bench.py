@@ -94,7 +94,7 @@ def test_bench_sim_drjit_and_numpy_agree(llvm):
 
 def test_bench_frame_json(capsys, llvm):
     assert main(["bench", "frame", str(SCENES / "default.yaml"), "--res", "32x18", "--spp", "1",
-                 "--leaves", "200", "-D", "render.aov_spp=1", "--json"]) == 0
+                 "--leaves", "200", "--json"]) == 0
     r = _json(capsys)
     st = r["stages"]
     assert set(st) == {"simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write"}

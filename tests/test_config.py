@@ -44,7 +44,10 @@ def test_rational_fps(shot_file):
     (("end: 4", "end: 0"), 4, "frames", "frames.end (0) is before frames.start (1)"),
     (("radii: [1, 0.5, 1]", "radii: [1, 0.5]"), 8, "emitters[0].radii",
      "too few items (got [1, 0.5], expected at least 3 items)"),
-    (("version: 1", "version: 2"), 1, "version", "unsupported schema version (got 2, expected 1)"),
+    (("version: 1", "version: 3"), 1, "version",
+     "schema version 3 is newer than this leafpipe (0.1.0) reads: upgrade leafpipe (got 3, expected at most 2)"),
+    (("version: 1", "version: 0"), 1, "version", "unsupported schema version (got 0, expected an integer 1..2)"),
+    (("version: 1", "version: '2'"), 1, "version", "unsupported schema version (got '2', expected an integer 1..2)"),
 ])
 def test_located_errors(shot_file, capsys, edit, line, key, fragment):
     path = shot_file(MINIMAL_SHOT.replace(*edit))
@@ -154,3 +157,58 @@ def test_console_script_help():
     assert out.returncode == 0 and "validate" in out.stdout
     out = subprocess.run([sys.executable, "-m", "leafpipe", "validate", "--bogus", "x"], capture_output=True, text=True)
     assert out.returncode == 2 and "unrecognized arguments: --bogus" in out.stderr
+
+
+# ----------------------------------------------------------------------------- schema versions
+V2_SHOT = MINIMAL_SHOT.replace("version: 1", "version: 2")
+
+
+def _same_shot(a, b):
+    assert a.shot == b.shot and a.shot.version == 2
+    assert a.config_hash() == b.config_hash()
+
+
+def test_version_1_loads_as_its_version_2_twin(shot_file):
+    """A version-1 file loads through the upgrade as the same Shot as the version-2 file that says
+    the same, with the same config hash (the version is the file's format, not the shot), and its
+    ignored render.aov_spp is dropped."""
+    v1 = load_shot(shot_file(MINIMAL_SHOT, "v1.yaml"))
+    v2 = load_shot(shot_file(V2_SHOT, "v2.yaml"))
+    _same_shot(v1, v2)
+    old = load_shot(shot_file(MINIMAL_SHOT + "render: {spp: 5, aov_spp: 64}\n", "old.yaml"))
+    new = load_shot(shot_file(V2_SHOT + "render: {spp: 5}\n", "new.yaml"))
+    _same_shot(old, new)
+    assert "aov_spp" not in old.shot.render.model_dump()
+    # -D overrides are in the file's version: an old farm script's -D render.aov_spp on a version-1 file
+    _same_shot(load_shot(shot_file(MINIMAL_SHOT, "o.yaml"), ["render.aov_spp=2", "render.spp=5"]), new)
+
+
+@pytest.mark.parametrize("scene", sorted(p.name for p in SCENES.glob("*.yaml")))
+def test_example_scenes_are_version_2_and_load_alike_as_version_1(scene, shot_file):
+    text = "\n" + (SCENES / scene).read_text()
+    assert text.count("\nversion: 2\n") == 1
+    v1 = shot_file(text.replace("\nversion: 2\n", "\nversion: 1\n"), scene)
+    (v1.parent / "assets").symlink_to(SCENES / "assets")
+    _same_shot(load_shot(v1), load_shot(SCENES / scene))
+
+
+def test_aov_spp_in_a_version_2_file_is_refused_at_its_line(shot_file, capsys):
+    path = shot_file(V2_SHOT + "render:\n  spp: 4\n  aov_spp: 4\n")
+    rc, out, err = run_cli(["validate", str(path)], capsys)
+    assert rc == 2 and out == ""
+    assert err.strip() == (f"leafpipe: {path}:11: render.aov_spp: removed in schema version 2: the AOVs and "
+                           "Cryptomatte come from the beauty's own samples (render.spp); delete the key")
+    rc, _, err = run_cli(["validate", str(shot_file(V2_SHOT)), "-D", "render.aov_spp=1"], capsys)
+    assert rc == 2 and err.startswith("leafpipe: ") and "(-D render.aov_spp=1): render.aov_spp: removed in " \
+        "schema version 2" in err and len(err.strip().splitlines()) == 1
+
+
+def test_upgrades_are_one_per_version():
+    from leafpipe.config import versions
+
+    assert [v for v, _ in versions.history()] == list(range(1, versions.SCHEMA_VERSION))
+    with pytest.raises(RuntimeError, match="two upgrade functions from schema version 1"):
+        versions.upgrade_from(1)(lambda raw: raw)
+    raw = {"version": 1, "render": {"aov_spp": 3, "spp": 2}, "name": "x"}
+    assert versions.upgrade(raw, 1) == {"version": 2, "render": {"spp": 2}, "name": "x"}
+    assert raw == {"version": 1, "render": {"aov_spp": 3, "spp": 2}, "name": "x"}     # not changed

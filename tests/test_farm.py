@@ -44,7 +44,7 @@ camera: {position: [0.0, 1.7, 9.5], target: [0.0, 2.6, -2.5]}
 """
 
 # a string field of the schema with shell metacharacters in it: must arrive as one argv element
-EVIL_D = "outputs.exr.path=r/x; touch {marker} #/####.exr"
+EVIL_D = "outputs.exr.path='r/x; touch {marker} #/####.exr'"   # quoted: YAML would read ' #' on as a comment
 
 
 def _env():

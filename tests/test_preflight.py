@@ -28,9 +28,55 @@ DEFAULT = str(SCENES / "default.yaml")
     (["-D", "emitters.0.release.end_s=-21"], "emitters[0].release.end_s: release.end_s (-21.0) is before release.start_s"),
     (["-D", "emitters.0.release.start_s=-21"], "emitters[0].release.start_s: -21 s is before the simulation starts"),
     (["-D", "render.spp", "4"], "-D render.spp: expected KEY.PATH=VALUE"),
+    # bad input a new user tried (issue 20): one line each, before any work
+    (["-D", "outputs.exr.path=renders/garden.exr"],
+     "outputs.exr.path: the path has no #### frame placeholder: every frame would overwrite one file"),
+    (["-D", "ground.height=1.7"], "camera.position: the camera (y = 1.7 m) is at or below the ground "
+                                  "(ground.height = 1.7 m) (got [0.0, 1.7, 9.5])"),
+    (["-D", "camera.keyframes=[{frame: 1001, position: [0, 1.7, 9.5], target: [0, 1.9, 0]}, "
+            "{frame: 1072, position: [3, -0.2, 9], target: [0, 1.9, 0]}]"],
+     "camera.keyframes[1].position: the camera (y = -0.2 m) is at or below the ground"),
+    (["-D", "camera.keyframes=[{frame: 1, position: [0, 1.7, 9.5], target: [0, 1.9, 0]}, "
+            "{frame: 72, position: [3, 1.7, 9], target: [0, 1.9, 0]}]"],
+     "camera.keyframes[0].frame: frame 1 lies outside the shot's frames 1001:1072, beyond the key at frame 72"),
+    (["-D", "camera.keyframes=[{frame: 1001, position: [0, 1.7, 9.5], target: [0, 1.9, 0]}, "
+            "{frame: 1080, position: [3, 1.7, 9], target: [0, 1.9, 0]}, "
+            "{frame: 1090, position: [4, 1.7, 9], target: [0, 1.9, 0]}]"],
+     "camera.keyframes[2].frame: frame 1090 lies outside the shot's frames 1001:1072, beyond the key at frame 1080"),
+    (["-D", "camera.keyframes=[{frame: 1100, position: [0, 1.7, 9.5], target: [0, 1.9, 0]}]"],
+     "camera.keyframes[0].frame: frame 1100 lies outside the shot's frames 1001:1072, with no key at or before "
+     "frame 1072"),
+    (["-D", "camera.keyframes=[{frame: 1010, position: [0, 1.7, 9.5], target: [0, 1.9, 0]}, "
+            "{frame: 1010, position: [3, 1.7, 9], target: [0, 1.9, 0]}]"],
+     "camera.keyframes[1].frame: two camera keys at frame 1010"),
 ])
 def test_validate_refuses(overrides, fragment):
     assert fragment in refused("validate", DEFAULT, *overrides)
+
+
+@pytest.mark.parametrize("command", ["render", "cache", "simulate"])
+def test_commands_run_the_same_preflight(command, tmp_path):
+    """render, cache and simulate refuse what validate refuses, before writing anything."""
+    out = ["-o", str(tmp_path / "s.npz")] if command == "simulate" else ["--out", str(tmp_path / "o")]
+    for ov, fragment in ((["-D", "camera.position=[0, -1, 9.5]"], "camera.position: the camera (y = -1 m)"),
+                         (["-D", "outputs.exr.path=garden.exr"], "outputs.exr.path: the path has no ####")):
+        assert fragment in refused(command, DEFAULT, "--frames", "1001", *ov, *out)
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("frames", [(1001, 1072), (990, 1072), (1001, 1100), (990, 1100), (1000, 1001),
+                                    (1072, 1073), (1000, 1073), (1040,)])
+def test_camera_keys_that_shape_the_shot_are_accepted(frames):
+    """Keys in the shot's frames, and the nearest key beyond each end with a key on the shot's side
+    of it (it sets the motion into the first or out of the last frame), are valid; the path between
+    keys is a blend of their positions, so keys above the ground keep the camera above it."""
+    from leafpipe.config import validate_dict
+
+    keys = [{"frame": f, "position": [0.1 * k, 0.01 + k, 9.0], "target": [0, 1, 0]} for k, f in enumerate(frames)]
+    shot = validate_dict({"version": 2, "name": "k", "frames": {"start": 1001, "end": 1072},
+                          "emitters": [{"name": "t", "center": [0, 3, 0], "radii": [1, 1, 1]}],
+                          "camera": {"keyframes": keys}}, file="<test>")
+    assert [k.frame for k in shot.camera.keyframes] == list(frames)
 
 
 def test_corrupt_set_piece_and_dataset_are_refused(tmp_path):

@@ -43,7 +43,7 @@ def test_example_scene_renders_and_caches(scene, tmp_path, capsys, llvm):
 
     shot = load_shot(SCENES / scene, ["leaves.count=300", f"render.resolution=[{W}, {H}]"]).shot
     f = shot.frames.start + 12
-    tiny = ["--leaves", "300", "-D", f"render.aov_spp={SPP}"]
+    tiny = ["--leaves", "300"]
     assert main(["render", str(SCENES / scene), "--frames", str(f), "--res", f"{W}x{H}", "--spp", str(SPP),
                  "--out", str(tmp_path / "r"), *tiny]) == 0, capsys.readouterr().err
     ch, header = read_exr(tmp_path / "r" / f"{shot.name}.{f:04d}.exr")

@@ -16,7 +16,8 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence
         frame: the frame (default: the shot's first).
         compare: also time, in this run and on the same posed scene, leafpipe's one-pass
             integrator against Mitsuba's ``path`` (one sample per pixel per call, as the old frame
-            loop did) plus the old AOV/Cryptomatte pass at ``render.aov_spp`` (key ``vs_path_aov``).
+            loop did) plus the old AOV/Cryptomatte pass at the beauty's ``render.spp`` (the samples
+            the one-pass integrator's AOVs get; key ``vs_path_aov``).
         sequence: also render frames ``frame - 1`` and ``frame`` (at the shot's first frame: it and the
             next) in one call and report the second (key ``sequence``): the steady state of a farm
             chunk, consecutive frames of one job, where the single-frame ``stages`` (a fresh call
@@ -44,7 +45,7 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence
         frames = [frame - 1, frame] if frame > shot.frames.start else [frame, frame + 1]
         seq = render_frames(loaded, frames, template, log_json=False, progress=False)[-1] if sequence else None
     out = {"frame": frame, "resolution": list(shot.render.resolution), "spp": shot.render.spp,
-           "aov_spp": shot.render.aov_spp, "clamp": shot.render.clamp,
+           "aov_spp": shot.render.spp, "clamp": shot.render.clamp,
            "motion_blur_samples": len(shutter_offsets(shot.render.motion_blur.shutter_deg,
                                                       shot.render.motion_blur.samples)),
            "leaves": shot.leaves.count, "first_call_s": round(t1 - t0, 3),
@@ -114,7 +115,7 @@ def compare_with_path(loaded, frame: int, repeats: int = 2) -> dict:
 
     def aov_only(k, disp):
         if abs(offsets[k]) < 1e-12 or k == len(offsets) - 1:
-            aov_pass(job.scene, info, info.camera(frame), info.camera(frame + 1), spp=shot.render.aov_spp,
+            aov_pass(job.scene, info, info.camera(frame), info.camera(frame + 1), spp=shot.render.spp,
                      seed=fr.frame_seed(shot.seed, frame, "aov"), leaf_ids=job.leaf_ids, vertex_displacement=disp)
 
     runs = {"leafpipe_s": ours, "path_s": path_only, "aov_pass_s": aov_only}

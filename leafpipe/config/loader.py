@@ -1,4 +1,5 @@
-"""Loading a shot: YAML with line tracking, ``-D`` overrides, validation with located errors."""
+"""Loading a shot: YAML with line tracking, ``-D`` overrides (applied to the file's data, in its
+schema version), the upgrade to the current version, validation with located errors."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ from leafpipe.errors import ConfigError
 from leafpipe.config.base import StrictModel
 from leafpipe.config.assets import check_emitter_assets
 from leafpipe.config.resources import check_resources
-from leafpipe.config.schema import SCHEMA_VERSION, Shot
+from leafpipe import __version__
+from leafpipe.config.schema import Shot
+from leafpipe.config.versions import SCHEMA_VERSION, removed_in, upgrade
 
 # ----------------------------------------------------------------------------- loading
 class LoadedShot:
@@ -39,13 +42,17 @@ class LoadedShot:
         return p if p.is_absolute() else self.base_dir / p
 
     def config_hash(self) -> str:
-        """sha256 of the validated shot (canonical JSON) less ``outputs.preview``, and of the
-        contents of every file it names (:meth:`asset_files`): equal shots and assets, equal hash,
-        so re-exporting a tree or repainting a scan re-renders the frames that used it. The
-        preview's view settings change no pixel of a frame or sample of a cache, so changing them
-        keeps complete frames and layers (a kept frame's header keeps the preview settings it was
-        rendered with; ``leafpipe preview --exposure/--view`` override them)."""
+        """sha256 of the validated shot (canonical JSON of the shot upgraded to the current schema,
+        less ``version`` and ``outputs.preview``), and of the contents of every file it names
+        (:meth:`asset_files`): equal shots and assets, equal hash, so re-exporting a tree or
+        repainting a scan re-renders the frames that used it. The schema version is the file's
+        format, not the shot: a file of version 1 and its version-2 twin hash alike, and a later
+        version bump alone re-renders nothing. The preview's view settings change no pixel of a
+        frame or sample of a cache, so changing them keeps complete frames and layers (a kept
+        frame's header keeps the preview settings it was rendered with; ``leafpipe preview
+        --exposure/--view`` override them)."""
         data = self.shot.model_dump(mode="json")
+        data.pop("version")
         data.get("outputs", {}).pop("preview", None)
         data["_asset_sha256"] = {key: _file_sha256(self.resolve(f)) for key, f in self.asset_files()}
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
@@ -266,17 +273,30 @@ def _locate(lines: dict, loc: tuple) -> int | None:
 
 def validate_dict(raw: Any, *, file: str, lines: dict | None = None,
                   override_paths: dict | None = None) -> Shot:
-    """Validate plain data as a Shot, raising the first error as a located ConfigError."""
+    """Validate plain data of any known schema version as a Shot (upgraded to the current
+    version, :mod:`.versions`), raising the first error as a located ConfigError."""
     lines = lines or {}
     override_paths = override_paths or {}
+    expected = f"a mapping with version: {SCHEMA_VERSION}"
     if not isinstance(raw, dict):
         raise ConfigError("a shot file must be a YAML mapping", file=file, line=1,
-                          got=type(raw).__name__, expected="a mapping with version: 1")
+                          got=type(raw).__name__, expected=expected)
     if "version" not in raw:
         raise ConfigError("missing schema version", file=file, line=1, key="version", expected=f"version: {SCHEMA_VERSION}")
-    if raw.get("version") != SCHEMA_VERSION:
-        raise ConfigError("unsupported schema version", file=file, line=lines.get(("version",)), key="version",
-                          got=raw.get("version"), expected=f"{SCHEMA_VERSION}")
+    version = raw["version"]
+    where_file, where_line = _where(file, lines, override_paths, ("version",))
+    if type(version) is not int or version < 1:
+        raise ConfigError("unsupported schema version", file=where_file, line=where_line, key="version",
+                          got=version, expected=f"an integer 1..{SCHEMA_VERSION}")
+    if version > SCHEMA_VERSION:
+        raise ConfigError(f"schema version {version} is newer than this leafpipe ({__version__}) reads: "
+                          "upgrade leafpipe", file=where_file, line=where_line, key="version", got=version,
+                          expected=f"at most {SCHEMA_VERSION}")
+    for gone in removed_in(raw, version):
+        where_file, where_line = _where(file, lines, override_paths, gone.path)
+        raise ConfigError(f"removed in schema version {gone.version}: {gone.replaced_by}", file=where_file,
+                          line=where_line, key=gone.dotted)
+    raw = upgrade(raw, version)
     try:
         shot = Shot.model_validate(raw)
     except ValidationError as exc:
@@ -299,10 +319,7 @@ def validate_dict(raw: Any, *, file: str, lines: dict | None = None,
         expected = expected_override or _expected(err)
         if err["type"] == "extra_forbidden":
             msg, expected = _unknown_key(loc, _known_keys(Shot, loc))
-        where_file, where_line = file, _locate(lines, loc)
-        for opath, otext in override_paths.items():
-            if loc[:len(opath)] == opath or opath[:len(loc)] == loc:
-                where_file, where_line = f"{file} (-D {otext})", None
+        where_file, where_line = _where(file, lines, override_paths, loc)
         has_got = err["type"] != "missing" and "input" in err
         got = err.get("input") if has_got else None
         if isinstance(got, dict):
@@ -312,6 +329,14 @@ def validate_dict(raw: Any, *, file: str, lines: dict | None = None,
         raise ConfigError(msg, file=where_file, line=where_line, key=key or None, got=got,
                           expected=expected, has_got=has_got) from None
     return shot
+
+
+def _where(file: str, lines: dict, override_paths: dict, loc: tuple) -> tuple[str, int | None]:
+    """(file, line) of the value at ``loc``: its ``-D`` override (no line) if one set it, else its line."""
+    for opath, otext in override_paths.items():
+        if loc[:len(opath)] == opath or opath[:len(loc)] == loc:
+            return f"{file} (-D {otext})", None
+    return file, _locate(lines, loc)
 
 
 def _node_at(raw, loc):
@@ -353,7 +378,7 @@ def load_shot(path: str | os.PathLike, overrides: list[str] = (), workload: str 
         raise ConfigError(f"cannot read shot file: {e}", file=file) from None
     node = _compose(text, file)
     if node is None:
-        raise ConfigError("shot file is empty", file=file, line=1, expected="a mapping with version: 1")
+        raise ConfigError("shot file is empty", file=file, line=1, expected=f"a mapping with version: {SCHEMA_VERSION}")
     lines: dict = {}
     raw = _to_python(node, file, (), lines)
     override_paths = {}

@@ -118,4 +118,17 @@ def generate() -> str:
         "|---|---|---|---|",
     ]
     out += [f"| `{k}` | {t} | {d} | {desc} |" for k, t, d, desc in rows]
-    return "\n".join(out) + "\n"
+    return "\n".join(out + _versions()) + "\n"
+
+
+def _versions() -> list[str]:
+    """The section on schema versions: each upgrade and each key that left the schema."""
+    from leafpipe.config.versions import REMOVED_KEYS, SCHEMA_VERSION, history
+
+    out = ["", "## Schema versions", "",
+           f"A file of an older version loads, upgraded on loading to version {SCHEMA_VERSION}; a newer version "
+           "is refused.", "", "| upgrade | what it does |", "|---|---|"]
+    out += [f"| {v} → {v + 1} | {doc} |" for v, doc in history()]
+    out += ["", "Keys that left the schema (refused in a file of that version or later, with what replaced them):", ""]
+    out += [f"- `{k.dotted}` (removed in version {k.version}): {k.replaced_by}." for k in REMOVED_KEYS]
+    return out

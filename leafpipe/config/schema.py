@@ -1,4 +1,5 @@
-"""The shot: a versioned, strict YAML schema (``version: 1``) and its loader.
+"""The shot: a versioned, strict YAML schema (``version: 2``; older versions are upgraded to it
+on loading, :mod:`.versions`).
 
 A shot file names everything a render of falling leaves needs: frame range and rate, leaf
 population, emitters (tree canopies), wind (Eq. 6), ground, camera, lighting, render settings and
@@ -27,8 +28,7 @@ from leafpipe.frames import parse_fps
 from leafpipe.scene.setpieces import BARK_SRGB
 from leafpipe.scene.species import SPECIES
 from leafpipe.config.base import StrictModel
-
-SCHEMA_VERSION = 1
+from leafpipe.config.versions import SCHEMA_VERSION
 
 Vec3 = tuple[float, float, float]
 PosFloat = Annotated[float, Field(gt=0)]
@@ -370,7 +370,7 @@ class CameraKey(StrictModel):
 class Camera(StrictModel):
     """A perspective camera with optional thin-lens depth of field."""
 
-    position: Vec3 = Field((0.0, 1.6, 9.0), description="Camera position, metres.")
+    position: Vec3 = Field((0.0, 1.6, 9.0), description="Camera position, metres (above ground.height).")
     target: Vec3 = Field((0.0, 2.0, 0.0), description="Point the camera looks at.")
     up: Vec3 = Field((0.0, 1.0, 0.0), description="Up vector.")
     focal_length_mm: PosFloat = Field(35.0, description="Focal length in mm.")
@@ -379,8 +379,21 @@ class Camera(StrictModel):
     focus_distance_m: PosFloat = Field(9.0, description="Focus distance for depth of field.")
     near_clip_m: PosFloat = Field(0.05, description="Near clip.")
     far_clip_m: PosFloat = Field(1000.0, description="Far clip.")
-    keyframes: list[CameraKey] = Field(default_factory=list,
-                                       description="Optional animation; overrides position/target when given.")
+    keyframes: list[CameraKey] = Field(default_factory=list, description=(
+        "Optional animation; overrides position/target when given. Keys lie at distinct frames within "
+        "frames.start..frames.end; outside, only the nearest key before the first frame and the nearest "
+        "after the last, each with a key on the shot's side of it (they shape the motion into the first "
+        "and out of the last frame: motion blur, motion vectors). Every camera position is above "
+        "ground.height."))
+
+    @field_validator("keyframes")
+    @classmethod
+    def _distinct(cls, v):
+        frames = [k.frame for k in v]
+        for i, f in enumerate(frames):
+            if f in frames[:i]:
+                raise _located_error((i, "frame"), f, f"two camera keys at frame {f}")
+        return v
 
     @model_validator(mode="after")
     def _pose(self):
@@ -433,7 +446,6 @@ class RenderSettings(StrictModel):
         (960, 540), description="Image width and height in pixels.")
     spp: int = Field(16, gt=0, le=65536, description="Samples per pixel (split across motion-blur samples).")
     max_depth: int = Field(6, ge=1, le=64, description="Maximum path depth.")
-    aov_spp: int = Field(16, gt=0, le=1024, description="Deprecated and ignored: the AOVs and Cryptomatte now come from the beauty's own samples (render.spp).")
     clamp: float = Field(CLAMP_DEFAULT, ge=0, description="Firefly control: the largest channel value of a sample's indirect radiance (everything after its first scattering), like Arnold's indirect_sample_clamp; 0 disables it.")
     motion_blur: MotionBlur = Field(default_factory=MotionBlur, description="Motion blur.")
     denoise: bool = Field(True, description="Write a `denoised` layer (Intel Open Image Denoise guided by the "
@@ -462,12 +474,20 @@ class SetMesh(StrictModel):
 class ExrOutput(StrictModel):
     """Multi-layer EXR output."""
 
-    path: str = Field("renders/{shot}/{shot}.####.exr", description="EXR path template; {shot} and #### are replaced.")
+    path: str = Field("renders/{shot}/{shot}.####.exr", description="EXR path template; {shot} and #### are "
+                      "replaced (a run of # is required: the frame number, zero-padded to its width).")
     compression: Literal["zip", "dwaa", "piz", "none"] = Field("zip", description="Compression; dwaa applies to the beauty.")
     colour_space: Literal["acescg", "rec709"] = Field("acescg", description="Output colour space (linear).")
     layers: list[Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]] = Field(
         default_factory=lambda: ["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"],
         description="Layers written besides RGBA.")
+
+    @field_validator("path")
+    @classmethod
+    def _frame_placeholder(cls, v):
+        if "#" not in v:
+            raise ValueError("the path has no #### frame placeholder: every frame would overwrite one file")
+        return v
 
 
 class UsdOutput(StrictModel):
@@ -514,9 +534,11 @@ class Simulation(StrictModel):
 
 
 class Shot(StrictModel):
-    """A leafpipe shot, schema version 1."""
+    """A leafpipe shot, schema version 2 (:data:`SCHEMA_VERSION`)."""
 
-    version: Literal[1] = Field(description="Schema version of this file (1).")
+    version: Literal[2] = Field(description=(
+        f"Schema version of this file ({SCHEMA_VERSION}). Files of version 1 load too, upgraded on "
+        "loading (its render.aov_spp, ignored, is dropped); see the schema versions below."))
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
                       description="Shot name: letters, digits, '_', '.', '-' (used in file names).")
     seed: int = Field(1, ge=0, lt=2**63, description="Shot seed: every per-leaf random value derives from it and the leaf id.")
@@ -540,6 +562,44 @@ class Shot(StrictModel):
             if e.from_mesh is None and e.center[1] + e.radii[1] <= self.ground.height:
                 raise ValueError(f"emitters[{i}] ({e.name}): the canopy (top at y = {e.center[1] + e.radii[1]:g} m) "
                                  f"lies entirely below the ground (y = {self.ground.height:g} m)")
+        return self
+
+    @model_validator(mode="after")
+    def _camera_above_ground(self):
+        """Every position the camera takes is above the ground: its keys' (the path between them is
+        a blend of them), else its static position."""
+        keys = self.camera.keyframes
+        poses = [(("camera", "keyframes", i, "position"), k.position) for i, k in enumerate(keys)] if keys \
+            else [(("camera", "position"), self.camera.position)]
+        for loc, pos in poses:
+            if pos[1] <= self.ground.height:
+                raise _located_error(loc, list(pos), f"the camera (y = {pos[1]:g} m) is at or below the ground "
+                                     f"(ground.height = {self.ground.height:g} m)")
+        return self
+
+    @model_validator(mode="after")
+    def _camera_keys_in_shot(self):
+        """Camera keys lie at the shot's frames; outside them, only the nearest key before the first
+        frame and the nearest after the last, each with a key on the shot's side of it: they shape the
+        camera's motion into the first and out of the last frame (motion blur, motion vectors). No
+        frame of the shot sees any other key."""
+        s, e = self.frames.start, self.frames.end
+        frames = [k.frame for k in self.camera.keyframes]
+        before = max((f for f in frames if f < s), default=None)
+        after = min((f for f in frames if f > e), default=None)
+        for i, f in enumerate(frames):
+            if s <= f <= e:
+                continue
+            near, inside = (before, any(g >= s for g in frames)) if f < s else (after, any(g <= e for g in frames))
+            if f != near:
+                why = f"beyond the key at frame {near}"
+            elif not inside:
+                why = f"with no key {'at or after' if f < s else 'at or before'} frame {s if f < s else e}"
+            else:
+                continue
+            raise _located_error(("camera", "keyframes", i, "frame"), f, f"frame {f} lies outside the shot's "
+                                 f"frames {s}:{e}, {why}: no frame of the shot sees it (outside the shot only "
+                                 "the nearest key on each side counts, with a key on the shot's side of it)")
         return self
 
     @model_validator(mode="after")
