@@ -102,17 +102,17 @@ def test_memory_check_is_per_workload(shot_file, capsys, monkeypatch):
     """The memory check is for what the command does: a leaf count too large to render here is
     still accepted by the commands that only simulate (simulate, cache, bench sim) or only draw
     features; each refusal names the workload and the largest count that fits. The bytes per leaf
-    are the README's figures (render 2400 + 600 MiB, simulate/cache 1400 + 200 MiB, features
-    200 + 200 MiB), pinned here rather than read from the code."""
+    are the README's figures (render 2400 + 2000 a pixel + 320 MiB, simulate/cache 1400 + 200 MiB,
+    features 200 + 200 MiB), pinned here rather than read from the code."""
     from leafpipe.config import resources
 
     gib, mib = 2**30, 2**20
     monkeypatch.setattr(resources, "machine_memory_bytes", lambda: 4 * gib)
-    count = 2_000_000                       # render: 2M x 2400 B + 600 MiB > 3.2 GiB >= simulate's need
+    count = 2_000_000     # render: 2M x 2400 B + 960 x 540 x 2000 B + 320 MiB > 3.2 GiB >= simulate's need
     path = shot_file(MINIMAL_SHOT.replace("count: 50", f"count: {count}"))
     rc, _, err = run_cli(["validate", str(path)], capsys)
-    assert rc == 2 and "to render (2400 bytes/leaf + 600 MiB)" in err
-    assert f"(got {count}, expected at most {int((0.8 * 4 * gib - 600 * mib) / 2400)})" in err
+    assert rc == 2 and "to render (2400 bytes/leaf + 2000 bytes/pixel + 320 MiB)" in err
+    assert f"(got {count}, expected at most {int((0.8 * 4 * gib - 960 * 540 * 2000 - 320 * mib) / 2400)})" in err
     for w in ("simulate", "features"):
         load_shot(path, workload=w)                              # accepted
     # The CLI's simulate passes its own workload: it gets past the memory check to the frame check.

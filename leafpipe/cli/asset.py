@@ -10,7 +10,7 @@ MAX_DEPTH = 8      # 3 children a generation: 3^8 = 6561 twigs, about 1 s and 0.
 
 
 def cmd_asset_tree(args) -> int:
-    from leafpipe.scene.tree import grow_tree, write_tree
+    from leafpipe.scene.tree import MAX_CARDS, TREES, card_count, grow_tree, write_tree
 
     if args.seed < 0:
         raise InputError(f"--seed: must be >= 0 (got {args.seed})")
@@ -18,6 +18,13 @@ def cmd_asset_tree(args) -> int:
         raise InputError(f"--depth: must be 1..{MAX_DEPTH} (got {args.depth})")
     if args.leaves_per_tip is not None and not 0 <= args.leaves_per_tip <= 1000:
         raise InputError(f"--leaves-per-tip: must be 0..1000 (got {args.leaves_per_tip})")
+    cards = card_count(args.species, args.depth, args.leaves_per_tip)
+    if cards > MAX_CARDS:    # each option within its bounds, their product not
+        sp = TREES[args.species]
+        depth = sp.depth if args.depth is None else args.depth
+        per_tip = sp.leaves_per_tip if args.leaves_per_tip is None else args.leaves_per_tip
+        raise InputError(f"--depth {depth} and --leaves-per-tip {per_tip}: the {args.species} would have {cards} leaf "
+                         f"cards ({sp.children}^{depth} twigs x {per_tip}), more than {MAX_CARDS}")
     t0 = time.perf_counter()
     tree = grow_tree(args.species, args.seed, depth=args.depth, leaves_per_tip=args.leaves_per_tip)
     path = write_tree(tree, args.output)

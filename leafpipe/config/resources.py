@@ -1,4 +1,5 @@
-"""Resource policy: what a workload needs in memory, checked against the machine before any work."""
+"""Resource policy: what a workload needs in memory (leaves, pixels, assets), checked against the
+machine before any work."""
 
 from __future__ import annotations
 
@@ -9,12 +10,20 @@ from leafpipe.errors import ConfigError
 # ----------------------------------------------------------------------------- checks that need the machine
 # Peak resident memory per workload, measured here (LLVM backend, 1M leaves, `/usr/bin/time -v`):
 # `features` 0.37 GB; the simulation alone (`bench sim`) 0.93 GB; `simulate` (8 frames, host
-# copies and the .npz streams) 1.49 GB; `cache` 1.26 GB; a 1920x1080 frame (`render`) 2.8 GB (leaf
-# mesh, Embree BVH, per-leaf render attributes, plus the bounded render/AOV wavefronts). About
-# 0.2 GB of each is the interpreter and libraries. Nothing scales with the number of frames.
+# copies and the .npz streams) 1.49 GB; `cache` 1.26 GB. About 0.2 GB of each is the interpreter
+# and libraries. Nothing scales with the number of frames.
 BYTES_PER_LEAF_SIM = 900
 BYTES_PER_LEAF_RENDER = 1500
-RENDER_BASE_BYTES = 600 << 20
+# A rendered frame also holds per-pixel buffers: the per-pixel sums and Cryptomatte groups, the
+# denoiser's images (about 590 B a pixel of the 1-spp figure: 505 MB with denoise off against 656 MB
+# at 512x512) and the EXR's channels. Peak RSS of `render scenes/default.yaml --leaves 1000 --spp 1`
+# (`/usr/bin/time -v`): 406 MB at 256x256, 656 MB at 512x512, 1651 MB at 1024x1024, 2825 MB at
+# 1920x1080 -- a line of 1.24-1.30 kB a pixel (the issue's "1.2 KB") through 331 MB at 0 pixels;
+# more samples give more Cryptomatte ids a pixel: 1.73 kB at 8 spp, 1.89 kB at 64 spp (512x512).
+# The 331 MB less the 1000 leaves and the tree assets' 12 MB is the fixed cost. 300k leaves at
+# 256x256 peak at 985 MB (1.9 kB a leaf above 1000 leaves, under the 2400 B counted).
+BYTES_PER_PIXEL_RENDER = 2000
+RENDER_BASE_BYTES = 320 << 20
 WORKLOADS = {                        # name: (bytes per leaf, fixed bytes)
     "features": (200, 200 << 20),
     "simulate": (1400, 200 << 20),   # simulate, cache, bench sim
@@ -34,10 +43,18 @@ TEXTURE_BYTES_PER_PIXEL = 3 * 4 * 8
 
 
 def memory_estimate_bytes(shot, *, workload: str = "render", assets: int = 0) -> int:
-    """Peak memory of a workload ('features', 'simulate' or 'render') on the shot's leaves, from
-    the figures measured above, plus ``assets`` bytes (:func:`asset_bytes`)."""
+    """Peak memory of a workload ('features', 'simulate' or 'render') on the shot's leaves and, to
+    render, its pixels (:data:`BYTES_PER_PIXEL_RENDER`), from the figures measured above, plus
+    ``assets`` bytes (:func:`asset_bytes`)."""
     per, base = WORKLOADS[workload]
-    return shot.leaves.count * per + base + assets
+    return shot.leaves.count * per + pixel_bytes(shot, workload) + base + assets
+
+
+def pixel_bytes(shot, workload: str = "render") -> int:
+    """The per-pixel share of a workload's memory: :data:`BYTES_PER_PIXEL_RENDER` a pixel of
+    ``render.resolution`` to render, nothing otherwise."""
+    w, h = shot.render.resolution
+    return w * h * BYTES_PER_PIXEL_RENDER if workload == "render" else 0
 
 
 def asset_bytes(loaded) -> int:
@@ -66,29 +83,42 @@ def machine_memory_bytes() -> int:
         return 16 << 30
 
 
-def count_location(loaded) -> tuple[str, int | None]:
-    """(file, line) to name in an error about ``leaves.count``: its ``-D`` override (no line) if
-    the command line set it (``--leaves`` too), else its line in the shot."""
-    ov = [o for o in loaded.overrides if o.replace(" ", "").startswith("leaves.count=")]
+def count_location(loaded, key: str = "leaves.count") -> tuple[str, int | None]:
+    """(file, line) to name in an error about ``key`` (``leaves.count``): its ``-D`` override (no
+    line) if the command line set it (``--leaves``, ``--res`` too), else its line in the shot."""
+    ov = [o for o in loaded.overrides if o.replace(" ", "").startswith(f"{key}=")]
     if ov:
         return f"{loaded.path} (-D {ov[-1]})", None
-    return str(loaded.path), loaded.line_of("leaves", "count")
+    return str(loaded.path), loaded.line_of(*key.split("."))
 
 
 def check_resources(loaded, workload: str = "render", memory_bytes: int | None = None) -> None:
-    """Values that validate but cannot work on this machine (memory) are errors too: the leaf count
-    the command's workload (:data:`WORKLOADS`) cannot hold in 80% of this machine's memory."""
+    """Values that validate but cannot work on this machine (memory) are errors too: the leaves
+    (and, to render, the pixels) that the command's workload (:data:`WORKLOADS`) cannot hold in 80%
+    of this machine's memory, located at ``leaves.count`` or, when the pixels take more than the
+    leaves, at ``render.resolution``."""
     shot = loaded.shot
     assets = asset_bytes(loaded)
     need = memory_estimate_bytes(shot, workload=workload, assets=assets)
     per, base = WORKLOADS[workload]
+    pixels = pixel_bytes(shot, workload)
     have = memory_bytes or machine_memory_bytes()
+    if need <= 0.8 * have:
+        return
     whose = "the worker's" if memory_bytes else "this machine's"
-    if need > 0.8 * have:
-        where, line = count_location(loaded)
+    terms = f"{per} bytes/leaf" + (f" + {BYTES_PER_PIXEL_RENDER} bytes/pixel" if pixels else "") + \
+        f" + {base >> 20} MiB" + (f" + {assets >> 20} MiB of mesh assets" if assets else "")
+    room = 0.8 * have - base - assets
+    if pixels > shot.leaves.count * per:
+        where, line = count_location(loaded, "render.resolution")
+        fits = max(0, int((room - shot.leaves.count * per) / BYTES_PER_PIXEL_RENDER))
         raise ConfigError(
-            f"leaf count needs about {need / 2**30:.1f} GiB to {workload} ({per} bytes/leaf"
-            f" + {base >> 20} MiB{f' + {assets >> 20} MiB of mesh assets' if assets else ''}), "
-            f"more than 80% of {whose} {have / 2**30:.1f} GiB",
-            file=where, line=line, key="leaves.count", got=shot.leaves.count,
-            expected=f"at most {max(0, int((0.8 * have - base - assets) / per))}")
+            f"resolution needs about {need / 2**30:.1f} GiB to {workload} ({terms}), more than 80% of "
+            f"{whose} {have / 2**30:.1f} GiB", file=where, line=line, key="render.resolution",
+            got=list(shot.render.resolution), expected=f"at most {fits} pixels")
+    where, line = count_location(loaded)
+    raise ConfigError(
+        f"leaf count needs about {need / 2**30:.1f} GiB to {workload} ({terms}), more than 80% of "
+        f"{whose} {have / 2**30:.1f} GiB",
+        file=where, line=line, key="leaves.count", got=shot.leaves.count,
+        expected=f"at most {max(0, int((room - pixels) / per))}")

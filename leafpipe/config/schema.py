@@ -25,6 +25,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, Field, field_validator, model_validator
 
 from leafpipe.frames import parse_fps
+from leafpipe.scene.asset import MAX_COORD_M
 from leafpipe.scene.setpieces import BARK_SRGB
 from leafpipe.scene.species import SPECIES
 from leafpipe.config.base import StrictModel
@@ -32,6 +33,12 @@ from leafpipe.config.versions import SCHEMA_VERSION
 
 Vec3 = tuple[float, float, float]
 PosFloat = Annotated[float, Field(gt=0)]
+# A placement of an asset or set piece: within the extent leafpipe's float32 positions resolve a
+# leaf (MAX_COORD_M), and a scale up to a file in kilometres times 1000 (what the placed vertices
+# reach is checked when the file is read).
+Coord = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
+Translate = tuple[Coord, Coord, Coord]
+MAX_SCALE = 1e6
 
 
 def _check_colour(value):
@@ -239,10 +246,11 @@ class FromMesh(StrictModel):
                               "tip-left (as `leafpipe asset tree` writes them).")
     colour: Colour = Field(BARK_SRGB, description="Albedo (sRGB) of the bark (the asset's non-card geometry, "
                            "object `<name>_bark` in renders and the USD cache).")
-    translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation, metres.")
+    translate: Translate = Field((0.0, 0.0, 0.0), description="Translation, metres.")
     rotate_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Rotation [rx, ry, rz], degrees, as set[].rotate_deg "
                              "(R = Rz Ry Rx, after scale and before translate).")
-    scale: PosFloat = Field(1.0, description="Uniform scale (the asset's units to metres).")
+    scale: PosFloat = Field(1.0, le=MAX_SCALE, description="Uniform scale (the asset's units to metres); "
+                            "every placed card corner and bark vertex lies within +-1e6 m.")
 
     @model_validator(mode="after")
     def _kind(self):
@@ -458,10 +466,11 @@ class SetMesh(StrictModel):
     name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="Object name (Cryptomatte, USD prim).")
     file: str = Field(description="PLY or OBJ file, relative to the shot file.")
     colour: Colour = Field("#808080", description="Albedo (sRGB); linear Rec.709 displayColor and material in the USD cache.")
-    translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation, metres.")
+    translate: Translate = Field((0.0, 0.0, 0.0), description="Translation, metres.")
     rotate_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Rotation [rx, ry, rz], degrees: about world X, then Y, "
                              "then Z (R = Rz Ry Rx), after scale and before translate; render and USD cache alike.")
-    scale: PosFloat = Field(1.0, description="Uniform scale.")
+    scale: PosFloat = Field(1.0, le=MAX_SCALE, description="Uniform scale; every placed vertex lies "
+                            "within +-1e6 m.")
 
     @field_validator("file")
     @classmethod
@@ -516,16 +525,30 @@ class Outputs(StrictModel):
 
 
 PREROLL_MAX_S = 600.0
+# Work bounds of a simulation, over its span (simulation.preroll_s plus the shot's frames and one
+# frame more, for motion blur and motion vectors past the last frame):
+# - wind steps (span / wind_dt_s): a seek to a frame integrates the drift step by step from the
+#   simulation start, and every farm chunk seeks. 2^18 steps took about 20 s at 20k leaves here (4 ns
+#   a leaf-step; 200k steps in 17 s), 3 hours of simulated time at the default 1/24 s. wind_dt_s = 1e-8
+#   with a long pre-roll overflowed the kernels' 32-bit step counter; 2e-7 ran for minutes a chunk.
+# - contact steps (span / dt_s): the landing search looks 2^20 contact steps past a leaf's release
+#   (sim/contact.py SEARCH_BITS); a leaf landing later than that before the last frame would fall
+#   through the ground (dt_s = 1e-5 over the default shot's 23 s put leaves metres off).
+MAX_WIND_STEPS = 1 << 18
+MAX_CONTACT_STEPS = 1 << 20
 
 
 class Simulation(StrictModel):
     """Numerical settings of the leaf simulation."""
 
     dt_s: PosFloat = Field(1.0 / 120.0, le=0.1, description="Ground-contact grid: a leaf lands at the first "
-                           "point k dt_s (absolute time) where its lowest vertex is at or below the ground, seconds.")
+                           "point k dt_s (absolute time) where its lowest vertex is at or below the ground, seconds; "
+                           "at most 2^20 steps (the landing search's horizon) over preroll_s + the shot's frames + 1.")
     wind_dt_s: PosFloat = Field(1.0 / 24.0, le=0.1, description="Step of the Eq. (6) wind-drift integration "
                                 "(explicit midpoint) on the absolute grid k wind_dt_s, seconds; 1/24 s stays "
-                                "within 1 mm of a fine integration after 5 s of flight (tests/test_sim.py).")
+                                "within 1 mm of a fine integration after 5 s of flight (tests/test_sim.py). "
+                                "A seek integrates from the simulation start: at most 2^18 steps over "
+                                "preroll_s + the shot's frames + 1.")
     dataset: str | None = Field(None, description="Motion dataset file (default: the one shipped with leafpipe).")
     preroll_s: float = Field(0.0, ge=0, le=PREROLL_MAX_S, description="Seconds the simulation runs before the "
                              "shot's first frame, so leaves released earlier (release and wind key times "
@@ -600,6 +623,19 @@ class Shot(StrictModel):
             raise _located_error(("camera", "keyframes", i, "frame"), f, f"frame {f} lies outside the shot's "
                                  f"frames {s}:{e}, {why}: no frame of the shot sees it (outside the shot only "
                                  "the nearest key on each side counts, with a key on the shot's side of it)")
+        return self
+
+    @model_validator(mode="after")
+    def _simulation_bounded(self):
+        """The simulation's steps over its span are within :data:`MAX_WIND_STEPS` and
+        :data:`MAX_CONTACT_STEPS` (their comment)."""
+        sim = self.simulation
+        span = sim.preroll_s + (self.frames.count + 1) / float(self.frames.rate)
+        for key, dt, most in (("wind_dt_s", sim.wind_dt_s, MAX_WIND_STEPS), ("dt_s", sim.dt_s, MAX_CONTACT_STEPS)):
+            if span / dt > most:
+                raise _located_error(("simulation", key), dt, f"{span / dt:.3g} steps over the simulation's "
+                                     f"{span:g} s (preroll_s and the shot's frames), more than {most}: use "
+                                     f"{key} >= {span / most:.3g} s, or a shorter pre-roll or shot")
         return self
 
     @model_validator(mode="after")

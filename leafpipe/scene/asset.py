@@ -34,6 +34,10 @@ import numpy as np
 
 UNIT_CARD = np.array([[-0.5, 0.0, 0.5], [0.5, 0.0, 0.5], [0.5, 0.0, -0.5], [-0.5, 0.0, -0.5]])
 MIN_CARD_EDGE_M = 1e-6
+# The largest placed coordinate of an asset, metres: leafpipe simulates and renders in float32,
+# whose step at 1e6 is 6 cm, a leaf's size (further out, leaves jitter and their squared distances
+# head for overflow; a from_mesh.scale of 1e30 gave non-finite leaf positions).
+MAX_COORD_M = 1e6
 
 
 class AssetReadError(ValueError):
@@ -92,7 +96,7 @@ def card_frames(corners: np.ndarray):
     tan = t_raw / np.maximum(width, 1e-30)[:, None]
     l_orth = l_raw - np.sum(l_raw * tan, axis=1)[:, None] * tan
     length = np.linalg.norm(l_orth, axis=1)
-    bad = np.flatnonzero((width < MIN_CARD_EDGE_M) | (length < MIN_CARD_EDGE_M))
+    bad = np.flatnonzero(~((width >= MIN_CARD_EDGE_M) & (length >= MIN_CARD_EDGE_M)))   # NaN is bad too
     if len(bad):
         raise AssetReadError(f"card {int(bad[0])} is degenerate (width {width[bad[0]]:.3g} m, "
                           f"length {length[bad[0]]:.3g} m)")
@@ -168,6 +172,15 @@ def _instance_transforms(inst, time) -> list:
     if not (len(pos) == len(ori) == len(scl)):
         raise AssetReadError(f"prim {inst.GetPath()}: positions, orientations and scales differ in length "
                              f"({len(pos)}, {len(ori)}, {len(scl)})", "cards")
+    quats = [(q.GetReal(), *q.GetImaginary()) for q in ori]
+    for name, vals in (("position", pos), ("orientation", quats), ("scale", scl)):
+        arr = np.asarray(vals, np.float64).reshape(len(vals), -1) if len(vals) else np.zeros((0, 3))
+        bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+        if len(bad):    # a NaN orientation would normalise to a finite, arbitrary rotation
+            file = Path(inst.GetPrim().GetStage().GetRootLayer().realPath).name
+            value = ", ".join(f"{float(x):g}" for x in arr[bad[0]])
+            raise AssetReadError(f"{file}: prim {inst.GetPath()}: point {int(bad[0])} has a non-finite {name}: "
+                                 f"({value})", "cards")
     return [Gf.Matrix4d().SetScale(Gf.Vec3d(s)) * Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Quatd(q).GetNormalized()))
             * Gf.Matrix4d().SetTranslate(Gf.Vec3d(p)) for p, q, s in zip(pos, ori, scl)]
 
@@ -229,7 +242,8 @@ def read_asset(path: str | Path, cards: str | None = None, scale: float = 1.0,
         scale, rotate_deg, translate: the placement (module docstring).
 
     Raises:
-        AssetReadError: the file is missing or unreadable, holds no cards, a degenerate card, or
+        AssetReadError: the file is missing or unreadable, holds no cards, a degenerate card, a
+            non-finite card corner or bark vertex, a placed one beyond :data:`MAX_COORD_M`, or
             ``cards`` names no Mesh/PointInstancer prim.
     """
     path = Path(path)
@@ -254,12 +268,50 @@ def _read_cached(path: str, _mtime: int, size: int, cards, scale, rotate_deg, tr
         if cards is None or cards == "quads":
             raise AssetReadError(f"{p.name} has no leaf cards (quad faces)")
         raise AssetReadError(f"prim {cards} holds no cards", "cards")
-    m = placement(scale, rotate_deg, translate)
-    corners = _apply(m, corners.reshape(-1, 3)).reshape(-1, 4, 3)
+    corners, verts = _place(p.name, corners, verts, scale, rotate_deg, translate)
     centres, frames, sizes = card_frames(corners)
     for a in (centres, frames, sizes):
         a.setflags(write=False)
-    return TreeAsset(centres, frames, sizes, _apply(m, verts), np.asarray(faces, np.int32))
+    return TreeAsset(centres, frames, sizes, verts, np.asarray(faces, np.int32))
+
+
+def _place(name: str, corners: np.ndarray, verts: np.ndarray, scale: float, rotate_deg, translate):
+    """(corners, bark vertices) placed (:func:`placement`), each checked: finite in the file, within
+    :data:`MAX_COORD_M` once placed (the placement's result), else an AssetReadError naming the
+    value and the key to blame."""
+    _refuse_points(name, corners, verts, "file", np.isfinite, "a non-finite coordinate")
+    m = placement(scale, rotate_deg, translate)
+    with np.errstate(over="ignore", invalid="ignore"):     # an overflow is refused just below
+        placed = _apply(m, corners.reshape(-1, 3)).reshape(-1, 4, 3), _apply(m, verts)
+        extent = scale * max(float(np.abs(a).max(initial=0.0)) for a in (corners, verts))
+    _refuse_points(name, *placed, placement_key(extent, scale), lambda a: np.abs(a) <= MAX_COORD_M,
+                   f"a coordinate beyond {MAX_COORD_M:.0e} m once placed (from_mesh.scale {scale:g}, "
+                   f"translate {list(translate)})")
+    return placed
+
+
+def placement_key(extent_m: float, scale: float) -> str:
+    """The key to blame for placed coordinates beyond :data:`MAX_COORD_M`: ``scale`` when the scaled
+    asset alone (``extent_m``, its largest coordinate times the scale) reaches beyond, or ``file``
+    (its own coordinates) at a scale <= 1; else ``translate``."""
+    if extent_m > MAX_COORD_M / 3 ** 0.5:        # a coordinate of a rotated point may grow by sqrt(3)
+        return "scale" if scale > 1.0 else "file"
+    return "translate"
+
+
+def _refuse_points(name: str, corners: np.ndarray, verts: np.ndarray, key: str, ok, what: str) -> None:
+    """Raise the AssetReadError (at ``key``) of the first card corner or bark vertex whose
+    coordinates are not all ``ok``: the asset's own (finite) or placed ones (within
+    :data:`MAX_COORD_M`)."""
+    for kind, pts in (("card", corners), ("bark vertex", verts)):
+        flat = pts.reshape(-1, 3)
+        with np.errstate(invalid="ignore"):
+            bad = np.flatnonzero(~ok(flat).all(axis=1))
+        if len(bad):
+            i = int(bad[0])
+            where = f"card {i // 4} corner {i % 4}" if kind == "card" else "a bark vertex"
+            value = ", ".join(f"{float(x):g}" for x in flat[i])
+            raise AssetReadError(f"{name}: {where} has {what}: ({value})", key)
 
 
 def emitter_asset(from_mesh, base_dir) -> TreeAsset:

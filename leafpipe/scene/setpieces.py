@@ -102,7 +102,23 @@ def set_shape(loaded, i: int, bsdf: dict | None = None):
         shape = mi.load_dict(d)
     except Exception as e:  # noqa: BLE001
         raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {first_line(e)}") from None
+    _refuse_far(loaded, i, np.asarray(shape.vertex_positions_buffer()).reshape(-1, 3))
     return shape, linear_rec709(s.colour)
+
+
+def _refuse_far(loaded, i: int, verts: np.ndarray) -> None:
+    """A set piece placed beyond :data:`leafpipe.scene.asset.MAX_COORD_M` (Mitsuba refuses a
+    non-finite vertex itself), located at its scale or translate."""
+    from leafpipe.scene.asset import MAX_COORD_M, placement_key
+
+    with np.errstate(invalid="ignore"):
+        bad = np.flatnonzero(~(np.abs(verts) <= MAX_COORD_M).all(axis=1))
+    if len(bad):
+        s = loaded.shot.set[i]
+        key = placement_key(float(np.abs(verts - np.asarray(s.translate)).max()), float(s.scale))
+        value = ", ".join(f"{float(x):g}" for x in verts[bad[0]])
+        raise located_error(loaded, ("set", i, key), f"{s.file}: a vertex lies beyond {MAX_COORD_M:.0e} m once "
+                            f"placed (scale {s.scale:g}, translate {list(s.translate)}): ({value})")
 
 
 def set_to_world(s):

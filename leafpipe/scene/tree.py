@@ -50,6 +50,20 @@ TREES = {
 }
 
 
+# The most leaf cards a tree may have: twigs (children ^ depth) x leaves_per_tip. Growing takes
+# about 140 us a card here (48 600 cards in 7.7 s, 146 k in 20 s), so 2e5 cards are about 30 s;
+# depth 8 with 1000 leaves a tip would be 6.6 M cards, a quarter of an hour.
+MAX_CARDS = 200_000
+
+
+def card_count(species: str, depth: int | None = None, leaves_per_tip: int | None = None) -> int:
+    """Leaf cards of :func:`grow_tree` with these arguments: one ``leaves_per_tip`` per twig, and
+    ``children ** depth`` twigs."""
+    sp = TREES[species]
+    d = sp.depth if depth is None else int(depth)
+    return sp.children ** d * (sp.leaves_per_tip if leaves_per_tip is None else int(leaves_per_tip))
+
+
 @dataclass
 class TreeMesh:
     """A tree as arrays: ``vertices`` (V, 3) float32, ``bark`` (T, 3) and ``cards`` (C, 4) int32."""
