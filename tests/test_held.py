@@ -75,7 +75,7 @@ def test_held_leaves_stand_still_from_the_first_frame(loaded):
 
 def test_split_render_matches_one_scene(loaded, tmp_path):
     from leafpipe.render import cryptomatte as cm
-    from leafpipe.render.aovpass import leaf_name
+    from leafpipe.render.aovs import leaf_name
     from leafpipe.render.frame import SimLeafSource
 
     one = _render(loaded, tmp_path, [2], False, "one")[2]

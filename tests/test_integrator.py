@@ -30,8 +30,10 @@ def _canopy(n=300, seed=4):
 
 
 def _scene(tmp_path, source, max_depth=4, lighting=None):
+    from leafpipe.render.integrator import register
     from leafpipe.render.scene import build_scene, set_leaf_positions
 
+    register()
     loaded = load(write_shot(tmp_path / "s.yaml", camera="{position: [0.0, 2.5, 5.0], target: [0.0, 0.6, 0.0]}",
                              ground="{height: 0.0, size_m: 200.0, colour: '#807050'}", lighting=lighting,
                              render=f"{{resolution: [{W}, {H}], spp: 4, max_depth: {max_depth}, "
@@ -96,7 +98,8 @@ def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(tmp_path):
     # One leaf facing the camera: the coverage of the one-pass AOVs is the atlas silhouette (the old
     # separate AOV pass, an independent implementation, gives the same coverage within MC error),
     # Z is the leaf's depth where covered and the ground's below, never a blend (closest sample).
-    from leafpipe.render.aovpass import aov_pass
+    from aov_reference import aov_pass
+    from leafpipe.render.integrator import register
     from leafpipe.render.scene import build_scene, set_leaf_positions
 
     loaded = load(write_shot(tmp_path / "s.yaml", render=f"{{resolution: [{W}, {H}], spp: 64, max_depth: 3, "
@@ -104,6 +107,7 @@ def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(tmp_path):
     src = Quads([facing_quad(-0.2, 1.1, 0.5)])
     ch, _ = render_one(loaded, tmp_path, src)
     alpha = ch["A"].astype(np.float64)
+    register()
     scene, params, info = build_scene(loaded, 1, src.static, leaf_instance=False)  # aov_pass tests pi.shape
     set_leaf_positions(params, info, src.vertex_positions(1.0))
     params.update()
@@ -212,8 +216,7 @@ def test_leaf_instance_matches_the_plain_mesh(tmp_path):
 def test_rigid_displacement_in_drjit_is_the_numpy_one_bit_for_bit():
     import mitsuba as mi
 
-    from leafpipe.render.aovpass import rigid_vertex_displacement
-    from leafpipe.render.frame import rigid_displacement
+    from leafpipe.render.leafmesh import rigid_displacement, rigid_vertex_displacement
 
     rng = np.random.default_rng(3)
     n = 5000

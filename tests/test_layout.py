@@ -13,6 +13,11 @@ command line's entry point, like the ``leafpipe = leafpipe.cli:main`` console sc
 above cli. Imports must be static statements (no ``importlib``, ``import_module`` or
 ``__import__``), so that this test sees every one, and the parser is built explicitly (no access to
 argparse's private attributes).
+
+The same imports, file to file (``from leafpipe.sim import kernels`` is an edge to
+``leafpipe/sim/kernels.py``, ``from leafpipe.sim import LeafSim`` one to ``leafpipe/sim/__init__.py``),
+make a graph with no cycle: an import inside a function or under ``TYPE_CHECKING`` is an edge like a
+module-level one, so a circle cannot hide in a function-level import.
 """
 
 from __future__ import annotations
@@ -110,6 +115,92 @@ def _imports():
     for path, node in _nodes():
         if isinstance(node, (ast.Import, ast.ImportFrom)):
             yield path, _room(_dotted(path)), node, _targets(path, node)
+
+
+def _graph() -> dict[str, set[str]]:
+    """Module -> the leafpipe modules it imports (module- and function-level, ``TYPE_CHECKING``
+    included), file to file."""
+    graph: dict[str, set[str]] = {_dotted(p): set() for p in _modules()}
+    for path, _, _, targets in _imports():
+        graph[_dotted(path)].update(t for t in targets if t in graph and t != _dotted(path))
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of ``graph``: one per strongly connected component with more than one
+    module (Tarjan), each listed from its smallest name along a shortest way round."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    components: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                components.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return [_round_trip(graph, comp) for comp in sorted(components)]
+
+
+def _round_trip(graph: dict[str, set[str]], comp: list[str]) -> list[str]:
+    """A shortest cycle through ``comp[0]`` inside the component (breadth first)."""
+    start, members = comp[0], set(comp)
+    parents: dict[str, str] = {}
+    todo = [start]
+    while todo:
+        nxt = []
+        for v in todo:
+            for w in sorted(graph[v] & members):
+                if w == start:
+                    path = [v]
+                    while path[-1] != start:
+                        path.append(parents[path[-1]])
+                    return [start, *reversed(path[:-1]), start]
+                if w not in parents:
+                    parents[w] = v
+                    nxt.append(w)
+        todo = nxt
+    return comp
+
+
+def test_no_import_cycles():
+    graph = _graph()
+    assert sum(map(len, graph.values())) > 100, "the resolver misses imports"
+    cycles = _cycles(graph)
+    assert not cycles, "import cycles (module- or function-level):\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_cycle_finder_itself():
+    """The finder sees a circle through a function-level import and a TYPE_CHECKING one, and
+    nothing in a chain."""
+    chain = {"a": {"b"}, "b": {"c"}, "c": set()}
+    assert _cycles(chain) == []
+    assert _cycles({**chain, "c": {"a"}}) == [["a", "b", "c", "a"]]
+    assert _cycles({"a": {"b"}, "b": {"a"}, "c": {"c"}}) == [["a", "b", "a"]]
+    src = "def f():\n    from leafpipe.sim import wind\n"
+    tree = ast.parse(src)
+    node = next(n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom))
+    assert _targets(PKG / "sim" / "params.py", node) == ["leafpipe.sim.wind"]
 
 
 def test_every_room_is_ranked():

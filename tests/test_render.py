@@ -188,7 +188,7 @@ def test_camera_motion_moves_static_geometry(tmp_path):
 
 
 def test_rigid_vertex_displacement_closed_form():
-    from leafpipe.render.aovpass import rigid_vertex_displacement
+    from leafpipe.render.leafmesh import rigid_vertex_displacement
 
     corners = np.array(facing_quad(0.0, 0.0, 1.0))[None]
     # rotation about +Z at 1 rad/s around the centre: corner (1, 1) moves (-1, 1) * dt
@@ -200,8 +200,10 @@ def test_rigid_vertex_displacement_closed_form():
 def test_beauty_matches_mitsuba_render_statistically(tmp_path):
     import mitsuba as mi
 
+    from leafpipe.render.integrator import register
     from leafpipe.render.scene import build_scene
 
+    register()
     spp = 12
     loaded = load(write_shot(tmp_path / "s.yaml", camera="{position: [0.0, 1.5, 6.0], target: [0.0, 0.5, 0.0]}",
                              ground="{height: 0.0, size_m: 30.0, colour: '#808060'}",

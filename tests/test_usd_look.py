@@ -224,8 +224,10 @@ def test_render_shadow_falls_opposite_the_azimuth(tmp_path, llvm, azimuth, away)
     import mitsuba as mi
 
     from leafpipe.config import load_shot
+    from leafpipe.render.integrator import register
     from leafpipe.render.scene import build_scene
 
+    register()
     box = np.array([[x, y, z] for x in (-0.3, 0.3) for y in (0.0, 2.0) for z in (-0.3, 0.3)], np.float32)
     faces = [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
              [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]

@@ -1,5 +1,5 @@
 """``bench frame``: one rendered frame's stage breakdown and peak memory, and the one-pass
-integrator against the pipeline it replaced (Mitsuba's ``path`` plus a separate AOV pass)."""
+integrator (beauty and every AOV) against Mitsuba's ``path`` (beauty only) on the same scene."""
 
 from __future__ import annotations
 
@@ -16,16 +16,16 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence
         frame: the frame (default: the shot's first).
         compare: also time, in this run and on the same posed scene, leafpipe's one-pass
             integrator against Mitsuba's ``path`` (one sample per pixel per call, as the old frame
-            loop did) plus the old AOV/Cryptomatte pass at ``render.aov_spp`` (key ``vs_path_aov``).
+            loop did; key ``vs_path``).
         sequence: also render frames ``frame - 1`` and ``frame`` (at the shot's first frame: it and the
             next) in one call and report the second (key ``sequence``): the steady state of a farm
             chunk, consecutive frames of one job, where the single-frame ``stages`` (a fresh call
             per frame) also pay seeking the simulation from the shot start.
 
     Returns:
-        ``{"frame", "resolution", "spp", "aov_spp", "clamp", "motion_blur_samples", "leaves",
+        ``{"frame", "resolution", "spp", "clamp", "motion_blur_samples", "leaves",
         "first_call_s", "first_frame_stages", "stages": {...}, "total_s", "non_render_share",
-        "aov_share", "peak_rss_mib"[, "sequence"][, "vs_path_aov"]}``.
+        "aov_share", "peak_rss_mib"[, "sequence"][, "vs_path"]}``.
         ``non_render_share`` is the pipeline around the ray tracing (simulate, geometry, BVH update,
         write) over the frame total; ``aov_share`` is the host-side reduction of the AOV samples
         (the integrator traces them with the beauty: no pass of its own); the rest is the render.
@@ -44,7 +44,7 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence
         frames = [frame - 1, frame] if frame > shot.frames.start else [frame, frame + 1]
         seq = render_frames(loaded, frames, template, log_json=False, progress=False)[-1] if sequence else None
     out = {"frame": frame, "resolution": list(shot.render.resolution), "spp": shot.render.spp,
-           "aov_spp": shot.render.aov_spp, "clamp": shot.render.clamp,
+           "clamp": shot.render.clamp,
            "motion_blur_samples": len(shutter_offsets(shot.render.motion_blur.shutter_deg,
                                                       shot.render.motion_blur.samples)),
            "leaves": shot.leaves.count, "first_call_s": round(t1 - t0, 3),
@@ -53,7 +53,7 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence
     if seq is not None:
         out["sequence"] = {"frames": frames, **_stage_shares(seq.seconds)}
     if compare:
-        out["vs_path_aov"] = compare_with_path(loaded, frame)
+        out["vs_path"] = compare_with_path(loaded, frame)
     out["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     return out
 
@@ -68,21 +68,20 @@ def _stage_shares(seconds: dict) -> dict:
 
 def compare_with_path(loaded, frame: int, repeats: int = 2) -> dict:
     """Seconds of the frame's tracing: leafpipe's integrator (beauty + AOVs, one pass) against
-    ``path`` + the old AOV pass, alternated ``repeats`` times after a warm-up of each, on one scene
-    posed at each sub-frame by the frame loop's own steps (posing excluded from both).
+    Mitsuba's ``path`` (the beauty alone), alternated ``repeats`` times after a warm-up of each, on
+    one scene posed at each sub-frame by the frame loop's own steps (posing excluded from both).
 
     Returns:
-        ``{"leafpipe_s", "path_plus_aov_s", "path_s", "aov_pass_s", "ratio"}`` (the best of the repeats;
-        ``ratio`` = leafpipe / (path + AOV pass): below 1 is faster).
+        ``{"leafpipe_s", "path_s", "ratio"}`` (the best of the repeats; ``ratio`` = leafpipe /
+        path: what the AOVs, the clamp and the horizon cost over the beauty alone).
     """
     import mitsuba as mi
 
     from leafpipe.render import frame as fr
     from leafpipe.render.accumulate import FrameSums, aov_result
-    from leafpipe.render.aovpass import aov_pass
     from leafpipe.render.integrator import render_tile, set_frame, tiles
 
-    # one plain scene: the old AOV pass tests pi.shape, and Mitsuba's path traces a single scene
+    # one plain scene, no held leaves: Mitsuba's path traces a single scene
     job = fr._prepare(loaded, None, [frame], "", leaf_instance=False, hold=False)
     shot, info = loaded.shot, job.info
     offsets = fr.shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
@@ -112,18 +111,13 @@ def compare_with_path(loaded, frame: int, repeats: int = 2) -> dict:
     def path_only(k, disp):
         fr.render_passes(job.scene, spps[k], n_pix, lambda p: fr.frame_seed(shot.seed, frame, k, p), path)
 
-    def aov_only(k, disp):
-        if abs(offsets[k]) < 1e-12 or k == len(offsets) - 1:
-            aov_pass(job.scene, info, info.camera(frame), info.camera(frame + 1), spp=shot.render.aov_spp,
-                     seed=fr.frame_seed(shot.seed, frame, "aov"), leaf_ids=job.leaf_ids, vertex_displacement=disp)
-
-    runs = {"leafpipe_s": ours, "path_s": path_only, "aov_pass_s": aov_only}
+    runs = {"leafpipe_s": ours, "path_s": path_only}
     best = {k: float("inf") for k in runs}
     for rep in range(repeats + 1):               # the first round warms the kernel caches
         for key, fn in runs.items():
             s = timed_subframes(fn)
             if rep:
                 best[key] = min(best[key], s)
-    base = best["path_s"] + best["aov_pass_s"]
-    return {**{k: round(v, 4) for k, v in best.items()}, "path_plus_aov_s": round(base, 4),
+    base = best["path_s"]
+    return {**{k: round(v, 4) for k, v in best.items()},
             "ratio": round(best["leafpipe_s"] / base, 4) if base else 0.0}

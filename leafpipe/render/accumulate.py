@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from leafpipe.render import cryptomatte as cm
+from leafpipe.render.aovs import LEAF_OBJECT, AovResult
 
 
 def _block_sum(a, spp: int) -> np.ndarray:
@@ -165,16 +166,14 @@ class FrameSums:
 
 
 def aov_result(sums: FrameSums, info, leaf_ids, far: float):
-    """The frame's :class:`leafpipe.render.aovpass.AovResult` from its sums.
+    """The frame's :class:`leafpipe.render.aovs.AovResult` from its sums.
 
     Args:
         sums: the frame's :class:`FrameSums`.
         info: the scene's :class:`leafpipe.render.scene.SceneInfo`.
-        leaf_ids: its :class:`leafpipe.render.aovpass.LeafIds` (None without leaves).
+        leaf_ids: its :class:`leafpipe.render.aovs.LeafIds` (None without leaves).
         far: the camera's far clip (``Z`` of pixels no sample hit).
     """
-    from leafpipe.render.aovpass import LEAF_OBJECT, AovResult
-
     h, w = info.height, info.width
     n = np.maximum(sums.samples, 1)
     seen = np.flatnonzero(sums.seen)

@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from leafpipe import __version__
+from leafpipe.render.aovs import LEAF_OBJECT, LeafIds
+from leafpipe.render.leafmesh import rigid_displacement, rigid_vertex_displacement
 
 STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write")
 HALF = "half"
@@ -195,42 +197,10 @@ class SimLeafSource(LeafSource):
         """Rigid motion over one frame from the state's velocity and angular velocity, computed in
         Dr.Jit (:func:`rigid_displacement`) when the positions are a Dr.Jit array."""
         if isinstance(positions, np.ndarray):
-            from leafpipe.render.aovpass import rigid_vertex_displacement
-
             return rigid_vertex_displacement(positions, _np(state.position, 3), _np(state.velocity, 3),
                                              _np(state.angular_velocity, 3), 1.0 / self.fps)
         return rigid_displacement(positions, state.position, state.velocity, state.angular_velocity,
                                   1.0 / self.fps)
-
-
-def rigid_displacement(positions, centre, velocity, angular_velocity, dt: float):
-    """``(v + omega x (p - c)) dt`` per quad corner, in Dr.Jit (float64 inside, as the numpy
-    :func:`leafpipe.render.aovpass.rigid_vertex_displacement`, with the cross product written out
-    so no fused multiply-add changes its rounding).
-
-    Args:
-        positions: flat Dr.Jit Float (12N,) quad corners (4 per leaf).
-        centre, velocity, angular_velocity: Dr.Jit 3-vectors of N leaves (m, m/s, rad/s).
-        dt: seconds.
-
-    Returns:
-        flat Dr.Jit Float (12N,) displacement in metres.
-    """
-    import drjit as dr
-    import mitsuba as mi
-
-    idx = dr.arange(mi.UInt32, dr.width(positions) // 3)
-    leaf = idx // 4
-    f64 = dr.float64_array_t(mi.Vector3f)
-    p = f64(dr.gather(mi.Vector3f, positions, idx))
-    c, v, w = (f64(dr.gather(type(a), a, leaf)) for a in (centre, velocity, angular_velocity))
-    r = p - c
-    cross = f64(w.y * r.z - w.z * r.y, w.z * r.x - w.x * r.z, w.x * r.y - w.y * r.x)
-    d = mi.Vector3f((v + cross) * dt)
-    out = dr.empty(mi.Float, 3 * dr.width(idx))
-    for k in range(3):
-        dr.scatter(out, d[k], 3 * idx + k)
-    return out
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -387,7 +357,7 @@ class _Job:
     scene: object
     params: object
     info: object                  # render.scene.SceneInfo
-    leaf_ids: object              # render.aovpass.LeafIds, None without leaves
+    leaf_ids: object              # render.aovs.LeafIds, None without leaves
     types: dict                   # EXR channel -> HALF / FLOAT
     base_header: dict             # all but leafpipe/frame is constant
     integrator: object = None     # the scene's render.integrator.LeafpipeIntegrator
@@ -401,10 +371,11 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     :func:`leafpipe.render.scene.leaf_instance_pays`; ``hold``: the leaves that stand still all
     shot in a scene of their own, :class:`leafpipe.render.scene.HeldLeaves`; None: where it pays,
     :func:`leafpipe.render.scene.held_pays`)."""
-    from leafpipe.render.integrator import frame_context
+    from leafpipe.render.integrator import frame_context, register
     from leafpipe.render.scene import build_scene, check_assets, set_held_positions
 
     check_assets(loaded_shot)
+    register()                          # the integrator the scene names, for this variant
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
     leaf_instance, held = _leaf_layout(loaded_shot, source, leaf_instance, hold)
@@ -445,9 +416,7 @@ def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, ho
 
 
 def _leaf_ids(source: LeafSource):
-    """The :class:`leafpipe.render.aovpass.LeafIds` of the source's leaves (0..N-1 unless it names them)."""
-    from leafpipe.render.aovpass import LeafIds
-
+    """The :class:`leafpipe.render.aovs.LeafIds` of the source's leaves (0..N-1 unless it names them)."""
     static = source.static
     ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
     return LeafIds(np.arange(int(source.n_leaves)) if ids is None else np.asarray(ids))
@@ -549,7 +518,7 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
         job: the call's shared :class:`_Job` (channel types, scene info, header).
         frame: the frame (``leafpipe/frame``).
         beauty: linear Rec.709 RGB (H, W, 3).
-        aov: the frame's :class:`leafpipe.render.aovpass.AovResult`.
+        aov: the frame's :class:`leafpipe.render.aovs.AovResult`.
         denoised: the denoised beauty, linear Rec.709 RGB (H, W, 3), or None (no layer).
 
     Returns:
@@ -558,8 +527,6 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
     """
     from leafpipe.colour import rec709_to_working
     from leafpipe.render import cryptomatte as cm
-    from leafpipe.render.aovpass import LEAF_OBJECT
-
     types, info, space = job.types, job.info, job.loaded.shot.outputs.exr.colour_space
     rgb = rec709_to_working(beauty, space)
     ch = {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": aov.alpha}

@@ -40,6 +40,10 @@ from dataclasses import dataclass
 import drjit as dr
 import numpy as np
 
+from leafpipe.render import cryptomatte as cm
+from leafpipe.render.aovs import LEAF_OBJECT
+from leafpipe.render.leafmesh import gather_quads
+
 TILE_SAMPLES = 1 << 20      # samples traced per kernel launch: bounds memory at any resolution
 _registered: set[str] = set()
 
@@ -349,12 +353,9 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
 
     Args:
         info: the scene's :class:`leafpipe.render.scene.SceneInfo`.
-        leaf_ids: its :class:`leafpipe.render.aovpass.LeafIds` (None without leaves).
+        leaf_ids: its :class:`leafpipe.render.aovs.LeafIds` (None without leaves).
     """
     import mitsuba as mi
-
-    from leafpipe.render import cryptomatte as cm
-    from leafpipe.render.aovpass import LEAF_OBJECT
 
     names = [o.name for o in info.objects] + [LEAF_OBJECT]
     _, obj_ids = cm.name_hashes(names)
@@ -380,8 +381,6 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
 
 def set_frame(ctx: FrameContext, camera, next_camera, displacement=None) -> None:
     """Point the context at one (sub-)frame: its camera, the next frame's, the leaves' displacement."""
-    from leafpipe.render.scene import gather_quads
-
     ctx.camera, ctx.next_camera = camera_values(camera), camera_values(next_camera)
     # the leaf mesh's quads of the (12N,) displacement of all leaves
     ctx.displacement = None if displacement is None or ctx.leaf_ptr is None else \

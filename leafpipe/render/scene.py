@@ -47,7 +47,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from leafpipe.scene.atlas import SPECIES, species_uv_rect
+from leafpipe.render.leafmesh import default_faces, default_texcoords, gather_quads, quad_coordinates
+from leafpipe.scene.atlas import SPECIES
 from leafpipe.scene.leaftextures import check_shot_textures, load_shot_textures, textured_atlas_images
 from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
 from leafpipe.scene.lighting import sunsky_dict
@@ -189,23 +190,6 @@ def _static_arrays(sim_static, n: int, shot) -> tuple[np.ndarray, np.ndarray]:
     return species, tint
 
 
-def default_texcoords(species: np.ndarray) -> np.ndarray:
-    """Quad texcoords (N*4*2,) for the vertex order (stem-left, stem-right, tip-right, tip-left):
-    species s covers u in [s/3, (s+1)/3]; v is 0 at the stem and 1 at the tip."""
-
-    rects = np.array([species_uv_rect(i) for i in range(len(SPECIES))], np.float32)
-    s = np.asarray(species, np.int64)
-    u0, u1 = rects[s, 0:1], rects[s, 1:2]
-    z, o = np.zeros_like(u0), np.ones_like(u0)
-    return np.concatenate([u0, z, u1, z, u1, o, u0, o], axis=1).astype(np.float32).reshape(-1)
-
-
-def default_faces(n: int) -> np.ndarray:
-    """Two triangles (0, 1, 2), (0, 2, 3) per quad: (N*6,) uint32."""
-    base = 4 * np.arange(n, dtype=np.uint32)[:, None]
-    return (base + np.array([0, 1, 2, 0, 2, 3], np.uint32)[None]).reshape(-1)
-
-
 def _mesh(name: str, vertices: np.ndarray, faces: np.ndarray, bsdf_dict: dict):
     import mitsuba as mi
 
@@ -325,6 +309,9 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
             not all), or None; the main mesh then holds the others (``info.leaf_order``), both in
             the default quad layout, and the held positions are set once (:func:`set_held_positions`).
 
+    The scene names leafpipe's integrator (``"leafpipe"``): register it for the variant first
+    (:func:`leafpipe.render.integrator.register`; the frame loop does so when it prepares a job).
+
     Returns:
         ``(scene, params, info)``: the Mitsuba scene, its ``mi.traverse`` parameters and a
         :class:`SceneInfo`. Update ``params[info.leaf_key + '.vertex_positions']`` (12N floats) and
@@ -365,9 +352,6 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
         d.update(_leaf_entries(leaf.mesh, leaf_instance))
 
     # 4. The scene, its parameters and what the frame loop and the integrator need to know.
-    from leafpipe.render.integrator import register
-
-    register()
     scene = mi.load_dict(d)
     if shot.lighting.type == "sunsky":
         scene.integrator().horizon = horizon_radiance(scene, _linear(shot.ground.colour), shot.ground.height)
@@ -415,25 +399,6 @@ def set_held_positions(info: SceneInfo, vertex_positions) -> None:
         return
     h.params[f"{LEAF_KEY}.vertex_positions"] = gather_quads(vertex_positions, quad_coordinates(h.order))
     h.params.update()
-
-
-def quad_coordinates(order: np.ndarray):
-    """The indices (mi.UInt32, 12 per quad) of the coordinates of the quads ``order`` in a flat
-    (12N,) vertex buffer (:func:`gather_quads`)."""
-    import mitsuba as mi
-
-    return mi.UInt32((12 * np.asarray(order, np.uint32)[:, None] + np.arange(12, dtype=np.uint32)[None]).reshape(-1))
-
-
-def gather_quads(vertex_positions, coords):
-    """The coordinates ``coords`` (:func:`quad_coordinates`; None: all of them) of a flat (12N,)
-    numpy or Dr.Jit buffer, as an mi.Float."""
-    import drjit as dr
-    import mitsuba as mi
-
-    v = vertex_positions if isinstance(vertex_positions, mi.Float) else \
-        mi.Float(np.ascontiguousarray(vertex_positions, np.float32).reshape(-1))
-    return v if coords is None else dr.gather(mi.Float, v, coords)
 
 
 def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):

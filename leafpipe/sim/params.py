@@ -6,7 +6,10 @@ import math
 from dataclasses import dataclass, field
 
 from leafpipe.sim.inputs import Clock, Ground, WindParams
-from leafpipe.sim.wind import GUST_FREQ, GUST_WAVE
+
+# The gust harmonics of Eq. (6)'s fluctuation (their amplitude shares are :data:`.wind.GUST_WEIGHT`).
+GUST_FREQ = (1.0, 1.618, 2.618)      # frequency multipliers of wind.gust.frequency_hz
+GUST_WAVE = (1.0, 0.618, 0.382)      # wavelength multipliers of wind.gust.wavelength_m
 
 
 @dataclass(frozen=True)

@@ -27,9 +27,8 @@ if TYPE_CHECKING:
 # Eq. (6) constants, as printed.
 W_A = (0.6, 2.4, 0.2, 0.4, 0.35)     # 0.6 F cos(2.4 + 0.2 t + x) sin(0.4 + 0.35 t + x)
 W_B = (0.7, 0.3, 0.1, 1.2, 0.35)     # 0.7 F cos(0.3 + 0.1 t + x) sin(1.2 + 0.35 x)
-GUST_FREQ = (1.0, 1.618, 2.618)      # gust harmonics: frequency multipliers of frequency_hz
-GUST_WAVE = (1.0, 0.618, 0.382)      # wavelength multipliers of wavelength_m
-GUST_WEIGHT = (0.6, 0.3, 0.1)        # amplitude shares (sum 1: |gust| <= amplitude)
+GUST_WEIGHT = (0.6, 0.3, 0.1)        # gust harmonics' amplitude shares (sum 1: |gust| <= amplitude);
+#                                      their frequencies and wavelengths: .params.GUST_FREQ, GUST_WAVE
 
 
 @dataclass

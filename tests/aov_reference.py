@@ -1,6 +1,11 @@
-"""Our own primary-ray AOV and Cryptomatte pass (Mitsuba's ``aov`` integrator does not fit).
+"""The retired primary-ray AOV and Cryptomatte pass, kept as the tests' independent reference.
 
-Mitsuba's ``aov`` integrator reports ray distance as depth and ignores ``mask`` opacity, so a
+The frame loop takes every AOV from the integrator's own samples (``leafpipe.render.integrator``);
+this pass traces its own pinhole rays, with its own loop over leaf layers and its own host-side
+reductions, so the tests compare the two (coverage, depth) within Monte Carlo error. It reads the
+scene of ``build_scene(..., leaf_instance=False)`` (it tests ``pi.shape``).
+
+It was written because Mitsuba's ``aov`` integrator reports ray distance as depth and ignores ``mask`` opacity, so a
 leaf's quad would show as a square in every AOV. Here, per pixel, ``aov_spp`` jittered rays
 (box filter, uniform weights) are traced from the sensor's lens centre (``sensor.sample_ray`` with
 aperture sample (0.5, 0.5): pinhole rays, so AOVs are sharp even when the beauty has depth of
@@ -21,7 +26,7 @@ Outputs per pixel, in the conventions our compositors asked for:
 * ``motion``: forward screen-space motion in pixels per frame, +X right and **+Y up** (Nuke's
   convention), the mean over the pixel's *hit* samples (not premultiplied; 0 where empty). A point
   on a leaf moves by its barycentric blend of per-vertex displacements (rigid motion makes that
-  exact: see :func:`rigid_vertex_displacement`, ``v + omega x (p - c)``); static shapes do not move,
+  exact: ``v + omega x (p - c)``); static shapes do not move,
   but every point is projected with the next frame's camera, so camera moves show.
 * Cryptomatte samples: per sample the pixel, the float ID (0 = nothing) and weight 1, for leaves
   (``leaf.<leaf_id>``) and objects (``leaves``, ``ground``, ``<emitter>_trunk``, set names).
@@ -34,9 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from leafpipe.render import cryptomatte as cm
-from leafpipe.render.scene import CameraState, SceneInfo
-
-LEAF_OBJECT = "leaves"
+from leafpipe.render.aovs import LEAF_OBJECT, AovResult, LeafIds
+from leafpipe.scene.camera import CameraState
 
 
 def _rows(v) -> np.ndarray:
@@ -44,68 +48,10 @@ def _rows(v) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(v, np.float64).T)
 
 
-def leaf_name(leaf_id: int) -> str:
-    """Cryptomatte name of a leaf."""
-    return f"leaf.{int(leaf_id)}"
-
-
-@dataclass
-class AovResult:
-    """Per-pixel AOVs (H, W[, C]) and ranked Cryptomatte pairs (H*W, ranks, 2)."""
-
-    alpha: np.ndarray
-    depth: np.ndarray
-    normal: np.ndarray
-    albedo: np.ndarray
-    motion: np.ndarray
-    crypto_leaf: np.ndarray
-    crypto_object: np.ndarray
-    leaf_names: list[str]          # the leaves seen in the frame, by leaf id
-    object_names: list[str]
-    leaf_float_ids: np.ndarray | None = None   # their Cryptomatte float IDs (same order), from LeafIds
-
-
-def rigid_vertex_displacement(vertex_positions, centre, velocity, angular_velocity, dt: float) -> np.ndarray:
-    """Per-vertex displacement over ``dt`` of rigidly moving quads: ``(v + omega x (p - c)) dt``.
-
-    Args:
-        vertex_positions: (N*4*3,) or (N, 4, 3) quad corners.
-        centre, velocity, angular_velocity: (N, 3) leaf centre (m), velocity (m/s), angular
-            velocity (rad/s, world frame).
-        dt: seconds (one frame: ``1 / fps``).
-
-    Returns:
-        float32 (N*4*3,) displacement in metres.
-    """
-    p = np.asarray(vertex_positions, np.float64).reshape(-1, 4, 3)
-    c = np.asarray(centre, np.float64).reshape(-1, 1, 3)
-    v = np.asarray(velocity, np.float64).reshape(-1, 1, 3)
-    w = np.asarray(angular_velocity, np.float64).reshape(-1, 1, 3)
-    return ((v + np.cross(w, p - c)) * dt).astype(np.float32).reshape(-1)
-
-
-class LeafIds:
-    """Cryptomatte float IDs of the leaves (computed once per scene)."""
-
-    def __init__(self, leaf_ids: np.ndarray):
-        self.leaf_ids = np.asarray(leaf_ids, np.int64)
-        _, self.ids = cm.name_hashes(leaf_name(i) for i in self.leaf_ids)
-
-    def manifest_of(self, seen: np.ndarray) -> tuple[list[str], np.ndarray]:
-        """Names and float IDs of the leaves at simulation indices ``seen``, in leaf-id order (the
-        Cryptomatte manifest's order)."""
-        if not len(seen):
-            return [], np.zeros(0, np.float32)
-        seen = np.asarray(seen)
-        ids_of_seen = self.leaf_ids[seen]
-        order = np.argsort(ids_of_seen, kind="stable")
-        return list(map(leaf_name, ids_of_seen[order].tolist())), self.ids[seen[order]]
-
-
 AOV_TILE_SAMPLES = 1 << 20   # samples traced per tile: bounds the pass's memory at any resolution
 
 
-def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraState, *, spp: int, seed: int,
+def aov_pass(scene, info, camera: CameraState, next_camera: CameraState, *, spp: int, seed: int,
              leaf_ids: LeafIds | None = None, vertex_displacement=None, max_layers: int = 8,
              ranks: int = cm.DEFAULT_RANKS) -> AovResult:
     """Trace the AOV pass of the scene as it is now (sensor and leaves already updated).
@@ -116,7 +62,7 @@ def aov_pass(scene, info: SceneInfo, camera: CameraState, next_camera: CameraSta
 
     Args:
         scene: the Mitsuba scene of :func:`leafpipe.render.scene.build_scene`.
-        info: its :class:`SceneInfo`.
+        info: its ``SceneInfo``.
         camera, next_camera: the camera at this frame and at the next one (for motion).
         spp: samples per pixel.
         seed: sampler seed (same seed, same result).
