@@ -61,7 +61,7 @@ def render(out: str, res: str = "320x180", ref_spp: str = "1024", spps: str = ",
 def _oidn(b, alb=None, nrm=None, clean=False, scale=None, quality="High"):
     import mitsuba_oidn as oidn
 
-    from leafpipe.render.denoise import _device
+    from leafpipe.render.outputs.denoise import _device
 
     f32 = lambda a: None if a is None else np.ascontiguousarray(a, np.float32)  # noqa: E731
     out = np.empty(b.shape, np.float32)
@@ -73,7 +73,7 @@ def _oidn(b, alb=None, nrm=None, clean=False, scale=None, quality="High"):
 
 def _prefilter(name, img):
     """OIDN's own prefilter of a guide: the RT filter with only that guide set."""
-    from leafpipe.render.denoise import _device
+    from leafpipe.render.outputs.denoise import _device
 
     flt = _device().new_filter("RT")
     img = np.ascontiguousarray(img, np.float32)
@@ -126,7 +126,7 @@ def analyse(d: str) -> None:
 def figure(d: str, png: str) -> None:
     """raw | denoised | reference | raw error | denoised error (log10 relMSE per pixel, 1e-4 .. 1e-1,
     black to white), at 4, 16 and 64 spp (rows), on :data:`CROP` of the frame."""
-    from leafpipe.render.preview import srgb_encode, write_png
+    from leafpipe.render.outputs.preview import srgb_encode, write_png
 
     ra, rb = (dict(np.load(f"{d}/ref_{k}.npz")) for k in "ab")
     ref = 0.5 * (ra["beauty"].astype(np.float64) + rb["beauty"])

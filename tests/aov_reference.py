@@ -1,6 +1,6 @@
 """The retired primary-ray AOV and Cryptomatte pass, kept as the tests' independent reference.
 
-The frame loop takes every AOV from the integrator's own samples (``leafpipe.render.integrator``);
+The frame loop takes every AOV from the integrator's own samples (``leafpipe.render.tracing.integrator``);
 this pass traces its own pinhole rays, with its own loop over leaf layers and its own host-side
 reductions, so the tests compare the two (coverage, depth) within Monte Carlo error. It reads the
 scene of ``build_scene(..., leaf_instance=False)`` (it tests ``pi.shape``).
@@ -38,8 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from leafpipe.render import cryptomatte as cm
-from leafpipe.render.aovs import LEAF_OBJECT, AovResult, LeafIds
+from leafpipe.render.outputs import cryptomatte as cm
+from leafpipe.render.tracing.aovs import LEAF_OBJECT, AovResult, LeafIds
 from leafpipe.scene.camera import CameraState
 
 
@@ -61,7 +61,7 @@ def aov_pass(scene, info, camera: CameraState, next_camera: CameraState, *, spp:
     ``(seed, t)``, so the result depends only on the arguments.
 
     Args:
-        scene: the Mitsuba scene of :func:`leafpipe.render.scene.build_scene`.
+        scene: the Mitsuba scene of :func:`leafpipe.render.tracing.mitsuba_scene.build_scene`.
         info: its ``SceneInfo``.
         camera, next_camera: the camera at this frame and at the next one (for motion).
         spp: samples per pixel.

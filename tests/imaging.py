@@ -83,7 +83,7 @@ def facing_quad(cx, cy, half, z=0.0):
 
 def render_one(loaded, tmp_path, source, frame=1, name="out"):
     """Render one frame through :func:`render_frames` and read it back with OpenEXR."""
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
 
     out = str(Path(tmp_path) / name / "t.####.exr")
     render_frames(loaded, [frame], out, leaf_source=source, log_json=False, progress=False, command_line="test")

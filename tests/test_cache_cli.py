@@ -99,8 +99,8 @@ def test_cache_set_and_camera_agree_with_the_render(tmp_path, capsys, llvm):
 def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, llvm):
     """Render and cache agree: each leaf's Cryptomatte matte sits where the cache's position projects."""
     from leafpipe.config import load_shot
-    from leafpipe.render import cryptomatte as cm
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs import cryptomatte as cm
+    from leafpipe.render.outputs.exr import read_exr
     from leafpipe.scene.camera import camera_state
     from leafpipe.usd.read import read_positions
 

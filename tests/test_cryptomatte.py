@@ -7,7 +7,7 @@ import struct
 import numpy as np
 import pytest
 
-from leafpipe.render import cryptomatte as cm
+from leafpipe.render.outputs import cryptomatte as cm
 
 # Test vectors of the reference implementation (Psyop/Cryptomatte, nuke/cryptomatte_utilities_tests.py)
 REFERENCE_FLOATS = {

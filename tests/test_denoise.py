@@ -22,7 +22,7 @@ import pytest
 
 from conftest import SCENES
 from leafpipe.cli import main
-from leafpipe.render.denoise import THREADS, denoise
+from leafpipe.render.outputs.denoise import THREADS, denoise
 
 TINY = ["--res", "64x36", "--leaves", "300", "-D", "render.motion_blur.shutter_deg=0",
         "-D", "outputs.exr.colour_space=rec709"]
@@ -50,7 +50,7 @@ def test_denoise_of_a_known_image_is_closer_and_deterministic():
     assert out.shape == clean.shape and out.dtype == np.float64
     assert _relmse(out, clean) < 0.25 * _relmse(noisy, clean)
     assert np.array_equal(out, denoise(noisy, albedo, normal))     # same input, same bits
-    from leafpipe.render.denoise import _device
+    from leafpipe.render.outputs.denoise import _device
 
     assert _device().num_threads == THREADS                       # not the machine's core count
 

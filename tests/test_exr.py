@@ -9,8 +9,8 @@ import pytest
 
 from leafpipe import colour as colour_utils
 from leafpipe.errors import LeafpipeError
-from leafpipe.render import cryptomatte as cm
-from leafpipe.render import exr
+from leafpipe.render.outputs import cryptomatte as cm
+from leafpipe.render.outputs import exr
 
 H, W = 12, 20
 HALF = {"R", "G", "B", "A", "albedo.R", "albedo.G", "albedo.B"}

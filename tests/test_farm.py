@@ -264,7 +264,7 @@ def test_bundle_end_to_end(tmp_path):
     bit for bit those of a direct `leafpipe render` of the same frames."""
     from pxr import Usd
 
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
 
     tiny = ["--res", "32x18", "--spp", "1", "--leaves", "60", "-D", "render.aov_spp=1",
             "-D", "render.motion_blur.samples=1"]

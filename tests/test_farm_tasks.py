@@ -22,7 +22,7 @@ import pytest
 from leafpipe.atomic import temp_tag
 
 from leafpipe.cli import main
-from leafpipe.render.exr import read_exr
+from leafpipe.render.outputs.exr import read_exr
 from leafpipe.render.frame import STAGES
 
 SHOT = """\

@@ -1,4 +1,5 @@
-"""The leaves that stand still all shot in a scene of their own (:class:`leafpipe.render.scene.HeldLeaves`).
+"""The leaves that stand still all shot in a scene of their own
+(:class:`leafpipe.render.tracing.held.HeldLeaves`).
 
 A shot whose pre-roll lays a carpet of leaves before the first frame while a flurry falls during it.
 The held leaves are checked against the simulation (their quads are bit-identical at every
@@ -49,7 +50,7 @@ def loaded(tmp_path_factory):
 
 
 def _render(loaded, tmp_path, frames, hold, name):
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
     from leafpipe.render.frame import render_frames
 
     out = str(tmp_path / name / "t.####.exr")
@@ -74,8 +75,8 @@ def test_held_leaves_stand_still_from_the_first_frame(loaded):
 
 
 def test_split_render_matches_one_scene(loaded, tmp_path):
-    from leafpipe.render import cryptomatte as cm
-    from leafpipe.render.aovs import leaf_name
+    from leafpipe.render.outputs import cryptomatte as cm
+    from leafpipe.render.tracing.aovs import leaf_name
     from leafpipe.render.frame import SimLeafSource
 
     one = _render(loaded, tmp_path, [2], False, "one")[2]
@@ -105,7 +106,7 @@ def test_split_render_is_bit_identical_across_chunkings(loaded, tmp_path):
 
 
 def test_held_pays_cost_model_by_hand():
-    from leafpipe.render.scene import held_pays
+    from leafpipe.render.tracing.bvh_costs import held_pays
 
     # 1M leaves, 3/4 held, 960x540 at 16 spp, 3 sub-frames: all instanced 3M x 1.13 us + 8.29M x 0.13 us
     # = 4.47 s, against the 250k others plain 1.88 s (instanced: 2.93 s) + 8.29M x 0.15 us = 3.12 s.

@@ -1,4 +1,4 @@
-"""Tests of leafpipe's integrator (:mod:`leafpipe.render.integrator`) against Mitsuba's ``path``
+"""Tests of leafpipe's integrator (:mod:`leafpipe.render.tracing.integrator`) against Mitsuba's ``path``
 and against closed forms: equal means and per-tile relMSE within Monte Carlo error at equal spp,
 AOVs of the sample's own first surface (mask-aware), the clamp, the horizon, determinism.
 
@@ -30,8 +30,8 @@ def _canopy(n=300, seed=4):
 
 
 def _scene(tmp_path, source, max_depth=4, lighting=None):
-    from leafpipe.render.integrator import register
-    from leafpipe.render.scene import build_scene, set_leaf_positions
+    from leafpipe.render.tracing.integrator import register
+    from leafpipe.render.tracing.mitsuba_scene import build_scene, set_leaf_positions
 
     register()
     loaded = load(write_shot(tmp_path / "s.yaml", camera="{position: [0.0, 2.5, 5.0], target: [0.0, 0.6, 0.0]}",
@@ -59,7 +59,7 @@ def _tile_relmse(img, ref, t=8):
 def test_matches_mitsuba_path_means_and_tile_relmse(tmp_path):
     # Sky light only: the sun seen through the holes of the leaves' masks (BSDF sampling alone finds
     # it) makes rare, huge samples that dominate a mean at these spp (test_same_samples_as_path).
-    from leafpipe.render.integrator import register
+    from leafpipe.render.tracing.integrator import register
 
     register()
     sky = "{type: sunsky, sun_elevation_deg: 40.0, sun_azimuth_deg: 20.0, sun_scale: 0.0}"
@@ -82,7 +82,7 @@ def test_same_samples_as_path(tmp_path):
     # The loop draws its random numbers in path's order (emitter 2D, BSDF 1D + 2D, roulette 1D), so
     # with the same seed it traces the same paths as Mitsuba's C++ path: the images agree pixel for
     # pixel (float rounding aside), sun, mask and fireflies included.
-    from leafpipe.render.integrator import register
+    from leafpipe.render.tracing.integrator import register
 
     register()
     scene = _scene(tmp_path, Quads(_canopy(), tint=(0.6, 0.35, 0.1)))
@@ -99,8 +99,8 @@ def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(tmp_path):
     # separate AOV pass, an independent implementation, gives the same coverage within MC error),
     # Z is the leaf's depth where covered and the ground's below, never a blend (closest sample).
     from aov_reference import aov_pass
-    from leafpipe.render.integrator import register
-    from leafpipe.render.scene import build_scene, set_leaf_positions
+    from leafpipe.render.tracing.integrator import register
+    from leafpipe.render.tracing.mitsuba_scene import build_scene, set_leaf_positions
 
     loaded = load(write_shot(tmp_path / "s.yaml", render=f"{{resolution: [{W}, {H}], spp: 64, max_depth: 3, "
                              "motion_blur: {shutter_deg: 0}}"))
@@ -127,7 +127,7 @@ def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(tmp_path):
 def test_clamp_limits_indirect_only(tmp_path):
     import mitsuba as mi
 
-    from leafpipe.render.integrator import register
+    from leafpipe.render.tracing.integrator import register
 
     register()
     scene = _scene(tmp_path, Quads(_canopy(), tint=(0.6, 0.35, 0.1)))
@@ -164,7 +164,7 @@ def test_ground_reaches_the_horizon(tmp_path):
 
 
 def test_frame_bit_identical_alone_and_in_a_range(tmp_path):
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
     from leafpipe.render.frame import render_frames
 
     loaded = load(write_shot(tmp_path / "s.yaml", render=f"{{resolution: [{W}, {H}], spp: 5, max_depth: 3, "
@@ -182,8 +182,8 @@ def test_frame_bit_identical_alone_and_in_a_range(tmp_path):
 def test_leaf_instance_matches_the_plain_mesh(tmp_path):
     # The leaves in a shape group + instance (the faster BVH rebuild) are the same scene as the plain
     # top-level mesh: beauty and AOVs equal up to the instance's float rounding, Cryptomatte exactly.
-    from leafpipe.render import scene as sc
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.tracing import mitsuba_scene as sc
+    from leafpipe.render.outputs.exr import read_exr
     from leafpipe.render.frame import render_frames
 
     loaded = load(write_shot(tmp_path / "s.yaml", render=f"{{resolution: [{W}, {H}], spp: 4, max_depth: 3, "
@@ -216,7 +216,7 @@ def test_leaf_instance_matches_the_plain_mesh(tmp_path):
 def test_rigid_displacement_in_drjit_is_the_numpy_one_bit_for_bit():
     import mitsuba as mi
 
-    from leafpipe.render.leafmesh import rigid_displacement, rigid_vertex_displacement
+    from leafpipe.render.tracing.leafmesh import rigid_displacement, rigid_vertex_displacement
 
     rng = np.random.default_rng(3)
     n = 5000
@@ -232,7 +232,7 @@ def test_rigid_displacement_in_drjit_is_the_numpy_one_bit_for_bit():
 def test_cryptomatte_groups_in_drjit_are_the_sorted_ones(spp):
     import mitsuba as mi
 
-    from leafpipe.render.accumulate import id_groups, id_groups_dr
+    from leafpipe.render.tracing.accumulate import id_groups, id_groups_dr
 
     rng = np.random.default_rng(spp)
     n_pix = 300

@@ -8,7 +8,9 @@ under ``TYPE_CHECKING``), is resolved to a leafpipe module and its room. The ran
       < scene < config < motion < sim < render = usd < farm < bench < cli
 
 A module may import its own room, or a room of lower rank; the base modules may import each other;
-render and usd never import each other. ``leafpipe/__main__.py`` (``python -m leafpipe``) is the
+render and usd never import each other. Inside render (subpackages are room render), the outputs
+(``render/outputs/``) import neither the tracing (``render/tracing/``) nor the frame loop at
+render's top, and the tracing does not import the frame loop. ``leafpipe/__main__.py`` (``python -m leafpipe``) is the
 command line's entry point, like the ``leafpipe = leafpipe.cli:main`` console script, and ranks
 above cli. Imports must be static statements (no ``importlib``, ``import_module`` or
 ``__import__``), so that this test sees every one, and the parser is built explicitly (no access to
@@ -220,6 +222,28 @@ def test_imports_go_down_the_ranks():
                 bad.append(f"{_where(path, node)}: {src or 'leafpipe'} imports {dst_module}")
     assert seen > 100, f"only {seen} leafpipe imports found: the resolver misses some"
     assert not bad, "imports against the layout:\n" + "\n".join(bad)
+
+
+def _render_part(dotted: str) -> str:
+    """``leafpipe.render.tracing.x`` -> ``tracing``, ``leafpipe.render.outputs.x`` -> ``outputs``,
+    ``leafpipe.render.frame`` -> ``top``; "" outside render."""
+    parts = dotted.split(".")
+    if parts[:2] != ["leafpipe", "render"] or len(parts) < 3:
+        return ""
+    return parts[2] if parts[2] in ("tracing", "outputs") else "top"
+
+
+def test_render_outputs_and_tracing_stay_apart():
+    may_not = {"outputs": {"tracing", "top"}, "tracing": {"top"}}
+    bad, seen = [], 0
+    for path, _, node, targets in _imports():
+        src = _render_part(_dotted(path))
+        for dst in targets:
+            seen += src in may_not
+            if _render_part(dst) in may_not.get(src, ()):
+                bad.append(f"{_where(path, node)}: render {src} imports {dst}")
+    assert seen > 10, f"only {seen} imports from render's rooms found"
+    assert not bad, "\n".join(bad)
 
 
 def test_nothing_outside_cli_imports_cli():

@@ -8,8 +8,8 @@ import numpy as np
 import PyOpenColorIO as ocio
 import pytest
 
-from leafpipe.render.exr import write_exr
-from leafpipe.render.preview import preview
+from leafpipe.render.outputs.exr import write_exr
+from leafpipe.render.outputs.preview import preview
 
 H, W = 24, 40
 # Published primaries and whites (x, y): ACEScg (AP1, ACES white) and Rec.709 (D65).

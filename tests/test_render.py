@@ -62,7 +62,7 @@ outputs: {{exr: {{colour_space: rec709}}}}
 def render_one(loaded, tmp_path, source, frame=1, name="out", **kw):
     out = str(tmp_path / name / "t.####.exr")
     render_frames(loaded, [frame], out, leaf_source=source, log_json=False, progress=False, command_line="test", **kw)
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
 
     return read_exr(out.replace("####", f"{frame:04d}"))
 
@@ -73,7 +73,7 @@ def focal_px(focal_mm=35.0, sensor_mm=36.0):
 
 # ----------------------------------------------------------------------------- layout, determinism
 def test_exr_channels_types_header_and_determinism(tmp_path):
-    from leafpipe.render import cryptomatte as cm
+    from leafpipe.render.outputs import cryptomatte as cm
 
     rng = np.random.default_rng(3)
     centres = rng.uniform([-1.5, 0.3, -1.0], [1.5, 1.7, 0.5], (200, 3))
@@ -123,7 +123,7 @@ def test_depth_is_camera_z_of_a_plane(tmp_path):
 
 # ----------------------------------------------------------------------------- cryptomatte
 def test_cryptomatte_matte_covers_the_leaf(tmp_path):
-    from leafpipe.render import cryptomatte as cm
+    from leafpipe.render.outputs import cryptomatte as cm
 
     loaded = load(write_shot(tmp_path / "s.yaml", render=f"{{resolution: [{W}, {H}], spp: 4, aov_spp: 16, "
                              "max_depth: 3, motion_blur: {shutter_deg: 0}}"))
@@ -188,7 +188,7 @@ def test_camera_motion_moves_static_geometry(tmp_path):
 
 
 def test_rigid_vertex_displacement_closed_form():
-    from leafpipe.render.leafmesh import rigid_vertex_displacement
+    from leafpipe.render.tracing.leafmesh import rigid_vertex_displacement
 
     corners = np.array(facing_quad(0.0, 0.0, 1.0))[None]
     # rotation about +Z at 1 rad/s around the centre: corner (1, 1) moves (-1, 1) * dt
@@ -200,8 +200,8 @@ def test_rigid_vertex_displacement_closed_form():
 def test_beauty_matches_mitsuba_render_statistically(tmp_path):
     import mitsuba as mi
 
-    from leafpipe.render.integrator import register
-    from leafpipe.render.scene import build_scene
+    from leafpipe.render.tracing.integrator import register
+    from leafpipe.render.tracing.mitsuba_scene import build_scene
 
     register()
     spp = 12
@@ -219,7 +219,7 @@ def test_beauty_matches_mitsuba_render_statistically(tmp_path):
     z = (ours - mean) / np.sqrt(var)
     rate = float(np.mean(np.abs(z) < Z_CRIT))
     if rate < PASS_RATE:
-        from leafpipe.render.exr import write_exr
+        from leafpipe.render.outputs.exr import write_exr
         write_exr(tmp_path / "zerror.exr", {c: np.abs(z[..., i]) for i, c in enumerate("RGB")})
     assert rate >= PASS_RATE, f"only {rate:.3f} of pixel channels pass |z| < {Z_CRIT} (error image in {tmp_path})"
     assert abs(ours.mean() / mean.mean() - 1.0) < 0.02
@@ -288,7 +288,7 @@ def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys):
 
     line = json.loads(captured.out.strip().splitlines()[-1])
     assert set(line) >= {"frame", "simulate", "geometry", "bvh_update", "render", "aov", "write"}
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
 
     ch, hd = read_exr(out / "t.0002.exr")
     assert ch["R"].shape == (27, 48) and hd["leafpipe/commandLine"].startswith("leafpipe render")
@@ -316,7 +316,7 @@ def test_nonfinite_values_are_clamped_counted_and_reported(tmp_path, capsys):
     import io
     import json
 
-    from leafpipe.render.exr import read_exr, write_exr
+    from leafpipe.render.outputs.exr import read_exr, write_exr
 
     def poisoning_writer(path, channels, **kw):
         channels = dict(channels)

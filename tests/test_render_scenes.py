@@ -174,7 +174,7 @@ def test_res_and_spp_invalidate_a_kept_frame(tmp_path, capsys):
     """A complete frame is kept when the same command runs again, and re-rendered when --spp or
     --res changes (the frame it holds is not the frame asked for)."""
     from leafpipe.cli import main
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
 
     shot = write_shot(tmp_path / "s.yaml", aov_spp=1)
     out = tmp_path / "r"

@@ -38,7 +38,7 @@ def predicted_leaf_pixels(shot, frame: int) -> tuple[float, float]:
 @pytest.mark.parametrize("scene", sorted(p.name for p in SCENES.glob("*.yaml")))
 def test_example_scene_renders_and_caches(scene, tmp_path, capsys, llvm):
     from leafpipe.config import load_shot
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
     from leafpipe.usd.read import read_positions, read_sample
 
     shot = load_shot(SCENES / scene, ["leaves.count=300", f"render.resolution=[{W}, {H}]"]).shot

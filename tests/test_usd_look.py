@@ -224,8 +224,8 @@ def test_render_shadow_falls_opposite_the_azimuth(tmp_path, llvm, azimuth, away)
     import mitsuba as mi
 
     from leafpipe.config import load_shot
-    from leafpipe.render.integrator import register
-    from leafpipe.render.scene import build_scene
+    from leafpipe.render.tracing.integrator import register
+    from leafpipe.render.tracing.mitsuba_scene import build_scene
 
     register()
     box = np.array([[x, y, z] for x in (-0.3, 0.3) for y in (0.0, 2.0) for z in (-0.3, 0.3)], np.float32)

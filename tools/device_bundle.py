@@ -27,8 +27,8 @@ PLATFORMS = ("manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_17_x
              "manylinux2014_x86_64", "manylinux_2_5_x86_64", "manylinux1_x86_64")
 KEEP_VARIANTS = ("scalar_rgb", "llvm_ad_rgb", "cuda_ad_rgb")
 DROP_VARIANT_WORDS = ("mono", "spectral", "polarized")
-# The plugins leafpipe's scenes name (render/scene.py, with the leaves in a shapegroup + instance
-# when that pays; the tests' tests/aov_reference.py) and the ones Mitsuba adds by default (film filter, spectra/textures of RGB values, constant/uniform defaults, mesh loaders).
+# The plugins leafpipe's scenes name (render/tracing/mitsuba_scene.py, with the leaves in a shapegroup +
+# instance when that pays; the tests' tests/aov_reference.py) and the ones Mitsuba adds by default (film filter, spectra/textures of RGB values, constant/uniform defaults, mesh loaders).
 KEEP_PLUGINS = {"path", "perspective", "thinlens", "independent", "hdrfilm", "gaussian", "box",
                 "envmap", "sunsky", "constant", "directional", "diffuse", "principledthin", "mask",
                 "srgb", "d65", "uniform", "irregular", "regular", "bitmap", "mesh_attribute",

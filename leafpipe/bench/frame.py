@@ -78,8 +78,8 @@ def compare_with_path(loaded, frame: int, repeats: int = 2) -> dict:
     import mitsuba as mi
 
     from leafpipe.render import frame as fr
-    from leafpipe.render.accumulate import FrameSums, aov_result
-    from leafpipe.render.integrator import render_tile, set_frame, tiles
+    from leafpipe.render.tracing.accumulate import FrameSums, aov_result
+    from leafpipe.render.tracing.integrator import render_tile, set_frame, tiles
 
     # one plain scene, no held leaves: Mitsuba's path traces a single scene
     job = fr._prepare(loaded, None, [frame], "", leaf_instance=False, hold=False)

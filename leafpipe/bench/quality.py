@@ -26,7 +26,7 @@ speedup of a denoiser that reached the target from the sweep's fewest samples. A
 
 The reference and the sweep draw independent samples (a tile's sampler lanes are seeded from
 ``(seed, lane)``, a lane is ``(pixel - tile start) * spp + sample`` and the tiles depend on the spp,
-see :func:`leafpipe.render.integrator.render_tile`, so a pixel's samples differ with the spp),
+see :func:`leafpipe.render.tracing.integrator.render_tile`, so a pixel's samples differ with the spp),
 so every relMSE carries the reference's own variance on top, about ``ref_spp``/``s`` times smaller
 than the raw one at ``s`` spp; measured with a second, independent 1024-spp reference at 320x180:
 4.7e-5, 1.6 % of the 16-spp raw relMSE (``benchmarks/README.md``).
@@ -66,7 +66,7 @@ def with_render(loaded, **fields):
 
 def _render(loaded, frame: int, tmp: str, name: str) -> tuple[dict, dict]:
     """Render ``frame`` to ``tmp/name.####.exr``; return (RGB layers read back, stage seconds)."""
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
     from leafpipe.render.frame import render_frames
 
     rep = render_frames(loaded, [frame], f"{tmp}/{name}.####.exr", log_json=False, progress=False)[0]

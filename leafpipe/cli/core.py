@@ -17,7 +17,7 @@ def cmd_validate(args) -> int:
     # 2. the files it names: dataset, environment map, set meshes (missing, unreadable or corrupt)
     init(args, loaded)
     from leafpipe.motion.dataset import load_shot_dataset
-    from leafpipe.render.scene import check_assets
+    from leafpipe.render.tracing.mitsuba_scene import check_assets
 
     load_shot_dataset(shot.simulation.dataset, loaded.base_dir)
     check_assets(loaded)

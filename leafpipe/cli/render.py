@@ -52,7 +52,7 @@ def _log_line(report, done: int, total: int) -> None:
 
 
 def cmd_preview(args) -> int:
-    from leafpipe.render.preview import preview
+    from leafpipe.render.outputs.preview import preview
 
     if not args.output and not args.movie:
         raise InputError("preview: give -o OUT_DIR (PNGs and a contact sheet) and/or --movie OUT.mp4")

@@ -4,7 +4,7 @@ The shot renders through the normal frame loop (same simulation, camera, leaves 
 review settings, :data:`REVIEW_OVERRIDES` (applied before the user's ``-D``, which win): direct
 lighting only (``max_depth`` 2), 2 samples per pixel, one motion-blur sample, no denoising, the
 beauty layer only. Frames go straight from the renderer to the movie (no EXRs), as display images through the
-preview's view transform (:func:`leafpipe.render.preview.to_display`: the shot's ``outputs.preview``
+preview's view transform (:func:`leafpipe.render.outputs.preview.to_display`: the shot's ``outputs.preview``
 exposure and view, which the frame header carries, unless ``exposure``/``view`` are given), each
 with the shot and frame number burnt in.
 """
@@ -23,8 +23,8 @@ def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float | No
              view: str | None = None, command_line: str = "", on_progress=None) -> Path:
     """Render ``frames`` of the shot (loaded with :data:`REVIEW_OVERRIDES`) into the movie ``out``."""
     from leafpipe.render.frame import render_frames
-    from leafpipe.render.movie import MovieWriter
-    from leafpipe.render.preview import to_display
+    from leafpipe.render.outputs.movie import MovieWriter
+    from leafpipe.render.outputs.preview import to_display
 
     shot = loaded.shot
     with MovieWriter(out, shot.frames.rate) as movie, tempfile.TemporaryDirectory(prefix="leafpipe-flipbook-") as tmp:
@@ -40,12 +40,12 @@ def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float | No
 def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float | None = None,
                     layer: str = "auto", view: str | None = None) -> tuple[Path, int]:
     """The same movie from a rendered EXR sequence (``leafpipe preview DIR --movie``); ``layer``,
-    ``exposure`` and ``view`` as in :func:`leafpipe.render.preview.to_display` (the denoised layer
+    ``exposure`` and ``view`` as in :func:`leafpipe.render.outputs.preview.to_display` (the denoised layer
     where present; each header's preview exposure and view unless given)."""
     from fractions import Fraction
 
-    from leafpipe.render.movie import write_movie
-    from leafpipe.render.preview import read_beauty, sequence_files, to_display
+    from leafpipe.render.outputs.movie import write_movie
+    from leafpipe.render.outputs.preview import read_beauty, sequence_files, to_display
 
     files = sequence_files(src)
     _, first = read_beauty(files[0])

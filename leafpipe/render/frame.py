@@ -1,7 +1,7 @@
 """The frame loop: simulate, update the leaf mesh, path trace beauty and AOVs in one pass, write one EXR.
 
 Built once per call of :func:`render_frames`: the leaf source (the simulation) and the Mitsuba
-scene with leafpipe's integrator (:mod:`.integrator`). Per frame:
+scene with leafpipe's integrator (:mod:`.tracing.integrator`). Per frame:
 
 1. Motion blur from sub-frame samples (Mitsuba 3.9.1 shapes ignore the shutter): ``N =
    motion_blur.samples`` offsets evenly spaced across the shutter interval, ``shutter_deg / 360``
@@ -11,18 +11,18 @@ scene with leafpipe's integrator (:mod:`.integrator`). Per frame:
    same as one render of ``spp`` samples.
 2. Each sub-frame's samples are traced in whole-pixel tiles by the integrator, which returns the
    beauty and every AOV (Z, N, albedo, motion, the Cryptomatte IDs) of each sample from the same
-   camera ray; :class:`leafpipe.render.accumulate.FrameSums` reduces them per pixel in a fixed
+   camera ray; :class:`leafpipe.render.tracing.accumulate.FrameSums` reduces them per pixel in a fixed
    order. The AOVs thus cover the shutter like the beauty (motion vectors of sub-frame k come from
    the leaves' displacement at that sub-frame).
-3. The denoised beauty (:mod:`.denoise`, OIDN guided by the same samples' albedo and normal).
-4. One multi-layer EXR, written atomically by :func:`leafpipe.render.exr.write_exr`.
+3. The denoised beauty (:mod:`.outputs.denoise`, OIDN guided by the same samples' albedo and normal).
+4. One multi-layer EXR, written atomically by :func:`leafpipe.render.outputs.exr.write_exr`.
 
 Seeds: the sampler seed of (shot seed, frame, sub-sample, tile) is a hash of the four, so
 re-rendering a frame gives the same pixels, independent of which other frames the job renders.
 The ``aov`` stage of the report is now the host-side reduction of the AOV samples (no second pass).
 
 Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays in RGB with A 0),
-``denoised.R/G/B`` HALF (:mod:`.denoise`, when ``render.denoise``), ``Z`` FLOAT, ``N.X/Y/Z`` HALF,
+``denoised.R/G/B`` HALF (:mod:`.outputs.denoise`, when ``render.denoise``), ``Z`` FLOAT, ``N.X/Y/Z`` HALF,
 ``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and ``CryptoObject00..02``
 ``.R/G/B/A`` FLOAT. Colour channels are in the shot's output space
 (``outputs.exr.colour_space``, ACEScg by default), stamped in ``chromaticities``.
@@ -42,8 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from leafpipe import __version__
-from leafpipe.render.aovs import LEAF_OBJECT, LeafIds
-from leafpipe.render.leafmesh import rigid_displacement, rigid_vertex_displacement
+from leafpipe.render.tracing.aovs import LEAF_OBJECT, LeafIds
+from leafpipe.render.tracing.leafmesh import rigid_displacement, rigid_vertex_displacement
 
 STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write")
 HALF = "half"
@@ -117,7 +117,8 @@ class LeafSource:
     """Where leaf geometry comes from. Subclasses give ``n_leaves``, ``static`` and the three methods.
 
     ``static``: object/dict with ``species`` (N,), ``tint`` (N, 3) linear Rec.709, optional
-    ``leaf_ids``, ``faces``, ``vertex_texcoords`` (see :func:`leafpipe.render.scene.build_scene`).
+    ``leaf_ids``, ``faces``, ``vertex_texcoords`` (see
+    :func:`leafpipe.render.tracing.mitsuba_scene.build_scene`).
     """
 
     n_leaves: int = 0
@@ -257,7 +258,7 @@ def frame_is_complete(path, config_hash: str) -> bool:
     if not os.path.exists(path):
         return False
     try:
-        from leafpipe.render.exr import read_exr
+        from leafpipe.render.outputs.exr import read_exr
 
         _, header = read_exr(path)
     except Exception:  # noqa: BLE001 - unreadable means incomplete: render it again
@@ -281,15 +282,15 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
         force: re-render frames whose EXR is already complete (else those are skipped: an EXR
             counts as complete when it reads back and its header's config hash is the shot's).
         command_line: the command line stamped into the header (``leafpipe/commandLine``).
-        writer: replaces :func:`leafpipe.render.exr.write_exr` (tests).
+        writer: replaces :func:`leafpipe.render.outputs.exr.write_exr` (tests).
         progress: show a rich progress bar on stderr when it is a terminal.
         hold: the leaves that stand still all shot in a scene of their own
-            (:class:`leafpipe.render.scene.HeldLeaves`); None: where it pays (the default).
+            (:class:`leafpipe.render.tracing.held.HeldLeaves`); None: where it pays (the default).
 
     Returns:
         One :class:`FrameReport` per frame, with the seconds of each stage.
     """
-    from leafpipe.render.exr import write_exr
+    from leafpipe.render.outputs.exr import write_exr
 
     # 1. The frames to render; nothing to do when every one is complete.
     frames, paths = frames_to_render(loaded_shot, frames, out_template, force)
@@ -356,23 +357,24 @@ class _Job:
     source: LeafSource
     scene: object
     params: object
-    info: object                  # render.scene.SceneInfo
-    leaf_ids: object              # render.aovs.LeafIds, None without leaves
+    info: object                  # render.tracing.mitsuba_scene.SceneInfo
+    leaf_ids: object              # render.tracing.aovs.LeafIds, None without leaves
     types: dict                   # EXR channel -> HALF / FLOAT
     base_header: dict             # all but leafpipe/frame is constant
-    integrator: object = None     # the scene's render.integrator.LeafpipeIntegrator
-    context: object = None        # its render.integrator.FrameContext
+    integrator: object = None     # the scene's render.tracing.integrator.LeafpipeIntegrator
+    context: object = None        # its render.tracing.integrator.FrameContext
 
 
 def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str,
              leaf_instance: bool | None = None, hold: bool | None = None) -> _Job:
     """Assets checked first (bad files fail before any work), then the leaf source and the scene
-    (``leaf_instance``: see :func:`leafpipe.render.scene.build_scene`; None: where it pays,
-    :func:`leafpipe.render.scene.leaf_instance_pays`; ``hold``: the leaves that stand still all
-    shot in a scene of their own, :class:`leafpipe.render.scene.HeldLeaves`; None: where it pays,
-    :func:`leafpipe.render.scene.held_pays`)."""
-    from leafpipe.render.integrator import frame_context, register
-    from leafpipe.render.scene import build_scene, check_assets, set_held_positions
+    (``leaf_instance``: see :func:`leafpipe.render.tracing.mitsuba_scene.build_scene`; None: where
+    it pays, :func:`leafpipe.render.tracing.bvh_costs.leaf_instance_pays`; ``hold``: the leaves
+    that stand still all shot in a scene of their own, :class:`leafpipe.render.tracing.held.HeldLeaves`;
+    None: where it pays, :func:`leafpipe.render.tracing.bvh_costs.held_pays`)."""
+    from leafpipe.render.tracing.integrator import frame_context, register
+    from leafpipe.render.tracing.held import set_held_positions
+    from leafpipe.render.tracing.mitsuba_scene import build_scene, check_assets
 
     check_assets(loaded_shot)
     register()                          # the integrator the scene names, for this variant
@@ -382,7 +384,7 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
     if info.held is not None:           # they stand still: their quads at the first frame, once
         start = int(loaded_shot.shot.frames.start)
-        set_held_positions(info, _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0)))))
+        set_held_positions(info.held, _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0)))))
     leaf_ids = _leaf_ids(source) if n else None
     integrator = scene.integrator()
     integrator.context = frame_context(info, leaf_ids)
@@ -397,8 +399,9 @@ def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, ho
     """(leaf_instance, held): whether the moving leaves are instanced, and the (N,) mask of the
     leaves held in a scene of their own (or None: also when none or all of them stand still).
     None arguments: where it pays, from the shot's settings alone
-    (:func:`leafpipe.render.scene.held_pays`, :func:`~leafpipe.render.scene.leaf_instance_pays`)."""
-    from leafpipe.render.scene import held_pays, leaf_instance_pays
+    (:func:`leafpipe.render.tracing.bvh_costs.held_pays`,
+    :func:`~leafpipe.render.tracing.bvh_costs.leaf_instance_pays`)."""
+    from leafpipe.render.tracing.bvh_costs import held_pays, leaf_instance_pays
 
     n = int(source.n_leaves)
     r = loaded_shot.shot.render
@@ -416,7 +419,8 @@ def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, ho
 
 
 def _leaf_ids(source: LeafSource):
-    """The :class:`leafpipe.render.aovs.LeafIds` of the source's leaves (0..N-1 unless it names them)."""
+    """The :class:`leafpipe.render.tracing.aovs.LeafIds` of the source's leaves (0..N-1 unless it
+    names them)."""
     static = source.static
     ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
     return LeafIds(np.arange(int(source.n_leaves)) if ids is None else np.asarray(ids))
@@ -434,7 +438,7 @@ def _log_sink(stack: contextlib.ExitStack, log_json, paths: list[str], shot_name
 
 def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
     """One frame: the motion-blurred beauty and AOVs in one pass, then the atomic EXR write."""
-    from leafpipe.render.accumulate import aov_result
+    from leafpipe.render.tracing.accumulate import aov_result
 
     shot, info = job.loaded.shot, job.info
     clock = _Clock()
@@ -456,14 +460,14 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
 
 
 def _render_samples(job: _Job, frame: int, clock: _Clock):
-    """The samples of ``frame``, reduced per pixel: a :class:`leafpipe.render.accumulate.FrameSums`.
+    """The samples of ``frame``, reduced per pixel: a :class:`leafpipe.render.tracing.accumulate.FrameSums`.
 
     Sub-frame ``k`` (see :func:`shutter_offsets`) gets ``split_spp(spp, N)[k]`` samples; its tile
     ``t`` draws from the seed ``frame_seed(shot seed, frame, k, t)``. The offset-0 sub-frame is
     traced last (the scene is then left at the frame time).
     """
-    from leafpipe.render.accumulate import FrameSums
-    from leafpipe.render.integrator import render_tile, set_frame, tiles
+    from leafpipe.render.tracing.accumulate import FrameSums
+    from leafpipe.render.tracing.integrator import render_tile, set_frame, tiles
 
     shot, info = job.loaded.shot, job.info
     offsets = shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
@@ -487,7 +491,7 @@ def _render_samples(job: _Job, frame: int, clock: _Clock):
 
 def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
     """Leaves and camera of the scene at ``frame + offset``; returns (leaf state, vertex positions)."""
-    from leafpipe.render.scene import set_camera, set_leaf_positions
+    from leafpipe.render.tracing.mitsuba_scene import set_camera, set_leaf_positions
 
     state = _evaluated(job.source.state(frame, offset))
     clock.lap("simulate")
@@ -501,11 +505,11 @@ def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
 
 
 def _denoised(job: _Job, beauty: np.ndarray, aov) -> np.ndarray | None:
-    """The denoised beauty (linear Rec.709, :func:`leafpipe.render.denoise.denoise`) guided by the
+    """The denoised beauty (linear Rec.709, :func:`leafpipe.render.outputs.denoise.denoise`) guided by the
     AOV pass's albedo and normal, or None when the ``denoised`` layer is off."""
     if "denoised.R" not in job.types:
         return None
-    from leafpipe.render.denoise import denoise
+    from leafpipe.render.outputs.denoise import denoise
 
     return denoise(beauty, aov.albedo, aov.normal)
 
@@ -518,7 +522,7 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
         job: the call's shared :class:`_Job` (channel types, scene info, header).
         frame: the frame (``leafpipe/frame``).
         beauty: linear Rec.709 RGB (H, W, 3).
-        aov: the frame's :class:`leafpipe.render.aovs.AovResult`.
+        aov: the frame's :class:`leafpipe.render.tracing.aovs.AovResult`.
         denoised: the denoised beauty, linear Rec.709 RGB (H, W, 3), or None (no layer).
 
     Returns:
@@ -526,7 +530,7 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
         and the header with the Cryptomatte metadata of the layers written.
     """
     from leafpipe.colour import rec709_to_working
-    from leafpipe.render import cryptomatte as cm
+    from leafpipe.render.outputs import cryptomatte as cm
     types, info, space = job.types, job.info, job.loaded.shot.outputs.exr.colour_space
     rgb = rec709_to_working(beauty, space)
     ch = {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": aov.alpha}

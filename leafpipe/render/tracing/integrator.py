@@ -18,8 +18,8 @@ On top of ``path``:
   on for the AOVs only.
 * **The horizon.** With ``horizon = (height, radiance)`` set (the scene does it for ``sunsky``,
   which is black below the horizon), a ray that leaves the scene downwards from above the ground
-  height sees the far, unshadowed ground (:func:`leafpipe.render.scene.horizon_radiance`) instead
-  of black: the ground reaches the horizon at any ground size and far clip.
+  height sees the far, unshadowed ground (:func:`.mitsuba_scene.horizon_radiance`) instead of
+  black: the ground reaches the horizon at any ground size and far clip.
 * **Firefly control.** ``clamp > 0`` scales the indirect part of a sample's radiance (everything
   after its first real scattering: what the emitter samples and BSDF samples of the later vertices
   bring) down to a maximum channel value of ``clamp``, like Arnold's
@@ -40,9 +40,9 @@ from dataclasses import dataclass
 import drjit as dr
 import numpy as np
 
-from leafpipe.render import cryptomatte as cm
-from leafpipe.render.aovs import LEAF_OBJECT
-from leafpipe.render.leafmesh import gather_quads
+from leafpipe.render.outputs import cryptomatte as cm
+from leafpipe.render.tracing.aovs import LEAF_OBJECT
+from leafpipe.render.tracing.leafmesh import gather_quads
 
 TILE_SAMPLES = 1 << 20      # samples traced per kernel launch: bounds memory at any resolution
 _registered: set[str] = set()
@@ -146,7 +146,7 @@ def _make_class():
             self.clamp = float(props.get("clamp", 0.0))
             self.context: FrameContext | None = None
             self.horizon = None     # (ground height, radiance): rays leaving below it see the far ground
-            self.held_scene = None  # a second scene (the held leaves, :class:`.scene.HeldLeaves`) traced too
+            self.held_scene = None  # a second scene (the held leaves, :class:`.held.HeldLeaves`) traced too
 
         def aov_names(self):
             return []
@@ -352,8 +352,8 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
     """The constant part of the AOV context of a scene (shapes, albedos, Cryptomatte IDs).
 
     Args:
-        info: the scene's :class:`leafpipe.render.scene.SceneInfo`.
-        leaf_ids: its :class:`leafpipe.render.aovs.LeafIds` (None without leaves).
+        info: the scene's :class:`leafpipe.render.tracing.mitsuba_scene.SceneInfo`.
+        leaf_ids: its :class:`leafpipe.render.tracing.aovs.LeafIds` (None without leaves).
     """
     import mitsuba as mi
 
@@ -404,7 +404,7 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
         evaluated Dr.Jit per-sample arrays (``n = (pix1 - pix0) * spp`` entries): ``rgb``
         (Color3f), and with a frame context ``hit`` (Bool), ``depth``, ``normal`` (Vector3f),
         ``albedo`` (Color3f), ``motion`` (Vector2f), ``leaf_id`` / ``object_id`` (float32
-        Cryptomatte IDs), ``leaf_index`` (UInt32); :class:`leafpipe.render.accumulate.FrameSums`
+        Cryptomatte IDs), ``leaf_index`` (UInt32); :class:`leafpipe.render.tracing.accumulate.FrameSums`
         reduces them per pixel.
     """
     import mitsuba as mi

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from leafpipe.render import cryptomatte as cm
+from leafpipe.render.outputs import cryptomatte as cm
 
 #: The Cryptomatte object name of the leaf mesh (the other objects are named by the scene).
 LEAF_OBJECT = "leaves"

@@ -1,6 +1,6 @@
 """Per-pixel reduction of the integrator's per-sample records, in a fixed order.
 
-Every sample of a tile (:func:`leafpipe.render.integrator.render_tile`) is one entry of its
+Every sample of a tile (:func:`leafpipe.render.tracing.integrator.render_tile`) is one entry of its
 pixel's block (samples of a pixel consecutive), so each pixel's sums are Dr.Jit block reductions
 (``dr.block_reduce`` in its evaluated mode: a reduction kernel, no atomics; sums in float64, as the
 host reduction they replace) and only the per-pixel results and the Cryptomatte IDs come to the
@@ -14,7 +14,7 @@ thread scheduling (no film, no atomic scatter of several samples into one pixel)
 * ``N``, ``albedo``: sums over all samples, empty ones counting 0 (premultiplied, like the beauty);
 * ``motion``: sum over the hit samples (divided by the hit count);
 * Cryptomatte: per tile the (pixel, ID, sample count) groups, encoded once at the end by
-  :func:`leafpipe.render.cryptomatte.encode_layers` with the counts as weights (weight 1 a sample);
+  :func:`leafpipe.render.outputs.cryptomatte.encode_layers` with the counts as weights (weight 1 a sample);
 * the leaves seen (for the manifest).
 """
 
@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from leafpipe.render import cryptomatte as cm
-from leafpipe.render.aovs import LEAF_OBJECT, AovResult
+from leafpipe.render.outputs import cryptomatte as cm
+from leafpipe.render.tracing.aovs import LEAF_OBJECT, AovResult
 
 
 def _block_sum(a, spp: int) -> np.ndarray:
@@ -74,7 +74,7 @@ def id_groups_dr(ids, pix0: int, spp: int) -> tuple[np.ndarray, np.ndarray, np.n
     Each sample counts the samples of its pixel with the same ID bits (a symbolic loop over the
     ``spp`` samples of its block) and is its group's representative when none before it in the
     block has its ID; the representatives are compressed in sample order. Per pixel the groups
-    come in first-appearance order, not sorted by ID: :func:`leafpipe.render.cryptomatte.
+    come in first-appearance order, not sorted by ID: :func:`leafpipe.render.outputs.cryptomatte.
     encode_layers` sorts them itself, and their weights are integer counts, so it gives the same
     ranks either way.
 
@@ -135,7 +135,7 @@ class FrameSums:
 
     def add(self, tile: dict, pix0: int, pix1: int, spp: int) -> None:
         """Add a tile's per-sample records (the Dr.Jit arrays of
-        :func:`leafpipe.render.integrator.render_tile`)."""
+        :func:`leafpipe.render.tracing.integrator.render_tile`)."""
         sl = slice(pix0, pix1)
         self.rgb[sl] += _block_sum(tile["rgb"], spp)
         self.samples[sl] += spp
@@ -166,12 +166,12 @@ class FrameSums:
 
 
 def aov_result(sums: FrameSums, info, leaf_ids, far: float):
-    """The frame's :class:`leafpipe.render.aovs.AovResult` from its sums.
+    """The frame's :class:`leafpipe.render.tracing.aovs.AovResult` from its sums.
 
     Args:
         sums: the frame's :class:`FrameSums`.
-        info: the scene's :class:`leafpipe.render.scene.SceneInfo`.
-        leaf_ids: its :class:`leafpipe.render.aovs.LeafIds` (None without leaves).
+        info: the scene's :class:`leafpipe.render.tracing.mitsuba_scene.SceneInfo`.
+        leaf_ids: its :class:`leafpipe.render.tracing.aovs.LeafIds` (None without leaves).
         far: the camera's far clip (``Z`` of pixels no sample hit).
     """
     h, w = info.height, info.width

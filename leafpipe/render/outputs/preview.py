@@ -199,7 +199,7 @@ def frame_label(path: Path, header: dict) -> str:
 def read_beauty(f: Path) -> tuple[dict, dict]:
     """(channels, header) of one EXR of a sequence that has a beauty; an unreadable file or one
     without R, G, B is bad input (one line naming the file)."""
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
 
     try:
         channels, header = read_exr(f)
