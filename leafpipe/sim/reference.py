@@ -374,7 +374,7 @@ class ReferenceSim:
 
     def state_at_time(self, t: float) -> dict:
         """State at t (s), integrating the wind grid from the cached point (or from 0) as LeafSim does."""
-        from leafpipe.sim import grid_index
+        from leafpipe.sim.leafsim import grid_index
 
         k, h = grid_index(t, self.p.wind_dt)
         if k < self.k:
