@@ -142,6 +142,12 @@ def parse_colour(value, space: str = DEFAULT_SPACE) -> np.ndarray:
     return srgb_to_working(srgb, space)
 
 
+def linear_rec709(colour) -> list[float]:
+    """A config colour as linear Rec.709 floats (the renderer's working space, the USD cache's
+    colours): :func:`parse_colour` in ``"rec709"``."""
+    return [float(x) for x in parse_colour(colour, "rec709")]
+
+
 def chromaticities(space: str = DEFAULT_SPACE) -> tuple[float, float, float, float,
                                                         float, float, float, float]:
     """CIE xy of the primaries and white of ``space``: ``(rx, ry, gx, gy, bx, by, wx, wy)``.

@@ -3,6 +3,7 @@
 Every error a user can cause by bad input is an :class:`InputError`: the CLI prints its one-line
 message and exits with status 2, without a traceback and without writing output. Everything else
 that goes wrong at run time is a :class:`LeafpipeError` (exit status 1, reason on the last line).
+:func:`located_error` and :func:`first_line` make the one line of a file named by the shot.
 """
 
 from __future__ import annotations
@@ -62,3 +63,28 @@ class BackendError(InputError):
 
 class AssetError(InputError):
     """A file named by the shot (mesh, texture, HDR) is missing or unreadable."""
+
+
+def first_line(e: Exception) -> str:
+    """The gist of a library's exception in one line: the last line of its message (where readers
+    put the reason), else its type's name."""
+    text = str(e).strip().splitlines()
+    return text[-1].strip() if text else type(e).__name__
+
+
+def located_error(loaded, key_path: tuple, message: str) -> AssetError:
+    """An :class:`AssetError` at the shot's key ``key_path`` (e.g. ``("set", 0, "file")``):
+    ``FILE:LINE: set[0].file: message``, the line where the key stands in the shot's YAML.
+
+    Args:
+        loaded: the :class:`leafpipe.config.LoadedShot` (its ``path`` and ``line_of``).
+        key_path: the key's path, names and list indices.
+        message: what is wrong with the file the key names.
+    """
+    file = str(loaded.path) if loaded.path else "<shot>"
+    line = loaded.line_of(*key_path)
+    where = f"{file}:{line}" if line is not None else file
+    key = ""
+    for p in key_path:
+        key += f"[{p}]" if isinstance(p, int) else (f".{p}" if key else str(p))
+    return AssetError(f"{where}: {key}: {message}")

@@ -192,27 +192,30 @@ def test_envmap_shot_gets_a_textured_dome_and_no_sun(tmp_path, llvm):
 
 def test_rotated_set_piece_in_usd_and_render(cache):
     from leafpipe.config import load_shot
-    from leafpipe.scene.setpieces import set_shape
+    from leafpipe.render.tracing.mitsuba_scene import set_piece_shape
 
     shot, root = cache
     want = Rotation.from_euler("xyz", ROT, degrees=True).apply(TETRA * SCALE) + TRANSLATE
     stage = Usd.Stage.Open(str(root))
     pts = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath("/World/Set/rock")).GetPointsAttr().Get())
     np.testing.assert_allclose(pts, want, atol=1e-5)
-    shape, _ = set_shape(load_shot(shot), 0)
+    shape, _ = set_piece_shape(load_shot(shot), 0)
     verts = np.asarray(shape.vertex_positions_buffer()).reshape(-1, 3)
     np.testing.assert_allclose(verts, pts, atol=1e-6)
 
 
-def test_no_rotation_keeps_the_old_transform_exactly(llvm):
-    import mitsuba as mi
+def test_no_rotation_is_scale_then_translate_exactly(tmp_path):
+    """Without rotate_deg a set piece's vertices are ``scale * p + translate`` (float64, stored
+    float32), bit for bit: the rotation adds nothing, not even rounding."""
+    from leafpipe.config import load_shot
+    from leafpipe.scene.setpieces import set_mesh_arrays
 
-    from leafpipe.config.schema import SetMesh
-    from leafpipe.scene.setpieces import set_to_world
-
-    s = SetMesh(name="a", file="a.ply", translate=(0.3, -1.7, 2.9), scale=1.37)
-    old = mi.ScalarTransform4f().translate([0.3, -1.7, 2.9]) @ mi.ScalarTransform4f().scale(1.37)
-    assert np.array_equal(np.asarray(set_to_world(s).matrix), np.asarray(old.matrix))
+    write_ply(tmp_path / "rock.ply", TETRA, TETRA_FACES)
+    (tmp_path / "s.yaml").write_text(MINIMAL_SHOT + "set: [{name: rock, file: rock.ply, translate: [0.3, -1.7, 2.9], "
+                                     "scale: 1.37}]\n")
+    verts, faces, _ = set_mesh_arrays(load_shot(tmp_path / "s.yaml"), 0)
+    want = (TETRA.astype(np.float32).astype(np.float64) * 1.37 + np.array([0.3, -1.7, 2.9])).astype(np.float32)
+    assert np.array_equal(verts, want) and np.array_equal(faces, TETRA_FACES)
 
 
 # --------------------------------------------------------------------------------- sun convention

@@ -24,7 +24,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, Field, field_validator, model_validator
 
 from leafpipe.frames import parse_fps
-from leafpipe.scene.setpieces import BARK_SRGB
+from leafpipe.scene.materials import BARK_SRGB
 from leafpipe.scene.species import SPECIES
 from leafpipe.config.base import StrictModel
 

@@ -3,8 +3,8 @@
 An asset is read once per process (:func:`read_asset`, cached by file, modification time and
 placement) into a :class:`TreeAsset` in world space (metres, Y up):
 
-* PLY / OBJ (through meshio): the ``quad`` cells are the cards; triangles and other polygons
-  (fan-triangulated) are bark.
+* PLY / OBJ (through meshio, :func:`read_mesh_file`, which reads the set pieces too): the
+  ``quad`` cells are the cards; triangles and other polygons (fan-triangulated) are bark.
 * USD (through pxr): ``cards`` names a ``Mesh`` prim whose faces (all quads) are the cards, or a
   ``PointInstancer`` whose points are: each the unit quad ``(-0.5, 0, 0.5) .. (0.5, 0, -0.5)``
   (leafpipe's cache prototype: width along local x, normal +y, stem at z = +0.5, tip at z = -0.5,
@@ -21,7 +21,7 @@ width and length are the edges' extents along ``Tan`` and ``Lup``, the centre th
 A rectangular card is reproduced exactly by the leaf quad ``C +- Tan w/2 +- Lup l/2``.
 
 Placement (``scale``, ``rotate_deg``, ``translate``) is applied after the file's own transforms, in
-the convention of set pieces (:func:`leafpipe.scene.setpieces.set_to_world`).
+the convention of set pieces (:func:`placement`, :func:`leafpipe.scene.setpieces.set_mesh_arrays`).
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from leafpipe.errors import first_line
 
 UNIT_CARD = np.array([[-0.5, 0.0, 0.5], [0.5, 0.0, 0.5], [0.5, 0.0, -0.5], [-0.5, 0.0, -0.5]])
 MIN_CARD_EDGE_M = 1e-6
@@ -108,28 +110,52 @@ def _fan(polys: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- PLY / OBJ
-def _read_meshio(path: Path):
-    """(card corners (C, 4, 3), bark vertices (V, 3), bark triangles (F, 3)) of a PLY/OBJ file."""
+class MeshFileError(ValueError):
+    """A PLY/OBJ file that meshio cannot read; the message is the reader's reason, one line."""
+
+
+def read_mesh_file(path: str | Path) -> tuple[np.ndarray, list[tuple[str, np.ndarray]]]:
+    """The points (V, 3) float64 and cells ``[(type, (n, k) int64 indices)]`` (file order) of a PLY
+    or OBJ file, through meshio: the one reader of PLY/OBJ meshes, tree assets and set pieces alike.
+
+    Raises:
+        MeshFileError: meshio cannot read the file.
+    """
     import meshio
 
+    path = Path(path)
     reader = meshio.ply.read if path.suffix.lower() == ".ply" else meshio.obj.read   # (meshio.read exits on errors)
     try:
         mesh = reader(str(path))
     except Exception as e:  # noqa: BLE001 - meshio raises many kinds on a corrupt file
-        raise AssetReadError(f"cannot read mesh: {_first_line(e)}") from None
-    pts = np.asarray(mesh.points, np.float64)[:, :3]
-    quads = [c.data for c in mesh.cells if c.type == "quad"]
-    tris = [_fan(np.asarray(c.data)) for c in mesh.cells
-            if c.type == "triangle" or c.type.startswith("polygon")]
+        raise MeshFileError(first_line(e)) from None
+    return (np.asarray(mesh.points, np.float64)[:, :3],
+            [(c.type, np.asarray(c.data, np.int64)) for c in mesh.cells])
+
+
+def fan_triangles(cells: list[tuple[str, np.ndarray]], types: tuple[str, ...]) -> np.ndarray:
+    """Fan triangles (F, 3) of the cells whose type is one of ``types`` (``"polygon"``: any
+    polygon cell), in file order."""
+    tris = [_fan(d) for t, d in cells if t in types or ("polygon" in types and t.startswith("polygon"))]
+    return np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+
+
+def own_vertices(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices the triangles ``faces`` use (in file order) and the faces renumbered to them."""
+    used, faces = np.unique(faces, return_inverse=True)
+    return points[used], faces.reshape(-1, 3)
+
+
+def _read_meshio(path: Path):
+    """(card corners (C, 4, 3), bark vertices (V, 3), bark triangles (F, 3)) of a PLY/OBJ file."""
+    try:
+        pts, cells = read_mesh_file(path)
+    except MeshFileError as e:
+        raise AssetReadError(f"cannot read mesh: {e}") from None
+    quads = [d for t, d in cells if t == "quad"]
     corners = pts[np.concatenate(quads)] if quads else np.zeros((0, 4, 3))
-    faces = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
-    used, faces = np.unique(faces, return_inverse=True)       # only the bark's own vertices
-    return corners, pts[used], faces.reshape(-1, 3)
-
-
-def _first_line(e: Exception) -> str:
-    text = str(e).strip().splitlines()
-    return text[-1].strip() if text else type(e).__name__
+    verts, faces = own_vertices(pts, fan_triangles(cells, ("triangle", "polygon")))   # the bark's own
+    return corners, verts, faces
 
 
 # ----------------------------------------------------------------------------- USD
@@ -198,7 +224,7 @@ def _read_usd(path: Path, cards: str):
     try:
         stage = Usd.Stage.Open(str(path))
     except Tf.ErrorException as e:
-        raise AssetReadError(f"cannot read USD stage: {_first_line(e)}") from None
+        raise AssetReadError(f"cannot read USD stage: {first_line(e)}") from None
     if not Sdf.Path.IsValidPathString(cards):
         raise AssetReadError(f"{cards!r} is not a valid prim path", "cards")
     prim = stage.GetPrimAtPath(cards)

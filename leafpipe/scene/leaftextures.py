@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
+from leafpipe.errors import first_line, located_error
 from leafpipe.scene.atlas import SPECIES, atlas_images
-from leafpipe.scene.setpieces import first_line, located_error
 
 ROLES = ("albedo", "opacity", "translucency")
 SUFFIXES = (".png", ".exr")

@@ -1,24 +1,22 @@
-"""Set geometry the render and the USD cache share: procedural trunks under emitters and the shot's
-PLY/OBJ set meshes (loaded through Mitsuba's readers, so both see the same vertices)."""
+"""Set geometry the render and the USD cache share, as plain arrays in world space: procedural
+trunks under emitters, the shot's PLY/OBJ set meshes and the from_mesh assets' bark.
+
+A set mesh is read by :func:`leafpipe.scene.asset.read_mesh_file` (meshio), the reader of the
+PLY/OBJ tree assets, for ``validate``, the render and the USD cache alike: every polygon
+fan-triangulated, the faces' own vertices kept in file order, placed by
+:func:`leafpipe.scene.asset.placement` (scale, then rotate, then translate) in float64 and stored
+as float32. The files' normals and texture coordinates are not read (a set piece is one colour;
+the render shades it with the vertex normals Mitsuba computes from its triangles).
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from leafpipe.errors import AssetError
-
-#: Albedo of the procedural trunks (sRGB), in the render and the USD cache.
-BARK_SRGB = "#4a3b2e"
-
-
-def located_error(loaded, key_path: tuple, message: str) -> AssetError:
-    file = str(loaded.path) if loaded.path else "<shot>"
-    line = loaded.line_of(*key_path)
-    where = f"{file}:{line}" if line is not None else file
-    key = ""
-    for p in key_path:
-        key += f"[{p}]" if isinstance(p, int) else (f".{p}" if key else str(p))
-    return AssetError(f"{where}: {key}: {message}")
+from leafpipe.colour import linear_rec709
+from leafpipe.errors import located_error
+from leafpipe.scene.asset import (AssetReadError, MeshFileError, emitter_asset, fan_triangles, own_vertices,
+                                  placement, read_mesh_file)
 
 
 def trunk_mesh_arrays(base, top, r0: float, r1: float, segments: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -57,8 +55,6 @@ def emitter_assets(loaded) -> dict:
         AssetError: a file is missing or unreadable, holds no cards, or names an unknown prim
             (``FILE:LINE: emitters[i].from_mesh.KEY: message``).
     """
-    from leafpipe.scene.asset import AssetReadError, emitter_asset
-
     out = {}
     for i, e in enumerate(loaded.shot.emitters):
         if e.from_mesh is None:
@@ -83,55 +79,26 @@ def bark_meshes(loaded) -> list[tuple[str, np.ndarray, np.ndarray, list[float]]]
     return out
 
 
-def first_line(e: Exception) -> str:
-    text = str(e).strip().splitlines()
-    return text[-1].strip() if text else type(e).__name__
+def set_mesh_arrays(loaded, i: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """World-space (vertices (V, 3) float32, triangles (F, 3) int32, linear Rec.709 colour) of set
+    mesh ``i`` (module docstring).
 
-
-def set_shape(loaded, i: int, bsdf: dict | None = None):
-    import mitsuba as mi
-
+    Raises:
+        AssetError: the file is missing, unreadable or holds no faces
+            (``FILE:LINE: set[i].file: message``).
+    """
     s = loaded.shot.set[i]
     path = loaded.resolve(s.file)
     if not path.is_file():
         raise located_error(loaded, ("set", i, "file"), f"mesh file {str(path)!r} not found")
-    kind = "ply" if path.suffix.lower() == ".ply" else "obj"
-    d = {"type": kind, "filename": str(path), "to_world": set_to_world(s),
-         "bsdf": bsdf or diffuse_bsdf(linear_rec709(s.colour))}
     try:
-        shape = mi.load_dict(d)
-    except Exception as e:  # noqa: BLE001
-        raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {first_line(e)}") from None
-    return shape, linear_rec709(s.colour)
+        points, cells = read_mesh_file(path)
+    except MeshFileError as e:
+        raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {e}") from None
+    verts, faces = own_vertices(points, fan_triangles(cells, ("triangle", "quad", "polygon")))
+    if not len(faces):
+        raise located_error(loaded, ("set", i, "file"), f"mesh {str(path)!r} holds no faces")
+    m = placement(float(s.scale), s.rotate_deg, s.translate)
+    verts = (verts @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+    return verts, faces.astype(np.int32), linear_rec709(s.colour)
 
-
-def set_to_world(s):
-    """A set piece's ``to_world``: scale, then rotate (``rotate_deg``: about world X, then Y, then
-    Z, i.e. ``R = Rz @ Ry @ Rx``), then translate: :func:`leafpipe.scene.asset.placement`, the
-    matrix the from_mesh assets are placed with, as a Mitsuba transform."""
-    import mitsuba as mi
-
-    from leafpipe.scene.asset import placement
-
-    m = placement(float(s.scale), getattr(s, "rotate_deg", (0.0, 0.0, 0.0)), s.translate)
-    return mi.ScalarTransform4f(m.tolist())
-
-
-def diffuse_bsdf(rgb) -> dict:
-    """Mitsuba's ``diffuse`` BSDF dict of a linear Rec.709 colour."""
-    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(rgb)}}
-
-
-def linear_rec709(colour) -> list[float]:
-    """A config colour as linear Rec.709 floats (the scene's working space)."""
-    from leafpipe.colour import parse_colour
-
-    return [float(x) for x in parse_colour(colour, "rec709")]
-
-
-def set_mesh_arrays(loaded, i: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    """World-space (vertices (V, 3) float32, triangles (F, 3) int32, linear colour) of set mesh ``i``."""
-    shape, colour = set_shape(loaded, i)
-    v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
-    f = np.asarray(shape.faces_buffer(), dtype=np.int32).reshape(-1, 3)
-    return v, f, colour

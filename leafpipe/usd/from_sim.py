@@ -21,7 +21,7 @@ def cache_meta(loaded, command_line: str):
     """Shot-level facts for the USD layers (shared by chunk writing and stitching): colours in linear
     Rec.709, the sun in lux and the dome in nits (:func:`leafpipe.scene.lighting.usd_light_rig`)."""
     from leafpipe.scene.lighting import sun_direction, usd_light_rig
-    from leafpipe.scene.setpieces import linear_rec709
+    from leafpipe.colour import linear_rec709
     from leafpipe.usd.layers import CacheMeta
 
     shot = loaded.shot
@@ -46,7 +46,7 @@ def leaf_looks(loaded) -> dict:
     """:attr:`CacheMeta.leaf_looks` of the shot's ``leaves.species[].textures`` (checked first:
     a missing or unreadable file is a located error). Translucency has no UsdPreviewSurface input."""
     from leafpipe.scene.leaftextures import check_shot_textures, has_alpha, texture_files
-    from leafpipe.scene.setpieces import linear_rec709
+    from leafpipe.colour import linear_rec709
 
     check_shot_textures(loaded)
     out = {}
@@ -61,7 +61,9 @@ def leaf_looks(loaded) -> dict:
 
 def set_meshes_and_colours(loaded) -> tuple[list, dict]:
     """:func:`set_meshes` and each piece's linear Rec.709 albedo by name (trunks: bark)."""
-    from leafpipe.scene.setpieces import BARK_SRGB, bark_meshes, linear_rec709, set_mesh_arrays, trunks
+    from leafpipe.colour import linear_rec709
+    from leafpipe.scene.materials import BARK_SRGB
+    from leafpipe.scene.setpieces import bark_meshes, set_mesh_arrays, trunks
 
     shot = loaded.shot
     out, colours = [], {}

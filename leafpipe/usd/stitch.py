@@ -17,7 +17,7 @@ The look (what Karma / Storm need to render the cache like leafpipe's frame):
   alone is therefore the diffuse colour: the hue of every leaf is right everywhere, the veins are
   not drawn (the texture's grey RGB stays in the file for a MaterialX graph). Known differences
   from the render: the detail map averages 0.85 over a leaf, so USD leaves are ~0.23 EV brighter;
-  UsdPreviewSurface has no diffuse transmission (the render's 0.45), so backlit leaves do not glow.
+  UsdPreviewSurface has no diffuse transmission (the render's ``LEAF_DIFF_TRANS``), so backlit leaves do not glow.
 * Leaves of a species with texture files (``leaves.species[].textures``, see
   :mod:`leafpipe.scene.leaftextures`): the material references the shot's own files (relative to
   the root's folder): ``diffuseColor`` is the albedo (``sourceColorSpace`` sRGB for a PNG, raw for
@@ -47,6 +47,7 @@ from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
 from leafpipe.errors import InputError
 from leafpipe.frames import format_frame_spec
+from leafpipe.scene.materials import LEAF_ROUGHNESS
 from leafpipe.usd.layers import (CAMERA_ATTRS, CAMERA_PATH, LEAVES_PATH, WORLD_PATH, CacheMeta,
                                  InstancerStatic, check_static, check_suffix, define_camera,
                                  open_layer, stamp_stage, write_layer)
@@ -67,7 +68,6 @@ QUAD_ST = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=np.fl
 
 _OPACITY_THRESHOLD = 0.5
 _SUN_ANGLE_DEG = 0.53
-_LEAF_ROUGHNESS = 0.6      # the render's principledthin roughness
 _FALLBACK_TINT = (0.3, 0.5, 0.1)
 
 
@@ -338,7 +338,7 @@ def _author_materials(stage: Usd.Stage, meta: CacheMeta, static: InstancerStatic
     UsdGeom.Scope.Define(stage, LOOKS_PATH)
     looks = {}
     for species, name in zip(static.species, _prim_names(static.species, "species")):
-        mat, surf = _preview_material(stage, LOOKS_PATH.AppendChild(name), _LEAF_ROUGHNESS)
+        mat, surf = _preview_material(stage, LOOKS_PATH.AppendChild(name), LEAF_ROUGHNESS)
         look = (meta.leaf_looks or {}).get(species) or {}
         if not look.get("albedo"):
             _tint_network(stage, mat, surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f))

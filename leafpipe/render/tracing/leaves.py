@@ -5,7 +5,8 @@ Leaf material: ``mask(principledthin)``. The mask's opacity is the atlas silhoue
 product of the leaf's tint, stored as the face attribute ``face_tint`` (read by a ``mesh_attribute``
 texture), and the atlas detail map (greyscale vein/mottle multiplier); Mitsuba has no texture
 product, so ``_ProductTexture`` (a small Python ``mi.Texture``, traced into the kernel like any
-plugin) multiplies the two. ``diff_trans`` 0.45 makes backlit leaves glow; roughness 0.6. A
+plugin) multiplies the two. ``diff_trans`` makes backlit leaves glow (roughness and diffuse
+transmission: :mod:`leafpipe.scene.materials`, shared with the USD cache's looks). A
 species with ``textures`` (:mod:`leafpipe.scene.leaftextures`) has its files resampled into its
 atlas column: its albedo replaces the detail (the detail map is then RGB), its opacity the
 silhouette, and a translucency map makes ``diff_trans`` a bitmap of the same atlas.
@@ -21,14 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from leafpipe.colour import linear_rec709
 from leafpipe.render.tracing.leafmesh import default_faces, default_texcoords
 from leafpipe.scene.atlas import SPECIES
 from leafpipe.scene.leaftextures import textured_atlas_images
-from leafpipe.scene.setpieces import linear_rec709
+from leafpipe.scene.materials import LEAF_DIFF_TRANS, LEAF_ROUGHNESS
 
 LEAF_KEY = "leaves"                  # the leaf mesh's id (its key prefix in the scene's parameters)
-LEAF_ROUGHNESS = 0.6
-LEAF_DIFF_TRANS = 0.45
 ATLAS_SIZE = 256
 _registered: set[str] = set()
 

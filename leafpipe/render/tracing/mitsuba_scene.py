@@ -35,19 +35,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from leafpipe.colour import linear_rec709
+from leafpipe.errors import first_line, located_error
 from leafpipe.render.tracing.held import HeldLeaves, held_leaves
 from leafpipe.render.tracing.leafmesh import gather_quads, quad_coordinates
 from leafpipe.render.tracing.leaves import ATLAS_SIZE, LEAF_KEY, LeafMesh, leaf_mesh, leaf_statics
 from leafpipe.scene.leaftextures import check_shot_textures, load_shot_textures
 from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
 from leafpipe.scene.lighting import sunsky_dict
-from leafpipe.scene.setpieces import BARK_SRGB
-from leafpipe.scene.setpieces import diffuse_bsdf as _diffuse
-from leafpipe.scene.setpieces import first_line as _first_line
-from leafpipe.scene.setpieces import linear_rec709
-from leafpipe.scene.setpieces import located_error as _located
-from leafpipe.scene.setpieces import set_shape as _set_shape
-from leafpipe.scene.setpieces import bark_meshes, trunks
+from leafpipe.scene.materials import BARK_SRGB
+from leafpipe.scene.setpieces import bark_meshes, set_mesh_arrays, trunks
 
 LEAF_GROUP = "leaf_group"
 LEAF_INSTANCE = "leaf_instance"
@@ -99,16 +96,38 @@ class SceneInfo:
 
 
 # ----------------------------------------------------------------------------- helpers
-def _mesh(name: str, vertices: np.ndarray, faces: np.ndarray, bsdf_dict: dict):
+def _mesh(name: str, vertices: np.ndarray, faces: np.ndarray, bsdf_dict: dict, smooth: bool = False):
+    """A Mitsuba mesh of world-space triangles with the BSDF ``bsdf_dict``; ``smooth``: shaded with
+    vertex normals computed from the triangles (as Mitsuba's PLY/OBJ loaders do for a file
+    without normals), else flat."""
     import mitsuba as mi
 
-    m = mi.Mesh(name, vertex_count=len(vertices), face_count=len(faces), has_vertex_normals=False)
+    m = mi.Mesh(name, vertex_count=len(vertices), face_count=len(faces), has_vertex_normals=smooth)
     p = mi.traverse(m)
     p["vertex_positions"] = mi.Float(np.ascontiguousarray(vertices, np.float32).reshape(-1))
     p["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).reshape(-1))
     p.update()
+    if smooth:
+        m.recompute_vertex_normals()
     m.set_bsdf(mi.load_dict(bsdf_dict))
     return m
+
+
+def _diffuse(rgb) -> dict:
+    """Mitsuba's ``diffuse`` BSDF dict of a linear Rec.709 colour."""
+    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(rgb)}}
+
+
+def set_piece_shape(loaded, i: int):
+    """``(Mitsuba mesh, albedo)`` of set piece ``i``: its world-space triangles
+    (:func:`leafpipe.scene.setpieces.set_mesh_arrays`, the USD cache's too), smooth-shaded, diffuse.
+
+    Raises:
+        AssetError: the file is missing, unreadable or holds no faces (located message).
+    """
+    verts, faces, colour = set_mesh_arrays(loaded, i)
+    name = f"set_{loaded.shot.set[i].name}"
+    return _mesh(name, verts, faces, _diffuse(colour), smooth=True), colour
 
 
 # ----------------------------------------------------------------------------- build
@@ -141,13 +160,13 @@ def emitter_dict(loaded) -> dict:
     if lt.type == "envmap":
         path = loaded.resolve(lt.envmap)
         if not path.is_file():
-            raise _located(loaded, ("lighting", "envmap"), f"environment map {str(path)!r} not found")
+            raise located_error(loaded, ("lighting", "envmap"), f"environment map {str(path)!r} not found")
         d = {"type": "envmap", "filename": str(path), "scale": float(lt.envmap_scale)}
         try:
             mi.load_dict(d)
         except Exception as e:  # noqa: BLE001 - Mitsuba raises RuntimeError / ValueError
-            raise _located(loaded, ("lighting", "envmap"),
-                           f"cannot read environment map {str(path)!r}: {_first_line(e)}") from None
+            raise located_error(loaded, ("lighting", "envmap"),
+                                f"cannot read environment map {str(path)!r}: {first_line(e)}") from None
         return d
     return sunsky_dict(lt, lt.sun_scale, lt.sky_scale)
 
@@ -157,7 +176,7 @@ def check_assets(loaded_shot) -> None:
     (environment map, set meshes, leaf textures), before any simulation or rendering work."""
     emitter_dict(loaded_shot)
     for i in range(len(loaded_shot.shot.set)):
-        _set_shape(loaded_shot, i)
+        set_mesh_arrays(loaded_shot, i)
     check_shot_textures(loaded_shot)                # read and checked; build_scene resamples them
     bark_meshes(loaded_shot)
 
@@ -196,7 +215,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
 
     # 1. Assets first, so a bad file fails before any heavy work.
     emitter = emitter_dict(loaded_shot)
-    set_shapes = [_set_shape(loaded_shot, i) for i in range(len(shot.set))]
+    set_shapes = [set_piece_shape(loaded_shot, i) for i in range(len(shot.set))]
     leaf_textures = load_shot_textures(loaded_shot, ATLAS_SIZE)
 
     # 2. Integrator, sensor, light rig and the static geometry: ground, trunks, set.
@@ -222,7 +241,8 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     # 4. The scene, its parameters and what the frame loop and the integrator need to know.
     scene = mi.load_dict(d)
     if shot.lighting.type == "sunsky":
-        scene.integrator().horizon = horizon_radiance(scene, linear_rec709(shot.ground.colour), shot.ground.height)
+        ground = linear_rec709(shot.ground.colour)
+        scene.integrator().horizon = horizon_radiance(scene, ground, shot.ground.height)
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
