@@ -1,5 +1,7 @@
-"""The shot configuration: schema (:mod:`.schema`), YAML loader (:mod:`.loader`) and the resource
-(memory) policy (:mod:`.resources`). Imports only the package's base modules (errors, frames, colour)."""
+"""The shot configuration: schema (:mod:`.schema`), YAML loader with line tracking (:mod:`.loader`),
+the from_mesh assets' checks (:mod:`.assets`), the resource (memory) policy (:mod:`.resources`) and
+the generated config reference (:mod:`.reference`). Imports the base modules (errors, frames,
+colour) and the shot facts of :mod:`leafpipe.scene` (species, materials, set pieces, textures)."""
 
 from leafpipe.config.loader import LoadedShot, load_shot, parse_override, validate_dict
 from leafpipe.config.resources import WORKLOADS, check_resources, machine_memory_bytes, memory_estimate_bytes
