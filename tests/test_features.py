@@ -33,9 +33,11 @@ def F():
 
 
 def _reference(F, seed, ids, settings, n_variants=8):
-    d = F.draw_numpy(seed, ids)
-    return F.features_numpy_reference(d["labels"], d["variants"], d["phases"], d["gamma_normals"],
-                                      d["gamma_accept"], d["gamma_boost"], settings, n_variants)
+    """tests/features_reference.py (its own Table 1 and thresholds) on the code's draws."""
+    from features_reference import features_reference
+
+    return features_reference(F.draw_numpy(seed, ids), settings.duration_concentration,
+                              settings.initial_label_probs, n_variants)
 
 
 # --------------------------------------------------------------------------------------- constants

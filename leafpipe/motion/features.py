@@ -112,7 +112,8 @@ def _draw(seed: int, ids) -> dict[str, list]:
 
 
 def draw_numpy(seed: int, leaf_ids: np.ndarray) -> dict[str, np.ndarray]:
-    """The draws of :func:`compute_features` as numpy arrays (K, N), for :func:`features_numpy_reference`.
+    """The draws of :func:`compute_features` as numpy arrays (K, N): the random input of the tests'
+    independent reference of the draws -> features mapping (tests/features_reference.py).
 
     Keys: ``labels``, ``variants``, ``phases``, ``gamma_boost`` (5, N) uniforms; ``gamma_normals``
     (standard normals) and ``gamma_accept`` (uniforms), (5 * GAMMA_PROPOSALS, N), proposal-major per
@@ -286,59 +287,3 @@ def compute_features(seed: int, leaf_ids: np.ndarray, settings: FeatureSettings,
     ids = _as_leaf_ids(leaf_ids)
     m = backend.current().module
     return compute_features_dr(seed, m.UInt32(ids), settings, n_variants).to_numpy()
-
-
-# ----------------------------------------------------------------------------------------------
-# Plain numpy reference of the same mapping (for tests)
-# ----------------------------------------------------------------------------------------------
-
-def features_numpy_reference(labels_u: np.ndarray, variants_u: np.ndarray, phases_u: np.ndarray,
-                             gamma_normals: np.ndarray, gamma_accept: np.ndarray,
-                             gamma_boost: np.ndarray, settings: FeatureSettings,
-                             n_variants: int = 8) -> dict[str, np.ndarray]:
-    """Numpy implementation of the draws -> features mapping of :func:`compute_features_dr`.
-
-    Inputs are the arrays of :func:`draw_numpy` (shapes (5, N) or (30, N), float32). Returns a
-    dict with ``labels``, ``variants`` (N, 5) int32 and ``durations``, ``phases`` (N, 5) float32.
-    """
-    n_variants = _check_n_variants(n_variants)
-    f32 = np.float32
-    lu = np.asarray(labels_u, dtype=f32)
-    n = lu.shape[1]
-    init_cdf = _initial_cdf(settings)
-    trans_cdf = _transition_cdf()
-
-    labels = np.zeros((n, N_STAGES), dtype=np.int32)
-    labels[:, 0] = (lu[0][:, None] >= init_cdf[None, :]).sum(axis=1)
-    for s in range(1, N_STAGES):
-        labels[:, s] = (lu[s][:, None] >= trans_cdf[labels[:, s - 1]]).sum(axis=1)
-
-    vu = np.asarray(variants_u, dtype=f32)
-    variants = np.minimum((vu * f32(n_variants)).astype(np.uint32), n_variants - 1).T.astype(np.int32)
-
-    alpha = float(settings.duration_concentration)
-    dd = alpha + 1.0 - 1.0 / 3.0
-    cc = 1.0 / math.sqrt(9.0 * dd)
-    zs = np.asarray(gamma_normals, dtype=f32)
-    ua_all = np.asarray(gamma_accept, dtype=f32)
-    ub = np.asarray(gamma_boost, dtype=f32)
-    log_g = np.empty((N_STAGES, n), dtype=f32)
-    for s in range(N_STAGES):
-        done = np.zeros(n, dtype=bool)
-        lg = np.full(n, math.log(dd), dtype=f32)
-        for k in range(GAMMA_PROPOSALS):
-            z = zs[s * GAMMA_PROPOSALS + k]
-            ua = ua_all[s * GAMMA_PROPOSALS + k]
-            t = f32(1.0) + f32(cc) * z
-            v = t * t * t
-            vpos = v > 0
-            log_v = np.log(np.where(vpos, v, f32(1.0)))
-            acc = vpos & (np.log(f32(1.0) - ua) < f32(0.5) * z * z + f32(dd) - f32(dd) * v + f32(dd) * log_v)
-            lg = np.where(acc & ~done, f32(math.log(dd)) + log_v, lg)
-            done |= acc
-        log_g[s] = lg + np.log(f32(1.0) - ub[s]) * f32(1.0 / alpha)
-    e = np.exp(log_g - log_g.max(axis=0, keepdims=True))
-    durations = (e / e.sum(axis=0, keepdims=True)).T.astype(f32)
-
-    phases = np.asarray(phases_u, dtype=f32).T.copy()
-    return {"labels": labels, "variants": variants, "durations": durations, "phases": phases}
