@@ -314,31 +314,41 @@ def _validate_dir(d: Path) -> Path:
     return d
 
 
-def _unreadable(path: Path, how: str) -> None:
-    """Make ``path`` a file validate cannot read: chmod 000 (only where that denies reading: not for
-    root), or a directory in its place (unreadable as a file for any user, root included)."""
-    if how == "chmod":
-        path.chmod(0)
-        try:
-            path.open("rb").close()
-        except PermissionError:
-            return
-        path.chmod(0o644)
-        pytest.skip("running as root: chmod 000 does not deny reading (the 'directory' case covers it)")
-    path.unlink()
-    path.mkdir()
+def _chmod_denies_reading(d: Path) -> bool:
+    """Whether chmod 000 keeps this user from reading a file (not for root)."""
+    probe = d / "probe"
+    probe.write_bytes(b"x")
+    probe.chmod(0)
+    try:
+        probe.open("rb").close()
+        return False
+    except PermissionError:
+        return True
+    finally:
+        probe.chmod(0o644)
+        probe.unlink()
 
 
 @pytest.mark.parametrize("how", ["directory", "chmod"])
-@pytest.mark.parametrize("name, key, line", [("rock.obj", "set[0].file", 14),
-                                             ("opacity.png", "leaves.species[0].textures.opacity", 8)])
-def test_validate_refuses_a_file_it_cannot_read(tmp_path, name, key, line, how):
-    d = _validate_dir(tmp_path / "s")
-    rc, out, err = leafpipe("validate", str(d / "shot.yaml"))
+def test_validate_refuses_a_file_it_cannot_read(tmp_path, how):
+    """A set mesh or a leaf texture validate cannot read: exit 2, one located line naming the key
+    and the file. Made unreadable by chmod 000 where that denies reading (not as root: skipped), or
+    by a directory in the file's place, which no user, root included, can read as a file."""
+    if how == "chmod" and not _chmod_denies_reading(tmp_path):
+        pytest.skip("running as root: chmod 000 does not deny reading (the 'directory' case covers it)")
+    good = _validate_dir(tmp_path / "good")
+    rc, out, err = leafpipe("validate", str(good / "shot.yaml"))
     assert rc == 0, err                                           # readable: the shot passes
-    _unreadable(d / name, how)
-    rc, out, err = leafpipe("validate", str(d / "shot.yaml"))
-    assert rc == 2, (rc, out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    assert lines[0].startswith(f"leafpipe: {d / 'shot.yaml'}:") and key in lines[0] and name in lines[0], lines[0]
+    for name, key in (("rock.obj", "set[0].file"), ("opacity.png", "leaves.species[0].textures.opacity")):
+        d = tmp_path / name.replace(".", "_")
+        shutil.copytree(good, d)
+        if how == "chmod":
+            (d / name).chmod(0)
+        else:
+            (d / name).unlink()
+            (d / name).mkdir()
+        rc, out, err = leafpipe("validate", str(d / "shot.yaml"))
+        assert rc == 2, (name, rc, out, err)
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in err, err
+        assert lines[0].startswith(f"leafpipe: {d / 'shot.yaml'}:") and key in lines[0] and name in lines[0], lines[0]
