@@ -65,7 +65,7 @@ def test_name_hashes_and_manifest_equal_the_reference():
     _, f = cm.name_hashes(many)
     want = [spec_float_bits(mmh3.hash(n.encode(), 0, signed=False)) for n in many]
     assert f.view(np.uint32).tolist() == want
-    assert any(w != mmh3.hash(n.encode(), 0, signed=False) for n, w in zip(many, want))   # fix-ups among them
+    assert any(w != mmh3.hash(n.encode(), 0, signed=False) for n, w in zip(many, want, strict=True))   # fix-ups among them
 
 
 @pytest.mark.parametrize("typename", ["CryptoLeaf", "CryptoObject", "CryptoMatte132", "CryptoMaterial71"])

@@ -120,7 +120,7 @@ def test_pf_eq1_segments(samples):
             assert _within(np.abs(part[:, 0]).max() / u, 0.6, 1.0, 0.03), (v, np.abs(part[:, 0]).max() / u)
             assert _within(np.abs(part[:, 1] + u).max() / u, 0.2, 0.5, 0.03), (v, np.abs(part[:, 1] + u).max() / u)
             sides.append(np.sign(part[:, 0].sum()))
-        assert all(a == -b for a, b in zip(sides, sides[1:])), (v, sides)
+        assert all(a == -b for a, b in zip(sides, sides[1:], strict=False)), (v, sides)
         assert np.all(rec[:, 2] == 0.0)                                  # planar
 
 

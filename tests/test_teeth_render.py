@@ -83,7 +83,7 @@ def test_render_jsonl_has_one_line_per_frame_with_the_stage_seconds(tiny):
     lines = (out / "tiny.render.jsonl").read_text().splitlines()
     rows = [json.loads(s) for s in lines]
     assert [r["frame"] for r in rows] == [1, 2, 3]
-    for r, f in zip(rows, (1, 2, 3)):
+    for r, f in zip(rows, (1, 2, 3), strict=True):
         assert Path(r["path"]).name == f"tiny.{f:04d}.exr" and Path(r["path"]).is_file()
         for stage in STAGES:
             assert isinstance(r[stage], (int, float)) and r[stage] >= 0, (f, stage, r)

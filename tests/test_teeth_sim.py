@@ -5,10 +5,7 @@ and leaves resting on the ground within the rest lift, on both sides.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-import pytest
 
 from leafpipe.cli import main
 
