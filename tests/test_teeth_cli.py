@@ -205,7 +205,7 @@ def test_cache_interrupted_leaves_nothing(long_shot, tmp_path, sig, status, line
 def test_preview_interrupted_leaves_nothing(tmp_path, sig, status, line):
     import mitsuba as mi
 
-    from leafpipe.render.exr import write_exr
+    from leafpipe.render.outputs.exr import write_exr
 
     src, out = tmp_path / "r", tmp_path / "p"
     src.mkdir()
@@ -246,7 +246,7 @@ simulation: {dataset: motion.npz}
 def _asset_dir(d: Path) -> Path:
     from PIL import Image
 
-    from leafpipe.render.exr import write_exr
+    from leafpipe.render.outputs.exr import write_exr
 
     d.mkdir()
     (d / "shot.yaml").write_text(ASSET_SHOT)

@@ -1,4 +1,4 @@
-"""Cryptomatte IDs against references that do not go through leafpipe.render.cryptomatte: typed-in
+"""Cryptomatte IDs against references that do not go through leafpipe.render.outputs.cryptomatte: typed-in
 MurmurHash3_x86_32 values (published vectors, and values computed once with the ``mmh3`` library),
 ``mmh3`` called here, and the float32 bit fix-up of the specification written out with struct.
 """
@@ -12,7 +12,7 @@ import mmh3
 import numpy as np
 import pytest
 
-from leafpipe.render import cryptomatte as cm
+from leafpipe.render.outputs import cryptomatte as cm
 
 # MurmurHash3_x86_32, seed 0, of the UTF-8 bytes. "", "hello" and the fox are published test
 # vectors of the algorithm; the others were computed once with mmh3 and typed in. The leaf_ and

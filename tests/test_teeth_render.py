@@ -134,7 +134,7 @@ def test_denoise_bounds_need_the_guides(seed):
     noisy 0.80): guided 0.0035-0.0037 over the image and 0.025-0.031 in the 8 columns around the
     edge; without guides 0.0057-0.0063 and 0.060-0.066; albedo alone 0.0050-0.0054 and 0.043-0.049.
     Bounds: the image under noisy / 160 (0.0050) and the edge band under 0.04."""
-    from leafpipe.render.denoise import denoise
+    from leafpipe.render.outputs.denoise import denoise
 
     clean, noisy, albedo, normal = _known_image(seed=seed)
     out = denoise(noisy, albedo, normal)
@@ -179,7 +179,7 @@ import hashlib, sys
 import drjit as dr
 import numpy as np
 dr.set_thread_count(int(sys.argv[1]))
-from leafpipe.render.denoise import denoise
+from leafpipe.render.outputs.denoise import denoise
 out = []
 for h, w in ((180, 320), (270, 480)):
     y, x = np.mgrid[0:h, 0:w] / float(w)
@@ -238,7 +238,7 @@ def test_successive_frames_of_a_static_scene_have_independent_noise(tmp_path, ll
     e_k = I_k - R of independent frames correlate only through R's own noise, var(R) / (var(I) +
     var(R)) = 1/17 = 0.06, give or take 0.02 (1 / sqrt(2304 pixels)); the same noise in both frames
     gives 1. Bound 0.25. (Measured: 0.047; with the frame left out of the seed, 1.0.)"""
-    from leafpipe.render.exr import read_exr
+    from leafpipe.render.outputs.exr import read_exr
 
     shot = tmp_path / "static.yaml"
     shot.write_text(STATIC_SHOT)
