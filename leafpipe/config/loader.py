@@ -58,6 +58,7 @@ class LoadedShot:
         out = [(f"set[{i}].file", x.file) for i, x in enumerate(s.set)]
         out += [(f"emitters[{i}].from_mesh.file", e.from_mesh.file) for i, e in enumerate(s.emitters)
                 if e.from_mesh is not None]
+        out += [(f"ground.{k}.file", t.file) for k in ("mesh", "heightmap") if (t := getattr(s.ground, k)) is not None]
         for i, sp in enumerate(s.leaves.species):
             tx = getattr(sp, "textures", None)
             out += [(f"leaves.species[{i}].textures.{r}", getattr(tx, r)) for r in ("albedo", "opacity", "translucency")
@@ -204,7 +205,7 @@ def _expected(err: dict) -> str | None:
         op = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}[t]
         bound = next(iter(ctx.values())) if ctx else "?"
         return f"a value {op} {bound}"
-    if t == "literal_error":
+    if t in ("literal_error", "value_error"):
         return ctx.get("expected")
     if t in ("too_short", "too_long"):
         return f"{ctx.get('min_length', ctx.get('max_length', '?'))} items" if t == "too_short" else \

@@ -33,6 +33,15 @@ ASSET_BYTES_PER_FILE_BYTE = 6
 TEXTURE_BYTES_PER_PIXEL = 3 * 4 * 8
 
 
+# Terrain and colliders. A height field's grid, per vertex (two triangles): measured here (a
+# 2049 x 2049 16-bit PNG, `render` of one 32x18 frame against the flat plane, `/usr/bin/time -v`):
+# +1.0 GB, 244 bytes a vertex (the numpy grid, normals, the Mitsuba mesh and its BVH). The leaves'
+# colliders (set pieces with collide: true, the from_mesh bark, the terrain) are held once more by
+# the simulation's collider scene: counted again at the render's figure (COLLIDER_COPIES).
+TERRAIN_BYTES_PER_VERTEX = 250
+COLLIDER_COPIES = 1
+
+
 def memory_estimate_bytes(shot, *, workload: str = "render", assets: int = 0) -> int:
     """Peak memory of a workload ('features', 'simulate' or 'render') on the shot's leaves, from
     the figures measured above, plus ``assets`` bytes (:func:`asset_bytes`)."""
@@ -43,20 +52,41 @@ def memory_estimate_bytes(shot, *, workload: str = "render", assets: int = 0) ->
 def asset_bytes(loaded) -> int:
     """Memory the shot's asset files take: :data:`ASSET_BYTES_PER_FILE_BYTE` times the size on disk of
     every ``set[].file`` and ``emitters[].from_mesh.file``, plus the largest leaf texture's decoded
-    copies (:data:`TEXTURE_BYTES_PER_PIXEL`; textures are read one at a time). A missing file
-    counts 0; the asset checks report it."""
+    copies (:data:`TEXTURE_BYTES_PER_PIXEL`; textures are read one at a time), plus the terrain and
+    the colliders (:func:`collider_bytes`). A missing file counts 0; the asset checks report it."""
     from leafpipe.scene.leaftextures import texture_files, texture_pixels
 
     shot = loaded.shot
     pixels = [texture_pixels(p) for roles in texture_files(loaded).values() for p in roles.values()]
     files = [s.file for s in shot.set] + [e.from_mesh.file for e in shot.emitters if e.from_mesh is not None]
+    return ASSET_BYTES_PER_FILE_BYTE * _file_bytes(loaded, files) \
+        + TEXTURE_BYTES_PER_PIXEL * max(pixels, default=0) + collider_bytes(loaded)
+
+
+def collider_bytes(loaded) -> int:
+    """Memory of the terrain and of the leaves' colliders: the ground mesh (as a set piece) or the
+    height field (:data:`TERRAIN_BYTES_PER_VERTEX`), plus :data:`COLLIDER_COPIES` more of everything
+    leaves collide with (set pieces with ``collide: true``, from_mesh files, the terrain)."""
+    from leafpipe.scene.terrain import terrain_vertex_count
+
+    shot = loaded.shot
+    ground = [shot.ground.mesh.file] if shot.ground.mesh is not None else []
+    colliding = [s.file for s in shot.set if s.collide] + \
+        [e.from_mesh.file for e in shot.emitters if e.from_mesh is not None]
+    terrain = ASSET_BYTES_PER_FILE_BYTE * _file_bytes(loaded, ground) \
+        + TERRAIN_BYTES_PER_VERTEX * terrain_vertex_count(shot, loaded.base_dir)
+    return (1 + COLLIDER_COPIES) * terrain + COLLIDER_COPIES * ASSET_BYTES_PER_FILE_BYTE * _file_bytes(loaded, colliding)
+
+
+def _file_bytes(loaded, files) -> int:
+    """Total size on disk of ``files`` (a missing file counts 0; the asset checks report it)."""
     total = 0
     for f in files:
         try:
             total += loaded.resolve(f).stat().st_size
         except OSError:
             pass
-    return ASSET_BYTES_PER_FILE_BYTE * total + TEXTURE_BYTES_PER_PIXEL * max(pixels, default=0)
+    return total
 
 
 def machine_memory_bytes() -> int:

@@ -44,12 +44,14 @@ def _check_colour(value):
 Colour = Annotated[str | tuple[float, float, float], AfterValidator(_check_colour)]
 
 
-def _located_error(loc: tuple, value, message: str):
-    """A ValidationError at ``loc`` (a check across sections, located at the value it refuses)."""
+def _located_error(loc: tuple, value, message: str, expected: str | None = None):
+    """A ValidationError at ``loc`` (a check across sections, located at the value it refuses;
+    ``expected`` is said after the value)."""
     from pydantic import ValidationError
     from pydantic_core import InitErrorDetails, PydanticCustomError
 
-    err = PydanticCustomError("value_error", "{m}", {"m": message})
+    ctx = {"m": message} if expected is None else {"m": message, "expected": expected}
+    err = PydanticCustomError("value_error", "{m}", ctx)
     return ValidationError.from_exception_data("Shot", [InitErrorDetails(type=err, loc=loc, input=value)])
 
 
@@ -350,13 +352,83 @@ class Wind(StrictModel):
         return v
 
 
-class Ground(StrictModel):
-    """The ground plane leaves land on."""
+def _usd_prim_rule(suffix: str, prim: str | None) -> None:
+    """A USD file needs a Mesh prim path, a PLY/OBJ file none (an error located at ``prim``)."""
+    if suffix in (".ply", ".obj") and prim is not None:
+        raise _located_error(("prim",), prim, f"a prim path is for USD files only, not a {suffix} file",
+                             expected="no prim")
+    if suffix not in (".ply", ".obj") and not (prim or "").startswith("/"):
+        raise _located_error(("prim",), prim, f"a {suffix} file needs the path of the Mesh prim to read",
+                             expected="a prim path /...")
 
-    height: float = Field(0.0, description="Ground plane height (y), metres.")
-    size_m: PosFloat = Field(40.0, description="Width of the square ground in renders and caches.")
+
+def _check_mesh_suffix(value: str) -> str:
+    suffix = Path(value).suffix.lower()
+    if suffix not in ASSET_SUFFIXES:
+        raise ValueError(f"mesh file must be one of {', '.join(ASSET_SUFFIXES)} (got {suffix or 'no suffix'})")
+    return value
+
+
+MeshPath = Annotated[str, AfterValidator(_check_mesh_suffix)]
+PRIM_DOC = "USD files only (required there): the path of the Mesh prim to read, through its world transform."
+
+
+class GroundMesh(StrictModel):
+    """A terrain mesh: every face of a PLY/OBJ file, or one Mesh prim of a USD file."""
+
+    file: MeshPath = Field(description="PLY, OBJ or USD (.usd/.usda/.usdc) file, relative to the shot file. "
+                           "It may be open (a sheet): leaves collide with its surface.")
+    prim: str | None = Field(None, description=PRIM_DOC)
+    translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation, metres (ground.height is added to y).")
+    rotate_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Rotation [rx, ry, rz], degrees, as set[].rotate_deg.")
+    scale: PosFloat = Field(1.0, description="Uniform scale (the file's units to metres).")
+
+    @model_validator(mode="after")
+    def _prim(self):
+        _usd_prim_rule(Path(self.file).suffix.lower(), self.prim)
+        return self
+
+
+class Heightmap(StrictModel):
+    """A height field: a greyscale image over a square centred at the origin (its top row at -Z,
+    its left column at -X), one vertex per pixel, two triangles per cell."""
+
+    file: str = Field(description="16-bit or 8-bit greyscale PNG (value / 65535 or / 255) or EXR (channel Y, "
+                      "else R, else its first; values as they are, any finite value), relative to the shot "
+                      "file; 2 to 4096 pixels a side.")
+    size_m: PosFloat = Field(description="Side of the square the image covers, metres (a non-square image is "
+                             "stretched over it).")
+    height_m: float = Field(ge=0, allow_inf_nan=False, description="Height of a pixel value of 1 above "
+                            "ground.height, metres.")
+
+    @field_validator("file")
+    @classmethod
+    def _suffix(cls, v):
+        if Path(v).suffix.lower() not in (".png", ".exr"):
+            raise ValueError("a height map must be a .png or .exr file")
+        return v
+
+
+class Ground(StrictModel):
+    """The ground leaves land on: the flat plane at ``height`` (the default), a mesh or a height
+    field. A terrain renders as object ``ground`` and is ``/World/Ground`` in the USD cache; the
+    simulation's flat-plane landing then lies at its lowest point."""
+
+    height: float = Field(0.0, description="Ground plane height (y), metres; with a terrain, added to its heights.")
+    size_m: PosFloat = Field(40.0, description="Width of the square flat ground in renders and caches (not "
+                             "used by a terrain).")
     colour: Colour = Field("#4b5a2c", description="Ground albedo (sRGB hex or [r, g, b]); the USD cache gets it as linear Rec.709 (displayColor and a UsdPreviewSurface diffuseColor).")
     settle_time_s: PosFloat = Field(0.35, description="Time a landed leaf takes to settle flat.")
+    mesh: GroundMesh | None = Field(None, description="The ground as a mesh instead of the plane (not with heightmap).")
+    heightmap: Heightmap | None = Field(None, description="The ground as a height field instead of the plane "
+                                        "(not with mesh): y = height + value x height_m.")
+
+    @model_validator(mode="after")
+    def _one_terrain(self):
+        if self.mesh is not None and self.heightmap is not None:
+            raise _located_error(("heightmap",), ["mesh", "heightmap"], "ground.mesh and ground.heightmap are "
+                                 "mutually exclusive", expected="one of them")
+        return self
 
 
 class CameraKey(StrictModel):
@@ -441,10 +513,13 @@ class RenderSettings(StrictModel):
 
 
 class SetMesh(StrictModel):
-    """A piece of set geometry read from a PLY or OBJ file."""
+    """A piece of set geometry read from a PLY, OBJ or USD file."""
 
     name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", description="Object name (Cryptomatte, USD prim).")
-    file: str = Field(description="PLY or OBJ file, relative to the shot file.")
+    file: str = Field(description="PLY, OBJ or USD (.usd/.usda/.usdc) file, relative to the shot file.")
+    prim: str | None = Field(None, description=PRIM_DOC)
+    collide: bool = Field(True, description="Leaves collide with the piece (false: rendered and cached only, "
+                          "e.g. a distant piece). Open meshes are fine: leaves collide with surfaces.")
     colour: Colour = Field("#808080", description="Albedo (sRGB); linear Rec.709 displayColor and material in the USD cache.")
     translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation, metres.")
     rotate_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Rotation [rx, ry, rz], degrees: about world X, then Y, "
@@ -454,9 +529,15 @@ class SetMesh(StrictModel):
     @field_validator("file")
     @classmethod
     def _suffix(cls, v):
-        if Path(v).suffix.lower() not in (".ply", ".obj"):
-            raise ValueError(f"set mesh file must be .ply or .obj (got {Path(v).suffix or 'no suffix'})")
+        if Path(v).suffix.lower() not in ASSET_SUFFIXES:
+            raise ValueError(f"set mesh file must be one of {', '.join(ASSET_SUFFIXES)} "
+                             f"(got {Path(v).suffix or 'no suffix'})")
         return v
+
+    @model_validator(mode="after")
+    def _prim(self):
+        _usd_prim_rule(Path(self.file).suffix.lower(), self.prim)
+        return self
 
 
 class ExrOutput(StrictModel):

@@ -56,8 +56,10 @@ from leafpipe.scene.setpieces import diffuse_bsdf as _diffuse
 from leafpipe.scene.setpieces import first_line as _first_line
 from leafpipe.scene.setpieces import linear_rec709 as _linear
 from leafpipe.scene.setpieces import located_error as _located
+from leafpipe.scene.setpieces import mesh_shape
 from leafpipe.scene.setpieces import set_shape as _set_shape
 from leafpipe.scene.setpieces import bark_meshes, trunks
+from leafpipe.scene.terrain import ground_floor, shot_terrain, vertex_normals
 
 LEAF_KEY = "leaves"
 LEAF_GROUP = "leaf_group"
@@ -302,10 +304,11 @@ def held_pays(n_leaves: int, n_held: int, updates_per_frame: int, samples_per_fr
 
 def check_assets(loaded_shot) -> None:
     """Raise the located :class:`AssetError` of the first missing or unreadable file the shot names
-    (environment map, set meshes, leaf textures), before any simulation or rendering work."""
+    (environment map, set meshes, terrain, leaf textures), before any simulation or rendering work."""
     emitter_dict(loaded_shot)
     for i in range(len(loaded_shot.shot.set)):
         _set_shape(loaded_shot, i)
+    shot_terrain(loaded_shot)
     check_shot_textures(loaded_shot)                # read and checked; build_scene resamples them
     bark_meshes(loaded_shot)
 
@@ -342,6 +345,8 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     # 1. Assets first, so a bad file fails before any heavy work.
     emitter = emitter_dict(loaded_shot)
     set_shapes = [_set_shape(loaded_shot, i) for i in range(len(shot.set))]
+    terrain = shot_terrain(loaded_shot)
+    floor = ground_floor(shot, loaded_shot.base_dir)
     leaf_textures = load_shot_textures(loaded_shot, ATLAS_SIZE)
 
     # 2. Integrator, sensor, light rig and the static geometry: ground, trunks, set.
@@ -350,7 +355,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
                               "clamp": float(shot.render.clamp)},
                "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp),
                "sky": emitter}
-    objects = _static_objects(shot, set_shapes, bark_meshes(loaded_shot))
+    objects = _static_objects(shot, set_shapes, bark_meshes(loaded_shot), terrain, floor)
     for key, o in objects:
         d[key] = o.shape
 
@@ -370,7 +375,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     register()
     scene = mi.load_dict(d)
     if shot.lighting.type == "sunsky":
-        scene.integrator().horizon = horizon_radiance(scene, _linear(shot.ground.colour), shot.ground.height)
+        scene.integrator().horizon = horizon_radiance(scene, _linear(shot.ground.colour), floor)
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
@@ -459,21 +464,26 @@ def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):
     return float(height), mi.Color3f(*(float(x) for x in np.asarray(albedo, np.float64) / np.pi * e))
 
 
-def _static_objects(shot, set_shapes, barks=()) -> list[tuple[str, SceneObject]]:
+def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> list[tuple[str, SceneObject]]:
     """(scene dict key, :class:`SceneObject`) of the ground, the procedural trunks, the set
     pieces (``set_shapes``: their loaded (shape, albedo)) and the from_mesh assets' bark
-    (``barks``: :func:`~leafpipe.scene.setpieces.bark_meshes`), in that order."""
+    (``barks``: :func:`~leafpipe.scene.setpieces.bark_meshes`), in that order. The ground is the
+    ``terrain`` (:func:`~leafpipe.scene.terrain.terrain_mesh`, smooth normals) or the flat square;
+    the trunks stand on ``floor`` (:func:`~leafpipe.scene.terrain.ground_floor`)."""
     import mitsuba as mi
 
     g = shot.ground
     ground_albedo = _linear(g.colour)
-    ground = mi.load_dict({"type": "rectangle", "bsdf": _diffuse(ground_albedo),
-                           "to_world": mi.ScalarTransform4f().translate([0.0, g.height, 0.0])
-                           @ mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)
-                           @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
+    if terrain is None:
+        ground = mi.load_dict({"type": "rectangle", "bsdf": _diffuse(ground_albedo),
+                               "to_world": mi.ScalarTransform4f().translate([0.0, g.height, 0.0])
+                               @ mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)
+                               @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
+    else:
+        ground = mesh_shape("ground", *terrain, _diffuse(ground_albedo), vertex_normals(*terrain))
     objects = [("ground", SceneObject("ground", ground, np.asarray(ground_albedo)))]
     bark = _linear(BARK_SRGB)
-    for name, verts, faces in trunks(shot):
+    for name, verts, faces in trunks(shot, floor):
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(bark)), np.asarray(bark))))
     for s, (shape, albedo) in zip(shot.set, set_shapes):
         objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))

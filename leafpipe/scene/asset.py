@@ -22,6 +22,11 @@ A rectangular card is reproduced exactly by the leaf quad ``C +- Tan w/2 +- Lup 
 
 Placement (``scale``, ``rotate_deg``, ``translate``) is applied after the file's own transforms, in
 the convention of set pieces (:func:`leafpipe.scene.setpieces.set_to_world`).
+
+:func:`read_mesh` reads plain geometry through the same readers (a ``set[]`` piece or a
+``ground.mesh`` from USD, a terrain from any of the formats): every face of a PLY/OBJ file, or
+one ``Mesh`` prim of a USD stage, fan-triangulated, placed as above. A vertex coordinate that is
+not finite (NaN or infinity) is refused by both readers.
 """
 
 from __future__ import annotations
@@ -218,6 +223,96 @@ def _read_usd(path: Path, cards: str):
     return corners, v, f
 
 
+# ----------------------------------------------------------------------------- plain meshes
+def _mesh_meshio(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3), triangles (F, 3)) of every face of a PLY/OBJ file (polygons fan-triangulated)."""
+    import meshio
+
+    reader = meshio.ply.read if path.suffix.lower() == ".ply" else meshio.obj.read
+    try:
+        mesh = reader(str(path))
+    except Exception as e:  # noqa: BLE001 - meshio raises many kinds on a corrupt file
+        raise AssetReadError(f"cannot read mesh: {_first_line(e)}") from None
+    pts = np.asarray(mesh.points, np.float64)
+    if pts.ndim != 2 or pts.shape[1] < 3 or not len(pts):
+        raise AssetReadError("cannot read mesh: no vertices found")
+    tris = [_fan(np.asarray(c.data)) for c in mesh.cells
+            if c.type in ("triangle", "quad") or c.type.startswith("polygon")]
+    faces = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+    return pts[:, :3], faces
+
+
+def _mesh_usd(path: Path, prim_path: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """(world vertices (V, 3), triangles (F, 3)) of the Mesh prim ``prim_path`` of a USD stage."""
+    from pxr import Sdf, Tf, Usd, UsdGeom
+
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Tf.ErrorException as e:
+        raise AssetReadError(f"cannot read USD stage: {_first_line(e)}") from None
+    if not prim_path or not Sdf.Path.IsValidPathString(prim_path) or not prim_path.startswith("/"):
+        raise AssetReadError(f"{prim_path!r} is not a valid prim path", "prim")
+    prim = stage.GetPrimAtPath(prim_path)
+    if not prim.IsValid():
+        raise AssetReadError(f"no prim {prim_path} in {path.name}", "prim")
+    if not prim.IsA(UsdGeom.Mesh):
+        raise AssetReadError(f"prim {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh", "prim")
+    pts, counts, idx = _usd_mesh(prim, Usd.TimeCode.EarliestTime())
+    if counts.sum() != len(idx) or (len(idx) and (idx.min() < 0 or idx.max() >= len(pts))):
+        raise AssetReadError(f"prim {prim_path}: face vertex counts and indices do not match its "
+                             f"{len(pts)} points", "prim")
+    return pts, _usd_triangles(counts, idx)
+
+
+def read_mesh(path: str | Path, prim: str | None = None, scale: float = 1.0, rotate_deg=(0.0, 0.0, 0.0),
+              translate=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The placed triangles of a mesh file (cached per file version, prim and placement).
+
+    Args:
+        path: PLY, OBJ (every face) or USD (``.usd``, ``.usda``, ``.usdc``: the Mesh prim ``prim``,
+            through its world transform at its earliest time sample).
+        prim: USD only: the Mesh prim's path.
+        scale, rotate_deg, translate: the placement (module docstring).
+
+    Returns:
+        ``(vertices (V, 3) float64, triangles (F, 3) int64)``, read-only, world space.
+
+    Raises:
+        AssetReadError: the file is missing, unreadable or holds a non-finite vertex coordinate
+            (key 'file'); ``prim`` names no Mesh prim (key 'prim').
+    """
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        raise AssetReadError(f"mesh file {str(path)!r} not found") from None
+    if not path.is_file():
+        raise AssetReadError(f"mesh file {str(path)!r} is not a file")
+    return _mesh_cached(str(path.resolve()), st.st_mtime_ns, st.st_size, prim, float(scale),
+                        tuple(float(a) for a in rotate_deg), tuple(float(t) for t in translate))
+
+
+@functools.lru_cache(maxsize=16)
+def _mesh_cached(path: str, _mtime: int, _size: int, prim, scale, rotate_deg, translate):
+    p = Path(path)
+    v, f = _mesh_meshio(p) if p.suffix.lower() in (".ply", ".obj") else _mesh_usd(p, prim)
+    _check_finite(v)
+    v = _apply(placement(scale, rotate_deg, translate), v)
+    f = np.asarray(f, np.int64).reshape(-1, 3)
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):
+        raise AssetReadError(f"a face names vertex {int(f.max())}, beyond the file's {len(v)} vertices")
+    for a in (v, f):
+        a.setflags(write=False)
+    return v, f
+
+
+def _check_finite(points: np.ndarray) -> None:
+    bad = np.flatnonzero(~np.all(np.isfinite(points), axis=1))
+    if len(bad):
+        raise AssetReadError(f"vertex {int(bad[0])} is not finite ({', '.join(f'{x:g}' for x in points[bad[0]])}); "
+                             f"{len(bad)} such vertices")
+
+
 # ----------------------------------------------------------------------------- read
 def read_asset(path: str | Path, cards: str | None = None, scale: float = 1.0,
                rotate_deg=(0.0, 0.0, 0.0), translate=(0.0, 0.0, 0.0)) -> TreeAsset:
@@ -250,6 +345,8 @@ def _read_cached(path: str, _mtime: int, size: int, cards, scale, rotate_deg, tr
         corners, verts, faces = _read_meshio(p)
     else:
         corners, verts, faces = _read_usd(p, cards)
+    _check_finite(corners.reshape(-1, 3))
+    _check_finite(verts)
     if len(corners) == 0:
         if cards is None or cards == "quads":
             raise AssetReadError(f"{p.name} has no leaf cards (quad faces)")

@@ -36,7 +36,8 @@ def cache_meta(loaded, command_line: str):
         shutter_open=-half, shutter_close=half,
         sun_direction=tuple(sun_direction(lt.sun_elevation_deg, lt.sun_azimuth_deg)),
         sun_intensity=rig.sun_lux, sun_colour=rig.sun_colour, ground_size=float(shot.ground.size_m),
-        ground_height=float(shot.ground.height), set_meshes=meshes, set_colours=colours,
+        ground_height=float(shot.ground.height), ground_mesh=ground_mesh(loaded), set_meshes=meshes,
+        set_colours=colours,
         ground_colour=tuple(linear_rec709(shot.ground.colour)),
         dome_intensity=rig.dome_nits, dome_colour=rig.dome_colour, dome_texture=rig.dome_texture,
         leaf_textures={s: f"textures/{s}.png" for s in SPECIES}, leaf_looks=leaf_looks(loaded))
@@ -59,13 +60,24 @@ def leaf_looks(loaded) -> dict:
     return out
 
 
+def ground_mesh(loaded) -> tuple | None:
+    """:attr:`CacheMeta.ground_mesh`: the shot's terrain (points, triangles, the render's smooth
+    normals), or None for the flat plane."""
+    from leafpipe.scene.terrain import shot_terrain, vertex_normals
+
+    t = shot_terrain(loaded)
+    return None if t is None else (t[0], t[1], vertex_normals(*t))
+
+
 def set_meshes_and_colours(loaded) -> tuple[list, dict]:
-    """:func:`set_meshes` and each piece's linear Rec.709 albedo by name (trunks: bark)."""
+    """:func:`set_meshes` and each piece's linear Rec.709 albedo by name (trunks: bark, standing on
+    the terrain's lowest point as in the render)."""
     from leafpipe.scene.setpieces import BARK_SRGB, bark_meshes, linear_rec709, set_mesh_arrays, trunks
+    from leafpipe.scene.terrain import ground_floor
 
     shot = loaded.shot
     out, colours = [], {}
-    for name, v, f in trunks(shot):
+    for name, v, f in trunks(shot, ground_floor(shot, loaded.base_dir)):
         out.append((name, v, np.full(len(f), 3, np.int32), f.reshape(-1).astype(np.int32)))
         colours[name] = tuple(linear_rec709(BARK_SRGB))
     for i, s in enumerate(shot.set):

@@ -88,6 +88,8 @@ class CacheMeta:
     sun_intensity: float            # lux (normalized UsdLux DistantLight); 0 = no sun
     ground_size: float              # metres, side of the square ground plane
     ground_height: float            # metres, y of the ground plane
+    # the terrain instead of the plane: (points (P, 3), triangles (F, 3), vertex normals (P, 3)), or None
+    ground_mesh: tuple | None = None
     set_meshes: list = field(default_factory=list)  # [(name, points (P,3), counts, indices)]
     leaf_textures: dict = field(default_factory=dict)  # species -> texture path (rel. root) | None
     # species -> the shot's texture files: {"albedo"/"opacity": absolute path, "alpha": the

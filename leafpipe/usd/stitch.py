@@ -535,15 +535,27 @@ def _mesh_extent(points: np.ndarray) -> Vt.Vec3fArray:
 
 
 def _author_ground(stage: Usd.Stage, meta: CacheMeta) -> None:
+    """``/World/Ground``: the terrain (``meta.ground_mesh``: triangles, vertex normals) or the
+    flat square of side ``ground_size`` at ``ground_height``."""
     h, s = float(meta.ground_height), 0.5 * float(meta.ground_size)
-    if s <= 0:
+    if meta.ground_mesh is not None:
+        pts, tris, normals = (np.ascontiguousarray(a) for a in meta.ground_mesh)
+        pts = pts.astype(np.float32)
+        counts = np.full(len(tris), 3, np.int32)
+        indices = tris.astype(np.int32).reshape(-1)
+    elif s > 0:
+        # Counter-clockwise seen from +Y: the right-handed normal is +Y.
+        pts = np.array([[-s, h, -s], [-s, h, s], [s, h, s], [s, h, -s]], dtype=np.float32)
+        counts, indices, normals = np.array([4], np.int32), np.array([0, 1, 2, 3], np.int32), None
+    else:
         return
-    # Counter-clockwise seen from +Y: the right-handed normal is +Y.
-    pts = np.array([[-s, h, -s], [-s, h, s], [s, h, s], [s, h, -s]], dtype=np.float32)
     mesh = UsdGeom.Mesh.Define(stage, "/World/Ground")
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
-    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([4]))
-    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray([0, 1, 2, 3]))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(indices))
+    if normals is not None:
+        mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(normals, np.float32)))
+        mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     mesh.CreateExtentAttr(_mesh_extent(pts))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     _colour_look(stage, mesh.GetPrim(), "GroundLook", meta.ground_colour)
