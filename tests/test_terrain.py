@@ -133,6 +133,30 @@ def test_heightmap_renders_as_ground(tmp_path):
     assert rgb(ch)[inside].mean() > 0.01                              # lit, not black
 
 
+def test_far_ground_reaches_the_horizon_beyond_a_terrain(tmp_path):
+    """Rays below the horizon that miss a small terrain (a 2 m flat height field at y = -1) see the
+    far, lit ground as they do beyond the flat plane (the same shot with a 1 m ground square at
+    y = -1): the same radiance, not black. Pixels chosen where the ray meets y = -1 more than
+    1.5 m from the origin in x or z (off both squares)."""
+    from PIL import Image
+
+    Image.fromarray(np.zeros((2, 2), np.uint16)).save(tmp_path / "flat.png")
+    frames = {}
+    for name, ground in (("terrain", "{height: -1.0, heightmap: {file: flat.png, size_m: 2.0, height_m: 1.0}}"),
+                         ("plane", "{height: -1.0, size_m: 1.0}")):
+        shot = write_shot(tmp_path / f"{name}.yaml", res=(W, H), spp=4, ground=ground)
+        frames[name], _ = render_one(load(shot), tmp_path, NoLeaves(), name=name)
+    f = W * 35.0 / 36.0
+    px, py = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    dx, dy = (px - W / 2) / f, -(py - H / 2) / f
+    t = np.where(dy < 0, 2.0 / np.maximum(-dy, 1e-9), np.inf)           # 1 + t dy = -1
+    far = (dy < -0.02) & ((np.abs(t * dx) > 1.5) | (np.abs(5.0 - t) > 1.5))
+    assert far.sum() > 0.2 * W * H
+    terrain, plane = rgb(frames["terrain"])[far], rgb(frames["plane"])[far]
+    assert terrain.mean() > 0.01
+    np.testing.assert_allclose(terrain, plane, rtol=1e-3, atol=1e-4)
+
+
 @pytest.mark.parametrize("kind", ["obj", "usda"])
 def test_ground_mesh_is_placed_and_cached(tmp_path, capsys, kind):
     """ground.mesh: the file's triangle (OBJ, or a USD Mesh prim under a translated Xform) scaled,
