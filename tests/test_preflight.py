@@ -67,7 +67,7 @@ def test_validate_summary():
     rc, out, err = leafpipe("validate", DEFAULT, "--leaves", "1000")
     assert rc == 0 and err == ""
     assert out.strip() == (f"{DEFAULT}: ok (shot 'garden', frames 1001:1072 at 24 fps, 1000 leaves, "
-                           "~613 MiB to render, ~212 MiB to simulate or cache)")   # the tree assets' 11 MiB included
+                           "~624 MiB to render, ~223 MiB to simulate or cache)")   # the tree assets: 11 MiB, and 11 more as colliders
 
 
 def test_farm_memory_is_the_workers(tmp_path):
