@@ -198,6 +198,18 @@ def test_ground_mesh_is_placed_and_cached(tmp_path, capsys, kind):
     np.testing.assert_allclose(v[f[0]], want, atol=1e-5)
 
 
+def test_repainting_the_height_map_changes_the_config_hash(tmp_path):
+    """The height map's bytes are in the shot's config hash (a kept frame or cache layer made with
+    the old terrain is not kept)."""
+    from PIL import Image
+
+    Image.fromarray(np.zeros((2, 2), np.uint16)).save(tmp_path / "h.png")
+    shot = write_shot(tmp_path / "s.yaml", ground="{heightmap: {file: h.png, size_m: 2.0, height_m: 1.0}}")
+    before = load(shot).config_hash()
+    Image.fromarray(np.full((2, 2), 7, np.uint16)).save(tmp_path / "h.png")
+    assert load(shot).config_hash() != before
+
+
 def test_flat_ground_has_no_terrain_and_its_floor_is_ground_height(tmp_path):
     from leafpipe.scene.terrain import ground_collider, ground_floor, terrain_mesh
 
