@@ -301,7 +301,7 @@ def test_memory_check_counts_assets(tmp_path):
     asset = write_asset(tmp_path / "tree.ply", _cards(5))
     path = write_shot(tmp_path, asset.name, 20)
     loaded = load_shot(path)
-    assert asset_bytes(loaded) == ASSET_BYTES_PER_FILE_BYTE * asset.stat().st_size
+    assert asset_bytes(loaded) == 2 * ASSET_BYTES_PER_FILE_BYTE * asset.stat().st_size   # again as colliders (bark)
     need = memory_estimate_bytes(loaded.shot, workload="render", assets=asset_bytes(loaded))
     load_shot(path, memory_bytes=int(need / 0.8) + 1)                       # just fits
     with pytest.raises(ConfigError, match="MiB of mesh assets|bytes/leaf"):
