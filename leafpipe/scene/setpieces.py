@@ -6,7 +6,15 @@ PLY/OBJ tree assets, for ``validate``, the render and the USD cache alike: every
 fan-triangulated, the faces' own vertices kept in file order, placed by
 :func:`leafpipe.scene.asset.placement` (scale, then rotate, then translate) in float64 and stored
 as float32. The files' normals and texture coordinates are not read (a set piece is one colour;
-the render shades it with the vertex normals Mitsuba computes from its triangles).
+the render shades it with the vertex normals Mitsuba computes from its triangles). A USD set piece
+(``.usd``, ``.usda``, ``.usdc``) is the Mesh prim ``set[].prim``, read by
+:func:`leafpipe.scene.asset.read_mesh` through its world transform, then placed the same way.
+
+A set piece is refused (a located error) when its file is missing or unreadable, when a vertex
+coordinate is not finite, or when none of its triangles has an area of at least
+:data:`leafpipe.scene.terrain.DEGENERATE_AREA_M2`; smaller (degenerate) triangles are rendered and
+cached as they are (they cover nothing) and left out of its collider
+(:func:`colliding_set_pieces`). Open meshes are fine: leaves collide with surfaces.
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ import numpy as np
 from leafpipe.colour import linear_rec709
 from leafpipe.errors import located_error
 from leafpipe.scene.asset import (AssetReadError, MeshFileError, emitter_asset, fan_triangles, own_vertices,
-                                  placement, read_mesh_file)
+                                  placement, read_mesh, read_mesh_file)
 
 
 def trunk_mesh_arrays(base, top, r0: float, r1: float, segments: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -30,20 +38,23 @@ def trunk_mesh_arrays(base, top, r0: float, r1: float, segments: int = 16) -> tu
     return v, f.astype(np.uint32)
 
 
-def trunks(shot) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """The procedural trunks under emitters with ``trunk: true``: ``(name, vertices, faces)``.
+def trunks(shot, floor: float | None = None) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The procedural trunks under emitters with ``trunk: true``: ``(name, vertices, faces)``,
+    each from ``floor`` (default ``ground.height``; with a terrain its lowest point,
+    :func:`leafpipe.scene.terrain.ground_floor`, so that no trunk floats) up to its canopy's centre.
 
     Shared by the render and the USD cache, so both show the same set."""
+    floor = float(shot.ground.height if floor is None else floor)
     out = []
     for e in shot.emitters:
         if e.from_mesh is not None:          # the asset's own bark instead (bark_meshes)
             continue
         top = np.array(e.center, np.float64)
-        height = top[1] - shot.ground.height
+        height = top[1] - floor
         if not e.trunk or height <= 0.05:
             continue
         r0 = float(np.clip(0.035 * height + 0.04 * min(e.radii[0], e.radii[2]), 0.06, 0.5))
-        verts, faces = trunk_mesh_arrays([top[0], shot.ground.height, top[2]], top, r0, 0.45 * r0)
+        verts, faces = trunk_mesh_arrays([top[0], floor, top[2]], top, r0, 0.45 * r0)
         out.append((f"{e.name}_trunk", verts, faces))
     return out
 
@@ -91,14 +102,53 @@ def set_mesh_arrays(loaded, i: int) -> tuple[np.ndarray, np.ndarray, list[float]
     path = loaded.resolve(s.file)
     if not path.is_file():
         raise located_error(loaded, ("set", i, "file"), f"mesh file {str(path)!r} not found")
-    try:
-        points, cells = read_mesh_file(path)
-    except MeshFileError as e:
-        raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {e}") from None
-    verts, faces = own_vertices(points, fan_triangles(cells, ("triangle", "quad", "polygon")))
-    if not len(faces):
-        raise located_error(loaded, ("set", i, "file"), f"mesh {str(path)!r} holds no faces")
-    m = placement(float(s.scale), s.rotate_deg, s.translate)
-    verts = (verts @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
-    return verts, faces.astype(np.int32), linear_rec709(s.colour)
+    if path.suffix.lower() in (".usd", ".usda", ".usdc"):
+        verts, faces = usd_set_arrays(loaded, i)
+    else:
+        try:
+            points, cells = read_mesh_file(path)
+        except MeshFileError as e:
+            raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {e}") from None
+        verts, faces = own_vertices(points, fan_triangles(cells, ("triangle", "quad", "polygon")))
+        if not len(faces):
+            raise located_error(loaded, ("set", i, "file"), f"mesh {str(path)!r} holds no faces")
+        m = placement(float(s.scale), s.rotate_deg, s.translate)
+        verts = (verts @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+    check_surface(loaded, ("set", i, "file"), path, verts, faces)
+    return verts.astype(np.float32), faces.astype(np.int32), linear_rec709(s.colour)
 
+
+def usd_set_arrays(loaded, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """World-space (vertices (V, 3) float32, triangles (F, 3) uint32) of a USD set piece's Mesh prim."""
+    s = loaded.shot.set[i]
+    try:
+        v, f = read_mesh(loaded.resolve(s.file), s.prim, s.scale, s.rotate_deg, s.translate)
+    except AssetReadError as exc:
+        raise located_error(loaded, ("set", i, exc.key), str(exc)) from None
+    return v.astype(np.float32), f.astype(np.uint32)
+
+
+def check_surface(loaded, key_path: tuple, path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Refuse a mesh with a non-finite vertex or without a triangle of positive area (module docstring)."""
+    from leafpipe.scene.terrain import drop_degenerate
+
+    bad = np.flatnonzero(~np.all(np.isfinite(vertices), axis=1))
+    if len(bad):
+        raise located_error(loaded, key_path, f"mesh {str(path)!r}: vertex {int(bad[0])} is not finite "
+                            f"({len(bad)} such vertices)")
+    if not len(drop_degenerate(vertices, faces)):
+        raise located_error(loaded, key_path, f"mesh {str(path)!r} has no face of positive area "
+                            f"({len(faces)} faces)")
+
+
+def colliding_set_pieces(loaded) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The set pieces leaves collide with (``collide: true``, the default): ``(name, vertices (V, 3)
+    float32, triangles (F, 3) uint32)``, world space, without degenerate triangles (module docstring)."""
+    from leafpipe.scene.terrain import drop_degenerate
+
+    out = []
+    for i, s in enumerate(loaded.shot.set):
+        if s.collide:
+            v, f, _ = set_mesh_arrays(loaded, i)
+            out.append((s.name, v, drop_degenerate(v, f).astype(np.uint32)))
+    return out
