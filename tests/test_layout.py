@@ -8,11 +8,18 @@ under ``TYPE_CHECKING``), is resolved to a leafpipe module and its room. The ran
       < scene < config < motion < sim < render = usd < farm < bench < cli
 
 A module may import its own room, or a room of lower rank; the base modules may import each other;
-render and usd never import each other. ``leafpipe/__main__.py`` (``python -m leafpipe``) is the
+render and usd never import each other. Inside render (subpackages are room render), the outputs
+(``render/outputs/``) import neither the tracing (``render/tracing/``) nor the frame loop at
+render's top, and the tracing does not import the frame loop. ``leafpipe/__main__.py`` (``python -m leafpipe``) is the
 command line's entry point, like the ``leafpipe = leafpipe.cli:main`` console script, and ranks
 above cli. Imports must be static statements (no ``importlib``, ``import_module`` or
 ``__import__``), so that this test sees every one, and the parser is built explicitly (no access to
 argparse's private attributes).
+
+The same imports, file to file (``from leafpipe.sim import kernels`` is an edge to
+``leafpipe/sim/kernels.py``, ``from leafpipe.sim import LeafSim`` one to ``leafpipe/sim/__init__.py``),
+make a graph with no cycle: an import inside a function or under ``TYPE_CHECKING`` is an edge like a
+module-level one, so a circle cannot hide in a function-level import.
 """
 
 from __future__ import annotations
@@ -112,6 +119,92 @@ def _imports():
             yield path, _room(_dotted(path)), node, _targets(path, node)
 
 
+def _graph() -> dict[str, set[str]]:
+    """Module -> the leafpipe modules it imports (module- and function-level, ``TYPE_CHECKING``
+    included), file to file."""
+    graph: dict[str, set[str]] = {_dotted(p): set() for p in _modules()}
+    for path, _, _, targets in _imports():
+        graph[_dotted(path)].update(t for t in targets if t in graph and t != _dotted(path))
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of ``graph``: one per strongly connected component with more than one
+    module (Tarjan), each listed from its smallest name along a shortest way round."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    components: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                components.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return [_round_trip(graph, comp) for comp in sorted(components)]
+
+
+def _round_trip(graph: dict[str, set[str]], comp: list[str]) -> list[str]:
+    """A shortest cycle through ``comp[0]`` inside the component (breadth first)."""
+    start, members = comp[0], set(comp)
+    parents: dict[str, str] = {}
+    todo = [start]
+    while todo:
+        nxt = []
+        for v in todo:
+            for w in sorted(graph[v] & members):
+                if w == start:
+                    path = [v]
+                    while path[-1] != start:
+                        path.append(parents[path[-1]])
+                    return [start, *reversed(path[:-1]), start]
+                if w not in parents:
+                    parents[w] = v
+                    nxt.append(w)
+        todo = nxt
+    return comp
+
+
+def test_no_import_cycles():
+    graph = _graph()
+    assert sum(map(len, graph.values())) > 100, "the resolver misses imports"
+    cycles = _cycles(graph)
+    assert not cycles, "import cycles (module- or function-level):\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_cycle_finder_itself():
+    """The finder sees a circle through a function-level import and a TYPE_CHECKING one, and
+    nothing in a chain."""
+    chain = {"a": {"b"}, "b": {"c"}, "c": set()}
+    assert _cycles(chain) == []
+    assert _cycles({**chain, "c": {"a"}}) == [["a", "b", "c", "a"]]
+    assert _cycles({"a": {"b"}, "b": {"a"}, "c": {"c"}}) == [["a", "b", "a"]]
+    src = "def f():\n    from leafpipe.sim import wind\n"
+    tree = ast.parse(src)
+    node = next(n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom))
+    assert _targets(PKG / "sim" / "params.py", node) == ["leafpipe.sim.wind"]
+
+
 def test_every_room_is_ranked():
     rooms = {_room(_dotted(p)) for p in _modules()}
     assert rooms <= set(RANK), f"rooms without a rank: {sorted(rooms - set(RANK))}"
@@ -129,6 +222,28 @@ def test_imports_go_down_the_ranks():
                 bad.append(f"{_where(path, node)}: {src or 'leafpipe'} imports {dst_module}")
     assert seen > 100, f"only {seen} leafpipe imports found: the resolver misses some"
     assert not bad, "imports against the layout:\n" + "\n".join(bad)
+
+
+def _render_part(dotted: str) -> str:
+    """``leafpipe.render.tracing.x`` -> ``tracing``, ``leafpipe.render.outputs.x`` -> ``outputs``,
+    ``leafpipe.render.frame`` -> ``top``; "" outside render."""
+    parts = dotted.split(".")
+    if parts[:2] != ["leafpipe", "render"] or len(parts) < 3:
+        return ""
+    return parts[2] if parts[2] in ("tracing", "outputs") else "top"
+
+
+def test_render_outputs_and_tracing_stay_apart():
+    may_not = {"outputs": {"tracing", "top"}, "tracing": {"top"}}
+    bad, seen = [], 0
+    for path, _, node, targets in _imports():
+        src = _render_part(_dotted(path))
+        for dst in targets:
+            seen += src in may_not
+            if _render_part(dst) in may_not.get(src, ()):
+                bad.append(f"{_where(path, node)}: render {src} imports {dst}")
+    assert seen > 10, f"only {seen} imports from render's rooms found"
+    assert not bad, "\n".join(bad)
 
 
 def test_nothing_outside_cli_imports_cli():

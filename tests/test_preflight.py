@@ -79,6 +79,21 @@ def test_camera_keys_that_shape_the_shot_are_accepted(frames):
     assert [k.frame for k in shot.camera.keyframes] == list(frames)
 
 
+def test_the_camera_ground_check_is_the_flat_grounds():
+    """Under a terrain (mesh or height map) ground.height is no floor: a camera below it is not
+    refused by the schema (the terrain's surface is only known from its file)."""
+    from leafpipe.config import validate_dict
+    from leafpipe.errors import ConfigError
+
+    base = {"version": 2, "name": "g", "emitters": [{"name": "t", "center": [0, 8, 0], "radii": [1, 1, 1]}],
+            "camera": {"position": [0, 1, 9], "target": [0, 1, 0]}}
+    with pytest.raises(ConfigError, match="camera.position: the camera"):
+        validate_dict({**base, "ground": {"height": 2.0}}, file="<test>")
+    for terrain in ({"mesh": {"file": "t.obj", "translate": [0, -5, 0]}},
+                    {"heightmap": {"file": "h.exr", "size_m": 10, "height_m": 1}}):
+        validate_dict({**base, "ground": {"height": 2.0, **terrain}}, file="<test>")
+
+
 def test_corrupt_set_piece_and_dataset_are_refused(tmp_path):
     bad = tmp_path / "rock.ply"
     bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
@@ -112,9 +127,10 @@ def test_alias_bomb_is_refused_at_once(tmp_path):
 def test_validate_summary():
     rc, out, err = leafpipe("validate", DEFAULT, "--leaves", "1000")
     assert rc == 0 and err == ""
-    # render: 1000 x 2400 B + 480 x 270 pixels x 2000 B + 320 MiB + the tree assets' 11 MiB = 580 MiB
+    # render: 1000 x 2400 B + 480 x 270 pixels x 2000 B + 320 MiB + the tree assets' 11 MiB, and 11 more
+    # as colliders = 591 MiB
     assert out.strip() == (f"{DEFAULT}: ok (shot 'garden', frames 1001:1072 at 24 fps, 1000 leaves, "
-                           "~580 MiB to render, ~212 MiB to simulate or cache)")
+                           "~591 MiB to render, ~223 MiB to simulate or cache)")
 
 
 def test_farm_memory_is_the_workers(tmp_path):
