@@ -213,7 +213,7 @@ def _instance_transforms(inst, time) -> list:
             raise AssetReadError(f"{file}: prim {inst.GetPath()}: point {int(bad[0])} has a non-finite {name}: "
                                  f"({value})", "cards")
     return [Gf.Matrix4d().SetScale(Gf.Vec3d(s)) * Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Quatd(q).GetNormalized()))
-            * Gf.Matrix4d().SetTranslate(Gf.Vec3d(p)) for p, q, s in zip(pos, ori, scl)]
+            * Gf.Matrix4d().SetTranslate(Gf.Vec3d(p)) for p, q, s in zip(pos, ori, scl, strict=True)]
 
 
 def _usd_cards(prim, time) -> np.ndarray:
