@@ -126,12 +126,29 @@ def chunks(frames: list[int], size: int | None = None) -> list[list[int]]:
     return out
 
 
-def frame_path(template: str, frame: int) -> str:
-    """Replace the last run of ``#`` in ``template`` by the zero-padded frame number."""
-    runs = list(_HASHES.finditer(template))
+def template_problem(template: str) -> str | None:
+    """Why ``template`` is not an output path of a frame sequence, or None: it must hold exactly
+    one run of ``#`` (``shot.####.exr``); a second run (``v####/shot.####.exr``) would be written
+    literally, as a folder named ``v####``."""
+    runs = _HASHES.findall(template)
     if not runs:
-        raise InputError(f"output path {template!r} has no #### frame placeholder")
-    m = runs[-1]
+        return "has no #### frame placeholder"
+    if len(runs) > 1:
+        return (f"has {len(runs)} runs of '#' ({', '.join(runs)}): expected exactly one, the frame "
+                "number's #### placeholder")
+    return None
+
+
+def frame_path(template: str, frame: int) -> str:
+    """Replace the run of ``#`` in ``template`` by the zero-padded frame number.
+
+    Raises:
+        InputError: ``template`` has no run of ``#``, or more than one (:func:`template_problem`).
+    """
+    problem = template_problem(template)
+    if problem:
+        raise InputError(f"output path {template!r} {problem}")
+    m = next(_HASHES.finditer(template))
     width = len(m.group(0))
     num = f"{frame:0{width}d}" if frame >= 0 else f"-{-frame:0{width}d}"
     return template[:m.start()] + num + template[m.end():]

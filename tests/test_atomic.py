@@ -62,12 +62,14 @@ def test_interrupt_removes_temp_and_keeps_old_file(tmp_path, error):
 
 
 def test_remove_stale_temps_only_dead_writers_of_this_host(tmp_path):
+    """Every dead temporary of this host in the folder goes, of whatever output; nothing else."""
     host = temp_tag().rsplit("-", 1)[0]
     dead, live = _dead_pid(), os.getppid()
     names = {f".t.0001.tmp-{host}-{dead}.exr": True, f".t.0001.tmp-{host}-{dead}-3.exr": True,
              f".t.0001.tmp-{host}-{live}.exr": False, f".t.0001.tmp-{host}-{os.getpid()}.exr": False,
-             f".t.0001.tmp-otherworker-{dead}.exr": False, f".t.0002.tmp-{host}-{dead}.exr": False,
-             f".t.0001.tmp-{host}-{dead}.png": False, "t.0001.exr": False}
+             f".t.0001.tmp-otherworker-{dead}.exr": False, "t.0001.exr": False,
+             # the whole folder is judged: dead temporaries of other outputs go too
+             f".t.0002.tmp-{host}-{dead}.exr": True, f".t.0001.tmp-{host}-{dead}.png": True}
     for name in names:
         (tmp_path / name).write_bytes(b"x")
     removed = remove_stale_temps(tmp_path / "t.0001.exr")

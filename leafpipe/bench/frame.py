@@ -6,6 +6,7 @@ from __future__ import annotations
 import resource
 import tempfile
 import time
+from pathlib import Path
 
 
 def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence: bool = True) -> dict:
@@ -35,7 +36,9 @@ def bench_frame(loaded, frame: int | None = None, compare: bool = True, sequence
 
     shot = loaded.shot
     frame = shot.frames.start if frame is None else int(frame)
-    with tempfile.TemporaryDirectory(prefix="leafpipe-bench-") as tmp:
+    from leafpipe.atomic import scratch_dir
+
+    with scratch_dir(Path(tempfile.gettempdir()) / "leafpipe-bench") as tmp:   # the one temp scheme
         template = f"{tmp}/{shot.name}.####.exr"
         t0 = time.perf_counter()
         first = render_frames(loaded, [frame], template, log_json=False, progress=False)[0]

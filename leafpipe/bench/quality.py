@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+from pathlib import Path
 
 import numpy as np
 
@@ -107,7 +108,9 @@ def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp
     n_sub = len(shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples))
     spps = [2 ** k for k in range(int(math.log2(max_spp)) + 1)]
     rows = []
-    with tempfile.TemporaryDirectory(prefix="leafpipe-quality-") as tmp:
+    from leafpipe.atomic import scratch_dir
+
+    with scratch_dir(Path(tempfile.gettempdir()) / "leafpipe-quality") as tmp:   # the one temp scheme
         _render(with_render(loaded, spp=1, denoise=True), frame, tmp, "warmup")
         ref, ref_t = _render(with_render(loaded, spp=ref_spp, denoise=False), frame, tmp, "ref")
         for spp in spps:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 from leafpipe.cli.options import command_line, emit, frames_of, init, load, render_options, shot_options
 from leafpipe.errors import InputError
@@ -58,6 +59,10 @@ def cmd_preview(args) -> int:
         raise InputError("preview: give -o OUT_DIR (PNGs and a contact sheet) and/or --movie OUT.mp4")
     if args.movie and not str(args.movie).lower().endswith(".mp4"):
         raise InputError(f"--movie: expected an .mp4 file (got {args.movie!r})")
+    from leafpipe.atomic import check_destination
+
+    for dest in ([Path(args.output) / "contact_sheet.png"] if args.output else []) + ([args.movie] if args.movie else []):
+        check_destination(dest)          # before any frame is read
     if args.output:
         written = preview(args.src, args.output, exposure=args.exposure, layer="beauty" if args.raw else "auto",
                           view=args.view)
@@ -83,9 +88,12 @@ def cmd_flipbook(args) -> int:
     args.overrides = [*REVIEW_OVERRIDES, *args.overrides]
     loaded = load(args)
     frames = frames_of(args, loaded.shot)
-    init(args, loaded)
     if out == f"{args.shot_name_hint}.mp4":
         out = f"{loaded.shot.name}.mp4"
+    from leafpipe.atomic import check_destination
+
+    check_destination(out)               # before any frame is rendered
+    init(args, loaded)
     path = flipbook(loaded, frames, out, exposure=args.exposure, view=args.view, command_line=command_line(args),
                     on_progress=None if sys.stderr.isatty() else _log_line)
     print(f"wrote {path} ({len(frames)} frames)", file=sys.stderr)

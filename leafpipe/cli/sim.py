@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import os
 
 import numpy as np
 
@@ -17,25 +19,25 @@ def cmd_simulate(args) -> int:
     out = str(args.output)
     if not out.endswith(".npz"):
         raise InputError(f"-o/--output: expected a .npz file (got {out!r})")
+    from leafpipe.atomic import atomic_output, check_destination, scratch_dir
+
+    check_destination(out)
     # 2. simulate, frame by frame (the simulation keeps only the last grid state)
-    from leafpipe.atomic import atomic_output
     from leafpipe.sim import LeafSim
 
     sim = LeafSim(shot, base_dir=loaded.base_dir)
     n, f = sim.n, len(frames)
     # 3. stream frame by frame into memory-mapped .npy members (memory holds one frame, not F),
-    #    then pack them into the .npz, written atomically
-    import tempfile
+    #    then pack them into the .npz, written atomically; the scratch folder beside it is of the
+    #    atomic scheme, so a killed run's (gigabytes at a million leaves) goes with the next run
     import zipfile
     from pathlib import Path
 
     layout = {"positions": ((f, n, 3), np.float32), "orientations": ((f, n, 4), np.float32),
               "velocities": ((f, n, 3), np.float32), "angular_velocities": ((f, n, 3), np.float32),
               "landed": ((f, n), bool)}
-    with atomic_output(out) as tmp, tempfile.TemporaryDirectory(dir=Path(out).resolve().parent,
-                                                                 prefix=".leafpipe-simulate-") as scratch:
-        maps = {k: np.lib.format.open_memmap(Path(scratch) / f"{k}.npy", mode="w+", dtype=dt, shape=shape)
-                for k, (shape, dt) in layout.items()}
+    with atomic_output(out) as tmp, scratch_dir(out) as scratch:
+        maps = {k: _allocated_memmap(scratch / f"{k}.npy", shape, dt) for k, (shape, dt) in layout.items()}
         leaf_id = np.zeros(n, np.uint32)
         for i, fr in enumerate(frames):
             host = sim.to_numpy(sim.state_at(fr))
@@ -53,6 +55,23 @@ def cmd_simulate(args) -> int:
                 z.write(Path(scratch) / f"{k}.npy", arcname=f"{k}.npy")
     print(f"wrote {out} ({f} frames, {n} leaves)")
     return 0
+
+
+def _allocated_memmap(path, shape, dtype) -> np.memmap:
+    """A ``.npy`` file mapped for writing, its blocks allocated up front: on a full disk a mapped
+    page that cannot be allocated kills the process (SIGBUS) when it is written; allocated here,
+    the disk's refusal is an ``OSError`` (ENOSPC) before the simulation starts."""
+    arr = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+    if hasattr(os, "posix_fallocate") and arr.nbytes:
+        fd = os.open(path, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+        except OSError as e:
+            if e.errno not in (errno.EINVAL, errno.EOPNOTSUPP):   # a file system that cannot: as before
+                raise
+        finally:
+            os.close(fd)
+    return arr
 
 
 def default_shot() -> str:

@@ -23,7 +23,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, Field, field_validator, model_validator
 
-from leafpipe.frames import parse_fps
+from leafpipe.frames import parse_fps, template_problem
 from leafpipe.scene.setpieces import BARK_SRGB
 from leafpipe.scene.species import SPECIES
 from leafpipe.config.base import StrictModel
@@ -462,12 +462,21 @@ class SetMesh(StrictModel):
 class ExrOutput(StrictModel):
     """Multi-layer EXR output."""
 
-    path: str = Field("renders/{shot}/{shot}.####.exr", description="EXR path template; {shot} and #### are replaced.")
+    path: str = Field("renders/{shot}/{shot}.####.exr", description="EXR path template; {shot} and #### are replaced "
+                      "(exactly one run of #: the frame number).")
     compression: Literal["zip", "dwaa", "piz", "none"] = Field("zip", description="Compression; dwaa applies to the beauty.")
     colour_space: Literal["acescg", "rec709"] = Field("acescg", description="Output colour space (linear).")
     layers: list[Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]] = Field(
         default_factory=lambda: ["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"],
         description="Layers written besides RGBA.")
+
+    @field_validator("path")
+    @classmethod
+    def _one_placeholder(cls, v):
+        problem = template_problem(v)
+        if problem:
+            raise ValueError(f"the path {problem}")
+        return v
 
 
 class UsdOutput(StrictModel):

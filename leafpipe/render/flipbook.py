@@ -11,7 +11,6 @@ with the shot and frame number burnt in.
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 
 REVIEW_OVERRIDES = ("render.max_depth=2", "render.spp=2", "render.motion_blur.samples=1", "render.denoise=false",
@@ -22,12 +21,14 @@ DEFAULT_RES = "480x270"
 def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float | None = None,
              view: str | None = None, command_line: str = "", on_progress=None) -> Path:
     """Render ``frames`` of the shot (loaded with :data:`REVIEW_OVERRIDES`) into the movie ``out``."""
+    from leafpipe.atomic import scratch_dir
     from leafpipe.render.frame import render_frames
     from leafpipe.render.movie import MovieWriter
     from leafpipe.render.preview import to_display
 
     shot = loaded.shot
-    with MovieWriter(out, shot.frames.rate) as movie, tempfile.TemporaryDirectory(prefix="leafpipe-flipbook-") as tmp:
+    # the frame loop's EXR folder (the writer sends each frame to the movie: it stays empty)
+    with MovieWriter(out, shot.frames.rate) as movie, scratch_dir(out) as tmp:
         def writer(path, channels, *, header, **_):
             movie.add(to_display(channels, header, exposure, view=view), f"{shot.name}  {header['leafpipe/frame']}")
 

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from leafpipe import __version__
+from leafpipe.errors import LeafpipeError
 
 STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write")
 HALF = "half"
@@ -342,8 +343,7 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
             rep = _render_frame(job, frame, path, writer)
             reports.append(rep)
             if log is not None:
-                log.write(rep.json() + "\n")
-                log.flush()
+                _append_line(log, rep.json(), own=log_json is None)
             if bar:
                 bar.update(task, advance=1)
             if on_progress:
@@ -461,6 +461,19 @@ def _log_sink(stack: contextlib.ExitStack, log_json, paths: list[str], shot_name
         log_path.parent.mkdir(parents=True, exist_ok=True)
         return stack.enter_context(open(log_path, "a", encoding="utf-8"))
     return log_json or None
+
+
+def _append_line(log, line: str, own: bool) -> None:
+    """One JSON line, flushed; a failure (a full disk) is one line naming the log, whose file is
+    closed (``own``) so that its unwritten buffer does not fail again at the end."""
+    try:
+        log.write(line + "\n")
+        log.flush()
+    except OSError as e:
+        if own:
+            with contextlib.suppress(OSError):
+                log.close()
+        raise LeafpipeError(f"cannot write {getattr(log, 'name', 'the JSON log')}: {e.strerror or e}") from None
 
 
 def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:

@@ -77,17 +77,24 @@ class MovieWriter:
             self._container.mux(packet)
         self.frames += 1
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def _finish(self, complete: bool) -> None:
+        """Flush the encoder (when ``complete``) and close the file."""
         try:
-            if exc_type is None and self._stream is not None:
+            if complete and self._stream is not None:
                 for packet in self._stream.encode():
                     self._container.mux(packet)
         finally:
             self._container.close()
-        if exc_type is None and self.frames == 0:
-            exc_type, exc = ValueError, ValueError("a movie needs at least one frame")
-            self._ctx.__exit__(exc_type, exc, None)
-            raise exc
+        if complete and self.frames == 0:
+            raise ValueError("a movie needs at least one frame")
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            self._finish(exc_type is None)
+        except Exception as e:          # noqa: BLE001 - the movie's own failure (e.g. a full disk at the trailer)
+            if exc_type is None:        # the block's error, if any, comes first
+                self._ctx.__exit__(type(e), e, e.__traceback__)   # removes the temporary; one line for an OSError
+                raise
         return bool(self._ctx.__exit__(exc_type, exc, tb))
 
 

@@ -133,14 +133,19 @@ def to_display(channels: dict, header: dict, exposure: float | None = None, laye
 
 
 def write_png(path: str | Path, img: np.ndarray) -> None:
-    """Write an 8-bit sRGB (H, W, 3) PNG, synchronously and atomically."""
+    """Write an 8-bit sRGB (H, W, 3) PNG, synchronously and atomically.
+
+    Mitsuba encodes into memory and Python writes the bytes: Mitsuba's file stream does not check
+    its last flush, so on a full disk its PNG would be cut short (0 bytes) without an error."""
     import mitsuba as mi
 
     from leafpipe.atomic import atomic_output
 
     bitmap = mi.Bitmap(np.ascontiguousarray(img, np.uint8), mi.Bitmap.PixelFormat.RGB)
+    stream = mi.MemoryStream()
+    bitmap.write(stream, mi.Bitmap.FileFormat.PNG)
     with atomic_output(path) as tmp:
-        bitmap.write(str(tmp), mi.Bitmap.FileFormat.PNG)
+        tmp.write_bytes(stream.raw_buffer())
 
 
 LABEL_SIZE = 12    # px, the contact sheet's frame-number font (Pillow's bundled font)

@@ -35,6 +35,7 @@ background colour at the leaf's edge), and texels of zero alpha take the leaf's 
 from __future__ import annotations
 
 import functools
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,10 +67,27 @@ class SpeciesTextures:
 
 
 # ----------------------------------------------------------------------------- reading
+def _open_png(path: Path):
+    """The image opened, its header read and no pixels decoded, without Pillow's
+    ``DecompressionBombWarning``: the size is judged by :func:`_read_png` from the header (the
+    warning would print two lines before that refusal). Beyond twice Pillow's limit ``open`` raises
+    ``DecompressionBombError``, which :func:`read_texture` reports."""
+    from PIL import Image
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        return Image.open(path)
+
+
 def _read_png(path: Path) -> np.ndarray:
     from PIL import Image
 
-    with Image.open(path) as im:
+    with _open_png(path) as im:
+        limit = Image.MAX_IMAGE_PIXELS    # Pillow's decompression-bomb limit (it warns beyond)
+        w, h = im.size
+        if limit and w * h > limit:
+            raise TextureError(f"is {w}x{h} ({w * h} pixels): more than the {limit} a PNG may have "
+                               "(Pillow's decompression-bomb limit)")
         im.load()
         if im.mode == "P":
             im = im.convert("RGBA" if "transparency" in im.info else "RGB")
@@ -154,9 +172,7 @@ def has_alpha(path: Path) -> bool:
     """Whether an albedo file carries an alpha channel (reads the header only)."""
     if path.suffix.lower() == ".exr":
         return "A" in _exr_channel_names(path)
-    from PIL import Image
-
-    with Image.open(path) as im:
+    with _open_png(path) as im:
         return im.mode in ("LA", "RGBA") or (im.mode == "P" and "transparency" in im.info)
 
 
@@ -212,9 +228,7 @@ def texture_pixels(path: Path) -> int:
 
             (x0, y0), (x1, y1) = OpenEXR.File(str(path), header_only=True).header()["dataWindow"]
             return (int(x1) - int(x0) + 1) * (int(y1) - int(y0) + 1)
-        from PIL import Image
-
-        with Image.open(path) as im:
+        with _open_png(path) as im:
             return int(im.size[0]) * int(im.size[1])
     except Exception:  # noqa: BLE001 - unreadable files are reported by the texture checks
         return 0

@@ -102,8 +102,10 @@ def write_textures(cache_dir: Path) -> None:
                                leaf_opacity(s, 256)[..., None]], axis=2)[::-1]  # row 0 = top in PNGs
         bmp = mi.Bitmap(np.ascontiguousarray(rgba, dtype=np.float32), mi.Bitmap.PixelFormat.RGBA)
         bmp = bmp.convert(mi.Bitmap.PixelFormat.RGBA, mi.Struct.Type.UInt8, srgb_gamma=True)
+        stream = mi.MemoryStream()        # encoded in memory: Mitsuba's file stream may lose its last
+        bmp.write(stream, mi.Bitmap.FileFormat.PNG)   # flush on a full disk without an error
         with atomic_output(path) as tmp:
-            bmp.write(str(tmp))
+            tmp.write_bytes(stream.raw_buffer())
 
 
 def instancer_samples(sim, frames, stats):

@@ -15,7 +15,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt
 
 from leafpipe.atomic import atomic_output
 from leafpipe.errors import InputError, LeafpipeError
@@ -371,7 +371,8 @@ def write_layer(path: Path, fill: Callable[[Sdf.Layer], None], *, streamed: bool
     """Author a layer through ``fill(layer)`` at a temporary path, then move it to ``path``.
 
     The temporary path comes from :func:`leafpipe.atomic.atomic_output` (beside ``path``, same
-    suffix, so the same file format); on any failure it is removed and ``path`` is untouched.
+    suffix, so the same file format); on any failure it is removed and ``path`` is untouched, and
+    a failure of pxr's writing (a full disk...) is one line, ``cannot write PATH: REASON``.
     A layer of ``path`` already open in this process is reloaded to show the new file.
 
     Args:
@@ -382,10 +383,22 @@ def write_layer(path: Path, fill: Callable[[Sdf.Layer], None], *, streamed: bool
     """
     with atomic_output(path) as tmp:
         tmp.unlink(missing_ok=True)  # a leftover of an earlier writer of the same name
-        _fill_at(tmp, path.stem, fill, streamed)
+        try:
+            _fill_at(tmp, path.stem, fill, streamed)
+        except Tf.ErrorException as e:      # pxr's save or export (a full disk, an I/O error): one line
+            raise LeafpipeError(f"cannot write {path}: {pxr_reason(e)}") from None
     stale = Sdf.Layer.Find(str(path))
     if stale is not None:
         stale.Reload(force=True)
+
+
+def pxr_reason(e: Exception) -> str:
+    """The first message of a pxr error (``Error in 'FN' at line N in file F : 'MESSAGE'``), e.g.
+    ``No space left on device`` for ``'Error occurred writing file: No space left on device'``."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    m = re.search(r" : '(.*)'$", lines[0]) if lines else None
+    reason = m.group(1) if m else (lines[0] if lines else type(e).__name__)
+    return reason.removeprefix("Error occurred writing file: ")
 
 
 def _fill_at(tmp: Path, tag: str, fill: Callable[[Sdf.Layer], None], streamed: bool) -> None:
