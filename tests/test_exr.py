@@ -129,7 +129,7 @@ def test_failed_replace_leaves_nothing(tmp_path, monkeypatch):
     def boom(src, dst):
         raise OSError("disk full (simulated)")
     monkeypatch.setattr(exr.os, "replace", boom)
-    with pytest.raises(OSError, match="simulated"):
+    with pytest.raises(LeafpipeError, match=r"cannot write .*x\.exr: disk full \(simulated\)"):   # one line, exit 1
         exr.write_exr(tmp_path / "x.exr", _channels(), half_channels=HALF)
     assert _leftovers(tmp_path) == []
 

@@ -27,9 +27,10 @@ def test_out_of_range():
 
 def test_paths_and_time():
     assert frame_path("r/garden.####.exr", 1001) == "r/garden.1001.exr"
-    assert frame_path("x##.y.#####.exr", 7) == "x##.y.00007.exr"
-    with pytest.raises(InputError):
-        frame_path("nohash.exr", 1)
+    assert frame_path("r/garden.#.exr", 7) == "r/garden.7.exr"
+    for bad in ("nohash.exr", "x##.y.#####.exr"):      # none, or a second run (it became a literal folder)
+        with pytest.raises(InputError):
+            frame_path(bad, 1)
     fps = parse_fps("24000/1001")
     assert fps == Fraction(24000, 1001)
     assert frame_time(1025, 1001, fps) == float(Fraction(24 * 1001, 24000))

@@ -291,7 +291,7 @@ def test_a_png_texture_over_pillow_limit_is_refused_without_warnings(tmp_path):
     assert "leaves.species[0].textures.albedo" in line and "10000x9000" in line, line
 
 
-@pytest.mark.parametrize("command", ["simulate", "flipbook", "preview --movie", "preview -o"])
+@pytest.mark.parametrize("command", ["simulate", "flipbook", "preview --movie", "preview -o", "render", "cache"])
 def test_an_output_under_a_file_is_one_clear_line(made, tmp_path, command):
     """An output whose folder is a file: ``leafpipe: cannot write OUT: DIR is a file``, exit 2,
     before any work (not "File exists: DIR")."""
@@ -303,6 +303,8 @@ def test_an_output_under_a_file_is_one_clear_line(made, tmp_path, command):
         "flipbook": (blocker / "f.mp4", ["flipbook", shot, *RES, "-o", str(blocker / "f.mp4")]),
         "preview --movie": (blocker / "m.mp4", ["preview", exr, "--movie", str(blocker / "m.mp4")]),
         "preview -o": (blocker / "p" / "contact_sheet.png", ["preview", exr, "-o", str(blocker / "p")]),
+        "render": (blocker / "r" / "tiny.0001.exr", ["render", shot, *RES, "--frames", "1", "--out", str(blocker / "r")]),
+        "cache": (blocker / "c" / "leafpipe_cache.json", ["cache", shot, "--frames", "1", "--out", str(blocker / "c")]),
     }[command]
     assert refused(*argv) == f"leafpipe: cannot write {out}: {blocker} is a file"
     assert blocker.read_text() == "a file where a folder was meant\n"

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from leafpipe import __version__
-from leafpipe.atomic import atomic_output, remove_stale_temps
+from leafpipe.atomic import atomic_output, check_destination, remove_stale_temps
 from leafpipe.cli.options import command_line, frames_of, init, load, overrides, shot_options
 from leafpipe.errors import InputError, LeafpipeError
 from leafpipe.frames import chunks, format_frame_spec
@@ -50,6 +50,7 @@ def cmd_cache(args) -> int:
     shot = loaded.shot
     frames = frames_of(args, shot)
     out = cache_dir_of(loaded, args.out)
+    check_destination(out / SIDE_CAR)
     suffix = "." + (args.format or shot.outputs.usd.format)
     init(args, loaded)
     # 2. simulate and write one clip layer per contiguous run of frames

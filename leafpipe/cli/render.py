@@ -23,8 +23,13 @@ def cmd_render(args) -> int:
     frames = frames_of(args, loaded.shot)
     # 2. backend, once
     init(args, loaded)
-    # 3. render; each frame is written atomically
+    # 3. render; each frame is written atomically (the destination checked first)
+    from leafpipe.atomic import check_destination
+    from leafpipe.frames import frame_path
+
     template = output_path(loaded, args.out)
+    if frames:
+        check_destination(frame_path(template, frames[0]))
     reports = render_frames(loaded, frames, template, log_json=sys.stdout if args.log_json else None,
                             force=args.force, command_line=command_line(args),
                             on_progress=None if sys.stderr.isatty() or args.log_json else _log_line)
