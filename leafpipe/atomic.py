@@ -19,8 +19,8 @@ same folder.
 Failures are one line: an :class:`OSError` while the output is written (a full disk, a quota, an
 I/O error, a read-only file system, a parent that is a file) becomes a
 :class:`~leafpipe.errors.LeafpipeError` ``cannot write FINAL: REASON`` (exit status 1), with the
-temporary removed and ``FINAL`` untouched; :func:`check_destination` refuses an output that cannot
-be written before any work is done (:class:`~leafpipe.errors.InputError`, exit status 2).
+temporary removed and ``FINAL`` untouched; :func:`check_destination` says the same about an output
+that cannot be written at all, before any work is done.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
-from leafpipe.errors import InputError, LeafpipeError
+from leafpipe.errors import LeafpipeError
 
 _SERIAL = itertools.count()
 #: Every temporary name of the scheme: (stem, host, pid); the serial and suffix are optional.
@@ -110,21 +110,22 @@ def check_destination(final: str | os.PathLike) -> None:
     permission: a temporary of the scheme is created there and removed again).
 
     Raises:
-        InputError: ``cannot write FINAL: DIR is a file`` (or ``... is a directory``,
-            ``... DIR is not writable (REASON)``).
+        LeafpipeError: ``cannot write FINAL: DIR is a file`` (or ``...: it is a directory``,
+            ``...: DIR is not writable (REASON)``); a run-time failure (exit status 1), as the
+            same file system found by the write itself.
     """
     final = Path(final)
     if final.is_dir():
-        raise InputError(f"cannot write {final}: it is a directory")
+        raise LeafpipeError(f"cannot write {final}: it is a directory")
     blocker = _file_in_the_way(final)
     if blocker is not None:
-        raise InputError(f"cannot write {final}: {blocker} is a file")
+        raise LeafpipeError(f"cannot write {final}: {blocker} is a file")
     folder = next(p for p in final.parents if p.exists())
     probe = temp_name(folder / final.name, next(_SERIAL))
     try:
         os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
     except OSError as e:
-        raise InputError(f"cannot write {final}: {folder} is not writable ({e.strerror or e})") from None
+        raise LeafpipeError(f"cannot write {final}: {folder} is not writable ({e.strerror or e})") from None
     with contextlib.suppress(OSError):
         os.unlink(probe)
 

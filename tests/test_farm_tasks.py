@@ -388,7 +388,7 @@ def test_exit_status_bad_input_2_runtime_failure_1(shot, tmp_path):
         assert r.returncode == 1, (argv[0], r.stderr)
         assert "Traceback" not in r.stderr, r.stderr
         last = r.stderr.strip().splitlines()[-1]
-        assert last.startswith("leafpipe: error: ") and "Not a directory" in last and "somefile" in last, last
+        assert last.startswith("leafpipe: error: cannot write ") and f"{blocker} is a file" in last, last
 
 
 def test_farm_task_log_has_per_frame_stage_timings(shot, tmp_path):

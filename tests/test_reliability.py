@@ -28,7 +28,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from conftest import MINIMAL_SHOT, ROOT, leafpipe, refused
@@ -293,8 +292,8 @@ def test_a_png_texture_over_pillow_limit_is_refused_without_warnings(tmp_path):
 
 @pytest.mark.parametrize("command", ["simulate", "flipbook", "preview --movie", "preview -o", "render", "cache"])
 def test_an_output_under_a_file_is_one_clear_line(made, tmp_path, command):
-    """An output whose folder is a file: ``leafpipe: cannot write OUT: DIR is a file``, exit 2,
-    before any work (not "File exists: DIR")."""
+    """An output whose folder is a file: ``leafpipe: error: cannot write OUT: DIR is a file``, exit 1
+    (a run-time failure, as when the write itself finds it), before any work (not "File exists: DIR")."""
     blocker = tmp_path / "notes.txt"
     blocker.write_text("a file where a folder was meant\n")
     shot, exr = str(made / "tiny.yaml"), str(made / "exr")
@@ -306,7 +305,8 @@ def test_an_output_under_a_file_is_one_clear_line(made, tmp_path, command):
         "render": (blocker / "r" / "tiny.0001.exr", ["render", shot, *RES, "--frames", "1", "--out", str(blocker / "r")]),
         "cache": (blocker / "c" / "leafpipe_cache.json", ["cache", shot, "--frames", "1", "--out", str(blocker / "c")]),
     }[command]
-    assert refused(*argv) == f"leafpipe: cannot write {out}: {blocker} is a file"
+    rc, _, err = leafpipe(*argv)
+    assert (rc, err) == (1, f"leafpipe: error: cannot write {out}: {blocker} is a file\n")
     assert blocker.read_text() == "a file where a folder was meant\n"
 
 
@@ -314,7 +314,7 @@ def test_an_output_under_a_file_is_one_clear_line(made, tmp_path, command):
 def test_flipbook_checks_its_destination_before_rendering(made, tmp_path, where):
     """``flipbook -o`` where no movie can be written (a directory of that name; a folder that
     refuses new files: read-only for a user, /proc for root) is refused before the first frame is
-    rendered, in one line, exit 2 -- not after rendering every frame."""
+    rendered, in one line, exit 1 -- not after rendering every frame."""
     if where == "a directory":
         out = tmp_path / "review.mp4"
         out.mkdir()
@@ -326,5 +326,5 @@ def test_flipbook_checks_its_destination_before_rendering(made, tmp_path, where)
     else:
         pytest.skip("no folder refuses root here")
     rc, _, err = leafpipe("flipbook", str(made / "tiny.yaml"), *RES, "-o", str(out))
-    assert rc == 2 and err.count("\n") == 1 and err.startswith(f"leafpipe: cannot write {out}: "), err
+    assert rc == 1 and err.count("\n") == 1 and err.startswith(f"leafpipe: error: cannot write {out}: "), err
     assert "frame" not in err
