@@ -30,7 +30,7 @@ DEFAULT = str(SCENES / "default.yaml")
     (["-D", "render.spp", "4"], "-D render.spp: expected KEY.PATH=VALUE"),
     # bad input a new user tried (issue 20): one line each, before any work
     (["-D", "outputs.exr.path=renders/garden.exr"],
-     "outputs.exr.path: the path has no #### frame placeholder: every frame would overwrite one file"),
+     "outputs.exr.path: the path has no #### frame placeholder (got 'renders/garden.exr')"),
     (["-D", "ground.height=1.7"], "camera.position: the camera (y = 1.7 m) is at or below the ground "
                                   "(ground.height = 1.7 m) (got [0.0, 1.7, 9.5])"),
     (["-D", "camera.keyframes=[{frame: 1001, position: [0, 1.7, 9.5], target: [0, 1.9, 0]}, "

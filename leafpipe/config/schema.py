@@ -24,7 +24,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, Field, field_validator, model_validator
 
-from leafpipe.frames import parse_fps
+from leafpipe.frames import parse_fps, template_problem
 from leafpipe.scene.asset import MAX_COORD_M
 from leafpipe.scene.materials import BARK_SRGB
 from leafpipe.scene.species import SPECIES
@@ -565,8 +565,8 @@ class SetMesh(StrictModel):
 class ExrOutput(StrictModel):
     """Multi-layer EXR output."""
 
-    path: str = Field("renders/{shot}/{shot}.####.exr", description="EXR path template; {shot} and #### are "
-                      "replaced (a run of # is required: the frame number, zero-padded to its width).")
+    path: str = Field("renders/{shot}/{shot}.####.exr", description="EXR path template; {shot} and #### are replaced "
+                      "(exactly one run of #: the frame number).")
     compression: Literal["zip", "dwaa", "piz", "none"] = Field("zip", description="Compression; dwaa applies to the beauty.")
     colour_space: Literal["acescg", "rec709"] = Field("acescg", description="Output colour space (linear).")
     layers: list[Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]] = Field(
@@ -575,9 +575,10 @@ class ExrOutput(StrictModel):
 
     @field_validator("path")
     @classmethod
-    def _frame_placeholder(cls, v):
-        if "#" not in v:
-            raise ValueError("the path has no #### frame placeholder: every frame would overwrite one file")
+    def _one_placeholder(cls, v):
+        problem = template_problem(v)
+        if problem:
+            raise ValueError(f"the path {problem}")
         return v
 
 
