@@ -1,4 +1,5 @@
-# leafpipe: the two commands a new user needs are `make render` and `make test`.
+# leafpipe: the two commands a new user needs are `make render` and `make test` (`make test-fast`
+# leaves out the tests marked slow).
 SHELL := /bin/bash
 PYTHON_BOOT ?= $(shell bash tools/find_python.sh)
 VENV := .venv
@@ -26,6 +27,9 @@ render: setup
 
 test: setup
 	$(PY) -m pytest -n 2 -q
+
+test-fast: setup
+	$(PY) -m pytest -n 2 -q -m "not slow"
 
 docs: setup
 	$(VENV)/bin/leafpipe docs --out docs/config-reference.md

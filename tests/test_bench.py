@@ -30,6 +30,7 @@ def _json(capsys):
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_bench_sim_json(capsys, llvm):
     assert main(["bench", "sim", str(SCENES / "default.yaml"), *BENCH, "--json"]) == 0
     r = _json(capsys)
@@ -49,7 +50,8 @@ def test_bench_sim_json(capsys, llvm):
     assert fl["bytes_per_leaf"] == BYTES_FLOOR
 
 
-def test_bench_sim_drjit_and_numpy_agree(llvm):
+@pytest.mark.slow
+def test_bench_sim_drjit_and_numpy_agree(backend_name):
     """The two sides `bench sim` times agree, so its ratio compares equal work: the same set-up as
     the command above (default shot, 3000 leaves; the numpy reference on the first 500 in
     simulation order), at frames a second after half the leaves fell and of its in-air regime (every leaf
@@ -92,9 +94,10 @@ def test_bench_sim_drjit_and_numpy_agree(llvm):
         assert v_err.max() < 1e-3, (frame, v_err.max())
 
 
-def test_bench_frame_json(capsys, llvm):
+@pytest.mark.slow
+def test_bench_frame_json(capsys, backend_name):
     assert main(["bench", "frame", str(SCENES / "default.yaml"), "--res", "32x18", "--spp", "1",
-                 "--leaves", "200", "-D", "render.aov_spp=1", "--json"]) == 0
+                 "--leaves", "200", "-D", "render.aov_spp=1", "--json", "--backend", backend_name]) == 0
     r = _json(capsys)
     st = r["stages"]
     assert set(st) == {"simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write"}

@@ -19,16 +19,16 @@ def shot(shot_file):
     return shot_file(SHOT)
 
 
-def test_chunks_stitch_equal_simulation_and_single_run(shot, tmp_path, capsys, llvm):
+def test_chunks_stitch_equal_simulation_and_single_run(shot, tmp_path, capsys, backend_name):
     from leafpipe.usd.read import read_sample
     from leafpipe.usd.validate import validate
 
     chunked, whole, sim_npz = tmp_path / "chunked", tmp_path / "whole", tmp_path / "sim.npz"
     for spec in ("1:3", "4:4", "5:9"):
-        assert main(["cache", str(shot), "--frames", spec, "--out", str(chunked)]) == 0
+        assert main(["cache", str(shot), "--frames", spec, "--out", str(chunked), "--backend", backend_name]) == 0
     assert main(["cache", "--stitch", str(chunked)]) == 0
-    assert main(["cache", str(shot), "--out", str(whole)]) == 0
-    assert main(["simulate", str(shot), "--frames", "1:9", "-o", str(sim_npz)]) == 0
+    assert main(["cache", str(shot), "--out", str(whole), "--backend", backend_name]) == 0
+    assert main(["simulate", str(shot), "--frames", "1:9", "-o", str(sim_npz), "--backend", backend_name]) == 0
     capsys.readouterr()
     sim = np.load(sim_npz)
     root_c, root_w = chunked / "tiny.usdc", whole / "tiny.usdc"
@@ -73,7 +73,7 @@ def test_stitch_without_cache_dir_is_input_error(tmp_path, capsys):
     assert "not a leafpipe cache directory" in capsys.readouterr().err
 
 
-def test_cache_set_and_camera_agree_with_the_render(tmp_path, capsys, llvm):
+def test_cache_set_and_camera_agree_with_the_render(tmp_path, capsys, backend_name):
     """Trunks and camera in the cache are the render's own (one source for both)."""
     from pxr import Usd, UsdGeom
 
@@ -84,7 +84,7 @@ def test_cache_set_and_camera_agree_with_the_render(tmp_path, capsys, llvm):
     shot_path = tmp_path / "s.yaml"
     shot_path.write_text(SHOT + "camera: {position: [1.0, 2.0, 6.0], target: [0.0, 1.5, 0.0]}\n")
     out = tmp_path / "c"
-    assert main(["cache", str(shot_path), "--out", str(out)]) == 0
+    assert main(["cache", str(shot_path), "--out", str(out), "--backend", backend_name]) == 0
     capsys.readouterr()
     shot = load_shot(shot_path).shot
     stage = Usd.Stage.Open(str(out / "tiny.usdc"))
@@ -96,7 +96,7 @@ def test_cache_set_and_camera_agree_with_the_render(tmp_path, capsys, llvm):
     np.testing.assert_allclose(m, camera_state(shot, 3).camera_to_world(), rtol=0, atol=1e-5)
 
 
-def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, llvm):
+def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, backend_name):
     """Render and cache agree: each leaf's Cryptomatte matte sits where the cache's position projects."""
     from leafpipe.config import load_shot
     from leafpipe.render import cryptomatte as cm
@@ -111,8 +111,8 @@ def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, llvm):
     shot_path = tmp_path / "s.yaml"
     shot_path.write_text(text)
     f = 6
-    assert main(["render", str(shot_path), "--frames", str(f), "--out", str(tmp_path / "r")]) == 0
-    assert main(["cache", str(shot_path), "--out", str(tmp_path / "c")]) == 0
+    assert main(["render", str(shot_path), "--frames", str(f), "--out", str(tmp_path / "r"), "--backend", backend_name]) == 0
+    assert main(["cache", str(shot_path), "--out", str(tmp_path / "c"), "--backend", backend_name]) == 0
     capsys.readouterr()
     ch, _ = read_exr(tmp_path / "r" / f"tiny.{f:04d}.exr")
     ids, pos = read_positions(tmp_path / "c" / "tiny.usdc", f)
@@ -151,7 +151,7 @@ def test_stitched_root_equals_usdutils_stitchclips(shot, tmp_path, capsys, llvm)
         np.testing.assert_array_equal(ours, np.asarray(inst.GetPositionsAttr().Get(f)))
 
 
-def test_cached_leaves_are_the_rendered_quads(shot, tmp_path, capsys, llvm):
+def test_cached_leaves_are_the_rendered_quads(shot, tmp_path, capsys, backend_name):
     """Each PointInstancer instance, through USD's own instance transforms and the prototype's
     points as authored, lies on the quad the render builds from the simulation (sim.quads): same
     corners, stem and tip, so a leaf in Solaris faces where it faces in leafpipe's frame."""
@@ -161,7 +161,7 @@ def test_cached_leaves_are_the_rendered_quads(shot, tmp_path, capsys, llvm):
     from leafpipe.sim import LeafSim
 
     out = tmp_path / "c"
-    assert main(["cache", str(shot), "--out", str(out)]) == 0
+    assert main(["cache", str(shot), "--out", str(out), "--backend", backend_name]) == 0
     capsys.readouterr()
     loaded = load_shot(str(shot))
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir, order="id")

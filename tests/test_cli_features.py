@@ -6,13 +6,13 @@ from conftest import MINIMAL_SHOT
 from leafpipe.cli import main
 
 
-def test_features_command(shot_file, tmp_path, capsys, llvm):
+def test_features_command(shot_file, tmp_path, capsys, backend_name):
     from leafpipe.config import load_shot
     from leafpipe.motion.features import compute_features
 
     path = shot_file(MINIMAL_SHOT)
     out = tmp_path / "f.npz"
-    assert main(["features", str(path), "-o", str(out), "--leaves", "40"]) == 0
+    assert main(["features", str(path), "-o", str(out), "--leaves", "40", "--backend", backend_name]) == 0
     data = np.load(out)
     assert set(data.files) >= {"labels", "durations", "phases", "leaf_id"}
     assert data["labels"].shape == (40, 5) and data["leaf_id"].tolist() == list(range(40))

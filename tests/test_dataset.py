@@ -318,6 +318,7 @@ def test_deterministic_and_seeded():
     assert not np.array_equal(a.samples, c.samples)
 
 
+@pytest.mark.slow
 def test_cli_build_reproduces_shipped_file(tmp_path):
     """`leafpipe dataset build` (the user's command) rebuilds the shipped file bit for bit."""
     import subprocess

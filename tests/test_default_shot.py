@@ -14,7 +14,7 @@ from leafpipe.cli import main
 
 
 @pytest.fixture(scope="module")
-def first_frame(tmp_path_factory, llvm):
+def first_frame(tmp_path_factory, backend_name):
     from leafpipe.config import load_shot
     from leafpipe.scene.camera import camera_state
     from leafpipe.sim import LeafSim
@@ -26,6 +26,7 @@ def first_frame(tmp_path_factory, llvm):
     return loaded, sim, state, cam
 
 
+@pytest.mark.slow
 def test_carpet_flurry_and_trees_that_keep_leaves(first_frame):
     loaded, sim, s, cam = first_frame
     rel = np.asarray(sim.cons.release_time)
@@ -40,10 +41,11 @@ def test_carpet_flurry_and_trees_that_keep_leaves(first_frame):
     assert np.mean(~np.isfinite(rel[on_cards])) > 0.6        # most of their leaves stay on the trees
 
 
-def test_leaves_cover_the_lower_third_of_the_first_frame(first_frame, tmp_path):
+@pytest.mark.slow
+def test_leaves_cover_the_lower_third_of_the_first_frame(backend_name, first_frame, tmp_path):
     out = tmp_path / "r"
     assert main(["render", str(SCENES / "default.yaml"), "--frames", "1001", "--res", "160x90", "--spp", "3",
-                 "-D", "render.denoise=false", "--out", str(out)]) == 0
+                 "-D", "render.denoise=false", "--out", str(out), "--backend", backend_name]) == 0
     ch = OpenEXR.File(str(out / "garden.1001.exr"), separate_channels=True).parts[0].channels
     cover = sum(np.asarray(ch[f"CryptoLeaf0{r}.{c}"].pixels, np.float64) for r in range(3) for c in "GA")
     lower = cover[2 * cover.shape[0] // 3:]

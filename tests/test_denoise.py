@@ -85,13 +85,15 @@ def _rgb(ch, prefix=""):
 
 
 @pytest.fixture(scope="module")
-def renders(tmp_path_factory, llvm):
+def renders(tmp_path_factory, backend_name):
     tmp = tmp_path_factory.mktemp("denoise")
-    return {"on": _render(tmp, "on", "--spp", "2"),
-            "off": _render(tmp, "off", "--spp", "2", "-D", "render.denoise=false"),
-            "ref": _render(tmp, "ref", "--spp", "256", "-D", "render.denoise=false")}
+    be = ("--backend", backend_name)
+    return {"on": _render(tmp, "on", *be, "--spp", "2"),
+            "off": _render(tmp, "off", *be, "--spp", "2", "-D", "render.denoise=false"),
+            "ref": _render(tmp, "ref", *be, "--spp", "256", "-D", "render.denoise=false")}
 
 
+@pytest.mark.slow
 def test_layer_is_half_beside_an_untouched_beauty(renders):
     on, off = _read(renders["on"]), _read(renders["off"])
     for c in "RGB":
@@ -102,6 +104,7 @@ def test_layer_is_half_beside_an_untouched_beauty(renders):
         assert np.array_equal(on[name], off[name]), name
 
 
+@pytest.mark.slow
 def test_denoised_is_closer_to_the_reference_than_the_raw_beauty(renders):
     on, ref = _read(renders["on"]), _rgb(_read(renders["ref"]))
     raw, den = _relmse(_rgb(on), ref), _relmse(_rgb(on, "denoised."), ref)
@@ -113,6 +116,7 @@ def _srgb8(lin):
     return np.round(np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055) * 255.0)
 
 
+@pytest.mark.slow
 def test_preview_comes_from_the_denoised_layer(renders, tmp_path):
     ch = _read(renders["on"])                        # rec709: the preview is sRGB(linear) directly
     for raw, want in ((False, _rgb(ch, "denoised.")), (True, _rgb(ch))):
@@ -144,6 +148,7 @@ def test_rel_mse_leaves_out_the_worst_pixels():
     assert rel_mse(x, ref, trim=0.0) == pytest.approx((1999 * clean + (99.7 ** 2 / 0.1)) / 2000)
 
 
+@pytest.mark.slow
 def test_bench_quality_json(capsys, llvm):
     assert main(["bench", "quality", str(SCENES / "default.yaml"), "--res", "32x18", "--leaves", "60",
                  "-D", "render.motion_blur.shutter_deg=0", "-D", "render.aov_spp=1", "--frame", "1060",

@@ -28,19 +28,18 @@ MAPLE, OAK, BIRCH = 0, 1, 2      # atlas columns
 
 
 def species_by_emitter(tmp_path, a="", b=""):
-    from leafpipe.backend import init_backend
     from leafpipe.config import load_shot
     from leafpipe.sim import LeafSim
 
     path = tmp_path / f"s{len(a)}{len(b)}.yaml"
     path.write_text(SHOT.replace("SP_A", a).replace("SP_B", b))
     loaded = load_shot(str(path))
-    init_backend(loaded.shot.backend)
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir, order="id")
     return np.asarray(sim.geo.species), np.asarray(sim.cons.emitter)
 
 
-def test_canopies_bear_their_species(tmp_path, llvm):
+@pytest.mark.slow
+def test_canopies_bear_their_species(tmp_path, backend_name):
     sp, e = species_by_emitter(tmp_path, ", species: [oak]", ", species: [maple, birch]")
     assert set(sp[e == 0]) == {OAK}
     b = sp[e == 1]

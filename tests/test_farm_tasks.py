@@ -115,6 +115,7 @@ def _kill_when(proc: subprocess.Popen, ready, extra_s: float, deadline_s: float 
     proc.wait(timeout=30)
 
 
+@pytest.mark.slow
 def test_killed_render_leaves_no_partial_frame_and_resumes_bit_identical(shot, reference, tmp_path):
     out = tmp_path / "work"
     out.mkdir()
@@ -160,6 +161,7 @@ def test_killed_render_leaves_no_partial_frame_and_resumes_bit_identical(shot, r
     assert other_host.exists()       # never judged by a PID of this machine
 
 
+@pytest.mark.slow
 def test_killed_cache_task_resumes_to_the_same_samples(tmp_path, capsys, llvm):
     """A farm Cache task (30 frames, 3000 leaves) SIGKILLed at three moments (start-up, simulating,
     writing), then retried: no partial layer at a final path, and every frame's samples through
@@ -190,6 +192,7 @@ def test_killed_cache_task_resumes_to_the_same_samples(tmp_path, capsys, llvm):
     capsys.readouterr()
 
 
+@pytest.mark.slow
 def test_ctrl_c_exits_130_and_leaves_nothing(shot, tmp_path):
     """SIGINT (Ctrl-C) mid-render: exit 130, one 'interrupted' line, no temporary file left."""
     out = tmp_path / "r"
@@ -214,6 +217,7 @@ def _dead_pid() -> int:
 
 
 # ----------------------------------------------------------------------------- 2. idempotent
+@pytest.mark.slow
 def test_rerun_renders_nothing_force_redoes_changed_shot_invalidates(shot, tmp_path, capsys, llvm):
     out = tmp_path / "r"
     argv = _render_argv(shot, out, "2:3")
@@ -252,6 +256,7 @@ def test_cache_rerun_skips_force_rewrites_changed_shot_invalidates(shot, tmp_pat
 
 
 # ----------------------------------------------------------------------------- 3. deterministic
+@pytest.mark.slow
 def test_render_chunking_does_not_change_pixels(shot, reference, tmp_path, capsys, llvm):
     """Chunks of 1 (in this process), of 3 (each its own process) and a rerun of the whole range
     give the reference's pixels bit for bit, with a keyframed camera and an OBJ set piece."""
@@ -270,6 +275,7 @@ def test_render_chunking_does_not_change_pixels(shot, reference, tmp_path, capsy
         _assert_same_pixels(_exrs(rerun)[f], _exrs(reference)[f])
 
 
+@pytest.mark.slow
 def test_cache_chunking_does_not_change_samples(shot, tmp_path, capsys, llvm):
     from leafpipe.usd.read import read_sample
 
@@ -312,6 +318,7 @@ def _same(a: dict, b: dict) -> None:
             assert np.array_equal(x, y), f
 
 
+@pytest.mark.slow
 def test_rechunked_cache_into_one_folder_matches_a_one_go_cache(tmp_path, capsys, llvm):
     """Chunks of 24, then 10, then 7 into one folder: every stitch succeeds, no stale root survives
     a re-chunk, and every frame's samples through the root equal those of a one-go cache. A chunk
@@ -338,6 +345,7 @@ def test_rechunked_cache_into_one_folder_matches_a_one_go_cache(tmp_path, capsys
     capsys.readouterr()
 
 
+@pytest.mark.slow
 def test_stale_root_is_refused_and_a_job_part_stitches_its_range(tmp_path, capsys, llvm):
     """A root over a layer rewritten behind leafpipe's back is refused when opened through
     leafpipe (its manifest of layer hashes); --stitch --frames writes a root of exactly those frames."""
@@ -372,6 +380,7 @@ def test_stale_root_is_refused_and_a_job_part_stitches_its_range(tmp_path, capsy
 
 
 # ----------------------------------------------------------------------------- 4. exit status, logs
+@pytest.mark.slow
 def test_exit_status_bad_input_2_runtime_failure_1(shot, tmp_path):
     out = tmp_path / "r"
     r = _run("render", str(shot), "--frames", "1", "--out", str(out), "-D", "render.spp=abc")
@@ -391,6 +400,7 @@ def test_exit_status_bad_input_2_runtime_failure_1(shot, tmp_path):
         assert last.startswith("leafpipe: error: ") and "Not a directory" in last and "somefile" in last, last
 
 
+@pytest.mark.slow
 def test_farm_task_log_has_per_frame_stage_timings(shot, tmp_path):
     out, log = tmp_path / "render", tmp_path / "logs" / "Render.1-2.log"
     task = ["farm", "task", "render", f"--shot={shot}", f"--out={out}", "--chunk=1-2",
@@ -414,6 +424,7 @@ def test_farm_task_log_has_per_frame_stage_timings(shot, tmp_path):
     assert r.returncode == 2 and "render.spp" in (tmp_path / "logs" / "bad.log").read_text()
 
 
+@pytest.mark.slow
 def test_sigterm_unwinds_cleanly(tmp_path):
     """SIGTERM (a farm cancelling a task) unwinds like Ctrl-C: exit 143, no temporary files left."""
     shot = tmp_path / "s.yaml"

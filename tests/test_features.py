@@ -21,11 +21,6 @@ ALPHA = 1e-3
 SEED = 1234
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _llvm():
-    backend.init_backend("llvm")
-
-
 @pytest.fixture(scope="module")
 def F():
     from leafpipe.motion import features
@@ -65,7 +60,7 @@ def test_transition_is_table1(F):
 # -------------------------------------------------------------------------------------- invariants
 
 @pytest.mark.parametrize("alpha", [1.0, 0.3, 5.0])
-def test_invariants(F, alpha):
+def test_invariants(backend_name, F, alpha):
     st = F.FeatureSettings(duration_concentration=alpha)
     ids = np.arange(20_000, dtype=np.uint32)
     f = F.compute_features(SEED, ids, st, n_variants=8)
@@ -111,7 +106,7 @@ def big(F):
     return F.compute_features(SEED, np.arange(200_000, dtype=np.uint32), F.FeatureSettings())
 
 
-def test_transition_frequencies_match_table1(F, big):
+def test_transition_frequencies_match_table1(backend_name, F, big):
     counts, pvals = _row_pvalues(big.labels, TABLE1_AS_PRINTED)    # the paper's table, not the code's
     # PS (row 5) is absorbing: checked exactly instead of by chi-square (df would be 0).
     assert counts[5].sum() > 1000 and counts[5, 5] == counts[5].sum()
@@ -132,7 +127,7 @@ def test_chi_square_has_power(F, big):
     assert pvals[0] < ALPHA / 6
 
 
-def test_initial_label_setting(F):
+def test_initial_label_setting(backend_name, F):
     st = F.FeatureSettings(initial_label_probs=(0.0, 0.0, 0.25, 0.75, 0.0, 0.0))
     f = F.compute_features(7, np.arange(40_000, dtype=np.uint32), st)
     obs = np.bincount(f.labels[:, 0], minlength=6)
@@ -143,7 +138,7 @@ def test_initial_label_setting(F):
 
 # ------------------------------------------------------------------------ durations, phases, variants
 
-def test_durations_dirichlet_marginals(F):
+def test_durations_dirichlet_marginals(backend_name, F):
     """Under Dirichlet(alpha, ..., alpha) on 5 stages each T_i ~ Beta(alpha, 4 alpha) (KS test)."""
     alphas, tests = (1.0, 0.3, 5.0), []
     for a in alphas:
@@ -173,7 +168,7 @@ def test_phases_and_variants_uniform(F, big):
     (0.3, 3, (0.5, 0.1, 0.1, 0.1, 0.1, 0.1)),
     (5.0, 1, (0.0, 0.0, 0.0, 0.0, 0.0, 1.0)),
 ])
-def test_drjit_matches_numpy_reference(F, alpha, n_variants, probs):
+def test_drjit_matches_numpy_reference(backend_name, F, alpha, n_variants, probs):
     kw = {"duration_concentration": alpha}
     if probs is not None:
         kw["initial_label_probs"] = probs
@@ -187,7 +182,7 @@ def test_drjit_matches_numpy_reference(F, alpha, n_variants, probs):
     np.testing.assert_allclose(f.durations, r["durations"], rtol=0, atol=1e-6)
 
 
-def test_features_dr_form(F):
+def test_features_dr_form(backend_name, F):
     m = backend.current().module
     st = F.FeatureSettings()
     fd = F.compute_features_dr(SEED, m.UInt32(np.arange(64, dtype=np.uint32)), st)
@@ -217,7 +212,7 @@ GOLDEN_PHASES = [[0.29727113, 0.6889745, 0.5066515, 0.86198044, 0.08205211],
                  [0.7500124, 0.20177484, 0.8231751, 0.47286034, 0.6834804]]
 
 
-def test_golden_values(F):
+def test_golden_values(backend_name, F):
     """Regression lock on the stream layout: seed 1234, leaves 0..3, default settings, V = 8
     (values recorded from this implementation, not derived independently)."""
     f = F.compute_features(1234, np.arange(4, dtype=np.uint32), F.FeatureSettings(), n_variants=8)
@@ -231,7 +226,7 @@ def _row(f, i):
     return (f.labels[i], f.variants[i], f.durations[i], f.phases[i])
 
 
-def test_leaf_count_independence(F):
+def test_leaf_count_independence(backend_name, F):
     st = F.FeatureSettings()
     small = F.compute_features(SEED, np.arange(100, dtype=np.uint32), st)
     huge = F.compute_features(SEED, np.arange(1_000_000, dtype=np.uint32), st)
@@ -241,7 +236,7 @@ def test_leaf_count_independence(F):
             np.testing.assert_array_equal(x, y)
 
 
-def test_different_seeds_differ(F):
+def test_different_seeds_differ(backend_name, F):
     st = F.FeatureSettings()
     ids = np.arange(1000, dtype=np.uint32)
     a, b = F.compute_features(1, ids, st), F.compute_features(2, ids, st)
@@ -251,7 +246,7 @@ def test_different_seeds_differ(F):
     assert np.mean(a.variants == b.variants) < 0.2
 
 
-def test_streams_are_independent_of_other_settings(F):
+def test_streams_are_independent_of_other_settings(backend_name, F):
     """Changing the duration concentration moves only durations; the initial law moves only labels."""
     ids = np.arange(2000, dtype=np.uint32)
     base = F.compute_features(SEED, ids, F.FeatureSettings())
@@ -297,7 +292,7 @@ def test_bad_n_variants(F, bad):
         F.compute_features(SEED, np.arange(4), F.FeatureSettings(), n_variants=bad)
 
 
-def test_to_npz_roundtrip(F, tmp_path):
+def test_to_npz_roundtrip(backend_name, F, tmp_path):
     f = F.compute_features(SEED, np.arange(10, dtype=np.uint32), F.FeatureSettings())
     path = tmp_path / "features.npz"
     path.write_bytes(b"stale")

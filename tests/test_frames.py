@@ -69,6 +69,7 @@ def test_refused_specs_name_the_item(bad, message):
         parse_frame_spec(bad)
 
 
+@pytest.mark.slow
 def test_cli_accepts_dash_ranges(tmp_path):
     """`farm plan` (and every --frames) reads the dash grammar the same as the USD one."""
     import subprocess

@@ -98,7 +98,7 @@ def hanging_quads(loaded, leaf_ids=None) -> tuple[np.ndarray, dict]:
 
 # ----------------------------------------------------------------------------- leaves on cards
 @pytest.mark.parametrize("suffix", [".ply", ".obj"])
-def test_cards_become_leaves_on_their_cards(tmp_path, llvm, suffix):
+def test_cards_become_leaves_on_their_cards(tmp_path, backend_name, suffix):
     from leafpipe.config import load_shot
 
     asset = write_asset(tmp_path / f"tree{suffix}", _cards(5))
@@ -119,7 +119,8 @@ def test_cards_become_leaves_on_their_cards(tmp_path, llvm, suffix):
     assert (np.linalg.norm(centres - [3.0, 2.0, 0.0], axis=1) < 0.5 + 0.2).all()
 
 
-def test_fewer_leaves_than_cards_sit_on_a_uniform_subset(tmp_path, llvm):
+@pytest.mark.slow
+def test_fewer_leaves_than_cards_sit_on_a_uniform_subset(tmp_path, backend_name):
     """leaves.count below the cards: each leaf hangs on a distinct card (matched against meshio's
     read-back corners), the subset is spread uniformly over the asset (its share of the first
     half of the cards is binomial), the ellipsoid gets none, and a chunk sees the same cards."""
@@ -140,7 +141,8 @@ def test_fewer_leaves_than_cards_sit_on_a_uniform_subset(tmp_path, llvm):
     np.testing.assert_array_equal(part, quads[40:60])
 
 
-def test_tree_asset_leaves_sit_on_its_cards(tmp_path, llvm):
+@pytest.mark.slow
+def test_tree_asset_leaves_sit_on_its_cards(tmp_path, backend_name):
     """`leafpipe asset tree` output: every card is a leaf, hanging on its card."""
     from leafpipe.config import load_shot
     from leafpipe.scene.tree import grow_tree, write_tree
@@ -153,7 +155,8 @@ def test_tree_asset_leaves_sit_on_its_cards(tmp_path, llvm):
     np.testing.assert_allclose(quads, read_corners(asset), atol=CARD_TOL_M, rtol=0)
 
 
-def test_chunking_invariance(tmp_path, llvm):
+@pytest.mark.slow
+def test_chunking_invariance(tmp_path, backend_name):
     """A leaf's values do not depend on which other leaves are simulated (cards and ellipsoid alike)."""
     from leafpipe.config import load_shot
 
@@ -226,8 +229,9 @@ def _usd_asset(path, kind: str, extras: bool = False):
     return np.einsum("nij,nkj->nki", rot, unit[None] * sc[:, None, :]) + pos[:, None] + shift
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind, prim", [("instancer", "/Tree/Leaves"), ("mesh", "/Tree/Cards")])
-def test_usd_cards(tmp_path, llvm, kind, prim):
+def test_usd_cards(tmp_path, backend_name, kind, prim):
     from leafpipe.config import load_shot
     from leafpipe.usd.from_sim import set_meshes_and_colours
 
@@ -309,7 +313,8 @@ def test_memory_check_counts_assets(tmp_path):
 
 
 # ----------------------------------------------------------------------------- render
-def test_bark_renders_as_an_object(tmp_path, llvm):
+@pytest.mark.slow
+def test_bark_renders_as_an_object(tmp_path, backend_name):
     """The asset's bark panel is a Cryptomatte object `<emitter>_bark` where it projects; no
     procedural trunk is drawn for a from_mesh emitter."""
     from leafpipe.config import load_shot
@@ -330,7 +335,8 @@ def test_bark_renders_as_an_object(tmp_path, llvm):
 
 
 # ----------------------------------------------------------------------------- the release turn
-def test_release_turns_a_card_leaf_face_down_smoothly(tmp_path, llvm):
+@pytest.mark.slow
+def test_release_turns_a_card_leaf_face_down_smoothly(tmp_path, backend_name):
     """A leaf leaves its card (any tilt) with the card's orientation and no spin, turns to its
     fall's own orientation over RELEASE_TURN_S (its output angular velocity is the finite
     difference of its output orientations, scipy, as closely as the fall model's own), and then

@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from leafpipe import backend
 
 SHOT = """version: 1
 name: t
@@ -34,11 +33,6 @@ outputs: {exr: {colour_space: rec709}}
 """
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _llvm():
-    backend.init_backend("llvm")
-
-
 @pytest.fixture(scope="module")
 def loaded(tmp_path_factory):
     from leafpipe.config import load_shot
@@ -57,7 +51,7 @@ def _render(loaded, tmp_path, frames, hold, name):
     return {f: read_exr(out.replace("####", f"{f:04d}"))[0] for f in frames}
 
 
-def test_held_leaves_stand_still_from_the_first_frame(loaded):
+def test_held_leaves_stand_still_from_the_first_frame(backend_name, loaded):
     from leafpipe.render.frame import SimLeafSource
 
     src = SimLeafSource(loaded)
@@ -73,7 +67,8 @@ def test_held_leaves_stand_still_from_the_first_frame(loaded):
     assert moved.mean() > 0.9                        # the others fall through the frames
 
 
-def test_split_render_matches_one_scene(loaded, tmp_path):
+@pytest.mark.slow
+def test_split_render_matches_one_scene(backend_name, loaded, tmp_path):
     from leafpipe.render import cryptomatte as cm
     from leafpipe.render.aovpass import leaf_name
     from leafpipe.render.frame import SimLeafSource
@@ -96,7 +91,8 @@ def test_split_render_matches_one_scene(loaded, tmp_path):
     assert seen.mean() > 0.02                        # 3.8 % of the pixels here
 
 
-def test_split_render_is_bit_identical_across_chunkings(loaded, tmp_path):
+@pytest.mark.slow
+def test_split_render_is_bit_identical_across_chunkings(backend_name, loaded, tmp_path):
     whole = _render(loaded, tmp_path, [2, 3], True, "whole")
     alone = _render(loaded, tmp_path, [3], True, "alone")
     assert set(whole[3]) == set(alone[3])

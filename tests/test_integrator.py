@@ -14,13 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from leafpipe import backend
 from tests.test_render import H, W, Quads, facing_quad, load, render_one, write_shot
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _llvm():
-    backend.init_backend("llvm")
 
 
 def _canopy(n=300, seed=4):
@@ -54,7 +48,8 @@ def _tile_relmse(img, ref, t=8):
     return e[:h, :w].reshape(h // t, t, w // t, t).mean(axis=(1, 3)).ravel()
 
 
-def test_matches_mitsuba_path_means_and_tile_relmse(tmp_path):
+@pytest.mark.slow
+def test_matches_mitsuba_path_means_and_tile_relmse(backend_name, tmp_path):
     # Sky light only: the sun seen through the holes of the leaves' masks (BSDF sampling alone finds
     # it) makes rare, huge samples that dominate a mean at these spp (test_same_samples_as_path).
     from leafpipe.render.integrator import register
@@ -76,7 +71,7 @@ def test_matches_mitsuba_path_means_and_tile_relmse(tmp_path):
     assert 0.8 < np.median(ratio) < 1.25
 
 
-def test_same_samples_as_path(tmp_path):
+def test_same_samples_as_path(backend_name, tmp_path):
     # The loop draws its random numbers in path's order (emitter 2D, BSDF 1D + 2D, roulette 1D), so
     # with the same seed it traces the same paths as Mitsuba's C++ path: the images agree pixel for
     # pixel (float rounding aside), sun, mask and fireflies included.
@@ -92,7 +87,7 @@ def test_same_samples_as_path(tmp_path):
         assert abs(q.mean() / p.mean() - 1.0) < 1e-3
 
 
-def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(tmp_path):
+def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(backend_name, tmp_path):
     # One leaf facing the camera: the coverage of the one-pass AOVs is the atlas silhouette (the old
     # separate AOV pass, an independent implementation, gives the same coverage within MC error),
     # Z is the leaf's depth where covered and the ground's below, never a blend (closest sample).
@@ -120,7 +115,7 @@ def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(tmp_path):
     assert np.all(alb[alpha == 0] == 0.0) and np.all(alb[full].max(-1) > 0.05)
 
 
-def test_clamp_limits_indirect_only(tmp_path):
+def test_clamp_limits_indirect_only(backend_name, tmp_path):
     import mitsuba as mi
 
     from leafpipe.render.integrator import register
@@ -139,7 +134,7 @@ def test_clamp_limits_indirect_only(tmp_path):
     assert mi.load_dict({"type": "leafpipe", "clamp": 3.0}).clamp == 3.0
 
 
-def test_ground_reaches_the_horizon(tmp_path):
+def test_ground_reaches_the_horizon(backend_name, tmp_path):
     # A 10 m ground seen level from 1.7 m: past its edge the camera sees below the horizon. Every
     # row below the horizon is ground-coloured: no black band; the far ground's radiance is close to
     # the lit ground just before the edge.
@@ -159,7 +154,7 @@ def test_ground_reaches_the_horizon(tmp_path):
     assert 0.5 < beyond / near < 2.0
 
 
-def test_frame_bit_identical_alone_and_in_a_range(tmp_path):
+def test_frame_bit_identical_alone_and_in_a_range(backend_name, tmp_path):
     from leafpipe.render.exr import read_exr
     from leafpipe.render.frame import render_frames
 
@@ -175,7 +170,7 @@ def test_frame_bit_identical_alone_and_in_a_range(tmp_path):
         assert np.array_equal(a[c], b[c]), c
 
 
-def test_leaf_instance_matches_the_plain_mesh(tmp_path):
+def test_leaf_instance_matches_the_plain_mesh(backend_name, tmp_path):
     # The leaves in a shape group + instance (the faster BVH rebuild) are the same scene as the plain
     # top-level mesh: beauty and AOVs equal up to the instance's float rounding, Cryptomatte exactly.
     from leafpipe.render import scene as sc
@@ -209,7 +204,7 @@ def test_leaf_instance_matches_the_plain_mesh(tmp_path):
             assert np.mean(np.abs(x - y) > 1e-3 * (np.abs(y) + 1e-2)) < 0.01, c
 
 
-def test_rigid_displacement_in_drjit_is_the_numpy_one_bit_for_bit():
+def test_rigid_displacement_in_drjit_is_the_numpy_one_bit_for_bit(backend_name):
     import mitsuba as mi
 
     from leafpipe.render.aovpass import rigid_vertex_displacement
@@ -226,7 +221,7 @@ def test_rigid_displacement_in_drjit_is_the_numpy_one_bit_for_bit():
 
 
 @pytest.mark.parametrize("spp", [1, 3, 7])
-def test_cryptomatte_groups_in_drjit_are_the_sorted_ones(spp):
+def test_cryptomatte_groups_in_drjit_are_the_sorted_ones(backend_name, spp):
     import mitsuba as mi
 
     from leafpipe.render.accumulate import id_groups, id_groups_dr

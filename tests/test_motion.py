@@ -33,10 +33,11 @@ def _arrays(shot: str, extra=()):
 
 
 @pytest.fixture(scope="module", params=["default.yaml", "windy_birch.yaml"])
-def runs(request, llvm):
+def runs(request, backend_name):
     return _arrays(request.param)
 
 
+@pytest.mark.slow
 def test_switches_and_release_are_continuous(runs):
     """No one-frame speed change above 1 m/s at a stage switch (velocity blended over the window);
     a released leaf starts from rest (median first-frame speed <= 0.5 m/s)."""
@@ -50,6 +51,7 @@ def test_switches_and_release_are_continuous(runs):
     assert sw["release_speed"]["p50"] <= 0.5
 
 
+@pytest.mark.slow
 def test_accelerations_stay_physical(runs):
     """|a| <= 1.5 g in 99 % of in-air frames; no one-frame speed change above 1 m/s in the air."""
     from leafpipe.bench.motion import G, _masks, frame_kinematics
@@ -63,6 +65,7 @@ def test_accelerations_stay_physical(runs):
     assert acc.max() / fps <= 1.0
 
 
+@pytest.mark.slow
 def test_wind_carries_downwind_without_squeezing(runs):
     """At most 5 % of in-air frames upwind of the same leaves in calm air, and the airborne
     along-wind spread at least 0.9 of the calm run's."""
@@ -76,6 +79,7 @@ def test_wind_carries_downwind_without_squeezing(runs):
     assert w["downwind_offset_m"]["p50"] > 0.0
 
 
+@pytest.mark.slow
 def test_orientation_lives_and_stays_face_down(runs):
     """At most 20 % of in-air frames nearly frozen (< 0.1 rad/s, from the output orientations);
     apart from tumbling (PT), at most 15 % of in-air frames more than 60 degrees from broadside."""
@@ -109,7 +113,7 @@ def _turn_shot(tmp_path):
     return path
 
 
-def test_direction_keys_turn_the_shortest_way(llvm):
+def test_direction_keys_turn_the_shortest_way(backend_name):
     """Between keys at 170 and -170 degrees the wind passes through 180 (not 0), at the smoothstep
     midpoint exactly; before the first key and after the last it holds."""
     import drjit as dr
@@ -132,7 +136,7 @@ def test_direction_keys_turn_the_shortest_way(llvm):
     assert dr.width(dx) == 4
 
 
-def test_direction_keys_simulate_in_chunks_bit_for_bit(tmp_path, llvm):
+def test_direction_keys_simulate_in_chunks_bit_for_bit(tmp_path, backend_name):
     """``leafpipe simulate --frames`` in two calls (the second starts cold at frame 41, inside the
     turn's run-up) gives the bits of one call over the whole range."""
     from leafpipe.cli import main
@@ -141,14 +145,14 @@ def test_direction_keys_simulate_in_chunks_bit_for_bit(tmp_path, llvm):
     outs = {}
     for name, spec in (("all", "1:96"), ("a", "1:40"), ("b", "41:96")):
         outs[name] = tmp_path / f"{name}.npz"
-        assert main(["simulate", str(shot), "--frames", spec, "-o", str(outs[name])]) == 0
+        assert main(["simulate", str(shot), "--frames", spec, "-o", str(outs[name]), "--backend", backend_name]) == 0
     one, a, b = (np.load(outs[k]) for k in ("all", "a", "b"))
     for key in ("positions", "orientations", "velocities", "angular_velocities", "landed"):
         assert np.array_equal(one[key], np.concatenate([a[key], b[key]])), key
     assert np.array_equal(one["frames"], np.arange(1, 97))
 
 
-def test_drift_follows_the_keyed_direction(tmp_path, llvm):
+def test_drift_follows_the_keyed_direction(tmp_path, backend_name):
     """The leaves' drift velocity (windy less calm output velocity, same leaves in the air) points
     along the keyed direction before the turn (+X, 0 deg) and after it (+Z, 90 deg), within 15 deg."""
     from leafpipe.bench.motion import CALM, _masks, simulate_arrays

@@ -7,6 +7,7 @@ import sys
 from fractions import Fraction
 
 import numpy as np
+import pytest
 
 TINY = """\
 version: 1
@@ -49,6 +50,7 @@ def test_flipbook_one_movie_frame_per_shot_frame_with_the_number_burnt_in(tmp_pa
     assert frames[0][:8].mean() > 20
 
 
+@pytest.mark.slow
 def test_preview_movie_matches_the_pngs(tmp_path):
     """The movie made from rendered EXRs shows the same pictures as the PNG previews (within the
     H.264 encoding error, compared on 4x4 block means: 4:2:0 chroma and the encoder smear single

@@ -12,6 +12,7 @@ from conftest import SCENES, leafpipe, refused
 DEFAULT = str(SCENES / "default.yaml")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("overrides, fragment", [
     (["-D", "set=[{name: rock, file: no_such_rock.ply}]"], "set[0].file: mesh file"),
     (["-D", "lighting.type=envmap", "-D", "lighting.envmap=no_such_sky.exr"], "lighting.envmap: environment map"),
@@ -33,6 +34,7 @@ def test_validate_refuses(overrides, fragment):
     assert fragment in refused("validate", DEFAULT, *overrides)
 
 
+@pytest.mark.slow
 def test_corrupt_set_piece_and_dataset_are_refused(tmp_path):
     bad = tmp_path / "rock.ply"
     bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
@@ -70,6 +72,7 @@ def test_validate_summary():
                            "~613 MiB to render, ~212 MiB to simulate or cache)")   # the tree assets' 11 MiB included
 
 
+@pytest.mark.slow
 def test_farm_memory_is_the_workers(tmp_path):
     """9M leaves need ~20.7 GiB to render: refused for a 16 GiB node (the default), accepted for 64."""
     assert "80% of the worker's 16.0 GiB" in refused("farm", "openjd", DEFAULT, "--leaves", "9000000",
@@ -89,6 +92,7 @@ def test_cuda_without_a_gpu_is_one_line():
     assert "cuda" in refused("validate", DEFAULT, "--backend", "cuda").lower()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, fragment", [
     (["bench", "quality", DEFAULT, "--frame", "5"], "--frame: frame 5 is outside the shot's range 1001:1072"),
     (["bench", "frame", DEFAULT, "--frame", "99999"], "--frame: frame 99999 is outside"),

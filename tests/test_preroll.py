@@ -42,7 +42,7 @@ def fall_times(sim) -> np.ndarray:
     return drop / (r["fall_scale"] * (r["durations"] * u).sum(1))
 
 
-def test_carpet_at_the_first_frame(llvm):
+def test_carpet_at_the_first_frame(backend_name):
     sim = sim_of(make_shot())
     assert sim.time_of(1001) == P
     s = sim.to_numpy(sim.state_at(1001), order="sim")
@@ -61,7 +61,7 @@ def test_carpet_at_the_first_frame(llvm):
     assert on_ground.all() and np.all(s["landing_time"][s["landed"]] <= P)
 
 
-def test_first_frame_equals_a_shot_started_earlier(llvm):
+def test_first_frame_equals_a_shot_started_earlier(backend_name):
     """Preroll 8 s with window [-8, -2] and keys at -8/-4 s against no preroll with frames starting
     8 s (192 frames) earlier, window [0, 6] and keys at 0/4 s: the same simulation time for every
     frame. Eq. (6) runs on shot time, so the route is the same only for a steady wind."""
@@ -77,7 +77,7 @@ def test_first_frame_equals_a_shot_started_earlier(llvm):
             assert np.array_equal(sa[k], sb[k]), (frame, off, k)
 
 
-def test_chunk_start_equals_whole_run(llvm):
+def test_chunk_start_equals_whole_run(backend_name):
     """A farm chunk starting at frame 1040 (a fresh simulation) against the whole run 1001..1045, with
     a preroll off the wind grid (2.51 s), gusts and a key before the first frame."""
     shot = make_shot(preroll=2.51, window=(-2.5, 1.0), count=400,
@@ -97,7 +97,7 @@ def test_chunk_start_equals_whole_run(llvm):
     assert seq[(1001, 0.0)]["landed"].any() and not seq[(1001, 0.0)]["landed"].all()
 
 
-def test_wind_is_a_function_of_shot_time(llvm):
+def test_wind_is_a_function_of_shot_time(backend_name):
     """The wind a shot sees does not depend on its preroll, and is defined before the first frame
     (keys and gust phases): two prerolls, the same keys, the same wind at the same shot time."""
     from leafpipe import backend

@@ -62,7 +62,7 @@ def test_quad_geometry(backend_name, dataset):
     np.testing.assert_allclose(nrm[:, 0], n_q, rtol=0, atol=1e-6)
 
 
-def test_quad_uvs_per_species(llvm, dataset):
+def test_quad_uvs_per_species(backend_name, dataset):
     sim, st, qb = _quads(dataset, count=60)
     n = sim.n
     uv = np.asarray(qb.vertex_texcoords).reshape(n, 4, 2)
@@ -77,7 +77,7 @@ def test_quad_uvs_per_species(llvm, dataset):
     np.testing.assert_allclose(uv[:, [0, 3], 0], np.repeat((sp / 3)[:, None], 2, 1), atol=1e-7)
 
 
-def test_quads_one_kernel_each_and_mitsuba_mesh(llvm, dataset):
+def test_quads_one_kernel_each_and_mitsuba_mesh(backend_name, dataset):
     import drjit as dr
     import mitsuba as mi
 

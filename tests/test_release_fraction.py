@@ -30,7 +30,7 @@ def make_shot(fractions=(0.3, 0.8), count=N, **extra):
 
 
 @pytest.fixture(scope="module")
-def sim(llvm):
+def sim(backend_name):
     from leafpipe.sim import LeafSim
 
     return LeafSim(make_shot())
@@ -72,6 +72,7 @@ def test_kept_leaves_sway_at_their_anchor_and_never_land(sim):
     assert s["landed"][~kept].mean() > 0.99
 
 
+@pytest.mark.slow
 def test_decision_is_per_leaf_not_per_chunk(sim):
     from leafpipe.sim import LeafSim
 
@@ -85,7 +86,7 @@ def test_decision_is_per_leaf_not_per_chunk(sim):
         assert np.array_equal(a[k], b[k][ids]), k
 
 
-def test_fraction_zero_and_one(llvm):
+def test_fraction_zero_and_one(backend_name):
     from leafpipe.sim import LeafSim
 
     none = LeafSim(make_shot((0.0, 0.0), count=200))

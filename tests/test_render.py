@@ -20,7 +20,6 @@ import os
 import numpy as np
 import pytest
 
-from leafpipe import backend
 from imaging import Quads, facing_quad, load  # noqa: F401 - shared with the image tests
 from leafpipe.render.frame import NoLeaves, channel_types, render_frames
 
@@ -28,11 +27,6 @@ W, H = 64, 36
 ALPHA = 1e-3
 Z_CRIT = 3.29          # two-sided normal quantile of ALPHA
 PASS_RATE = 0.95
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _llvm():
-    backend.init_backend("llvm")
 
 
 def write_shot(path, *, camera=None, ground=None, lighting=None, render=None, set_=None, extra="",
@@ -72,7 +66,7 @@ def focal_px(focal_mm=35.0, sensor_mm=36.0):
 
 
 # ----------------------------------------------------------------------------- layout, determinism
-def test_exr_channels_types_header_and_determinism(tmp_path):
+def test_exr_channels_types_header_and_determinism(backend_name, tmp_path):
     from leafpipe.render import cryptomatte as cm
 
     rng = np.random.default_rng(3)
@@ -103,7 +97,7 @@ def test_exr_channels_types_header_and_determinism(tmp_path):
 
 
 # ----------------------------------------------------------------------------- depth
-def test_depth_is_camera_z_of_a_plane(tmp_path):
+def test_depth_is_camera_z_of_a_plane(backend_name, tmp_path):
     # Camera 10 m above a large ground, looking straight down: Z is 10 everywhere, corners included,
     # where the ray length is 10 / cos(angle) (about 13 % longer for this lens).
     loaded = load(write_shot(tmp_path / "s.yaml", camera="{position: [0.0, 10.0, 0.0], target: [0.0, 0.0, 0.0], "
@@ -122,7 +116,7 @@ def test_depth_is_camera_z_of_a_plane(tmp_path):
 
 
 # ----------------------------------------------------------------------------- cryptomatte
-def test_cryptomatte_matte_covers_the_leaf(tmp_path):
+def test_cryptomatte_matte_covers_the_leaf(backend_name, tmp_path):
     from leafpipe.render import cryptomatte as cm
 
     loaded = load(write_shot(tmp_path / "s.yaml", render=f"{{resolution: [{W}, {H}], spp: 4, aov_spp: 16, "
@@ -157,7 +151,7 @@ def test_cryptomatte_matte_covers_the_leaf(tmp_path):
 
 
 # ----------------------------------------------------------------------------- motion
-def test_motion_vectors_of_a_moving_leaf(tmp_path):
+def test_motion_vectors_of_a_moving_leaf(backend_name, tmp_path):
     # A leaf parallel to the image plane at 5 m moving (0.2, -0.1, 0) m per frame moves
     # f_px * (0.2, -0.1) / 5 pixels per frame (+Y up) everywhere on it.
     loaded = load(write_shot(tmp_path / "s.yaml"))
@@ -171,7 +165,7 @@ def test_motion_vectors_of_a_moving_leaf(tmp_path):
     np.testing.assert_array_equal(ch["motion.X"][ch["A"] == 0], 0.0)
 
 
-def test_camera_motion_moves_static_geometry(tmp_path):
+def test_camera_motion_moves_static_geometry(backend_name, tmp_path):
     # Camera 10 m above the ground looking down, image right = +X, trucking +0.5 m/frame in X:
     # the static ground moves -f_px * 0.5 / 10 pixels per frame in X everywhere, 0 in Y.
     cam = ("{position: [0.0, 10.0, 0.0], target: [0.0, 0.0, 0.0], up: [0.0, 0.0, -1.0], keyframes: ["
@@ -197,7 +191,7 @@ def test_rigid_vertex_displacement_closed_form():
 
 
 # ----------------------------------------------------------------------------- beauty statistics
-def test_beauty_matches_mitsuba_render_statistically(tmp_path):
+def test_beauty_matches_mitsuba_render_statistically(backend_name, tmp_path):
     import mitsuba as mi
 
     from leafpipe.render.scene import build_scene
@@ -271,14 +265,14 @@ def test_bad_assets_exit_2_with_located_message(tmp_path, capsys, case):
 
 
 # ----------------------------------------------------------------------------- CLI end to end
-def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys):
+def test_cli_render_with_the_simulation_and_preview(backend_name, tmp_path, capsys):
     from leafpipe.cli import main
 
     shot = write_shot(tmp_path / "s.yaml", camera="{position: [0.0, 2.0, 6.0], target: [0.0, 2.5, -2.0]}",
                       ground="{height: 0.0, size_m: 20.0}")
     out = tmp_path / "r"
     argv = ["render", str(shot), "--out", str(out), "--frames", "2", "--leaves", "300", "--res", "48x27",
-            "--spp", "2", "--log-json"]
+            "--spp", "2", "--log-json", "--backend", backend_name]
     rc = main(argv)
     captured = capsys.readouterr()
     assert rc == 0, captured.err
@@ -293,7 +287,8 @@ def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys):
     # idempotent: a complete frame of the same shot is kept; a changed shot or --force re-renders it
     exr = out / "t.0002.exr"
     stamp = exr.stat().st_mtime_ns
-    base = ["render", str(shot), "--out", str(out), "--frames", "2", "--leaves", "300", "--res", "48x27", "--spp", "2"]
+    base = ["render", str(shot), "--out", str(out), "--frames", "2", "--leaves", "300", "--res", "48x27", "--spp", "2",
+            "--backend", backend_name]
     assert main(base) == 0
     assert "kept 1 complete frame(s)" in capsys.readouterr().err and exr.stat().st_mtime_ns == stamp
     assert main(base + ["-D", "seed=5"]) == 0
@@ -309,7 +304,7 @@ def test_cli_render_with_the_simulation_and_preview(tmp_path, capsys):
     assert (prev / "contact_sheet.png").exists()
 
 
-def test_nonfinite_values_are_clamped_counted_and_reported(tmp_path, capsys):
+def test_nonfinite_values_are_clamped_counted_and_reported(backend_name, tmp_path, capsys):
     """NaN/Inf never reach the file: clamped by the writer, counted in the frame's JSON line."""
     import io
     import json

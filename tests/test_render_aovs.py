@@ -18,16 +18,10 @@ import pytest
 
 from imaging import (Quads, crypto_id, crypto_matte, facing_quad, focal_px, load, manifest, project, render_one, rgb,
                      srgb_decode, write_obj_quad, write_ply_quad, write_shot)
-from leafpipe import backend
 from leafpipe.render.frame import NoLeaves
 
 W, H = 64, 36
 HALF_ATOL = 2e-3            # half floats near 1: 2^-11 relative, plus the jitter-free AOV values
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _llvm():
-    backend.init_backend("llvm")
 
 
 def to_space(rgb709, space):
@@ -42,7 +36,7 @@ def to_space(rgb709, space):
 
 # ----------------------------------------------------------------------------- albedo and N
 @pytest.mark.parametrize("space", ["acescg", "rec709"])
-def test_albedo_and_normal_of_the_ground(tmp_path, space):
+def test_albedo_and_normal_of_the_ground(backend_name, tmp_path, space):
     """An oblique view of a large ground of colour #a06040: wherever the pixel is all ground, the
     albedo is that colour, sRGB-decoded and in the output space, and N is the plane's +Y."""
     loaded = load(write_shot(tmp_path / "s.yaml", camera="{position: [0.0, 4.0, 6.0], target: [0.0, 0.0, 0.0]}",
@@ -67,7 +61,7 @@ def _tilted_quad(tilt_deg, flip=False):
 
 
 @pytest.mark.parametrize("flip", [False, True])
-def test_normal_of_a_tilted_leaf_faces_the_camera(tmp_path, flip):
+def test_normal_of_a_tilted_leaf_faces_the_camera(backend_name, tmp_path, flip):
     """Where the leaf covers the whole pixel, N is the leaf's plane normal (tilted 30 degrees
     towards +Y), on the side facing the camera whichever way the quad is wound."""
     corners, normal = _tilted_quad(-30.0, flip)
@@ -79,7 +73,7 @@ def test_normal_of_a_tilted_leaf_faces_the_camera(tmp_path, flip):
 
 
 # ----------------------------------------------------------------------------- Z
-def test_z_is_the_closest_sample(tmp_path):
+def test_z_is_the_closest_sample(backend_name, tmp_path):
     """An oak leaf at 5 m in front of an OBJ wall at 8 m: every pixel the leaf touches, even
     partly, has the leaf's depth 5 (the closest sample, not a blend); the wall's pixels 8."""
     write_obj_quad(tmp_path / "wall.obj", facing_quad(0.0, 1.0, 3.0, z=-3.0))
@@ -115,7 +109,7 @@ def _ground_fraction(width, height, eye, target, ground_half, sub=6, margin=0.25
     return hit.reshape(height, width, -1).mean(-1)
 
 
-def test_cryptomatte_mattes_of_ground_trunk_and_set_pieces(tmp_path):
+def test_cryptomatte_mattes_of_ground_trunk_and_set_pieces(backend_name, tmp_path):
     """Ground, a procedural trunk, an OBJ and a PLY set piece: the manifest names each with the ID
     its name hashes to, and each matte lies where the object projects."""
     write_obj_quad(tmp_path / "rock.obj", facing_quad(0.0, 0.0, 0.5))
@@ -171,7 +165,7 @@ REC709_XY = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)           # ITU
 
 @pytest.mark.parametrize("space,fps,xy,rate", [("acescg", "24", ACESCG_XY, fractions.Fraction(24, 1)),
                                                ("rec709", "'24000/1001'", REC709_XY, fractions.Fraction(24000, 1001))])
-def test_header_chromaticities_and_fps_values(tmp_path, space, fps, xy, rate):
+def test_header_chromaticities_and_fps_values(backend_name, tmp_path, space, fps, xy, rate):
     """The file's chromaticities are the output space's published primaries and white, and
     framesPerSecond is the exact rational (read with OpenEXR itself)."""
     loaded = load(write_shot(tmp_path / "s.yaml", res=(8, 4), spp=1, aov_spp=1, colour_space=space, fps=fps))
@@ -184,7 +178,7 @@ def test_header_chromaticities_and_fps_values(tmp_path, space, fps, xy, rate):
 
 
 # ----------------------------------------------------------------------------- DWAA
-def test_dwaa_beauty_part_and_lossless_aovs(tmp_path):
+def test_dwaa_beauty_part_and_lossless_aovs(backend_name, tmp_path):
     """outputs.exr.compression dwaa: the beauty R, G, B, A in a DWAA part, every AOV in a lossless
     part, bit-identical to the ZIP render of the same frame (the seeds do not depend on the
     compression); the beauty within DWAA's loss of it."""

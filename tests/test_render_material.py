@@ -15,18 +15,12 @@ import numpy as np
 import pytest
 
 from imaging import Quads, facing_quad, focal_px, load, render_one, rgb, crypto_matte, write_shot
-from leafpipe import backend
 from leafpipe.render.frame import NoLeaves
 
 W, H = 96, 64
 CX, CY, HALF = 0.0, 1.0, 1.5          # one big maple leaf in the plane z = 0, 5 m from the camera
 DEPTH = 5.0
 SUB = 6                               # sub-pixel points per axis of the footprint reference
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _llvm():
-    backend.init_backend("llvm")
 
 
 def footprint_uv(cx, cy, half, width=W, height=H, sub=SUB, margin=0.25):
@@ -73,7 +67,7 @@ def opacity_classes(cx=CX, cy=CY, half=HALF):
     return op.min(-1) >= 0.999, inside & (op.max(-1) <= 1e-6)
 
 
-def test_atlas_mask_lets_the_sky_through_transparent_texels(tmp_path):
+def test_atlas_mask_lets_the_sky_through_transparent_texels(backend_name, tmp_path):
     """Inside the leaf's square, transparent texels show the sky (beauty as without the leaf,
     alpha 0, no matte); opaque texels hide it (alpha 1, matte 1, a different colour)."""
     loaded = load(write_shot(tmp_path / "s.yaml", res=(W, H), spp=8, aov_spp=8))
@@ -98,7 +92,7 @@ def test_atlas_mask_lets_the_sky_through_transparent_texels(tmp_path):
     assert ratio[2] < 0.5 and b[opaque][:, 0].mean() > b[opaque][:, 2].mean(), ratio
 
 
-def test_tint_reaches_albedo_and_beauty_in_acescg(tmp_path):
+def test_tint_reaches_albedo_and_beauty_in_acescg(backend_name, tmp_path):
     """Two leaves, red and blue tinted: the albedo AOV is tint x atlas detail converted to ACEScg
     (per pixel its chromaticity is exactly the tint's, as the detail is grey), and the beauty
     takes each leaf's hue."""
@@ -175,7 +169,7 @@ def _reference_leaf_scene(envmap, tint, spp, roughness=0.6, diff_trans=0.45):
                                                   "bitmap": mi.Bitmap(np.ascontiguousarray(base, np.float32))}}}}})
 
 
-def test_leaf_material_matches_a_hand_built_principledthin(tmp_path):
+def test_leaf_material_matches_a_hand_built_principledthin(backend_name, tmp_path):
     """The beauty of a leaf lit from both sides by different colours equals, in the mean over its
     opaque pixels, Mitsuba's render of the documented material (mask + principledthin, roughness
     0.6, diffuse transmission 0.45, base colour tint x detail) built by the test.

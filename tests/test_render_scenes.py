@@ -18,13 +18,7 @@ import pytest
 
 from imaging import (Quads, crypto_matte, disc_edge_spread, facing_quad, focal_px, load, render_one, rgb, srgb_decode,
                      write_constant_envmap, write_obj_quad, write_ply_quad, write_shot)
-from leafpipe import backend
 from leafpipe.render.frame import NoLeaves
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _llvm():
-    backend.init_backend("llvm")
 
 
 def acescg(rgb709):
@@ -36,7 +30,7 @@ def acescg(rgb709):
 
 
 # ----------------------------------------------------------------------------- motion blur
-def test_motion_blur_smears_a_moving_leaf_over_the_shutter(tmp_path):
+def test_motion_blur_smears_a_moving_leaf_over_the_shutter(backend_name, tmp_path):
     """A dark leaf parallel to the image at 5 m moves 32 px per frame to the right, in front of a
     constant white environment. With a 180 degree shutter and 4 sub-frame samples (offsets -3/16,
     -1/16, 1/16, 3/16 of a frame about the frame) the frame is the mean of the still leaf shifted
@@ -72,7 +66,7 @@ def test_motion_blur_smears_a_moving_leaf_over_the_shutter(tmp_path):
 
 
 # ----------------------------------------------------------------------------- depth of field
-def test_thin_lens_blurs_an_out_of_focus_edge_over_the_circle_of_confusion(tmp_path):
+def test_thin_lens_blurs_an_out_of_focus_edge_over_the_circle_of_confusion(backend_name, tmp_path):
     """f/0.5 at 100 mm focused at 5 m: the left edge of a plane at 5 m is sharp (a step at the
     pixel boundary of its projection), the same edge of a plane at 20 m is blurred by a disc of
     D = 2 R f_px |1/5 - 1/20| = 10.7 px (R = 0.1 m). The planes are grey, the environment a
@@ -116,7 +110,7 @@ def test_thin_lens_blurs_an_out_of_focus_edge_over_the_circle_of_confusion(tmp_p
 
 # ----------------------------------------------------------------------------- envmap, ACEScg
 @pytest.mark.parametrize("space", [None, "rec709"])
-def test_constant_envmap_lights_a_diffuse_plane_to_albedo_times_radiance(tmp_path, space):
+def test_constant_envmap_lights_a_diffuse_plane_to_albedo_times_radiance(backend_name, tmp_path, space):
     """A constant EXR environment of Rec.709 radiance L (scaled by envmap_scale 1.5) lights a
     diffuse OBJ plane facing the camera: the plane's pixels read albedo x L and the background L,
     in ACEScg by default (colour-science's matrix) or Rec.709.
@@ -170,6 +164,7 @@ def test_ply_and_obj_set_pieces_in_the_usd_cache(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- kept frames
+@pytest.mark.slow
 def test_res_and_spp_invalidate_a_kept_frame(tmp_path, capsys):
     """A complete frame is kept when the same command runs again, and re-rendered when --spp or
     --res changes (the frame it holds is not the frame asked for)."""

@@ -35,15 +35,16 @@ def predicted_leaf_pixels(shot, frame: int) -> tuple[float, float]:
     return float((area * opacity)[seen.all(1)].sum()), float((area * opacity)[seen.any(1)].sum())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scene", sorted(p.name for p in SCENES.glob("*.yaml")))
-def test_example_scene_renders_and_caches(scene, tmp_path, capsys, llvm):
+def test_example_scene_renders_and_caches(scene, tmp_path, capsys, backend_name):
     from leafpipe.config import load_shot
     from leafpipe.render.exr import read_exr
     from leafpipe.usd.read import read_positions, read_sample
 
     shot = load_shot(SCENES / scene, ["leaves.count=300", f"render.resolution=[{W}, {H}]"]).shot
     f = shot.frames.start + 12
-    tiny = ["--leaves", "300", "-D", f"render.aov_spp={SPP}"]
+    tiny = ["--leaves", "300", "-D", f"render.aov_spp={SPP}", "--backend", backend_name]
     assert main(["render", str(SCENES / scene), "--frames", str(f), "--res", f"{W}x{H}", "--spp", str(SPP),
                  "--out", str(tmp_path / "r"), *tiny]) == 0, capsys.readouterr().err
     ch, header = read_exr(tmp_path / "r" / f"{shot.name}.{f:04d}.exr")

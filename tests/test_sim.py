@@ -83,7 +83,7 @@ def test_matches_numpy_reference(backend_name, dataset):
     assert landed_seen >= 32                             # resting leaves are compared too
 
 
-def test_matches_numpy_reference_with_direction_keys(llvm, dataset):
+def test_matches_numpy_reference_with_direction_keys(backend_name, dataset):
     """Wind keys that turn the wind (and change its speed) while the leaves fall: the 2-D drift
     agrees with the reference's to the same tolerances as above."""
     from leafpipe.sim.reference import ReferenceSim
@@ -107,7 +107,7 @@ def test_matches_numpy_reference_with_direction_keys(llvm, dataset):
 
 
 # ------------------------------------------------------------------------------------ Eq. (5)
-def test_stage_switches_at_cumulative_durations(llvm, dataset):
+def test_stage_switches_at_cumulative_durations(backend_name, dataset):
     from leafpipe.sim import pose
 
     sim = sim_of(calm(), dataset)
@@ -152,7 +152,7 @@ def test_stage_switches_at_cumulative_durations(llvm, dataset):
 
 
 # ------------------------------------------------------------------------------------ physics
-def test_descent_speed_without_wind(llvm, dataset):
+def test_descent_speed_without_wind(backend_name, dataset):
     shot = calm(emitters__0__center=[0.0, 40.0, 0.0], emitters__1__center=[5.0, 40.0, 2.0],
                 leaves__count=200)
     sim = sim_of(shot, dataset)
@@ -176,7 +176,7 @@ def test_descent_speed_without_wind(llvm, dataset):
     assert 0.5 <= speed.mean() <= 1.1, speed.mean()
 
 
-def test_wind_drift_matches_eq6(llvm, dataset):
+def test_wind_drift_matches_eq6(backend_name, dataset):
     """Horizontal displacement with wind minus without wind == W_I * integral of Eq. (6) along the
     path, for the same leaves (same primitives)."""
     from leafpipe.sim.reference import wind_speed_np
@@ -216,7 +216,7 @@ def test_wind_drift_matches_eq6(llvm, dataset):
     assert along.mean() > 0                                          # F_W = 1 > base: gusts may reverse locally
 
 
-def test_wind_speed_hand_values(llvm):
+def test_wind_speed_hand_values(backend_name):
     """V_W = base (1 + b(g / base)), g = F [0.6 cos(2.4 + 0.2 t + x) sin(0.4 + 0.35 t + x) + 0.7 cos(0.3
     + 0.1 t + x) sin(1.2 + 0.35 x)] (Eq. (6)'s fluctuation, x = 2 pi s / wavelength), b(e) = e /
     sqrt(1 + (e/0.8)^2) (docs/motion-model.md), worked out by hand at three points (base 0.5, F 1,
@@ -250,7 +250,8 @@ def test_wind_speed_hand_values(llvm):
     assert min(vw) >= 0.5 * 0.2                 # the bounded fluctuation never reverses the wind
 
 
-def test_wind_drift_step_accuracy(llvm, dataset):
+@pytest.mark.slow
+def test_wind_drift_step_accuracy(backend_name, dataset):
     """The default wind step (explicit midpoint at simulation.wind_dt_s = 1/24 s) against the numpy
     reference integrating the same drift ODE at 1/960 s: within 1 mm after 5 s of flight, in strong
     wind (F_W = 1, W_I = 1.2)."""
@@ -272,7 +273,7 @@ def test_wind_drift_step_accuracy(llvm, dataset):
 
 
 # ------------------------------------------------------------------------------------ ground
-def test_no_vertex_below_ground_and_landed_at_rest(llvm, dataset):
+def test_no_vertex_below_ground_and_landed_at_rest(backend_name, dataset):
     from leafpipe.sim import quads
 
     shot = make_shot(emitters__0__center=[0.0, 1.2, 0.0], emitters__0__radii=[0.5, 0.3, 0.5],
@@ -304,7 +305,7 @@ def test_no_vertex_below_ground_and_landed_at_rest(llvm, dataset):
 
 
 # ------------------------------------------------------------------------------------ determinism
-def test_chunk_determinism_bit_for_bit(llvm, dataset):
+def test_chunk_determinism_bit_for_bit(backend_name, dataset):
     shot = make_shot()
     seq = sim_of(shot, dataset)
     states = {}
@@ -367,7 +368,7 @@ def test_packet_width_changes_only_rounding(llvm, dataset, monkeypatch):
                 assert np.array_equal(a[k], b[k]), k
 
 
-def test_no_recompile_per_frame(llvm, dataset):
+def test_no_recompile_per_frame(backend_name, dataset):
     import drjit as dr
 
     sim = sim_of(make_shot(), dataset)
@@ -383,7 +384,7 @@ def test_no_recompile_per_frame(llvm, dataset):
     assert hist and all(k.get("cache_hit", True) for k in hist)
 
 
-def test_leaf_state_independent_of_leaf_count(llvm, dataset):
+def test_leaf_state_independent_of_leaf_count(backend_name, dataset):
     small = sim_of(make_shot(leaves__count=8), dataset)
     big = sim_of(make_shot(leaves__count=300), dataset)
     sub = sim_of(make_shot(leaves__count=300), dataset, leaf_ids=[5, 299, 17])
@@ -394,7 +395,7 @@ def test_leaf_state_independent_of_leaf_count(llvm, dataset):
 
 
 # ------------------------------------------------------------------------------------ streams
-def test_prerelease_inside_canopy_and_streams(llvm, dataset):
+def test_prerelease_inside_canopy_and_streams(backend_name, dataset):
     shot = make_shot(emitters__0__release={"start_s": 5.0, "end_s": 6.0, "prerelease_sway_m": 0.02},
                      emitters__1__release={"start_s": 5.0, "end_s": 8.0, "profile": "ramp_down"},
                      leaves__count=400)

@@ -8,11 +8,12 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from conftest import SCENES
 
 
-def test_stored_trajectories_replay_the_simulation(llvm):
+def test_stored_trajectories_replay_the_simulation(backend_name):
     """Approach 1 (precompute, store aligned at release, gather per frame) gives, at every frame,
     exactly the positions and orientations LeafSim computes for that frame."""
     from leafpipe.bench import every_leaf_falls
@@ -34,6 +35,7 @@ def test_stored_trajectories_replay_the_simulation(llvm):
         assert np.array_equal(out[:, :3], host["positions"]) and np.array_equal(out[:, 3:], host["orientations"])
 
 
+@pytest.mark.slow
 def test_report_has_rows_and_the_paper(tmp_path):
     r = subprocess.run([sys.executable, "-m", "leafpipe", "bench", "table2", "--counts", "200,400", "--frames", "2",
                         "--json", "--plot", str(tmp_path / "t2.png")], capture_output=True, text=True, timeout=300)

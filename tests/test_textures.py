@@ -18,17 +18,11 @@ from pxr import Usd, UsdShade
 
 from conftest import MINIMAL_SHOT, refused
 from imaging import Quads, facing_quad, load, project, render_one, rgb, srgb_decode, write_shot
-from leafpipe import backend
 
 W, H = 64, 48
 HALF = 1.2                       # one square leaf of side 2.4 m at z = 0, 5 m from the camera
 SRGB = (200, 120, 40)            # the albedo texture's colour, 8-bit sRGB
 TINT = (0.9, 1.0, 1.1)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _llvm():
-    backend.init_backend("llvm")
 
 
 def png(path: Path, pixels: np.ndarray) -> Path:
@@ -64,7 +58,7 @@ def leaf(tint=TINT):
 
 
 # ----------------------------------------------------------------------------- render
-def test_solid_albedo_is_the_texture_times_the_tint(tmp_path):
+def test_solid_albedo_is_the_texture_times_the_tint(backend_name, tmp_path):
     """A solid-colour RGBA albedo (alpha 255 everywhere): every pixel of the quad is leaf, and its
     albedo AOV is the tint x the texture's sRGB-decoded colour (not the procedural detail)."""
     png(tmp_path / "a.png", solid(SRGB, np.full((16, 16), 255)))
@@ -90,7 +84,7 @@ def test_colours_default_to_white_under_an_albedo(tmp_path):
     assert load(write_shot(tmp_path / "p.yaml")).shot.leaves.species[0].colours == ["#c8581e"]
 
 
-def test_opacity_zero_is_see_through_and_the_file_top_is_the_tip(tmp_path):
+def test_opacity_zero_is_see_through_and_the_file_top_is_the_tip(backend_name, tmp_path):
     """An opacity map 0 in its top half: the upper half of the leaf (towards its tip, world +Y) shows
     the sky (alpha 0), the lower half is leaf (alpha 1). The same from an RGBA albedo's alpha when
     no opacity map is given."""
@@ -110,7 +104,7 @@ def test_opacity_zero_is_see_through_and_the_file_top_is_the_tip(tmp_path):
         np.testing.assert_array_equal(alpha[lower], 1.0)
 
 
-def test_opacity_map_drops_leaf_coverage(tmp_path):
+def test_opacity_map_drops_leaf_coverage(backend_name, tmp_path):
     """A checker opacity (half its texels 0) halves the leaf's coverage of its square against a
     fully opaque map."""
     checker = np.where((np.add.outer(np.arange(16) // 4, np.arange(16) // 4) % 2) == 0, 255, 0)
@@ -125,7 +119,7 @@ def test_opacity_map_drops_leaf_coverage(tmp_path):
     assert 0.4 < cover["half"] < 0.6, cover
 
 
-def test_exr_albedo_is_linear(tmp_path):
+def test_exr_albedo_is_linear(backend_name, tmp_path):
     """An EXR albedo is used as stored (linear Rec.709), no sRGB decoding."""
     import OpenEXR
 
@@ -141,6 +135,7 @@ def test_exr_albedo_is_linear(tmp_path):
 
 
 # ----------------------------------------------------------------------------- validate
+@pytest.mark.slow
 @pytest.mark.parametrize("role, name, make, fragment", [
     ("albedo", "missing.png", None, "not found"),
     ("albedo", "junk.png", lambda p: p.write_bytes(b"\x89PNG not really"), "cannot read image"),

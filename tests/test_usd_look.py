@@ -57,7 +57,7 @@ def look_shot(tmp: Path, lighting: str = "lighting: {sun_elevation_deg: 30, sun_
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory, llvm):
+def cache(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("look")
     shot = look_shot(tmp)
     assert main(["cache", str(shot), "--out", str(tmp / "c")]) == 0
@@ -218,7 +218,7 @@ def test_no_rotation_keeps_the_old_transform_exactly(llvm):
 # --------------------------------------------------------------------------------- sun convention
 
 @pytest.mark.parametrize("azimuth, away", [(90.0, (-1.0, 0.0)), (0.0, (0.0, -1.0))])
-def test_render_shadow_falls_opposite_the_azimuth(tmp_path, llvm, azimuth, away):
+def test_render_shadow_falls_opposite_the_azimuth(tmp_path, backend_name, azimuth, away):
     """A 2 m pole lit by a sun at 30 degrees elevation: at azimuth 90 (sun towards +X) its shadow
     lies along -X, at azimuth 0 (towards +Z) along -Z; 2 / tan 30 = 3.46 m long."""
     import mitsuba as mi
