@@ -513,6 +513,20 @@ class Simulation(StrictModel):
                              "integrates the wind drift from the simulation start: cost grows with preroll_s.")
 
 
+# ----------------------------------------------------------------------------- collision (issue 22)
+class Collision(StrictModel):
+    """How leaves collide with the set: the ``set[]`` pieces (rest surfaces), the bark of the
+    ``from_mesh`` trees and the procedural trunks (deflect only); docs/motion-model.md, collisions."""
+
+    enabled: bool = Field(True, description="Leaves collide with the set pieces, the bark and the trunks "
+                          "(false: they fall through them, and only the ground stops them).")
+    rest_slope_deg: float = Field(35.0, ge=0.0, le=89.0, description="A leaf touching a set piece where it is "
+                                  "flatter than this (degrees from horizontal) comes to rest there and settles "
+                                  "flat on it; on steeper parts, and on bark and trunks, it slides or glances off.")
+    friction: float = Field(0.3, ge=0.0, lt=1.0, description="Share of a leaf's motion along a surface it "
+                            "slides on that contact takes away each step (0: frictionless; below 1, so it never sticks).")
+
+
 class Shot(StrictModel):
     """A leafpipe shot, schema version 1."""
 
@@ -532,6 +546,7 @@ class Shot(StrictModel):
     render: RenderSettings = Field(default_factory=RenderSettings, description="Render settings.")
     set: list[SetMesh] = Field(default_factory=list, description="Set geometry from files.")
     simulation: Simulation = Field(default_factory=Simulation, description="Simulation.")
+    collision: Collision = Field(default_factory=Collision, description="Collisions with the set.")
     outputs: Outputs = Field(default_factory=Outputs, description="Outputs.")
 
     @model_validator(mode="after")

@@ -13,6 +13,7 @@ below without touching the cache. Nothing is kept per frame.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from fractions import Fraction
 
@@ -21,7 +22,7 @@ import numpy as np
 from leafpipe import backend, rng
 from leafpipe.motion.dataset import load_shot_dataset
 from leafpipe.frames import frame_time
-from leafpipe.sim import kernels, quads
+from leafpipe.sim import collide, kernels, quads
 from leafpipe.sim.inputs import SimInputs, sim_inputs
 from leafpipe.sim.params import SimParams
 from leafpipe.sim.quads import QuadBuffers
@@ -94,15 +95,33 @@ class LeafSim:
                                       release_turn=inp.emitters.cards is not None)
         self.table = motion_table(samples, self.params.rate_hz)
         self.packed = kernels.build_packed(self.cons, traj, self.geo, q0, self.table, self.params, self.n)
+        self.colliders = None                   # :class:`.collide.ColliderData` (None: no colliders)
+        if inp.collision is not None:
+            self._build_colliders(inp.collision, samples)
         # The frame kernels read only the packed streams: the 35 trajectory arrays (140 MB at 1M
         # leaves) are dropped and rebuilt, bit for bit, if a test or the benchmark asks (traj).
         del traj
         self._traj = None
         self._q0 = q0
-        self._initial = kernels.initial(self.packed, self.params, self.n)[0]   # drift state at t = 0
+        self._initial = kernels.initial(self.packed, self.params, self.n, self.colliders)[0]   # drift state at t = 0
         self._cache_k, self._cache = 0, (self._initial, None)
         self._quad_static = None
         self.fps: Fraction = shot.frames.rate
+
+    def _build_colliders(self, c, samples):
+        """The collider scene and occupancy grid (:mod:`.collide`); the grid's cells reach a leaf's
+        half diagonal, one step's travel (:func:`.collide.speed_bound`) and the clearance further."""
+        import drjit as dr
+
+        size = self.geo.size
+        radius = 0.5 * float(dr.max(dr.sqrt(size[0] * size[0] + size[1] * size[1]))[0]) if self.n else 0.0
+        v_rec = float(np.linalg.norm(samples[..., :3], axis=-1).max())
+        fs = float(dr.max(self.cons.fall_scale)[0]) if self.n else 1.0
+        wi = float(dr.max(self.cons.wind_i)[0]) if self.n else 1.0
+        travel = collide.speed_bound(self.packed, self.params, fs, wi, v_rec, self.n) * self.params.wind_dt
+        margin = radius + travel + collide.CLEAR_M + collide.SLACK_M
+        cp, self.colliders = collide.build(c.colliders, c.rest_slope_deg, c.friction, margin)
+        self.params = dataclasses.replace(self.params, collide=cp)
 
     def _streams(self, ids):
         """:func:`.streams.build_streams` of the leaves ``ids`` (UInt32) of this shot."""
@@ -134,13 +153,13 @@ class LeafSim:
         k, h = grid_index(t, self.params.wind_dt)
         base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, (self._initial, None))
         if k > base_k:
-            base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k)
+            base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k, self.colliders)
         elif base[1] is None and h == 0.0:          # grid point 0: the output built with the initial state
-            base = kernels.initial(self.packed, self.params, self.n)
+            base = kernels.initial(self.packed, self.params, self.n, self.colliders)
         self._cache_k, self._cache = k, base
         if h == 0.0:
             return base[1]
-        return kernels.partial_step(base[0], self.packed, self.params, self.n, k, t)
+        return kernels.partial_step(base[0], self.packed, self.params, self.n, k, t, self.colliders)
 
     def state_at(self, frame: int, offset: float = 0.0) -> LeafState:
         """State at ``frame`` (+ ``offset`` in frames, motion blur: [-0.5, 0.5])."""

@@ -3,7 +3,7 @@
 :class:`leafpipe.sim.LeafSim` takes the validated shot and hands each stage only its part: the
 per-leaf draws (:mod:`.streams`) read the :class:`Population` and the :class:`Emitters`, the
 kernel constants (:class:`.params.SimParams`) the :class:`WindParams`, the :class:`Clock` and the
-:class:`Ground`. Values are copied as they are (Python floats), so everything derived from them
+:class:`Ground`, the contact tests (:mod:`.collide`) the :class:`Collision`. Values are copied as they are (Python floats), so everything derived from them
 is the same, bit for bit, as when it read the shot. Shot times (release windows, wind keys; first
 frame = 0) become simulation times here: plus ``simulation.preroll_s`` (:class:`Clock`).
 """
@@ -103,6 +103,16 @@ class Ground:
     settle_time: float
 
 
+@dataclass(frozen=True, eq=False)
+class Collision:
+    """The set the leaves collide with (:class:`leafpipe.scene.colliders.Colliders`, never empty)
+    and the ``collision`` settings."""
+
+    colliders: Any
+    rest_slope_deg: float
+    friction: float
+
+
 @dataclass(frozen=True)
 class SimInputs:
     """Everything the simulation reads from a shot."""
@@ -112,6 +122,7 @@ class SimInputs:
     wind: WindParams
     clock: Clock
     ground: Ground
+    collision: Collision | None = None         # None: nothing to collide with, or collision.enabled false
 
 
 def _population(shot) -> Population:
@@ -211,4 +222,21 @@ def sim_inputs(shot, base_dir=None) -> SimInputs:
     clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s), preroll=pre)
     ground = Ground(height=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s))
     return SimInputs(population=_population(shot), emitters=_emitters(shot, base_dir), wind=wind, clock=clock,
-                     ground=ground)
+                     ground=ground, collision=_collision(shot, base_dir))
+
+
+def _collision(shot, base_dir) -> Collision | None:
+    """The shot's colliders and collision settings (None: collision.enabled is false or the shot
+    has nothing to collide with). Set meshes are read through Mitsuba (the backend's variant)."""
+    from leafpipe import backend
+    from leafpipe.scene.colliders import shot_colliders
+
+    c = shot.collision
+    if not c.enabled:
+        return None
+    if shot.set:
+        backend.current()
+    cols = shot_colliders(shot, base_dir)     # AssetError (exit 2) for a missing or unreadable mesh
+    if not cols:
+        return None
+    return Collision(colliders=cols, rest_slope_deg=float(c.rest_slope_deg), friction=float(c.friction))

@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 
 from leafpipe import backend
-from leafpipe.sim import contact
+from leafpipe.sim import collide, contact
 from leafpipe.sim.layout import KernelOut, PackedLeaf, PackedStreams, packed_leaf
 from leafpipe.sim.packing import pack_streams
 from leafpipe.sim.params import SimParams
@@ -49,6 +49,14 @@ from leafpipe.sim.streams import LeafState
 from leafpipe.sim.wind import DriftState, air_step, dr_if, drift_step, drift_xz, hang_step, rest_state
 
 SIM_WIDTH = 16                       # LLVM packet width of the frame kernels (backend.llvm_packet_width)
+COLLIDE_WIDTH = 8                    # ... where the shot has colliders: Embree traces 16-wide packets only on
+#                                      AVX-512 CPUs (rtcIntersect16 finds nothing on AVX2), 8-wide on both
+
+
+def frame_width(p: SimParams) -> int:
+    """The packet width of the frame kernels of a shot (:data:`SIM_WIDTH`, or :data:`COLLIDE_WIDTH`
+    with colliders: every frame kernel of a shot runs at the same width, so their bits agree)."""
+    return SIM_WIDTH if p.collide is None else COLLIDE_WIDTH
 
 
 def to_state(o: KernelOut) -> LeafState:
@@ -58,18 +66,30 @@ def to_state(o: KernelOut) -> LeafState:
                      landed=o.landing_time < math.inf, landing_time=o.landing_time)
 
 
-def step_state(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState):
+def step_state(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, col=None):
     """(DriftState, KernelOut) at t_end from the drift state at grid time t_k: one step and the
-    output state, with the leaves still on the tree at t_end on their own (cheap) branch."""
+    output state, with the leaves still on the tree at t_end on their own (cheap) branch. With
+    colliders (``p.collide``, ``col``: :mod:`.collide`) the step also tests contacts."""
     def f_hang(s):
         return hang_step(lf, p, t_end, s), tree_state(lf, p, t_end)
 
     def f_air(s):
         la = lf.in_air()
-        out, pose = air_step(la, p, t_k, t_end, s, full=True)
-        return out, leaf_state(la, p, t_end, out, pose)
+        if p.collide is None:
+            out, pose = air_step(la, p, t_k, t_end, s, full=True)
+            return out, leaf_state(la, p, t_end, out, pose)
+        out, pose, extra = collide.air_step(la, p, col, t_k, t_end, s, full=True)
+        return out, collide.output(la, p, t_end, out, pose, extra, leaf_state(la, p, t_end, out, pose))
 
     return dr_if(lf.t_rel >= t_end, f_hang, f_air, st, "hang_state")
+
+
+def step_drift(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, col=None) -> DriftState:
+    """:func:`.wind.drift_step`, with the contact tests where the shot has colliders."""
+    if p.collide is None:
+        return drift_step(lf, p, t_k, t_end, st)
+    return dr_if(lf.t_rel >= t_end, lambda s: hang_step(lf, p, t_end, s),
+                 lambda s: collide.air_step(lf, p, col, t_k, t_end, s, full=False)[0], st, "hang_step")
 
 
 def tree_state(lf: PackedLeaf, p: SimParams, t) -> KernelOut:
@@ -93,6 +113,10 @@ def leaf_state(lf: PackedLeaf, p: SimParams, t, st: DriftState, pose) -> KernelO
     released = t - t_rel > 0.0
     landed = t >= t_det
     (px, py, pz), q, vel, om = pose
+    cs = st.contact                   # colliders: the push moves the leaf; one with a vertical part
+    if cs is not None:                # voids the analytic landing (:mod:`.collide`)
+        landed = landed & (cs.push_y == 0.0)
+        px, py, pz = px + cs.push_x, py + cs.push_y, pz + cs.push_z
     size = lf.size
     q = contact.settle(lf, p, t, q, landed)
     # Ground: lowest vertex kept lift above the ground once landed; between contact grid points
@@ -123,7 +147,7 @@ def _frozen(fn):
     return f
 
 
-def _advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k, k_last):
+def _advance(st: DriftState, pk: PackedStreams, col, p: SimParams, n: int, k, k_last):
     import drjit as dr
 
     m = backend.current().module
@@ -135,53 +159,57 @@ def _advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k, k_last)
     def body(k, s):
         t_k = m.Float(k) * p.wind_dt
         k = k + 1
-        return k, drift_step(lf, p, t_k, m.Float(k) * p.wind_dt, s)
+        return k, step_drift(lf, p, t_k, m.Float(k) * p.wind_dt, s, col)
 
     k, st = dr.while_loop((k, st), cond, body, labels=("k", "drift"), label="leafpipe.sim.advance")
     t_end = m.Float(k + 1) * p.wind_dt
-    out, state = step_state(lf, p, m.Float(k) * p.wind_dt, t_end, st)
+    out, state = step_state(lf, p, m.Float(k) * p.wind_dt, t_end, st, col)
     dr.eval(out, state)
     return out, state
 
 
-def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1: int):
+def advance(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k0: int, k1: int, col=None):
     """Wind steps k0 -> k1 (t_k = k wind_dt) and the output state at k1, in one kernel (evaluated).
-    The last step is outside the loop so that its primitive pose is also the output's."""
+    The last step is outside the loop so that its primitive pose is also the output's. ``col``: the
+    :class:`.collide.ColliderData` where ``p.collide`` is set."""
     import drjit as dr
 
     m = backend.current().module
-    with backend.llvm_packet_width(SIM_WIDTH):
-        out, o = _frozen(_advance)(st, pk, p, n, dr.opaque(m.UInt32, k0), dr.opaque(m.UInt32, k1 - 1))
+    with backend.llvm_packet_width(frame_width(p)):
+        out, o = _frozen(_advance)(st, pk, col, p, n, dr.opaque(m.UInt32, k0), dr.opaque(m.UInt32, k1 - 1))
     return out, to_state(o)
 
 
-def _partial(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k, t):
+def _partial(st: DriftState, pk: PackedStreams, col, p: SimParams, n: int, k, t):
     import drjit as dr
 
     m = backend.current().module
-    out = step_state(packed_leaf(pk, n), p, m.Float(k) * p.wind_dt, t, st)[1]
+    out = step_state(packed_leaf(pk, n), p, m.Float(k) * p.wind_dt, t, st, col)[1]
     dr.eval(out)
     return out
 
 
-def partial_step(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k: int, t: float) -> LeafState:
+def partial_step(st: DriftState, pk: PackedStreams, p: SimParams, n: int, k: int, t: float, col=None) -> LeafState:
     """The output state at t (between grid points k and k + 1) from the drift state at k; evaluated."""
     import drjit as dr
 
     m = backend.current().module
-    with backend.llvm_packet_width(SIM_WIDTH):
-        return to_state(_frozen(_partial)(st, pk, p, n, dr.opaque(m.UInt32, k), dr.opaque(m.Float, t)))
+    with backend.llvm_packet_width(frame_width(p)):
+        return to_state(_frozen(_partial)(st, pk, col, p, n, dr.opaque(m.UInt32, k), dr.opaque(m.Float, t)))
 
 
-def initial(pk: PackedStreams, p: SimParams, n: int):
+def initial(pk: PackedStreams, p: SimParams, n: int, col=None):
     """(DriftState, LeafState) at t = 0 (grid point 0): every leaf hanging (or just released)."""
     import drjit as dr
 
     m = backend.current().module
-    with backend.llvm_packet_width(SIM_WIDTH):
+    with backend.llvm_packet_width(frame_width(p)):
         lf = packed_leaf(pk, n)
         t0 = dr.opaque(m.Float, 0.0)
-        s, out = step_state(lf, p, t0, t0, rest_state(p, n))
+        st = rest_state(p, n)
+        if p.collide is not None:
+            st.contact = collide.initial_contact(n)
+        s, out = step_state(lf, p, t0, t0, st, col)
         dr.make_opaque(s)
         dr.eval(s, out)
     return s, to_state(out)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from leafpipe.sim.inputs import Clock, Ground, WindParams
 from leafpipe.sim.wind import GUST_FREQ, GUST_WAVE
@@ -33,6 +34,7 @@ class SimParams:
     preroll: float = 0.0                 # simulation time of the shot's first frame: Eq. (6) reads shot time
     release_turn: bool = False           # leaves on from_mesh cards: the fall starts from the flight
     #                                      orientation and the release turns them from the card to it
+    collide: Any = None                  # :class:`.collide.CollideParams` where the shot has colliders
 
     @staticmethod
     def build(wind: WindParams, clock: Clock, ground: Ground, dataset,

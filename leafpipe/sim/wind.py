@@ -8,7 +8,8 @@ exactly for the wind at each step's midpoint on the absolute grid ``t_k = k wind
 as the gust term (:func:`wind_speed`), its spatial argument the height and cross-wind position
 over a wavelength (:func:`gust_coordinate`), so the along-wind speed never varies along the wind
 (divergence-free). The drift state per leaf (:class:`DriftState`) is (D, u) in x and z (or along the
-wind, when the keys do not turn it) and the gust coordinate at the grid point.
+wind, when the keys do not turn it) and the gust coordinate at the grid point; where the shot has
+colliders, also the contact state (:mod:`.collide`), stepped on the same grid.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ class DriftState:
     slope_x: Any
     slope_z: Any
     prim_x: Any
+    contact: Any = None      # :class:`.collide.ContactState` where the shot has colliders, else None
 
 
 def rest_state(p: SimParams, n: int) -> DriftState:
@@ -196,13 +198,15 @@ def dr_if(cond, f_true, f_false, arg, label: str):
     return dr.if_stmt((arg,), cond, f_true, f_false, label=label)
 
 
-def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
+def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: bool, t_stop=None):
     """Eqs. (6)-(7) with drag for a leaf released before t_end: the drift velocity u relaxes to
     the wind, du/dt = (W_I V_W(t, s(t)) d(t) - u) / tau, dD/dt = u, over the part [t0, t1] of the
     step the leaf spends in the air (t0 = max(t_k, release), t1 = min(t_end, detection)), exactly for
     the wind taken at the step's midpoint (time, direction and gust coordinate, the mean of its
-    values at t0 and t1), per horizontal axis. A released leaf starts from u = 0. Returns
-    (DriftState at t_end, primitive pose at t1)."""
+    values at t0 and t1), per horizontal axis. A released leaf starts from u = 0. ``t_stop`` replaces
+    the detection time where the shot has colliders (:mod:`.collide`: the time a leaf came to rest,
+    or +inf where a push made the analytic landing wrong). Returns (DriftState at t_end, primitive
+    pose at t1); the contact state is passed through."""
     import drjit as dr
 
     m = backend.current().module
@@ -215,12 +219,15 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
         side = s.drift_z is not None
         return DriftState(drift_x=m.Float(s.drift_x), drift_z=m.Float(s.drift_z) if side else None,
                           slope_x=m.Float(0.0) + 0.0 * s.slope_x,
-                          slope_z=m.Float(0.0) + 0.0 * s.slope_z if side else None, prim_x=m.Float(tr[5]))
+                          slope_z=m.Float(0.0) + 0.0 * s.slope_z if side else None, prim_x=m.Float(tr[5]),
+                          contact=s.contact)
 
     def f_keep(s):
         return s
 
     st = dr_if(t_rel >= t_k, f_first, f_keep, st, "first_air")
+    if t_stop is not None:
+        t_det = t_stop
     t0 = dr.maximum(t_k, t_rel)
     t1 = dr.minimum(t_end, t_det)
     h = dr.maximum(t1 - t0, 0.0)
@@ -240,10 +247,10 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
 
     if st.drift_z is None:                 # along the constant wind direction
         d_a, u_a = relax(st.drift_x, st.slope_x, g)
-        return DriftState(drift_x=d_a, drift_z=None, slope_x=u_a, slope_z=None, prim_x=s1), pose
+        return DriftState(drift_x=d_a, drift_z=None, slope_x=u_a, slope_z=None, prim_x=s1, contact=st.contact), pose
     d_x, u_x = relax(st.drift_x, st.slope_x, g * dx)
     d_z, u_z = relax(st.drift_z, st.slope_z, g * dz)
-    return DriftState(drift_x=d_x, drift_z=d_z, slope_x=u_x, slope_z=u_z, prim_x=s1), pose
+    return DriftState(drift_x=d_x, drift_z=d_z, slope_x=u_x, slope_z=u_z, prim_x=s1, contact=st.contact), pose
 
 
 def hang_step(lf: PackedLeaf, p: SimParams, t_end, st: DriftState) -> DriftState:

@@ -1,0 +1,514 @@
+"""Collisions with the set (issue 22): swept ray tests of each leaf against the colliders, stepped
+on the wind grid.
+
+The colliders (:class:`leafpipe.scene.colliders.Colliders`: set pieces, bark, trunks) are merged
+into one Mitsuba mesh in a collider-only scene, built once per simulation (:func:`build`), whose
+rest-surface triangles come first (a hit's ``prim_index`` below :attr:`CollideParams.rest_faces` is
+a rest surface). Its face normals are a buffer beside it; a coarse occupancy grid of bits
+(:func:`occupancy_grid`: cells within a leaf's radius plus one step's travel of a triangle) is
+gathered at each leaf's centre first, so leaves far from every collider cast no ray.
+
+Per wind step k -> k+1 (and per partial step to a sub-frame time), a released leaf that is not
+resting (:func:`air_step`):
+
+* its centre c1 = primitive + drift + push (:class:`ContactState` ``push``); near a collider it
+  traces the segment from c0 (its centre at the step's start) to c1, and the four rays from c1 to
+  its quad's corners (each CLEAR_M longer);
+* a hit on a rest surface flatter than ``collision.rest_slope_deg`` whose point below the leaf's
+  centre is supported (a ray down the surface normal finds a rest surface) is a **rest**: the leaf
+  stops there at the interpolated time (``t_rest``), its rest point and normal recorded; it turns
+  flat onto the surface over ``ground.settle_time_s`` (:func:`settle_to`) and sleeps (no more rays);
+* any other hit **deflects**: the push gains the correction that puts the centre and each corner
+  CLEAR_M in front of the surface it passed (one plane after the other), and loses ``friction`` of
+  the step's motion along the surface; the motion model goes on underneath, so the leaf slides down
+  or glances off;
+* the ground: a leaf never pushed vertically lands as without colliders (the analytic landing of
+  :mod:`.contact`); one whose push has a vertical component lands by a per-step test of its lowest
+  vertex. A landing near a collider becomes a rest record too, and every rest is checked once in
+  its settled pose: corners that would end behind another surface move the rest point off it.
+
+The state at grid k is a function of the steps before it only, so any chunking gives the same bits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from leafpipe import backend
+from leafpipe.sim.layout import KernelOut, PackedLeaf
+from leafpipe.sim.pose import primitive_pose, quat_mul, sincos
+
+CLEAR_M = 0.002            # a deflected centre or corner ends this far in front of the surface
+CELL_M = 0.25              # occupancy grid cell (grown where the colliders span a large volume)
+MAX_CELLS = 1 << 26        # at most 8 MB of grid bits
+SLACK_M = 0.01             # added to the grid's dilation
+FLAT_DOT = 0.9             # settled corners: a hit surface this parallel to the rest surface is ignored
+
+
+@dataclass(frozen=True)
+class CollideParams:
+    """Shot-wide constants of the collision kernels (literals, part of :class:`.params.SimParams`)."""
+
+    rest_cos: float                      # cos(collision.rest_slope_deg): n_y at or above it is flat
+    friction: float                      # collision.friction
+    rest_faces: int                      # faces [0, rest_faces) of the collider mesh are rest surfaces
+    origin: tuple[float, float, float]   # occupancy grid: lower corner, metres
+    inv_cell: float                      # 1 / cell size
+    dims: tuple[int, int, int]           # cells along x, y, z
+    triangles: int                       # collider triangles (reports)
+
+
+@dataclass
+class ColliderData:
+    """The Dr.Jit side of the colliders: the Mitsuba scene, face normals (3 floats per face) and
+    the occupancy bits (UInt32 words)."""
+
+    scene: Any
+    normals: Any
+    grid: Any
+
+
+@dataclass
+class ContactState:
+    """Per leaf: the push (m, added to the position), and the rest record: ``t_rest`` (+inf while
+    not resting), the rest point on the surface and its normal (x, z; its y is
+    sqrt(1 - x^2 - z^2) > 0, rest surfaces face up). 9 floats."""
+
+    push_x: Any
+    push_y: Any
+    push_z: Any
+    t_rest: Any
+    rest_x: Any
+    rest_y: Any
+    rest_z: Any
+    rest_nx: Any
+    rest_nz: Any
+
+
+CONTACT_FLOATS = 9
+
+
+def initial_contact(n: int) -> ContactState:
+    """Nothing pushed, nothing resting."""
+    import drjit as dr
+
+    m = backend.current().module
+    z = dr.zeros(m.Float, n)
+    return ContactState(push_x=z, push_y=z, push_z=z, t_rest=dr.full(m.Float, math.inf, n),
+                        rest_x=z, rest_y=z, rest_z=z, rest_nx=z, rest_nz=z)
+
+
+# ----------------------------------------------------------------------------- set-up (numpy)
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unit normals (F, 3) float64, keep (F,) bool): degenerate faces (no area) are not kept."""
+    tri = vertices.astype(np.float64)[faces.astype(np.int64)]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    keep = length > 1e-12
+    return n / np.where(keep, length, 1.0)[:, None], keep
+
+
+def _split_long(tri: np.ndarray, cell: float) -> np.ndarray:
+    """Triangles (F, 3, 3) bisected at their longest edge until no edge is longer than ``cell``."""
+    out = []
+    while len(tri):
+        e = np.stack([np.linalg.norm(tri[:, (i + 1) % 3] - tri[:, i], axis=1) for i in range(3)], 1)
+        long = e.max(1) > cell
+        out.append(tri[~long])
+        tri = tri[long]
+        if not len(tri):
+            break
+        j = e[long].argmax(1)
+        a = tri[np.arange(len(tri)), j]
+        b = tri[np.arange(len(tri)), (j + 1) % 3]
+        c = tri[np.arange(len(tri)), (j + 2) % 3]
+        mid = 0.5 * (a + b)
+        tri = np.concatenate([np.stack([a, mid, c], 1), np.stack([mid, b, c], 1)])
+    return np.concatenate(out) if out else np.zeros((0, 3, 3))
+
+
+def occupancy_grid(vertices: np.ndarray, faces: np.ndarray, margin: float, cell: float = CELL_M):
+    """Occupancy bits of the triangles: a cell is set where some triangle comes within ``margin`` of
+    it (conservatively: the cells each piece of a triangle, split to at most one cell long, touches,
+    dilated by ceil(margin / cell) cells along each axis).
+
+    Returns:
+        (origin (3,), cell, dims (3,) int, words (ceil(cells / 32),) uint32): cell (i, j, k) is
+        bit ``idx & 31`` of word ``idx >> 5``, ``idx = (k dims_y + j) dims_x + i``.
+    """
+    from scipy.ndimage import binary_dilation
+
+    v = vertices.astype(np.float64)
+    lo = v.min(0) - margin - cell
+    size = v.max(0) + margin + cell - lo
+    cell = max(cell, float(np.prod(size) / MAX_CELLS) ** (1.0 / 3.0))
+    dims = np.maximum(np.ceil(size / cell).astype(np.int64), 1)
+    occ = np.zeros(tuple(dims[::-1]), bool)                    # (z, y, x)
+    tri = v[faces.astype(np.int64)]
+    for i in range(0, len(tri), 1 << 16):
+        part = _split_long(tri[i:i + (1 << 16)], cell)
+        a = np.floor((part.min(1) - lo) / cell).astype(np.int64)
+        b = np.floor((part.max(1) - lo) / cell).astype(np.int64)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    c = np.minimum(a + (dx, dy, dz), b)
+                    occ[c[:, 2], c[:, 1], c[:, 0]] = True
+    k = int(math.ceil(margin / cell))
+    if k:
+        occ = binary_dilation(occ, structure=np.ones((3, 3, 3), bool), iterations=k)
+    bits = np.packbits(occ.ravel(), bitorder="little")
+    bits = np.concatenate([bits, np.zeros((-len(bits)) % 4, np.uint8)])
+    return lo, cell, dims, bits.view(np.uint32).copy()
+
+
+def speed_bound(pk, p, fall_scale_max: float, wind_i_max: float, record_speed_max: float, n: int) -> float:
+    """An upper bound of a released leaf's speed (m/s): the fastest record times the largest fall
+    scale, plus the largest switch-blend jump (the blend weight is at most 1), plus the fastest
+    drift (the largest wind target: W_I V_W, V_W at most 1.8 times the keyed base speed)."""
+    import drjit as dr
+
+    m = backend.current().module
+    if n:
+        j = dr.arange(m.UInt32, 5 * n)
+        from leafpipe.sim.layout import STAGE_ROW
+
+        dv = dr.gather(m.Array4f, pk.stage, j * STAGE_ROW + 3)
+        jump = float(dr.max(dr.norm(m.Array3f(dv[0], dv[1], dv[2])))[0])
+    else:
+        jump = 0.0
+    keys = max([k[1] for k in p.wind_keys], default=1.0)
+    wind = wind_i_max * max(p.wind_base, 0.0) * max(keys, 1.0) * 1.8
+    return record_speed_max * fall_scale_max + jump + wind
+
+
+def build(colliders, rest_slope_deg: float, friction: float, margin: float):
+    """(CollideParams, ColliderData) of the shot's colliders: one merged Mitsuba mesh (rest
+    surfaces first, degenerate faces dropped) in a collider-only scene, built once."""
+    import drjit as dr
+    import mitsuba as mi
+
+    m = backend.current().module
+    verts, faces, rest = colliders.merged()
+    normals, keep = face_normals(verts, faces)
+    rest = int(keep[:rest].sum())
+    faces, normals = faces[keep], normals[keep]
+    mesh = mi.Mesh("colliders", len(verts), len(faces), has_vertex_normals=False, has_vertex_texcoords=False)
+    prm = mi.traverse(mesh)
+    prm["vertex_positions"] = mi.Float(np.ascontiguousarray(verts, np.float32).ravel())
+    prm["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).ravel())
+    prm.update()
+    scene = mi.load_dict({"type": "scene", "colliders": mesh})
+    lo, cell, dims, words = occupancy_grid(verts, faces, margin)
+    cp = CollideParams(rest_cos=math.cos(math.radians(rest_slope_deg)), friction=float(friction), rest_faces=rest,
+                       origin=tuple(float(x) for x in lo), inv_cell=1.0 / cell,
+                       dims=tuple(int(x) for x in dims), triangles=int(len(faces)))
+    nrm = m.Float(np.ascontiguousarray(normals, np.float32).ravel())
+    grid = m.UInt32(words)
+    dr.eval(nrm, grid)
+    return cp, ColliderData(scene=scene, normals=nrm, grid=grid)
+
+
+# ----------------------------------------------------------------------------- kernels
+def near(cp: CollideParams, col: ColliderData, pos, active):
+    """Whether the occupancy cell of ``pos`` is set (outside the grid: free)."""
+    import drjit as dr
+
+    m = backend.current().module
+    f = [(pos[i] - cp.origin[i]) * cp.inv_cell for i in range(3)]
+    inside = active
+    for i in range(3):
+        inside = inside & (f[i] >= 0.0) & (f[i] < float(cp.dims[i]))
+    ix, iy, iz = (m.UInt32(dr.select(inside, f[i], 0.0)) for i in range(3))
+    idx = (iz * cp.dims[1] + iy) * cp.dims[0] + ix
+    word = dr.gather(m.UInt32, col.grid, idx >> 5, inside)
+    return inside & (((word >> (idx & 31)) & 1) != 0)
+
+
+@dataclass
+class Hit:
+    """One traced ray: ``valid``, distance ``t``, the face normal turned towards the ray's origin
+    ``n``, and whether the face is a flat rest surface (``rest``)."""
+
+    valid: Any
+    t: Any
+    n: Any
+    rest: Any
+
+
+def trace(cp: CollideParams, col: ColliderData, o, d, maxt, active) -> Hit:
+    """The first collider hit of the ray o + s d, 0 <= s <= maxt (d unit), where ``active``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    m = backend.current().module
+    ray = mi.Ray3f(mi.Point3f(o[0], o[1], o[2]), mi.Vector3f(d[0], d[1], d[2]))
+    ray.maxt = maxt
+    pi = col.scene.ray_intersect_preliminary(ray, coherent=False, active=active)
+    valid = active & pi.is_valid()
+    prim = dr.select(valid, pi.prim_index, 0)
+    n = dr.gather(m.Array3f, col.normals, prim, valid)
+    n = dr.select(dr.dot(n, m.Array3f(d[0], d[1], d[2])) > 0.0, -n, n)
+    rest = valid & (prim < cp.rest_faces) & (n[1] >= cp.rest_cos)
+    return Hit(valid=valid, t=dr.select(valid, pi.t, 0.0), n=n, rest=rest)
+
+
+def half_extent(q, size, n):
+    """Half the extent of the quad (orientation q, size (w, l)) along the unit vector n."""
+    import drjit as dr
+
+    from leafpipe.sim.quads import leaf_frame
+
+    tan, _, lup = leaf_frame(q)
+    return 0.5 * (dr.abs(dr.dot(tan, n)) * size[0] + dr.abs(dr.dot(lup, n)) * size[1])
+
+
+def corners(c, q, size):
+    """The quad's four corners (Array3f each) at centre c, orientation q (:mod:`.quads` order)."""
+    from leafpipe.sim.quads import leaf_frame
+
+    tan, _, lup = leaf_frame(q)
+    ht, hl = tan * (0.5 * size[0]), lup * (0.5 * size[1])
+    return (c - ht - hl, c + ht - hl, c + ht + hl, c - ht + hl)
+
+
+def settle_to(q, n, frac):
+    """q turned by ``frac`` of the way (constant rate) so that its normal (local +Y) lies along +-n,
+    whichever is nearer: :func:`.contact.settle` towards any surface normal."""
+    import drjit as dr
+
+    m = backend.current().module
+    x, y, z, w = q
+    nor = m.Array3f(2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + w * x))
+    c = dr.dot(nor, n)
+    target = dr.select(c >= 0.0, n, -n)
+    axis = dr.cross(nor, target)
+    sin_t = dr.norm(axis)
+    theta = dr.atan2(sin_t, dr.abs(c))
+    ok = sin_t > 1e-12
+    axis = axis * dr.select(ok, 1.0 / dr.select(ok, sin_t, 1.0), 0.0)
+    s, co = sincos(0.5 * theta * frac)
+    q_set = quat_mul(m.Array4f(axis[0] * s, axis[1] * s, axis[2] * s, co), q)
+    return q_set * dr.rsqrt(dr.squared_norm(q_set))
+
+
+def rest_normal(cs: ContactState):
+    import drjit as dr
+
+    m = backend.current().module
+    ny = dr.sqrt(dr.maximum(1.0 - cs.rest_nx * cs.rest_nx - cs.rest_nz * cs.rest_nz, 0.0))
+    return m.Array3f(cs.rest_nx, ny, cs.rest_nz)
+
+
+def rest_out(lf: PackedLeaf, p, t, cs: ContactState, q_rest) -> KernelOut:
+    """The output of a leaf at rest since ``t_rest``: turning flat onto the rest normal from its
+    orientation then (``q_rest``), its centre above the rest point by its half extent along the
+    normal plus its lift (never below the ground plane), still."""
+    import drjit as dr
+
+    from leafpipe.sim.contact import half_extent_y
+
+    m = backend.current().module
+    n = rest_normal(cs)
+    size = lf.size
+    span = p.settle_time
+    q = settle_to(q_rest, n, dr.clip((t - cs.t_rest) * (1.0 / span), 0.0, 1.0))
+    lift = lf.r[0]
+    pos = m.Array3f(cs.rest_x, cs.rest_y, cs.rest_z) + n * (half_extent(q, size, n) + lift)
+    pos[1] = dr.maximum(pos[1], p.ground + half_extent_y(q, size) + lift)
+    zero3 = m.Array3f(0.0)
+    return KernelOut(position=pos, orientation=q, velocity=zero3, omega=zero3, landing_time=m.Float(cs.t_rest))
+
+
+def _project(delta, hits, depths):
+    """Sequential plane corrections: for each hit plane (normal n, depth d), add n times what of
+    d the correction so far has not covered (parallel planes: the deepest; orthogonal: the sum)."""
+    import drjit as dr
+
+    for h, d in zip(hits, depths):
+        r = d - dr.dot(delta, h.n)
+        delta = delta + h.n * dr.select(h.valid & (r > 0.0), r, 0.0)
+    return delta
+
+
+def _settled_shift(cp, col, lf, point, n, q_rest, active):
+    """The rest point moved so that no corner of the settled leaf (flat on n) is behind another
+    surface: each such surface pushes the point along itself, within the rest plane."""
+    import drjit as dr
+
+    m = backend.current().module
+    q_f = settle_to(q_rest, n, 1.0)
+    c = point + n * (half_extent(q_f, lf.size, n) + lf.r[0])
+    shift = m.Array3f(0.0)
+    for pc in corners(c, q_f, lf.size):
+        v = pc - c
+        length = dr.norm(v)
+        h = trace(cp, col, c, v / dr.maximum(length, 1e-9), length + CLEAR_M, active & (length > 1e-7))
+        depth = CLEAR_M - dr.dot(pc + shift - (c + v * (h.t / dr.maximum(length, 1e-9))), h.n)
+        tang = h.n - n * dr.dot(h.n, n)
+        t2 = dr.squared_norm(tang)
+        ok = h.valid & (depth > 0.0) & (dr.abs(dr.dot(h.n, n)) < FLAT_DOT)
+        shift = shift + tang * dr.select(ok, depth / dr.select(ok, t2, 1.0), 0.0)
+    return point + shift
+
+
+def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
+    """One step of a released leaf with colliders: :func:`.wind.air_step` (its drift stops where
+    the leaf rests, and runs past the analytic landing where a push changed the leaf's height), then
+    the contact tests (module docstring).
+
+    Returns:
+        (DriftState with the new contact state, primitive pose at t1, (contact normal of a
+        deflection (zero if none), orientation at the rest time, rested in this step)).
+    """
+    import drjit as dr
+
+    from leafpipe.sim.contact import half_extent_y
+    from leafpipe.sim.wind import air_step as wind_air_step, drift_xz
+
+    m = backend.current().module
+    cp = p.collide
+    lf = lf.in_air()
+    cs = st.contact
+    t_rel, t_det = lf.a[0], lf.a[1]
+    resting = cs.t_rest < math.inf
+    free_y = cs.push_y == 0.0
+    t_stop = dr.select(resting, cs.t_rest, dr.select(free_y, t_det, math.inf))
+    new, pose = wind_air_step(lf, p, t_k, t_end, st, full, t_stop=t_stop)
+    t0 = dr.maximum(t_k, t_rel)
+    t1 = dr.minimum(t_end, t_stop)
+    (d_x, d_z), _ = drift_xz(p, new)
+    push = m.Array3f(cs.push_x, cs.push_y, cs.push_z)
+    c1 = m.Array3f(pose[0][0] + d_x, pose[0][1], pose[0][2] + d_z) + push
+    size = lf.size
+    radius = 0.5 * dr.sqrt(dr.fma(size[0], size[0], size[1] * size[1]))
+    active = ~resting & (t1 > t0)
+    close = near(cp, col, c1, active)
+    ground_check = active & ~free_y & (c1[1] - radius <= p.ground)
+    zero3 = m.Array3f(0.0)
+
+    def f_contact(cs, q_out):
+        q1 = pose[1] if full else primitive_pose(lf, p, t1, full=True)[1]
+        (b_x, b_z), _ = drift_xz(p, st)
+        p0 = primitive_pose(lf, p, t0, full=False)[0]
+        c0 = m.Array3f(p0[0] + b_x, p0[1], p0[2] + b_z) + push
+        step = c1 - c0
+        length = dr.norm(step)
+        moving = close & (length > 1e-7)
+        d = step / dr.select(moving, length, 1.0)
+        hc = trace(cp, col, c0, d, length + CLEAR_M, moving)
+        depth_c = CLEAR_M - dr.dot(c1 - (c0 + d * hc.t), hc.n)
+        alpha_c = dr.clip(hc.t / dr.select(moving, length, 1.0), 0.0, 1.0)
+        hits, depths = [hc], [depth_c]
+        rest_hit, alpha_r, n_r = hc.rest & (depth_c > 0.0), dr.select(hc.rest & (depth_c > 0.0), alpha_c, 2.0), hc.n
+        # The corners are traced from the centre put back in front of the surface it passed (from
+        # behind a surface, the rays would see its inside).
+        back = hc.n * dr.select(hc.valid & (depth_c > 0.0), depth_c, 0.0)
+        c1b = c1 + back
+        for pc in corners(c1b, q1, size):
+            v = pc - c1b
+            lv = dr.norm(v)
+            u = v / dr.maximum(lv, 1e-9)
+            h = trace(cp, col, c1b, u, lv + CLEAR_M, close)
+            hp = c1b + u * h.t
+            h1 = dr.dot(pc - back - hp, h.n)           # the corner's height over the hit plane at t1
+            h0 = h1 - dr.dot(step, h.n)                # ... and at t0 (same orientation)
+            depth = CLEAR_M - h1
+            drop = h0 - h1
+            a = dr.select(drop > 1e-9, dr.clip(h0 / dr.select(drop > 1e-9, drop, 1.0), 0.0, 1.0), 1.0)
+            cand = h.rest & (depth > 0.0)
+            better = cand & (a < alpha_r)
+            alpha_r, n_r = dr.select(better, a, alpha_r), dr.select(better, h.n, n_r)
+            rest_hit = rest_hit | cand
+            hits.append(h)
+            depths.append(depth)
+        # Support: the surface below the leaf's centre at the contact (a leaf whose centre is past
+        # an edge does not rest on it).
+        c_a = dr.fma(step, dr.minimum(alpha_r, 1.0), c0)
+        hs = trace(cp, col, c_a + n_r * radius, -n_r, 2.0 * radius + CLEAR_M, rest_hit)
+        rest_ev = hs.rest
+        point_s = c_a + n_r * radius - n_r * hs.t
+        # Ground: the analytic landing (a leaf never pushed vertically; lands at t1 = t_det) or
+        # the lowest vertex at t1 (a pushed leaf), interpolated on the centre's height.
+        ext_y = half_extent_y(q1, size)
+        analytic = free_y & (t_det <= t_end)
+        low1, low0 = c1[1] - ext_y, c0[1] - ext_y
+        fall = low0 - low1
+        a_pushed = dr.select(fall > 1e-9, dr.clip((low0 - p.ground) / dr.select(fall > 1e-9, fall, 1.0), 0.0, 1.0), 1.0)
+        span = t1 - t0
+        a_ana = dr.clip((lf.r[1] - t0) / dr.select(span > 0.0, span, 1.0), 0.0, 1.0)
+        ground_ev = (analytic & close) | (~free_y & (low1 <= p.ground))
+        a_g = dr.select(analytic, a_ana, a_pushed)
+        use_ground = ground_ev & ~(rest_ev & (alpha_r <= a_g))
+        event = rest_ev | ground_ev
+        alpha = dr.select(use_ground, a_g, alpha_r)
+        t_r = dr.select(use_ground & analytic, lf.r[1], dr.fma(alpha, span, t0))
+        c_g = dr.fma(step, a_g, c0)
+        point = dr.select(use_ground, m.Array3f(c_g[0], p.ground, c_g[2]), point_s)
+        n_rest = dr.select(use_ground, m.Array3f(0.0, 1.0, 0.0), hs.n)
+
+        def f_rest(point):
+            q_r = primitive_pose(lf, p, t_r, full=True)[1]
+            return _settled_shift(cp, col, lf, point, n_rest, q_r, event & close), q_r
+
+        def f_none(point):
+            return m.Array3f(point), m.Array4f(q_out)
+
+        point, q_r = dr.if_stmt((point,), event, f_rest, f_none, label="collide_rest")
+        # Deflection: every hit plane puts what passed it CLEAR_M in front; friction takes its
+        # share of the step's motion along the deepest one.
+        delta = _project(m.Array3f(0.0), hits, depths)
+        deep, n_f = m.Float(0.0), m.Array3f(0.0)
+        for h, dp in zip(hits, depths):
+            take = h.valid & (dp > deep)
+            deep, n_f = dr.select(take, dp, deep), dr.select(take, h.n, n_f)
+        touched = (deep > 0.0) & ~event
+        tangential = step - n_f * dr.dot(step, n_f)
+        delta = delta - tangential * cp.friction
+        push_new = dr.select(touched, push + delta, push)
+        out = ContactState(push_x=push_new[0], push_y=push_new[1], push_z=push_new[2],
+                           t_rest=dr.select(event, t_r, cs.t_rest),
+                           rest_x=dr.select(event, point[0], cs.rest_x), rest_y=dr.select(event, point[1], cs.rest_y),
+                           rest_z=dr.select(event, point[2], cs.rest_z),
+                           rest_nx=dr.select(event, n_rest[0], cs.rest_nx), rest_nz=dr.select(event, n_rest[2], cs.rest_nz))
+        return out, dr.select(touched, n_f, zero3), q_r, event
+
+    def f_keep(cs, q_out):
+        return cs, m.Array3f(zero3), m.Array4f(q_out), dr.zeros(m.Bool, dr.width(t_rel))
+
+    q_default = pose[1] if full else m.Array4f(0.0, 0.0, 0.0, 1.0)
+    cs_new, n_touch, q_rest, rested = dr.if_stmt((cs, q_default), close | ground_check, f_contact, f_keep,
+                                                 label="collide")
+    return replace(new, contact=cs_new), pose, (n_touch, q_rest, rested)
+
+
+def output(lf: PackedLeaf, p, t, st, pose, extra, air_out) -> KernelOut:
+    """The output with colliders: at rest (:func:`rest_out`, from the orientation at the rest time:
+    the pose at t1 = t_rest, or the one found in this step), else ``air_out`` (the leaf's state
+    without colliders at its pushed position) with the velocity into a surface it touched in this
+    step removed and ``friction`` of its motion along it."""
+    import drjit as dr
+
+    m = backend.current().module
+    cs = st.contact
+    n_touch, q_rest, rested = extra
+    q_r = dr.select(rested, q_rest, pose[1])
+
+    def f_rest(o):
+        return rest_out(lf, p, t, cs, q_r)
+
+    def f_air(o):
+        v = o.velocity
+        vn = dr.dot(v, n_touch)
+        v = v - n_touch * dr.minimum(vn, 0.0)
+        touched = dr.squared_norm(n_touch) > 0.0
+        v_t = v - n_touch * dr.dot(v, n_touch)
+        v = dr.select(touched, v - v_t * p.collide.friction, v)
+        return KernelOut(position=o.position, orientation=o.orientation, velocity=v, omega=o.omega,
+                         landing_time=o.landing_time)
+
+    return dr.if_stmt((air_out,), cs.t_rest < math.inf, f_rest, f_air, label="collide_out")
