@@ -14,7 +14,9 @@ counted). The motion table (3 MB, shared by all leaves) is cache-resident and no
 ``measured_bandwidth_gbps`` is a Dr.Jit streaming copy (``y = x + 0.5``, read + write) of 32M
 floats measured in the same run; ``bandwidth_fraction`` = bytes_per_leaf * N / time / bandwidth.
 The numpy baseline runs on at most ``numpy_leaves`` leaves and is scaled per leaf to N (stated in
-the JSON).
+the JSON). Everything above runs with ``collision.enabled: false``; ``colliders``
+(:mod:`.collide`) times the in-air frames with the shot's colliders plus a generated set piece of
+at least 100k triangles against the same frames without, interleaved in the same run.
 
 ``regimes`` times the same kernel in two extreme windows of the same shot, in the same run: frames
 right after the shot start (almost every leaf still on the tree) and frames just after the last
@@ -184,9 +186,11 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
     from leafpipe.sim import LeafSim
     from leafpipe.sim.reference import ReferenceSim
 
+    from leafpipe.bench.collide import collide_regime
+
     b = backend.current()
     m = b.module
-    shot = loaded.shot
+    shot = loaded.shot.model_copy(update={"collision": loaded.shot.collision.model_copy(update={"enabled": False})})
     sim = LeafSim(shot, base_dir=loaded.base_dir)
     f0 = shot.frames.start + int(round(warm_s * float(shot.frames.rate)))
     dr.sync_thread()
@@ -230,6 +234,8 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
     floor = floor_kernels(sim, f_air, bw)
     regimes["in_air"]["landed_fraction"] = round(float(np.asarray(sim.state_at(f_air + k).landed).mean()), 3) \
         if sim.n else 0.0
+    # the in-air window continued (no seek back): without colliders (this sim) and with
+    colliders = collide_regime(loaded, sim, list(range(f_air + k, f_air + 2 * k + 1)))
     rel_timed = float(np.mean([(rel_np < sim.time_of(f)).mean() if sim.n else 0.0
                                for f in range(f0 + 2, f0 + 2 + frames)]))
     bytes_per_leaf = BYTES_PER_LEAF_TREE + (BYTES_PER_LEAF - BYTES_PER_LEAF_TREE) * rel_timed
@@ -259,5 +265,6 @@ def run_bench(loaded, leaves: int, frames: int, numpy_leaves: int = 100_000, war
         "threads": threads,
         "packet_width": _sim_packet_width() if b.name == "llvm" else None,
         "regimes": regimes,
+        "colliders": colliders,
         "floor_kernels": floor,
     }

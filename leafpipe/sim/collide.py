@@ -47,6 +47,7 @@ CELL_M = 0.25              # occupancy grid cell (grown where the colliders span
 MAX_CELLS = 1 << 26        # at most 8 MB of grid bits
 SLACK_M = 0.01             # added to the grid's dilation
 FLAT_DOT = 0.9             # settled corners: a hit surface this parallel to the rest surface is ignored
+RELEASE_GRACE_S = 0.3      # a leaf just released from a card ignores the bark it hangs in for this long
 
 
 @dataclass(frozen=True)
@@ -232,16 +233,19 @@ def near(cp: CollideParams, col: ColliderData, pos, active):
 @dataclass
 class Hit:
     """One traced ray: ``valid``, distance ``t``, the face normal turned towards the ray's origin
-    ``n``, and whether the face is a flat rest surface (``rest``)."""
+    ``n``, whether the face is a flat rest surface (``rest``) and whether it is deflect-only
+    (``thin``: bark, trunks)."""
 
     valid: Any
     t: Any
     n: Any
     rest: Any
+    thin: Any
 
 
-def trace(cp: CollideParams, col: ColliderData, o, d, maxt, active) -> Hit:
-    """The first collider hit of the ray o + s d, 0 <= s <= maxt (d unit), where ``active``."""
+def trace(cp: CollideParams, col: ColliderData, o, d, maxt, active, grace=None) -> Hit:
+    """The first collider hit of the ray o + s d, 0 <= s <= maxt (d unit), where ``active``; where
+    ``grace``, a first hit on a deflect-only face (bark, trunks) does not count."""
     import drjit as dr
     import mitsuba as mi
 
@@ -250,11 +254,13 @@ def trace(cp: CollideParams, col: ColliderData, o, d, maxt, active) -> Hit:
     ray.maxt = maxt
     pi = col.scene.ray_intersect_preliminary(ray, coherent=False, active=active)
     valid = active & pi.is_valid()
+    if grace is not None:
+        valid = valid & ~(grace & (pi.prim_index >= cp.rest_faces))
     prim = dr.select(valid, pi.prim_index, 0)
     n = dr.gather(m.Array3f, col.normals, prim, valid)
     n = dr.select(dr.dot(n, m.Array3f(d[0], d[1], d[2])) > 0.0, -n, n)
     rest = valid & (prim < cp.rest_faces) & (n[1] >= cp.rest_cos)
-    return Hit(valid=valid, t=dr.select(valid, pi.t, 0.0), n=n, rest=rest)
+    return Hit(valid=valid, t=dr.select(valid, pi.t, 0.0), n=n, rest=rest, thin=valid & (prim >= cp.rest_faces))
 
 
 def half_extent(q, size, n):
@@ -400,7 +406,8 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
         length = dr.norm(step)
         moving = close & (length > 1e-7)
         d = step / dr.select(moving, length, 1.0)
-        hc = trace(cp, col, c0, d, length + CLEAR_M, moving)
+        grace = t1 - t_rel < RELEASE_GRACE_S
+        hc = trace(cp, col, c0, d, length + CLEAR_M, moving, grace)
         depth_c = CLEAR_M - dr.dot(c1 - (c0 + d * hc.t), hc.n)
         alpha_c = dr.clip(hc.t / dr.select(moving, length, 1.0), 0.0, 1.0)
         hits, depths = [hc], [depth_c]
@@ -413,7 +420,7 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
             v = pc - c1b
             lv = dr.norm(v)
             u = v / dr.maximum(lv, 1e-9)
-            h = trace(cp, col, c1b, u, lv + CLEAR_M, close)
+            h = trace(cp, col, c1b, u, lv + CLEAR_M, close, grace)
             hp = c1b + u * h.t
             h1 = dr.dot(pc - back - hp, h.n)           # the corner's height over the hit plane at t1
             h0 = h1 - dr.dot(step, h.n)                # ... and at t0 (same orientation)
@@ -459,8 +466,12 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
             return m.Array3f(point), m.Array4f(q_out)
 
         point, q_r = dr.if_stmt((point,), event, f_rest, f_none, label="collide_rest")
-        # Deflection: every hit plane puts what passed it CLEAR_M in front; friction takes its
-        # share of the step's motion along the deepest one.
+        # Deflection: every hit plane puts what passed it CLEAR_M in front (bark and trunks: by at
+        # most the step's travel, so a twig met between the centre and a corner stops the leaf
+        # rather than throwing it back); friction takes its share of the step's motion along the
+        # deepest one.
+        cap = length + CLEAR_M
+        depths = [dr.select(h.thin, dr.minimum(dp, cap), dp) for h, dp in zip(hits, depths)]
         delta = _project(m.Array3f(0.0), hits, depths)
         deep, n_f = m.Float(0.0), m.Array3f(0.0)
         for h, dp in zip(hits, depths):
