@@ -44,6 +44,13 @@ def test_bench_sim_json(capsys, llvm):
     tree, air = r["regimes"]["on_tree"], r["regimes"]["in_air"]
     assert tree["released_fraction"] < 0.1 and air["released_fraction"] == 1.0
     assert BYTES_ON_TREE <= tree["bytes_per_leaf"] < air["bytes_per_leaf"] == BYTES_IN_AIR
+    col = r["colliders"]              # the in-air frames with and without colliders, in the same run
+    assert col["set_piece_triangles"] >= 100_000
+    assert col["collider_triangles"] == col["set_piece_triangles"] + 2 * 8816 + 4132   # + the trees' bark
+    assert set(col["colliders"]) == {"bench_block", "maple_tree_bark", "oak_tree_bark", "birch_tree_bark"}
+    assert col["ms_per_frame_with"] > 0 and col["ms_per_frame_without"] > 0
+    assert col["ratio"] == pytest.approx(col["ms_per_frame_with"] / col["ms_per_frame_without"], rel=2e-3)
+    assert col["contact_bytes_per_leaf"] == 4 * 9          # push 3, rest time 1, point 3, normal 2
     fl = r["floor_kernels"]
     assert set(fl) == {"stream", "+table", "+wind", "+rotation", "all", "bytes_per_leaf"}
     assert fl["bytes_per_leaf"] == BYTES_FLOOR
@@ -64,7 +71,9 @@ def test_bench_sim_drjit_and_numpy_agree(llvm):
     from leafpipe.bench import every_leaf_falls
 
     loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000"], "simulate")
-    loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000", *every_leaf_falls(loaded.shot)], "simulate")
+    # the bench's own figures run without collisions (its "colliders" part times them)
+    loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000", "collision.enabled=false",
+                                                 *every_leaf_falls(loaded.shot)], "simulate")
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
     n = 500
     inputs = sim.reference_inputs()

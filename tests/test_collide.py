@@ -319,7 +319,7 @@ def test_far_colliders_change_no_leaf(tmp_path, llvm):
 # ----------------------------------------------------------------------------- numpy reference
 def test_contact_rule_matches_numpy_reference(tmp_path, llvm):
     """300 leaves over the box and the ramp, still air, at frames and sub-frames over 5 s: rest
-    state and landing agree for at least 97 % of the leaves, and those leaves' positions within
+    state and landing agree for at least 99 % of the leaves (100 % when written), and those leaves' positions within
     1e-3 m (float32 kernels vs float64 reference: a contact decided within rounding of its threshold
     can go either way and then the two trajectories part)."""
     from collide_reference import ContactReference
@@ -343,7 +343,7 @@ def test_contact_rule_matches_numpy_reference(tmp_path, llvm):
         same = (a["landed"] == b["landed"]) & np.isclose(a["landing_time"], b["landing_time"], rtol=0, atol=1e-3)
         err = np.abs(a["positions"] - b["position"]).max(1)
         good = same & (err < 1e-3)
-        assert good[released].mean() >= 0.97, (frame, good[released].mean())
+        assert good[released].mean() >= 0.99, (frame, good[released].mean())
         checked += released.sum()
     assert checked > 1000
 
@@ -392,3 +392,44 @@ def test_issue_penetration_5000_leaves_10_s(tmp_path, llvm):
         for off in ((0.0, -0.25, 0.25) if f % 2 else (0.0,)):
             worst = max(worst, deepest(quad_vertices(sim.to_numpy(sim.state_at(f, off)), size)))
     assert worst < INSIDE_TOL, worst
+
+
+# ----------------------------------------------------------------------------- outputs agree
+def test_simulate_and_cache_put_a_resting_leaf_on_the_box(tmp_path, capsys, llvm):
+    """`simulate`'s npz and the USD cache: a leaf at rest on the box lies on its top (lowest vertex
+    within the lift of 1.2 m), landed, with zero velocity, in both; the two agree."""
+    from leafpipe.cli import main
+    from leafpipe.usd.read import read_sample
+
+    (tmp_path / "box.obj").write_text(box_obj((-1, 0, -1), (1, 1.2, 1)))
+    path = tmp_path / "pile.yaml"
+    path.write_text("""version: 1
+name: pile
+seed: 2
+frames: {start: 1, end: 72, fps: 24}
+leaves: {count: 40}
+emitters:
+  - {name: canopy, center: [0, 2.2, 0], radii: [0.6, 0.2, 0.6], trunk: false, release: {start_s: 0.0, end_s: 0.5}}
+wind: {strength: 0.0, base_speed_mps: 0.0}
+set:
+  - {name: box, file: box.obj}
+""")
+    f = 72
+    assert main(["simulate", str(path), "--frames", f"{f}", "-o", str(tmp_path / "s.npz")]) == 0
+    assert main(["cache", str(path), "--out", str(tmp_path / "c")]) == 0
+    capsys.readouterr()
+    npz = np.load(tmp_path / "s.npz")
+    ids, sample = read_sample(tmp_path / "c" / "pile.usdc", f)
+    order = np.argsort(ids)
+    pos_c, vel_c = sample.positions[order], sample.velocities[order]
+    pos, vel, landed = npz["positions"][0], npz["velocities"][0], npz["landed"][0]
+    from leafpipe.config import load_shot
+    from leafpipe.sim import LeafSim
+
+    sim = LeafSim(load_shot(path).shot, base_dir=tmp_path)
+    sizes = sim.static_numpy("id")["size"].astype(np.float64)
+    low = quad_vertices({"positions": pos, "orientations": npz["orientations"][0]}, sizes)[..., 1].min(1)
+    on_top = (np.abs(pos[:, 0]) < 1) & (np.abs(pos[:, 2]) < 1) & (low > 1.2 - INSIDE_TOL) & (low < 1.2 + 0.0026)
+    assert on_top.sum() >= 10
+    assert landed[on_top].all() and np.all(vel[on_top] == 0) and np.all(vel_c[on_top] == 0)
+    np.testing.assert_allclose(pos_c, pos, rtol=0, atol=1e-6)      # the cache stores the same positions

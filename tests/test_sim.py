@@ -27,6 +27,7 @@ def make_shot(**over):
                      {"name": "b", "center": [5.0, 3.0, 2.0], "radii": [0.8, 0.8, 0.8], "weight": 0.5,
                       "release": {"start_s": 0.2, "end_s": 0.8, "profile": "ramp_up"}}],
         "wind": {"strength": 0.6, "base_speed_mps": 0.3, "direction": [1.0, 0.0, 0.5]},
+        "collision": {"enabled": False},     # the motion model alone (the trunks collide: test_collide.py)
     }
     for k, v in over.items():
         node = raw
