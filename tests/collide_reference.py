@@ -211,11 +211,10 @@ class ContactReference:
         if event.any():
             point = self._settled(sub, event & close, point, n_rest, t_r, size, lift)
         # deflection
-        caps = length + CLEAR
         delta = np.zeros((len(a), 3))
         deep, n_f = np.zeros(len(a)), np.zeros((len(a), 3))
         for h, n, dp, th in hits:
-            dp = np.where(th, np.minimum(dp, caps), dp)
+            dp = np.where(th, np.minimum(dp, np.maximum(-dot(step, n), 0.0) + CLEAR), dp)
             r = dp - dot(delta, n)
             delta += n * np.where(h & (r > 0), r, 0.0)[:, None]
             take = h & (dp > deep)

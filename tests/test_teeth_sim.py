@@ -28,6 +28,7 @@ wind:
   direction: [3.0, 0.0, 4.0]
   response_time_s: {TAU}
   gust: {{amplitude: 0.0}}
+collision: {{enabled: false}}   # the drift alone: the canopy's trunk would deflect leaves (test_collide.py)
 """
 
 

@@ -22,6 +22,11 @@ released and until it has landed):
   runs) of the along-wind standard deviation of the airborne leaves, windy / calm.
 * ``descent``: per-leaf mean descent speed, from release height to landing height over the time.
 * ``stages``: share of leaves that land before their fifth stage starts.
+* ``contact`` (shots with colliders): ``frame_share``, the share of the released, not landed
+  frames in which a collider pushed the leaf (its push changed since the previous frame), and the
+  ``accel`` figures over those frames. With colliders, *in the air* means free flight: frames at a
+  push and their neighbours are left out of every other figure (they follow the contact rule,
+  docs/motion-model.md, not the motion model).
 """
 
 from __future__ import annotations
@@ -46,21 +51,38 @@ def simulate_arrays(shot, base_dir, seconds: float) -> dict:
     frames = [shot.frames.start + i for i in range(n_f)]
     keys = ("positions", "orientations", "velocities", "landed")
     out = {k: [] for k in keys}
+    pushes = []
     for fr in frames:
         host = sim.to_numpy(sim.state_at(fr))
         for k in keys:
             out[k].append(host[k])
+        cs = sim.contact_numpy()
+        if cs is not None:
+            pushes.append(cs["push"])
     arr = {k: np.stack(v) for k, v in out.items()}
+    if pushes:
+        p = np.stack(pushes)
+        arr["pushed"] = np.concatenate([np.zeros((1, p.shape[1]), bool), np.any(p[1:] != p[:-1], axis=2)])
     arr["t"] = np.array([sim.time_of(fr) for fr in frames])
     arr.update(sim.schedule())
     arr["wind_dir"] = np.array(sim.params.wind_dir)
     return arr
 
 
+def contact_frames(pushed):
+    """Frames a collider pushed the leaf at, and their neighbours (F, N) bool."""
+    near = pushed.copy()
+    near[1:] |= pushed[:-1]
+    near[:-1] |= pushed[1:]
+    return near
+
+
 def _masks(a: dict):
     t = a["t"][:, None]
     released = t > a["release_time"][None, :]
     air = released & ~a["landed"]
+    if "pushed" in a:                  # free flight: a contact's frames follow the contact rule
+        air = air & ~contact_frames(a["pushed"])
     stage = (t[:, :, None] >= a["stage_start"][None, :, :]).sum(2) - 1
     label = np.take_along_axis(np.broadcast_to(a["labels"][None], stage.shape + (5,)),
                                np.clip(stage, 0, 4)[..., None], 2)[..., 0]
@@ -227,11 +249,26 @@ def figures(a: dict, c: dict, fps: float) -> dict:
         "tilt_median_deg": _r(np.median(k["tilt"][m]), 2) if m.any() else None,
         "edge_share": _r(float((k["tilt"][m] > EDGE_DEG).mean())) if m.any() else None})
     out.update(switch_and_release(a, released, air, fps))
+    if "pushed" in a:
+        out["contact"] = contact_figures(a, fps)
     out["wind"] = wind_figures(a, c, air)
     des = descent(a, released)
     out["descent"] = des["summary"]
     out["_plot"] = {"freqs": fr, "descent": des["speed"], "label": label, "air": air}
     return out
+
+
+def contact_figures(a: dict, fps: float) -> dict:
+    """Share of the released, not landed frames a collider pushed the leaf in, and the acceleration
+    figures (as ``accel``) of those frames."""
+    t = a["t"][:, None]
+    flying = (t > a["release_time"][None, :]) & ~a["landed"]
+    k = frame_kinematics(a, flying, fps)
+    at = k["a_ok"] & a["pushed"]
+    acc = k["acc"][at]
+    return {"frame_share": _r(float(a["pushed"][flying].mean())) if flying.any() else None,
+            "at_contact": {**_pct(acc), "share_above_1.5g": _r(float((acc > 1.5 * G).mean())) if acc.size else None,
+                           "max_frame_speed_jump": _r(float(acc.max() / fps)) if acc.size else None}}
 
 
 def headline(fig: dict) -> dict:

@@ -231,6 +231,30 @@ class LeafSim:
             raise ValueError(f"to_numpy: order must be 'id' or 'sim' (got {order!r})")
         return out
 
+    def contact_numpy(self, order: str = "id") -> dict | None:
+        """The contact state (:mod:`.collide`) at the last grid point computed (the frame asked for
+        last, or the grid point below a sub-frame): ``push`` (N, 3) m, ``t_rest`` (N,) (+inf while
+        not resting), ``rest_point`` (N, 3), ``rest_normal`` (N, 3); None without colliders."""
+        cs = self._cache[0].contact
+        if cs is None:
+            return None
+        n = self.n
+
+        def col(*xs):
+            return np.stack([np.broadcast_to(np.asarray(x, dtype=np.float32), (n,)) for x in xs], axis=1)
+
+        nx, nz = np.asarray(cs.rest_nx, np.float32), np.asarray(cs.rest_nz, np.float32)
+        out = {"push": col(cs.push_x, cs.push_y, cs.push_z), "t_rest": col(cs.t_rest)[:, 0],
+               "rest_point": col(cs.rest_x, cs.rest_y, cs.rest_z),
+               "rest_normal": col(nx, np.sqrt(np.maximum(1 - nx * nx - nz * nz, 0)), nz)}
+        if order == "id":
+            if self._id_order is None:
+                self._id_order = np.argsort(self._ids_np, kind="stable")
+            out = {k: v[self._id_order] for k, v in out.items()}
+        elif order != "sim":
+            raise ValueError(f"contact_numpy: order must be 'id' or 'sim' (got {order!r})")
+        return out
+
     def schedule(self) -> dict:
         """Each leaf's release and stages, by leaf id (host copies): ``release_time`` (N,) simulation
         time (:meth:`time_of`; +inf for a leaf that stays on the tree), ``stage_start`` (N, 5)

@@ -466,12 +466,12 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
             return m.Array3f(point), m.Array4f(q_out)
 
         point, q_r = dr.if_stmt((point,), event, f_rest, f_none, label="collide_rest")
-        # Deflection: every hit plane puts what passed it CLEAR_M in front (bark and trunks: by at
-        # most the step's travel, so a twig met between the centre and a corner stops the leaf
-        # rather than throwing it back); friction takes its share of the step's motion along the
-        # deepest one.
-        cap = length + CLEAR_M
-        depths = [dr.select(h.thin, dr.minimum(dp, cap), dp) for h, dp in zip(hits, depths)]
+        # Deflection: every hit plane puts what passed it CLEAR_M in front. Bark and trunks undo
+        # at most the step's own motion into them (inelastic: a twig met between the centre and a
+        # corner stops the leaf rather than throwing it back); friction takes its share of the
+        # step's motion along the deepest plane.
+        depths = [dr.select(h.thin, dr.minimum(dp, dr.maximum(-dr.dot(step, h.n), 0.0) + CLEAR_M), dp)
+                  for h, dp in zip(hits, depths)]
         delta = _project(m.Array3f(0.0), hits, depths)
         deep, n_f = m.Float(0.0), m.Array3f(0.0)
         for h, dp in zip(hits, depths):
