@@ -229,7 +229,7 @@ def test_no_vertex_inside_at_frames_and_sub_frames(yard):
     box, the ramp or the wall, none below the ground."""
     path, sim, size, states = yard
     worst = 0.0
-    for f, st in states.items():
+    for st in states.values():
         v = quad_vertices(st, size)
         worst = max(worst, deepest(v))
         assert v[..., 1].min() > sim.params.ground - INSIDE_TOL

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from leafpipe import backend
-from leafpipe.sim.layout import KernelOut, PackedLeaf
+from leafpipe.sim.layout import STAGE_ROW, KernelOut, PackedLeaf
 from leafpipe.sim.pose import primitive_pose, quat_mul, sincos
 
 CLEAR_M = 0.002            # a deflected centre or corner ends this far in front of the surface
@@ -176,8 +176,6 @@ def speed_bound(pk, p, fall_scale_max: float, wind_i_max: float, record_speed_ma
     m = backend.current().module
     if n:
         j = dr.arange(m.UInt32, 5 * n)
-        from leafpipe.sim.layout import STAGE_ROW
-
         dv = dr.gather(m.Array4f, pk.stage, j * STAGE_ROW + 3)
         jump = float(dr.max(dr.norm(m.Array3f(dv[0], dv[1], dv[2])))[0])
     else:
@@ -335,7 +333,7 @@ def _project(delta, hits, depths):
     d the correction so far has not covered (parallel planes: the deepest; orthogonal: the sum)."""
     import drjit as dr
 
-    for h, d in zip(hits, depths):
+    for h, d in zip(hits, depths, strict=True):
         r = d - dr.dot(delta, h.n)
         delta = delta + h.n * dr.select(h.valid & (r > 0.0), r, 0.0)
     return delta
@@ -362,10 +360,152 @@ def _settled_shift(cp, col, lf, point, n, q_rest, active):
     return point + shift
 
 
+@dataclass
+class Segment:
+    """What one leaf does in one step: centres c0 (at t0) and c1 (at t1), the move between them
+    (``step``, its ``length``), the orientation q1 at t1, the quad's size and half diagonal, and
+    whether it is near a collider (``close``) or just released (``grace``)."""
+
+    c0: Any
+    c1: Any
+    step: Any
+    length: Any
+    t0: Any
+    t1: Any
+    q1: Any
+    size: Any
+    radius: Any
+    close: Any
+    grace: Any
+
+
+def _probe(cp: CollideParams, col: ColliderData, sg: Segment):
+    """The centre's path and the four corner rays (module docstring): the hits, each plane's depth
+    (how far what passed it is behind it, plus CLEAR_M), and the earliest rest candidate
+    (whether any, its fraction of the step, its normal)."""
+    import drjit as dr
+
+    moving = sg.close & (sg.length > 1e-7)
+    d = sg.step / dr.select(moving, sg.length, 1.0)
+    hc = trace(cp, col, sg.c0, d, sg.length + CLEAR_M, moving, sg.grace)
+    depth_c = CLEAR_M - dr.dot(sg.c1 - (sg.c0 + d * hc.t), hc.n)
+    cand = hc.rest & (depth_c > 0.0)
+    hits, depths = [hc], [depth_c]
+    alpha_r = dr.select(cand, dr.clip(hc.t / dr.select(moving, sg.length, 1.0), 0.0, 1.0), 2.0)
+    n_r, rest_hit = hc.n, cand
+    # The corners are traced from the centre put back in front of the surface its path crossed
+    # (from behind a surface the rays would see its inside).
+    back = hc.n * dr.select(hc.valid & (depth_c > 0.0), depth_c, 0.0)
+    c1b = sg.c1 + back
+    for pc in corners(c1b, sg.q1, sg.size):
+        v = pc - c1b
+        lv = dr.norm(v)
+        u = v / dr.maximum(lv, 1e-9)
+        h = trace(cp, col, c1b, u, lv + CLEAR_M, sg.close, sg.grace)
+        h1 = dr.dot(pc - back - (c1b + u * h.t), h.n)    # the corner's height over the hit plane at t1
+        h0 = h1 - dr.dot(sg.step, h.n)                   # ... and at t0 (same orientation)
+        drop = h0 - h1
+        a = dr.select(drop > 1e-9, dr.clip(h0 / dr.select(drop > 1e-9, drop, 1.0), 0.0, 1.0), 1.0)
+        cand = h.rest & (CLEAR_M - h1 > 0.0)
+        better = cand & (a < alpha_r)
+        alpha_r, n_r = dr.select(better, a, alpha_r), dr.select(better, h.n, n_r)
+        rest_hit = rest_hit | cand
+        hits.append(h)
+        depths.append(CLEAR_M - h1)
+    return hits, depths, rest_hit, alpha_r, n_r
+
+
+def _support(cp: CollideParams, col: ColliderData, sg: Segment, rest_hit, alpha_r, n_r):
+    """(supported, rest point, its normal): the flat rest surface below the leaf's centre at the
+    contact, along the candidate's normal (a leaf whose centre is past an edge is not supported)."""
+    import drjit as dr
+
+    c_a = dr.fma(sg.step, dr.minimum(alpha_r, 1.0), sg.c0)
+    origin = c_a + n_r * sg.radius
+    hs = trace(cp, col, origin, -n_r, 2.0 * sg.radius + CLEAR_M, rest_hit)
+    return hs.rest, origin - n_r * hs.t, hs.n
+
+
+def _ground(lf: PackedLeaf, p, sg: Segment, free_y, t_end):
+    """(lands, fraction of the step, analytic): a leaf never pushed vertically lands at its analytic
+    landing (in this step when t_det <= t_end; it is then recorded only near a collider), a pushed
+    one where its lowest vertex at t1 is at or below the ground (interpolated on its height)."""
+    import drjit as dr
+
+    from leafpipe.sim.contact import half_extent_y
+
+    ext_y = half_extent_y(sg.q1, sg.size)
+    analytic = free_y & (lf.a[1] <= t_end)
+    low1, low0 = sg.c1[1] - ext_y, sg.c0[1] - ext_y
+    fall = low0 - low1
+    a_pushed = dr.select(fall > 1e-9, dr.clip((low0 - p.ground) / dr.select(fall > 1e-9, fall, 1.0), 0.0, 1.0), 1.0)
+    span = sg.t1 - sg.t0
+    a_ana = dr.clip((lf.r[1] - sg.t0) / dr.select(span > 0.0, span, 1.0), 0.0, 1.0)
+    lands = (analytic & sg.close) | (~free_y & (low1 <= p.ground))
+    return lands, dr.select(analytic, a_ana, a_pushed), analytic
+
+
+def _deflection(cp: CollideParams, sg: Segment, hits, depths):
+    """(push correction, normal of the deepest plane, its depth): every hit plane puts what passed
+    it CLEAR_M in front; bark and trunks undo at most the step's own motion into them (inelastic: a
+    twig met between the centre and a corner stops the leaf rather than throwing it back); friction
+    takes its share of the step's motion along the deepest plane."""
+    import drjit as dr
+
+    m = backend.current().module
+    depths = [dr.select(h.thin, dr.minimum(dp, dr.maximum(-dr.dot(sg.step, h.n), 0.0) + CLEAR_M), dp)
+              for h, dp in zip(hits, depths, strict=True)]
+    delta = _project(m.Array3f(0.0), hits, depths)
+    deep, n_f = m.Float(0.0), m.Array3f(0.0)
+    for h, dp in zip(hits, depths, strict=True):
+        take = h.valid & (dp > deep)
+        deep, n_f = dr.select(take, dp, deep), dr.select(take, h.n, n_f)
+    tangential = sg.step - n_f * dr.dot(sg.step, n_f)
+    return delta - tangential * cp.friction, n_f, deep
+
+
+def _contact(lf: PackedLeaf, p, col: ColliderData, sg: Segment, cs: ContactState, free_y, t_end, q_out):
+    """The contact state after the step of a leaf near a collider or pushed towards the ground:
+    (state, normal of a deflection (zero if none), orientation at a rest found now, rested now)."""
+    import drjit as dr
+
+    m = backend.current().module
+    cp = p.collide
+    hits, depths, rest_hit, alpha_r, n_r = _probe(cp, col, sg)
+    supported, point_s, n_s = _support(cp, col, sg, rest_hit, alpha_r, n_r)
+    lands, a_g, analytic = _ground(lf, p, sg, free_y, t_end)
+    on_ground = lands & ~(supported & (alpha_r <= a_g))
+    event = supported | lands
+    alpha = dr.select(on_ground, a_g, alpha_r)
+    t_r = dr.select(on_ground & analytic, lf.r[1], dr.fma(alpha, sg.t1 - sg.t0, sg.t0))
+    c_g = dr.fma(sg.step, a_g, sg.c0)
+    point = dr.select(on_ground, m.Array3f(c_g[0], p.ground, c_g[2]), point_s)
+    n_rest = dr.select(on_ground, m.Array3f(0.0, 1.0, 0.0), n_s)
+
+    def f_rest(point):
+        q_r = primitive_pose(lf, p, t_r, full=True)[1]
+        return _settled_shift(cp, col, lf, point, n_rest, q_r, event & sg.close), q_r
+
+    def f_none(point):
+        return m.Array3f(point), m.Array4f(q_out)
+
+    point, q_r = dr.if_stmt((point,), event, f_rest, f_none, label="collide_rest")
+    delta, n_f, deep = _deflection(cp, sg, hits, depths)
+    touched = (deep > 0.0) & ~event
+    push = m.Array3f(cs.push_x, cs.push_y, cs.push_z)
+    push = dr.select(touched, push + delta, push)
+    out = ContactState(push_x=push[0], push_y=push[1], push_z=push[2], t_rest=dr.select(event, t_r, cs.t_rest),
+                       rest_x=dr.select(event, point[0], cs.rest_x), rest_y=dr.select(event, point[1], cs.rest_y),
+                       rest_z=dr.select(event, point[2], cs.rest_z),
+                       rest_nx=dr.select(event, n_rest[0], cs.rest_nx), rest_nz=dr.select(event, n_rest[2], cs.rest_nz))
+    return out, dr.select(touched, n_f, m.Array3f(0.0)), q_r, event
+
+
 def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
     """One step of a released leaf with colliders: :func:`.wind.air_step` (its drift stops where
     the leaf rests, and runs past the analytic landing where a push changed the leaf's height), then
-    the contact tests (module docstring).
+    the contact tests (module docstring), only for leaves near a collider or pushed towards the
+    ground.
 
     Returns:
         (DriftState with the new contact state, primitive pose at t1, (contact normal of a
@@ -373,11 +513,9 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
     """
     import drjit as dr
 
-    from leafpipe.sim.contact import half_extent_y
     from leafpipe.sim.wind import air_step as wind_air_step, drift_xz
 
     m = backend.current().module
-    cp = p.collide
     lf = lf.in_air()
     cs = st.contact
     t_rel, t_det = lf.a[0], lf.a[1]
@@ -393,9 +531,8 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
     size = lf.size
     radius = 0.5 * dr.sqrt(dr.fma(size[0], size[0], size[1] * size[1]))
     active = ~resting & (t1 > t0)
-    close = near(cp, col, c1, active)
+    close = near(p.collide, col, c1, active)
     ground_check = active & ~free_y & (c1[1] - radius <= p.ground)
-    zero3 = m.Array3f(0.0)
 
     def f_contact(cs, q_out):
         q1 = pose[1] if full else primitive_pose(lf, p, t1, full=True)[1]
@@ -403,93 +540,12 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
         p0 = primitive_pose(lf, p, t0, full=False)[0]
         c0 = m.Array3f(p0[0] + b_x, p0[1], p0[2] + b_z) + push
         step = c1 - c0
-        length = dr.norm(step)
-        moving = close & (length > 1e-7)
-        d = step / dr.select(moving, length, 1.0)
-        grace = t1 - t_rel < RELEASE_GRACE_S
-        hc = trace(cp, col, c0, d, length + CLEAR_M, moving, grace)
-        depth_c = CLEAR_M - dr.dot(c1 - (c0 + d * hc.t), hc.n)
-        alpha_c = dr.clip(hc.t / dr.select(moving, length, 1.0), 0.0, 1.0)
-        hits, depths = [hc], [depth_c]
-        rest_hit, alpha_r, n_r = hc.rest & (depth_c > 0.0), dr.select(hc.rest & (depth_c > 0.0), alpha_c, 2.0), hc.n
-        # The corners are traced from the centre put back in front of the surface it passed (from
-        # behind a surface, the rays would see its inside).
-        back = hc.n * dr.select(hc.valid & (depth_c > 0.0), depth_c, 0.0)
-        c1b = c1 + back
-        for pc in corners(c1b, q1, size):
-            v = pc - c1b
-            lv = dr.norm(v)
-            u = v / dr.maximum(lv, 1e-9)
-            h = trace(cp, col, c1b, u, lv + CLEAR_M, close, grace)
-            hp = c1b + u * h.t
-            h1 = dr.dot(pc - back - hp, h.n)           # the corner's height over the hit plane at t1
-            h0 = h1 - dr.dot(step, h.n)                # ... and at t0 (same orientation)
-            depth = CLEAR_M - h1
-            drop = h0 - h1
-            a = dr.select(drop > 1e-9, dr.clip(h0 / dr.select(drop > 1e-9, drop, 1.0), 0.0, 1.0), 1.0)
-            cand = h.rest & (depth > 0.0)
-            better = cand & (a < alpha_r)
-            alpha_r, n_r = dr.select(better, a, alpha_r), dr.select(better, h.n, n_r)
-            rest_hit = rest_hit | cand
-            hits.append(h)
-            depths.append(depth)
-        # Support: the surface below the leaf's centre at the contact (a leaf whose centre is past
-        # an edge does not rest on it).
-        c_a = dr.fma(step, dr.minimum(alpha_r, 1.0), c0)
-        hs = trace(cp, col, c_a + n_r * radius, -n_r, 2.0 * radius + CLEAR_M, rest_hit)
-        rest_ev = hs.rest
-        point_s = c_a + n_r * radius - n_r * hs.t
-        # Ground: the analytic landing (a leaf never pushed vertically; lands at t1 = t_det) or
-        # the lowest vertex at t1 (a pushed leaf), interpolated on the centre's height.
-        ext_y = half_extent_y(q1, size)
-        analytic = free_y & (t_det <= t_end)
-        low1, low0 = c1[1] - ext_y, c0[1] - ext_y
-        fall = low0 - low1
-        a_pushed = dr.select(fall > 1e-9, dr.clip((low0 - p.ground) / dr.select(fall > 1e-9, fall, 1.0), 0.0, 1.0), 1.0)
-        span = t1 - t0
-        a_ana = dr.clip((lf.r[1] - t0) / dr.select(span > 0.0, span, 1.0), 0.0, 1.0)
-        ground_ev = (analytic & close) | (~free_y & (low1 <= p.ground))
-        a_g = dr.select(analytic, a_ana, a_pushed)
-        use_ground = ground_ev & ~(rest_ev & (alpha_r <= a_g))
-        event = rest_ev | ground_ev
-        alpha = dr.select(use_ground, a_g, alpha_r)
-        t_r = dr.select(use_ground & analytic, lf.r[1], dr.fma(alpha, span, t0))
-        c_g = dr.fma(step, a_g, c0)
-        point = dr.select(use_ground, m.Array3f(c_g[0], p.ground, c_g[2]), point_s)
-        n_rest = dr.select(use_ground, m.Array3f(0.0, 1.0, 0.0), hs.n)
-
-        def f_rest(point):
-            q_r = primitive_pose(lf, p, t_r, full=True)[1]
-            return _settled_shift(cp, col, lf, point, n_rest, q_r, event & close), q_r
-
-        def f_none(point):
-            return m.Array3f(point), m.Array4f(q_out)
-
-        point, q_r = dr.if_stmt((point,), event, f_rest, f_none, label="collide_rest")
-        # Deflection: every hit plane puts what passed it CLEAR_M in front. Bark and trunks undo
-        # at most the step's own motion into them (inelastic: a twig met between the centre and a
-        # corner stops the leaf rather than throwing it back); friction takes its share of the
-        # step's motion along the deepest plane.
-        depths = [dr.select(h.thin, dr.minimum(dp, dr.maximum(-dr.dot(step, h.n), 0.0) + CLEAR_M), dp)
-                  for h, dp in zip(hits, depths)]
-        delta = _project(m.Array3f(0.0), hits, depths)
-        deep, n_f = m.Float(0.0), m.Array3f(0.0)
-        for h, dp in zip(hits, depths):
-            take = h.valid & (dp > deep)
-            deep, n_f = dr.select(take, dp, deep), dr.select(take, h.n, n_f)
-        touched = (deep > 0.0) & ~event
-        tangential = step - n_f * dr.dot(step, n_f)
-        delta = delta - tangential * cp.friction
-        push_new = dr.select(touched, push + delta, push)
-        out = ContactState(push_x=push_new[0], push_y=push_new[1], push_z=push_new[2],
-                           t_rest=dr.select(event, t_r, cs.t_rest),
-                           rest_x=dr.select(event, point[0], cs.rest_x), rest_y=dr.select(event, point[1], cs.rest_y),
-                           rest_z=dr.select(event, point[2], cs.rest_z),
-                           rest_nx=dr.select(event, n_rest[0], cs.rest_nx), rest_nz=dr.select(event, n_rest[2], cs.rest_nz))
-        return out, dr.select(touched, n_f, zero3), q_r, event
+        sg = Segment(c0=c0, c1=c1, step=step, length=dr.norm(step), t0=t0, t1=t1, q1=q1, size=size,
+                     radius=radius, close=close, grace=t1 - t_rel < RELEASE_GRACE_S)
+        return _contact(lf, p, col, sg, cs, free_y, t_end, q_out)
 
     def f_keep(cs, q_out):
-        return cs, m.Array3f(zero3), m.Array4f(q_out), dr.zeros(m.Bool, dr.width(t_rel))
+        return cs, m.Array3f(0.0), m.Array4f(q_out), dr.zeros(m.Bool, dr.width(t_rel))
 
     q_default = pose[1] if full else m.Array4f(0.0, 0.0, 0.0, 1.0)
     cs_new, n_touch, q_rest, rested = dr.if_stmt((cs, q_default), close | ground_check, f_contact, f_keep,
@@ -504,7 +560,6 @@ def output(lf: PackedLeaf, p, t, st, pose, extra, air_out) -> KernelOut:
     step removed and ``friction`` of its motion along it."""
     import drjit as dr
 
-    m = backend.current().module
     cs = st.contact
     n_touch, q_rest, rested = extra
     q_r = dr.select(rested, q_rest, pose[1])
