@@ -19,7 +19,7 @@ import numpy as np
 # The constants of the description, typed in.
 CLEAR = 0.002            # a deflected centre or corner ends 2 mm in front of the surface
 GRACE = 0.3              # s after the release during which bark and trunks do not count
-FLAT_DOT = 0.9           # a surface this parallel to the rest surface does not move a settled leaf
+FLAT_DOT = math.cos(math.radians(5.0))   # a surface within 5 degrees of the rest plane does not move a settled leaf
 
 
 def mt(o, d, maxt, tris):

@@ -46,7 +46,7 @@ CLEAR_M = 0.002            # a deflected centre or corner ends this far in front
 CELL_M = 0.25              # occupancy grid cell (grown where the colliders span a large volume)
 MAX_CELLS = 1 << 26        # at most 8 MB of grid bits
 SLACK_M = 0.01             # added to the grid's dilation
-FLAT_DOT = 0.9             # settled corners: a hit surface this parallel to the rest surface is ignored
+FLAT_DOT = 0.9962          # settled corners: a surface within 5 degrees of the rest plane (the rest surface itself) is ignored
 RELEASE_GRACE_S = 0.3      # a leaf just released from a card ignores the bark it hangs in for this long
 
 
