@@ -3,8 +3,8 @@
 An asset is read once per process (:func:`read_asset`, cached by file, modification time and
 placement) into a :class:`TreeAsset` in world space (metres, Y up):
 
-* PLY / OBJ (through meshio): the ``quad`` cells are the cards; triangles and other polygons
-  (fan-triangulated) are bark.
+* PLY / OBJ (through meshio, :func:`read_mesh_file`, which reads the set pieces too): the
+  ``quad`` cells are the cards; triangles and other polygons (fan-triangulated) are bark.
 * USD (through pxr): ``cards`` names a ``Mesh`` prim whose faces (all quads) are the cards, or a
   ``PointInstancer`` whose points are: each the unit quad ``(-0.5, 0, 0.5) .. (0.5, 0, -0.5)``
   (leafpipe's cache prototype: width along local x, normal +y, stem at z = +0.5, tip at z = -0.5,
@@ -21,7 +21,12 @@ width and length are the edges' extents along ``Tan`` and ``Lup``, the centre th
 A rectangular card is reproduced exactly by the leaf quad ``C +- Tan w/2 +- Lup l/2``.
 
 Placement (``scale``, ``rotate_deg``, ``translate``) is applied after the file's own transforms, in
-the convention of set pieces (:func:`leafpipe.scene.setpieces.set_to_world`).
+the convention of set pieces (:func:`placement`, :func:`leafpipe.scene.setpieces.set_mesh_arrays`).
+
+:func:`read_mesh` reads plain geometry through the same readers (a ``set[]`` piece or a
+``ground.mesh`` from USD, a terrain from any of the formats): every face of a PLY/OBJ file, or
+one ``Mesh`` prim of a USD stage, fan-triangulated, placed as above. A vertex coordinate that is
+not finite (NaN or infinity) is refused by both readers.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from leafpipe.errors import first_line
 
 UNIT_CARD = np.array([[-0.5, 0.0, 0.5], [0.5, 0.0, 0.5], [0.5, 0.0, -0.5], [-0.5, 0.0, -0.5]])
 MIN_CARD_EDGE_M = 1e-6
@@ -108,28 +115,52 @@ def _fan(polys: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- PLY / OBJ
-def _read_meshio(path: Path):
-    """(card corners (C, 4, 3), bark vertices (V, 3), bark triangles (F, 3)) of a PLY/OBJ file."""
+class MeshFileError(ValueError):
+    """A PLY/OBJ file that meshio cannot read; the message is the reader's reason, one line."""
+
+
+def read_mesh_file(path: str | Path) -> tuple[np.ndarray, list[tuple[str, np.ndarray]]]:
+    """The points (V, 3) float64 and cells ``[(type, (n, k) int64 indices)]`` (file order) of a PLY
+    or OBJ file, through meshio: the one reader of PLY/OBJ meshes, tree assets and set pieces alike.
+
+    Raises:
+        MeshFileError: meshio cannot read the file.
+    """
     import meshio
 
+    path = Path(path)
     reader = meshio.ply.read if path.suffix.lower() == ".ply" else meshio.obj.read   # (meshio.read exits on errors)
     try:
         mesh = reader(str(path))
     except Exception as e:  # noqa: BLE001 - meshio raises many kinds on a corrupt file
-        raise AssetReadError(f"cannot read mesh: {_first_line(e)}") from None
-    pts = np.asarray(mesh.points, np.float64)[:, :3]
-    quads = [c.data for c in mesh.cells if c.type == "quad"]
-    tris = [_fan(np.asarray(c.data)) for c in mesh.cells
-            if c.type == "triangle" or c.type.startswith("polygon")]
+        raise MeshFileError(first_line(e)) from None
+    return (np.asarray(mesh.points, np.float64)[:, :3],
+            [(c.type, np.asarray(c.data, np.int64)) for c in mesh.cells])
+
+
+def fan_triangles(cells: list[tuple[str, np.ndarray]], types: tuple[str, ...]) -> np.ndarray:
+    """Fan triangles (F, 3) of the cells whose type is one of ``types`` (``"polygon"``: any
+    polygon cell), in file order."""
+    tris = [_fan(d) for t, d in cells if t in types or ("polygon" in types and t.startswith("polygon"))]
+    return np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+
+
+def own_vertices(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices the triangles ``faces`` use (in file order) and the faces renumbered to them."""
+    used, faces = np.unique(faces, return_inverse=True)
+    return points[used], faces.reshape(-1, 3)
+
+
+def _read_meshio(path: Path):
+    """(card corners (C, 4, 3), bark vertices (V, 3), bark triangles (F, 3)) of a PLY/OBJ file."""
+    try:
+        pts, cells = read_mesh_file(path)
+    except MeshFileError as e:
+        raise AssetReadError(f"cannot read mesh: {e}") from None
+    quads = [d for t, d in cells if t == "quad"]
     corners = pts[np.concatenate(quads)] if quads else np.zeros((0, 4, 3))
-    faces = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
-    used, faces = np.unique(faces, return_inverse=True)       # only the bark's own vertices
-    return corners, pts[used], faces.reshape(-1, 3)
-
-
-def _first_line(e: Exception) -> str:
-    text = str(e).strip().splitlines()
-    return text[-1].strip() if text else type(e).__name__
+    verts, faces = own_vertices(pts, fan_triangles(cells, ("triangle", "polygon")))   # the bark's own
+    return corners, verts, faces
 
 
 # ----------------------------------------------------------------------------- USD
@@ -198,7 +229,7 @@ def _read_usd(path: Path, cards: str):
     try:
         stage = Usd.Stage.Open(str(path))
     except Tf.ErrorException as e:
-        raise AssetReadError(f"cannot read USD stage: {_first_line(e)}") from None
+        raise AssetReadError(f"cannot read USD stage: {first_line(e)}") from None
     if not Sdf.Path.IsValidPathString(cards):
         raise AssetReadError(f"{cards!r} is not a valid prim path", "cards")
     prim = stage.GetPrimAtPath(cards)
@@ -216,6 +247,90 @@ def _read_usd(path: Path, cards: str):
     v = np.concatenate(verts) if verts else np.zeros((0, 3))
     f = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
     return corners, v, f
+
+
+# ----------------------------------------------------------------------------- plain meshes
+def _mesh_meshio(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3), triangles (F, 3)) of every face of a PLY/OBJ file (polygons fan-triangulated),
+    through :func:`read_mesh_file`, the one PLY/OBJ reader."""
+    try:
+        pts, cells = read_mesh_file(path)
+    except MeshFileError as e:
+        raise AssetReadError(f"cannot read mesh: {e}") from None
+    if pts.ndim != 2 or not len(pts):
+        raise AssetReadError("cannot read mesh: no vertices found")
+    return pts, fan_triangles(cells, ("triangle", "quad", "polygon"))
+
+
+def _mesh_usd(path: Path, prim_path: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """(world vertices (V, 3), triangles (F, 3)) of the Mesh prim ``prim_path`` of a USD stage."""
+    from pxr import Sdf, Tf, Usd, UsdGeom
+
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Tf.ErrorException as e:
+        raise AssetReadError(f"cannot read USD stage: {first_line(e)}") from None
+    if not prim_path or not Sdf.Path.IsValidPathString(prim_path) or not prim_path.startswith("/"):
+        raise AssetReadError(f"{prim_path!r} is not a valid prim path", "prim")
+    prim = stage.GetPrimAtPath(prim_path)
+    if not prim.IsValid():
+        raise AssetReadError(f"no prim {prim_path} in {path.name}", "prim")
+    if not prim.IsA(UsdGeom.Mesh):
+        raise AssetReadError(f"prim {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh", "prim")
+    pts, counts, idx = _usd_mesh(prim, Usd.TimeCode.EarliestTime())
+    if counts.sum() != len(idx) or (len(idx) and (idx.min() < 0 or idx.max() >= len(pts))):
+        raise AssetReadError(f"prim {prim_path}: face vertex counts and indices do not match its "
+                             f"{len(pts)} points", "prim")
+    return pts, _usd_triangles(counts, idx)
+
+
+def read_mesh(path: str | Path, prim: str | None = None, scale: float = 1.0, rotate_deg=(0.0, 0.0, 0.0),
+              translate=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The placed triangles of a mesh file (cached per file version, prim and placement).
+
+    Args:
+        path: PLY, OBJ (every face) or USD (``.usd``, ``.usda``, ``.usdc``: the Mesh prim ``prim``,
+            through its world transform at its earliest time sample).
+        prim: USD only: the Mesh prim's path.
+        scale, rotate_deg, translate: the placement (module docstring).
+
+    Returns:
+        ``(vertices (V, 3) float64, triangles (F, 3) int64)``, read-only, world space.
+
+    Raises:
+        AssetReadError: the file is missing, unreadable or holds a non-finite vertex coordinate
+            (key 'file'); ``prim`` names no Mesh prim (key 'prim').
+    """
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        raise AssetReadError(f"mesh file {str(path)!r} not found") from None
+    if not path.is_file():
+        raise AssetReadError(f"mesh file {str(path)!r} is not a file")
+    return _mesh_cached(str(path.resolve()), st.st_mtime_ns, st.st_size, prim, float(scale),
+                        tuple(float(a) for a in rotate_deg), tuple(float(t) for t in translate))
+
+
+@functools.lru_cache(maxsize=16)
+def _mesh_cached(path: str, _mtime: int, _size: int, prim, scale, rotate_deg, translate):
+    p = Path(path)
+    v, f = _mesh_meshio(p) if p.suffix.lower() in (".ply", ".obj") else _mesh_usd(p, prim)
+    _check_finite(v)
+    v = _apply(placement(scale, rotate_deg, translate), v)
+    f = np.asarray(f, np.int64).reshape(-1, 3)
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):
+        raise AssetReadError(f"a face names vertex {int(f.max())}, beyond the file's {len(v)} vertices")
+    for a in (v, f):
+        a.setflags(write=False)
+    return v, f
+
+
+def _check_finite(points: np.ndarray) -> None:
+    bad = np.flatnonzero(~np.all(np.isfinite(points), axis=1))
+    if len(bad):
+        raise AssetReadError(f"vertex {int(bad[0])} is not finite ({', '.join(f'{x:g}' for x in points[bad[0]])}); "
+                             f"{len(bad)} such vertices")
 
 
 # ----------------------------------------------------------------------------- read
@@ -250,6 +365,8 @@ def _read_cached(path: str, _mtime: int, size: int, cards, scale, rotate_deg, tr
         corners, verts, faces = _read_meshio(p)
     else:
         corners, verts, faces = _read_usd(p, cards)
+    _check_finite(corners.reshape(-1, 3))
+    _check_finite(verts)
     if len(corners) == 0:
         if cards is None or cards == "quads":
             raise AssetReadError(f"{p.name} has no leaf cards (quad faces)")

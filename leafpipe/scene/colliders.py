@@ -1,9 +1,10 @@
 """The set geometry leaves collide with, as plain data (numpy, no Mitsuba): :class:`Colliders`.
 
-Every ``set[]`` piece (leaves may come to rest on it), the bark of the ``from_mesh`` trees and the
+Every ``set[]`` piece with ``collide: true`` (the default) and a terrain ground (``ground.mesh`` or
+``ground.heightmap``: leaves may come to rest on them), the bark of the ``from_mesh`` trees and the
 procedural trunks (leaves brush past them but never come to rest there) are world-space triangle
-meshes (:class:`ColliderMesh`), read through the same functions the render and the USD cache use
-(:mod:`.setpieces`), so the leaves collide with what both show. The simulation
+meshes (:class:`ColliderMesh`), read by the same functions the render and the USD cache use
+(:mod:`.setpieces`, :mod:`.terrain`), so the leaves collide with what both show. The simulation
 (:mod:`leafpipe.sim.collide`) merges them into one mesh and traces it with Mitsuba.
 """
 
@@ -84,9 +85,9 @@ class _ShotOnly:
 
 
 def shot_colliders(loaded_or_shot, base_dir=None) -> Colliders:
-    """The colliders of a shot: every ``set[]`` piece (rest surfaces; a piece with ``collide:
-    false`` is left out), the bark of the ``from_mesh`` emitters and the procedural trunks (deflect
-    only).
+    """The colliders of a shot: the ``set[]`` pieces with ``collide: true`` and a terrain ground
+    (rest surfaces, without degenerate triangles), the bark of the ``from_mesh`` emitters and the
+    procedural trunks, standing on the ground's lowest point (deflect only).
 
     Args:
         loaded_or_shot: a :class:`leafpipe.config.LoadedShot` (errors name its file and line) or a
@@ -96,18 +97,19 @@ def shot_colliders(loaded_or_shot, base_dir=None) -> Colliders:
 
     Raises:
         AssetError: a set mesh or tree asset is missing or unreadable (located, as the render's).
+        TerrainError: the terrain's file is missing, unreadable or unusable.
     """
-    from leafpipe.scene.setpieces import bark_meshes, set_mesh_arrays, trunks
+    from leafpipe.scene.setpieces import bark_meshes, colliding_set_pieces, trunks
+    from leafpipe.scene.terrain import ground_collider, ground_floor
 
     loaded = loaded_or_shot if hasattr(loaded_or_shot, "shot") else _ShotOnly(loaded_or_shot, base_dir)
     shot = loaded.shot
-    out = []
-    for i, s in enumerate(shot.set):
-        if getattr(s, "collide", True):
-            v, f, _ = set_mesh_arrays(loaded, i)
-            out.append(ColliderMesh(s.name, v, f.astype(np.uint32), rest=True))
+    out = [ColliderMesh(name, v, f, rest=True) for name, v, f in colliding_set_pieces(loaded)]
+    ground = ground_collider(shot, loaded.base_dir)
+    if ground is not None:
+        out.append(ColliderMesh(ground[0], ground[1], ground[2], rest=True))
     for name, v, f, _ in bark_meshes(loaded):
         out.append(ColliderMesh(name, v, f, rest=False))
-    for name, v, f in trunks(shot):
+    for name, v, f in trunks(shot, ground_floor(shot, loaded.base_dir)):
         out.append(ColliderMesh(name, v, f, rest=False))
     return Colliders(meshes=tuple(m for m in out if m.triangle_count))

@@ -1,24 +1,30 @@
-"""Set geometry the render and the USD cache share: procedural trunks under emitters and the shot's
-PLY/OBJ set meshes (loaded through Mitsuba's readers, so both see the same vertices)."""
+"""Set geometry the render and the USD cache share, as plain arrays in world space: procedural
+trunks under emitters, the shot's PLY/OBJ set meshes and the from_mesh assets' bark.
+
+A set mesh is read by :func:`leafpipe.scene.asset.read_mesh_file` (meshio), the reader of the
+PLY/OBJ tree assets, for ``validate``, the render and the USD cache alike: every polygon
+fan-triangulated, the faces' own vertices kept in file order, placed by
+:func:`leafpipe.scene.asset.placement` (scale, then rotate, then translate) in float64 and stored
+as float32. The files' normals and texture coordinates are not read (a set piece is one colour;
+the render shades it with the vertex normals Mitsuba computes from its triangles). A USD set piece
+(``.usd``, ``.usda``, ``.usdc``) is the Mesh prim ``set[].prim``, read by
+:func:`leafpipe.scene.asset.read_mesh` through its world transform, then placed the same way.
+
+A set piece is refused (a located error) when its file is missing or unreadable, when a vertex
+coordinate is not finite, or when none of its triangles has an area of at least
+:data:`leafpipe.scene.terrain.DEGENERATE_AREA_M2`; smaller (degenerate) triangles are rendered and
+cached as they are (they cover nothing) and left out of its collider
+(:func:`colliding_set_pieces`). Open meshes are fine: leaves collide with surfaces.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from leafpipe.errors import AssetError
-
-#: Albedo of the procedural trunks (sRGB), in the render and the USD cache.
-BARK_SRGB = "#4a3b2e"
-
-
-def located_error(loaded, key_path: tuple, message: str) -> AssetError:
-    file = str(loaded.path) if loaded.path else "<shot>"
-    line = loaded.line_of(*key_path)
-    where = f"{file}:{line}" if line is not None else file
-    key = ""
-    for p in key_path:
-        key += f"[{p}]" if isinstance(p, int) else (f".{p}" if key else str(p))
-    return AssetError(f"{where}: {key}: {message}")
+from leafpipe.colour import linear_rec709
+from leafpipe.errors import located_error
+from leafpipe.scene.asset import (AssetReadError, MeshFileError, emitter_asset, fan_triangles, own_vertices,
+                                  placement, read_mesh, read_mesh_file)
 
 
 def trunk_mesh_arrays(base, top, r0: float, r1: float, segments: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -32,20 +38,23 @@ def trunk_mesh_arrays(base, top, r0: float, r1: float, segments: int = 16) -> tu
     return v, f.astype(np.uint32)
 
 
-def trunks(shot) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """The procedural trunks under emitters with ``trunk: true``: ``(name, vertices, faces)``.
+def trunks(shot, floor: float | None = None) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The procedural trunks under emitters with ``trunk: true``: ``(name, vertices, faces)``,
+    each from ``floor`` (default ``ground.height``; with a terrain its lowest point,
+    :func:`leafpipe.scene.terrain.ground_floor`, so that no trunk floats) up to its canopy's centre.
 
     Shared by the render and the USD cache, so both show the same set."""
+    floor = float(shot.ground.height if floor is None else floor)
     out = []
     for e in shot.emitters:
         if e.from_mesh is not None:          # the asset's own bark instead (bark_meshes)
             continue
         top = np.array(e.center, np.float64)
-        height = top[1] - shot.ground.height
+        height = top[1] - floor
         if not e.trunk or height <= 0.05:
             continue
         r0 = float(np.clip(0.035 * height + 0.04 * min(e.radii[0], e.radii[2]), 0.06, 0.5))
-        verts, faces = trunk_mesh_arrays([top[0], shot.ground.height, top[2]], top, r0, 0.45 * r0)
+        verts, faces = trunk_mesh_arrays([top[0], floor, top[2]], top, r0, 0.45 * r0)
         out.append((f"{e.name}_trunk", verts, faces))
     return out
 
@@ -57,8 +66,6 @@ def emitter_assets(loaded) -> dict:
         AssetError: a file is missing or unreadable, holds no cards, or names an unknown prim
             (``FILE:LINE: emitters[i].from_mesh.KEY: message``).
     """
-    from leafpipe.scene.asset import AssetReadError, emitter_asset
-
     out = {}
     for i, e in enumerate(loaded.shot.emitters):
         if e.from_mesh is None:
@@ -83,55 +90,65 @@ def bark_meshes(loaded) -> list[tuple[str, np.ndarray, np.ndarray, list[float]]]
     return out
 
 
-def first_line(e: Exception) -> str:
-    text = str(e).strip().splitlines()
-    return text[-1].strip() if text else type(e).__name__
+def set_mesh_arrays(loaded, i: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """World-space (vertices (V, 3) float32, triangles (F, 3) int32, linear Rec.709 colour) of set
+    mesh ``i`` (module docstring).
 
-
-def set_shape(loaded, i: int, bsdf: dict | None = None):
-    import mitsuba as mi
-
+    Raises:
+        AssetError: the file is missing, unreadable or holds no faces
+            (``FILE:LINE: set[i].file: message``).
+    """
     s = loaded.shot.set[i]
     path = loaded.resolve(s.file)
     if not path.is_file():
         raise located_error(loaded, ("set", i, "file"), f"mesh file {str(path)!r} not found")
-    kind = "ply" if path.suffix.lower() == ".ply" else "obj"
-    d = {"type": kind, "filename": str(path), "to_world": set_to_world(s),
-         "bsdf": bsdf or diffuse_bsdf(linear_rec709(s.colour))}
+    if path.suffix.lower() in (".usd", ".usda", ".usdc"):
+        verts, faces = usd_set_arrays(loaded, i)
+    else:
+        try:
+            points, cells = read_mesh_file(path)
+        except MeshFileError as e:
+            raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {e}") from None
+        verts, faces = own_vertices(points, fan_triangles(cells, ("triangle", "quad", "polygon")))
+        if not len(faces):
+            raise located_error(loaded, ("set", i, "file"), f"mesh {str(path)!r} holds no faces")
+        m = placement(float(s.scale), s.rotate_deg, s.translate)
+        verts = (verts @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+    check_surface(loaded, ("set", i, "file"), path, verts, faces)
+    return verts.astype(np.float32), faces.astype(np.int32), linear_rec709(s.colour)
+
+
+def usd_set_arrays(loaded, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """World-space (vertices (V, 3) float32, triangles (F, 3) uint32) of a USD set piece's Mesh prim."""
+    s = loaded.shot.set[i]
     try:
-        shape = mi.load_dict(d)
-    except Exception as e:  # noqa: BLE001
-        raise located_error(loaded, ("set", i, "file"), f"cannot read mesh {str(path)!r}: {first_line(e)}") from None
-    return shape, linear_rec709(s.colour)
+        v, f = read_mesh(loaded.resolve(s.file), s.prim, s.scale, s.rotate_deg, s.translate)
+    except AssetReadError as exc:
+        raise located_error(loaded, ("set", i, exc.key), str(exc)) from None
+    return v.astype(np.float32), f.astype(np.uint32)
 
 
-def set_to_world(s):
-    """A set piece's ``to_world``: scale, then rotate (``rotate_deg``: about world X, then Y, then
-    Z, i.e. ``R = Rz @ Ry @ Rx``), then translate: :func:`leafpipe.scene.asset.placement`, the
-    matrix the from_mesh assets are placed with, as a Mitsuba transform."""
-    import mitsuba as mi
+def check_surface(loaded, key_path: tuple, path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Refuse a mesh with a non-finite vertex or without a triangle of positive area (module docstring)."""
+    from leafpipe.scene.terrain import drop_degenerate
 
-    from leafpipe.scene.asset import placement
-
-    m = placement(float(s.scale), getattr(s, "rotate_deg", (0.0, 0.0, 0.0)), s.translate)
-    return mi.ScalarTransform4f(m.tolist())
-
-
-def diffuse_bsdf(rgb) -> dict:
-    """Mitsuba's ``diffuse`` BSDF dict of a linear Rec.709 colour."""
-    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(rgb)}}
+    bad = np.flatnonzero(~np.all(np.isfinite(vertices), axis=1))
+    if len(bad):
+        raise located_error(loaded, key_path, f"mesh {str(path)!r}: vertex {int(bad[0])} is not finite "
+                            f"({len(bad)} such vertices)")
+    if not len(drop_degenerate(vertices, faces)):
+        raise located_error(loaded, key_path, f"mesh {str(path)!r} has no face of positive area "
+                            f"({len(faces)} faces)")
 
 
-def linear_rec709(colour) -> list[float]:
-    """A config colour as linear Rec.709 floats (the scene's working space)."""
-    from leafpipe.colour import parse_colour
+def colliding_set_pieces(loaded) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The set pieces leaves collide with (``collide: true``, the default): ``(name, vertices (V, 3)
+    float32, triangles (F, 3) uint32)``, world space, without degenerate triangles (module docstring)."""
+    from leafpipe.scene.terrain import drop_degenerate
 
-    return [float(x) for x in parse_colour(colour, "rec709")]
-
-
-def set_mesh_arrays(loaded, i: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    """World-space (vertices (V, 3) float32, triangles (F, 3) int32, linear colour) of set mesh ``i``."""
-    shape, colour = set_shape(loaded, i)
-    v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
-    f = np.asarray(shape.faces_buffer(), dtype=np.int32).reshape(-1, 3)
-    return v, f, colour
+    out = []
+    for i, s in enumerate(loaded.shot.set):
+        if s.collide:
+            v, f, _ = set_mesh_arrays(loaded, i)
+            out.append((s.name, v, drop_degenerate(v, f).astype(np.uint32)))
+    return out

@@ -104,13 +104,20 @@ def initial_contact(n: int) -> ContactState:
 
 
 # ----------------------------------------------------------------------------- set-up (numpy)
+CHUNK = 1 << 20           # faces per numpy pass (a large terrain in bounded memory)
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(unit normals (F, 3) float64, keep (F,) bool): degenerate faces (no area) are not kept."""
-    tri = vertices.astype(np.float64)[faces.astype(np.int64)]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(n, axis=1)
-    keep = length > 1e-12
-    return n / np.where(keep, length, 1.0)[:, None], keep
+    """(unit normals (F, 3) float32, keep (F,) bool): degenerate faces (no area) are not kept."""
+    out, keep = np.zeros((len(faces), 3), np.float32), np.zeros(len(faces), bool)
+    v = vertices.astype(np.float64)
+    for i in range(0, len(faces), CHUNK):
+        tri = v[faces[i:i + CHUNK].astype(np.int64)]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length = np.linalg.norm(n, axis=1)
+        keep[i:i + CHUNK] = ok = length > 1e-12
+        out[i:i + CHUNK] = n / np.where(ok, length, 1.0)[:, None]
+    return out, keep
 
 
 def _split_long(tri: np.ndarray, cell: float) -> np.ndarray:
@@ -149,9 +156,8 @@ def occupancy_grid(vertices: np.ndarray, faces: np.ndarray, margin: float, cell:
     cell = max(cell, float(np.prod(size) / MAX_CELLS) ** (1.0 / 3.0))
     dims = np.maximum(np.ceil(size / cell).astype(np.int64), 1)
     occ = np.zeros(tuple(dims[::-1]), bool)                    # (z, y, x)
-    tri = v[faces.astype(np.int64)]
-    for i in range(0, len(tri), 1 << 16):
-        part = _split_long(tri[i:i + (1 << 16)], cell)
+    for i in range(0, len(faces), 1 << 16):
+        part = _split_long(v[faces[i:i + (1 << 16)].astype(np.int64)], cell)
         a = np.floor((part.min(1) - lo) / cell).astype(np.int64)
         b = np.floor((part.max(1) - lo) / cell).astype(np.int64)
         for dx in (0, 1):

@@ -210,6 +210,8 @@ def sim_inputs(shot, base_dir=None) -> SimInputs:
     Returns:
         :class:`SimInputs`: population, emitters, wind, clock and ground, frozen.
     """
+    from leafpipe.scene.terrain import ground_floor
+
     w, g, sim = shot.wind, shot.wind.gust, shot.simulation
     pre = float(sim.preroll_s)       # shot times (first frame = 0) -> simulation times (start = 0)
     wind = WindParams(direction=tuple(w.direction), strength=float(w.strength), base_speed=float(w.base_speed_mps),
@@ -220,7 +222,9 @@ def sim_inputs(shot, base_dir=None) -> SimInputs:
                                   None if k.direction is None else tuple(float(c) for c in k.direction))
                                  for k in w.keys))
     clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s), preroll=pre)
-    ground = Ground(height=float(shot.ground.height), settle_time=float(shot.ground.settle_time_s))
+    # the analytic plane at the terrain's lowest point (ground.height without one); the terrain's
+    # collider catches the leaves above it
+    ground = Ground(height=ground_floor(shot, base_dir), settle_time=float(shot.ground.settle_time_s))
     return SimInputs(population=_population(shot), emitters=_emitters(shot, base_dir), wind=wind, clock=clock,
                      ground=ground, collision=_collision(shot, base_dir))
 
@@ -228,14 +232,11 @@ def sim_inputs(shot, base_dir=None) -> SimInputs:
 def _collision(shot, base_dir) -> Collision | None:
     """The shot's colliders and collision settings (None: collision.enabled is false or the shot
     has nothing to collide with). Set meshes are read through Mitsuba (the backend's variant)."""
-    from leafpipe import backend
     from leafpipe.scene.colliders import shot_colliders
 
     c = shot.collision
     if not c.enabled:
         return None
-    if shot.set:
-        backend.current()
     cols = shot_colliders(shot, base_dir)     # AssetError (exit 2) for a missing or unreadable mesh
     if not cols:
         return None
