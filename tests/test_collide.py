@@ -433,3 +433,39 @@ set:
     assert on_top.sum() >= 10
     assert landed[on_top].all() and np.all(vel[on_top] == 0) and np.all(vel_c[on_top] == 0)
     np.testing.assert_allclose(pos_c, pos, rtol=0, atol=1e-6)      # the cache stores the same positions
+
+
+def test_leaves_rest_on_a_height_field(tmp_path, llvm):
+    """A ground.heightmap (a 2 x 2 16-bit PNG: a plane rising 1.2 m over 6 m along +x, 11.3 degrees)
+    is a rest surface: no vertex below it at frames and sub-frames, settled leaves on it lie within
+    10 degrees of its normal and are landed; the analytic plane waits at its lowest point."""
+    from PIL import Image
+
+    Image.fromarray(np.array([[0, 65535], [0, 65535]], np.uint16)).save(tmp_path / "slope.png")
+    path = tmp_path / "slope.yaml"
+    path.write_text("""version: 1
+name: slope
+seed: 4
+frames: {start: 1, end: 120, fps: 24}
+leaves: {count: 300}
+emitters:
+  - {name: canopy, center: [0.5, 3.5, 0], radii: [1.5, 0.4, 1.5], trunk: false, release: {start_s: 0.0, end_s: 1.0}}
+wind: {strength: 0.0, base_speed_mps: 0.0}
+ground: {height: 0.0, heightmap: {file: slope.png, size_m: 6.0, height_m: 1.2}}
+""")
+    sim = yard_sim(path)
+    assert sim.params.ground == 0.0 and sim.inputs.collision.colliders.meshes[0].name == "ground"
+    size = sim.static_numpy("id")["size"].astype(np.float64)
+
+    def below(v):                                  # how far under the plane y = (x / 6 + 1/2) 1.2
+        return ((v[..., 0] / 6.0 + 0.5) * 1.2 - v[..., 1]) / math.hypot(1.0, 0.2)
+
+    for f in range(2, 121, 2):
+        for off in ((0.0, 0.25) if f % 4 == 0 else (0.0,)):
+            st = sim.to_numpy(sim.state_at(f, off))
+            assert below(quad_vertices(st, size)).max() < INSIDE_TOL, (f, off)
+    st = sim.to_numpy(sim.state_at(120))
+    settled = st["landed"] & (st["landing_time"] < sim.time_of(120) - 0.4)
+    assert settled.sum() > 200
+    n = np.array([-0.2, 1.0, 0.0]) / math.hypot(1.0, 0.2)
+    assert np.abs(leaf_normals(st)[settled] @ n).min() > math.cos(math.radians(10.0))
