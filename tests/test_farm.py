@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 from leafpipe.cli import farm as farm_cli
-from leafpipe.farm import openjd, tasks
+from leafpipe.farm import job, openjd, tasks
 from leafpipe.cli import main
 from leafpipe.errors import InputError
 from leafpipe.frames import parse_frame_spec
@@ -115,7 +115,7 @@ def test_template_steps_dependencies_and_chunking(tmp_path):
     assert values["Frames"] == "1001-1006,1010" and values["ChunkSize"] == 3
     assert values["ShotFile"] == str(shot.absolute())
     assert Path(values["LeafpipeExe"]).is_file()
-    assert farm_cli.parse_overrides(values["Overrides"]) == [
+    assert farm_cli.parse_overrides(values["Overrides"]).argv() == [
         "--res=32x18", "--spp=2", "--leaves=60", "-Drender.aov_spp=1"]
     # PATH parameters carry no (absolute) defaults; their values are in parameter_values.yaml
     for p in t["parameterDefinitions"]:
@@ -128,7 +128,7 @@ def test_template_steps_dependencies_and_chunking(tmp_path):
                                        ("1001:1004,1007,1009:1012", 3), ("1001:1011x2", 4)])
 def test_plan_covers_frames_once(spec, size):
     frames = parse_frame_spec(spec)
-    plan = openjd.plan(frames, size)
+    plan = job.plan(frames, size)
     flat = [f for c in plan for f in c]
     assert flat == frames                                          # every frame exactly once, in order
     assert all(len(c) <= size and c == list(range(c[0], c[-1] + 1)) for c in plan)   # contiguous
@@ -157,29 +157,37 @@ def test_openjd_ranges():
 def test_overrides_parse_and_reject():
     evil = "outputs.exr.path=a b; touch /tmp/x `id` $(id)"
     words = shlex.join(["--res", "32x18", "--spp=2", "-D", evil, "--backend", "llvm", "--force"])
-    assert farm_cli.parse_overrides(words) == ["--res=32x18", "--spp=2", f"-D{evil}", "--backend=llvm", "--force"]
-    assert farm_cli.parse_overrides("") == []
+    assert farm_cli.parse_overrides(words).argv() == ["--res=32x18", "--spp=2", f"-D{evil}", "--backend=llvm",
+                                                      "--force"]
+    assert farm_cli.parse_overrides("").argv() == []
     for bad in ("--out /", "--frames 1:2", "extra", "--spp two", "-D 'unterminated", "--backend metal"):
         with pytest.raises(InputError, match="Overrides"):
             farm_cli.parse_overrides(bad)
 
 
+def _task_argv(stage: str, *, chunk: str | None = None, overrides: str = "", **kw) -> list[str]:
+    """What `leafpipe farm task STAGE --chunk=RANGE --overrides=WORDS ...` runs: its options parsed
+    as the command parses them, then the job's task contract."""
+    return job.task_argv(stage, chunk=openjd.parse_openjd_range(chunk) if chunk else None,
+                         overrides=farm_cli.parse_overrides(overrides), **kw)
+
+
 def test_task_argv_one_value_per_element(tmp_path):
     evil = "outputs.exr.path=r/x; touch /tmp/pwned/####.exr"
-    argv = farm_cli.task_argv("render", shot="a b; c/shot.yaml", out="renders", chunk="1001-1002",
+    argv = _task_argv("render", shot="a b; c/shot.yaml", out="renders", chunk="1001-1002",
                           overrides=shlex.join(["--res", "32x18", "-D", evil]))
     assert argv == ["render", os.path.abspath("a b; c/shot.yaml"), "--frames=1001:1002",
                     f"--out={os.path.abspath('renders')}", "--log-json", "--res=32x18", f"-D{evil}"]
     # cache has no --res/--spp: the same shot through -D (after the user's -D, as in the render)
-    argv = farm_cli.task_argv("cache", shot="s.yaml", out="c", chunk="1005-1005",
+    argv = _task_argv("cache", shot="s.yaml", out="c", chunk="1005-1005",
                           overrides=shlex.join(["--res", "32x18", "--spp", "2", "-D", evil, "--leaves", "7"]))
     assert argv == ["cache", os.path.abspath("s.yaml"), "--frames=1005", f"--out={os.path.abspath('c')}",
                     "--leaves=7", f"-D{evil}", "-Drender.resolution=[32, 18]", "-Drender.spp=2"]
-    assert farm_cli.task_argv("stitch", cache_dir="c") == ["cache", "--stitch", os.path.abspath("c")]
-    assert farm_cli.task_argv("preview", render_dir="r", out="p") == ["preview", os.path.abspath("r"),
+    assert _task_argv("stitch", cache_dir="c") == ["cache", "--stitch", os.path.abspath("c")]
+    assert _task_argv("preview", render_dir="r", out="p") == ["preview", os.path.abspath("r"),
                                                                   "-o", os.path.abspath("p")]
     with pytest.raises(InputError, match="--chunk is required"):
-        farm_cli.task_argv("render", shot="s.yaml", out="r")
+        _task_argv("render", shot="s.yaml", out="r")
 
 
 def test_schema_rejects_shell_in_shot_name(tmp_path, capsys):
@@ -220,10 +228,10 @@ def test_run_local_order_chunks_and_quoting(tmp_path):
     want = [[1001, 1002], [1003, 1004], [1005], [1010]]
     for stage in ("cache", "render"):
         got = [openjd.parse_openjd_range(_opt(a, "chunk")) for a in runs if a[2] == stage]
-        assert got == want == openjd.plan(parse_frame_spec("1001:1005,1010"), 2)
+        assert got == want == job.plan(parse_frame_spec("1001:1005,1010"), 2)
         for a in (a for a in runs if a[2] == stage):
             assert _opt(a, "shot") == str(shot.absolute())          # spaces and ';' in one element
-            argv = farm_cli.task_argv(stage, shot=_opt(a, "shot"), out=_opt(a, "out"), chunk=_opt(a, "chunk"),
+            argv = _task_argv(stage, shot=_opt(a, "shot"), out=_opt(a, "out"), chunk=_opt(a, "chunk"),
                                   overrides=_opt(a, "overrides"))
             d = "-D" + EVIL_D.format(marker=marker)
             assert argv[-3:] == ({"render": ["--res=32x18", "--spp=1", d],

@@ -13,7 +13,7 @@ import argparse
 import sys
 
 from leafpipe import __version__
-from leafpipe.cli import asset, cache, core, farm, render, sim
+from leafpipe.cli import asset, bench, cache, core, farm, render, sim
 from leafpipe.errors import InputError, LeafpipeError
 
 
@@ -36,10 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     core.add_commands(sub)
     sim.add_commands(sub)
-    bench = sub.add_parser("bench", help="benchmarks (never part of the tests)", allow_abbrev=False)
-    bench_sub = bench.add_subparsers(dest="bench_command", metavar="ACTION", required=True)
-    sim.add_bench(bench_sub)
-    render.add_bench(bench_sub)
+    bench.add_commands(sub)
     render.add_commands(sub)
     cache.add_commands(sub)
     farm.add_commands(sub)

@@ -1,27 +1,26 @@
 """``leafpipe farm openjd|plan|steps|params|task``: OpenJD job bundles and the tasks they run.
 
-The bundle's tasks call ``leafpipe farm task STAGE ...``, which turns the job parameters into a
-leafpipe command line (:func:`task_argv`) and runs it through :func:`leafpipe.farm.tasks.run_logged`.
-A task's ``Overrides`` parameter may hold render overrides only; they are parsed with the same option
-declarations as the commands themselves (:mod:`leafpipe.cli.options`).
+The bundle's tasks call ``leafpipe farm task STAGE ...``, which parses the job parameters and runs
+the leafpipe command line of the task contract (:func:`leafpipe.farm.job.task_argv`) through
+:func:`leafpipe.farm.tasks.run_logged`. A task's ``Overrides`` parameter may hold render overrides
+only; they are parsed here with the same option declarations as the commands themselves
+(:mod:`leafpipe.cli.options`) into a :class:`leafpipe.farm.job.Overrides`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 from pathlib import Path
 
-from leafpipe import __version__
-from leafpipe.cli.options import (backend_option, command_line, define_option, frames_of, load, overrides,
-                                  render_options, shot_options)
+from leafpipe.cli.options import (backend_option, command_line, define_option, frames_of, load, render_options,
+                                  shot_options)
 from leafpipe.errors import InputError
-from leafpipe.farm.openjd import (DEFAULT_CHUNK_SIZE, STEPS, TEMPLATE_NAME, VALUES_NAME, build_template,
-                                  default_leafpipe_exe, parse_openjd_range, plan, read_template, read_values,
-                                  reject_format_strings, step_order, to_openjd_range, write_bundle)
+from leafpipe.farm.job import DEFAULT_CHUNK_SIZE, STAGES, STEPS, Overrides, farm_job, plan, task_argv
+from leafpipe.farm.openjd import (TEMPLATE_NAME, VALUES_NAME, parameter_values, parse_openjd_range, read_template,
+                                  read_values, reject_format_strings, step_order, write_bundle)
 from leafpipe.farm.tasks import run_logged
 from leafpipe.frames import format_frame_spec
 
@@ -42,23 +41,6 @@ def _override_parser() -> argparse.ArgumentParser:
     return p
 
 
-def override_argv(*, res=None, spp=None, leaves=None, defines=(), backend=None, force=False) -> list[str]:
-    """Render overrides as argv elements, one value per element (``--res=32x18``, ``-Dk=v``)."""
-    out = []
-    if res is not None:
-        out.append(f"--res={res}")
-    if spp is not None:
-        out.append(f"--spp={spp}")
-    if leaves is not None:
-        out.append(f"--leaves={leaves}")
-    out += [f"-D{d}" for d in defines]       # attached form: a value starting with '-' stays a value
-    if backend is not None:
-        out.append(f"--backend={backend}")
-    if force:
-        out.append("--force")
-    return out
-
-
 def _override_namespace(text: str) -> argparse.Namespace:
     try:
         words = shlex.split(text or "", comments=False, posix=True)
@@ -71,54 +53,12 @@ def _override_namespace(text: str) -> argparse.Namespace:
                          "-D key=value, --backend B, --force)") from None
 
 
-def parse_overrides(text: str) -> list[str]:
-    """Split the ``Overrides`` job parameter (POSIX shell words; nothing is executed or expanded)
-    and return them as normalised argv elements; anything but a render override is an InputError."""
+def parse_overrides(text: str) -> Overrides:
+    """Split the ``Overrides`` job parameter (POSIX shell words; nothing is executed or expanded);
+    anything but a render override is an InputError."""
     ns = _override_namespace(text)
-    return override_argv(res=ns.res, spp=ns.spp, leaves=ns.leaves, defines=ns.overrides,
-                         backend=ns.backend, force=ns.force)
-
-
-def cache_overrides(text: str) -> list[str]:
-    """The Overrides for ``leafpipe cache``, which has no --res/--spp: they become the equivalent
-    ``-D render.resolution=[W, H]`` / ``-D render.spp=N`` (after the user's -D, as in the render),
-    so the cache sees the same shot (and config hash) as the render."""
-    ns = _override_namespace(text)
-    render_d = overrides(argparse.Namespace(overrides=[], leaves=None, res=ns.res, spp=ns.spp))
-    return override_argv(leaves=ns.leaves, defines=[*ns.overrides, *render_d], backend=ns.backend,
-                         force=ns.force)
-
-
-def task_argv(stage: str, *, shot: str | None = None, out: str | None = None, chunk: str | None = None,
-              overrides: str = "", cache_dir: str | None = None, render_dir: str | None = None) -> list[str]:
-    """The leafpipe command line (after ``leafpipe``) a farm task runs, one value per element.
-
-    Paths are made absolute so no value can start with ``-`` and read as an option. Render tasks
-    pass ``--log-json``; cache tasks get --res/--spp as -D. Only an explicit --force re-does complete
-    outputs.
-    """
-    def need(name, value):
-        if not value:
-            raise InputError(f"farm task {stage}: --{name} is required")
-        return os.path.abspath(value)
-
-    if stage in ("cache", "render"):
-        spec = format_frame_spec(parse_openjd_range(chunk)) if chunk else None
-        if spec is None:
-            raise InputError(f"farm task {stage}: --chunk is required")
-        argv = [stage, need("shot", shot), f"--frames={spec}", f"--out={need('out', out)}"]
-        if stage == "cache":
-            # no --force by default: a retried chunk skips its complete clip layers
-            return argv + cache_overrides(overrides)
-        # no --force by default: a retried chunk skips the frames it completed before it failed;
-        # --log-json: one JSON line of stage timings per frame, into the task log
-        return argv + ["--log-json"] + parse_overrides(overrides)
-    if stage == "stitch":   # the root covers exactly the job's frames (--chunk: the job's Frames)
-        spec = [f"--frames={format_frame_spec(parse_openjd_range(chunk))}"] if chunk else []
-        return ["cache", "--stitch", need("cache-dir", cache_dir), *spec]
-    if stage == "preview":
-        return ["preview", need("render-dir", render_dir), "-o", need("out", out)]
-    raise InputError(f"farm task: unknown stage {stage!r} (expected cache, stitch, render or preview)")
+    return Overrides(res=ns.res, spp=ns.spp, leaves=ns.leaves, defines=tuple(ns.overrides), backend=ns.backend,
+                     force=ns.force)
 
 
 def cmd_openjd(args) -> int:
@@ -130,39 +70,24 @@ def cmd_openjd(args) -> int:
     loaded = load(args, memory_bytes=int(args.worker_memory * 2**30))   # the farm node's memory, not ours
     shot = loaded.shot
     frames = frames_of(args, shot)
-    chunks = plan(frames, args.chunk_size)
-    # 2. the values that enter the bundle: absolute paths, shell-quoted overrides, no '{{'
-    out_dir = Path(args.output_dir or Path("farm_out") / shot.name).absolute()
-    values: dict[str, object] = {
-        "ShotFile": str(Path(args.shot).absolute()),
-        "Frames": to_openjd_range(frames),
-        "ChunkSize": args.chunk_size,
-        "Overrides": shlex.join(override_argv(res=args.res, spp=args.spp, leaves=args.leaves,
-                                              defines=args.overrides, backend=args.backend,
-                                              force=args.force)),
-        "OutputDir": str(out_dir),
-        "RenderDir": str(Path(args.render_dir).absolute() if args.render_dir else out_dir / "render"),
-        "CacheDir": str(Path(args.cache_dir).absolute() if args.cache_dir else out_dir / "cache"),
-        "LeafpipeExe": str(Path(args.leafpipe_exe).absolute() if args.leafpipe_exe else default_leafpipe_exe()),
-    }
-    for k, v in values.items():
-        reject_format_strings(k, str(v))
+    # 2. the job: absolute paths, shell-quoted overrides, no '{{' in any value
+    job = farm_job(shot.name, args.shot, frames, chunk_size=args.chunk_size,
+                   overrides=Overrides(res=args.res, spp=args.spp, leaves=args.leaves, defines=tuple(args.overrides),
+                                       backend=args.backend, force=args.force),
+                   output_dir=args.output_dir, render_dir=args.render_dir, cache_dir=args.cache_dir,
+                   leafpipe_exe=args.leafpipe_exe, config_hash=loaded.config_hash())
+    values = parameter_values(job)
     reject_format_strings("-o", str(Path(args.output).absolute()))
     parse_overrides(values["Overrides"])                      # round trip: what the tasks will parse
     # 3. write the bundle
-    description = (f"leafpipe {__version__}: shot {shot.name}, frames {values['Frames']}, "
-                   f"{len(chunks)} chunks of <= {args.chunk_size}, config sha256 {loaded.config_hash()[:16]}")
-    template = build_template(shot.name, frames=frames, chunk_size=args.chunk_size,
-                              overrides=values["Overrides"], description=description)
-    header = f"# written by {json.dumps(command_line(args))}\n"
-    write_bundle(Path(args.output), template, values, header)
+    write_bundle(Path(args.output), job, f"# written by {json.dumps(command_line(args))}\n")
     from leafpipe.config import memory_estimate_bytes
     from leafpipe.config.resources import asset_bytes
 
     assets = asset_bytes(loaded)
     need = {w: memory_estimate_bytes(shot, workload=w, assets=assets) / 2**30 for w in ("render", "simulate")}
     print(f"wrote {args.output}/{TEMPLATE_NAME} and {VALUES_NAME} (shot {shot.name!r}, "
-          f"{len(frames)} frames in {len(chunks)} chunks; steps {', '.join(STEPS)}); a task needs "
+          f"{len(frames)} frames in {len(job.chunks())} chunks; steps {', '.join(STEPS)}); a task needs "
           f"~{need['render']:.1f} GiB to render, ~{need['simulate']:.1f} GiB to cache, of the worker's "
           f"{args.worker_memory:g} GiB")
     return 0
@@ -189,7 +114,9 @@ def cmd_params(args) -> int:
 
 
 def cmd_task(args) -> int:
-    argv = task_argv(args.stage, shot=args.shot, out=args.out, chunk=args.chunk, overrides=args.overrides,
+    chunk = parse_openjd_range(args.chunk) if args.chunk else None
+    overrides = parse_overrides(args.overrides) if args.stage in ("cache", "render") else None
+    argv = task_argv(args.stage, shot=args.shot, out=args.out, chunk=chunk, overrides=overrides,
                      cache_dir=args.cache_dir, render_dir=args.render_dir)
     return run_logged([sys.executable, "-m", "leafpipe", *argv], Path(args.log) if args.log else None)
 
@@ -231,7 +158,7 @@ def add_commands(sub) -> None:
 
     q = fsub.add_parser("task", help="run one farm task (what the job template's actions call)",
                         allow_abbrev=False)
-    q.add_argument("stage", choices=("cache", "stitch", "render", "preview"))
+    q.add_argument("stage", choices=STAGES)
     q.add_argument("--shot", metavar="SHOT.yaml")
     q.add_argument("--out", metavar="DIR", help="cache/render: output folder; preview: sheet folder")
     q.add_argument("--chunk", metavar="RANGE", help="OpenJD range of the chunk, e.g. 1001-1010")

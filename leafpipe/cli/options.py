@@ -7,7 +7,6 @@ import argparse
 import json
 import shlex
 
-from leafpipe.errors import InputError
 
 
 # ----------------------------------------------------------------------------- declaring options
@@ -42,27 +41,13 @@ def render_options(p: argparse.ArgumentParser, *, what: str = "") -> None:
 
 
 # ----------------------------------------------------------------------------- options -> overrides
-def res_override(res: str) -> str:
-    w, sep, h = res.lower().partition("x")
-    if not (sep and w.isdigit() and h.isdigit() and int(w) > 0 and int(h) > 0):
-        raise InputError(f"--res: expected WIDTHxHEIGHT such as 1920x1080 (got {res!r})")
-    return f"render.resolution=[{int(w)}, {int(h)}]"
-
-
 def overrides(args) -> list[str]:
-    """The shot overrides of the parsed options: ``-D`` as given, then ``--leaves``, ``--res``, ``--spp``."""
-    ov = list(getattr(args, "overrides", []) or [])
-    if getattr(args, "leaves", None) is not None:
-        if args.leaves <= 0:
-            raise InputError(f"--leaves: must be > 0 (got {args.leaves})")
-        ov.append(f"leaves.count={args.leaves}")
-    if getattr(args, "res", None):
-        ov.append(res_override(args.res))
-    if getattr(args, "spp", None) is not None:
-        if args.spp <= 0:
-            raise InputError(f"--spp: must be > 0 (got {args.spp})")
-        ov.append(f"render.spp={args.spp}")
-    return ov
+    """The shot overrides of the parsed options: ``-D`` as given, then ``--leaves``, ``--res``, ``--spp``
+    (:func:`leafpipe.config.shorthand.shorthand_overrides`)."""
+    from leafpipe.config.shorthand import shorthand_overrides
+
+    return shorthand_overrides(getattr(args, "overrides", []) or [], leaves=getattr(args, "leaves", None),
+                               res=getattr(args, "res", None), spp=getattr(args, "spp", None))
 
 
 # ----------------------------------------------------------------------------- phases

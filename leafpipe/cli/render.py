@@ -1,4 +1,4 @@
-"""``leafpipe render``, ``leafpipe preview``, ``leafpipe bench frame`` and ``bench quality``.
+"""``leafpipe render``, ``leafpipe preview`` and ``leafpipe flipbook``.
 
 Each ``cmd_*`` reads as phases: parse, load and validate the shot (overrides applied), choose the
 backend, run, write outputs atomically. Bad input (shot values, missing assets, frame specs) exits 2
@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import sys
 
-from leafpipe.cli.options import command_line, emit, frames_of, init, load, render_options, shot_options
+from leafpipe.cli.options import command_line, frames_of, init, load, render_options, shot_options
 from leafpipe.errors import InputError
 
 
@@ -34,15 +34,6 @@ def cmd_render(args) -> int:
         print(f"wrote {len(reports)} frame(s) to {template}" + (f"; kept {kept} complete frame(s)" if kept else ""),
               file=sys.stderr)
     return 0
-
-
-def _bench_frame_of(args, shot) -> int | None:
-    """``--frame``, refused (exit 2) outside the shot's range like any --frames."""
-    if args.frame is None:
-        return None
-    from leafpipe.frames import parse_frame_spec
-
-    return parse_frame_spec(str(args.frame), lo=shot.frames.start, hi=shot.frames.end, what="--frame")[0]
 
 
 def _log_line(report, done: int, total: int) -> None:
@@ -92,38 +83,6 @@ def cmd_flipbook(args) -> int:
     return 0
 
 
-def cmd_bench_frame(args) -> int:
-    loaded = load(args)
-    init(args, loaded)
-    from leafpipe.bench.frame import bench_frame
-
-    emit(bench_frame(loaded, _bench_frame_of(args, loaded.shot)), args.json)
-    return 0
-
-
-def cmd_bench_quality(args) -> int:
-    loaded = load(args)
-    init(args, loaded)
-    from leafpipe.bench.quality import bench_quality
-
-    for name in ("ref_spp", "max_spp", "target_spp"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name.replace('_', '-')}: must be >= 1 (got {getattr(args, name)})")
-    if args.plot:
-        try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            raise InputError("--plot: needs matplotlib (pip install 'leafpipe[plot]')") from None
-    report = bench_quality(loaded, _bench_frame_of(args, loaded.shot), ref_spp=args.ref_spp, max_spp=args.max_spp,
-                           target_spp=args.target_spp, target=args.target)
-    if args.plot:
-        from leafpipe.bench.quality import plot
-
-        plot(report, args.plot)
-    emit(report, args.json)
-    return 0
-
-
 def _view_options(p) -> None:
     """--exposure and --view (default: the EXR header's, i.e. the shot's outputs.preview)."""
     p.add_argument("--exposure", type=float, default=None, metavar="EV",
@@ -160,28 +119,3 @@ def add_commands(sub) -> None:
     p.add_argument("-o", "--output", metavar="OUT.mp4", help="movie file (default: ./<shot>.mp4)")
     _view_options(p)
     p.set_defaults(func=cmd_flipbook, shot_name_hint="<shot>")
-
-
-def add_bench(bench_sub) -> None:
-    q = bench_sub.add_parser("frame", help="stage breakdown of one rendered frame", allow_abbrev=False)
-    shot_options(q)
-    render_options(q)
-    q.add_argument("--frame", type=int, help="frame to render (default: the shot's first)")
-    q.add_argument("--json", action="store_true", help="print one JSON object")
-    q.set_defaults(func=cmd_bench_frame)
-
-    q = bench_sub.add_parser("quality", allow_abbrev=False,
-                             help="relMSE against seconds, raw and denoised, vs a high-spp reference")
-    shot_options(q)
-    q.add_argument("--res", metavar="WxH", help="override render.resolution, e.g. 320x180")
-    q.add_argument("--frame", type=int, help="frame to render (default: the shot's first)")
-    q.add_argument("--ref-spp", type=int, default=1024, metavar="N",
-                   help="spp of the reference (default 1024)")
-    q.add_argument("--max-spp", type=int, default=256, metavar="N",
-                   help="the sweep is spp 1, 2, 4 ... up to N (default 256)")
-    q.add_argument("--target-spp", type=int, default=16, metavar="N",
-                   help="target relMSE = the raw beauty's at N spp (default 16)")
-    q.add_argument("--target", type=float, metavar="RELMSE", help="target relMSE (overrides --target-spp)")
-    q.add_argument("--plot", metavar="PNG", help="also write the log-log plot of relMSE against seconds")
-    q.add_argument("--json", action="store_true", help="print one JSON object")
-    q.set_defaults(func=cmd_bench_quality)

@@ -1,1 +1,2 @@
-"""Render-farm jobs: OpenJD bundles (:mod:`.openjd`) and the task runner (:mod:`.tasks`)."""
+"""Render-farm jobs: the job and its task contract, whatever the farm (:mod:`.job`), its OpenJD bundles
+(:mod:`.openjd`) and the task runner (:mod:`.tasks`)."""

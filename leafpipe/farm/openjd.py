@@ -7,17 +7,15 @@ both run::
     BUNDLE/template.yaml          the job template (no machine paths: PATH parameters have no defaults)
     BUNDLE/parameter_values.yaml  ``parameterValues: [{name, value}]``: shot file, output folders, ...
 
-Steps and dependencies::
-
-    Cache  (chunked)  leafpipe cache SHOT --frames CHUNK --out CACHEDIR OVERRIDES
-    Stitch            leafpipe cache --stitch CACHEDIR --frames FRAMES  (depends on Cache)
-    Render (chunked)  leafpipe render SHOT --frames CHUNK --out RENDERDIR OVERRIDES
-    Preview           leafpipe preview RENDERDIR -o OUTPUTDIR/preview   (depends on Render)
+The job (:class:`leafpipe.farm.job.FarmJob`: steps, values, chunks and the task contract) is the
+farm's; this module adapts it. Each job value is a job parameter of the same name; the steps are
+OpenJD steps with their dependencies (Stitch on Cache, Preview on Render).
 
 Chunks use the TASK_CHUNKING extension: one ``CHUNK[INT]`` task parameter ``Frame`` over the job
 parameter ``Frames`` (an OpenJD range expression, ``1001-1072``) with ``defaultTaskCount =
 ChunkSize``, ``rangeConstraint: CONTIGUOUS`` and no ``targetRuntimeSeconds`` (so chunks stay fixed:
-each run of consecutive frames is cut into pieces of ``ChunkSize``; :func:`plan` lists them).
+each run of consecutive frames is cut into pieces of ``ChunkSize``, as :func:`leafpipe.farm.job.plan`
+lists them).
 
 Safety: no task runs a shell. Every action is ``command`` + ``args``, every value a single argv
 element (``--opt=VALUE``), and the task command is ``leafpipe farm task STAGE ...``, which turns the
@@ -38,30 +36,19 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
-import sys
 from pathlib import Path
 
 import yaml
 
-from leafpipe.errors import InputError, LeafpipeError
-from leafpipe.frames import chunks, format_frame_spec, parse_frame_spec
+from leafpipe.errors import InputError
+from leafpipe.farm.job import PARAMETERS, FarmJob
+from leafpipe.frames import format_frame_spec, parse_frame_spec
 
 TEMPLATE_NAME = "template.yaml"
 VALUES_NAME = "parameter_values.yaml"
-STEPS = ("Cache", "Stitch", "Render", "Preview")
-DEFAULT_CHUNK_SIZE = 10
+
 
 # ----------------------------------------------------------------------------- frames <-> OpenJD ranges
-def plan(frames: list[int], chunk_size: int) -> list[list[int]]:
-    """The chunks OpenJD makes of ``frames`` (CONTIGUOUS, fixed ``chunk_size``).
-
-    Each run of consecutive frames is cut into pieces of at most ``chunk_size`` frames; a chunk
-    never spans a gap (a strided spec like ``1001:1010x2`` gives one-frame chunks).
-    """
-    return chunks(frames, chunk_size)
-
-
 def to_openjd_range(frames: list[int]) -> str:
     """``[1001, 1002, 1003, 1010]`` -> ``"1001-1003,1010"`` (an OpenJD range expression)."""
     return format_frame_spec(frames, range_sep="-")
@@ -103,23 +90,24 @@ def _chunked(name: str, stage: str, out_param: str) -> dict:
     }
 
 
-def build_template(shot_name: str, *, frames: list[int], chunk_size: int, overrides: str,
-                   description: str) -> dict:
-    """The OpenJD 2023-09 job template (a plain dict; see the module docstring for its shape)."""
+def build_template(job: FarmJob) -> dict:
+    """The OpenJD 2023-09 job template of ``job`` (a plain dict; see the module docstring for its
+    shape): its values are the parameters' defaults where the template has them."""
     path = {"type": "PATH"}
+    values = job.values()
     return {
         "specificationVersion": "jobtemplate-2023-09",
         "extensions": ["TASK_CHUNKING"],
-        "name": f"leafpipe {shot_name}",
-        "description": description,
+        "name": f"leafpipe {job.shot_name}",
+        "description": job.description(),
         "parameterDefinitions": [
             {"name": "ShotFile", **path, "objectType": "FILE", "dataFlow": "IN",
              "description": "The shot YAML file."},
-            {"name": "Frames", "type": "STRING", "default": to_openjd_range(frames), "minLength": 1,
+            {"name": "Frames", "type": "STRING", "default": values["Frames"], "minLength": 1,
              "description": "Frames to process, as an OpenJD range expression (1001-1072,1080)."},
-            {"name": "ChunkSize", "type": "INT", "default": chunk_size, "minValue": 1,
+            {"name": "ChunkSize", "type": "INT", "default": values["ChunkSize"], "minValue": 1,
              "description": "Frames per Cache/Render task (consecutive frames only)."},
-            {"name": "Overrides", "type": "STRING", "default": overrides,
+            {"name": "Overrides", "type": "STRING", "default": values["Overrides"],
              "description": "Render overrides for Cache and Render tasks, shell-quoted words "
                             "(--res WxH --spp N --leaves N -D key=value --backend B --force); "
                             "split, never run by a shell."},
@@ -149,29 +137,26 @@ def build_template(shot_name: str, *, frames: list[int], chunk_size: int, overri
     }
 
 
-def default_leafpipe_exe() -> Path:
-    """The ``leafpipe`` executable of this installation (absolute)."""
-    candidates = [Path(sys.executable).parent / "leafpipe"]
-    if Path(sys.argv[0]).name == "leafpipe":
-        candidates.append(Path(sys.argv[0]))
-    found = shutil.which("leafpipe")
-    if found:
-        candidates.append(Path(found))
-    for c in candidates:
-        if c.is_file() and os.access(c, os.X_OK):
-            return c.absolute()
-    raise LeafpipeError("cannot find the leafpipe executable (pass --leafpipe-exe PATH)")
-
-
 def _dump(doc: dict, header: str) -> str:
     return header + yaml.safe_dump(doc, sort_keys=False, allow_unicode=False, width=100)
 
 
-def write_bundle(bundle_dir: Path, template: dict, values: dict[str, object], header: str) -> None:
-    """Write ``template.yaml`` and ``parameter_values.yaml`` atomically."""
+def parameter_values(job: FarmJob) -> dict[str, object]:
+    """The job's values as OpenJD parameter values, refused when one holds ``{{`` or ``}}``."""
+    values = job.values()
+    for k, v in values.items():
+        reject_format_strings(k, str(v))
+    return values
+
+
+def write_bundle(bundle_dir: Path, job: FarmJob, header: str) -> None:
+    """Write ``template.yaml`` and ``parameter_values.yaml`` of ``job`` atomically (nothing is
+    written when a value holds ``{{``)."""
     from leafpipe.atomic import atomic_output
 
-    pv = {"parameterValues": [{"name": k, "value": v} for k, v in values.items()]}
+    values = parameter_values(job)
+    template = build_template(job)
+    pv = {"parameterValues": [{"name": k, "value": values[k]} for k in PARAMETERS]}
     for name, doc in ((TEMPLATE_NAME, template), (VALUES_NAME, pv)):
         with atomic_output(bundle_dir / name) as tmp:
             tmp.write_text(_dump(doc, header))

@@ -1,10 +1,12 @@
 """USD leaf caches for compositing: per-chunk value-clip layers, a stitched shot root, read-back
 and validation.
 
-Modules: :mod:`.layers` (the data handed over by the simulation, chunk layers, shared authoring
-helpers), :mod:`.stitch` (finding and checking the chunks, the root with its value clips),
-:mod:`.read` (read-back in the simulation's units), :mod:`.validate` (UsdValidation) and
-:mod:`.from_sim` (the bridge from the simulation).
+Modules: :mod:`.cache` (a shot's cache folder: :func:`~leafpipe.usd.cache.cache_frames`, the
+side-car, :func:`~leafpipe.usd.cache.stitch_cache`), :mod:`.layers` (the data handed over by the
+simulation, chunk layers, shared authoring helpers), :mod:`.stitch` (finding and checking the chunks,
+the root's value clips), :mod:`.root` (the rest of the root: prototypes, per-leaf constants, camera,
+ground, set, lights) with :mod:`.looks` (its materials), :mod:`.read` (read-back in the simulation's
+units), :mod:`.validate` (UsdValidation) and :mod:`.from_sim` (the bridge from the simulation).
 
 Layout of one shot's cache (``out_dir``)::
 

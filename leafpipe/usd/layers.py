@@ -1,7 +1,8 @@
 """Chunk layers: the data handed over by the simulation and the writer of one value-clip layer.
 
-Also the authoring helpers shared with :mod:`leafpipe.usd.stitch` (stage stamp, camera
-definition, atomic layer writes). The cache's layout and contracts are in :mod:`leafpipe.usd`.
+Also the authoring helpers shared with :mod:`leafpipe.usd.stitch`, :mod:`leafpipe.usd.root` and
+:mod:`leafpipe.usd.looks` (stage stamp, camera definition, prim names, anchored asset paths, atomic
+layer writes). The cache's layout and contracts are in :mod:`leafpipe.usd`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt
 
 from leafpipe.atomic import atomic_output
 from leafpipe.errors import InputError, LeafpipeError
@@ -100,6 +101,16 @@ class CacheMeta:
     dome_intensity: float = 0.0     # nits (UsdLux DomeLight); 0 = no dome
     dome_colour: Sequence[float] = (1.0, 1.0, 1.0)
     dome_texture: str | None = None  # absolute path of a lat-long environment map, or None
+
+
+@dataclass(frozen=True)
+class ClipInfo:
+    """One chunk layer found on disk: its frames and the config it was written for."""
+
+    path: Path
+    start: int
+    end: int
+    config_hash: str | None = None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -246,7 +257,7 @@ def _instances_extent(positions: np.ndarray, orientations: np.ndarray,
     """Axis-aligned bounds of all instanced leaf quads, (2, 3) float32.
 
     Uses the stored float16 orientations, as ``UsdGeomPointInstancer.ComputeExtentAtTime`` does.
-    The prototype quad (:data:`leafpipe.usd.stitch.QUAD_POINTS`) spans +-0.5 along local x and z,
+    The prototype quad (:data:`leafpipe.usd.root.QUAD_POINTS`) spans +-0.5 along local x and z,
     so an instance's half-widths per world axis are ``0.5 * (|R e_x| * scale_x + |R e_z| * scale_z)``:
     exact, without forming the 4 corners.
     """
@@ -439,3 +450,26 @@ def stamp_stage(stage: Usd.Stage, meta: CacheMeta) -> None:
         "frameStart": int(meta.frame_start), "frameEnd": int(meta.frame_end)}}
     layer.comment = (f"leafpipe {meta.leafpipe_version} shot {meta.shot_name} "
                      f"config {meta.config_hash}: {meta.command_line}")
+
+
+def prim_names(names: Iterable[str], what: str) -> list[str]:
+    """Valid USD prim names of ``names`` (``Tf.MakeValidIdentifier``).
+
+    Raises:
+        InputError: two names give the same prim name (``what`` names the field).
+    """
+    names = list(names)
+    out = [Tf.MakeValidIdentifier(str(n)) for n in names]
+    dup = sorted({n for n in out if out.count(n) > 1})
+    if dup:
+        raise InputError(f"{what}: names {dup} are not unique as USD prim names "
+                         f"(from {names})")
+    return out
+
+
+def anchored(asset: str) -> str:
+    """Relative asset paths anchored to the layer (``./x``) rather than search paths."""
+    asset = str(asset).replace(os.sep, "/")
+    if os.path.isabs(asset) or asset.startswith(("./", "../")) or ":" in asset.split("/")[0]:
+        return asset
+    return "./" + asset
