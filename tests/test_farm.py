@@ -294,7 +294,7 @@ def test_bundle_end_to_end(tmp_path):
             assert np.array_equal(farm_px[c], direct_px[c]), (p.name, c)
     # USD: two clip layers (chunks 1001:1002, 1003) and a root that opens with frames 1001..1003
     clips = sorted((cache_dir / "clips").glob("tiny.leaves.*.usd*"))
-    assert [c.name.split(".")[2] for c in clips] == ["1001", "1003"]
+    assert [c.name.split(".")[2] for c in clips] == ["1001-1002", "1003-1003"]
     (root,) = [p for p in cache_dir.iterdir() if p.name in ("tiny.usdc", "tiny.usda")]
     stage = Usd.Stage.Open(str(root))
     assert stage and (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1001, 1003)

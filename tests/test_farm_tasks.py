@@ -236,7 +236,7 @@ def test_rerun_renders_nothing_force_redoes_changed_shot_invalidates(shot, tmp_p
 
 def test_cache_rerun_skips_force_rewrites_changed_shot_invalidates(shot, tmp_path, capsys, llvm):
     out = tmp_path / "c"
-    clip = out / "clips" / "tiny.leaves.0001.usdc"
+    clip = out / "clips" / "tiny.leaves.0001-0003.usdc"
     argv = ["cache", str(shot), "--frames", "1:3", "--out", str(out), "--leaves", "60"]
     assert main(argv) == 0
     capsys.readouterr()
@@ -316,7 +316,7 @@ def test_rechunked_cache_into_one_folder_matches_a_one_go_cache(tmp_path, capsys
     """Chunks of 24, then 10, then 7 into one folder: every stitch succeeds, no stale root survives
     a re-chunk, and every frame's samples through the root equal those of a one-go cache. A chunk
     replaces the older layers that hold its frames (the current job's layers win)."""
-    from leafpipe.usd.layers import clip_path
+    from leafpipe.usd.clips import clip_path
 
     shot = tmp_path / "long.yaml"
     shot.write_text(LONG_SHOT)
@@ -333,7 +333,7 @@ def test_rechunked_cache_into_one_folder_matches_a_one_go_cache(tmp_path, capsys
                 assert not (out / "tiny.usdc").exists()
         assert main(["cache", "--stitch", str(out)]) == 0
         layers = sorted(p.name for p in (out / "clips").glob("tiny.leaves.*.usdc"))
-        assert layers == sorted(clip_path(out, "tiny", a).name for a, _ in runs), (size, layers)
+        assert layers == sorted(clip_path(out, "tiny", a, b).name for a, b in runs), (size, layers)
         _same(_samples_through(out / "tiny.usdc", range(1, 31)), want)
     capsys.readouterr()
 
@@ -365,8 +365,8 @@ def test_stale_root_is_refused_and_a_job_part_stitches_its_range(tmp_path, capsy
     other = tmp_path / "o"
     assert main(["cache", str(shot), "--out", str(other), "--frames", "1-4", "--leaves", "60",
                  "-D", "seed=4"]) == 0
-    shutil.copy(other / "clips" / "tiny.leaves.0001.usdc", out / "clips" / "tiny.leaves.0001.usdc")
-    with pytest.raises(InputError, match="stale root: its clip layer clips/tiny.leaves.0001.usdc was rewritten"):
+    shutil.copy(other / "clips" / "tiny.leaves.0001-0004.usdc", out / "clips" / "tiny.leaves.0001-0004.usdc")
+    with pytest.raises(InputError, match="stale root: its clip layer clips/tiny.leaves.0001-0004.usdc was rewritten"):
         read_sample(out / "tiny.usdc", 4)
     capsys.readouterr()
 

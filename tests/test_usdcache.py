@@ -9,7 +9,9 @@ quaternion is involved).
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
 from fractions import Fraction
 from pathlib import Path
 
@@ -19,8 +21,8 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 from scipy.spatial.transform import Rotation
 
 from leafpipe.errors import InputError
-from leafpipe.usd.layers import (CacheMeta, CameraSample, InstancerSample, InstancerStatic,
-                                 clip_path, write_clip_layer)
+from leafpipe.usd.clips import clip_path
+from leafpipe.usd.layers import CacheMeta, CameraSample, InstancerSample, InstancerStatic, write_clip_layer
 from leafpipe.usd.read import read_positions, read_sample
 from leafpipe.usd.stitch import stitch
 from leafpipe.usd.validate import validate
@@ -98,7 +100,7 @@ def write_chunks(out_dir: Path, sizes, meta=None, static=None, first=0, cameras=
     paths = []
     for size in sizes:
         chunk, cam_chunk = samples[i:i + size], cams[i:i + size]
-        path = clip_path(out_dir, meta.shot_name, chunk[0].frame)
+        path = clip_path(out_dir, meta.shot_name, chunk[0].frame, chunk[-1].frame)
         paths.append(write_clip_layer(path, iter(chunk), static, meta,
                                       iter(cam_chunk) if cameras else None))
         i += size
@@ -150,9 +152,9 @@ def test_clip_layers_carry_their_frame_range(shot):
         layer = Sdf.Layer.FindOrOpen(str(p))
         assert layer.timeCodesPerSecond == layer.framesPerSecond == float(FPS)
         ranges.append((p.name, layer.startTimeCode, layer.endTimeCode))
-    assert ranges == [("sh010.leaves.1001.usdc", 1001, 1002),
-                      ("sh010.leaves.1003.usdc", 1003, 1005),
-                      ("sh010.leaves.1006.usdc", 1006, 1006)]
+    assert ranges == [("sh010.leaves.1001-1002.usdc", 1001, 1002),
+                      ("sh010.leaves.1003-1005.usdc", 1003, 1005),
+                      ("sh010.leaves.1006-1006.usdc", 1006, 1006)]
 
 
 @pytest.mark.parametrize("sizes", [(6,), (2, 2, 2), (3, 3), (1, 2, 3)],
@@ -345,25 +347,107 @@ def test_missing_last_frames(tmp_path):
         stitch(tmp_path, make_meta(), make_static())
 
 
-def test_overlapping_clips_are_refused(tmp_path):
-    write_chunks(tmp_path, (3, 3))
-    samples = make_samples()
-    write_clip_layer(clip_path(tmp_path, "sh010", 1003), iter(samples[2:4]), make_static(),
-                     make_meta())
-    with pytest.raises(InputError, match=r"overlapping clips.*frames 1003"):
+def _shifted(samples, dx: float):
+    """The same frames with every leaf moved ``dx`` along x (to tell layers apart)."""
+    return [dataclasses.replace(x, positions=x.positions + np.float32(dx)) for x in samples]
+
+
+def _age(path: Path, seconds: float) -> None:
+    """Make a layer ``seconds`` older (its modification time: what "newer" means)."""
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns - int(seconds * 1e9)))
+
+
+def test_overlapping_clips_give_each_frame_from_the_newest(tmp_path):
+    """Layers of two chunkings overlap: each frame comes from the newest complete layer holding it
+    (the camera too), sub-frames interpolate across the switch, and making the other layer the
+    newer one switches the frames to it."""
+    s = make_samples()
+    paths = write_chunks(tmp_path, (3, 3))                       # 1001-1003, 1004-1006
+    other = clip_path(tmp_path, "sh010", 1003, 1004)
+    write_clip_layer(other, iter(_shifted(s[2:4], 10.0)), make_static(), make_meta(), iter(make_cameras()[2:4]))
+    for p in paths:
+        _age(p, 60)
+    root = stitch(tmp_path, make_meta(), make_static())
+    want = {f: x.positions for f, x in zip(FRAMES, s, strict=True)}
+    want.update({1003: s[2].positions + 10, 1004: s[3].positions + 10})
+    for f in FRAMES:
+        np.testing.assert_array_equal(read_positions(root, f)[1], want[f])
+    np.testing.assert_allclose(read_positions(root, 1002.5)[1], 0.5 * (want[1002] + want[1003]), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(read_positions(root, 1004.5)[1], 0.5 * (want[1004] + want[1005]), rtol=0, atol=1e-6)
+    stage = Usd.Stage.Open(str(root))
+    cam = UsdGeom.Camera(stage.GetPrimAtPath("/World/Camera"))
+    assert [cam.GetFocalLengthAttr().Get(f) for f in FRAMES] == [35.0 + f - 1001 for f in FRAMES]
+    assert cam.GetFocalLengthAttr().GetTimeSamples() == FRAMES
+    stage = None
+    _age(other, 120)                                              # now the oldest: the first chunking wins
+    root = stitch(tmp_path, make_meta(), make_static())
+    for f, x in zip(FRAMES, s, strict=True):
+        np.testing.assert_array_equal(read_positions(root, f)[1], x.positions)
+
+
+def test_clean_up_removes_a_layer_only_when_newer_layers_hold_all_its_frames(tmp_path):
+    """A chunk layer is removed only once every frame of it is in a newer complete layer; an older
+    layer never removes a newer one; a damaged layer is reported and removed like any other."""
+    from leafpipe.usd.clips import retire_covered
+
+    def retire(path, **kw):
+        return sorted(p.name for p in retire_covered(path, "sh010", "cfg1234", N, **kw))
+
+    def single(i):
+        return write_clip_layer(clip_path(tmp_path, "sh010", FRAMES[i], FRAMES[i]), iter(s[i:i + 1]), make_static(),
+                                make_meta())
+
+    s = make_samples()
+    (long,) = write_chunks(tmp_path, (3,))                        # 1001-1003
+    _age(long, 60)
+    assert retire(single(0)) == [] and retire(single(1)) == []    # 1003 is still the long layer's alone
+    assert retire(single(2)) == [long.name]                       # now every frame of it is newer elsewhere
+    # a newer layer removes the older ones it covers; an older one never removes a newer one
+    singles = [clip_path(tmp_path, "sh010", f, f) for f in FRAMES[:3]]
+    (long,) = write_chunks(tmp_path, (3,))
+    assert retire(long) == sorted(p.name for p in singles)
+    for i in range(3):
+        _age(single(i), 60)
+        assert retire(singles[i]) == [] and long.exists()
+    # a damaged layer is reported, and removed once newer complete layers hold its frames
+    bad = clip_path(tmp_path, "sh010", 1002, 1003)
+    bad.write_bytes(b"PXR-USDC" + bytes(200))
+    _age(bad, 90)
+    seen = []
+    assert retire(long, on_damaged=seen.append) == sorted([bad.name, *(p.name for p in singles)])
+    assert [c.path.name for c in seen] == [bad.name] and seen[0].problem
+    assert sorted(p.name for p in (tmp_path / "clips").iterdir()) == [long.name]
+
+
+def test_a_damaged_layer_gives_no_frames(tmp_path):
+    paths = write_chunks(tmp_path, (2, 2, 2))
+    data = paths[1].read_bytes()
+    paths[1].write_bytes(data[: len(data) // 2])                  # truncated: pxr raises on it
+    with pytest.raises(InputError, match=r"missing clips for frames 1003:1004 .*sh010\.leaves\.1003-1004\.usdc: "
+                                         r"damaged \(Sdf crate file corrupt"):
         stitch(tmp_path, make_meta(), make_static())
+    write_clip_layer(clip_path(tmp_path, "sh010", 1003, 1003), iter(make_samples()[2:3]), make_static(), make_meta(),
+                     iter(make_cameras()[2:3]))
+    write_clip_layer(clip_path(tmp_path, "sh010", 1004, 1004), iter(make_samples()[3:4]), make_static(), make_meta(),
+                     iter(make_cameras()[3:4]))
+    seen = []
+    root = stitch(tmp_path, make_meta(), make_static(), on_damaged=seen.append)
+    assert [c.path for c in seen] == [paths[1]]
+    for f, x in zip(FRAMES, make_samples(), strict=True):
+        np.testing.assert_array_equal(read_positions(root, f)[1], x.positions)
 
 
 def test_stale_chunk_from_another_config(tmp_path):
     write_chunks(tmp_path, (3,))
     write_chunks(tmp_path, (3,), first=3, meta=make_meta(config_hash="other"))
     with pytest.raises(InputError, match=r"clip layers of another config of shot sh010 hold frames asked for: "
-                                         r"sh010\.leaves\.1004\.usdc \(1004:1006\) \(written for config other"):
+                                         r"sh010\.leaves\.1004-1006\.usdc \(1004:1006\) \(written for config other"):
         stitch(tmp_path, make_meta(), make_static())
 
 
 def test_interrupted_write_leaves_no_file(tmp_path):
-    final = clip_path(tmp_path, "sh010", 1001)
+    final = clip_path(tmp_path, "sh010", 1001, 1002)
     final.parent.mkdir(parents=True)
     final.write_bytes(b"previous complete version")
     seen_tmp = []
@@ -371,7 +455,7 @@ def test_interrupted_write_leaves_no_file(tmp_path):
     def failing():
         for s in make_samples()[:2]:
             yield s
-            seen_tmp.extend(final.parent.glob(".sh010.leaves.1001.tmp-*.usdc"))  # streamed to temp
+            seen_tmp.extend(final.parent.glob(".sh010.leaves.1001-1002.tmp-*.usdc"))  # streamed to temp
         raise RuntimeError("simulation crashed")
 
     with pytest.raises(RuntimeError, match="simulation crashed"):
@@ -388,7 +472,7 @@ def test_interrupted_write_leaves_no_file(tmp_path):
 
 def test_rewrite_after_a_failure_whose_traceback_is_kept(tmp_path):
     """A failed write's layer outlives it while its exception is held; the path stays writable."""
-    final = clip_path(tmp_path, "sh010", 1001)
+    final = clip_path(tmp_path, "sh010", 1001, 1002)
 
     def failing():
         yield make_samples()[0]

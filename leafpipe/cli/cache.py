@@ -7,6 +7,7 @@ whole shot is written and stitched in one go, which gives the same stage as any 
 from __future__ import annotations
 
 import json
+import sys
 
 from leafpipe.cli.options import command_line, frames_of, init, load, shot_options
 from leafpipe.errors import InputError
@@ -15,6 +16,11 @@ from leafpipe.frames import format_frame_spec
 
 def _print_event(event: dict) -> None:
     print(json.dumps(event))
+
+
+def _warn_damaged(clip) -> None:
+    print(f"leafpipe: warning: {clip.path}: damaged clip layer ({clip.problem}); passed over, other layers "
+          "hold its frames", file=sys.stderr)
 
 
 def cmd_cache(args) -> int:
@@ -42,7 +48,8 @@ def cmd_stitch(args) -> int:
     init(args, loaded)
     frames = frames_of(args, loaded.shot)          # the job's frames (default: the whole shot)
     # 2. the root over the layers, validated
-    root = stitch_cache(loaded, args.stitch, frames, root_format=layer_format, command_line=command_line(args))
+    root = stitch_cache(loaded, args.stitch, frames, root_format=layer_format, command_line=command_line(args),
+                        on_damaged=_warn_damaged)
     print(json.dumps({"stage": "stitch", "root": str(root), "frames": format_frame_spec(frames),
                       "validation_errors": 0}))
     return 0

@@ -2,7 +2,8 @@
 and validation.
 
 Modules: :mod:`.cache` (a shot's cache folder: :func:`~leafpipe.usd.cache.cache_frames`, the
-side-car, :func:`~leafpipe.usd.cache.stitch_cache`), :mod:`.layers` (the data handed over by the
+side-car, :func:`~leafpipe.usd.cache.stitch_cache`), :mod:`.clips` (the clip folder: layer names,
+reading a layer, the newest complete layer of each frame, clean-up), :mod:`.layers` (the data handed over by the
 simulation, chunk layers, shared authoring helpers), :mod:`.stitch` (finding and checking the chunks,
 the root's value clips), :mod:`.root` (the rest of the root: prototypes, per-leaf constants, camera,
 ground, set, lights) with :mod:`.looks` (its materials), :mod:`.read` (read-back in the simulation's
@@ -12,7 +13,7 @@ Layout of one shot's cache (``out_dir``)::
 
     <shot>.usdc | <shot>.usda          root layer: stage metadata, prototypes, materials, camera,
                                        ground, set, sun, static per-leaf data, value-clip metadata
-    clips/<shot>.leaves.####.usdc      one layer per farm chunk (#### = its first frame): time
+    clips/<shot>.leaves.####-####.usdc one layer per farm chunk (its first and last frame): time
                                        samples of /World/Leaves and /World/Camera
     clips/<shot>.manifest.usda         value-clip manifest (which attributes the clips animate)
 
@@ -31,10 +32,11 @@ Contracts (tested in ``tests/test_usdcache.py``):
 * Per-leaf tint: ``primvars:displayColor`` on the PointInstancer with interpolation ``vertex``,
   one value per instance (the PointInstancer's per-instance primvar convention).
 * Time-sampled leaf data reaches the root through value clips authored with
-  :class:`pxr.Usd.ClipsAPI` on ``/World/Leaves`` (identity time mapping, one clip per chunk, an
-  explicit manifest). USD brackets time samples across clip boundaries, so sub-frame values
-  (motion-blur shutter times) interpolate between the last frame of one chunk and the first of
-  the next: the composed stage equals a single-chunk cache at every time.
+  :class:`pxr.Usd.ClipsAPI` on ``/World/Leaves`` (identity time mapping, one clip per run of
+  frames taken from one chunk layer, the newest complete one of each frame, an explicit
+  manifest). USD brackets time samples across clip boundaries, so sub-frame values (motion-blur
+  shutter times) interpolate between the last frame of one chunk and the first of the next: the
+  composed stage equals a single-chunk cache at every time.
 * The camera is small: its samples are copied from the chunks into the root layer, so it
   interpolates across chunk boundaries. ``camera_to_world`` is column-vector (``p_w = M p_c``);
   USD matrices are row-vector, so the authored ``xformOp:transform`` is ``M.T``. Focal length

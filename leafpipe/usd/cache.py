@@ -2,9 +2,11 @@
 :func:`leafpipe.render.frame.render_frames` renders frames), the side-car that records which shot
 made the folder, and :func:`stitch_cache` (the root over the folder's layers).
 
-Each call of :func:`cache_frames` writes one value-clip layer per contiguous run of its frames
-(:func:`leafpipe.usd.layers.clip_path`), so farm chunks write in parallel; :func:`stitch_cache`
-composes them under the shot's root layer ``DIR/<shot>.usdc``. Caching the whole shot in one call
+Each call of :func:`cache_frames` writes one value-clip layer per contiguous run of its frames,
+named by its frame range (:func:`leafpipe.usd.clips.clip_path`), so farm chunks write in parallel
+and two jobs of other chunk sizes can share the folder: a layer is removed only once newer complete
+layers hold all its frames (:mod:`leafpipe.usd.clips`). :func:`stitch_cache` composes the newest
+complete layer of each frame under the shot's root layer ``DIR/<shot>.usdc``. Caching the whole shot in one call
 and stitching gives the same stage as any chunking. The folder also holds ``leafpipe_cache.json``
 (:data:`SIDE_CAR`: the shot and overrides that made it, so a stitch needs no other argument) and the
 leaf textures.
@@ -22,8 +24,10 @@ from leafpipe import __version__
 from leafpipe.atomic import atomic_output, remove_stale_temps
 from leafpipe.errors import InputError, LeafpipeError
 from leafpipe.frames import chunks
+from leafpipe.usd.clips import clip_path, read_clip, retire_covered, unusable
 from leafpipe.usd.from_sim import (cache_dir_of, cache_meta, camera_samples, instancer_samples, instancer_static,
                                    write_textures)
+from leafpipe.usd.layers import remove_roots, write_clip_layer
 
 SIDE_CAR = "leafpipe_cache.json"
 
@@ -45,17 +49,17 @@ def cache_frames(loaded, frames: Sequence[int], out_dir: str | os.PathLike | Non
         out_dir: the cache folder (default: the shot's ``outputs.usd.dir``).
         layer_format: ``usdc`` or ``usda`` (default: the shot's ``outputs.usd.format``).
         force: rewrite layers that are already complete (else those are kept: a layer counts as
-            complete when it reads back with the shot's config hash and exactly its frames).
+            complete when it reads back with the shot's config hash, leaf count and a sample at
+            each frame of its name; a damaged one is reported and rewritten).
         command_line: stamped into every layer.
         stitch_root: also write the shot's root over the folder's layers (the whole shot at once).
-        on_event: ``callback(dict)`` for each layer written, kept or replaced and the root
-            (the JSON lines ``leafpipe cache`` prints).
+        on_event: ``callback(dict)`` for each layer written, kept, replaced or found damaged, and
+            the root (the JSON lines ``leafpipe cache`` prints).
 
     Returns:
         The cache folder.
     """
     from leafpipe.sim import LeafSim
-    from leafpipe.usd.layers import clip_path, retire_overlapping
     from leafpipe.usd.stitch import stitch
 
     emit = on_event or _quiet
@@ -68,15 +72,17 @@ def cache_frames(loaded, frames: Sequence[int], out_dir: str | os.PathLike | Non
     meta = cache_meta(loaded, command_line)
     write_textures(out)
     write_side_car(out, loaded, suffix[1:])
-    # 2. one clip layer per contiguous run of frames
+    # 2. one clip layer per contiguous run of frames (kept when complete), then the layers its
+    #    frames make redundant: those whose every frame a newer complete layer holds
     for run in chunks(list(frames)):
-        path = clip_path(out, shot.name, run[0], suffix)
-        if not force and _clip_is_current(path, loaded, run):
+        path = clip_path(out, shot.name, run[0], run[-1], suffix)
+        if not force and _clip_is_current(path, meta, static, emit):
             emit({"stage": "cache", "clip": str(path), "skipped": "complete"})
         else:
             _write_chunk(path, run, sim, static, meta, shot, emit)
-        # this chunk is the truth for its frames: layers of an earlier chunking that hold them go
-        for old in retire_overlapping(path, shot.name, run[0], run[-1]):
+        for old in retire_covered(path, shot.name, meta.config_hash, int(static.leaf_id.shape[0]),
+                                  before_removal=lambda: _remove_roots(out, shot.name, emit),
+                                  on_damaged=lambda clip: _report_damaged(clip, emit)):
             emit({"stage": "cache", "replaced": str(old)})
     # 3. the whole shot in one go: the root too
     if stitch_root:
@@ -85,28 +91,31 @@ def cache_frames(loaded, frames: Sequence[int], out_dir: str | os.PathLike | Non
     return out
 
 
-def _clip_is_current(path: Path, loaded, run: list[int]) -> bool:
-    """A chunk layer made from the same shot (config hash) with exactly these frames."""
-    if not path.exists():
+def _clip_is_current(path: Path, meta, static, emit: Event) -> bool:
+    """A complete chunk layer of this shot (config hash, leaf count) with exactly the frames of its
+    name; a damaged one is reported (and rewritten)."""
+    clip = read_clip(path, meta.shot_name)
+    if clip is None:
         return False
-    try:
-        from pxr import Sdf
+    if clip.damaged:
+        _report_damaged(clip, emit)
+    return unusable(clip, meta.shot_name, meta.config_hash, int(static.leaf_id.shape[0])) is None
 
-        layer = Sdf.Layer.OpenAsAnonymous(str(path)) or Sdf.Layer.FindOrOpen(str(path))
-        data = dict(layer.customLayerData).get("leafpipe", {})
-        return (data.get("configHash") == loaded.config_hash() and int(data.get("chunkStart", -1)) == run[0]
-                and int(data.get("chunkEnd", -1)) == run[-1])
-    except Exception:  # noqa: BLE001 - an unreadable layer is not current
-        return False
+
+def _report_damaged(clip, emit: Event) -> None:
+    emit({"stage": "cache", "damaged": str(clip.path), "reason": clip.problem})
+
+
+def _remove_roots(out: Path, shot_name: str, emit: Event) -> None:
+    """The shot's stitched root goes before any of its clip layers is rewritten or removed (it must
+    never point at a layer written after it, or at none)."""
+    for root in remove_roots(out, shot_name):
+        emit({"stage": "cache", "invalidated_root": str(root)})
 
 
 def _write_chunk(path: Path, run: list[int], sim, static, meta, shot, emit: Event) -> None:
-    """One chunk's clip layer; the shot's stitched root goes first (it must never point at a
-    layer written after it)."""
-    from leafpipe.usd.layers import remove_roots, write_clip_layer
-
-    for root in remove_roots(path.parent.parent, shot.name):
-        emit({"stage": "cache", "invalidated_root": str(root)})
+    """One chunk's clip layer, the stitched root removed first."""
+    _remove_roots(path.parent.parent, shot.name, emit)
     remove_stale_temps(path)  # left by a killed earlier run of this chunk
     sim_s: list[float] = []
     t0 = time.perf_counter()
@@ -156,13 +165,15 @@ def load_cache(out_dir: str | os.PathLike, shot: str | None = None):
 
 # ----------------------------------------------------------------------------- stitching
 def stitch_cache(loaded, out_dir: str | os.PathLike, frames: Sequence[int], *, root_format: str = "usdc",
-                 command_line: str = "") -> Path:
-    """The root of the cache folder ``out_dir`` over its clip layers, covering exactly ``frames``,
-    checked with UsdValidation (the backend is chosen: the per-leaf constants come from the
-    simulation).
+                 command_line: str = "", on_damaged=None) -> Path:
+    """The root of the cache folder ``out_dir`` over its clip layers (the newest complete one of
+    each frame), covering exactly ``frames``, checked with UsdValidation (the backend is chosen: the
+    per-leaf constants come from the simulation). ``on_damaged(clip)`` is told of each damaged
+    layer that was passed over.
 
     Raises:
-        InputError: a missing, overlapping or foreign chunk (:func:`leafpipe.usd.stitch.find_clips`).
+        InputError: frames no complete layer holds, named with the layers that hold them but
+            cannot give them (:func:`leafpipe.usd.stitch.select_clips`).
         LeafpipeError: the root fails validation.
     """
     from leafpipe.sim import LeafSim
@@ -171,7 +182,7 @@ def stitch_cache(loaded, out_dir: str | os.PathLike, frames: Sequence[int], *, r
 
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
     root = stitch(Path(out_dir), cache_meta(loaded, command_line), instancer_static(sim),
-                  root_format=root_format, frames=frames)
+                  root_format=root_format, frames=frames, on_damaged=on_damaged)
     problems = validate(root)
     if problems:
         raise LeafpipeError(f"{root}: USD validation failed: {problems[0]}")

@@ -8,7 +8,6 @@ layer writes). The cache's layout and contracts are in :mod:`leafpipe.usd`.
 from __future__ import annotations
 
 import os
-import re
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -103,26 +102,9 @@ class CacheMeta:
     dome_texture: str | None = None  # absolute path of a lat-long environment map, or None
 
 
-@dataclass(frozen=True)
-class ClipInfo:
-    """One chunk layer found on disk: its frames and the config it was written for."""
-
-    path: Path
-    start: int
-    end: int
-    config_hash: str | None = None
-
-
 # ------------------------------------------------------------------------------------------------
 # Chunk layers
 # ------------------------------------------------------------------------------------------------
-
-def clip_path(out_dir: str | os.PathLike, shot_name: str, chunk_start: int,
-              suffix: str = ".usdc") -> Path:
-    """The conventional path of a chunk layer: ``out_dir/clips/<shot>.leaves.####<suffix>``."""
-    check_suffix(Path(f"x{suffix}"))
-    return Path(out_dir) / "clips" / f"{shot_name}.leaves.{chunk_start:04d}{suffix}"
-
 
 def root_paths(out_dir: str | os.PathLike, shot_name: str) -> list[Path]:
     """Where a shot's stitched root (either format) and its clip manifest live."""
@@ -137,25 +119,6 @@ def remove_roots(out_dir: str | os.PathLike, shot_name: str) -> list[Path]:
     removed = [p for p in root_paths(out_dir, shot_name) if p.exists()]
     for p in removed:
         p.unlink(missing_ok=True)
-    return removed
-
-
-def retire_overlapping(path: str | os.PathLike, shot_name: str, start: int, end: int) -> list[Path]:
-    """The chunk layer at ``path`` (frames ``start..end``) is the truth for its frames: remove the
-    shot's other chunk layers in its folder that hold any of them (layers of an earlier job with
-    another chunking). Returns the removed paths."""
-    path = Path(path)
-    pattern = re.compile(rf"^{re.escape(shot_name)}\.leaves\.-?\d+\.usd[ac]?$")
-    removed = []
-    for other in sorted(path.parent.iterdir()) if path.parent.is_dir() else []:
-        if other == path or not pattern.match(other.name):
-            continue
-        layer = Sdf.Layer.FindOrOpen(str(other))
-        if layer is None or not (layer.HasStartTimeCode() and layer.HasEndTimeCode()):
-            continue
-        if int(layer.startTimeCode) <= end and int(layer.endTimeCode) >= start:
-            other.unlink(missing_ok=True)
-            removed.append(other)
     return removed
 
 
@@ -420,18 +383,6 @@ def _fill_at(tmp: Path, tag: str, fill: Callable[[Sdf.Layer], None], streamed: b
         fill(layer)
         if not layer.Export(str(tmp)):
             raise LeafpipeError(f"{tmp}: cannot write layer")
-
-
-def open_layer(path: Path) -> Sdf.Layer:
-    """The layer at ``path`` (the one already open in this process, if any).
-
-    Raises:
-        InputError: the file cannot be read as a USD layer.
-    """
-    layer = Sdf.Layer.FindOrOpen(str(path))
-    if layer is None:
-        raise InputError(f"{path}: cannot be read as a USD layer")
-    return layer
 
 
 def stamp_stage(stage: Usd.Stage, meta: CacheMeta) -> None:

@@ -17,8 +17,9 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
 from leafpipe.errors import InputError
 from leafpipe.frames import format_frame_spec
-from leafpipe.usd.layers import (CAMERA_ATTRS, CAMERA_PATH, LEAVES_PATH, WORLD_PATH, CacheMeta, ClipInfo,
-                                 InstancerStatic, anchored, define_camera, prim_names, stamp_stage)
+from leafpipe.usd.clips import Segment
+from leafpipe.usd.layers import (CAMERA_ATTRS, CAMERA_PATH, LEAVES_PATH, WORLD_PATH, CacheMeta, InstancerStatic,
+                                 anchored, define_camera, prim_names, stamp_stage)
 from leafpipe.usd.looks import author_materials, colour_look
 
 PROTOTYPES_PATH = LEAVES_PATH.AppendChild("Prototypes")
@@ -35,9 +36,10 @@ QUAD_ST = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=np.fl
 _SUN_ANGLE_DEG = 0.53
 
 
-def fill_root(layer: Sdf.Layer, meta: CacheMeta, static: InstancerStatic,
-              clips: list[ClipInfo], clip_layers: list[Sdf.Layer], root_dir: Path) -> None:
-    """Everything of the root but the clip metadata, through a stage over ``layer``."""
+def fill_root(layer: Sdf.Layer, meta: CacheMeta, static: InstancerStatic, segments: list[Segment],
+              root_dir: Path) -> None:
+    """Everything of the root but the clip metadata, through a stage over ``layer``; the camera's
+    samples come from the chunk layer of each segment (``segments[i].clip.layer``)."""
     stage = Usd.Stage.Open(layer)
     try:
         stamp_stage(stage, meta)
@@ -50,9 +52,9 @@ def fill_root(layer: Sdf.Layer, meta: CacheMeta, static: InstancerStatic,
         Usd.ColorSpaceAPI.Apply(world.GetPrim()).CreateColorSpaceNameAttr(Gf.ColorSpaceNames.LinearRec709)
         looks = author_materials(stage, meta, static, root_dir)
         _author_instancer(stage, static, looks)
-        if any(_has_camera(cl) for cl in clip_layers):
+        if any(_has_camera(s.clip.layer) for s in segments):
             cam_attrs = define_camera(stage, meta)
-            _copy_camera_samples(layer, clip_layers, clips, cam_attrs, meta)
+            _copy_camera_samples(layer, segments, cam_attrs, meta)
         _author_ground(stage, meta)
         _author_set(stage, meta)
         _author_sun(stage, meta)
@@ -102,18 +104,22 @@ def _has_camera(layer: Sdf.Layer) -> bool:
     return bool(layer.ListTimeSamplesForPath(CAMERA_PATH.AppendProperty("xformOp:transform")))
 
 
-def _copy_camera_samples(root: Sdf.Layer, clip_layers: list[Sdf.Layer], clips: list[ClipInfo],
-                         attrs: dict[str, Usd.Attribute], meta: CacheMeta) -> None:
+def _copy_camera_samples(root: Sdf.Layer, segments: list[Segment], attrs: dict[str, Usd.Attribute],
+                         meta: CacheMeta) -> None:
+    """Each segment's samples from its layer, from the segment's start to the next one's (the last:
+    to its layer's end), as the value clips give the leaves."""
     lacking = []
-    for layer, clip in zip(clip_layers, clips):
+    for seg, nxt in zip(segments, [*segments[1:], None], strict=True):
+        layer, stop = seg.clip.layer, (nxt.active if nxt is not None else seg.clip.end + 1)
         have = set()
         for name in CAMERA_ATTRS:
             prop = CAMERA_PATH.AppendProperty(name)
             for t in layer.ListTimeSamplesForPath(prop):
-                root.SetTimeSample(attrs[name].GetPath(), t, layer.QueryTimeSample(prop, t))
-                if name == "xformOp:transform":
-                    have.add(int(t))
-        lacking += [f for f in range(clip.start, clip.end + 1) if f not in have]
+                if seg.active <= t < stop:
+                    root.SetTimeSample(attrs[name].GetPath(), t, layer.QueryTimeSample(prop, t))
+                    if name == "xformOp:transform":
+                        have.add(int(t))
+        lacking += [f for f in range(seg.active, min(stop, seg.clip.end + 1)) if f not in have]
     if lacking:
         raise InputError(f"shot {meta.shot_name}: camera samples missing for frames "
                          f"{format_frame_spec(lacking)} (chunks written without cameras)")

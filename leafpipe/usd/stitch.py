@@ -1,6 +1,7 @@
-"""The shot's root layer over its chunk layers: finding and checking the clips (:func:`find_clips`),
-the value-clip metadata and manifest, and the stamp of what was stitched (:func:`record_clips`). The
-rest of the root (prototypes, looks, camera, ground, set, lights) is authored by :mod:`.root`.
+"""The shot's root layer over its chunk layers: the chunk layer of each frame (:func:`select_clips`:
+the newest complete one, :mod:`.clips`), the value-clip metadata and manifest, and the stamp of what
+was stitched (:func:`record_clips`). The rest of the root (prototypes, looks, camera, ground, set,
+lights) is authored by :mod:`.root`.
 """
 
 from __future__ import annotations
@@ -8,8 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
-import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from fractions import Fraction
 from pathlib import Path
 
@@ -17,8 +17,9 @@ from pxr import Gf, Sdf, Usd, Vt
 
 from leafpipe.errors import InputError
 from leafpipe.frames import format_frame_spec
-from leafpipe.usd.layers import (LEAVES_PATH, CacheMeta, ClipInfo, InstancerStatic, anchored, check_static,
-                                 check_suffix, open_layer, write_layer)
+from leafpipe.usd.clips import ClipInfo, Segment, choose, clip_files, read_clip, unusable
+from leafpipe.usd.layers import (LEAVES_PATH, CacheMeta, InstancerStatic, anchored, check_static, check_suffix,
+                                 write_layer)
 from leafpipe.usd.root import fill_root
 
 ROOT_FORMATS = ("usdc", "usda")
@@ -29,27 +30,30 @@ ROOT_FORMATS = ("usdc", "usda")
 # ------------------------------------------------------------------------------------------------
 
 def stitch(out_dir: str | os.PathLike, meta: CacheMeta, static: InstancerStatic,
-           root_format: str = "usdc", frames: Sequence[int] | None = None) -> Path:
+           root_format: str = "usdc", frames: Sequence[int] | None = None,
+           on_damaged: Callable[[ClipInfo], None] | None = None) -> Path:
     """Stitch ``out_dir/clips/<shot>.leaves.*`` into the root ``out_dir/<shot>.<root_format>``,
     covering exactly ``frames`` (default: the whole shot).
 
     Raises:
         InputError: unknown ``root_format`` (lists the known ones), or any chunk problem
-            reported by :func:`find_clips` (a gap names the missing frames).
+            reported by :func:`select_clips` (a gap names the missing frames).
     """
     if root_format not in ROOT_FORMATS:
         raise InputError(f"unknown USD root format {root_format!r} "
                          f"(expected one of {', '.join(ROOT_FORMATS)})")
     out_dir = Path(out_dir)
-    return write_root(out_dir / f"{meta.shot_name}.{root_format}", meta, static, out_dir / "clips", frames)
+    return write_root(out_dir / f"{meta.shot_name}.{root_format}", meta, static, out_dir / "clips", frames,
+                      on_damaged)
 
 
 def write_root(path: str | os.PathLike, meta: CacheMeta, static: InstancerStatic,
-               clip_dir: str | os.PathLike, frames: Sequence[int] | None = None) -> Path:
+               clip_dir: str | os.PathLike, frames: Sequence[int] | None = None,
+               on_damaged: Callable[[ClipInfo], None] | None = None) -> Path:
     """Write the shot's root layer over the chunk layers found in ``clip_dir``, atomically.
 
-    Checks the chunks first (see :func:`find_clips`), writes ``clip_dir/<shot>.manifest.usda``,
-    then the root: stage metadata, ``/World/Leaves`` (prototypes, static per-leaf data, value
+    Chooses the chunk layer of each frame first (see :func:`select_clips`), writes
+    ``clip_dir/<shot>.manifest.usda``, then the root: stage metadata, ``/World/Leaves`` (prototypes, static per-leaf data, value
     clips), ``/World/Looks``, ``/World/Camera`` (when the chunks carry one), ``/World/Ground``,
     ``/World/Set/*``, ``/World/Sun`` (when the sun has an intensity) and ``/World/Sky`` (when the
     dome has one).
@@ -58,71 +62,117 @@ def write_root(path: str | os.PathLike, meta: CacheMeta, static: InstancerStatic
         path: root layer path; ``.usdc``/``.usd`` (binary) or ``.usda`` (text).
         meta: shot facts.
         static: per-leaf constants.
-        clip_dir: folder holding ``<shot>.leaves.####.usd[ac]``.
+        clip_dir: folder holding ``<shot>.leaves.####-####.usd[ac]``.
         frames: the frames the root covers (its start/end time codes are their first and last);
             default: the whole shot.
+        on_damaged: told of each damaged chunk layer met (it gives no frames).
 
     Returns:
         The root path.
 
     Raises:
-        InputError: a missing, overlapping, incomplete or foreign chunk; bad set geometry; a
-            zero sun direction; duplicate prototype or set names.
+        InputError: frames no complete chunk layer holds (:func:`select_clips`); bad set geometry;
+            a zero sun direction; duplicate prototype or set names.
     """
     path = Path(path)
     check_suffix(path)
     _check_meta(meta)
     check_static(static)
     frames = _frames_of(meta, frames)
-    clips = find_clips(clip_dir, meta, static, frames)
-    clip_layers = [open_layer(c.path) for c in clips]
+    segments = select_clips(clip_dir, meta, static, frames, on_damaged)
+    clips = _unique(s.clip for s in segments)
     meta = dataclasses.replace(meta, frame_start=frames[0], frame_end=frames[-1])   # the root's range
 
     manifest_path = Path(clip_dir) / f"{meta.shot_name}.manifest.usda"
-    manifest = Usd.ClipsAPI.GenerateClipManifestFromLayers(clip_layers, LEAVES_PATH)
+    manifest = Usd.ClipsAPI.GenerateClipManifestFromLayers([c.layer for c in clips], LEAVES_PATH)
     write_layer(manifest_path, lambda layer: layer.TransferContent(manifest), streamed=False)
 
     def fill(layer: Sdf.Layer) -> None:
-        fill_root(layer, meta, static, clips, clip_layers, path.parent)
+        fill_root(layer, meta, static, segments, path.parent)
         record_clips(layer, path.parent, clips)
         # Clip metadata last, through Sdf: a live stage over the (anonymous) layer would try to
         # open the clips relative to nothing.
-        _author_clips(layer, path.parent, clips, manifest_path)
+        _author_clips(layer, path.parent, segments, clips, manifest_path)
 
     write_layer(path, fill, streamed=False)
     return path
 
 
-def find_clips(clip_dir: str | os.PathLike, meta: CacheMeta,
-               static: InstancerStatic | None = None, frames: Sequence[int] | None = None) -> list[ClipInfo]:
-    """The shot's chunk layers in ``clip_dir`` that hold ``frames`` (default: the whole shot),
-    sorted, checked to tile them exactly.
+def select_clips(clip_dir: str | os.PathLike, meta: CacheMeta, static: InstancerStatic | None = None,
+                 frames: Sequence[int] | None = None,
+                 on_damaged: Callable[[ClipInfo], None] | None = None) -> list[Segment]:
+    """For each of ``frames`` (default: the whole shot) the newest complete chunk layer in
+    ``clip_dir`` that holds it (:func:`leafpipe.usd.clips.choose`), as segments in frame order.
 
-    Every frame asked for must be in exactly one chunk, every chunk must hold a ``positions`` sample
-    at each of its frames and carry this shot's config hash (and leaf count when ``static`` is
-    given). Chunks wholly outside the frames are not looked at.
+    Layers of another config, with another leaf count (when ``static`` is given), without a sample at
+    each frame of their range, or damaged, give no frames; ``on_damaged(clip)`` is told of each
+    damaged layer among those looked at when the others hold every frame. Layers wholly outside the
+    frames are not looked at.
 
     Raises:
-        InputError: no chunks; missing frames (named as a frame spec); overlapping chunks;
-            frames outside the shot; chunks of another config among those asked for (named);
-            a chunk without time-code range or with missing samples.
+        InputError: no chunk layers; frames that no complete layer holds (named as a frame spec,
+            with the layers that hold them but cannot give them: another config, damaged, ...).
     """
     clip_dir = Path(clip_dir)
     frames = _frames_of(meta, frames)
-    pattern = re.compile(rf"^{re.escape(meta.shot_name)}\.leaves\.-?\d+\.usd[ac]?$")
-    files = sorted(p for p in clip_dir.glob(f"{glob_escape(meta.shot_name)}.leaves.*")
-                   if pattern.match(p.name)) if clip_dir.is_dir() else []
+    files = clip_files(clip_dir, meta.shot_name)
     if not files:
-        raise InputError(f"{clip_dir}: no clip layers {meta.shot_name}.leaves.####.usd[ac] "
+        raise InputError(f"{clip_dir}: no clip layers {meta.shot_name}.leaves.####-####.usd[ac] "
                          f"(expected chunks covering frames {format_frame_spec(frames)})")
-    found = [_clip_header(f) for f in files]
-    clips = sorted((c for c in found if c.end >= frames[0] and c.start <= frames[-1]),
-                   key=lambda c: (c.start, c.end))
-    _check_config(clip_dir, clips, meta)
-    for c in clips:
-        _check_clip(c, static)
-    _check_tiling(clip_dir, clips, meta, frames)
-    return clips
+    found = [c for c in (read_clip(f, meta.shot_name, keep_layer=True) for f in files)
+             if c is not None and c.end >= frames[0] and c.start <= frames[-1]]
+    leaf_count = None if static is None else int(static.leaf_id.shape[0])
+    why = {c.path: _unusable(c, meta, leaf_count) for c in found}
+    chosen = choose(frames, [c for c in found if why[c.path] is None])
+    missing = [f for f in frames if f not in chosen]
+    if missing:
+        _refuse_missing(clip_dir, meta, frames, missing, found, why)
+    for c in found:
+        if c.damaged and on_damaged is not None:
+            on_damaged(c)
+    return _segments(frames, chosen)
+
+
+def _unusable(clip: ClipInfo, meta: CacheMeta, leaf_count: int | None) -> str | None:
+    if clip.start < meta.frame_start or clip.end > meta.frame_end:
+        return f"frames {clip.start}:{clip.end} are outside the shot's range {meta.frame_start}:{meta.frame_end}"
+    return unusable(clip, meta.shot_name, meta.config_hash, leaf_count)
+
+
+def _refuse_missing(clip_dir: Path, meta: CacheMeta, frames: list[int], missing: list[int],
+                    found: list[ClipInfo], why: dict) -> None:
+    """The one-line refusal of a stitch with ``missing`` frames, naming the layers that hold them
+    but cannot give them."""
+    holders = [c for c in found if why[c.path] is not None and any(c.holds(f) for f in missing)]
+    foreign = [c for c in holders if not c.damaged and c.config_hash != meta.config_hash]
+    if foreign:
+        names = ", ".join(f"{c.path.name} ({c.start}:{c.end})" for c in foreign)
+        raise InputError(f"{clip_dir}: clip layers of another config of shot {meta.shot_name} hold frames "
+                         f"asked for: {names} (written for config {str(foreign[0].config_hash)[:12]}, the "
+                         f"shot's is {meta.config_hash[:12]}); re-run `leafpipe cache` for those frames "
+                         "(it replaces them) or remove them")
+    usable = sorted((c for c in found if why[c.path] is None), key=lambda c: (c.start, c.end))
+    bad = "".join(f"; {c.path.name}: {why[c.path]}" for c in holders)
+    raise InputError(f"{clip_dir}: missing clips for frames {format_frame_spec(missing)} of "
+                     f"shot {meta.shot_name} (stitching {format_frame_spec(frames)}); found "
+                     f"{', '.join(f'{c.start}:{c.end}' for c in usable) or 'none there'}{bad}")
+
+
+def _segments(frames: list[int], chosen: dict[int, ClipInfo]) -> list[Segment]:
+    """Runs of consecutive stitched frames from one layer. The first is active from its layer's
+    first frame (the shutter of the first frame opens before it), each later one from its layer's
+    first frame or the frame after the previous run, whichever is later."""
+    runs: list[tuple[ClipInfo, list[int]]] = []
+    for f in frames:
+        if runs and runs[-1][0] is chosen[f]:
+            runs[-1][1].append(f)
+        else:
+            runs.append((chosen[f], [f]))
+    out: list[Segment] = []
+    for clip, fs in runs:
+        active = clip.start if not out else max(clip.start, out[-1].frames[-1] + 1)
+        out.append(Segment(clip, active, tuple(fs)))
+    return out
 
 
 def record_clips(layer: Sdf.Layer, root_dir: Path, clips: list[ClipInfo]) -> None:
@@ -153,11 +203,6 @@ def _frames_of(meta: CacheMeta, frames: Sequence[int] | None) -> list[int]:
     return out
 
 
-def glob_escape(text: str) -> str:
-    """Escape glob metacharacters in a literal file-name part."""
-    return re.sub(r"([\[\]*?])", r"[\1]", text)
-
-
 # ------------------------------------------------------------------------------------------------
 # Checks
 # ------------------------------------------------------------------------------------------------
@@ -170,78 +215,32 @@ def _check_meta(meta: CacheMeta) -> None:
         raise InputError(f"shot {meta.shot_name}: fps must be positive (got {meta.fps})")
 
 
-def _clip_header(f: Path) -> ClipInfo:
-    """A chunk layer's frame range and config hash (its metadata only)."""
-    layer = open_layer(f)
-    if not (layer.HasStartTimeCode() and layer.HasEndTimeCode()):
-        raise InputError(f"{f}: not a leafpipe clip layer (no startTimeCode/endTimeCode)")
-    info = dict(layer.customLayerData).get("leafpipe", {})
-    return ClipInfo(f, int(layer.startTimeCode), int(layer.endTimeCode), info.get("configHash"))
-
-
-def _check_config(clip_dir: Path, clips: list[ClipInfo], meta: CacheMeta) -> None:
-    """Chunks of another config of the same shot among those asked for are an error naming them."""
-    foreign = [c for c in clips if c.config_hash != meta.config_hash]
-    if foreign:
-        names = ", ".join(f"{c.path.name} ({c.start}:{c.end})" for c in foreign)
-        raise InputError(f"{clip_dir}: clip layers of another config of shot {meta.shot_name} hold frames "
-                         f"asked for: {names} (written for config {str(foreign[0].config_hash)[:12]}, the "
-                         f"shot's is {meta.config_hash[:12]}); re-run `leafpipe cache` for those frames "
-                         "(it replaces them) or remove them")
-
-
-def _check_clip(clip: ClipInfo, static: InstancerStatic | None) -> None:
-    """A chunk's leaf count and a leaf sample at each of its frames."""
-    layer = open_layer(clip.path)
-    info = dict(layer.customLayerData).get("leafpipe", {})
-    if static is not None and info.get("leafCount") != int(static.leaf_id.shape[0]):
-        raise InputError(f"{clip.path}: holds {info.get('leafCount')} leaves, the shot has "
-                         f"{static.leaf_id.shape[0]}")
-    times = layer.ListTimeSamplesForPath(LEAVES_PATH.AppendProperty("positions"))
-    have = {int(t) for t in times if float(t).is_integer()}
-    lacking = [fr for fr in range(clip.start, clip.end + 1) if fr not in have]
-    if lacking:
-        raise InputError(f"{clip.path}: no leaf samples for frames {format_frame_spec(lacking)} "
-                         f"of its range {clip.start}:{clip.end}")
-
-
-def _check_tiling(clip_dir: Path, clips: list[ClipInfo], meta: CacheMeta, frames: list[int]) -> None:
-    """The sorted ``clips`` hold every one of ``frames`` once, and nothing outside the shot."""
-    shot_spec = f"{meta.frame_start}:{meta.frame_end}"
-    outside = [c for c in clips if c.start < meta.frame_start or c.end > meta.frame_end]
-    if outside:
-        c = outside[0]
-        raise InputError(f"{c.path}: frames {c.start}:{c.end} are outside the shot's range "
-                         f"{shot_spec}")
-    for a, b in zip(clips, clips[1:]):
-        if b.start <= a.end:
-            both = format_frame_spec(list(range(b.start, min(a.end, b.end) + 1)))
-            raise InputError(f"overlapping clips: {a.path.name} ({a.start}:{a.end}) and "
-                             f"{b.path.name} ({b.start}:{b.end}) both hold frames {both}")
-    covered = {fr for c in clips for fr in range(c.start, c.end + 1)}
-    missing = [fr for fr in frames if fr not in covered]
-    if missing:
-        raise InputError(f"{clip_dir}: missing clips for frames {format_frame_spec(missing)} of "
-                         f"shot {meta.shot_name} (stitching {format_frame_spec(frames)}); found "
-                         f"{', '.join(f'{c.start}:{c.end}' for c in clips) or 'none there'}")
-
-
 # ------------------------------------------------------------------------------------------------
 # Clip metadata
 # ------------------------------------------------------------------------------------------------
 
-def _author_clips(layer: Sdf.Layer, root_dir: Path, clips: list[ClipInfo],
+def _unique(clips) -> list[ClipInfo]:
+    """The distinct layers, in first-use order."""
+    out: list[ClipInfo] = []
+    for c in clips:
+        if all(c is not o for o in out):
+            out.append(c)
+    return out
+
+
+def _author_clips(layer: Sdf.Layer, root_dir: Path, segments: list[Segment], clips: list[ClipInfo],
                   manifest_path: Path) -> None:
-    """Clip set ``default`` on /World/Leaves: one clip per chunk, active from its first frame,
+    """Clip set ``default`` on /World/Leaves: each segment's layer active from the segment's start,
     identity time mapping, explicit manifest (the same fields ``Usd.ClipsAPI`` writes)."""
     def rel(p: Path) -> str:
         return anchored(os.path.relpath(p.resolve(), root_dir.resolve()))
 
-    knots = sorted({float(t) for c in clips for t in (c.start, c.end)})
+    index = {id(c): i for i, c in enumerate(clips)}
+    knots = sorted({float(t) for s in segments for t in (s.active, s.clip.start, s.clip.end)})
     clip_set = {
         "assetPaths": Sdf.AssetPathArray([Sdf.AssetPath(rel(c.path)) for c in clips]),
         "primPath": str(LEAVES_PATH),
-        "active": Vt.Vec2dArray([Gf.Vec2d(c.start, i) for i, c in enumerate(clips)]),
+        "active": Vt.Vec2dArray([Gf.Vec2d(s.active, index[id(s.clip)]) for s in segments]),
         "times": Vt.Vec2dArray([Gf.Vec2d(t, t) for t in knots]),
         "manifestAssetPath": Sdf.AssetPath(rel(manifest_path)),
         "interpolateMissingClipValues": False,
