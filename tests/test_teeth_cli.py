@@ -118,7 +118,7 @@ def test_farm_tasks_write_exactly_their_chunks_frames(tmp_path):
                  "--overrides=--res 16x9 --spp 1", f"--log={logs / 'cache.log'}"]) == 0
     assert "--frames=1005:1008" in _task_log(logs / "cache.log")[0]["argv"]
     (clip,) = sorted((cache_dir / "clips").glob("tiny.leaves.*.usd*"))
-    assert clip.name.split(".")[2] == "1005"
+    assert clip.name.split(".")[2] == "1005-1008"           # named by its first and last frame
     stage = Usd.Stage.Open(str(clip))
     times = stage.GetPrimAtPath("/World/Leaves").GetAttribute("positions").GetTimeSamples()
     assert times == [1005.0, 1006.0, 1007.0, 1008.0]

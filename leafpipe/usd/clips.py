@@ -23,10 +23,12 @@ tasks run at the same time: no order or overlap of Cache tasks loses a frame.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import re
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 from pathlib import Path
 
 from pxr import Sdf, Tf
@@ -49,7 +51,7 @@ class ClipInfo:
     problem: str | None = None                   # unreadable or not a clip layer (start/end: its name's)
     version: tuple[int, str] = (0, "")           # (mtime ns, name): the newer layer compares greater
     identity: tuple[int, int, int] = (0, 0, 0)   # (device, inode, mtime ns) of the file that was read
-    layer: object = field(default=None, compare=False, repr=False)   # the Sdf.Layer read (when kept)
+    layer: Any = field(default=None, compare=False, repr=False)      # the Sdf.Layer read (when kept)
 
     @property
     def damaged(self) -> bool:
@@ -124,27 +126,28 @@ def read_clip(path: Path, shot_name: str, *, keep_layer: bool = False) -> ClipIn
         st = os.stat(path)
     except FileNotFoundError:
         return None
-    base = {"path": path, "version": (st.st_mtime_ns, path.name), "identity": _stat_key(st)}
+    named = ClipInfo(path=path, start=first, end=first if last is None else last,
+                     version=(st.st_mtime_ns, path.name), identity=_stat_key(st))
     try:
         layer = Sdf.Layer.OpenAsAnonymous(str(path))
         problem = None if layer is not None else "cannot be read as a USD layer"
     except Tf.ErrorException as e:
         layer, problem = None, pxr_reason(e)
     try:
-        if _stat_key(os.stat(path)) != base["identity"]:
+        if _stat_key(os.stat(path)) != named.identity:
             return None
     except FileNotFoundError:
         return None
     if problem is None and not (layer.HasStartTimeCode() and layer.HasEndTimeCode()):
         problem = "not a leafpipe clip layer (no startTimeCode/endTimeCode)"
     if problem is not None:
-        return ClipInfo(start=first, end=first if last is None else last, problem=problem, **base)
+        return dataclasses.replace(named, problem=problem)
     info = dict(layer.customLayerData).get("leafpipe", {})
     times = layer.ListTimeSamplesForPath(LEAVES_PATH.AppendProperty("positions"))
-    return ClipInfo(start=int(layer.startTimeCode), end=int(layer.endTimeCode), config_hash=info.get("configHash"),
-                    leaf_count=info.get("leafCount"),
-                    sample_frames=frozenset(int(t) for t in times if float(t).is_integer()),
-                    layer=layer if keep_layer else None, **base)
+    return dataclasses.replace(named, start=int(layer.startTimeCode), end=int(layer.endTimeCode),
+                               config_hash=info.get("configHash"), leaf_count=info.get("leafCount"),
+                               sample_frames=frozenset(int(t) for t in times if float(t).is_integer()),
+                               layer=layer if keep_layer else None)
 
 
 def unusable(clip: ClipInfo, shot_name: str, config_hash: str, leaf_count: int | None) -> str | None:

@@ -48,7 +48,7 @@ def author_materials(stage: Usd.Stage, meta: CacheMeta, static: InstancerStatic,
     with texture files (``meta.leaf_looks``) reads them instead (:func:`_file_look`)."""
     UsdGeom.Scope.Define(stage, LOOKS_PATH)
     looks = {}
-    for species, name in zip(static.species, prim_names(static.species, "species")):
+    for species, name in zip(static.species, prim_names(static.species, "species"), strict=True):
         mat, surf = _preview_material(stage, LOOKS_PATH.AppendChild(name), _LEAF_ROUGHNESS)
         look = (meta.leaf_looks or {}).get(species) or {}
         if not look.get("albedo"):

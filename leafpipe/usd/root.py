@@ -68,7 +68,7 @@ def _author_instancer(stage: Usd.Stage, static: InstancerStatic,
     inst = UsdGeom.PointInstancer.Define(stage, LEAVES_PATH)
     UsdGeom.Scope.Define(stage, PROTOTYPES_PATH)
     targets = []
-    for species, name in zip(static.species, prim_names(static.species, "species")):
+    for species, name in zip(static.species, prim_names(static.species, "species"), strict=True):
         mesh = UsdGeom.Mesh.Define(stage, PROTOTYPES_PATH.AppendChild(name))
         mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(QUAD_POINTS))
         mesh.CreateFaceVertexCountsAttr(Vt.IntArray([4]))
@@ -150,7 +150,7 @@ def _author_set(stage: Usd.Stage, meta: CacheMeta) -> None:
         return
     UsdGeom.Xform.Define(stage, "/World/Set")
     names = prim_names([m[0] for m in meta.set_meshes], "set_meshes")
-    for prim_name, (name, points, counts, indices) in zip(names, meta.set_meshes):
+    for prim_name, (name, points, counts, indices) in zip(names, meta.set_meshes, strict=True):
         points = np.asarray(points, dtype=np.float32)
         counts = np.asarray(counts, dtype=np.int32)
         indices = np.asarray(indices, dtype=np.int32)
