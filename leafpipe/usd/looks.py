@@ -14,7 +14,8 @@ species), the ground and the set pieces, so Karma and Storm render the cache lik
   alone is therefore the diffuse colour: the hue of every leaf is right everywhere, the veins are
   not drawn (the texture's grey RGB stays in the file for a MaterialX graph). Known differences
   from the render: the detail map averages 0.85 over a leaf, so USD leaves are ~0.23 EV brighter;
-  UsdPreviewSurface has no diffuse transmission (the render's 0.45), so backlit leaves do not glow.
+  UsdPreviewSurface has no diffuse transmission (the render's ``LEAF_DIFF_TRANS``), so backlit leaves do
+  not glow.
 * Leaves of a species with texture files (``leaves.species[].textures``, see
   :mod:`leafpipe.scene.leaftextures`): the material references the shot's own files (relative to
   the root's folder): ``diffuseColor`` is the albedo (``sourceColorSpace`` sRGB for a PNG, raw for
@@ -32,12 +33,12 @@ from pathlib import Path
 
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
+from leafpipe.scene.materials import LEAF_ROUGHNESS
 from leafpipe.usd.layers import CacheMeta, InstancerStatic, anchored, prim_names
 
 LOOKS_PATH = Sdf.Path("/World/Looks")
 
 _OPACITY_THRESHOLD = 0.5
-_LEAF_ROUGHNESS = 0.6      # the render's principledthin roughness
 _FALLBACK_TINT = (0.3, 0.5, 0.1)
 
 
@@ -49,7 +50,7 @@ def author_materials(stage: Usd.Stage, meta: CacheMeta, static: InstancerStatic,
     UsdGeom.Scope.Define(stage, LOOKS_PATH)
     looks = {}
     for species, name in zip(static.species, prim_names(static.species, "species"), strict=True):
-        mat, surf = _preview_material(stage, LOOKS_PATH.AppendChild(name), _LEAF_ROUGHNESS)
+        mat, surf = _preview_material(stage, LOOKS_PATH.AppendChild(name), LEAF_ROUGHNESS)
         look = (meta.leaf_looks or {}).get(species) or {}
         if not look.get("albedo"):
             _tint_network(stage, mat, surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f))
