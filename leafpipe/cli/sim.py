@@ -15,6 +15,9 @@ def cmd_simulate(args) -> int:
     out = str(args.output)
     if not out.endswith(".npz"):
         raise InputError(f"-o/--output: expected a .npz file (got {out!r})")
+    from leafpipe.atomic import check_destination
+
+    check_destination(out)
     # 2. simulate frame by frame, streamed into the .npz (written atomically)
     from leafpipe.sim import LeafSim
     from leafpipe.sim.output import write_states

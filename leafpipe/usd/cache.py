@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from leafpipe import __version__
-from leafpipe.atomic import atomic_output, remove_stale_temps
+from leafpipe.atomic import atomic_output, check_destination, remove_stale_temps
 from leafpipe.errors import InputError, LeafpipeError
 from leafpipe.frames import chunks
 from leafpipe.usd.clips import clip_path, read_clip, retire_covered, unusable
@@ -66,6 +66,7 @@ def cache_frames(loaded, frames: Sequence[int], out_dir: str | os.PathLike | Non
     shot = loaded.shot
     out = cache_dir_of(loaded, None if out_dir is None else str(out_dir))
     suffix = "." + (layer_format or shot.outputs.usd.format)
+    check_destination(out / SIDE_CAR)          # an unwritable folder is refused before any work
     # 1. the simulation, the shot's facts, the textures and the side-car, once
     sim = LeafSim(shot, base_dir=loaded.base_dir)
     static = instancer_static(sim)

@@ -35,7 +35,7 @@ from pxr import Sdf, Tf
 
 from leafpipe.atomic import temp_name
 from leafpipe.frames import format_frame_spec
-from leafpipe.usd.layers import LEAVES_PATH, check_suffix
+from leafpipe.usd.layers import LEAVES_PATH, check_suffix, pxr_reason
 
 
 @dataclass(frozen=True)
@@ -100,15 +100,6 @@ def clip_files(clip_dir: str | os.PathLike, shot_name: str) -> list[Path]:
 
 
 # ----------------------------------------------------------------------------- reading
-def pxr_reason(e: BaseException) -> str:
-    """The message of a pxr error in one line (``Sdf crate bootstrap section corrupt``), without
-    pxr's C++ location."""
-    text = str(e).strip()
-    quoted = re.findall(r" : '(.*?)'\s*$", text, flags=re.S)
-    line = (quoted[-1] if quoted else text).strip().splitlines()
-    return line[0].strip() if line else type(e).__name__
-
-
 def _stat_key(st: os.stat_result) -> tuple[int, int, int]:
     return st.st_dev, st.st_ino, st.st_mtime_ns
 

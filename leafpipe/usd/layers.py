@@ -8,6 +8,7 @@ layer writes). The cache's layout and contracts are in :mod:`leafpipe.usd`.
 from __future__ import annotations
 
 import os
+import re
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -88,6 +89,8 @@ class CacheMeta:
     sun_intensity: float            # lux (normalized UsdLux DistantLight); 0 = no sun
     ground_size: float              # metres, side of the square ground plane
     ground_height: float            # metres, y of the ground plane
+    # the terrain instead of the plane: (points (P, 3), triangles (F, 3), vertex normals (P, 3)), or None
+    ground_mesh: tuple | None = None
     set_meshes: list = field(default_factory=list)  # [(name, points (P,3), counts, indices)]
     leaf_textures: dict = field(default_factory=dict)  # species -> texture path (rel. root) | None
     # species -> the shot's texture files: {"albedo"/"opacity": absolute path, "alpha": the
@@ -345,7 +348,8 @@ def write_layer(path: Path, fill: Callable[[Sdf.Layer], None], *, streamed: bool
     """Author a layer through ``fill(layer)`` at a temporary path, then move it to ``path``.
 
     The temporary path comes from :func:`leafpipe.atomic.atomic_output` (beside ``path``, same
-    suffix, so the same file format); on any failure it is removed and ``path`` is untouched.
+    suffix, so the same file format); on any failure it is removed and ``path`` is untouched, and
+    a failure of pxr's writing (a full disk...) is one line, ``cannot write PATH: REASON``.
     A layer of ``path`` already open in this process is reloaded to show the new file.
 
     Args:
@@ -356,10 +360,23 @@ def write_layer(path: Path, fill: Callable[[Sdf.Layer], None], *, streamed: bool
     """
     with atomic_output(path) as tmp:
         tmp.unlink(missing_ok=True)  # a leftover of an earlier writer of the same name
-        _fill_at(tmp, path.stem, fill, streamed)
+        try:
+            _fill_at(tmp, path.stem, fill, streamed)
+        except Tf.ErrorException as e:      # pxr's save or export (a full disk, an I/O error): one line
+            raise LeafpipeError(f"cannot write {path}: {pxr_reason(e)}") from None
     stale = Sdf.Layer.Find(str(path))
     if stale is not None:
         stale.Reload(force=True)
+
+
+def pxr_reason(e: Exception) -> str:
+    """The first message of a pxr error (``Error in 'FN' at line N in file F : 'MESSAGE'``), e.g.
+    ``No space left on device`` for ``'Error occurred writing file: No space left on device'``."""
+    text = str(e).strip()
+    m = re.search(r" : '(.*?)'\s*(?:\n|$)", text, flags=re.S)     # the message may hold a newline
+    lines = [ln.strip() for ln in (m.group(1) if m else text).splitlines() if ln.strip()]
+    reason = lines[0] if lines else type(e).__name__
+    return reason.removeprefix("Error occurred writing file: ")
 
 
 def _fill_at(tmp: Path, tag: str, fill: Callable[[Sdf.Layer], None], streamed: bool) -> None:

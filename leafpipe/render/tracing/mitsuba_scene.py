@@ -45,6 +45,7 @@ from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
 from leafpipe.scene.lighting import sunsky_dict
 from leafpipe.scene.materials import BARK_SRGB
 from leafpipe.scene.setpieces import bark_meshes, set_mesh_arrays, trunks
+from leafpipe.scene.terrain import ground_floor, shot_terrain, vertex_normals
 
 LEAF_GROUP = "leaf_group"
 LEAF_INSTANCE = "leaf_instance"
@@ -96,18 +97,22 @@ class SceneInfo:
 
 
 # ----------------------------------------------------------------------------- helpers
-def _mesh(name: str, vertices: np.ndarray, faces: np.ndarray, bsdf_dict: dict, smooth: bool = False):
+def _mesh(name: str, vertices: np.ndarray, faces: np.ndarray, bsdf_dict: dict, smooth: bool = False,
+          normals: np.ndarray | None = None):
     """A Mitsuba mesh of world-space triangles with the BSDF ``bsdf_dict``; ``smooth``: shaded with
     vertex normals computed from the triangles (as Mitsuba's PLY/OBJ loaders do for a file
-    without normals), else flat."""
+    without normals), ``normals``: with these (V, 3) vertex normals, else flat."""
     import mitsuba as mi
 
-    m = mi.Mesh(name, vertex_count=len(vertices), face_count=len(faces), has_vertex_normals=smooth)
+    m = mi.Mesh(name, vertex_count=len(vertices), face_count=len(faces),
+                has_vertex_normals=smooth or normals is not None)
     p = mi.traverse(m)
     p["vertex_positions"] = mi.Float(np.ascontiguousarray(vertices, np.float32).reshape(-1))
     p["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).reshape(-1))
+    if normals is not None:
+        p["vertex_normals"] = mi.Float(np.ascontiguousarray(normals, np.float32).reshape(-1))
     p.update()
-    if smooth:
+    if smooth and normals is None:
         m.recompute_vertex_normals()
     m.set_bsdf(mi.load_dict(bsdf_dict))
     return m
@@ -173,10 +178,11 @@ def emitter_dict(loaded) -> dict:
 
 def check_assets(loaded_shot) -> None:
     """Raise the located :class:`AssetError` of the first missing or unreadable file the shot names
-    (environment map, set meshes, leaf textures), before any simulation or rendering work."""
+    (environment map, set meshes, terrain, leaf textures), before any simulation or rendering work."""
     emitter_dict(loaded_shot)
     for i in range(len(loaded_shot.shot.set)):
         set_mesh_arrays(loaded_shot, i)
+    shot_terrain(loaded_shot)
     check_shot_textures(loaded_shot)                # read and checked; build_scene resamples them
     bark_meshes(loaded_shot)
 
@@ -216,6 +222,8 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     # 1. Assets first, so a bad file fails before any heavy work.
     emitter = emitter_dict(loaded_shot)
     set_shapes = [set_piece_shape(loaded_shot, i) for i in range(len(shot.set))]
+    terrain = shot_terrain(loaded_shot)
+    floor = ground_floor(shot, loaded_shot.base_dir)
     leaf_textures = load_shot_textures(loaded_shot, ATLAS_SIZE)
 
     # 2. Integrator, sensor, light rig and the static geometry: ground, trunks, set.
@@ -224,7 +232,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
                               "clamp": float(shot.render.clamp)},
                "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp),
                "sky": emitter}
-    objects = _static_objects(shot, set_shapes, bark_meshes(loaded_shot))
+    objects = _static_objects(shot, set_shapes, bark_meshes(loaded_shot), terrain, floor)
     for key, o in objects:
         d[key] = o.shape
 
@@ -242,7 +250,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     scene = mi.load_dict(d)
     if shot.lighting.type == "sunsky":
         ground = linear_rec709(shot.ground.colour)
-        scene.integrator().horizon = horizon_radiance(scene, ground, shot.ground.height)
+        scene.integrator().horizon = horizon_radiance(scene, ground, floor)
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
@@ -291,21 +299,26 @@ def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):
     return float(height), mi.Color3f(*(float(x) for x in np.asarray(albedo, np.float64) / np.pi * e))
 
 
-def _static_objects(shot, set_shapes, barks=()) -> list[tuple[str, SceneObject]]:
+def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> list[tuple[str, SceneObject]]:
     """(scene dict key, :class:`SceneObject`) of the ground, the procedural trunks, the set
     pieces (``set_shapes``: their loaded (shape, albedo)) and the from_mesh assets' bark
-    (``barks``: :func:`~leafpipe.scene.setpieces.bark_meshes`), in that order."""
+    (``barks``: :func:`~leafpipe.scene.setpieces.bark_meshes`), in that order. The ground is the
+    ``terrain`` (:func:`~leafpipe.scene.terrain.terrain_mesh`, smooth normals) or the flat square;
+    the trunks stand on ``floor`` (:func:`~leafpipe.scene.terrain.ground_floor`)."""
     import mitsuba as mi
 
     g = shot.ground
     ground_albedo = linear_rec709(g.colour)
-    ground = mi.load_dict({"type": "rectangle", "bsdf": _diffuse(ground_albedo),
-                           "to_world": mi.ScalarTransform4f().translate([0.0, g.height, 0.0])
-                           @ mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)
-                           @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
+    if terrain is None:
+        ground = mi.load_dict({"type": "rectangle", "bsdf": _diffuse(ground_albedo),
+                               "to_world": mi.ScalarTransform4f().translate([0.0, g.height, 0.0])
+                               @ mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)
+                               @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
+    else:
+        ground = _mesh("ground", *terrain, _diffuse(ground_albedo), normals=vertex_normals(*terrain))
     objects = [("ground", SceneObject("ground", ground, np.asarray(ground_albedo)))]
     bark = linear_rec709(BARK_SRGB)
-    for name, verts, faces in trunks(shot):
+    for name, verts, faces in trunks(shot, floor):
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(bark)), np.asarray(bark))))
     for s, (shape, albedo) in zip(shot.set, set_shapes):
         objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))
