@@ -1,7 +1,8 @@
 """Chunk layers: the data handed over by the simulation and the writer of one value-clip layer.
 
-Also the authoring helpers shared with :mod:`leafpipe.usd.stitch` (stage stamp, camera
-definition, atomic layer writes). The cache's layout and contracts are in :mod:`leafpipe.usd`.
+Also the authoring helpers shared with :mod:`leafpipe.usd.stitch`, :mod:`leafpipe.usd.root` and
+:mod:`leafpipe.usd.looks` (stage stamp, camera definition, prim names, anchored asset paths, atomic
+layer writes). The cache's layout and contracts are in :mod:`leafpipe.usd`.
 """
 
 from __future__ import annotations
@@ -108,13 +109,6 @@ class CacheMeta:
 # Chunk layers
 # ------------------------------------------------------------------------------------------------
 
-def clip_path(out_dir: str | os.PathLike, shot_name: str, chunk_start: int,
-              suffix: str = ".usdc") -> Path:
-    """The conventional path of a chunk layer: ``out_dir/clips/<shot>.leaves.####<suffix>``."""
-    check_suffix(Path(f"x{suffix}"))
-    return Path(out_dir) / "clips" / f"{shot_name}.leaves.{chunk_start:04d}{suffix}"
-
-
 def root_paths(out_dir: str | os.PathLike, shot_name: str) -> list[Path]:
     """Where a shot's stitched root (either format) and its clip manifest live."""
     out_dir = Path(out_dir)
@@ -128,25 +122,6 @@ def remove_roots(out_dir: str | os.PathLike, shot_name: str) -> list[Path]:
     removed = [p for p in root_paths(out_dir, shot_name) if p.exists()]
     for p in removed:
         p.unlink(missing_ok=True)
-    return removed
-
-
-def retire_overlapping(path: str | os.PathLike, shot_name: str, start: int, end: int) -> list[Path]:
-    """The chunk layer at ``path`` (frames ``start..end``) is the truth for its frames: remove the
-    shot's other chunk layers in its folder that hold any of them (layers of an earlier job with
-    another chunking). Returns the removed paths."""
-    path = Path(path)
-    pattern = re.compile(rf"^{re.escape(shot_name)}\.leaves\.-?\d+\.usd[ac]?$")
-    removed = []
-    for other in sorted(path.parent.iterdir()) if path.parent.is_dir() else []:
-        if other == path or not pattern.match(other.name):
-            continue
-        layer = Sdf.Layer.FindOrOpen(str(other))
-        if layer is None or not (layer.HasStartTimeCode() and layer.HasEndTimeCode()):
-            continue
-        if int(layer.startTimeCode) <= end and int(layer.endTimeCode) >= start:
-            other.unlink(missing_ok=True)
-            removed.append(other)
     return removed
 
 
@@ -248,7 +223,7 @@ def _instances_extent(positions: np.ndarray, orientations: np.ndarray,
     """Axis-aligned bounds of all instanced leaf quads, (2, 3) float32.
 
     Uses the stored float16 orientations, as ``UsdGeomPointInstancer.ComputeExtentAtTime`` does.
-    The prototype quad (:data:`leafpipe.usd.stitch.QUAD_POINTS`) spans +-0.5 along local x and z,
+    The prototype quad (:data:`leafpipe.usd.root.QUAD_POINTS`) spans +-0.5 along local x and z,
     so an instance's half-widths per world axis are ``0.5 * (|R e_x| * scale_x + |R e_z| * scale_z)``:
     exact, without forming the 4 corners.
     """
@@ -397,9 +372,10 @@ def write_layer(path: Path, fill: Callable[[Sdf.Layer], None], *, streamed: bool
 def pxr_reason(e: Exception) -> str:
     """The first message of a pxr error (``Error in 'FN' at line N in file F : 'MESSAGE'``), e.g.
     ``No space left on device`` for ``'Error occurred writing file: No space left on device'``."""
-    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-    m = re.search(r" : '(.*)'$", lines[0]) if lines else None
-    reason = m.group(1) if m else (lines[0] if lines else type(e).__name__)
+    text = str(e).strip()
+    m = re.search(r" : '(.*?)'\s*(?:\n|$)", text, flags=re.S)     # the message may hold a newline
+    lines = [ln.strip() for ln in (m.group(1) if m else text).splitlines() if ln.strip()]
+    reason = lines[0] if lines else type(e).__name__
     return reason.removeprefix("Error occurred writing file: ")
 
 
@@ -426,18 +402,6 @@ def _fill_at(tmp: Path, tag: str, fill: Callable[[Sdf.Layer], None], streamed: b
             raise LeafpipeError(f"{tmp}: cannot write layer")
 
 
-def open_layer(path: Path) -> Sdf.Layer:
-    """The layer at ``path`` (the one already open in this process, if any).
-
-    Raises:
-        InputError: the file cannot be read as a USD layer.
-    """
-    layer = Sdf.Layer.FindOrOpen(str(path))
-    if layer is None:
-        raise InputError(f"{path}: cannot be read as a USD layer")
-    return layer
-
-
 def stamp_stage(stage: Usd.Stage, meta: CacheMeta) -> None:
     """Stage metadata of every cache layer: rates, Y up, metres, and the shot's leafpipe stamp."""
     fps = float(Fraction(meta.fps))
@@ -454,3 +418,26 @@ def stamp_stage(stage: Usd.Stage, meta: CacheMeta) -> None:
         "frameStart": int(meta.frame_start), "frameEnd": int(meta.frame_end)}}
     layer.comment = (f"leafpipe {meta.leafpipe_version} shot {meta.shot_name} "
                      f"config {meta.config_hash}: {meta.command_line}")
+
+
+def prim_names(names: Iterable[str], what: str) -> list[str]:
+    """Valid USD prim names of ``names`` (``Tf.MakeValidIdentifier``).
+
+    Raises:
+        InputError: two names give the same prim name (``what`` names the field).
+    """
+    names = list(names)
+    out = [Tf.MakeValidIdentifier(str(n)) for n in names]
+    dup = sorted({n for n in out if out.count(n) > 1})
+    if dup:
+        raise InputError(f"{what}: names {dup} are not unique as USD prim names "
+                         f"(from {names})")
+    return out
+
+
+def anchored(asset: str) -> str:
+    """Relative asset paths anchored to the layer (``./x``) rather than search paths."""
+    asset = str(asset).replace(os.sep, "/")
+    if os.path.isabs(asset) or asset.startswith(("./", "../")) or ":" in asset.split("/")[0]:
+        return asset
+    return "./" + asset
