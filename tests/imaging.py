@@ -166,7 +166,7 @@ def write_constant_envmap(path: Path, radiance, size=(16, 8)) -> Path:
     import OpenEXR
 
     w, h = size
-    chans = {c: np.full((h, w), float(v), np.float32) for c, v in zip("RGB", radiance)}
+    chans = {c: np.full((h, w), float(v), np.float32) for c, v in zip("RGB", radiance, strict=True)}
     OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, chans).write(str(path))
     return path
 

@@ -119,7 +119,7 @@ def test_leaf_in_the_exr_is_where_the_cache_puts_it(tmp_path, capsys, backend_na
     px = camera_state(load_shot(shot_path).shot, f).project(pos.astype(np.float64))
     yy, xx = np.mgrid[0:144, 0:256] + 0.5
     checked = 0
-    for leaf_id, p in zip(ids, px):
+    for leaf_id, p in zip(ids, px, strict=True):
         m = cm.matte(ch, f"leaf.{int(leaf_id)}", "CryptoLeaf")
         if m.sum() < 15:                      # hidden behind others, edge-on or off screen
             continue
@@ -173,6 +173,6 @@ def test_cached_leaves_are_the_rendered_quads(shot, tmp_path, capsys, backend_na
         want = np.asarray(sim.quads(sim.state_at(f), normals=False).vertex_positions, np.float64).reshape(-1, 4, 3)
         mats = inst.ComputeInstanceTransformsAtTime(f, f)
         got = np.array([[np.array(m.Transform(p)) for p in protos[k].GetPointsAttr().Get()]
-                        for m, k in zip(mats, proto_idx)])
+                        for m, k in zip(mats, proto_idx, strict=True)])
         # float16 quaternions (<= 1e-3 per component, not renormalised) times the leaf size
         np.testing.assert_allclose(got, want, rtol=0, atol=3e-3 * 0.15)

@@ -74,7 +74,7 @@ def test_conversion_never_nan_inf_denormal():
     assert np.all(np.isfinite(f))
     assert np.all(np.abs(f) >= np.finfo(np.float32).tiny)  # no zero, no denormal
     # Matches the independent scalar reference bit for bit (on a subset) ...
-    for hi, fi in zip(h[:500], f[:500]):
+    for hi, fi in zip(h[:500], f[:500], strict=True):
         assert np.float32(_reference_float(int(hi))).view(np.uint32) == fi.view(np.uint32)
     # ... and the vectorised conversion handles every exponent edge case directly.
     edge = np.array([0, 0x007FFFFF, 0x80000000, 0x7F800000, 0x7FFFFFFF, 0xFF800001, 0x3F800000],
@@ -201,4 +201,4 @@ def test_manifest_hex_of_every_id():
     bits = np.array([0, 1, 0x00800000, 0x3F800000, 0x7F7FFFFF, 0xFFFFFFFF, 0x0ABCDEF0], np.uint32)
     names = [f"n{i}" for i in range(len(bits))]
     man = json.loads(cm.manifest(names, bits.view(np.float32)))
-    assert man == {n: format(int(b), "08x") for n, b in zip(names, bits)}
+    assert man == {n: format(int(b), "08x") for n, b in zip(names, bits, strict=True)}

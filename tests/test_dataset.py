@@ -122,7 +122,7 @@ def _segment_path_lengths(ds, label, variant, starts):
     pos = np.stack([_integrate(vel[:, k], 1.0 / ds.rate_hz) for k in range(2)], 1)
     ends = np.append(starts, ds.record_duration_s)
     out = []
-    for a, b in zip(ends[:-1], ends[1:]):
+    for a, b in zip(ends[:-1], ends[1:], strict=True):
         tt = np.concatenate([[a], t[(t > a) & (t < b)], [b]])
         p = np.stack([np.interp(tt, t, pos[:, k]) for k in range(2)], 1)
         out.append(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())

@@ -133,7 +133,7 @@ def test_killed_render_leaves_no_partial_frame_and_resumes_bit_identical(shot, r
     for i, (ready, extra) in enumerate(plans):
         n0 = len(_exrs(out))
         proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        _kill_when(proc, lambda: ready(n0), extra)
+        _kill_when(proc, lambda ready=ready, n0=n0: ready(n0), extra)
         killed.append((proc.pid, proc.returncode))
         # Every final path is whole: it reads back completely, with this shot's config hash.
         for f, p in _exrs(out).items():
@@ -314,7 +314,7 @@ def _samples_through(root: Path, frames) -> dict:
 def _same(a: dict, b: dict) -> None:
     assert a.keys() == b.keys()
     for f in a:
-        for x, y in zip(a[f], b[f]):
+        for x, y in zip(a[f], b[f], strict=True):
             assert np.array_equal(x, y), f
 
 

@@ -234,7 +234,7 @@ def test_leaf_count_independence(backend_name, F):
     huge = F.compute_features(SEED, np.arange(1_000_000, dtype=np.uint32), st)
     odd = F.compute_features(SEED, np.array([4_000_000_000, 17, 5], dtype=np.uint32), st)
     for a, b in ((_row(small, 17), _row(huge, 17)), (_row(small, 17), _row(odd, 1))):
-        for x, y in zip(a, b):
+        for x, y in zip(a, b, strict=True):
             np.testing.assert_array_equal(x, y)
 
 

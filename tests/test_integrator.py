@@ -232,6 +232,6 @@ def test_cryptomatte_groups_in_drjit_are_the_sorted_ones(backend_name, spp):
     rng = np.random.default_rng(spp)
     n_pix = 300
     ids = rng.choice(np.array([0.0, 1.5, -2.25, 3e-5, 7.0], np.float32), n_pix * spp)
-    ref = sorted(zip(*(x.tolist() for x in id_groups(ids, 17, n_pix, spp))))
-    got = sorted(zip(*(x.tolist() for x in id_groups_dr(mi.Float(ids), 17, spp))))
+    ref = sorted(zip(*(x.tolist() for x in id_groups(ids, 17, n_pix, spp)), strict=True))
+    got = sorted(zip(*(x.tolist() for x in id_groups_dr(mi.Float(ids), 17, spp)), strict=True))
     assert got == ref and sum(g[2] for g in got) == n_pix * spp

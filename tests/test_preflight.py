@@ -57,7 +57,7 @@ def test_alias_bomb_is_refused_at_once(tmp_path):
     """Nested aliases would expand to 9^7 items; the file is refused by the event scan, before
     anything is built (the test would hang on the old loader)."""
     rows = ['a: &a ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
-    for prev, name in zip("abcdef", "bcdefg"):
+    for prev, name in zip("abcdef", "bcdefg", strict=True):
         rows.append(f"{name}: &{name} [" + ", ".join([f"*{prev}"] * 9) + "]")
     shot = tmp_path / "bomb.yaml"
     shot.write_text("version: 1\n" + "\n".join(rows) + "\n")

@@ -86,7 +86,7 @@ def test_standard_view_pngs_are_srgb_of_the_exposed_linear_rec709(tmp_path, spac
 
     assert [p.name for p in written] == ["f.1001.png", "f.1002.png", "contact_sheet.png"]
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in written)  # no temps left
-    for p, rgb in zip(written, frames):
+    for p, rgb in zip(written, frames, strict=False):       # written ends with the contact sheet
         ihdr = _png_chunks(p)[b"IHDR"]
         assert struct.unpack(">IIBB", ihdr[:10]) == (W, H, 8, 2)        # 8-bit RGB
         assert b"sRGB" in _png_chunks(p)

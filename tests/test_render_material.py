@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 
 from imaging import Quads, facing_quad, focal_px, load, render_one, rgb, crypto_matte, write_shot
 from leafpipe.render.frame import NoLeaves

@@ -361,7 +361,7 @@ def test_packet_width_changes_only_rounding(llvm, dataset, monkeypatch):
         sim = sim_of(shot, dataset)
         states[width] = [sim.to_numpy(sim.state_at(f, off)) for f, off in ((30, 0.0), (31, 0.0), (45, 0.3))]
         assert backend.llvm_width() == before
-    for a, b in zip(states[16], states[8]):
+    for a, b in zip(states[16], states[8], strict=True):
         for k in a:
             if a[k].dtype.kind == "f":
                 np.testing.assert_allclose(a[k], b[k], rtol=1e-6, atol=2e-6, err_msg=k)

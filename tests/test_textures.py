@@ -124,7 +124,7 @@ def test_exr_albedo_is_linear(backend_name, tmp_path):
     import OpenEXR
 
     lin = (0.3, 0.2, 0.05)
-    chans = {c: np.full((16, 16), v, np.float32) for c, v in zip("RGB", lin)}
+    chans = {c: np.full((16, 16), v, np.float32) for c, v in zip("RGB", lin, strict=True)}
     OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
                  chans).write(str(tmp_path / "a.exr"))
     png(tmp_path / "o.png", np.full((16, 16), 255))
@@ -261,7 +261,7 @@ def test_multi_part_exr_albedo_reads_every_part(tmp_path):
     from leafpipe.scene.leaftextures import has_alpha, read_texture
 
     head = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    rgb = {c: np.full((4, 4), v, np.float32) for c, v in zip("RGB", (0.5, 0.4, 0.3))}
+    rgb = {c: np.full((4, 4), v, np.float32) for c, v in zip("RGB", (0.5, 0.4, 0.3), strict=True)}
     parts = [OpenEXR.Part(dict(head, name="beauty"), rgb),
              OpenEXR.Part(dict(head, name="rest"), {"A": np.full((4, 4), 1.0, np.float32)})]
     OpenEXR.File(parts).write(str(tmp_path / "a.exr"))

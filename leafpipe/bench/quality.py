@@ -84,7 +84,7 @@ def time_to_reach(seconds: list[float], errors: list[float], target: float) -> f
     it never gets there."""
     if errors[0] <= target:
         return seconds[0]
-    for (t0, e0), (t1, e1) in zip(zip(seconds, errors), zip(seconds[1:], errors[1:])):
+    for (t0, e0), (t1, e1) in zip(zip(seconds, errors, strict=True), zip(seconds[1:], errors[1:], strict=True), strict=False):
         if e1 <= target < e0:
             f = (math.log(e0) - math.log(target)) / (math.log(e0) - math.log(e1))
             return math.exp(math.log(t0) + f * (math.log(t1) - math.log(t0)))
@@ -167,7 +167,7 @@ def plot(report: dict, path) -> None:
     for key, label, marker in (("raw", "raw beauty", "o"), ("denoised", "denoised (OIDN)", "s")):
         t, e = [r[f"seconds_{key}"] for r in rows], [r[f"relmse_{key}"] for r in rows]
         ax.loglog(t, e, marker=marker, label=label)
-        for r, x, y in zip(rows, t, e):
+        for r, x, y in zip(rows, t, e, strict=True):
             ax.annotate(str(r["spp"]), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.axhline(report["target_relmse"], color="grey", linestyle="--", linewidth=1,
                label=f"target relMSE {report['target_relmse']:.3g}")

@@ -40,6 +40,7 @@ def run_logged(cmd: list[str], log: Path | None) -> int:
         return 1
     previous = {s: signal.signal(s, lambda sig, _f: proc.send_signal(sig)) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
+        assert proc.stdout is not None                # Popen(stdout=PIPE)
         for raw in iter(proc.stdout.readline, b""):
             emit(raw.decode("utf-8", errors="replace"))
         rc = proc.wait()

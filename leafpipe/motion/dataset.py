@@ -277,8 +277,8 @@ class MotionDataset:
 # Record construction
 # --------------------------------------------------------------------------------------------
 
-def _segment_velocity(tau: np.ndarray, duration: np.ndarray, ax: np.ndarray, ay: np.ndarray,
-                      direction: np.ndarray, descent: float) -> tuple[np.ndarray, np.ndarray]:
+def _segment_velocity(tau: np.ndarray, duration: np.ndarray | float, ax: np.ndarray, ay: np.ndarray,
+                      direction: np.ndarray | float, descent: float) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (1) half-period segment in local time tau in [0, duration]: (v_x, v_y)."""
     omega = np.pi / duration
     vx = direction * ax * np.sin(omega * tau)

@@ -310,7 +310,7 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
         if bar:
             stack.callback(bar.stop)
         task = bar.add_task("render", total=len(frames)) if bar else None
-        for done, (frame, path) in enumerate(zip(frames, paths), start=1):
+        for done, (frame, path) in enumerate(zip(frames, paths, strict=True), start=1):
             rep = _render_frame(job, frame, path, writer)
             reports.append(rep)
             if log is not None:
@@ -345,7 +345,7 @@ def frames_to_render(loaded_shot, frames, out_template: str, force: bool) -> tup
     if force:
         return frames, paths
     config_hash = loaded_shot.config_hash()
-    todo = [(f, p) for f, p in zip(frames, paths) if not frame_is_complete(p, config_hash)]
+    todo = [(f, p) for f, p in zip(frames, paths, strict=True) if not frame_is_complete(p, config_hash)]
     return [f for f, _ in todo], [p for _, p in todo]
 
 

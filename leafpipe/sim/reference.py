@@ -90,7 +90,7 @@ def wind_speed_np(p: SimParams, t, s_m):
     g = (0.6 * fw * np.cos(2.4 + 0.2 * t + x) * np.sin(0.4 + 0.35 * t + x)
          + 0.7 * fw * np.cos(0.3 + 0.1 * t + x) * np.sin(1.2 + 0.35 * x))
     if p.gust_amp > 0:
-        for wgt, om, k, ph in zip((0.6, 0.3, 0.1), p.gust_omega, p.gust_k, p.gust_phase):
+        for wgt, om, k, ph in zip((0.6, 0.3, 0.1), p.gust_omega, p.gust_k, p.gust_phase, strict=True):
             g = g + p.gust_amp * wgt * np.sin(om * t - k * s_m + ph)
     ks, kf = key_factors_np(p, t)
     if p.wind_base <= 0:

@@ -103,7 +103,7 @@ def _key_weights(p: SimParams, t):
     import drjit as dr
 
     out = []
-    for k0, k1 in zip(p.wind_keys, p.wind_keys[1:]):
+    for k0, k1 in zip(p.wind_keys, p.wind_keys[1:], strict=False):
         x = dr.clip((t - k0[0]) * (1.0 / (k1[0] - k0[0])), 0.0, 1.0)
         out.append(x * x * (3.0 - 2.0 * x))
     return out
@@ -118,7 +118,7 @@ def key_factors(p: SimParams, t):
         return 1.0, 1.0
     sp, st = p.wind_keys[0][1:3]
     speed, strength = sp + 0.0 * t, st + 0.0 * t
-    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:]):
+    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:], strict=False):
         speed, strength = dr.fma(w, k1[1] - k0[1], speed), dr.fma(w, k1[2] - k0[2], strength)
     return speed, strength
 
@@ -137,7 +137,7 @@ def wind_direction(p: SimParams, t):
     if not keyed_direction(p):
         return p.wind_dir
     a = p.wind_keys[0][3] + 0.0 * t
-    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:]):
+    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:], strict=False):
         if k1[3] != k0[3]:
             a = dr.fma(w, k1[3] - k0[3], a)
     s, c = dr.sincos(a)
@@ -184,7 +184,7 @@ def wind_speed(p: SimParams, t, xs):
          + (0.5 * b0 * fw) * (sin_wind(dr.fma(b2, t, b1 + b3) + (1.0 + b4) * xs)
                               - sin_wind(dr.fma(b2, t, b1 - b3) + (1.0 - b4) * xs)))
     if p.gust_amp > 0.0:
-        for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
+        for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase, strict=True):
             g = g + (p.gust_amp * wgt) * sin_wind(om * t - (k / p.wind_k) * xs + ph)
     base = p.wind_base * k_speed
     return dr.fma(base, soft_bound(k_strength * g * (1.0 / p.wind_base)), base)

@@ -53,7 +53,8 @@ def leaf_looks(loaded) -> dict:
     out = {}
     for name, files in texture_files(loaded).items():
         cols = [linear_rec709(c) for sp in loaded.shot.leaves.species if sp.name == name for c in sp.colours]
-        look = {role: str(path.resolve()) for role, path in files.items() if role in ("albedo", "opacity")}
+        look: dict[str, object] = {role: str(path.resolve()) for role, path in files.items()
+                                   if role in ("albedo", "opacity")}
         look["alpha"] = "albedo" in files and has_alpha(files["albedo"])
         look["tint"] = tuple(float(x) for x in np.mean(cols, axis=0))
         out[name] = look

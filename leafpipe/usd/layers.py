@@ -191,11 +191,12 @@ def _stream_frames(layer: Sdf.Layer, path: Path, samples: Iterable[InstancerSamp
                    cam_attrs: dict[str, Usd.Attribute] | None) -> tuple[int, int]:
     """Author every sample (and its camera), saving crate layers after each; first, last frame."""
     flush_each_frame = path.suffix != ".usda"
-    first = last = None
+    first: int | None = None
+    last: int | None = None
     for sample in samples:
         frame = _check_sample(sample, static, last)
         _author_leaf_frame(attrs, sample, static)
-        if cam_iter is not None:
+        if cam_iter is not None and cam_attrs is not None:
             cam = next(cam_iter, None)
             if cam is None or int(cam.frame) != frame:
                 got = "no camera sample" if cam is None else f"camera frame {cam.frame}"
@@ -206,7 +207,7 @@ def _stream_frames(layer: Sdf.Layer, path: Path, samples: Iterable[InstancerSamp
         last = frame
         if flush_each_frame:
             layer.Save()
-    if first is None:
+    if first is None or last is None:
         raise LeafpipeError(f"{path.name}: no frames to write")
     if cam_iter is not None and next(cam_iter, None) is not None:
         raise LeafpipeError(f"{path.name}: more camera samples than leaf frames "

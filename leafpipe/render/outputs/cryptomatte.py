@@ -107,7 +107,7 @@ def manifest(names: Iterable[str], float_ids=None) -> str:
     bits = np.asarray(float_ids, dtype=np.float32).reshape(-1).view(np.uint32)
     if bits.size != len(names):
         raise ValueError(f"manifest: {len(names)} names but {bits.size} float IDs")
-    return json.dumps(dict(zip(names, _hex8_all(bits))), sort_keys=True, separators=(",", ":"))
+    return json.dumps(dict(zip(names, _hex8_all(bits), strict=True)), sort_keys=True, separators=(",", ":"))
 
 
 def _hex8_all(bits: np.ndarray) -> list[str]:

@@ -165,7 +165,7 @@ def _draw_labels(sheet: np.ndarray, cells: list[tuple[int, int]], labels: list[s
     im = Image.fromarray(sheet)
     draw = ImageDraw.Draw(im)
     font = ImageFont.load_default(size=LABEL_SIZE)
-    for (y, x), text in zip(cells, labels):
+    for (y, x), text in zip(cells, labels, strict=False):
         x0, y0, x1, _ = draw.textbbox((0, 0), text, font=font)
         draw.text((x + (width - (x1 - x0)) // 2 - x0, y + 2 - y0), text, fill=(220, 220, 220), font=font)
     return np.asarray(im).copy()

@@ -104,14 +104,14 @@ def id_groups_dr_layers(layers: list, pix0: int, spp: int) -> list[tuple[np.ndar
     def body(j, counts, firsts):
         later = base + j < i
         same = [dr.gather(u32, b, base + j) == b for b in bits]
-        return (j + 1, [c + dr.select(m, u32(1), u32(0)) for c, m in zip(counts, same)],
-                [f & ~(m & later) for f, m in zip(firsts, same)])
+        return (j + 1, [c + dr.select(m, u32(1), u32(0)) for c, m in zip(counts, same, strict=True)],
+                [f & ~(m & later) for f, m in zip(firsts, same, strict=True)])
 
     _, counts, firsts = dr.while_loop((u32(0), [dr.zeros(u32, n) for _ in bits],
                                        [dr.full(dr.mask_t(u32), True, n) for _ in bits]),
                                       lambda j, c, f: j < n_spp, body)
     outs = []
-    for b, count, first in zip(bits, counts, firsts):
+    for b, count, first in zip(bits, counts, firsts, strict=True):
         rep = dr.compress(first)
         outs.append((rep // n_spp + dr.opaque(u32, int(pix0)), dr.gather(u32, b, rep), dr.gather(u32, count, rep)))
     dr.eval(outs)
@@ -147,7 +147,7 @@ class FrameSums:
         self.albedo[sl] += _block_sum(tile["albedo"], spp)
         self.motion[sl] += _block_sum(tile["motion"], spp)
         keys = ("leaf", "object")
-        for key, groups in zip(keys, id_groups_dr_layers([tile[f"{k}_id"] for k in keys], pix0, spp)):
+        for key, groups in zip(keys, id_groups_dr_layers([tile[f"{k}_id"] for k in keys], pix0, spp), strict=True):
             self.groups[key].append(groups)
         if self.seen.size:
             self.seen[_leaves_hit(tile["leaf_index"], tile["leaf_id"])] = True

@@ -320,7 +320,7 @@ def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> lis
     bark = linear_rec709(BARK_SRGB)
     for name, verts, faces in trunks(shot, floor):
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(bark)), np.asarray(bark))))
-    for s, (shape, albedo) in zip(shot.set, set_shapes):
+    for s, (shape, albedo) in zip(shot.set, set_shapes, strict=True):
         objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))
     for name, verts, faces, albedo in barks:
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(albedo)), np.asarray(albedo))))
