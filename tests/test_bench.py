@@ -30,6 +30,7 @@ def _json(capsys):
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_bench_sim_json(capsys, llvm):
     assert main(["bench", "sim", str(SCENES / "default.yaml"), *BENCH, "--json"]) == 0
     r = _json(capsys)
@@ -44,12 +45,20 @@ def test_bench_sim_json(capsys, llvm):
     tree, air = r["regimes"]["on_tree"], r["regimes"]["in_air"]
     assert tree["released_fraction"] < 0.1 and air["released_fraction"] == 1.0
     assert BYTES_ON_TREE <= tree["bytes_per_leaf"] < air["bytes_per_leaf"] == BYTES_IN_AIR
+    col = r["colliders"]              # the in-air frames with and without colliders, in the same run
+    assert col["set_piece_triangles"] >= 100_000
+    assert col["collider_triangles"] == col["set_piece_triangles"] + 2 * 8816 + 4132   # + the trees' bark
+    assert set(col["colliders"]) == {"bench_block", "maple_tree_bark", "oak_tree_bark", "birch_tree_bark"}
+    assert col["ms_per_frame_with"] > 0 and col["ms_per_frame_without"] > 0
+    assert col["ratio"] == pytest.approx(col["ms_per_frame_with"] / col["ms_per_frame_without"], rel=2e-3)
+    assert col["contact_bytes_per_leaf"] == 4 * 9          # push 3, rest time 1, point 3, normal 2
     fl = r["floor_kernels"]
     assert set(fl) == {"stream", "+table", "+wind", "+rotation", "all", "bytes_per_leaf"}
     assert fl["bytes_per_leaf"] == BYTES_FLOOR
 
 
-def test_bench_sim_drjit_and_numpy_agree(llvm):
+@pytest.mark.slow
+def test_bench_sim_drjit_and_numpy_agree(backend_name):
     """The two sides `bench sim` times agree, so its ratio compares equal work: the same set-up as
     the command above (default shot, 3000 leaves; the numpy reference on the first 500 in
     simulation order), at frames a second after half the leaves fell and of its in-air regime (every leaf
@@ -64,7 +73,9 @@ def test_bench_sim_drjit_and_numpy_agree(llvm):
     from leafpipe.bench import every_leaf_falls
 
     loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000"], "simulate")
-    loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000", *every_leaf_falls(loaded.shot)], "simulate")
+    # the bench's own figures run without collisions (its "colliders" part times them)
+    loaded = load_shot(SCENES / "default.yaml", ["leaves.count=3000", "collision.enabled=false",
+                                                 *every_leaf_falls(loaded.shot)], "simulate")
     sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
     n = 500
     inputs = sim.reference_inputs()
@@ -92,9 +103,10 @@ def test_bench_sim_drjit_and_numpy_agree(llvm):
         assert v_err.max() < 1e-3, (frame, v_err.max())
 
 
-def test_bench_frame_json(capsys, llvm):
+@pytest.mark.slow
+def test_bench_frame_json(capsys, backend_name):
     assert main(["bench", "frame", str(SCENES / "default.yaml"), "--res", "32x18", "--spp", "1",
-                 "--leaves", "200", "--json"]) == 0
+                 "--leaves", "200", "--json", "--backend", backend_name]) == 0
     r = _json(capsys)
     st = r["stages"]
     assert set(st) == {"simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write"}

@@ -122,7 +122,7 @@ def _segment_path_lengths(ds, label, variant, starts):
     pos = np.stack([_integrate(vel[:, k], 1.0 / ds.rate_hz) for k in range(2)], 1)
     ends = np.append(starts, ds.record_duration_s)
     out = []
-    for a, b in zip(ends[:-1], ends[1:]):
+    for a, b in zip(ends[:-1], ends[1:], strict=True):
         tt = np.concatenate([[a], t[(t > a) & (t < b)], [b]])
         p = np.stack([np.interp(tt, t, pos[:, k]) for k in range(2)], 1)
         out.append(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
@@ -318,6 +318,7 @@ def test_deterministic_and_seeded():
     assert not np.array_equal(a.samples, c.samples)
 
 
+@pytest.mark.slow
 def test_cli_build_reproduces_shipped_file(tmp_path):
     """`leafpipe dataset build` (the user's command) rebuilds the shipped file bit for bit."""
     import subprocess

@@ -12,6 +12,7 @@ from conftest import SCENES, leafpipe, refused
 DEFAULT = str(SCENES / "default.yaml")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("overrides, fragment", [
     (["-D", "set=[{name: rock, file: no_such_rock.ply}]"], "set[0].file: mesh file"),
     (["-D", "lighting.type=envmap", "-D", "lighting.envmap=no_such_sky.exr"], "lighting.envmap: environment map"),
@@ -54,6 +55,7 @@ def test_validate_refuses(overrides, fragment):
     assert fragment in refused("validate", DEFAULT, *overrides)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["render", "cache", "simulate"])
 def test_commands_run_the_same_preflight(command, tmp_path):
     """render, cache and simulate refuse what validate refuses, before writing anything."""
@@ -94,6 +96,7 @@ def test_the_camera_ground_check_is_the_flat_grounds():
         validate_dict({**base, "ground": {"height": 2.0, **terrain}}, file="<test>")
 
 
+@pytest.mark.slow
 def test_corrupt_set_piece_and_dataset_are_refused(tmp_path):
     bad = tmp_path / "rock.ply"
     bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
@@ -116,7 +119,7 @@ def test_alias_bomb_is_refused_at_once(tmp_path):
     """Nested aliases would expand to 9^7 items; the file is refused by the event scan, before
     anything is built (the test would hang on the old loader)."""
     rows = ['a: &a ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
-    for prev, name in zip("abcdef", "bcdefg"):
+    for prev, name in zip("abcdef", "bcdefg", strict=True):
         rows.append(f"{name}: &{name} [" + ", ".join([f"*{prev}"] * 9) + "]")
     shot = tmp_path / "bomb.yaml"
     shot.write_text("version: 1\n" + "\n".join(rows) + "\n")
@@ -133,6 +136,7 @@ def test_validate_summary():
                            "~591 MiB to render, ~223 MiB to simulate or cache)")
 
 
+@pytest.mark.slow
 def test_farm_memory_is_the_workers(tmp_path):
     """9M leaves need ~20.7 GiB to render: refused for a 16 GiB node (the default), accepted for 64."""
     assert "80% of the worker's 16.0 GiB" in refused("farm", "openjd", DEFAULT, "--leaves", "9000000",
@@ -152,6 +156,7 @@ def test_cuda_without_a_gpu_is_one_line():
     assert "cuda" in refused("validate", DEFAULT, "--backend", "cuda").lower()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, fragment", [
     (["bench", "quality", DEFAULT, "--frame", "5"], "--frame: frame 5 is outside the shot's range 1001:1072"),
     (["bench", "frame", DEFAULT, "--frame", "99999"], "--frame: frame 99999 is outside"),
@@ -240,6 +245,7 @@ def _usd(path, points=None, positions=None, quats=None):
 NAN = float("nan")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case, fragment", [
     ("ply_card", "emitters[0].from_mesh.file: a.ply: card 1 corner 2 has a non-finite coordinate: (0.35, nan, 0)"),
     ("ply_bark", "emitters[0].from_mesh.file: a.ply: a bark vertex has a non-finite coordinate: (nan, 1.6, 0)"),
@@ -301,6 +307,7 @@ def test_a_nan_card_is_degenerate():
 
 
 # ----------------------------------------------------------------------------- memory of pixels (issue 21, 6)
+@pytest.mark.slow
 def test_render_memory_counts_pixels(tmp_path):
     """The render estimate grows by 2000 bytes a pixel (README: measured 1.3 kB at 1 spp, 1.9 kB
     at 64), so 16384 x 16384 is refused at render.resolution where 32 x 18 passes; the farm node's
@@ -348,6 +355,7 @@ def test_render_memory_estimate_covers_the_measured_peak(tmp_path):
 
 
 # ----------------------------------------------------------------------------- work that cannot finish (issue 21, 7)
+@pytest.mark.slow
 @pytest.mark.parametrize("override, fragment", [
     ("simulation.wind_dt_s=1e-8", "simulation.wind_dt_s: 2.3e+09 steps over the simulation's 23.0417 s "
                                   "(preroll_s and the shot's frames), more than 262144: use wind_dt_s >= 8.79e-05 s"),
@@ -389,6 +397,7 @@ def test_contact_bound_is_the_landing_search_horizon():
     assert MAX_CONTACT_STEPS == 2**SEARCH_BITS
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, fragment", [
     (["--species", "maple", "--depth", "8", "--leaves-per-tip", "1000"],
      "--depth 8 and --leaves-per-tip 1000: the maple would have 6561000 leaf cards (3^8 twigs x 1000), more than 200000"),

@@ -7,6 +7,7 @@ import functools
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -222,7 +223,7 @@ def _expected(err: dict) -> str | None:
     return table.get(t)
 
 
-def _first_error(errors: list[dict]) -> dict:
+def _first_error(errors: Sequence[Any]) -> Any:
     """The error to report: an unknown key first (a typo such as ``emiters:`` also makes the key it
     meant "missing"; the typo is the cause), else pydantic's first."""
     return next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
@@ -278,10 +279,9 @@ def validate_dict(raw: Any, *, file: str, lines: dict | None = None,
     version, :mod:`.versions`), raising the first error as a located ConfigError."""
     lines = lines or {}
     override_paths = override_paths or {}
-    expected = f"a mapping with version: {SCHEMA_VERSION}"
     if not isinstance(raw, dict):
         raise ConfigError("a shot file must be a YAML mapping", file=file, line=1,
-                          got=type(raw).__name__, expected=expected)
+                          got=type(raw).__name__, expected=f"a mapping with version: {SCHEMA_VERSION}")
     if "version" not in raw:
         raise ConfigError("missing schema version", file=file, line=1, key="version", expected=f"version: {SCHEMA_VERSION}")
     version = raw["version"]
@@ -364,7 +364,7 @@ def _trim_loc(raw, loc):
     return tuple(out)
 
 
-def load_shot(path: str | os.PathLike, overrides: list[str] = (), workload: str = "render",
+def load_shot(path: str | os.PathLike, overrides: Sequence[str] = (), workload: str = "render",
               memory_bytes: int | None = None) -> LoadedShot:
     """Load, override and validate a shot file; raise ConfigError with file/line/key on any problem
     (including a leaf count that ``workload``, see :data:`WORKLOADS`, cannot hold in memory: this

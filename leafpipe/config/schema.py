@@ -18,6 +18,7 @@ fields here under their section, so one schema describes the whole shot.
 from __future__ import annotations
 
 import math
+import typing
 from fractions import Fraction
 from pathlib import Path
 from typing import Annotated, Literal
@@ -62,7 +63,7 @@ def _located_error(loc: tuple, value, message: str, expected: str | None = None)
     return ValidationError.from_exception_data("Shot", [InitErrorDetails(type=err, loc=loc, input=value)])
 
 
-DEFAULT_INITIAL_LABEL_PROBS = tuple(w / 21.0 for w in (6, 5, 4, 3, 2, 1))
+DEFAULT_INITIAL_LABEL_PROBS = (6 / 21.0, 5 / 21.0, 4 / 21.0, 3 / 21.0, 2 / 21.0, 1 / 21.0)
 
 class FeatureSettings(StrictModel):
     """How the per-leaf trajectory features are drawn (shot config key ``features``)."""
@@ -163,11 +164,11 @@ class LeafTextures(StrictModel):
 class Species(StrictModel):
     """One leaf species of the population."""
 
-    name: Literal[SPECIES] = Field(description="Leaf shape from leafpipe's atlas.")
+    name: Literal[SPECIES] = Field(description="Leaf shape from leafpipe's atlas.")  # type: ignore[valid-type]
     weight: float = Field(1.0, ge=0, description="Relative share of the population.")
     size_m: tuple[PosFloat, PosFloat] = Field((0.08, 0.08), description="Mean leaf size (width, length) in metres.")
     size_jitter: float = Field(0.2, ge=0, lt=1, description="Relative per-leaf size variation (uniform +- this fraction).")
-    colours: list[Colour] = Field(default_factory=lambda: ["#c8581e"], min_length=1,
+    colours: list[Colour] = Field(default_factory=lambda: list[Colour](["#c8581e"]), min_length=1,
                                   description="Tints (sRGB hex or [r, g, b] in 0..1); each leaf picks one and varies it slightly. Default ['#c8581e'], or ['#ffffff'] with textures.albedo.")
     textures: LeafTextures = Field(default_factory=LeafTextures,
                                    description="Leaf textures from files, in place of the procedural atlas.")
@@ -355,7 +356,7 @@ class Wind(StrictModel):
     @classmethod
     def _keys(cls, v):
         times = [k.time_s for k in v]
-        if any(b <= a for a, b in zip(times, times[1:])):
+        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
             raise ValueError("wind.keys must be sorted by strictly increasing time_s")
         return v
 
@@ -562,6 +563,9 @@ class SetMesh(StrictModel):
         return self
 
 
+ExrLayer = Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]
+
+
 class ExrOutput(StrictModel):
     """Multi-layer EXR output."""
 
@@ -569,8 +573,8 @@ class ExrOutput(StrictModel):
                       "(exactly one run of #: the frame number).")
     compression: Literal["zip", "dwaa", "piz", "none"] = Field("zip", description="Compression; dwaa applies to the beauty.")
     colour_space: Literal["acescg", "rec709"] = Field("acescg", description="Output colour space (linear).")
-    layers: list[Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]] = Field(
-        default_factory=lambda: ["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"],
+    layers: list[ExrLayer] = Field(
+        default_factory=lambda: list(typing.get_args(ExrLayer)),
         description="Layers written besides RGBA.")
 
     @field_validator("path")
@@ -639,6 +643,20 @@ class Simulation(StrictModel):
                              "integrates the wind drift from the simulation start: cost grows with preroll_s.")
 
 
+# ----------------------------------------------------------------------------- collision (issue 22)
+class Collision(StrictModel):
+    """How leaves collide with the set: the ``set[]`` pieces (rest surfaces), the bark of the
+    ``from_mesh`` trees and the procedural trunks (deflect only); docs/motion-model.md, collisions."""
+
+    enabled: bool = Field(True, description="Leaves collide with the set pieces, the bark and the trunks "
+                          "(false: they fall through them, and only the ground stops them).")
+    rest_slope_deg: float = Field(35.0, ge=0.0, le=89.0, description="A leaf touching a set piece where it is "
+                                  "flatter than this (degrees from horizontal) comes to rest there and settles "
+                                  "flat on it; on steeper parts, and on bark and trunks, it slides or glances off.")
+    friction: float = Field(0.3, ge=0.0, lt=1.0, description="Share of a leaf's motion along a surface it "
+                            "slides on that contact takes away each step (0: frictionless; below 1, so it never sticks).")
+
+
 class Shot(StrictModel):
     """A leafpipe shot, schema version 2 (:data:`SCHEMA_VERSION`)."""
 
@@ -660,6 +678,7 @@ class Shot(StrictModel):
     render: RenderSettings = Field(default_factory=RenderSettings, description="Render settings.")
     set: list[SetMesh] = Field(default_factory=list, description="Set geometry from files.")
     simulation: Simulation = Field(default_factory=Simulation, description="Simulation.")
+    collision: Collision = Field(default_factory=Collision, description="Collisions with the set.")
     outputs: Outputs = Field(default_factory=Outputs, description="Outputs.")
 
     @model_validator(mode="after")

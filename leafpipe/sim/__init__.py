@@ -9,7 +9,8 @@ trajectory of each leaf through the motion dataset); the kernels -- :mod:`.layou
 :mod:`.leafsim`, :class:`LeafSim`, the one object per shot that owns them. :mod:`.reference` is
 the kernels' plain numpy twin, for the tests and the benchmark.
 
-New simulation terms (colliders) are kernels beside :mod:`.contact`, reading their constants from
+:mod:`.collide` (collisions with the set: a contact state stepped with the drift, rays through a
+collider-only Mitsuba scene) sits beside :mod:`.contact`, reading its constants from
 :class:`SimParams`.
 """
 

@@ -13,6 +13,7 @@ below without touching the cache. Nothing is kept per frame.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from fractions import Fraction
 
@@ -21,7 +22,7 @@ import numpy as np
 from leafpipe import backend, rng
 from leafpipe.motion.dataset import load_shot_dataset
 from leafpipe.frames import frame_time
-from leafpipe.sim import kernels, quads
+from leafpipe.sim import collide, kernels, quads
 from leafpipe.sim.inputs import sim_inputs
 from leafpipe.sim.params import SimParams
 from leafpipe.sim.quads import QuadBuffers
@@ -90,15 +91,33 @@ class LeafSim:
                                       release_turn=inp.emitters.cards is not None)
         self.table = motion_table(samples, self.params.rate_hz)
         self.packed = kernels.build_packed(self.cons, traj, self.geo, q0, self.table, self.params, self.n)
+        self.colliders = None                   # :class:`.collide.ColliderData` (None: no colliders)
+        if inp.collision is not None:
+            self._build_colliders(inp.collision, samples)
         # The frame kernels read only the packed streams: the 35 trajectory arrays (140 MB at 1M
         # leaves) are dropped and rebuilt, bit for bit, if a test or the benchmark asks (traj).
         del traj
         self._traj = None
         self._q0 = q0
-        self._initial = kernels.initial(self.packed, self.params, self.n)[0]   # drift state at t = 0
+        self._initial = kernels.initial(self.packed, self.params, self.n, self.colliders)[0]   # drift state at t = 0
         self._cache_k, self._cache = 0, (self._initial, None)
         self._quad_static = None
         self.fps: Fraction = shot.frames.rate
+
+    def _build_colliders(self, c, samples):
+        """The collider scene and occupancy grid (:mod:`.collide`); the grid's cells reach a leaf's
+        half diagonal, one step's travel (:func:`.collide.speed_bound`) and the clearance further."""
+        import drjit as dr
+
+        size = self.geo.size
+        radius = 0.5 * float(dr.max(dr.sqrt(size[0] * size[0] + size[1] * size[1]))[0]) if self.n else 0.0
+        v_rec = float(np.linalg.norm(samples[..., :3], axis=-1).max())
+        fs = float(dr.max(self.cons.fall_scale)[0]) if self.n else 1.0
+        wi = float(dr.max(self.cons.wind_i)[0]) if self.n else 1.0
+        travel = collide.speed_bound(self.packed, self.params, fs, wi, v_rec, self.n) * self.params.wind_dt
+        margin = radius + travel + collide.CLEAR_M + collide.SLACK_M
+        cp, self.colliders = collide.build(c.colliders, c.rest_slope_deg, c.friction, margin)
+        self.params = dataclasses.replace(self.params, collide=cp)
 
     def _streams(self, ids):
         """:func:`.streams.build_streams` of the leaves ``ids`` (UInt32) of this shot."""
@@ -130,13 +149,13 @@ class LeafSim:
         k, h = grid_index(t, self.params.wind_dt)
         base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, (self._initial, None))
         if k > base_k:
-            base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k)
+            base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k, self.colliders)
         elif base[1] is None and h == 0.0:          # grid point 0: the output built with the initial state
-            base = kernels.initial(self.packed, self.params, self.n)
+            base = kernels.initial(self.packed, self.params, self.n, self.colliders)
         self._cache_k, self._cache = k, base
         if h == 0.0:
             return base[1]
-        return kernels.partial_step(base[0], self.packed, self.params, self.n, k, t)
+        return kernels.partial_step(base[0], self.packed, self.params, self.n, k, t, self.colliders)
 
     def state_at(self, frame: int, offset: float = 0.0) -> LeafState:
         """State at ``frame`` (+ ``offset`` in frames, motion blur: [-0.5, 0.5])."""
@@ -206,6 +225,30 @@ class LeafSim:
             out = {k: v[self._id_order] for k, v in out.items()}
         elif order != "sim":
             raise ValueError(f"to_numpy: order must be 'id' or 'sim' (got {order!r})")
+        return out
+
+    def contact_numpy(self, order: str = "id") -> dict | None:
+        """The contact state (:mod:`.collide`) at the last grid point computed (the frame asked for
+        last, or the grid point below a sub-frame): ``push`` (N, 3) m, ``t_rest`` (N,) (+inf while
+        not resting), ``rest_point`` (N, 3), ``rest_normal`` (N, 3); None without colliders."""
+        cs = self._cache[0].contact
+        if cs is None:
+            return None
+        n = self.n
+
+        def col(*xs):
+            return np.stack([np.broadcast_to(np.asarray(x, dtype=np.float32), (n,)) for x in xs], axis=1)
+
+        nx, nz = np.asarray(cs.rest_nx, np.float32), np.asarray(cs.rest_nz, np.float32)
+        out = {"push": col(cs.push_x, cs.push_y, cs.push_z), "t_rest": col(cs.t_rest)[:, 0],
+               "rest_point": col(cs.rest_x, cs.rest_y, cs.rest_z),
+               "rest_normal": col(nx, np.sqrt(np.maximum(1 - nx * nx - nz * nz, 0)), nz)}
+        if order == "id":
+            if self._id_order is None:
+                self._id_order = np.argsort(self._ids_np, kind="stable")
+            out = {k: v[self._id_order] for k, v in out.items()}
+        elif order != "sim":
+            raise ValueError(f"contact_numpy: order must be 'id' or 'sim' (got {order!r})")
         return out
 
     def schedule(self) -> dict:

@@ -8,7 +8,8 @@ exactly for the wind at each step's midpoint on the absolute grid ``t_k = k wind
 as the gust term (:func:`wind_speed`), its spatial argument the height and cross-wind position
 over a wavelength (:func:`gust_coordinate`), so the along-wind speed never varies along the wind
 (divergence-free). The drift state per leaf (:class:`DriftState`) is (D, u) in x and z (or along the
-wind, when the keys do not turn it) and the gust coordinate at the grid point.
+wind, when the keys do not turn it) and the gust coordinate at the grid point; where the shot has
+colliders, also the contact state (:mod:`.collide`), stepped on the same grid.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ class DriftState:
     slope_x: Any
     slope_z: Any
     prim_x: Any
+    contact: Any = None      # :class:`.collide.ContactState` where the shot has colliders, else None
 
 
 def rest_state(p: SimParams, n: int) -> DriftState:
@@ -101,7 +103,7 @@ def _key_weights(p: SimParams, t):
     import drjit as dr
 
     out = []
-    for k0, k1 in zip(p.wind_keys, p.wind_keys[1:]):
+    for k0, k1 in zip(p.wind_keys, p.wind_keys[1:], strict=False):
         x = dr.clip((t - k0[0]) * (1.0 / (k1[0] - k0[0])), 0.0, 1.0)
         out.append(x * x * (3.0 - 2.0 * x))
     return out
@@ -116,7 +118,7 @@ def key_factors(p: SimParams, t):
         return 1.0, 1.0
     sp, st = p.wind_keys[0][1:3]
     speed, strength = sp + 0.0 * t, st + 0.0 * t
-    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:]):
+    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:], strict=False):
         speed, strength = dr.fma(w, k1[1] - k0[1], speed), dr.fma(w, k1[2] - k0[2], strength)
     return speed, strength
 
@@ -135,7 +137,7 @@ def wind_direction(p: SimParams, t):
     if not keyed_direction(p):
         return p.wind_dir
     a = p.wind_keys[0][3] + 0.0 * t
-    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:]):
+    for w, k0, k1 in zip(_key_weights(p, t), p.wind_keys, p.wind_keys[1:], strict=False):
         if k1[3] != k0[3]:
             a = dr.fma(w, k1[3] - k0[3], a)
     s, c = dr.sincos(a)
@@ -182,7 +184,7 @@ def wind_speed(p: SimParams, t, xs):
          + (0.5 * b0 * fw) * (sin_wind(dr.fma(b2, t, b1 + b3) + (1.0 + b4) * xs)
                               - sin_wind(dr.fma(b2, t, b1 - b3) + (1.0 - b4) * xs)))
     if p.gust_amp > 0.0:
-        for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase):
+        for wgt, om, k, ph in zip(GUST_WEIGHT, p.gust_omega, p.gust_k, p.gust_phase, strict=True):
             g = g + (p.gust_amp * wgt) * sin_wind(om * t - (k / p.wind_k) * xs + ph)
     base = p.wind_base * k_speed
     return dr.fma(base, soft_bound(k_strength * g * (1.0 / p.wind_base)), base)
@@ -195,13 +197,15 @@ def dr_if(cond, f_true, f_false, arg, label: str):
     return dr.if_stmt((arg,), cond, f_true, f_false, label=label)
 
 
-def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: bool):
+def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: bool, t_stop=None):
     """Eqs. (6)-(7) with drag for a leaf released before t_end: the drift velocity u relaxes to
     the wind, du/dt = (W_I V_W(t, s(t)) d(t) - u) / tau, dD/dt = u, over the part [t0, t1] of the
     step the leaf spends in the air (t0 = max(t_k, release), t1 = min(t_end, detection)), exactly for
     the wind taken at the step's midpoint (time, direction and gust coordinate, the mean of its
-    values at t0 and t1), per horizontal axis. A released leaf starts from u = 0. Returns
-    (DriftState at t_end, primitive pose at t1)."""
+    values at t0 and t1), per horizontal axis. A released leaf starts from u = 0. ``t_stop`` replaces
+    the detection time where the shot has colliders (:mod:`.collide`: the time a leaf came to rest,
+    or +inf where a push made the analytic landing wrong). Returns (DriftState at t_end, primitive
+    pose at t1); the contact state is passed through."""
     import drjit as dr
 
     m = backend.current().module
@@ -214,12 +218,15 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
         side = s.drift_z is not None
         return DriftState(drift_x=m.Float(s.drift_x), drift_z=m.Float(s.drift_z) if side else None,
                           slope_x=m.Float(0.0) + 0.0 * s.slope_x,
-                          slope_z=m.Float(0.0) + 0.0 * s.slope_z if side else None, prim_x=m.Float(tr[5]))
+                          slope_z=m.Float(0.0) + 0.0 * s.slope_z if side else None, prim_x=m.Float(tr[5]),
+                          contact=s.contact)
 
     def f_keep(s):
         return s
 
     st = dr_if(t_rel >= t_k, f_first, f_keep, st, "first_air")
+    if t_stop is not None:
+        t_det = t_stop
     t0 = dr.maximum(t_k, t_rel)
     t1 = dr.minimum(t_end, t_det)
     h = dr.maximum(t1 - t0, 0.0)
@@ -239,10 +246,10 @@ def air_step(lf: PackedLeaf, p: SimParams, t_k, t_end, st: DriftState, full: boo
 
     if st.drift_z is None:                 # along the constant wind direction
         d_a, u_a = relax(st.drift_x, st.slope_x, g)
-        return DriftState(drift_x=d_a, drift_z=None, slope_x=u_a, slope_z=None, prim_x=s1), pose
+        return DriftState(drift_x=d_a, drift_z=None, slope_x=u_a, slope_z=None, prim_x=s1, contact=st.contact), pose
     d_x, u_x = relax(st.drift_x, st.slope_x, g * dx)
     d_z, u_z = relax(st.drift_z, st.slope_z, g * dz)
-    return DriftState(drift_x=d_x, drift_z=d_z, slope_x=u_x, slope_z=u_z, prim_x=s1), pose
+    return DriftState(drift_x=d_x, drift_z=d_z, slope_x=u_x, slope_z=u_z, prim_x=s1, contact=st.contact), pose
 
 
 def hang_step(lf: PackedLeaf, p: SimParams, t_end, st: DriftState) -> DriftState:
