@@ -44,7 +44,7 @@ camera: {position: [0.0, 1.7, 9.5], target: [0.0, 2.6, -2.5]}
 """
 
 # a string field of the schema with shell metacharacters in it: must arrive as one argv element
-EVIL_D = "outputs.exr.path=r/x; touch {marker} #/####.exr"
+EVIL_D = "outputs.exr.path=r/x; touch {marker} ;/####.exr"     # one # run: a second is refused
 
 
 def _env():
@@ -138,7 +138,7 @@ def test_plan_covers_frames_once(spec, size):
 def test_plan_cli(capsys, shot_file):
     shot = shot_file(TINY_SHOT)
     assert main(["farm", "plan", str(shot), "--chunk-size", "5"]) == 0
-    assert capsys.readouterr().out.split() == ["1001:1005", "1006:1010", "1011:1012"]
+    assert capsys.readouterr().out.split() == ["1001:1004", "1005:1008", "1009:1012"]   # 12 frames: 3 even chunks
     assert main(["farm", "plan", str(shot), "--frames", "1001:1003,1008", "--chunk-size", "2"]) == 0
     assert capsys.readouterr().out.split() == ["1001:1002", "1003", "1008"]
 

@@ -37,8 +37,9 @@ render:
   motion_blur: {shutter_deg: 0}
   denoise: false
 """
-# 1001:1010 in chunks of 4, written out from the frame spec: 1001-1004, 1005-1008, 1009-1010.
-CHUNKS = [[1001, 1002, 1003, 1004], [1005, 1006, 1007, 1008], [1009, 1010]]
+# 1001:1010 in chunks of 4, written out from the frame spec as OpenJD's CONTIGUOUS chunking splits a
+# range (as even as they can be, the longer chunks first): 1001-1004, 1005-1007, 1008-1010.
+CHUNKS = [[1001, 1002, 1003, 1004], [1005, 1006, 1007], [1008, 1009, 1010]]
 
 
 # ----------------------------------------------------------------------------------- farm chunks
@@ -46,11 +47,11 @@ def test_farm_plan_prints_the_chunks_of_the_spec(tmp_path, capsys):
     shot = tmp_path / "shot.yaml"
     shot.write_text(SHOT)
     assert main(["farm", "plan", str(shot), "--chunk-size", "4"]) == 0
-    assert capsys.readouterr().out.split() == ["1001:1004", "1005:1008", "1009:1010"]
+    assert capsys.readouterr().out.split() == ["1001:1004", "1005:1007", "1008:1010"]
     assert main(["farm", "plan", str(shot), "--frames", "1001-1010", "--chunk-size", "4"]) == 0
-    assert capsys.readouterr().out.split() == ["1001:1004", "1005:1008", "1009:1010"]
+    assert capsys.readouterr().out.split() == ["1001:1004", "1005:1007", "1008:1010"]
     assert main(["farm", "plan", str(shot), "--frames", "1001:1003,1005:1010", "--chunk-size", "4"]) == 0
-    assert capsys.readouterr().out.split() == ["1001:1003", "1005:1008", "1009:1010"]
+    assert capsys.readouterr().out.split() == ["1001:1003", "1005:1007", "1008:1010"]
 
 
 def _bundle_chunks(tmp_path, frames: str, size: int) -> dict[str, list[str]]:
@@ -85,9 +86,6 @@ def test_bundle_runs_the_chunks_of_the_spec(tmp_path):
     assert got["stitch"] == ["1001-1012"]
 
 
-@pytest.mark.xfail(strict=True, reason="found by this test: OpenJD balances CONTIGUOUS chunks (10 frames in "
-                   "chunks of 4 run as 4, 3, 3), `farm plan` cuts greedily (4, 4, 2); the README says farm "
-                   "plan prints the chunks a bundle will run")
 def test_farm_plan_is_what_the_bundle_runs(tmp_path, capsys):
     got = _bundle_chunks(tmp_path, "1001:1010", 4)
     capsys.readouterr()

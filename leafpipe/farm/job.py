@@ -39,12 +39,26 @@ PARAMETERS = ("ShotFile", "Frames", "ChunkSize", "Overrides", "OutputDir", "Rend
 
 
 def plan(frames: list[int], chunk_size: int) -> list[list[int]]:
-    """The job's chunks of ``frames`` (fixed ``chunk_size``).
+    """The job's chunks of ``frames`` (at most ``chunk_size`` frames each).
 
-    Each run of consecutive frames is cut into pieces of at most ``chunk_size`` frames; a chunk
-    never spans a gap (a strided spec like ``1001:1010x2`` gives one-frame chunks).
+    Each run of consecutive frames of ``n`` frames is cut into ``ceil(n / chunk_size)`` chunks as
+    even as they can be (sizes ``n // count`` or one more, the longer ones spread over the run), the
+    split OpenJD's ``CONTIGUOUS`` task chunking makes of a range, so the plan is what a bundle's
+    tasks run (10 frames in chunks of 4: 4, 3, 3, not 4, 4, 2); a chunk never spans a gap (a strided
+    spec like ``1001:1010x2`` gives one-frame chunks).
     """
-    return chunks(frames, chunk_size)
+    out: list[list[int]] = []
+    for run in chunks(frames, None):
+        count = -(-len(run) // chunk_size) if chunk_size >= 1 else 1
+        small, extra = divmod(len(run), count)
+        sizes = [small] * count
+        for i in range(extra):
+            sizes[(i * count) // extra] += 1
+        start = 0
+        for size in sizes:
+            out.append(run[start:start + size])
+            start += size
+    return out
 
 
 @dataclass(frozen=True)
