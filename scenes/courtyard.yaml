@@ -20,7 +20,7 @@ emitters:
      release: {start_s: -12.0, end_s: 1.5, fraction: 0.25}}
   # out of frame above the props: the leaves that lie on them by the first frame, and a few still falling
   - {name: over_props, center: [0.0, 5.5, -1.0], radii: [5.5, 0.6, 3.0], trunk: false, weight: 1.0,
-     release: {start_s: -12.0, end_s: -2.0}}
+     release: {start_s: -12.0, end_s: -6.0}}
 wind: {strength: 0.3, base_speed_mps: 0.3, direction: [1.0, 0.0, 0.2]}
 ground:
   height: -0.25
