@@ -14,6 +14,8 @@ from imaging import crypto_matte
 from leafpipe.cli import main
 
 W, H, SPP = 64, 36, 16
+# leaves per shot in the test: the courtyard's slab keeps most of 300 leaves out of a 64x36 frame
+LEAVES = {"courtyard.yaml": 2000}
 
 
 def predicted_leaf_pixels(shot, frame: int) -> tuple[float, float]:
@@ -42,9 +44,10 @@ def test_example_scene_renders_and_caches(scene, tmp_path, capsys, backend_name)
     from leafpipe.render.outputs.exr import read_exr
     from leafpipe.usd.read import read_positions, read_sample
 
-    shot = load_shot(SCENES / scene, ["leaves.count=300", f"render.resolution=[{W}, {H}]"]).shot
+    n = LEAVES.get(scene, 300)
+    shot = load_shot(SCENES / scene, [f"leaves.count={n}", f"render.resolution=[{W}, {H}]"]).shot
     f = shot.frames.start + 12
-    tiny = ["--leaves", "300", "-D", f"render.aov_spp={SPP}", "--backend", backend_name]
+    tiny = ["--leaves", str(n), "-D", f"render.aov_spp={SPP}", "--backend", backend_name]
     assert main(["render", str(SCENES / scene), "--frames", str(f), "--res", f"{W}x{H}", "--spp", str(SPP),
                  "--out", str(tmp_path / "r"), *tiny]) == 0, capsys.readouterr().err
     ch, header = read_exr(tmp_path / "r" / f"{shot.name}.{f:04d}.exr")
@@ -63,7 +66,7 @@ def test_example_scene_renders_and_caches(scene, tmp_path, capsys, backend_name)
     assert main(["cache", "--stitch", str(tmp_path / "c")]) == 0, capsys.readouterr().err
     root = tmp_path / "c" / f"{shot.name}.usdc"
     ids, pos = read_positions(root, f)
-    assert len(ids) == 300 and pos.shape == (300, 3)
+    assert len(ids) == n and pos.shape == (n, 3)
     # ... and its samples are `leafpipe simulate`'s arrays for the same frames, leaf by leaf
     npz = tmp_path / "sim.npz"
     assert main(["simulate", str(SCENES / scene), "--frames", f"{shot.frames.start}:{f}", "-o", str(npz),
