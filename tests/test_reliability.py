@@ -214,7 +214,7 @@ def test_full_disk_stitch_and_cache_keep_the_complete_cache(made):
     assert _snapshot(cache) == before and _temporaries(cache) == []
     rc, _, err = _limited(2048, "cache", str(made / "tiny.yaml"), "--leaves", "400", "--out", str(cache),
                           "--frames", "1:4", "--force")
-    _one_error(rc, err, cache / "clips" / "tiny.leaves.0001.usdc")
+    _one_error(rc, err, cache / "clips" / "tiny.leaves.0001-0004.usdc")
     after = _snapshot(cache)
     kept = [k for k in before if k.startswith("textures") or ".leaves." in k]       # clip layers, textures
     assert kept and all(after[k] == before[k] for k in kept)
