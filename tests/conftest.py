@@ -91,6 +91,13 @@ def llvm():
         yield b
 
 
+@pytest.fixture(scope="module")
+def llvm_module():
+    """The LLVM backend for a module-scoped fixture (a simulation or a frame built once per module)."""
+    with selected_backend("llvm") as b:
+        yield b
+
+
 BACKEND_PARAMS = [pytest.param("llvm", id="llvm"),
                   pytest.param("cuda", id="cuda", marks=pytest.mark.cuda)]
 

@@ -133,7 +133,7 @@ def yard_sim(path, overrides=()):
 
 
 @pytest.fixture(scope="module")
-def yard(tmp_path_factory, llvm):
+def yard(tmp_path_factory, llvm_module):
     """600 leaves over the box, the ramp and the wall, still air; states at every frame of 6 s."""
     path = write_yard(tmp_path_factory.mktemp("yard"))
     sim = yard_sim(path)

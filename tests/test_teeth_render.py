@@ -65,7 +65,7 @@ def _srgb8(lin):
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory, llvm):
+def tiny(tmp_path_factory, llvm_module):
     """Frames 1-3 of the tiny shot at 32x18, 2 spp: (shot file, output dir)."""
     tmp = tmp_path_factory.mktemp("teeth_render")
     shot = tmp / "tiny.yaml"

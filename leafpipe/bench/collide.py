@@ -80,10 +80,11 @@ def collide_regime(loaded, sim_off, frames: list[int]) -> dict:
     and with (the shot's colliders and the block), interleaved frame by frame."""
     import drjit as dr
 
+    from leafpipe.atomic import scratch_dir
     from leafpipe.sim import LeafSim
     from leafpipe.sim.collide import CONTACT_FLOATS
 
-    with tempfile.TemporaryDirectory(prefix="leafpipe-bench-") as tmp:
+    with scratch_dir(Path(tempfile.gettempdir()) / "leafpipe-bench") as tmp:   # the one temp scheme
         shot = with_block(loaded.shot, write_block(Path(tmp)))
         t0 = time.perf_counter()
         sim_on = LeafSim(shot, base_dir=loaded.base_dir)
