@@ -11,8 +11,8 @@ frames: {start: 1001, end: 1036, fps: 24}
 leaves:
   count: 20000
   species:
-    - {name: maple, weight: 0.6, size_m: [0.09, 0.11], colours: ["#c4471b", "#e0921f", "#9c2a14", "#d8b02a"]}
-    - {name: oak, weight: 0.4, size_m: [0.07, 0.10], colours: ["#8a5a22", "#a8742c", "#6e4a1c"]}
+    - {name: maple, weight: 0.6, size_m: [0.09, 0.11], mass_per_area_gsm: 65, colours: ["#c4471b", "#e0921f", "#9c2a14", "#d8b02a"]}
+    - {name: oak, weight: 0.4, size_m: [0.07, 0.10], mass_per_area_gsm: 90, colours: ["#8a5a22", "#a8742c", "#6e4a1c"]}
   wind_susceptibility: {min: 0.4, max: 0.9}
 emitters:
   # the tree behind the props: 25 % of its leaves fall during the pre-roll and the shot

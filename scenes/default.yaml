@@ -10,9 +10,9 @@ frames: {start: 1001, end: 1072, fps: 24}
 leaves:
   count: 70000
   species:
-    - {name: maple, weight: 0.5, size_m: [0.10, 0.10], colours: ["#c4471b", "#e0921f", "#9c2a14", "#d8b02a"]}
-    - {name: oak, weight: 0.3, size_m: [0.07, 0.11], colours: ["#8a5a22", "#a8742c", "#6e4a1c"]}
-    - {name: birch, weight: 0.2, size_m: [0.05, 0.07], colours: ["#e6c23a", "#d9a826", "#b9a032"]}
+    - {name: maple, weight: 0.5, size_m: [0.10, 0.10], mass_per_area_gsm: 65, colours: ["#c4471b", "#e0921f", "#9c2a14", "#d8b02a"]}
+    - {name: oak, weight: 0.3, size_m: [0.07, 0.11], mass_per_area_gsm: 90, colours: ["#8a5a22", "#a8742c", "#6e4a1c"]}
+    - {name: birch, weight: 0.2, size_m: [0.05, 0.07], mass_per_area_gsm: 75, colours: ["#e6c23a", "#d9a826", "#b9a032"]}
   wind_susceptibility: {min: 0.5, max: 1.1}
 emitters:
   # the trees: every leaf card of the asset is a leaf; 30 % of them fall between 20 s before the

@@ -6,7 +6,7 @@ frames: {start: 1, end: 48, fps: "24000/1001"}
 leaves:
   count: 20000
   species:
-    - {name: birch, size_m: [0.05, 0.07], colours: ["#e6c23a", [0.85, 0.62, 0.15]]}
+    - {name: birch, size_m: [0.05, 0.07], mass_per_area_gsm: 75, colours: ["#e6c23a", [0.85, 0.62, 0.15]]}
   wind_susceptibility: {min: 0.9, max: 1.4}
 features:
   duration_concentration: 2.0

@@ -75,11 +75,18 @@ def test_dominant_frequency_in_range(ds):
 
 
 def test_pf_lateral_amplitude_and_alternation(ds, specs):
-    """x from integrated v_x matches Eq. (1) per segment: swing 2 A_x / Omega, alternating sides."""
+    """x from integrated v_x matches Eq. (1) per segment plus the glide G t: swing 2 A_x / Omega,
+    alternating sides; the mean sideways velocity is the glide (Eq. (1)'s swings cancel)."""
     dt = 1.0 / ds.rate_hz
     t = _t(ds)
     for v, spec in enumerate(specs[IDX["PF"]]):
-        x = _integrate(ds.samples[IDX["PF"], v, :, 0].astype(np.float64), dt)
+        vx = ds.samples[IDX["PF"], v, :, 0].astype(np.float64)
+        # each segment's mean v_x is s_j (2/pi) A_x,j (similar, not equal, A_x: nearly cancelling)
+        swings = (spec.seg_dir * spec.seg_ax * spec.seg_duration_s).sum() * (2 / np.pi) / spec.record_s
+        assert vx.mean() == pytest.approx(spec.glide_mps + swings, abs=1e-4)
+        assert abs(swings) < 0.1 * spec.glide_mps
+        assert 0.2 * spec.descent_mps <= spec.glide_mps <= 0.8 * spec.descent_mps
+        x = _integrate(vx - spec.glide_mps, dt)
         omega = np.pi / spec.seg_duration_s
         assert np.allclose(omega, 2 * np.pi * spec.frequency_hz, rtol=1e-12)
         # Closed form of Eq. (1): x = x_j + s_j (A_x/Omega)(1 - cos(Omega tau)) in segment j.
@@ -112,11 +119,13 @@ def test_pt_same_direction_and_tumbling(ds, specs):
         assert np.max(np.abs(w.mean(axis=1))) <= 1e-4 * np.abs(w).max() + 1e-6, name
 
 
-def _segment_path_lengths(ds, label, variant, starts):
+def _segment_path_lengths(ds, label, variant, starts, glide=0.0):
     """Path lengths [m] of the x-y trajectory between consecutive ``starts`` (and the record end),
-    measured from the samples: positions by trapezoid integration of the sampled velocity, the
-    polyline through them cut at the segment ends (linear interpolation), sum of |dp|."""
+    measured from the samples less the glide ``glide`` (m/s along x): positions by trapezoid
+    integration of the sampled velocity, the polyline through them cut at the segment ends (linear
+    interpolation), sum of |dp|."""
     vel = ds.samples[IDX[label], variant, :, :2].astype(np.float64)
+    vel[:, 0] -= glide
     vel = np.concatenate([vel, vel[:1]])                              # the record loops
     t = np.arange(len(vel)) / ds.rate_hz
     pos = np.stack([_integrate(vel[:, k], 1.0 / ds.rate_hz) for k in range(2)], 1)
@@ -139,7 +148,7 @@ def test_similar_segment_lengths(ds, specs):
     spread = {}
     for name in ("PF", "PT", "TC"):
         for v, spec in enumerate(specs[IDX[name]]):
-            length = _segment_path_lengths(ds, name, v, spec.seg_start_s)
+            length = _segment_path_lengths(ds, name, v, spec.seg_start_s, spec.glide_mps)   # Eq. (1)'s own
             # A segment runs at about the descent speed U (|v_y| averages U, |v_x| adds to it).
             assert np.all(length >= spec.descent_mps * spec.seg_duration_s * (1 - 1e-3)), (name, v)
             spread[name, v] = (length.max() - length.min()) / length.max()

@@ -215,9 +215,11 @@ GOLDEN_PHASES = [[0.29727113, 0.6889745, 0.5066515, 0.86198044, 0.08205211],
 
 
 def test_golden_values(backend_name, F):
-    """Regression lock on the stream layout: seed 1234, leaves 0..3, default settings, V = 8
-    (values recorded from this implementation, not derived independently)."""
-    f = F.compute_features(1234, np.arange(4, dtype=np.uint32), F.FeatureSettings(), n_variants=8)
+    """Regression lock on the stream layout: seed 1234, leaves 0..3, the first label's law of the
+    recording (6:5:4:3:2:1; the default changed since, the layout did not), V = 8 (values recorded
+    from this implementation, not derived independently)."""
+    st = F.FeatureSettings(initial_label_probs=tuple(k / 21.0 for k in (6, 5, 4, 3, 2, 1)))
+    f = F.compute_features(1234, np.arange(4, dtype=np.uint32), st, n_variants=8)
     np.testing.assert_array_equal(f.labels, GOLDEN_LABELS)
     np.testing.assert_array_equal(f.variants, GOLDEN_VARIANTS)
     np.testing.assert_allclose(f.durations, GOLDEN_DURATIONS, rtol=0, atol=1e-6)
@@ -282,7 +284,8 @@ def test_settings_validation(F, kw):
 def test_settings_defaults_and_descriptions(F):
     st = F.FeatureSettings()
     assert abs(sum(st.initial_label_probs) - 1.0) < 1e-12
-    assert list(st.initial_label_probs) == sorted(st.initial_label_probs, reverse=True)
+    sd, pt, tc, pf, th, ps = st.initial_label_probs
+    assert pt + tc + pf >= 0.75 and sd + th <= 0.2          # flutter, chaos and tumbling lead (still-air falls)
     F.FeatureSettings(initial_label_probs=(0.5, 0.5 + 5e-7, 0, 0, 0, 0))  # within 1e-6: accepted
     for name, field in F.FeatureSettings.model_fields.items():
         assert field.description, name

@@ -42,8 +42,8 @@ CALM = ("wind.strength=0", "wind.base_speed_mps=0", "wind.gust.amplitude=0")
 
 
 def simulate_arrays(shot, base_dir, seconds: float) -> dict:
-    """Positions/orientations/velocities (F, N, k) and landed (F, N) by leaf id, frame times and the
-    leaves' schedule, for ``seconds`` of the shot from its first frame."""
+    """Positions/orientations/velocities (F, N, k) and landed (F, N) by leaf id, frame times, the
+    leaves' sizes (N, 2) and schedule, for ``seconds`` of the shot from its first frame."""
     from leafpipe.sim import LeafSim
 
     sim = LeafSim(shot, base_dir=base_dir)
@@ -64,6 +64,7 @@ def simulate_arrays(shot, base_dir, seconds: float) -> dict:
         p = np.stack(pushes)
         arr["pushed"] = np.concatenate([np.zeros((1, p.shape[1]), bool), np.any(p[1:] != p[:-1], axis=2)])
     arr["t"] = np.array([sim.time_of(fr) for fr in frames])
+    arr["size"] = sim.static_numpy(order="id")["size"]
     arr.update(sim.schedule())
     arr["wind_dir"] = np.array(sim.params.wind_dir)
     return arr

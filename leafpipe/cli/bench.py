@@ -80,12 +80,27 @@ def cmd_bench_motion(args) -> int:
         raise InputError(f"--seconds: must be > 0 (got {args.seconds})")
     from leafpipe.bench.motion import CALM, run_motion
 
+    if args.still_air:
+        return _bench_still_air(args)
     loaded = falling_shot(args)
     init(args, loaded)
     calm_args = type(args)(**{**vars(args), "overrides": list(args.overrides) + list(CALM)})
     calm = load(calm_args, "simulate")
     res = run_motion(loaded.shot, calm.shot, loaded.base_dir, args.seconds, args.plot)
     emit(res, args.json)
+    return 0
+
+
+def _bench_still_air(args) -> int:
+    """``bench motion --still-air``: the shot's leaves in the still-air experiment
+    (:mod:`leafpipe.bench.still_air`)."""
+    from leafpipe.bench.still_air import run_still_air, still_air_raw
+    from leafpipe.config.loader import validate_dict
+
+    loaded = load(args, "simulate")
+    shot = validate_dict(still_air_raw(loaded.raw, args.leaves), file=str(loaded.path))
+    init(args, loaded)
+    emit(run_still_air(shot, loaded.base_dir, args.plot), args.json)
     return 0
 
 
@@ -161,6 +176,9 @@ def _add_sim(bench_sub) -> None:
     r.add_argument("--leaves", type=int, default=6000, help="leaf count (default 6000)")
     r.add_argument("--seconds", type=float, default=15.0, help="seconds simulated from the first frame (default 15)")
     r.add_argument("--plot", metavar="DIR", default=None, help="write PNG plots here (needs matplotlib)")
+    r.add_argument("--still-air", action="store_true",
+                   help="the still-air experiment: the shot's leaves (5-10 cm) released from rest in calm air, "
+                   "their first 1 m of drop against measured falls (descent speed, sideways travel, path length)")
     backend_option(r)
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=cmd_bench_motion)

@@ -63,7 +63,9 @@ def _located_error(loc: tuple, value, message: str, expected: str | None = None)
     return ValidationError.from_exception_data("Shot", [InitErrorDetails(type=err, loc=loc, input=value)])
 
 
-DEFAULT_INITIAL_LABEL_PROBS = (6 / 21.0, 5 / 21.0, 4 / 21.0, 3 / 21.0, 2 / 21.0, 1 / 21.0)
+# SD, PT, TC, PF, TH, PS: the fluttering and chaotic motions lead, as in measured still-air falls of
+# leaf-sized plates (Howison, Hughes & Iida 2020; docs/motion-model.md); was 6:5:4:3:2:1.
+DEFAULT_INITIAL_LABEL_PROBS = (0.08, 0.20, 0.27, 0.33, 0.08, 0.04)
 
 class FeatureSettings(StrictModel):
     """How the per-leaf trajectory features are drawn (shot config key ``features``)."""
@@ -72,7 +74,8 @@ class FeatureSettings(StrictModel):
         default=DEFAULT_INITIAL_LABEL_PROBS,
         description=("Probabilities of the first stage's primitive motion, in the order SD, PT, TC, "
                      "PF, TH, PS (the paper's L1..L6); each >= 0, summing to 1 within 1e-6. The "
-                     "default weights them 6:5:4:3:2:1, favouring calm motions right after release."))
+                     "default 0.08, 0.20, 0.27, 0.33, 0.08, 0.04 leads with fluttering, chaotic and "
+                     "tumbling motions, as measured still-air falls of leaf-sized plates do."))
     duration_concentration: float = Field(
         default=1.0, gt=0.0, le=1.0e6, allow_inf_nan=False,
         description=("Concentration alpha of the symmetric Dirichlet the five stage durations "
@@ -168,6 +171,11 @@ class Species(StrictModel):
     weight: float = Field(1.0, ge=0, description="Relative share of the population.")
     size_m: tuple[PosFloat, PosFloat] = Field((0.08, 0.08), description="Mean leaf size (width, length) in metres.")
     size_jitter: float = Field(0.2, ge=0, lt=1, description="Relative per-leaf size variation (uniform +- this fraction).")
+    mass_per_area_gsm: float = Field(75.0, ge=10.0, le=400.0, description=(
+        "Leaf mass per area, g/m^2 (real leaves 50-100; Niinemets & Kull 1994: mean 69). It sets the "
+        "species' fall speed: the motion records are falls of the dataset's reference plate (80 g/m^2), "
+        "and a leaf falls sqrt(mass_per_area / 80) times as fast (terminal speed ~ sqrt(mass per area); "
+        "docs/motion-model.md)."))
     colours: list[Colour] = Field(default_factory=lambda: list[Colour](["#c8581e"]), min_length=1,
                                   description="Tints (sRGB hex or [r, g, b] in 0..1); each leaf picks one and varies it slightly. Default ['#c8581e'], or ['#ffffff'] with textures.albedo.")
     textures: LeafTextures = Field(default_factory=LeafTextures,
@@ -193,8 +201,10 @@ class Leaves(StrictModel):
                                    description="Species mix of the population.")
     wind_susceptibility: Distribution = Field(default_factory=lambda: Distribution(min=0.6, max=1.2),
                                               description="Per-leaf W_I of Eq. (7): how strongly wind carries the leaf.")
-    fall_speed_scale: Distribution = Field(default_factory=lambda: Distribution(min=0.85, max=1.15),
-                                           description="Per-leaf scale of the primitive's descent velocity.")
+    fall_speed_scale: Distribution = Field(default_factory=lambda: Distribution(min=0.93, max=1.07),
+                                           description="Per-leaf scale of the primitive's velocity, on top of "
+                                           "the species' mass per area (the leaf-to-leaf spread of mass per area "
+                                           "within a species: +-15 % of it is +-7 % of the speed).")
 
     @model_validator(mode="after")
     def _weights(self):

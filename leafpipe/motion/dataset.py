@@ -20,13 +20,15 @@ How each primitive is made
   segments all in the same direction (the side-gliding of a tumbling leaf); TC takes random
   segments of random durations and random directions. ``U`` is constant within a record, so at
   every joint ``v_x = 0`` and ``v_y = -U`` on both sides: the velocity is continuous. Motion is in
-  the x-y plane (``v_z = 0``).
+  the x-y plane (``v_z = 0``). Each record adds a constant **glide** ``G = g U`` to ``v_x`` (``g``
+  from ``*_glide_ratio``): a falling plate glides sideways at tens of degrees (Andersen et al. 2005),
+  which Eq. (1)'s alternating swings alone never do on average.
 * **TH, PS** are the analytic derivatives of Eq. (2), ``x = A_e cos(Ωt)(1 + E_e sin(kΩt))``,
   ``z = A_e sin(Ωt)(1 + E_e sin(kΩt))``, ``y = h - Ut``; PS: ``E_e ≈ 0``, ``k = 1`` (a helix of
   radius ``A_e`` and pitch ``2πU/Ω``); TH: ``E_e ≈ 1``, ``k = 4`` (radius spans ``A_e(1 ± E_e)``).
 * **SD** is uniform descent ``-U`` plus a small smooth periodic disturbance: a random Fourier series
   of the record's harmonics up to ``sd_disturbance_max_hz`` with 1/h amplitudes, RMS
-  ``sd_disturbance`` * U per component, no mean.
+  ``sd_disturbance`` * U per component, no mean; plus a steady glide ``G = g U`` along +x.
 
 Angular velocity, Eq. (3)
 -------------------------
@@ -64,14 +66,21 @@ continuous across the wrap.
 
 Physical scale (physics-notes.md)
 ---------------------------------
-Broadside terminal speeds of real leaves are 0.65-1.06 m/s (*derived* from Niinemets & Kull 1994
-leaf mass per area); fluttering nearly doubles time aloft (Pesavento & Wang 2004), so PF/TC/PT
-descend at 0.35-1.0 m/s and SD (curled leaves, Field et al. 1997) at 0.8-1.5 m/s. Flutter
+The records are falls of a reference plate of ``reference_mass_per_area_gsm`` = 80 g/m² (the paper
+plates of Howison, Hughes & Iida 2020, whose 440 still-air falls descend at 0.67-0.90 m/s p10-p90 over
+their first metre, median 0.75); the simulation scales a leaf's motion by sqrt(sigma / 80) for its
+species' mass per area sigma (broadside terminal speed sqrt(2 sigma g / (rho_air C_D)), 1.06 m/s at
+80 g/m² with C_D = 1.17). Every primitive descends at 0.72-0.92 m/s, 0.68-0.87 of that terminal
+speed: fluttering and gliding plates fall slower than a broadside one (Pesavento & Wang 2004), and
+the measured plates' speeds spread only +-10 % whatever their motion. (The earlier ranges, PF
+0.35-0.65 and SD 0.8-1.5 m/s, spread the leaves twice as wide as the plates.) Flutter
 frequency 1.6-2.9 Hz for 3-10 cm leaves (*derived*, pendulum scaling), the paper's Fig. 3 uses
 Ω = 9.8 rad/s (1.56 Hz): PF 1.5-2.75 Hz. Tumbling 1-2.5 rev/s (Mahadevan et al. 1999 scaling):
-PT 1-2.5 Hz. Lateral half-swing ``A_x/Ω`` of 2-8 cm (about one leaf length) and glide angles of
-tens of degrees (Andersen et al. 2005): ``A_x/U`` in 0.6-1.2 (PF), 0.5-1.0 (PT). Spiral/helical
-rotation 1-1.75 Hz with radii of a few cm to 12 cm. All values live in :class:`DatasetParams`.
+PT 1-2.5 Hz. Lateral half-swing ``A_x/Ω`` of 5-10 cm (about one leaf length) and glide angles of
+tens of degrees (Andersen et al. 2005): ``A_x/U`` in 0.9-1.2 (PF, TC), 0.6-1.0 (PT), glide
+``G/U`` 0.2-0.8 (SD 0.4-0.8), which put the first metre's sideways travel (median 0.38 of the drop) and path
+length (1.28 of it) where the plates' are. Spiral/helical rotation 0.6-1.25 Hz with radii of 4 to
+14 cm. All values live in :class:`DatasetParams`.
 
 Files
 -----
@@ -122,6 +131,7 @@ _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _MEMBERS = ("version", "samples", "rate_hz", "mean_descent", "frequency_hz", "params_json", "sha256")
 
 Range = tuple[float, float]
+GLIDE_DEFAULTS: dict[str, Range] = {"pf": (0.2, 0.8), "pt": (0.1, 0.4), "tc": (0.2, 0.8)}
 
 
 class DatasetParams(StrictModel):
@@ -141,14 +151,21 @@ class DatasetParams(StrictModel):
                        "coefficient (Tanabe & Kaneko 1994); sets w0 = V sqrt(3 pi rho / l).")
     leaf_length_m: float = Field(0.06, gt=0, description="l of Eq. (3), leaf length [m].")
     k_a_per_s: float = Field(25.0, ge=0, description="k_a of Eq. (3), rotational damping [1/s].")
-    tilt_gain: float = Field(0.6, gt=0, le=1, description="Eq. (3) target: the stable tilt is this "
+    tilt_gain: float = Field(0.45, gt=0, le=1, description="Eq. (3) target: the stable tilt is this "
                              "fraction of the flow angle's deviation from vertical (1: broadside to the "
                              "flow, as printed; < 1 keeps leaves closer to face down).")
     band_limit_hz: float = Field(5.0, gt=0, description="Every record is low-passed (Fourier "
                                  "truncation of the periodic record) to this frequency [Hz]: nothing "
                                  "a 24 fps shot with motion-blur sub-frames cannot resolve.")
+    # Mass per area: the records' descent speeds are a reference leaf's
+    reference_mass_per_area_gsm: float = Field(80.0, gt=0, description="Mass per area of the leaf whose "
+                                               "falls the records are [g/m^2] (80: the paper plates of Howison, "
+                                               "Hughes & Iida 2020); a leaf of sigma falls sqrt(sigma / this) "
+                                               "times as fast (broadside terminal speed sqrt(2 sigma g / (rho_air C_D))).")
     # SD
-    sd_descent_mps: Range = Field((0.8, 1.5), description="SD descent speed U [m/s].")
+    sd_descent_mps: Range = Field((0.78, 0.92), description="SD descent speed U [m/s].")
+    sd_glide_ratio: Range = Field((0.4, 0.8), description="SD glide: mean sideways velocity along the "
+                                  "record's +x over U (a steady plate descends at a glide angle).")
     sd_disturbance: float = Field(0.04, ge=0, description="SD disturbance RMS per velocity "
                                   "component, as a fraction of U.")
     sd_disturbance_max_hz: float = Field(2.0, gt=0, description="Highest harmonic of the SD "
@@ -157,32 +174,38 @@ class DatasetParams(StrictModel):
     library_size: int = Field(64, ge=1, description="Eq. (1) segments drawn per planar record.")
     similar_length_tol: float = Field(0.08, gt=0, description="PF/PT: relative tolerance of "
                                       "'similar' segment path lengths.")
-    pf_descent_mps: Range = Field((0.35, 0.65), description="PF mean descent U [m/s].")
-    pf_frequency_hz: Range = Field((1.25, 2.25), description="PF flutter frequency Omega/2pi [Hz].")
-    pf_ax_ratio: Range = Field((0.6, 1.0), description="PF lateral velocity amplitude A_x / U.")
-    pf_ay_ratio: Range = Field((0.2, 0.5), description="PF vertical velocity amplitude A_y / U (< 1: "
+    pf_descent_mps: Range = Field((0.72, 0.86), description="PF mean descent U [m/s].")
+    pf_frequency_hz: Range = Field((1.25, 2.0), description="PF flutter frequency Omega/2pi [Hz].")
+    pf_ax_ratio: Range = Field((0.9, 1.2), description="PF lateral velocity amplitude A_x / U.")
+    pf_glide_ratio: Range = Field(GLIDE_DEFAULTS["pf"], description="PF glide: mean sideways "
+                                     "velocity along the record's +x over U (added to Eq. (1)'s v_x).")
+    pf_ay_ratio: Range = Field((0.3, 0.6), description="PF vertical velocity amplitude A_y / U (< 1: "
                                "the leaf never rises).")
-    pt_descent_mps: Range = Field((0.5, 1.0), description="PT mean descent U [m/s].")
+    pt_descent_mps: Range = Field((0.78, 0.92), description="PT mean descent U [m/s].")
     pt_frequency_hz: Range = Field((1.0, 2.5), description="PT tumbling rate = segment rate "
                                    "Omega/pi [rev/s].")
-    pt_ax_ratio: Range = Field((0.5, 1.0), description="PT lateral velocity amplitude A_x / U.")
+    pt_ax_ratio: Range = Field((0.6, 1.0), description="PT lateral velocity amplitude A_x / U.")
+    pt_glide_ratio: Range = Field(GLIDE_DEFAULTS["pt"], description="PT glide: mean sideways "
+                                     "velocity along the record's +x over U (added to Eq. (1)'s v_x).")
     pt_ay_ratio: Range = Field((0.2, 0.6), description="PT vertical velocity amplitude A_y / U.")
-    tc_descent_mps: Range = Field((0.4, 0.9), description="TC mean descent U [m/s].")
+    tc_descent_mps: Range = Field((0.72, 0.88), description="TC mean descent U [m/s].")
     tc_frequency_hz: Range = Field((1.0, 2.0), description="TC mean flutter frequency "
                                    "(half the segment rate) [Hz].")
-    tc_ax_ratio: Range = Field((0.4, 1.0), description="TC lateral velocity amplitude A_x / U.")
+    tc_ax_ratio: Range = Field((0.9, 1.2), description="TC lateral velocity amplitude A_x / U.")
+    tc_glide_ratio: Range = Field(GLIDE_DEFAULTS["tc"], description="TC glide: mean sideways "
+                                     "velocity along the record's +x over U (added to Eq. (1)'s v_x).")
     tc_ay_ratio: Range = Field((0.1, 0.6), description="TC vertical velocity amplitude A_y / U.")
     tc_duration_jitter: float = Field(0.3, ge=0, lt=1, description="TC segment durations vary by "
                                       "+- this fraction before rescaling to fill the record.")
     # Eq. (2)
-    th_descent_mps: Range = Field((0.5, 1.0), description="TH descent speed U [m/s].")
+    th_descent_mps: Range = Field((0.72, 0.86), description="TH descent speed U [m/s].")
     th_frequency_hz: Range = Field((0.6, 0.9), description="TH rotation frequency Omega/2pi [Hz].")
-    th_radius_m: Range = Field((0.03, 0.06), description="TH amplitude A_e [m].")
+    th_radius_m: Range = Field((0.04, 0.08), description="TH amplitude A_e [m].")
     th_eccentricity: Range = Field((0.8, 0.95), description="TH E_e (close to 1).")
     th_k: int = Field(2, ge=1, description="TH k (ratio of elliptical to rotation frequency).")
-    ps_descent_mps: Range = Field((0.6, 1.1), description="PS descent speed U [m/s].")
+    ps_descent_mps: Range = Field((0.74, 0.88), description="PS descent speed U [m/s].")
     ps_frequency_hz: Range = Field((0.75, 1.25), description="PS rotation frequency Omega/2pi [Hz].")
-    ps_radius_m: Range = Field((0.05, 0.12), description="PS radius A_e [m].")
+    ps_radius_m: Range = Field((0.08, 0.14), description="PS radius A_e [m].")
     ps_eccentricity: Range = Field((0.0, 0.02), description="PS E_e (close to 0).")
     ps_k: int = Field(1, ge=1, description="PS k.")
 
@@ -239,6 +262,7 @@ class RecordSpec:
     seg_ax: np.ndarray = field(default_factory=lambda: np.zeros(0))
     seg_ay: np.ndarray = field(default_factory=lambda: np.zeros(0))
     seg_dir: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    glide_mps: float = 0.0
     radius_m: float = 0.0
     eccentricity: float = 0.0
     k: int = 1
@@ -325,8 +349,9 @@ def _planar_spec(rng: np.random.Generator, p: DatasetParams, label: str, variant
             direction = np.ones(n_seg)
     start = np.concatenate([[0.0], np.cumsum(duration)[:-1]])
     tumble = 2.0 * np.pi * freq if label == "PT" else 0.0
+    glide = _draw(rng, getattr(p, f"{pre}_glide_ratio")) * descent
     return RecordSpec(label=label, variant=variant, record_s=p.record_s, descent_mps=descent,
-                      frequency_hz=freq, tumble_rad_s=tumble, seg_start_s=start,
+                      frequency_hz=freq, tumble_rad_s=tumble, glide_mps=glide, seg_start_s=start,
                       seg_duration_s=duration, seg_ax=lib_ax[pick], seg_ay=lib_ay[pick],
                       seg_dir=direction)
 
@@ -351,8 +376,9 @@ def _sd_spec(rng: np.random.Generator, p: DatasetParams, variant: int) -> Record
     b = rng.standard_normal((n_harm, 3)) * weight
     rms = np.sqrt(0.5 * (a ** 2 + b ** 2).sum(axis=0))          # RMS of each component
     scale = p.sd_disturbance * descent / rms
+    glide = _draw(rng, p.sd_glide_ratio) * descent
     return RecordSpec(label="SD", variant=variant, record_s=p.record_s, descent_mps=descent,
-                      frequency_hz=float("nan"), noise_cos=a * scale, noise_sin=b * scale)
+                      frequency_hz=float("nan"), glide_mps=glide, noise_cos=a * scale, noise_sin=b * scale)
 
 
 def record_specs(params: DatasetParams = DatasetParams()) -> tuple[tuple[RecordSpec, ...], ...]:
@@ -382,6 +408,7 @@ def record_velocity(spec: RecordSpec, t_s: np.ndarray) -> np.ndarray:
         phase = 2.0 * np.pi * t[:, None] * h[None, :] / spec.record_s
         out[:] = np.cos(phase) @ spec.noise_cos + np.sin(phase) @ spec.noise_sin
         out[:, 1] -= spec.descent_mps
+        out[:, 0] += spec.glide_mps
     elif spec.label in ("TH", "PS"):
         # Eq. (2), analytic derivative.
         w, a, e, k = spec.omega_rad_s, spec.radius_m, spec.eccentricity, spec.k
@@ -396,6 +423,7 @@ def record_velocity(spec: RecordSpec, t_s: np.ndarray) -> np.ndarray:
         tau = np.clip(t - spec.seg_start_s[j], 0.0, spec.seg_duration_s[j])
         out[:, 0], out[:, 1] = _segment_velocity(tau, spec.seg_duration_s[j], spec.seg_ax[j],
                                                  spec.seg_ay[j], spec.seg_dir[j], spec.descent_mps)
+        out[:, 0] += spec.glide_mps
     return out
 
 

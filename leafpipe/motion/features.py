@@ -10,10 +10,13 @@ on named streams, so it does not depend on the number or order of leaves.
 
 Documented choices (the paper leaves them open):
 
-* **First label** L_1 ~ ``FeatureSettings.initial_label_probs``; the default weights the labels
-  6:5:4:3:2:1 (SD most likely, PS least). Randomness grows from L_1 to L_6, and right after release
-  the wake behind a leaf has not formed yet (Xie & Miyata's hypothesis, Sec. 4.1), so calm motions
-  should dominate the first stage -- without making every leaf start identically. The probabilities
+* **First label** L_1 ~ ``FeatureSettings.initial_label_probs``; the default is 0.08, 0.20, 0.27,
+  0.33, 0.08, 0.04 (PF most likely, PS least: measured still-air falls of leaf-sized plates flutter,
+  tumble and glide from the start, Howison, Hughes & Iida 2020; it was 6:5:4:3:2:1, SD most likely,
+  whose straight first metre fell too straight). Randomness grows from L_1 to L_6, and right after release
+  the wake behind a leaf has not formed yet (Xie & Miyata's hypothesis, Sec. 4.1), but the measured
+  first metre shows the plates gliding and fluttering at once, so the straight SD and the tight
+  helix TH are the rare first stages. The probabilities
   are renormalised to sum exactly 1 before sampling.
 * **Later labels** L_{k+1} ~ row L_k of Table 1 (:data:`TRANSITION`), by inverse CDF. Table 1 is
   kept exactly as printed; its first row sums to 1.0001 (rounding in the paper), so every row is

@@ -25,6 +25,7 @@ class SpeciesRow:
     size_m: tuple[float, float]     # mean (width, length), metres
     size_jitter: float
     colours: tuple[str, ...]        # as written in the shot (parsed by :func:`.streams.species_colours`)
+    mass_per_area_gsm: float = 75.0  # g/m^2: with the dataset's reference, the species' fall speed
 
 
 @dataclass(frozen=True)
@@ -128,7 +129,7 @@ class SimInputs:
 def _population(shot) -> Population:
     lv = shot.leaves
     rows = tuple(SpeciesRow(name=sp.name, weight=sp.weight, size_m=tuple(sp.size_m), size_jitter=sp.size_jitter,
-                            colours=tuple(sp.colours)) for sp in lv.species)
+                            colours=tuple(sp.colours), mass_per_area_gsm=float(sp.mass_per_area_gsm)) for sp in lv.species)
     wi, fs = lv.wind_susceptibility, lv.fall_speed_scale
     return Population(count=int(lv.count), seed=int(shot.seed), species=rows,
                       wind_susceptibility=(wi.min, wi.max), fall_speed_scale=(fs.min, fs.max),

@@ -66,6 +66,7 @@ class GeometricStreams:
     size: Any        # Array2f (width along Tan, length along Lup), metres
     tint: Any        # Array3f linear Rec.709
     species: Any     # UInt32 atlas column (0 maple, 1 oak, 2 birch)
+    row: Any = None  # UInt32 the leaf's entry in leaves.species
 
 
 @dataclass
@@ -282,6 +283,14 @@ def _species_index(m, pop: Population, emitters: Emitters, ids, e):
     return idx
 
 
+def _mass_scale(m, pop: Population, dataset, s_local):
+    """Each leaf's speed factor from its species' mass per area: sqrt(sigma / sigma_ref), sigma_ref
+    the mass per area of the leaf whose falls the dataset's records are (terminal speed
+    sqrt(2 sigma g / (rho_air C_D)) ~ sqrt(sigma): docs/motion-model.md)."""
+    ref = float(dataset.params.reference_mass_per_area_gsm)
+    return _table_gather(m, [[math.sqrt(x.mass_per_area_gsm / ref)] for x in pop.species], s_local, 1)
+
+
 def _geometry(m, pop: Population, emitters: Emitters, ids, e) -> GeometricStreams:
     """Species by weight (among those the leaf's emitter bears), size (species mean times one
     jitter factor) and tint."""
@@ -293,7 +302,8 @@ def _geometry(m, pop: Population, emitters: Emitters, ids, e) -> GeometricStream
     mean = _table_gather(m, [x.size_m for x in spc], s_local, 2)
     jit = _table_gather(m, [[x.size_jitter] for x in spc], s_local, 1)
     size = mean * (1.0 + jit * (2.0 * us - 1.0))
-    return GeometricStreams(size=m.Array2f(size), tint=_tint(m, seed, spc, ids, s_local), species=species)
+    return GeometricStreams(size=m.Array2f(size), tint=_tint(m, seed, spc, ids, s_local), species=species,
+                            row=s_local)
 
 
 def leaf_fall_time(m, f, dataset, drop, fall_scale):
@@ -374,7 +384,7 @@ def build_streams(pop: Population, emitters: Emitters, ground_height: float, dat
     # W_I, fall-speed scale, sway phase, rest lift.
     (wi_min, wi_max), (fs_min, fs_max) = pop.wind_susceptibility, pop.fall_speed_scale
     wind_i = wi_min + (wi_max - wi_min) * U("sim.wind_i", 1)[0]
-    fall_scale = fs_min + (fs_max - fs_min) * U("sim.fall_speed", 1)[0]
+    fall_scale = (fs_min + (fs_max - fs_min) * U("sim.fall_speed", 1)[0]) * _mass_scale(m, pop, dataset, geo.row)
     usw = U("sim.sway", 1)[0]
     lift = LIFT_MIN_M + LIFT_RANGE_M * usw
     q_flight = _initial_orientation(m, psi, tilt)
