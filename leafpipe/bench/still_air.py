@@ -64,7 +64,6 @@ def first_metre(a: dict, size: np.ndarray, drop: float = DROP_M) -> dict:
     t = a["t"]
     rel = a["release_time"]
     landed = a["landed"]
-    n = pos.shape[1]
     big = size.max(1)
     in_size = (big >= SIZE_RANGE_M[0]) & (big <= SIZE_RANGE_M[1])
     f0 = np.searchsorted(t, rel, side="right")               # first frame after the release
