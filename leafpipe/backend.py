@@ -133,11 +133,12 @@ _JIT_TARGET_CPU = "_Z19jit_llvm_target_cpuv"
 _JIT_TARGET_FEATURES = "_Z24jit_llvm_target_featuresv"
 _JIT_VECTOR_WIDTH = "_Z21jit_llvm_vector_widthv"
 _jit_core: Any = None
+_native_width: int | None = None
 
 
 def _core():
     """libdrjit-core's width entry points via ctypes, or None where they are not exported."""
-    global _jit_core
+    global _jit_core, _native_width
     if _jit_core is None:
         import ctypes
 
@@ -154,7 +155,7 @@ def _core():
         fns[1].restype = fns[2].restype = ctypes.c_char_p
         fns[3].restype = ctypes.c_uint32
         fns[0].argtypes = (ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32)
-        _jit_core = fns
+        _jit_core, _native_width = fns, int(fns[3]())
     return _jit_core or None
 
 
@@ -162,6 +163,13 @@ def llvm_width() -> int | None:
     """The LLVM backend's packet width in lanes (None if it cannot be read)."""
     fns = _core() if current().name == "llvm" else None
     return int(fns[3]()) if fns else None
+
+
+def native_llvm_width() -> int | None:
+    """The LLVM backend's packet width as Dr.Jit chose it for this CPU (8 on AVX2, 16 on AVX-512):
+    read when the entry points are first loaded, before any :class:`llvm_packet_width` (None on
+    CUDA or if unreadable)."""
+    return _native_width if current().name == "llvm" and _core() else None
 
 
 class llvm_packet_width:

@@ -49,14 +49,15 @@ from leafpipe.sim.streams import LeafState
 from leafpipe.sim.wind import DriftState, air_step, dr_if, drift_step, drift_xz, hang_step, rest_state
 
 SIM_WIDTH = 16                       # LLVM packet width of the frame kernels (backend.llvm_packet_width)
-COLLIDE_WIDTH = 8                    # ... where the shot has colliders: Embree traces 16-wide packets only on
-#                                      AVX-512 CPUs (rtcIntersect16 finds nothing on AVX2), 8-wide on both
 
 
 def frame_width(p: SimParams) -> int:
-    """The packet width of the frame kernels of a shot (:data:`SIM_WIDTH`, or :data:`COLLIDE_WIDTH`
-    with colliders: every frame kernel of a shot runs at the same width, so their bits agree)."""
-    return SIM_WIDTH if p.collide is None else COLLIDE_WIDTH
+    """The packet width of the frame kernels of a shot: :data:`SIM_WIDTH`, or with colliders the
+    CPU's native width (:func:`.backend.native_llvm_width`): Embree's packet traversal must match
+    the ISA it was dispatched for (measured: 16 lanes find no hits on an AVX2 CPU, 8 or 4 lanes
+    crash on an AVX-512 one). Every frame kernel of a shot runs at the same width, so their bits
+    agree."""
+    return SIM_WIDTH if p.collide is None else (backend.native_llvm_width() or SIM_WIDTH)
 
 
 def to_state(o: KernelOut) -> LeafState:
