@@ -172,8 +172,9 @@ def test_descent_speed_without_wind(backend_name, dataset):
     ri = sim.reference_inputs()
     u = dataset.mean_descent[ri["labels"], ri["variants"]]
     predict = ri["fall_scale"] * (overlap * u).sum(1) / 4.0
-    # within 4 % (records' vertical oscillation over partial periods)
-    np.testing.assert_allclose(speed, predict, rtol=0.04)
+    # within 5 % (records' vertical oscillation over partial periods: A_y up to 0.6 U at 1.25 Hz is
+    # up to A_y / (2 Omega) = 0.04 U s at each end of a 4 U s drop; and switch blends in progress)
+    np.testing.assert_allclose(speed, predict, rtol=0.05)
     assert 0.5 <= speed.mean() <= 1.1, speed.mean()
 
 

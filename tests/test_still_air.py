@@ -51,27 +51,31 @@ def test_first_metre_inside_the_measured_spread(default_still, key, ref):
 def test_first_metre_definitions_on_a_closed_form():
     """A straight glide at 0.75 m/s down and 0.3 m/s sideways, released at 0.5 s: descent 0.75 m/s,
     horizontal 0.4 per metre, path sqrt(1 + 0.4^2); a leaf landing after 0.6 m and a 12 cm leaf are
-    left out; a zig-zag's path is its polyline's length."""
+    left out; a zig-zag's path is its polyline's length; a leaf speeding up from rest at 1.125 m/s^2
+    falls 1 m in sqrt(2 / 1.125) s (0.75 m/s: the release is where it hung, not its first frame)."""
     from leafpipe.bench.still_air import first_metre
 
     t = np.arange(0, 4, 1 / 60)
-    rel = np.array([0.5, 0.5, 0.5, 0.25])
+    rel = np.array([0.5, 0.5, 0.5, 0.25, 0.5])
     tau = np.clip(t[:, None] - rel[None, :], 0, None)
-    pos = np.zeros((t.size, 4, 3))
+    pos = np.zeros((t.size, 5, 3))
     pos[..., 1] = 3.0 - 0.75 * tau
     pos[..., 0] = 0.3 * tau
     pos[:, 1, 1] = np.maximum(pos[:, 1, 1], 2.4)               # leaf 1: on a roof after 0.6 m
-    landed = np.zeros((t.size, 4), bool)
+    landed = np.zeros((t.size, 5), bool)
     landed[:, 1] = pos[:, 1, 1] <= 2.4 + 1e-12
     zig = (np.floor(tau[:, 3] * 4) % 2 == 0)                     # leaf 3: +-0.4 m/s every 0.25 s
     pos[:, 3, 0] = np.concatenate([[0], np.cumsum(np.where(zig, 0.4, -0.4)[1:] * np.diff(t))])
     pos[:, 3, 0] -= pos[0, 3, 0]
-    size = np.array([[0.06, 0.08], [0.06, 0.08], [0.12, 0.12], [0.05, 0.05]])
+    pos[:, 4, 0], pos[:, 4, 1] = 0.0, 3.0 - 0.5 * 1.125 * tau[:, 4] ** 2
+    size = np.array([[0.06, 0.08], [0.06, 0.08], [0.12, 0.12], [0.05, 0.05], [0.06, 0.06]])
     a = {"positions": pos, "t": t, "release_time": rel, "landed": landed}
     fig = first_metre(a, size)
-    assert fig["counts"]["measured"] == 2 and fig["counts"]["landed_first"] == 1
+    assert fig["counts"]["measured"] == 3 and fig["counts"]["landed_first"] == 1
     assert fig["counts"]["outside_size"] == 1
-    assert fig["descent_mps"] == pytest.approx([0.75, 0.75], rel=1e-6)
+    assert fig["descent_mps"][:2] == pytest.approx([0.75, 0.75], rel=1e-6)
+    assert fig["descent_mps"][2] == pytest.approx(0.75, rel=1e-3)          # linear interpolation of a parabola
+    assert fig["path_per_drop"][2] == pytest.approx(1.0, rel=1e-6)
     assert fig["horizontal_per_drop"][0] == pytest.approx(0.4, rel=1e-6)
     assert fig["path_per_drop"][0] == pytest.approx(math.sqrt(1 + 0.4 ** 2), rel=1e-6)
     assert fig["path_per_drop"][1] == pytest.approx(math.hypot(0.4, 0.75) / 0.75, rel=2e-2)

@@ -60,8 +60,9 @@ def test_features_equal_the_independent_reference(F, alpha, probs, n_variants):
 
 # -------------------------------------------------------------------------------------- dataset
 # dataset/README.md "Drawn parameters" (the ranges leafpipe documents for the paper's Eqs. (1)-(2)).
-DESCENT = {"SD": (0.8, 1.5), "PT": (0.5, 1.0), "TC": (0.4, 0.9), "PF": (0.35, 0.65), "TH": (0.5, 1.0),
-           "PS": (0.6, 1.1)}
+# Descents are those of the 80 g/m^2 reference plate; SD, PF, TC and PT add a glide G (a constant v_x).
+DESCENT = {"SD": (0.78, 0.92), "PT": (0.78, 0.92), "TC": (0.72, 0.88), "PF": (0.72, 0.86), "TH": (0.72, 0.86),
+           "PS": (0.74, 0.88)}
 RECORD_S, RATE_HZ = 8.0, 120.0
 
 
@@ -107,43 +108,56 @@ def _parts(rec, n):
 
 
 def test_pf_eq1_segments(samples):
-    """PF (Eq. (1)): v_x = -A_x cos(Omega t), v_y = -U + A_y sin(2 Omega t): flutter at Omega / 2 pi
-    in 1.25-2.25 Hz, zeros of v_x every half period pi / Omega, so the record is 2 f T half-period
-    segments swinging to alternate sides, each with A_x / U in 0.6-1.0 and A_y / U in 0.2-0.5."""
+    """PF (Eq. (1)) plus a glide: v_x = G - A_x cos(Omega t), v_y = -U + A_y sin(2 Omega t): flutter
+    at Omega / 2 pi in 1.25-2.0 Hz, zeros of v_x - G every half period pi / Omega, so the record is
+    2 f T half-period segments swinging to alternate sides about the glide, each with A_x / U in
+    0.9-1.2 and A_y / U in 0.3-0.6; G / U in 0.2-0.8 (the mean v_x: alternate swings of similar
+    length cancel, within 5 %)."""
     for v in range(samples.shape[1]):
         rec = samples[IDX["PF"], v]
         u, f = _descent(rec), _peak_hz(rec[:, 0])
-        assert 1.25 <= f <= 2.25, (v, f)
+        assert 1.25 <= f <= 2.0, (v, f)
+        glide = rec[:, 0].mean()
+        assert _within(glide / u, 0.2, 0.8, 0.05), (v, glide / u)
         n = round(2 * f * RECORD_S)
         sides = []
         for part in _parts(rec, n):
-            assert _within(np.abs(part[:, 0]).max() / u, 0.6, 1.0, 0.03), (v, np.abs(part[:, 0]).max() / u)
-            assert _within(np.abs(part[:, 1] + u).max() / u, 0.2, 0.5, 0.03), (v, np.abs(part[:, 1] + u).max() / u)
-            sides.append(np.sign(part[:, 0].sum()))
+            sw = part[:, 0] - glide
+            assert _within(np.abs(sw).max() / u, 0.9, 1.2, 0.05), (v, np.abs(sw).max() / u)
+            assert _within(np.abs(part[:, 1] + u).max() / u, 0.3, 0.6, 0.03), (v, np.abs(part[:, 1] + u).max() / u)
+            sides.append(np.sign(sw.sum()))
         assert all(a == -b for a, b in zip(sides, sides[1:], strict=False)), (v, sides)
         assert np.all(rec[:, 2] == 0.0)                                  # planar
 
 
 def test_pt_eq1_segments_and_tumbling(samples):
     """PT: Eq. (1) segments all to one side at f = 1-2.5 segments (revolutions) a second, each
-    with A_x / U in 0.5-1.0 and A_y / U in 0.2-0.6; the leaf turns one revolution a segment, so the
-    mean angular velocity is 2 pi f."""
+    with A_y / U in 0.2-0.6 and A_x / U in 0.6-1.0 (on average over the record: the rectified sine's
+    component at f), on a glide G / U in 0.1-0.4; the leaf turns one revolution a segment, so the mean angular velocity is 2 pi f."""
     for v in range(samples.shape[1]):
         rec = samples[IDX["PT"], v]
         u, f = _descent(rec), _peak_hz(rec[:, 0])
         assert 1.0 <= f <= 2.5, (v, f)
-        assert rec[:, 0].min() > -1e-3 * u                               # glides to one side
+        # v_x = G + A sin(pi f tau) in every segment of 1 / f: a rectified sine on the glide, whose
+        # mean is G + (2/pi) A and whose component at f is 4 A / (3 pi) (both kept by the 5 Hz band
+        # limit, which cuts the higher harmonics and rounds the joints' cusps)
+        n = rec.shape[0]
+        amp = 2 * np.abs(np.fft.rfft(rec[:, 0]))[round(f * RECORD_S)] / n * 3 * math.pi / 4
+        glide = rec[:, 0].mean() - 2 / math.pi * amp
+        assert _within(amp / u, 0.6, 1.0, 0.03), (v, amp / u)
+        assert _within(glide / u, 0.1, 0.4, 0.05), (v, glide / u)
+        assert rec[:, 0].min() > 0.0                                     # glides to one side
         for part in _parts(rec, round(f * RECORD_S)):
-            assert _within(part[:, 0].max() / u, 0.5, 1.0, 0.03), (v, part[:, 0].max() / u)
             assert _within(np.abs(part[:, 1] + u).max() / u, 0.2, 0.6, 0.03), v
         assert rec[:, 3].mean() == pytest.approx(2 * math.pi * f, rel=1e-3)
 
 
 def test_tc_amplitudes(samples):
-    """TC: random Eq. (1) segments, A_x / U at most 1.0 (5 % slack: ringing at random joints)."""
+    """TC: random Eq. (1) segments, A_x / U at most 1.2, on a glide G / U of at most 0.8: the
+    sideways speed |v_x| stays below 2.0 U (5 % slack: ringing at random joints)."""
     for v in range(samples.shape[1]):
         rec = samples[IDX["TC"], v]
-        assert np.abs(rec[:, 0]).max() / _descent(rec) <= 1.0 * 1.05, v
+        assert np.abs(rec[:, 0]).max() / _descent(rec) <= 2.0 * 1.05, v
 
 
 def _helix(rec):
@@ -161,7 +175,7 @@ def _helix(rec):
 
 def test_th_eq2_rose(samples):
     """TH (Eq. (2)): x = A_e cos(Omega t)(1 + E_e sin(k Omega t)), z = A_e sin(Omega t)(...), with
-    Omega / 2 pi in 0.6-0.9 Hz, k = 2 (the radius oscillates at twice the rotation), A_e 0.03-0.06 m
+    Omega / 2 pi in 0.6-0.9 Hz, k = 2 (the radius oscillates at twice the rotation), A_e 0.04-0.08 m
     and E_e 0.8-0.95: the radius spans A_e (1 - E_e) .. A_e (1 + E_e). Trapezoid positions at 120 Hz
     are within about 1 % of the radius (((k + 1) Omega dt)^2 / 12), hence 3 % and 0.02 on E_e."""
     for v in range(samples.shape[1]):
@@ -169,13 +183,13 @@ def test_th_eq2_rose(samples):
         assert 0.6 - 1e-9 <= f <= 0.9 + 1e-9 and f * RECORD_S == pytest.approx(round(f * RECORD_S), abs=1e-3), (v, f)
         assert f_r == pytest.approx(2 * f, abs=1e-9), (v, f, f_r)          # k = 2
         a, e = (r.max() + r.min()) / 2, (r.max() - r.min()) / (r.max() + r.min())
-        assert _within(a, 0.03, 0.06, 0.03), (v, a)
+        assert _within(a, 0.04, 0.08, 0.03), (v, a)
         assert 0.8 - 0.02 <= e <= 0.95 + 0.02, (v, e)
         assert samples[IDX["TH"], v][:, 1].std() < 1e-3 * _descent(samples[IDX["TH"], v])   # y = h - U t
 
 
 def test_ps_eq2_helix(samples):
-    """PS (Eq. (2), E_e ~ 0, k = 1): a helix of radius A_e 0.05-0.12 m turning at 0.75-1.25 Hz,
+    """PS (Eq. (2), E_e ~ 0, k = 1): a helix of radius A_e 0.08-0.14 m turning at 0.75-1.25 Hz,
     E_e <= 0.02 (the radius varies by at most 2 %, plus 0.5 % of integration), descending steadily
     (y = h - U t)."""
     for v in range(samples.shape[1]):
@@ -183,16 +197,18 @@ def test_ps_eq2_helix(samples):
         r, f, _ = _helix(rec)
         assert 0.75 - 1e-9 <= f <= 1.25 + 1e-9, (v, f)
         a = (r.max() + r.min()) / 2
-        assert _within(a, 0.05, 0.12, 0.01), (v, a)
+        assert _within(a, 0.08, 0.14, 0.01), (v, a)
         assert (r.max() - r.min()) / (r.max() + r.min()) <= 0.02 + 0.005, v
         assert rec[:, 1].std() < 1e-3 * _descent(rec)                    # y = h - U t: pitch U / f a turn
 
 
 def test_sd_disturbance(samples):
-    """SD: uniform descent plus a disturbance of RMS 4 % of U per component, always descending."""
+    """SD: uniform descent on a glide G / U in 0.4-0.8 along x, plus a disturbance of RMS 4 % of U
+    per component, always descending."""
     for v in range(samples.shape[1]):
         rec = samples[IDX["SD"], v]
         u = _descent(rec)
         rms = np.sqrt(((rec[:, :3] - rec[:, :3].mean(axis=0)) ** 2).mean(axis=0))
         np.testing.assert_allclose(rms / u, 0.04, rtol=2e-3)
-        assert np.abs(rec[:, [0, 2]].mean(axis=0)).max() < 1e-6 and rec[:, 1].max() < 0
+        assert _within(rec[:, 0].mean() / u, 0.4, 0.8, 1e-4)
+        assert abs(rec[:, 2].mean()) < 1e-6 and rec[:, 1].max() < 0

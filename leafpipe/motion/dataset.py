@@ -75,7 +75,7 @@ speed: fluttering and gliding plates fall slower than a broadside one (Pesavento
 the measured plates' speeds spread only +-10 % whatever their motion. (The earlier ranges, PF
 0.35-0.65 and SD 0.8-1.5 m/s, spread the leaves twice as wide as the plates.) Flutter
 frequency 1.6-2.9 Hz for 3-10 cm leaves (*derived*, pendulum scaling), the paper's Fig. 3 uses
-Ω = 9.8 rad/s (1.56 Hz): PF 1.5-2.75 Hz. Tumbling 1-2.5 rev/s (Mahadevan et al. 1999 scaling):
+Ω = 9.8 rad/s (1.56 Hz): PF 1.25-2.0 Hz. Tumbling 1-2.5 rev/s (Mahadevan et al. 1999 scaling):
 PT 1-2.5 Hz. Lateral half-swing ``A_x/Ω`` of 5-10 cm (about one leaf length) and glide angles of
 tens of degrees (Andersen et al. 2005): ``A_x/U`` in 0.9-1.2 (PF, TC), 0.6-1.0 (PT), glide
 ``G/U`` 0.2-0.8 (SD 0.4-0.8), which put the first metre's sideways travel (median 0.38 of the drop) and path
