@@ -50,9 +50,12 @@ def test_carpet_at_the_first_frame(backend_name):
     assert np.all((rel >= 0.0) & (rel <= 6.0 + 1e-6))         # window [-8, -2] s on the simulation clock
     fall = fall_times(sim)
     land_at = rel + fall
-    # The primitives' descent varies around its mean; measured: actual / expected fall 0.92..1.09.
-    sure, never = rel + 1.1 * fall <= P, rel + 0.9 * fall > P
-    assert sure.mean() > 0.6                                   # the expectation: a carpet
+    # The primitives' descent varies around its mean; measured: actual / expected fall 0.93..1.14
+    # (p0..p99). Leaves the trunk pushed (10 %: gliding falls reach it) slide down it at 0.7 of
+    # their speed (collision.friction): the contact rule, not the model's descent; left out.
+    free = np.all(sim.contact_numpy(order="sim")["push"] == 0, axis=1)
+    sure, never = free & (rel + 1.1 * fall <= P), free & (rel + 0.9 * fall > P)
+    assert sure.sum() > 0.6 * free.sum()                       # the expectation: a carpet
     assert s["landed"][sure].all()
     assert not s["landed"][never].any()
     expected = (land_at <= P).mean()
@@ -79,8 +82,9 @@ def test_first_frame_equals_a_shot_started_earlier(backend_name):
 
 def test_chunk_start_equals_whole_run(backend_name):
     """A farm chunk starting at frame 1040 (a fresh simulation) against the whole run 1001..1045, with
-    a preroll off the wind grid (2.51 s), gusts and a key before the first frame."""
-    shot = make_shot(preroll=2.51, window=(-2.5, 1.0), count=400,
+    a preroll off the wind grid (4.01 s: long enough for the first leaves, falling 2.4-3.6 m at
+    0.6-0.9 m/s, to land before the first frame), gusts and a key before the first frame."""
+    shot = make_shot(preroll=4.01, window=(-4.0, 1.0), count=400,
                      keys=[{"time_s": -2.0, "speed": 0.6, "direction": [1.0, 0.0, 0.4]}, {"time_s": 1.0}])
     whole = sim_of(shot)
     seq = {}
