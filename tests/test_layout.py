@@ -4,7 +4,7 @@ Every module under ``leafpipe/`` is parsed with :mod:`ast` (nothing is imported)
 ``import``/``from ... import`` statement, wherever it stands (module level, inside functions,
 under ``TYPE_CHECKING``), is resolved to a leafpipe module and its room. The ranks, lowest first::
 
-    base (errors, frames, atomic, backend, rng, colour, the package itself)
+    base (errors, frames, atomic, backend, rng, colour, progress, the package itself)
       < scene < config < motion < sim < render = usd < farm < bench < cli
 
 A module may import its own room, or a room of lower rank; the base modules may import each other;
@@ -34,7 +34,7 @@ import pytest
 from conftest import ROOT
 
 PKG = ROOT / "leafpipe"
-BASE = ("errors", "frames", "atomic", "backend", "rng", "colour")
+BASE = ("errors", "frames", "atomic", "backend", "rng", "colour", "progress")
 RANK = {**{name: 0 for name in BASE}, "": 0,        # "": the package's own __init__
         "scene": 1, "config": 2, "motion": 3, "sim": 4, "render": 5, "usd": 5,
         "farm": 6, "bench": 7, "cli": 8, "__main__": 9}

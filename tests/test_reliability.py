@@ -59,8 +59,9 @@ def _limited(limit: int, *args: str) -> tuple[int, str, str]:
 
 def _one_error(rc: int, err: str, final: Path) -> str:
     """Exit 1 and one line ``leafpipe: error: cannot write FINAL...: REASON`` (``final`` or a path
-    under it; Dr.Jit's kernel-cache complaints aside)."""
-    lines = [ln for ln in err.strip().splitlines() if not ln.startswith("jit_kernel_write()")]
+    under it; Dr.Jit's kernel-cache complaints and the progress lines before it, ``leafpipe: [M:SS] ...``,
+    aside)."""
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith(("jit_kernel_write()", "leafpipe: ["))]
     assert rc == 1, (rc, err)
     assert len(lines) == 1 and lines[0].startswith(f"leafpipe: error: cannot write {final}"), err
     assert "Traceback" not in err and "Warning" not in err and ".tmp-" not in lines[0], err

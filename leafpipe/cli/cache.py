@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import sys
 
-from leafpipe.cli.options import command_line, frames_of, init, load, shot_options
+from leafpipe.cli.options import command_line, frames_of, init, load, quiet_option, reporting, shot_options
 from leafpipe.errors import InputError
 from leafpipe.frames import format_frame_spec
 
@@ -26,6 +26,11 @@ def _warn_damaged(clip) -> None:
 def cmd_cache(args) -> int:
     if args.stitch:
         return cmd_stitch(args)
+    with reporting(args):
+        return _cache(args)
+
+
+def _cache(args) -> int:
     if not args.shot:
         raise InputError("cache: give a shot file, or --stitch DIR")
     # 1. load and validate the shot, choose the backend
@@ -64,3 +69,4 @@ def add_commands(sub) -> None:
     p.add_argument("--format", choices=("usdc", "usda"), help="layer format (default: outputs.usd.format)")
     p.add_argument("--force", action="store_true", help="rewrite clip layers that are already complete")
     p.add_argument("--stitch", metavar="DIR", help="compose the clip layers in DIR under the shot's root layer")
+    quiet_option(p)

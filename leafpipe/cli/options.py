@@ -40,6 +40,25 @@ def render_options(p: argparse.ArgumentParser, *, what: str = "") -> None:
     p.add_argument("--spp", type=int, metavar="N", help=f"override render.spp{what}")
 
 
+def quiet_option(p: argparse.ArgumentParser) -> None:
+    """``-q/--quiet``: no stage messages or progress line (:func:`reporting`)."""
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no stage messages or progress line on stderr (warnings and errors still print)")
+
+
+def reporting(args):
+    """Phase: the command's progress on stderr (:class:`leafpipe.progress.Reporter`: stage messages,
+    and a frame line with an ETA), unless ``--quiet``; a context manager around the work."""
+    import contextlib
+    import sys
+
+    from leafpipe import progress
+
+    if getattr(args, "quiet", False):
+        return contextlib.nullcontext()
+    return progress.reporting(progress.Reporter(sys.stderr))
+
+
 # ----------------------------------------------------------------------------- options -> overrides
 def overrides(args) -> list[str]:
     """The shot overrides of the parsed options: ``-D`` as given, then ``--leaves``, ``--res``, ``--spp``

@@ -11,11 +11,16 @@ import json
 import sys
 from pathlib import Path
 
-from leafpipe.cli.options import command_line, frames_of, init, load, render_options, shot_options
+from leafpipe.cli.options import command_line, frames_of, init, load, quiet_option, render_options, reporting, shot_options
 from leafpipe.errors import InputError
 
 
 def cmd_render(args) -> int:
+    with reporting(args):
+        return _render(args)
+
+
+def _render(args) -> int:
     from leafpipe.render.frame import output_path, render_frames
 
     # 1. load and validate the shot (+ -D, --res, --spp, --leaves); frames
@@ -31,8 +36,7 @@ def cmd_render(args) -> int:
     if frames:
         check_destination(frame_path(template, frames[0]))
     reports = render_frames(loaded, frames, template, log_json=sys.stdout if args.log_json else None,
-                            force=args.force, command_line=command_line(args),
-                            on_progress=None if sys.stderr.isatty() or args.log_json else _log_line)
+                            force=args.force, command_line=command_line(args))
     kept = len(frames) - len(reports)
     if args.log_json and kept:
         print(json.dumps({"stage": "render", "skipped_complete_frames": kept}))
@@ -40,12 +44,6 @@ def cmd_render(args) -> int:
         print(f"wrote {len(reports)} frame(s) to {template}" + (f"; kept {kept} complete frame(s)" if kept else ""),
               file=sys.stderr)
     return 0
-
-
-def _log_line(report, done: int, total: int) -> None:
-    """Without a terminal (a farm log) one line per frame as it completes; a terminal gets the bar."""
-    print(f"leafpipe: frame {report.frame} done ({done}/{total}, {sum(report.seconds.values()):.1f} s): "
-          f"{report.path}", file=sys.stderr, flush=True)
 
 
 def cmd_preview(args) -> int:
@@ -75,6 +73,11 @@ def cmd_preview(args) -> int:
 def cmd_flipbook(args) -> int:
     """Phases: load the shot with the review settings (the user's -D, --res win), backend, render
     straight into the movie."""
+    with reporting(args):
+        return _flipbook(args)
+
+
+def _flipbook(args) -> int:
     from leafpipe.render.flipbook import DEFAULT_RES, REVIEW_OVERRIDES, flipbook
 
     out = args.output or f"{args.shot_name_hint}.mp4"
@@ -90,8 +93,7 @@ def cmd_flipbook(args) -> int:
 
     check_destination(out)               # before any frame is rendered
     init(args, loaded)
-    path = flipbook(loaded, frames, out, exposure=args.exposure, view=args.view, command_line=command_line(args),
-                    on_progress=None if sys.stderr.isatty() else _log_line)
+    path = flipbook(loaded, frames, out, exposure=args.exposure, view=args.view, command_line=command_line(args))
     print(f"wrote {path} ({len(frames)} frames)", file=sys.stderr)
     return 0
 
@@ -113,6 +115,7 @@ def add_commands(sub) -> None:
     p.add_argument("--force", action="store_true", help="re-render frames whose EXR is already complete (default: skip them)")
     p.add_argument("--log-json", action="store_true",
                    help="per-frame stage timings as JSON lines on stdout (default: <dir>/<shot>.render.jsonl)")
+    quiet_option(p)
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("preview", help="sRGB PNGs and a contact sheet (and/or a movie) of an EXR sequence",
@@ -131,4 +134,5 @@ def add_commands(sub) -> None:
     render_options(p)
     p.add_argument("-o", "--output", metavar="OUT.mp4", help="movie file (default: ./<shot>.mp4)")
     _view_options(p)
+    quiet_option(p)
     p.set_defaults(func=cmd_flipbook, shot_name_hint="<shot>")

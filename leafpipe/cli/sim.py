@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-from leafpipe.cli.options import frames_of, init, load, shot_options
+from leafpipe.cli.options import frames_of, init, load, quiet_option, reporting, shot_options
 from leafpipe.errors import InputError
 
 
 def cmd_simulate(args) -> int:
+    with reporting(args):
+        return _simulate(args)
+
+
+def _simulate(args) -> int:
     # 1. load and validate the shot, choose the backend
     loaded = load(args, "simulate")
     init(args, loaded)
@@ -33,4 +38,5 @@ def add_commands(sub) -> None:
                        allow_abbrev=False)
     shot_options(p, frames=True)
     p.add_argument("-o", "--output", required=True, help="output .npz")
+    quiet_option(p)
     p.set_defaults(func=cmd_simulate)

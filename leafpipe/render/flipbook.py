@@ -20,7 +20,9 @@ DEFAULT_RES = "480x270"
 
 def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float | None = None,
              view: str | None = None, command_line: str = "", on_progress=None) -> Path:
-    """Render ``frames`` of the shot (loaded with :data:`REVIEW_OVERRIDES`) into the movie ``out``."""
+    """Render ``frames`` of the shot (loaded with :data:`REVIEW_OVERRIDES`) into the movie ``out``
+    (``on_progress``: as :func:`leafpipe.render.frame.render_frames`'; stages and frames are
+    reported to :mod:`leafpipe.progress`)."""
     from leafpipe.atomic import scratch_dir
     from leafpipe.render.frame import render_frames
     from leafpipe.render.outputs.movie import MovieWriter
@@ -33,7 +35,7 @@ def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float | No
             movie.add(to_display(channels, header, exposure, view=view), f"{shot.name}  {header['leafpipe/frame']}")
 
         render_frames(loaded, frames, f"{tmp}/{shot.name}.####.exr", log_json=False, force=True,
-                      command_line=command_line, writer=writer, progress=on_progress is None,
+                      command_line=command_line, writer=writer,
                       on_progress=on_progress)
     return Path(out)
 

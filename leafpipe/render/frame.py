@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from leafpipe import __version__
+from leafpipe import progress as progress_events
 from leafpipe.errors import LeafpipeError
 from leafpipe.render.tracing.aovs import LEAF_OBJECT, LeafIds
 from leafpipe.render.tracing.leafmesh import rigid_displacement, rigid_vertex_displacement
@@ -284,7 +285,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
             counts as complete when it reads back and its header's config hash is the shot's).
         command_line: the command line stamped into the header (``leafpipe/commandLine``).
         writer: replaces :func:`leafpipe.render.outputs.exr.write_exr` (tests).
-        progress: show a rich progress bar on stderr when it is a terminal.
+        progress: report the stages and the frames to :mod:`leafpipe.progress` (what ``leafpipe
+            render`` prints on stderr); False: report nothing.
         hold: the leaves that stand still all shot in a scene of their own
             (:class:`leafpipe.render.tracing.held.HeldLeaves`); None: where it pays (the default).
 
@@ -297,28 +299,29 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     frames, paths = frames_to_render(loaded_shot, frames, out_template, force)
     if not frames and not force:
         return []
+    named = writer is None              # the frame lines name the EXR (a custom writer's: none)
     writer = writer or write_exr
-    # 2. Assets, simulation and scene, once (bad assets are refused here, before any folder is made).
-    job = _prepare(loaded_shot, leaf_source, frames, command_line or "", hold=hold)
-    for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
-        os.makedirs(d, exist_ok=True)
-    # 3. Per frame: render, write, report.
-    reports: list[FrameReport] = []
     with contextlib.ExitStack() as stack:
+        if not progress:
+            stack.enter_context(progress_events.muted())
+        # 2. Assets, simulation and scene, once (bad assets are refused here, before any folder is made).
+        job = _prepare(loaded_shot, leaf_source, frames, command_line or "", hold=hold)
+        for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
+            os.makedirs(d, exist_ok=True)
+        # 3. Per frame: render, write, report.
+        reports: list[FrameReport] = []
         log = _log_sink(stack, log_json, paths, loaded_shot.shot.name)
-        bar = _progress(progress, len(frames))
-        if bar:
-            stack.callback(bar.stop)
-        task = bar.add_task("render", total=len(frames)) if bar else None
+        progress_events.frames_started("render", len(frames))
         for done, (frame, path) in enumerate(zip(frames, paths, strict=True), start=1):
+            progress_events.frame_started(frame)
             rep = _render_frame(job, frame, path, writer)
             reports.append(rep)
             if log is not None:
                 _append_line(log, rep.json(), own=log_json is None)
-            if bar:
-                bar.update(task, advance=1)
+            progress_events.frame_done(frame, rep.path if named else "")
             if on_progress:
                 on_progress(rep, done, len(frames))
+        progress_events.frames_ended()
     return reports
 
 
@@ -381,10 +384,11 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
     leaf_instance, held = _leaf_layout(loaded_shot, source, leaf_instance, hold)
-    scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
-    if info.held is not None:           # they stand still: their quads at the first frame, once
-        start = int(loaded_shot.shot.frames.start)
-        set_held_positions(info.held, _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0)))))
+    with progress_events.stage("scene and BVH build", _scene_text(loaded_shot, n, held)):
+        scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
+        if info.held is not None:           # they stand still: their quads at the first frame, once
+            start = int(loaded_shot.shot.frames.start)
+            set_held_positions(info.held, _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0)))))
     leaf_ids = _leaf_ids(source) if n else None
     integrator = scene.integrator()
     integrator.context = frame_context(info, leaf_ids)
@@ -393,6 +397,14 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
                 channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise),
                 header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
                 integrator.context)
+
+
+def _scene_text(loaded_shot, n: int, held) -> str:
+    """What the scene stage builds, for its message."""
+    shot = loaded_shot.shot
+    w, h = shot.render.resolution
+    still = f" ({int(held.sum())} standing still, in a BVH built once)" if held is not None else ""
+    return f"{n} leaves{still}, {len(shot.set)} set piece(s), {w}x{h} at {shot.render.spp} spp"
 
 
 def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, hold: bool | None):
@@ -591,16 +603,3 @@ def _evaluated(x):
         dr.eval(x)
         dr.sync_thread()        # LLVM kernels run asynchronously
     return x
-
-
-def _progress(enabled: bool, total: int):
-    if not enabled or not sys.stderr.isatty() or total == 0:
-        return None
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
-        TimeRemainingColumn
-
-    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                   TextColumn("ETA"), TimeRemainingColumn(), console=Console(stderr=True), transient=False)
-    bar.start()
-    return bar

@@ -19,7 +19,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from leafpipe import backend, rng
+from leafpipe import backend, progress, rng
 from leafpipe.motion.dataset import load_shot_dataset
 from leafpipe.frames import frame_time
 from leafpipe.sim import collide, kernels, quads
@@ -29,6 +29,14 @@ from leafpipe.sim.quads import QuadBuffers
 from leafpipe.sim.streams import LeafState, TrajectoryStreams, build_streams, motion_table, release_times
 
 GRID_EPS = 1e-6   # a time within this many steps of a grid point is that grid point
+SEEK_S = 2.0      # an advance over this many seconds of simulation or more is reported as a stage (a seek)
+
+
+def _assets_text(shot, dataset: bool) -> str:
+    """What :class:`LeafSim` loads, for its stage message."""
+    meshes = sum(1 for e in shot.emitters if getattr(e, "from_mesh", None) is not None)
+    parts = ([f"{meshes} tree mesh{'es' if meshes > 1 else ''}"] if meshes else []) + (["the motion dataset"] if dataset else [])
+    return ", ".join(parts)
 
 
 def grid_index(t: float, dt: float) -> tuple[int, float]:
@@ -57,11 +65,20 @@ class LeafSim:
     """
 
     def __init__(self, shot, dataset=None, base_dir=None, leaf_ids=None, order: str = "release"):
+        self.shot = shot
+        with progress.stage("loading assets", _assets_text(shot, dataset is None)):
+            self.inputs = inp = sim_inputs(shot, base_dir)
+            self.dataset = dataset if dataset is not None else load_shot_dataset(shot.simulation.dataset, base_dir)
+        n = inp.population.count if leaf_ids is None else len(leaf_ids)
+        with progress.stage("leaf streams", f"{n} leaves (trajectories, kernel streams"
+                                            + (", colliders)" if inp.collision else ")")):
+            self._build(leaf_ids, order)
+
+    def _build(self, leaf_ids, order: str) -> None:
+        """The per-leaf streams, packed for the kernels, the colliders and the state at t = 0."""
         import drjit as dr
 
-        self.shot = shot
-        self.inputs = inp = sim_inputs(shot, base_dir)
-        self.dataset = dataset if dataset is not None else load_shot_dataset(shot.simulation.dataset, base_dir)
+        inp = self.inputs
         m = backend.current().module
         self._m = m
         pop = inp.population
@@ -102,7 +119,7 @@ class LeafSim:
         self._initial = kernels.initial(self.packed, self.params, self.n, self.colliders)[0]   # drift state at t = 0
         self._cache_k, self._cache = 0, (self._initial, None)
         self._quad_static = None
-        self.fps: Fraction = shot.frames.rate
+        self.fps: Fraction = self.shot.frames.rate
 
     def _build_colliders(self, c, samples):
         """The collider scene and occupancy grid (:mod:`.collide`); the grid's cells reach a leaf's
@@ -148,7 +165,14 @@ class LeafSim:
             raise InputError(f"simulation: time {t} s is before the simulation start")
         k, h = grid_index(t, self.params.wind_dt)
         base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, (self._initial, None))
-        if k > base_k:
+        if (k - base_k) * self.params.wind_dt >= SEEK_S:
+            import drjit as dr
+
+            with progress.stage("pre-roll seek" if base_k == 0 else "seek", f"{k - base_k} wind steps "
+                                f"({(k - base_k) * self.params.wind_dt:.1f} s of simulation)"):
+                base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k, self.colliders)
+                dr.sync_thread()                    # the kernel's time is the stage's (LLVM runs asynchronously)
+        elif k > base_k:
             base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k, self.colliders)
         elif base[1] is None and h == 0.0:          # grid point 0: the output built with the initial state
             base = kernels.initial(self.packed, self.params, self.n, self.colliders)

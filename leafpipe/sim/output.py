@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from leafpipe import progress
 from leafpipe.atomic import atomic_output, scratch_dir
 
 
@@ -47,11 +48,15 @@ def write_states(sim, frames: Sequence[int], path: str | os.PathLike) -> Path:
     with atomic_output(path) as tmp, scratch_dir(path) as scratch:
         maps = {k: _allocated_memmap(scratch / f"{k}.npy", shape, dt) for k, (shape, dt) in layout.items()}
         leaf_id = np.zeros(sim.n, np.uint32)
+        progress.frames_started("simulate", len(frames))
         for i, fr in enumerate(frames):
+            progress.frame_started(fr)
             host = sim.to_numpy(sim.state_at(fr))
             leaf_id = host["leaf_id"]
             for k, m in maps.items():
                 m[i] = host[k]
+            progress.frame_done(fr)
+        progress.frames_ended()
         for m in maps.values():
             m.flush()
         del maps

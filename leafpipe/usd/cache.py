@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from leafpipe import __version__
+from leafpipe import __version__, progress
 from leafpipe.atomic import atomic_output, check_destination, remove_stale_temps
 from leafpipe.errors import InputError, LeafpipeError
 from leafpipe.frames import chunks
@@ -75,19 +75,23 @@ def cache_frames(loaded, frames: Sequence[int], out_dir: str | os.PathLike | Non
     write_side_car(out, loaded, suffix[1:])
     # 2. one clip layer per contiguous run of frames (kept when complete), then the layers its
     #    frames make redundant: those whose every frame a newer complete layer holds
+    progress.frames_started("cache", len(frames))
     for run in chunks(list(frames)):
         path = clip_path(out, shot.name, run[0], run[-1], suffix)
         if not force and _clip_is_current(path, meta, static, emit):
             emit({"stage": "cache", "clip": str(path), "skipped": "complete"})
+            progress.frames_skipped(len(run))
         else:
             _write_chunk(path, run, sim, static, meta, shot, emit)
         for old in retire_covered(path, shot.name, meta.config_hash, int(static.leaf_id.shape[0]),
                                   before_removal=lambda: _remove_roots(out, shot.name, emit),
                                   on_damaged=lambda clip: _report_damaged(clip, emit)):
             emit({"stage": "cache", "replaced": str(old)})
+    progress.frames_ended()
     # 3. the whole shot in one go: the root too
     if stitch_root:
-        root = stitch(out, meta, static, root_format=suffix[1:])
+        with progress.stage("stitch", "the root layer over the clip layers"):
+            root = stitch(out, meta, static, root_format=suffix[1:])
         emit({"stage": "stitch", "root": str(root)})
     return out
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from leafpipe import __version__
+from leafpipe import __version__, progress
 from leafpipe.atomic import atomic_output
 from leafpipe.scene.atlas import SPECIES
 
@@ -127,11 +127,13 @@ def instancer_samples(sim, frames, stats):
     from leafpipe.usd.layers import InstancerSample
 
     for f in frames:
+        progress.frame_started(f)
         t0 = time.perf_counter()
         host = sim.to_numpy(sim.state_at(f), order="id")
         stats.append(time.perf_counter() - t0)
         yield InstancerSample(frame=f, positions=host["positions"], orientations=host["orientations"],
                               velocities=host["velocities"], angular_velocities=host["angular_velocities"])
+        progress.frame_done(f)              # the layer asks for the next frame once this one is written
 
 
 def camera_samples(shot, frames):
