@@ -5,8 +5,9 @@ review settings, :data:`REVIEW_OVERRIDES` (applied before the user's ``-D``, whi
 lighting only (``max_depth`` 2), 2 samples per pixel, one motion-blur sample, no denoising, the
 beauty layer only. Frames go straight from the renderer to the movie (no EXRs), as display images through the
 preview's view transform (:func:`leafpipe.render.outputs.preview.to_display`: the shot's ``outputs.preview``
-exposure and view, which the frame header carries, unless ``exposure``/``view`` are given), each
-with the shot and frame number burnt in.
+exposure and view, which the frame header carries, unless ``exposure``/``view`` are given) for a
+Rec.709 display, each with the shot and frame number burnt in; the movie is tagged BT.709 and its
+timecode starts at the first frame (:mod:`leafpipe.render.outputs.movie`).
 """
 
 from __future__ import annotations
@@ -30,9 +31,11 @@ def flipbook(loaded, frames: list[int], out: str | Path, *, exposure: float | No
 
     shot = loaded.shot
     # the frame loop's EXR folder (the writer sends each frame to the movie: it stays empty)
-    with MovieWriter(out, shot.frames.rate) as movie, scratch_dir(out) as tmp:
+    first = int(frames[0]) if len(frames) else None
+    with MovieWriter(out, shot.frames.rate, first_frame=first) as movie, scratch_dir(out) as tmp:
         def writer(path, channels, *, header, **_):
-            movie.add(to_display(channels, header, exposure, view=view), f"{shot.name}  {header['leafpipe/frame']}")
+            movie.add(to_display(channels, header, exposure, view=view, display="rec709"),
+                      f"{shot.name}  {header['leafpipe/frame']}")
 
         render_frames(loaded, frames, f"{tmp}/{shot.name}.####.exr", log_json=False, force=True,
                       command_line=command_line, writer=writer,
@@ -48,16 +51,17 @@ def movie_from_exrs(src: str | Path, out: str | Path, *, exposure: float | None 
     from fractions import Fraction
 
     from leafpipe.render.outputs.movie import write_movie
-    from leafpipe.render.outputs.preview import read_beauty, sequence_files, to_display
+    from leafpipe.render.outputs.preview import frame_label, read_beauty, sequence_files, to_display
 
     files = sequence_files(src)
     _, first = read_beauty(files[0])
     fps = Fraction(str(first.get("framesPerSecond", 24)))
+    number = frame_label(files[0], first)            # the header's frame, else the file name's
 
     def frames():
         for f in files:
             channels, header = read_beauty(f)
             label = f"{header.get('leafpipe/shot', f.stem)}  {header.get('leafpipe/frame', f.stem)}"
-            yield label, to_display(channels, header, exposure, layer, view)
+            yield label, to_display(channels, header, exposure, layer, view, display="rec709")
 
-    return Path(out), write_movie(out, frames(), fps)
+    return Path(out), write_movie(out, frames(), fps, first_frame=int(number) if number.lstrip("-").isdigit() else None)

@@ -32,6 +32,9 @@ from leafpipe.errors import InputError
 VIEWS = ("aces", "standard")
 OCIO_CONFIG = "studio-config-v2.2.0_aces-v1.3_ocio-v2.4"
 OCIO_DISPLAY, OCIO_VIEW = "sRGB - Display", "ACES 1.0 - SDR Video"
+# display -> (OCIO display, colour-science encoding of the standard view): the PNGs are for sRGB
+# monitors, the movies for a review room's Rec.709 display (BT.1886, what their BT.709 tags say)
+DISPLAYS = {"srgb": ("sRGB - Display", "sRGB"), "rec709": ("Rec.1886 Rec.709 - Display", "ITU-R BT.1886")}
 OCIO_SOURCE = {"acescg": "ACEScg", "rec709": "Linear Rec.709 (sRGB)"}   # our space -> OCIO colour space
 _FRAME = re.compile(r"^(?P<head>.*?)(?P<num>-?\d+)(?P<tail>\.exr)$", re.IGNORECASE)
 
@@ -72,11 +75,12 @@ def space_of(header: dict) -> str:
     raise InputError(f"unknown EXR chromaticities {tuple(got.round(4))} (expected those of: {', '.join(SPACES)})")
 
 
-def srgb_encode(x: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] -> sRGB-encoded [0, 1] (IEC 61966-2-1, colour-science's ``cctf_encoding``)."""
+def srgb_encode(x: np.ndarray, display: str = "srgb") -> np.ndarray:
+    """Linear [0, 1] -> display-encoded [0, 1]: sRGB (IEC 61966-2-1) or, ``display="rec709"``, the
+    inverse BT.1886 EOTF (colour-science's ``cctf_encoding``)."""
     from leafpipe.colour import _colour
 
-    return np.asarray(_colour().cctf_encoding(np.clip(x, 0.0, 1.0), function="sRGB"), np.float64)
+    return np.asarray(_colour().cctf_encoding(np.clip(x, 0.0, 1.0), function=DISPLAYS[display][1]), np.float64)
 
 
 def display_channels(channels, layer: str = "auto") -> list[str]:
@@ -99,26 +103,29 @@ def preview_settings(header: dict, exposure: float | None = None, view: str | No
 
 
 @functools.lru_cache(maxsize=None)
-def _ocio_processor(space: str):
-    """OpenColorIO's CPU processor from our working ``space`` through the ACES 1.0 SDR sRGB view."""
+def _ocio_processor(space: str, display: str = "srgb"):
+    """OpenColorIO's CPU processor from our working ``space`` through the ACES 1.0 SDR view of
+    ``display`` (:data:`DISPLAYS`)."""
     import PyOpenColorIO as ocio
 
     config = ocio.Config.CreateFromBuiltinConfig(OCIO_CONFIG)
-    transform = ocio.DisplayViewTransform(src=OCIO_SOURCE[space], display=OCIO_DISPLAY, view=OCIO_VIEW)
+    transform = ocio.DisplayViewTransform(src=OCIO_SOURCE[space], display=DISPLAYS[display][0], view=OCIO_VIEW)
     return config.getProcessor(transform).getDefaultCPUProcessor()
 
 
-def aces_view(rgb: np.ndarray, space: str) -> np.ndarray:
-    """Linear ``space`` RGB (..., 3) -> display-referred sRGB [0, 1] through OCIO's ACES view."""
+def aces_view(rgb: np.ndarray, space: str, display: str = "srgb") -> np.ndarray:
+    """Linear ``space`` RGB (..., 3) -> display-referred [0, 1] through OCIO's ACES view (sRGB, or
+    ``display="rec709"``: Rec.709 primaries, BT.1886)."""
     img = np.ascontiguousarray(rgb, np.float32).reshape(-1, 3)
-    _ocio_processor(space).applyRGB(img)
+    _ocio_processor(space, display).applyRGB(img)
     return np.clip(img.reshape(rgb.shape), 0.0, 1.0)
 
 
 def to_display(channels: dict, header: dict, exposure: float | None = None, layer: str = "auto",
-               view: str | None = None) -> np.ndarray:
-    """The EXR's denoised (else raw) beauty as an 8-bit sRGB image (H, W, 3) through ``view``;
-    see :func:`display_channels` and :func:`preview_settings`."""
+               view: str | None = None, display: str = "srgb") -> np.ndarray:
+    """The EXR's denoised (else raw) beauty as an 8-bit image (H, W, 3) through ``view`` for
+    ``display`` (:data:`DISPLAYS`: ``"srgb"`` for the PNGs, ``"rec709"`` for the movies); see
+    :func:`display_channels` and :func:`preview_settings`."""
     from leafpipe.colour import rec709_to_working_matrix
 
     exposure, view = preview_settings(header, exposure, view)
@@ -126,10 +133,10 @@ def to_display(channels: dict, header: dict, exposure: float | None = None, laye
     space = space_of(header)
     if view == "aces":
         rgb = np.nan_to_num(rgb * 2.0 ** exposure, nan=0.0, posinf=65504.0, neginf=0.0)
-        return np.round(aces_view(rgb, space) * 255.0).astype(np.uint8)
+        return np.round(aces_view(rgb, space, display) * 255.0).astype(np.uint8)
     lin = rgb @ np.linalg.inv(rec709_to_working_matrix(space)).T
     lin = np.nan_to_num(lin * 2.0 ** exposure, nan=0.0, posinf=1.0, neginf=0.0)
-    return np.round(srgb_encode(lin) * 255.0).astype(np.uint8)
+    return np.round(srgb_encode(lin, display) * 255.0).astype(np.uint8)
 
 
 def write_png(path: str | Path, img: np.ndarray) -> None:
