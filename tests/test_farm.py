@@ -90,6 +90,28 @@ def test_template_passes_openjd_check(tmp_path):
     assert "passes validation" in r.stdout
 
 
+def test_host_requirements_are_the_memory_estimate(tmp_path):
+    """Each heavy step asks for a worker with the memory its tasks need, as OpenJD's model reads the
+    template (``openjd check`` passes it too, above): the README's figures typed in, over the 80 %
+    the memory check allows, in MiB: Cache and Stitch 1400 B a leaf + 200 MiB, Render 2400 B a leaf
+    + 2000 B a pixel + 320 MiB; the tiny shot has no asset files. Preview asks nothing."""
+    import math
+
+    from openjd.model import DocumentType, decode_job_template, document_string_to_object
+
+    bundle, _ = _bundle(tmp_path, tmp_path / "shots", "--res", "32x18", "--leaves", "500", "--worker-memory", "4")
+    doc = document_string_to_object(document=(bundle / "template.yaml").read_text(), document_type=DocumentType.YAML)
+    template = decode_job_template(template=doc, supported_extensions=["TASK_CHUNKING"])
+    got = {}
+    for step in template.steps:
+        req = step.hostRequirements
+        got[step.name] = None if req is None else [(a.name, a.min, a.max) for a in req.amounts]
+    cache = math.ceil((500 * 1400 + 200 * 2**20) / 0.8 / 2**20)
+    render = math.ceil((500 * 2400 + 32 * 18 * 2000 + 320 * 2**20) / 0.8 / 2**20)
+    assert got == {"Cache": [("amount.worker.memory", cache, None)], "Stitch": [("amount.worker.memory", cache, None)],
+                   "Render": [("amount.worker.memory", render, None)], "Preview": None}, got
+
+
 def test_template_steps_dependencies_and_chunking(tmp_path):
     bundle, shot = _bundle(tmp_path, tmp_path / "shots", "--res", "32x18", "--spp", "2", "--leaves", "60",
                            "-D", "render.aov_spp=1", frames="1001:1006,1010", chunk=3)

@@ -18,7 +18,8 @@ from pathlib import Path
 from leafpipe.cli.options import (backend_option, command_line, define_option, frames_of, load, render_options,
                                   shot_options)
 from leafpipe.errors import InputError
-from leafpipe.farm.job import DEFAULT_CHUNK_SIZE, STAGES, STEPS, Overrides, farm_job, plan, task_argv
+from leafpipe.farm.job import (DEFAULT_CHUNK_SIZE, STAGES, STEP_WORKLOADS, STEPS, Overrides, farm_job, plan, task_argv,
+                               worker_memory_mib)
 from leafpipe.farm.openjd import (TEMPLATE_NAME, VALUES_NAME, parameter_values, parse_openjd_range, read_template,
                                   read_values, reject_format_strings, step_order, write_bundle)
 from leafpipe.farm.tasks import run_logged
@@ -70,26 +71,28 @@ def cmd_openjd(args) -> int:
     loaded = load(args, memory_bytes=int(args.worker_memory * 2**30))   # the farm node's memory, not ours
     shot = loaded.shot
     frames = frames_of(args, shot)
+    from leafpipe.config import memory_estimate_bytes
+    from leafpipe.config.resources import asset_bytes
+
+    assets = asset_bytes(loaded)
+    need = {w: memory_estimate_bytes(shot, workload=w, assets=assets) for w in ("render", "simulate")}
     # 2. the job: absolute paths, shell-quoted overrides, no '{{' in any value
     job = farm_job(shot.name, args.shot, frames, chunk_size=args.chunk_size,
                    overrides=Overrides(res=args.res, spp=args.spp, leaves=args.leaves, defines=tuple(args.overrides),
                                        backend=args.backend, force=args.force),
                    output_dir=args.output_dir, render_dir=args.render_dir, cache_dir=args.cache_dir,
-                   leafpipe_exe=args.leafpipe_exe, config_hash=loaded.config_hash())
+                   leafpipe_exe=args.leafpipe_exe, config_hash=loaded.config_hash(),
+                   memory_mib={step: worker_memory_mib(need[w]) for step, w in STEP_WORKLOADS.items()})
     values = parameter_values(job)
     reject_format_strings("-o", str(Path(args.output).absolute()))
     parse_overrides(values["Overrides"])                      # round trip: what the tasks will parse
     # 3. write the bundle
     write_bundle(Path(args.output), job, f"# written by {json.dumps(command_line(args))}\n")
-    from leafpipe.config import memory_estimate_bytes
-    from leafpipe.config.resources import asset_bytes
-
-    assets = asset_bytes(loaded)
-    need = {w: memory_estimate_bytes(shot, workload=w, assets=assets) / 2**30 for w in ("render", "simulate")}
     print(f"wrote {args.output}/{TEMPLATE_NAME} and {VALUES_NAME} (shot {shot.name!r}, "
           f"{len(frames)} frames in {len(job.chunks())} chunks; steps {', '.join(STEPS)}); a task needs "
-          f"~{need['render']:.1f} GiB to render, ~{need['simulate']:.1f} GiB to cache, of the worker's "
-          f"{args.worker_memory:g} GiB")
+          f"~{need['render'] / 2**30:.1f} GiB to render, ~{need['simulate'] / 2**30:.1f} GiB to cache, of the "
+          f"worker's {args.worker_memory:g} GiB (hostRequirements: amount.worker.memory >= "
+          f"{job.memory_mib['Render']} MiB to render, {job.memory_mib['Cache']} MiB to cache)")
     return 0
 
 

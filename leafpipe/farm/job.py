@@ -18,6 +18,7 @@ render), and no task passes --force unless asked, so a retried chunk keeps what 
 
 from __future__ import annotations
 
+import math
 import os
 import shlex
 import shutil
@@ -109,6 +110,9 @@ class FarmJob:
     leafpipe_exe: Path
     config_hash: str = ""
     version: str = field(default=__version__)
+    #: step name -> the memory (MiB) a worker needs to run its tasks (:func:`worker_memory_mib`);
+    #: a step not named has no requirement
+    memory_mib: dict[str, int] = field(default_factory=dict)
 
     def values(self) -> dict[str, object]:
         """The job's parameter values by name (:data:`PARAMETERS`); frames as ``1001-1072,1080``."""
@@ -128,16 +132,29 @@ class FarmJob:
 def farm_job(shot_name: str, shot_file: str | os.PathLike, frames: list[int], *, chunk_size: int = DEFAULT_CHUNK_SIZE,
              overrides: Overrides | None = None, output_dir: str | os.PathLike | None = None,
              render_dir: str | os.PathLike | None = None, cache_dir: str | os.PathLike | None = None,
-             leafpipe_exe: str | os.PathLike | None = None, config_hash: str = "") -> FarmJob:
+             leafpipe_exe: str | os.PathLike | None = None, config_hash: str = "",
+             memory_mib: dict[str, int] | None = None) -> FarmJob:
     """A :class:`FarmJob` with absolute paths and the default folders: ``./farm_out/<shot>``, its
-    ``render/`` and ``cache/``, and this installation's leafpipe (:func:`default_leafpipe_exe`)."""
+    ``render/`` and ``cache/``, and this installation's leafpipe (:func:`default_leafpipe_exe`);
+    ``memory_mib``: see :attr:`FarmJob.memory_mib`."""
     out = Path(output_dir or Path("farm_out") / shot_name).absolute()
     return FarmJob(shot_name=shot_name, shot_file=Path(shot_file).absolute(), frames=list(frames),
                    chunk_size=chunk_size, overrides=overrides or Overrides(), output_dir=out,
                    render_dir=Path(render_dir).absolute() if render_dir else out / "render",
                    cache_dir=Path(cache_dir).absolute() if cache_dir else out / "cache",
                    leafpipe_exe=Path(leafpipe_exe).absolute() if leafpipe_exe else default_leafpipe_exe(),
-                   config_hash=config_hash)
+                   config_hash=config_hash, memory_mib=dict(memory_mib or {}))
+
+
+#: the steps whose tasks' memory is estimated (:mod:`leafpipe.config.resources`), by workload;
+#: Preview (PNGs of the EXRs) has no measured figure and no requirement
+STEP_WORKLOADS = {"Cache": "simulate", "Stitch": "simulate", "Render": "render"}
+
+
+def worker_memory_mib(need_bytes: int, share: float = 0.8) -> int:
+    """The worker memory (MiB, rounded up) in which ``need_bytes`` fits in ``share`` of it: what the
+    memory check (:func:`leafpipe.config.resources.check_resources`) asks of a machine."""
+    return math.ceil(need_bytes / share / 2**20)
 
 
 def default_leafpipe_exe() -> Path:

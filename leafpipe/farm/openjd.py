@@ -26,6 +26,11 @@ has no --res/--spp, so its tasks get them as ``-D render.resolution=[W, H]`` / `
 (the same shot and config hash as the render). Neither passes --force unless asked: a retried chunk
 skips the frames and clip layers it already completed (complete = readable and made from the same
 shot, by config hash) and redoes the rest.
+Memory: the Cache, Stitch and Render steps carry ``hostRequirements`` with the amount
+``amount.worker.memory`` (MiB) at least what their tasks need (the resource estimate of
+:mod:`leafpipe.config.resources` for the shot, its overrides and assets, over the 80 % share the
+memory check allows: :func:`leafpipe.farm.job.worker_memory_mib`), so a scheduler places them on
+workers that hold them; ``--worker-memory`` is the farm's worker size the shot is checked against.
 Values holding ``{{`` are rejected when the bundle is written, so no value can read as an OpenJD
 format string. Each task tees its output (the stages'
 JSON timing lines included) into ``OUTPUTDIR/logs/<Step>[.<chunk>].log``; exit status 0 done,
@@ -90,9 +95,25 @@ def _chunked(name: str, stage: str, out_param: str) -> dict:
     }
 
 
+def host_requirements(job: FarmJob, step: dict) -> dict:
+    """``step`` with OpenJD ``hostRequirements`` when the job knows its tasks' memory: the amount
+    ``amount.worker.memory`` (MiB, the 2023-09 unit) at least :attr:`FarmJob.memory_mib` of it."""
+    mib = job.memory_mib.get(step["name"])
+    if mib is None:
+        return step
+    return {**step, "hostRequirements": {"amounts": [{"name": "amount.worker.memory", "min": int(mib)}]}}
+
+
 def build_template(job: FarmJob) -> dict:
     """The OpenJD 2023-09 job template of ``job`` (a plain dict; see the module docstring for its
-    shape): its values are the parameters' defaults where the template has them."""
+    shape): its values are the parameters' defaults where the template has them; steps whose
+    memory the job knows carry ``hostRequirements`` (:func:`host_requirements`)."""
+    template = _template(job)
+    template["steps"] = [host_requirements(job, s) for s in template["steps"]]
+    return template
+
+
+def _template(job: FarmJob) -> dict:
     path = {"type": "PATH"}
     values = job.values()
     return {
