@@ -74,7 +74,9 @@ def source_of(inp: UsdShade.Input) -> tuple[UsdShade.Shader, str]:
 def test_leaf_material_reads_the_tint_and_cuts_out_the_atlas(cache):
     _, root = cache
     stage = Usd.Stage.Open(str(root))
-    for species in ("maple", "oak", "birch"):
+    used = [p.name for p in UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Leaves")).GetPrototypesRel().GetTargets()]
+    assert used and set(used) <= {"maple", "oak", "birch"}        # the species its 12 leaves have
+    for species in used:
         mat = UsdShade.Material(stage.GetPrimAtPath(f"/World/Looks/{species}"))
         surf = mat.ComputeSurfaceSource()[0]
         assert surf.GetIdAttr().Get() == "UsdPreviewSurface"
@@ -259,3 +261,30 @@ def test_render_shadow_falls_opposite_the_azimuth(tmp_path, backend_name, azimut
     centre = ground[shadow][:, [0, 2]].mean(axis=0)                 # (x, z) of the shadow
     along = centre @ np.array(away)
     assert 1.5 < along < 3.0 and abs(centre[0] * away[1] - centre[1] * away[0]) < 0.15 * along, centre
+
+
+def test_only_the_species_the_shot_uses_get_prototypes(tmp_path):
+    """A shot of oaks and birches: the cache's instancer has exactly those two prototypes (no
+    maple prototype or material), each leaf drawn with the prototype of its own species (the
+    simulation's atlas index: 0 maple, 1 oak, 2 birch), and the stage validates."""
+    from leafpipe.config import load_shot
+    from leafpipe.sim import LeafSim
+
+    shot = tmp_path / "s.yaml"
+    shot.write_text(MINIMAL_SHOT.replace("count: 50", "count: 40\n  species: [{name: birch, weight: 1}, "
+                                         "{name: oak, weight: 2}]"))
+    assert main(["cache", str(shot), "--out", str(tmp_path / "c"), "-q"]) == 0
+    stage = Usd.Stage.Open(str(tmp_path / "c" / "tiny.usdc"))
+    inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Leaves"))
+    names = [p.name for p in inst.GetPrototypesRel().GetTargets()]
+    assert sorted(names) == ["birch", "oak"], names
+    assert [p.GetName() for p in stage.GetPrimAtPath("/World/Looks").GetChildren()
+            if p.GetName() in ("maple", "oak", "birch")] and not stage.GetPrimAtPath("/World/Looks/maple")
+    loaded = load_shot(str(shot))
+    static = LeafSim(loaded.shot, base_dir=loaded.base_dir).static_numpy(order="id")
+    ids = np.asarray(inst.GetIdsAttr().Get())
+    species = dict(zip(static["leaf_id"].tolist(), static["species"].tolist(), strict=True))
+    drawn = [names[k] for k in inst.GetProtoIndicesAttr().Get()]
+    assert drawn == [("maple", "oak", "birch")[species[int(i)]] for i in ids]
+    assert {"oak", "birch"} == set(drawn)
+    assert validate(tmp_path / "c" / "tiny.usdc") == []

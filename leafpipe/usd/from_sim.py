@@ -94,13 +94,17 @@ def set_meshes_and_colours(loaded) -> tuple[list, dict]:
 
 
 def instancer_static(sim):
+    """The per-leaf constants of the cache: one prototype per species the shot's leaves use (in
+    atlas order; a species no leaf has gets no prototype and no material), ``proto_index`` into
+    them."""
     from leafpipe.usd.layers import InstancerStatic
 
     st = sim.static_numpy(order="id")     # the same leaf order as to_numpy(order="id")
+    used, proto_index = np.unique(st["species"], return_inverse=True)
     return InstancerStatic(
-        leaf_id=st["leaf_id"], proto_index=st["species"],
+        leaf_id=st["leaf_id"], proto_index=proto_index.astype(np.int32).reshape(-1),
         scales=np.c_[st["size"][:, 0], np.ones(len(st["size"]), np.float32), st["size"][:, 1]].astype(np.float32), tint=st["tint"],
-        species=SPECIES)
+        species=tuple(SPECIES[int(k)] for k in used) or tuple(SPECIES[:1]))
 
 
 def write_textures(cache_dir: Path) -> None:
