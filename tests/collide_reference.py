@@ -19,6 +19,7 @@ import numpy as np
 # The constants of the description, typed in.
 CLEAR = 0.002            # a deflected centre or corner ends 2 mm in front of the surface
 GRACE = 0.3              # s after the release during which bark and trunks do not count
+CUSHION = 0.1            # s: a leaf closes at most 1 - e^(-h / CUSHION) of its gap to a deflecting surface ahead per step
 FLAT_DOT = math.cos(math.radians(5.0))   # a surface within 5 degrees of the rest plane does not move a settled leaf
 
 
@@ -102,6 +103,8 @@ class ContactReference:
         self.dt = ref.p.wind_dt
         N = ref.n
         self.push = np.zeros((N, 3))
+        self.rate = np.zeros((N, 3))          # the push's rate, decaying with the drag time constant
+        self.tau = ref.p.response_time
         self.t_rest = np.full(N, np.inf)
         self.point = np.zeros((N, 3))
         self.nrest = np.zeros((N, 3))
@@ -146,8 +149,10 @@ class ContactReference:
         sub = _Rows(ref, a)
         pos1, q1 = sub.air(t1[a])[:2]
         pos0 = sub.air(t0[a])[0]
-        push = self.push[a]
-        c1, c0 = pos1 + push, pos0 + push
+        span = t1[a] - t0[a]
+        e = np.exp(-span / self.tau)
+        push, rate = self.push[a] + self.rate[a] * (self.tau * (1 - e))[:, None], self.rate[a] * e[:, None]
+        c1, c0 = pos1 + push, pos0 + self.push[a]
         size, lift = self.size[a], self.lift[a]
         radius = 0.5 * np.hypot(size[:, 0], size[:, 1])
         close = self.near(c1)
@@ -157,7 +162,8 @@ class ContactReference:
         moving = length > 1e-7
         d = step / np.where(moving, length, 1.0)[:, None]
         # the centre's path, then the corners from the centre put back in front of what it passed
-        hc, sc, nc, rc, thc = self.trace(c0, d, length + CLEAR, grace)
+        slowing = np.maximum(1 - np.exp(-span / CUSHION), 1e-3)
+        hc, sc, nc, rc, thc = self.trace(c0, d, length * (1 + 1 / slowing) + radius + CLEAR)   # grace: corners only
         hc &= moving
         depth_c = CLEAR - dot(c1 - (c0 + d * sc[:, None]), nc)
         hits = [(hc, nc, depth_c, thc & hc)]
@@ -195,7 +201,6 @@ class ContactReference:
         low1, low0 = c1[:, 1] - ext_y, c0[:, 1] - ext_y
         fall = low0 - low1
         a_p = np.where(fall > 1e-9, np.clip((low0 - self.ground) / np.where(fall > 1e-9, fall, 1), 0, 1), 1.0)
-        span = t1[a] - t0[a]
         t_land = ref.t_land[a]
         a_a = np.clip((t_land - t0[a]) / np.where(span > 0, span, 1), 0, 1)
         ground_ev = (analytic & close) | (~free_y[a] & (low1 <= self.ground))
@@ -221,8 +226,19 @@ class ContactReference:
             deep, n_f = np.where(take, dp, deep), np.where(take[:, None], n, n_f)
         touched = (deep > 0) & ~event
         tang = step - n_f * dot(step, n_f)[:, None]
-        delta -= tang * self.friction
-        self.push[a] = np.where(touched[:, None], push + delta, push)
+        delta = np.where(touched[:, None], delta - tang * self.friction, 0.0)
+        # the cushion: the approach to a deflecting surface on the centre's path, at most the gap
+        # from the leaf's nearest point times the slowing share
+        gap = sc * np.abs(dot(d, nc)) - extent(q1, size, nc) - CLEAR
+        excess = -dot(step, nc) - np.maximum(gap, 0) * slowing
+        slowed = hc & ~rc & (excess > 0)
+        r = excess - dot(delta, nc)
+        delta += nc * np.where(slowed & (r > 0), r, 0.0)[:, None]
+        touched_or_slowed = (touched | slowed) & ~event
+        self.push[a] = np.where(touched_or_slowed[:, None], push + delta, push)
+        # the rate gains the correction over the step, at most the step's speed; a rest clears it
+        gain = np.minimum(1.0, length / np.maximum(np.linalg.norm(delta, axis=1), 1e-9)) / np.where(span > 0, span, 1)
+        self.rate[a] = np.where(touched_or_slowed[:, None], rate + delta * gain[:, None], np.where(event[:, None], 0.0, rate))
         ev = a[event]
         self.t_rest[ev] = t_r[event]
         self.point[ev] = point[event]
@@ -260,9 +276,9 @@ class ContactReference:
             self.k += 1
         if h <= 1e-6 * self.dt:
             return self._output(t, getattr(self, "_touch", np.zeros((self.ref.n, 3))))
-        saved = (self.push.copy(), self.t_rest.copy(), self.point.copy(), self.nrest.copy())
+        saved = (self.push.copy(), self.rate.copy(), self.t_rest.copy(), self.point.copy(), self.nrest.copy())
         out = self._output(t, self.step(k * self.dt, t))
-        self.push, self.t_rest, self.point, self.nrest = saved
+        self.push, self.rate, self.t_rest, self.point, self.nrest = saved
         return out
 
     def _output(self, t, touch):
@@ -286,11 +302,9 @@ class ContactReference:
         ext = extent(q_g, self.size, up)
         hit = landed | (released & (pos[:, 1] - ext <= self.ground))
         pos_g = np.where(hit[:, None], np.stack([pos[:, 0], self.ground + ext + self.lift, pos[:, 2]], 1), pos)
-        # deflected in this step: no velocity into the surface, friction along it
-        vn = dot(vel, touch)
-        v = vel - touch * np.minimum(vn, 0)[:, None]
-        v = v - (v - touch * dot(v, touch)[:, None]) * self.friction
-        v = np.where((dot(touch, touch) > 0)[:, None], v, vel)
+        # the push's rate adds to the motion; deflected in this step: no velocity into the surface
+        v = vel + self.rate
+        v = v - touch * np.minimum(dot(v, touch), 0)[:, None]
         v = np.where(hit[:, None], 0.0, v)
         # at rest on a surface
         frac = np.clip((t - self.t_rest) / self.settle, 0, 1)

@@ -51,7 +51,7 @@ def test_bench_sim_json(capsys, llvm):
     assert set(col["colliders"]) == {"bench_block", "maple_tree_bark", "oak_tree_bark", "birch_tree_bark"}
     assert col["ms_per_frame_with"] > 0 and col["ms_per_frame_without"] > 0
     assert col["ratio"] == pytest.approx(col["ms_per_frame_with"] / col["ms_per_frame_without"], rel=2e-3)
-    assert col["contact_bytes_per_leaf"] == 4 * 9          # push 3, rest time 1, point 3, normal 2
+    assert col["contact_bytes_per_leaf"] == 4 * 12         # push 3, its rate 3, rest time 1, point 3, normal 2
     fl = r["floor_kernels"]
     assert set(fl) == {"stream", "+table", "+wind", "+rotation", "all", "bytes_per_leaf"}
     assert fl["bytes_per_leaf"] == BYTES_FLOOR

@@ -469,3 +469,21 @@ ground: {height: 0.0, heightmap: {file: slope.png, size_m: 6.0, height_m: 1.2}}
     assert settled.sum() > 200
     n = np.array([-0.2, 1.0, 0.0]) / math.hypot(1.0, 0.2)
     assert np.abs(leaf_normals(st)[settled] @ n).min() > math.cos(math.radians(10.0))
+
+
+def test_bench_motion_tells_a_correction_from_the_push_decaying():
+    """bench motion's contact frames: a push that only follows its rate's exponential decay
+    (closed form, tau = 0.3 s) is not a contact; one a collider moved by 1 mm more is."""
+    from leafpipe.bench.motion import corrected
+
+    tau, dt = 0.3, np.full(5, 1 / 24)
+    rate = np.zeros((6, 2, 3))
+    push = np.zeros((6, 2, 3))
+    rate[0] = [[0.5, -0.2, 0.1], [0.0, 0.3, 0.0]]
+    for f in range(1, 6):
+        rate[f] = rate[f - 1] * math.exp(-dt[0] / tau)
+        push[f] = push[f - 1] + (rate[f - 1] - rate[f]) * tau      # integral of the decaying rate
+    push[3:, 1] += [0.0, 0.001, 0.0]                                # leaf 1 corrected at frame 3
+    got = corrected(push, rate, dt, tau)
+    assert not got[:, 0].any()
+    assert got[:, 1].tolist() == [False, False, False, True, False, False]

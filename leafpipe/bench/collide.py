@@ -6,8 +6,9 @@ With: the shot's own colliders (the default shot: the bark of its three trees) p
 piece of at least :data:`SET_TRIANGLES` triangles, a finely tessellated block under the leaves'
 paths (:func:`block_mesh`, written as a PLY set piece, so it goes the way a user's does). Both
 simulate the same leaves; each frame of the in-air window is timed on one and then the other.
-``contact_bytes_per_leaf`` is the contact state the collisions add to the stepped state (9 floats:
-push 3, rest time 1, rest point 3, rest normal 2); a frame kernel reads and writes it once more.
+``contact_bytes_per_leaf`` is the contact state the collisions add to the stepped state (12 floats:
+push 3, its rate 3, rest time 1, rest point 3, rest normal 2); a frame kernel reads and writes it
+once more.
 """
 
 from __future__ import annotations

@@ -23,8 +23,10 @@ released and until it has landed):
 * ``descent``: per-leaf mean descent speed, from release height to landing height over the time.
 * ``stages``: share of leaves that land before their fifth stage starts.
 * ``contact`` (shots with colliders): ``frame_share``, the share of the released, not landed
-  frames in which a collider pushed the leaf (its push changed since the previous frame), and the
-  ``accel`` figures over those frames. With colliders, *in the air* means free flight: frames at a
+  frames in which a collider corrected the leaf (its push moved other than by its rate's decay
+  since the previous frame: :func:`corrected`), the ``accel`` figures of those frames
+  (``at_contact``) and of every in-air frame, contacts and their neighbours included
+  (``with_contacts``, with the count of frames whose speed changed by more than 1 m/s). With colliders, *in the air* means free flight: frames at a
   push and their neighbours are left out of every other figure (they follow the contact rule,
   docs/motion-model.md, not the motion model).
 """
@@ -51,7 +53,7 @@ def simulate_arrays(shot, base_dir, seconds: float) -> dict:
     frames = [shot.frames.start + i for i in range(n_f)]
     keys = ("positions", "orientations", "velocities", "landed")
     out = {k: [] for k in keys}
-    pushes = []
+    pushes, rates = [], []
     for fr in frames:
         host = sim.to_numpy(sim.state_at(fr))
         for k in keys:
@@ -59,14 +61,23 @@ def simulate_arrays(shot, base_dir, seconds: float) -> dict:
         cs = sim.contact_numpy()
         if cs is not None:
             pushes.append(cs["push"])
+            rates.append(cs["push_rate"])
     arr = {k: np.stack(v) for k, v in out.items()}
-    if pushes:
-        p = np.stack(pushes)
-        arr["pushed"] = np.concatenate([np.zeros((1, p.shape[1]), bool), np.any(p[1:] != p[:-1], axis=2)])
     arr["t"] = np.array([sim.time_of(fr) for fr in frames])
+    if pushes:
+        arr["pushed"] = corrected(np.stack(pushes), np.stack(rates), np.diff(arr["t"]), sim.params.response_time)
     arr.update(sim.schedule())
     arr["wind_dir"] = np.array(sim.params.wind_dir)
     return arr
+
+
+def corrected(push, rate, dt, tau: float, tol_m: float = 1e-6):
+    """(F, N) bool: frames in which a collider corrected the leaf, i.e. its push (F, N, 3) moved
+    other than by its rate's decay since the previous frame (push += rate tau (1 - e^(-dt/tau)),
+    :func:`leafpipe.sim.collide.decay`) by more than ``tol_m``."""
+    g = (tau * -np.expm1(-dt / tau))[:, None, None]
+    moved = np.linalg.norm(push[1:] - (push[:-1] + rate[:-1] * g), axis=2) > tol_m
+    return np.concatenate([np.zeros((1, push.shape[1]), bool), moved])
 
 
 def contact_frames(pushed):
@@ -266,9 +277,16 @@ def contact_figures(a: dict, fps: float) -> dict:
     k = frame_kinematics(a, flying, fps)
     at = k["a_ok"] & a["pushed"]
     acc = k["acc"][at]
+    every = k["acc"][k["a_ok"]]
     return {"frame_share": _r(float(a["pushed"][flying].mean())) if flying.any() else None,
-            "at_contact": {**_pct(acc), "share_above_1.5g": _r(float((acc > 1.5 * G).mean())) if acc.size else None,
-                           "max_frame_speed_jump": _r(float(acc.max() / fps)) if acc.size else None}}
+            "at_contact": _accel_summary(acc, fps),
+            "with_contacts": {**_accel_summary(every, fps),
+                              "frames_above_1mps_jump": int((every > fps).sum())}}
+
+
+def _accel_summary(acc, fps: float) -> dict:
+    return {**_pct(acc), "share_above_1.5g": _r(float((acc > 1.5 * G).mean())) if acc.size else None,
+            "max_frame_speed_jump": _r(float(acc.max() / fps)) if acc.size else None}
 
 
 def headline(fig: dict) -> dict:

@@ -21,7 +21,10 @@ resting (:func:`air_step`):
 * any other hit **deflects**: the push gains the correction that puts the centre and each corner
   CLEAR_M in front of the surface it passed (one plane after the other), and loses ``friction`` of
   the step's motion along the surface; the motion model goes on underneath, so the leaf slides down
-  or glances off;
+  or glances off. The push also has a rate (the correction over the step, at most the step's own
+  speed) that decays with the drag time constant ``wind.response_time_s`` once the contact ends:
+  a leaf a branch held regains its motion model's velocity over that time, as a real one
+  accelerates back to its fall, instead of in one frame (:func:`decay`);
 * the ground: a leaf never pushed vertically lands as without colliders (the analytic landing of
   :mod:`.contact`); one whose push has a vertical component lands by a per-step test of its lowest
   vertex. A landing near a collider becomes a rest record too, and every rest is checked once in
@@ -47,7 +50,8 @@ CELL_M = 0.25              # occupancy grid cell (grown where the colliders span
 MAX_CELLS = 1 << 26        # at most 8 MB of grid bits
 SLACK_M = 0.01             # added to the grid's dilation
 FLAT_DOT = 0.9962          # settled corners: a surface within 5 degrees of the rest plane (the rest surface itself) is ignored
-RELEASE_GRACE_S = 0.3      # a leaf just released from a card ignores the bark it hangs in for this long
+RELEASE_GRACE_S = 0.3      # a leaf just released from a card: its corners ignore the bark it hangs in for this long
+CUSHION_S = 0.1            # a leaf nears a deflecting surface no faster than its gap over this time
 
 
 @dataclass(frozen=True)
@@ -75,13 +79,17 @@ class ColliderData:
 
 @dataclass
 class ContactState:
-    """Per leaf: the push (m, added to the position), and the rest record: ``t_rest`` (+inf while
-    not resting), the rest point on the surface and its normal (x, z; its y is
-    sqrt(1 - x^2 - z^2) > 0, rest surfaces face up). 9 floats."""
+    """Per leaf: the push (m, added to the position) and its rate (m/s, ``vel_*``: decays with the
+    drag time constant, so a leaf a contact held regains its motion model's velocity smoothly), and
+    the rest record: ``t_rest`` (+inf while not resting), the rest point on the surface and its
+    normal (x, z; its y is sqrt(1 - x^2 - z^2) > 0, rest surfaces face up). 12 floats."""
 
     push_x: Any
     push_y: Any
     push_z: Any
+    vel_x: Any
+    vel_y: Any
+    vel_z: Any
     t_rest: Any
     rest_x: Any
     rest_y: Any
@@ -90,7 +98,7 @@ class ContactState:
     rest_nz: Any
 
 
-CONTACT_FLOATS = 9
+CONTACT_FLOATS = 12
 
 
 def initial_contact(n: int) -> ContactState:
@@ -99,7 +107,7 @@ def initial_contact(n: int) -> ContactState:
 
     m = backend.current().module
     z = dr.zeros(m.Float, n)
-    return ContactState(push_x=z, push_y=z, push_z=z, t_rest=dr.full(m.Float, math.inf, n),
+    return ContactState(push_x=z, push_y=z, push_z=z, vel_x=z, vel_y=z, vel_z=z, t_rest=dr.full(m.Float, math.inf, n),
                         rest_x=z, rest_y=z, rest_z=z, rest_nx=z, rest_nz=z)
 
 
@@ -345,6 +353,36 @@ def _project(delta, hits, depths):
     return delta
 
 
+def _slowing(h):
+    """1 - e^(-h / CUSHION_S): the share of its gap to a deflecting surface ahead that a leaf may
+    close in a step of duration h (:func:`_cushion`), at least 1e-3."""
+    import drjit as dr
+
+    return dr.maximum(1.0 - dr.exp(h * (-1.0 / CUSHION_S)), 1e-3)
+
+
+def reach_steps(h: float) -> float:
+    """How many steps' travel ahead of a leaf the contact tests look (one step, and the cushion's
+    reach, :func:`_cushion`), for steps of ``h`` seconds: the occupancy grid's dilation."""
+    return 1.0 + 1.0 / max(-math.expm1(-h / CUSHION_S), 1e-3)
+
+
+def _cushion(sg: Segment, hc: Hit):
+    """(active, excess): the air between a leaf and a deflecting surface ahead of it (bark, walls,
+    steep faces; not a rest surface it will land on) slows its approach: over a step of duration h
+    it comes at most gap (1 - e^(-h / CUSHION_S)) nearer, gap = the distance from its nearest point
+    to the surface's plane, so its speed towards the surface decays to zero over CUSHION_S instead
+    of stopping in one frame at the impact. ``excess`` is how far the step came nearer than that."""
+    import drjit as dr
+
+    cos = dr.abs(dr.dot(sg.step, hc.n)) / dr.maximum(sg.length, 1e-9)
+    gap = hc.t * cos - half_extent(sg.q1, sg.size, hc.n) - CLEAR_M
+    approach = -dr.dot(sg.step, hc.n)
+    allowed = dr.maximum(gap, 0.0) * _slowing(sg.t1 - sg.t0)
+    excess = approach - allowed
+    return hc.valid & ~hc.rest & (excess > 0.0), excess
+
+
 def _settled_shift(cp, col, lf, point, n, q_rest, active):
     """The rest point moved so that no corner of the settled leaf (flat on n) is behind another
     surface: each such surface pushes the point along itself, within the rest plane."""
@@ -393,7 +431,9 @@ def _probe(cp: CollideParams, col: ColliderData, sg: Segment):
 
     moving = sg.close & (sg.length > 1e-7)
     d = sg.step / dr.select(moving, sg.length, 1.0)
-    hc = trace(cp, col, sg.c0, d, sg.length + CLEAR_M, moving, sg.grace)
+    # the centre's ray reaches as far ahead as the cushion starts to slow a leaf at this speed
+    reach = sg.length * (1.0 + 1.0 / _slowing(sg.t1 - sg.t0)) + sg.radius + CLEAR_M
+    hc = trace(cp, col, sg.c0, d, reach, moving)
     depth_c = CLEAR_M - dr.dot(sg.c1 - (sg.c0 + d * hc.t), hc.n)
     cand = hc.rest & (depth_c > 0.0)
     hits, depths = [hc], [depth_c]
@@ -498,13 +538,34 @@ def _contact(lf: PackedLeaf, p, col: ColliderData, sg: Segment, cs: ContactState
     point, q_r = dr.if_stmt((point,), event, f_rest, f_none, label="collide_rest")
     delta, n_f, deep = _deflection(cp, sg, hits, depths)
     touched = (deep > 0.0) & ~event
+    slowed, excess = _cushion(sg, hits[0])
+    delta = _project(dr.select(touched, delta, 0.0), [replace(hits[0], valid=slowed)], [excess])
+    moved = (touched | slowed) & ~event
     push = m.Array3f(cs.push_x, cs.push_y, cs.push_z)
-    push = dr.select(touched, push + delta, push)
-    out = ContactState(push_x=push[0], push_y=push[1], push_z=push[2], t_rest=dr.select(event, t_r, cs.t_rest),
+    push = dr.select(moved, push + delta, push)
+    # the push's rate gains the correction's, at most the step's own speed (a corner turned into a
+    # twig is put back, not thrown off)
+    span = sg.t1 - sg.t0
+    rate = dr.minimum(1.0, sg.length / dr.maximum(dr.norm(delta), 1e-9)) / dr.select(span > 0.0, span, 1.0)
+    vel = m.Array3f(cs.vel_x, cs.vel_y, cs.vel_z)
+    vel = dr.select(moved, dr.fma(delta, rate, vel), dr.select(event, 0.0, vel))
+    out = ContactState(push_x=push[0], push_y=push[1], push_z=push[2], vel_x=vel[0], vel_y=vel[1], vel_z=vel[2],
+                       t_rest=dr.select(event, t_r, cs.t_rest),
                        rest_x=dr.select(event, point[0], cs.rest_x), rest_y=dr.select(event, point[1], cs.rest_y),
                        rest_z=dr.select(event, point[2], cs.rest_z),
                        rest_nx=dr.select(event, n_rest[0], cs.rest_nx), rest_nz=dr.select(event, n_rest[2], cs.rest_nz))
     return out, dr.select(touched, n_f, m.Array3f(0.0)), q_r, event
+
+
+def decay(p, cs: ContactState, h) -> ContactState:
+    """The push after ``h`` seconds of its rate decaying with the drag time constant tau
+    (``wind.response_time_s``): push += vel tau (1 - e^(-h/tau)), vel *= e^(-h/tau)."""
+    import drjit as dr
+
+    e = dr.exp(h * (-1.0 / p.response_time))
+    g = (1.0 - e) * p.response_time
+    return replace(cs, push_x=dr.fma(cs.vel_x, g, cs.push_x), push_y=dr.fma(cs.vel_y, g, cs.push_y),
+                   push_z=dr.fma(cs.vel_z, g, cs.push_z), vel_x=cs.vel_x * e, vel_y=cs.vel_y * e, vel_z=cs.vel_z * e)
 
 
 def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
@@ -533,10 +594,11 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
     t1 = dr.minimum(t_end, t_stop)
     (d_x, d_z), _ = drift_xz(p, new)
     push = m.Array3f(cs.push_x, cs.push_y, cs.push_z)
-    c1 = m.Array3f(pose[0][0] + d_x, pose[0][1], pose[0][2] + d_z) + push
+    active = ~resting & (t1 > t0)
+    cs = decay(p, cs, dr.select(active, t1 - t0, 0.0))
+    c1 = m.Array3f(pose[0][0] + d_x, pose[0][1], pose[0][2] + d_z) + m.Array3f(cs.push_x, cs.push_y, cs.push_z)
     size = lf.size
     radius = 0.5 * dr.sqrt(dr.fma(size[0], size[0], size[1] * size[1]))
-    active = ~resting & (t1 > t0)
     close = near(p.collide, col, c1, active)
     ground_check = active & ~free_y & (c1[1] - radius <= p.ground)
 
@@ -562,10 +624,11 @@ def air_step(lf: PackedLeaf, p, col: ColliderData, t_k, t_end, st, full: bool):
 def output(lf: PackedLeaf, p, t, st, pose, extra, air_out) -> KernelOut:
     """The output with colliders: at rest (:func:`rest_out`, from the orientation at the rest time:
     the pose at t1 = t_rest, or the one found in this step), else ``air_out`` (the leaf's state
-    without colliders at its pushed position) with the velocity into a surface it touched in this
-    step removed and ``friction`` of its motion along it."""
+    without colliders at its pushed position) moving at its velocity plus the push's rate, less
+    any velocity into a surface it touched in this step."""
     import drjit as dr
 
+    m = backend.current().module
     cs = st.contact
     n_touch, q_rest, rested = extra
     q_r = dr.select(rested, q_rest, pose[1])
@@ -574,12 +637,9 @@ def output(lf: PackedLeaf, p, t, st, pose, extra, air_out) -> KernelOut:
         return rest_out(lf, p, t, cs, q_r)
 
     def f_air(o):
-        v = o.velocity
-        vn = dr.dot(v, n_touch)
-        v = v - n_touch * dr.minimum(vn, 0.0)
-        touched = dr.squared_norm(n_touch) > 0.0
-        v_t = v - n_touch * dr.dot(v, n_touch)
-        v = dr.select(touched, v - v_t * p.collide.friction, v)
+        rate = m.Array3f(cs.vel_x, cs.vel_y, cs.vel_z)
+        v = o.velocity + dr.select(o.landing_time < math.inf, 0.0, rate)      # a grounded leaf is still
+        v = v - n_touch * dr.minimum(dr.dot(v, n_touch), 0.0)
         return KernelOut(position=o.position, orientation=o.orientation, velocity=v, omega=o.omega,
                          landing_time=o.landing_time)
 

@@ -115,7 +115,7 @@ class LeafSim:
         fs = float(dr.max(self.cons.fall_scale)[0]) if self.n else 1.0
         wi = float(dr.max(self.cons.wind_i)[0]) if self.n else 1.0
         travel = collide.speed_bound(self.packed, self.params, fs, wi, v_rec, self.n) * self.params.wind_dt
-        margin = radius + travel + collide.CLEAR_M + collide.SLACK_M
+        margin = radius + travel * collide.reach_steps(self.params.wind_dt) + collide.CLEAR_M + collide.SLACK_M
         cp, self.colliders = collide.build(c.colliders, c.rest_slope_deg, c.friction, margin)
         self.params = dataclasses.replace(self.params, collide=cp)
 
@@ -229,8 +229,9 @@ class LeafSim:
 
     def contact_numpy(self, order: str = "id") -> dict | None:
         """The contact state (:mod:`.collide`) at the last grid point computed (the frame asked for
-        last, or the grid point below a sub-frame): ``push`` (N, 3) m, ``t_rest`` (N,) (+inf while
-        not resting), ``rest_point`` (N, 3), ``rest_normal`` (N, 3); None without colliders."""
+        last, or the grid point below a sub-frame): ``push`` (N, 3) m, its rate ``push_rate`` (N, 3)
+        m/s, ``t_rest`` (N,) (+inf while not resting), ``rest_point`` (N, 3), ``rest_normal`` (N, 3);
+        None without colliders."""
         cs = self._cache[0].contact
         if cs is None:
             return None
@@ -240,7 +241,8 @@ class LeafSim:
             return np.stack([np.broadcast_to(np.asarray(x, dtype=np.float32), (n,)) for x in xs], axis=1)
 
         nx, nz = np.asarray(cs.rest_nx, np.float32), np.asarray(cs.rest_nz, np.float32)
-        out = {"push": col(cs.push_x, cs.push_y, cs.push_z), "t_rest": col(cs.t_rest)[:, 0],
+        out = {"push": col(cs.push_x, cs.push_y, cs.push_z), "push_rate": col(cs.vel_x, cs.vel_y, cs.vel_z),
+               "t_rest": col(cs.t_rest)[:, 0],
                "rest_point": col(cs.rest_x, cs.rest_y, cs.rest_z),
                "rest_normal": col(nx, np.sqrt(np.maximum(1 - nx * nx - nz * nz, 0)), nz)}
         if order == "id":
