@@ -191,6 +191,75 @@ def test_usd_material_references_the_shot_files(tmp_path):
     assert reader.GetIdAttr().Get() == "UsdPrimvarReader_float3"
 
 
+#: MaterialX port types -> the USD value types usdMtlx gives them (typed in from its docs)
+MTLX_USD_TYPES = {"color3": "color3f", "color4": "color4f", "float": "float", "vector2": "float2", "string": "string",
+                  "filename": "asset", "integer": "int", "surfaceshader": "token"}
+
+
+def test_usd_material_keeps_the_per_leaf_tint_in_its_materialx_context(tmp_path):
+    """A textured species' material has a MaterialX context whose diffuse colour is the albedo
+    file times the per-instance ``displayColor``, and that primvar is the render's per-leaf tint
+    (the simulation's, by leaf id), varying leaf to leaf. Each node is one of MaterialX's own
+    definitions (its data library read with the MaterialX package), with the ports it declares;
+    the universal context stays UsdPreviewSurface, and the stage validates."""
+    mx = pytest.importorskip("MaterialX")
+    from pxr import UsdGeom
+
+    from leafpipe.cli import main
+    from leafpipe.config import load_shot
+    from leafpipe.sim import LeafSim
+    from leafpipe.usd.validate import validate
+
+    png(tmp_path / "a.png", solid(SRGB, alpha=np.full((16, 16), 255)))
+    shot = tmp_path / "s.yaml"
+    shot.write_text(MINIMAL_SHOT.replace("  count: 50\n", "  count: 8\n  species: [{name: maple, colours: "
+                                         "['#ffffff', '#ff8040'], textures: {albedo: a.png}}]\n"))
+    assert main(["cache", str(shot), "--out", str(tmp_path / "c"), "-q"]) == 0
+    root = tmp_path / "c" / "tiny.usdc"
+    stage = Usd.Stage.Open(str(root))
+    mat = UsdShade.Material(stage.GetPrimAtPath("/World/Looks/maple"))
+    assert mat.ComputeSurfaceSource()[0].GetIdAttr().Get() == "UsdPreviewSurface"
+
+    def up(inp):
+        (src,) = inp.GetConnectedSources()[0]
+        return UsdShade.Shader(src.source.GetPrim())
+
+    surf = up(mat.GetSurfaceOutput("mtlx"))
+    assert surf.GetIdAttr().Get() == "ND_UsdPreviewSurface_surfaceshader"
+    tinted = up(surf.GetInput("diffuseColor"))
+    assert tinted.GetIdAttr().Get() == "ND_multiply_color3"
+    rgb, tint = up(tinted.GetInput("in1")), up(tinted.GetInput("in2"))
+    image = up(rgb.GetInput("in"))
+    assert image.GetIdAttr().Get() == "ND_image_color4" and rgb.GetIdAttr().Get() == "ND_convert_color4_color3"
+    assert Path(image.GetInput("file").Get().resolvedPath).samefile(tmp_path / "a.png")
+    assert image.GetInput("file").GetAttr().GetColorSpace() == "srgb_texture"
+    assert up(image.GetInput("texcoord")).GetInput("geomprop").Get() == "st"
+    assert tint.GetIdAttr().Get() == "ND_geompropvalue_color3" and tint.GetInput("geomprop").Get() == "displayColor"
+    # the primvar it reads is the render's per-leaf tint
+    inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Leaves"))
+    got = np.asarray(UsdGeom.PrimvarsAPI(inst).GetPrimvar("displayColor").Get())
+    loaded = load_shot(str(shot))
+    st = LeafSim(loaded.shot, base_dir=loaded.base_dir).static_numpy(order="id")
+    by_id = dict(zip(st["leaf_id"].tolist(), st["tint"], strict=True))
+    want = np.array([by_id[int(i)] for i in inst.GetIdsAttr().Get()])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    assert np.ptp(got, axis=0).max() > 0.05                           # leaf to leaf, not one colour
+    # every node is a MaterialX definition with the ports authored on it
+    lib = mx.createDocument()
+    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), lib)
+    nodes = [UsdShade.Shader(p) for p in Usd.PrimRange(mat.GetPrim()) if p.GetName().startswith("mtlx")]
+    assert len(nodes) >= 5
+    for node in nodes:
+        nd = lib.getNodeDef(node.GetIdAttr().Get())
+        assert nd is not None, node.GetIdAttr().Get()
+        for inp in node.GetInputs():
+            port = nd.getActiveInput(inp.GetBaseName())
+            assert port is not None and MTLX_USD_TYPES[port.getType()] == str(inp.GetTypeName()), (nd.getName(), inp)
+        (out,) = node.GetOutputs()
+        assert MTLX_USD_TYPES[nd.getActiveOutput(out.GetBaseName()).getType()] == str(out.GetTypeName())
+    assert validate(root) == []
+
+
 # ----------------------------------------------------------------------------- atlas
 def test_translucency_and_atlas_columns(tmp_path):
     """A translucency map lands in its species' column as principledthin's diff_trans (twice the

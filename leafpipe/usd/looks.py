@@ -22,6 +22,12 @@ species), the ground and the set pieces, so Karma and Storm render the cache lik
   an EXR) scaled by the species' mean tint (white by default, then no ``scale``), as the render's
   tint x albedo less the per-leaf +-15 % variation; ``opacity`` is the opacity file's ``r``, else
   the albedo's ``a``, else the procedural alpha. The translucency map has no UsdPreviewSurface input.
+  The per-leaf tint is kept in a second network, the material's MaterialX render context
+  (``outputs:mtlx:surface``, :func:`_mtlx_file_look`): MaterialX's own ``ND_UsdPreviewSurface_surfaceshader``
+  whose ``diffuseColor`` is ``ND_multiply_color3`` of the albedo (``ND_image_color3``) and the
+  per-instance ``displayColor`` (``ND_geompropvalue_color3``), exactly the render's tint x albedo,
+  with the same opacity. Karma (Houdini) and Hydra with MaterialX read that context; a host
+  without MaterialX (Blender's importer, a usd-core without it) takes the universal UsdPreviewSurface.
 * Ground and set pieces (trunks included): ``displayColor`` and a bound ``UsdPreviewSurface``
   (roughness 1) of their albedo.
 """
@@ -57,6 +63,8 @@ def author_materials(stage: Usd.Stage, meta: CacheMeta, static: InstancerStatic,
         texture = (meta.leaf_textures or {}).get(species)
         if look:
             _file_look(stage, mat, surf, look, texture, root_dir)
+            if look.get("albedo"):
+                _mtlx_file_look(stage, mat, look, texture, root_dir)
         elif texture:
             _opacity_network(stage, mat, surf, texture)
         looks[species] = mat
@@ -72,7 +80,7 @@ def _file_look(stage: Usd.Stage, mat: UsdShade.Material, surf: UsdShade.Shader, 
     per-leaf +-15 % variation is not drawn); ``opacity`` is the opacity file's red channel, else the
     albedo's alpha, else the procedural ``texture``'s alpha."""
     def rel(path: str) -> str:
-        return anchored(os.path.relpath(Path(path).resolve(), root_dir.resolve()))
+        return _rel(path, root_dir)
 
     diffuse = surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
     albedo = None
@@ -95,6 +103,71 @@ def _file_look(stage: Usd.Stage, mat: UsdShade.Material, surf: UsdShade.Shader, 
     surf.CreateInput("opacity", Sdf.ValueTypeNames.Float).ConnectToSource(
         src.CreateOutput(channel, Sdf.ValueTypeNames.Float))
     surf.CreateInput("opacityThreshold", Sdf.ValueTypeNames.Float).Set(_OPACITY_THRESHOLD)
+
+
+def _rel(path: str, root_dir: Path) -> str:
+    return anchored(os.path.relpath(Path(path).resolve(), root_dir.resolve()))
+
+
+#: MaterialX types of the ports used here -> USD value types (as usdMtlx maps them)
+_MTLX_TYPES = {"color3": Sdf.ValueTypeNames.Color3f, "color4": Sdf.ValueTypeNames.Color4f,
+               "float": Sdf.ValueTypeNames.Float, "vector2": Sdf.ValueTypeNames.Float2,
+               "string": Sdf.ValueTypeNames.String, "filename": Sdf.ValueTypeNames.Asset,
+               "integer": Sdf.ValueTypeNames.Int, "surfaceshader": Sdf.ValueTypeNames.Token}
+
+
+def _mtlx_node(stage: Usd.Stage, mat: UsdShade.Material, name: str, nodedef: str, out_type: str,
+               inputs: dict) -> UsdShade.Output:
+    """A MaterialX node under ``mat`` (``info:id`` = its nodedef); ``inputs``: port -> (MaterialX
+    type, a value or an upstream :class:`UsdShade.Output`). Returns its ``out``."""
+    node = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild(name))
+    node.CreateIdAttr(nodedef)
+    for port, (typ, value) in inputs.items():
+        inp = node.CreateInput(port, _MTLX_TYPES[typ])
+        if isinstance(value, UsdShade.Output):
+            inp.ConnectToSource(value)
+        else:
+            inp.Set(value)
+    return node.CreateOutput("out", _MTLX_TYPES[out_type])
+
+
+def _mtlx_file_look(stage: Usd.Stage, mat: UsdShade.Material, look: dict, texture: str | None,
+                    root_dir: Path) -> None:
+    """The MaterialX context of a textured species: albedo x per-leaf ``displayColor`` as the
+    diffuse colour of MaterialX's UsdPreviewSurface, the opacity as in :func:`_file_look`."""
+    def image(name: str, file: str, typ: str, colour_space: str) -> UsdShade.Output:
+        out = _mtlx_node(stage, mat, name, f"ND_image_{typ}", typ,
+                         {"file": ("filename", Sdf.AssetPath(file)), "texcoord": ("vector2", st),
+                          "uaddressmode": ("string", "clamp"), "vaddressmode": ("string", "clamp")})
+        UsdShade.Shader(out.GetPrim()).GetInput("file").GetAttr().SetColorSpace(colour_space)
+        return out
+
+    st = _mtlx_node(stage, mat, "mtlxTexcoord", "ND_geompropvalue_vector2", "vector2",
+                    {"geomprop": ("string", "st")})
+    srgb = Path(look["albedo"]).suffix.lower() == ".png"
+    albedo4 = image("mtlxAlbedo", _rel(look["albedo"], root_dir), "color4", "srgb_texture" if srgb else "lin_rec709")
+    albedo = _mtlx_node(stage, mat, "mtlxAlbedoRgb", "ND_convert_color4_color3", "color3", {"in": ("color4", albedo4)})
+    tint = _mtlx_node(stage, mat, "mtlxTint", "ND_geompropvalue_color3", "color3",
+                      {"geomprop": ("string", "displayColor"), "default": ("color3", Gf.Vec3f(1.0, 1.0, 1.0))})
+    tinted = _mtlx_node(stage, mat, "mtlxTinted", "ND_multiply_color3", "color3",
+                        {"in1": ("color3", albedo), "in2": ("color3", tint)})
+    surface: dict = {"diffuseColor": ("color3", tinted), "roughness": ("float", float(LEAF_ROUGHNESS)),
+                     "useSpecularWorkflow": ("integer", 0)}
+    if look.get("opacity"):
+        opacity = image("mtlxOpacity", _rel(look["opacity"], root_dir), "float", "raw")
+    elif look.get("alpha"):
+        opacity = _mtlx_node(stage, mat, "mtlxAlbedoAlpha", "ND_extract_color4", "float",
+                             {"in": ("color4", albedo4), "index": ("integer", 3)})
+    elif texture:
+        leaf = image("mtlxLeafTexture", anchored(texture), "color4", "srgb_texture")
+        opacity = _mtlx_node(stage, mat, "mtlxLeafAlpha", "ND_extract_color4", "float",
+                             {"in": ("color4", leaf), "index": ("integer", 3)})
+    else:
+        opacity = None
+    if opacity is not None:
+        surface.update(opacity=("float", opacity), opacityThreshold=("float", _OPACITY_THRESHOLD))
+    out = _mtlx_node(stage, mat, "mtlxSurface", "ND_UsdPreviewSurface_surfaceshader", "surfaceshader", surface)
+    mat.CreateSurfaceOutput("mtlx").ConnectToSource(out)
 
 
 def _uv_texture(stage: Usd.Stage, mat: UsdShade.Material, name: str, file: str,
