@@ -257,6 +257,9 @@ class Reporter:
             loop.current = event.frame
             if self.tty:
                 self._in_place(self._bar(loop, now))
+            elif loop.done == 0:                 # a log: the first frame (it compiles the kernels) is long
+                self._line(f"{self._prefix(now)}{loop.what} frame {event.frame} started "
+                           "(the first compiles the kernels)")
         elif isinstance(event, FrameDone):
             loop.done += 1
             loop.first_done = now if loop.done == 1 else loop.first_done

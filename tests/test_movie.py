@@ -59,10 +59,11 @@ def _assert_review_tags(path, first_frame: int, tc: str) -> None:
     assert tags["tmcd_frame"] == first_frame, tags
 
 
-@pytest.mark.parametrize("frame,fps,tc", [(1001, Fraction(24), "00:00:41:17"), (1001, Fraction(24000, 1001), "00:00:41:17"),
-                                          (0, Fraction(25), "00:00:00:00"), (90000, Fraction(25), "01:00:00:00"),
-                                          (86400 * 24 + 5, Fraction(24), "00:00:00:05"),
-                                          (3 * 3600 * 30 + 59 * 60 * 30 + 59 * 30 + 29, Fraction(30000, 1001), "03:59:59:29")])
+@pytest.mark.parametrize("frame,fps,tc", [
+    (1001, Fraction(24), "00:00:41:17"), (1001, Fraction(24000, 1001), "00:00:41:17"),
+    (0, Fraction(25), "00:00:00:00"), (90000, Fraction(25), "01:00:00:00"),
+    (86400 * 24 + 5, Fraction(24), "00:00:00:05"),
+    (3 * 3600 * 30 + 59 * 60 * 30 + 59 * 30 + 29, Fraction(30000, 1001), "03:59:59:29")])
 def test_timecode_of_a_frame(frame, fps, tc):
     """Non-drop SMPTE timecode of a frame number at the nominal rate (typed in: 1001 = 41 x 24 + 17)."""
     from leafpipe.render.outputs.movie import timecode

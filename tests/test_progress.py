@@ -67,6 +67,7 @@ def test_log_lines_one_a_frame_with_the_eta():
     assert lines[0] == "leafpipe: [0:00] pre-roll seek: 480 wind steps ..."
     assert lines[1] == "leafpipe: [0:07] pre-roll seek done in 7.0 s"
     assert lines[2] == f"leafpipe: [0:07] render: {n} frame(s)"
+    assert lines.pop(3) == "leafpipe: [0:07] render frame 1001 started (the first compiles the kernels)"
     frames = lines[3:3 + n]
     for k, line in enumerate(frames, start=1):
         took = a if k == 1 else b
@@ -112,7 +113,7 @@ def test_a_failed_stage_says_so_and_skipped_frames_leave_the_total():
         progress.frame_done(1)
     lines = out.getvalue().splitlines()
     assert lines[1] == "leafpipe: [0:02] scene and BVH build failed after 2.5 s"
-    assert lines[3] == "leafpipe: [0:05] cache frame 1 done (1/6, 3.0 s, ETA 0:15)"
+    assert lines[4] == "leafpipe: [0:05] cache frame 1 done (1/6, 3.0 s, ETA 0:15)"
 
 
 def test_no_sink_no_output_and_muted(capsys):
@@ -140,13 +141,14 @@ def test_render_reports_its_stages_and_frames_on_stderr(shot_file, tmp_path):
             rf"{stamp}leaf streams: 50 leaves \(.*\) \.\.\.", rf"{stamp}leaf streams done in \d+\.\d s",
             rf"{stamp}pre-roll seek: 72 wind steps \(3\.0 s of simulation\) \.\.\.", rf"{stamp}pre-roll seek done in",
             rf"{stamp}scene and BVH build: 50 leaves, .* 32x18 at 1 spp \.\.\.", rf"{stamp}scene and BVH build done",
-            rf"{stamp}render: 3 frame\(s\)"]
+            rf"{stamp}render: 3 frame\(s\)", rf"{stamp}render frame 1 started"]
     lines = err.splitlines()
     for pattern, line in zip(want, lines, strict=False):
         assert re.match(pattern, line), (pattern, err)
-    frames = [ln for ln in lines if " render frame " in ln]
+    frames = [ln for ln in lines if " render frame " in ln and " done (" in ln]
     pattern = rf"{stamp}render frame (\d+) done \((\d)/3, \d+\.\d s, ETA \d+:\d\d\): .*(tiny\.\d+\.exr)$"
-    assert [re.match(pattern, ln).groups() for ln in frames] == [(f"{k}", f"{k}", f"tiny.000{k}.exr") for k in (1, 2, 3)], err
+    want = [(f"{k}", f"{k}", f"tiny.000{k}.exr") for k in (1, 2, 3)]
+    assert [re.match(pattern, ln).groups() for ln in frames] == want, err
     assert lines[-1].startswith("wrote 3 frame(s)")
     rc, out, err = leafpipe(*args, "--force", "--quiet")
     assert rc == 0 and err.splitlines() == [f"wrote 3 frame(s) to {tmp_path / 'r'}/tiny.####.exr"], err

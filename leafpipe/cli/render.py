@@ -11,7 +11,8 @@ import json
 import sys
 from pathlib import Path
 
-from leafpipe.cli.options import command_line, frames_of, init, load, quiet_option, render_options, reporting, shot_options
+from leafpipe.cli.options import (command_line, frames_of, init, load, quiet_option, render_options, reporting,
+                                  shot_options)
 from leafpipe.errors import InputError
 
 
