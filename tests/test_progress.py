@@ -168,3 +168,18 @@ def test_terminal_nested_stages_keep_their_lines():
         "\r\x1b[2Kleafpipe: [0:00] leaf streams: 50 leaves ...",
         "\r\x1b[2Kleafpipe: [0:01] loading assets ... done in 2.0 s",
         "leafpipe: [0:06] leaf streams done in 6.0 s", ""]
+
+
+@pytest.mark.parametrize("command", ["simulate", "cache"])
+def test_simulate_and_cache_report_a_line_a_frame(shot_file, tmp_path, command):
+    """``simulate`` and ``cache`` report their stages and one line a frame with an ETA, on stderr
+    (``cache`` keeps its JSON events on stdout)."""
+    shot = shot_file(MINIMAL_SHOT)
+    out = ["-o", str(tmp_path / "s.npz")] if command == "simulate" else ["--out", str(tmp_path / "c")]
+    rc, stdout, err = leafpipe(command, str(shot), "--frames", "2:4", *out)
+    assert rc == 0, err
+    stamp = r"leafpipe: \[\d+:\d\d\] "
+    assert re.search(rf"^{stamp}leaf streams: 50 leaves", err, re.M), err
+    done = re.findall(rf"^{stamp}{command} frame (\d) done \((\d)/3, \d+\.\d s, ETA \d+:\d\d\)$", err, re.M)
+    assert done == [("2", "1"), ("3", "2"), ("4", "3")], err
+    assert "leafpipe: [" not in stdout
