@@ -308,3 +308,27 @@ def test_validate_counts_the_height_map_in_its_memory_estimate(tmp_path):
 
     extra = np.subtract(mib(hill), mib(flat))
     np.testing.assert_allclose(extra, 2 * 250 * 1024 * 1024 / 2**20, atol=1.0)
+
+
+def test_hanging_leaves_stay_above_the_terrain_under_them(tmp_path):
+    """A canopy that dips into a tilted terrain (the ramp, 0 .. 2.6 m over 6 m): every leaf still
+    hanging at t = 0 has its centre above the ramp's closed-form height under it (by at least half
+    its size), not only above the terrain's lowest point; and leaves whose canopy point is above
+    the high side start higher than those above the low side would be lifted to."""
+    from leafpipe.sim import LeafSim
+
+    size, height_m, base = 6.0, 3.0, 0.0
+    write_ramp(tmp_path / "ramp.png", "png16")
+    shot = write_shot(tmp_path / "s.yaml",
+                      ground=f"{{height: {base}, heightmap: {{file: ramp.png, size_m: {size}, height_m: {height_m}}}}}",
+                      emitters="[{name: tree, center: [0.0, 0.6, 0.0], radii: [2.5, 0.5, 2.5], trunk: false, "
+                               "release: {start_s: 5.0, end_s: 6.0}}]",
+                      extra="collision: {enabled: false}")
+    loaded = load(shot, ["leaves.count=400"])
+    sim = LeafSim(loaded.shot, base_dir=loaded.base_dir)
+    st = sim.to_numpy(sim.state_at_time(0.0))
+    p = st["positions"].astype(np.float64)
+    half = 0.5 * np.asarray(sim.geo.size[0]).max()
+    ground = ramp_height(p[:, 0], p[:, 2], size, height_m, base)
+    assert (p[:, 1] >= ground + 0.5 * half - 1e-4).all(), float((p[:, 1] - ground).min())
+    assert (ground > 1.2).mean() > 0.2            # a good share hangs over ground above the canopy's bottom

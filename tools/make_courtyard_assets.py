@@ -68,13 +68,18 @@ def shed():
             prism([(-1.3, 2.0), (1.3, 2.0), (0.0, 2.0 + h * 1.3 / 1.1)], -1.1, 1.1)]
 
 
-def heightmap(n=61, size_m=30.0):
+def heightmap(n=241, size_m=30.0):
     """16-bit PNG over a size_m square (row r at z = -size_m/2 + size_m r/(n-1), column c at x
-    likewise): 1 (the props' level) everywhere but a shallow hollow, 2.6 m across, in front of the
-    props at (x, z) = (0.5, 2.5); value 1 = the shot's ground.heightmap.height_m."""
+    likewise, 12.5 cm apart): 1 (the props' level) everywhere but a sunken bed in front of the props
+    at (x, z) = (0.5, 2.5): a 1.6 m x 1.0 m flat floor 0.25 m down (the shot's
+    ground.heightmap.height_m, value 0) inside banks of 45 degrees, steeper than the shot's
+    rest_slope_deg, so leaves that land on a bank slide down and gather on the floor."""
     t = np.linspace(-0.5 * size_m, 0.5 * size_m, n)
     z, x = np.meshgrid(t, t, indexing="ij")
-    h = 1.0 - np.exp(-((x - 0.5) ** 2 + (z - 2.5) ** 2) / (2 * 1.3 ** 2))
+    depth_m, floor = 0.25, (0.8, 0.5)                 # floor half sizes (x, z), metres
+    # distance outside the floor rectangle; the bank rises 1 m per metre (45 degrees)
+    out = np.hypot(np.maximum(np.abs(x - 0.5) - floor[0], 0.0), np.maximum(np.abs(z - 2.5) - floor[1], 0.0))
+    h = np.clip(out / depth_m, 0.0, 1.0)
     return np.round(h * 65535).astype(np.uint16)
 
 

@@ -199,23 +199,51 @@ def speed_bound(pk, p, fall_scale_max: float, wind_i_max: float, record_speed_ma
     return record_speed_max * fall_scale_max + jump + wind
 
 
+def _scene_of(verts: np.ndarray, faces: np.ndarray):
+    """A Mitsuba scene of one triangle mesh, for tracing rays against it."""
+    import mitsuba as mi
+
+    mesh = mi.Mesh("colliders", len(verts), len(faces), has_vertex_normals=False, has_vertex_texcoords=False)
+    prm = mi.traverse(mesh)
+    prm["vertex_positions"] = mi.Float(np.ascontiguousarray(verts, np.float32).ravel())
+    prm["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).ravel())
+    prm.update()
+    return mi.load_dict({"type": "scene", "colliders": mesh})
+
+
+def heights_below(terrain, floor: float):
+    """A function (x, z) -> the height of the terrain's topmost surface there (Dr.Jit Floats; a
+    ray cast straight down from above it), ``floor`` where no triangle lies below."""
+    import drjit as dr
+    import mitsuba as mi
+
+    verts, faces = terrain
+    scene = _scene_of(verts, faces)
+    top = float(np.max(verts[:, 1])) + 1.0
+
+    def at(x, z):
+        dr.eval(x, z)                                # at the caller's width; rays at the CPU's own
+        with backend.llvm_packet_width(backend.native_llvm_width() or 16):
+            ray = mi.Ray3f(mi.Point3f(x, top, z), mi.Vector3f(0.0, -1.0, 0.0))
+            pi = scene.ray_intersect_preliminary(ray, coherent=False)
+            h = dr.select(pi.is_valid(), top - pi.t, floor)
+            dr.eval(h)
+        return h
+
+    return at
+
+
 def build(colliders, rest_slope_deg: float, friction: float, margin: float):
     """(CollideParams, ColliderData) of the shot's colliders: one merged Mitsuba mesh (rest
     surfaces first, degenerate faces dropped) in a collider-only scene, built once."""
     import drjit as dr
-    import mitsuba as mi
 
     m = backend.current().module
     verts, faces, rest = colliders.merged()
     normals, keep = face_normals(verts, faces)
     rest = int(keep[:rest].sum())
     faces, normals = faces[keep], normals[keep]
-    mesh = mi.Mesh("colliders", len(verts), len(faces), has_vertex_normals=False, has_vertex_texcoords=False)
-    prm = mi.traverse(mesh)
-    prm["vertex_positions"] = mi.Float(np.ascontiguousarray(verts, np.float32).ravel())
-    prm["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).ravel())
-    prm.update()
-    scene = mi.load_dict({"type": "scene", "colliders": mesh})
+    scene = _scene_of(verts, faces)
     lo, cell, dims, words = occupancy_grid(verts, faces, margin)
     cp = CollideParams(rest_cos=math.cos(math.radians(rest_slope_deg)), friction=float(friction), rest_faces=rest,
                        origin=tuple(float(x) for x in lo), inv_cell=1.0 / cell,

@@ -95,12 +95,15 @@ class Clock:
     preroll: float = 0.0   # simulation.preroll_s: simulation time of the shot's first frame
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Ground:
-    """The ground plane and how long a landed leaf takes to lie flat."""
+    """The ground plane and how long a landed leaf takes to lie flat; with a terrain, its
+    triangles (world-space vertices (V, 3) float32, faces (F, 3) uint32) and the plane at its
+    lowest point."""
 
     height: float
     settle_time: float
+    terrain: tuple[Any, Any] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,7 +213,7 @@ def sim_inputs(shot, base_dir=None) -> SimInputs:
     Returns:
         :class:`SimInputs`: population, emitters, wind, clock and ground, frozen.
     """
-    from leafpipe.scene.terrain import ground_floor
+    from leafpipe.scene.terrain import ground_floor, terrain_mesh
 
     w, g, sim = shot.wind, shot.wind.gust, shot.simulation
     pre = float(sim.preroll_s)       # shot times (first frame = 0) -> simulation times (start = 0)
@@ -224,7 +227,8 @@ def sim_inputs(shot, base_dir=None) -> SimInputs:
     clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s), preroll=pre)
     # the analytic plane at the terrain's lowest point (ground.height without one); the terrain's
     # collider catches the leaves above it
-    ground = Ground(height=ground_floor(shot, base_dir), settle_time=float(shot.ground.settle_time_s))
+    ground = Ground(height=ground_floor(shot, base_dir), settle_time=float(shot.ground.settle_time_s),
+                    terrain=terrain_mesh(shot, base_dir))
     return SimInputs(population=_population(shot), emitters=_emitters(shot, base_dir), wind=wind, clock=clock,
                      ground=ground, collision=_collision(shot, base_dir))
 

@@ -122,7 +122,11 @@ class LeafSim:
     def _streams(self, ids):
         """:func:`.streams.build_streams` of the leaves ``ids`` (UInt32) of this shot."""
         inp = self.inputs
-        return build_streams(inp.population, inp.emitters, inp.ground.height, self.dataset, ids)
+        g = inp.ground
+        if g.terrain is not None and getattr(self, "_ground_at", None) is None:
+            self._ground_at = collide.heights_below(g.terrain, g.height)      # one scene per simulation
+        ground = g.height if g.terrain is None else self._ground_at
+        return build_streams(inp.population, inp.emitters, ground, self.dataset, ids)
 
     @property
     def traj(self) -> TrajectoryStreams:

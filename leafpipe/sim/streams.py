@@ -347,7 +347,9 @@ def build_streams(pop: Population, emitters: Emitters, ground_height: float, dat
     Args:
         pop: the leaves (seed, species, scalar ranges, feature settings).
         emitters: the canopies.
-        ground_height: ground plane height; hanging leaves are kept above it.
+        ground_height: ground plane height, or a function (x, z) -> height (Dr.Jit Floats: the
+            terrain under each anchor); hanging leaves are kept above it, and their drop to it sets
+            their trajectory.
         dataset: the motion dataset (its shape and rate).
         leaf_ids: backend UInt32 or array-like leaf ids.
 
@@ -379,11 +381,13 @@ def build_streams(pop: Population, emitters: Emitters, ground_height: float, dat
     lift = LIFT_MIN_M + LIFT_RANGE_M * usw
     q_flight = _initial_orientation(m, psi, tilt)
     anchor, geo.size, q0 = _on_cards(m, emitters.cards, ids, anchor, geo.size, q_flight)
-    # Hanging leaves stay above the ground even if a canopy dips into it.
+    # Hanging leaves stay above the ground even if a canopy dips into it (a terrain: the ground
+    # under each anchor).
+    ground = ground_height if isinstance(ground_height, float | int) else ground_height(anchor[0], anchor[2])
     half = 0.5 * dr.maximum(geo.size[0], geo.size[1])
-    anchor = m.Array3f(anchor[0], dr.maximum(anchor[1], ground_height + half + sway_amp * SWAY_VERTICAL + lift),
+    anchor = m.Array3f(anchor[0], dr.maximum(anchor[1], ground + half + sway_amp * SWAY_VERTICAL + lift),
                        anchor[2])
-    drop = dr.maximum(anchor[1] - ground_height - half, 0.05)
+    drop = dr.maximum(anchor[1] - ground - half, 0.05)
     traj = _trajectory(m, pop, dataset, drop, fall_scale, ids)
     cons = MotionConstants(leaf_id=m.UInt32(ids), emitter=m.UInt32(e), anchor=anchor, release_time=release,
                            heading=m.Array2f(c_psi, s_psi), wind_i=wind_i, fall_scale=fall_scale,
