@@ -1,7 +1,7 @@
 # leafpipe courtyard shot: leaves in a set they collide with. A maple over a courtyard with a bench,
 # a car-like prop, four steps onto a landing and a shed with a 40 deg pitched roof (OBJ props from
-# tools/make_courtyard_assets.py); the ground is a height field with a shallow hollow in front of
-# the bench. 12 s of pre-roll lay the leaves that fell earlier on the props and the ground: they
+# tools/make_courtyard_assets.py); the ground is a height field with a sunken bed in front of the
+# bench (45 degree banks: leaves slide off them and gather on its floor). 12 s of pre-roll lay the leaves that fell earlier on the props and the ground: they
 # rest on the bench seat, the car's bonnet and roof, the treads and the landing, and slide off the
 # windscreen and the shed roof to their feet. Light wind; a short shot at preview settings.
 version: 2
@@ -23,10 +23,10 @@ emitters:
      release: {start_s: -12.0, end_s: -6.0}}
 wind: {strength: 0.3, base_speed_mps: 0.3, direction: [1.0, 0.0, 0.2]}
 ground:
-  height: -0.25
+  height: -0.4
   size_m: 30.0
   colour: "#6b6a5e"
-  heightmap: {file: assets/courtyard_ground.png, size_m: 30.0, height_m: 0.25}
+  heightmap: {file: assets/courtyard_ground.png, size_m: 30.0, height_m: 0.4}
 set:
   - {name: bench, file: assets/courtyard_bench.obj, translate: [-0.6, 0.0, 1.0], colour: "#6a4a2e"}
   - {name: car, file: assets/courtyard_car.obj, translate: [3.0, 0.0, -1.2], colour: "#3a4f6e"}
@@ -34,7 +34,7 @@ set:
   - {name: shed, file: assets/courtyard_shed.obj, translate: [-1.2, 0.0, -4.8], colour: "#7d5b45"}
 camera: {position: [0.2, 2.8, 6.8], target: [0.2, 0.5, -1.6], focal_length_mm: 26.0, f_stop: 5.6,
          focus_distance_m: 8.5}
-lighting: {type: sunsky, sun_elevation_deg: 35.0, sun_azimuth_deg: 210.0, turbidity: 3.0}
+lighting: {type: sunsky, sun_elevation_deg: 50.0, sun_azimuth_deg: 240.0, turbidity: 3.0}
 simulation: {preroll_s: 12.0}
 collision: {rest_slope_deg: 35.0, friction: 0.3}
 render:

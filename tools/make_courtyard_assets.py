@@ -71,14 +71,14 @@ def shed():
 def heightmap(n=241, size_m=30.0):
     """16-bit PNG over a size_m square (row r at z = -size_m/2 + size_m r/(n-1), column c at x
     likewise, 12.5 cm apart): 1 (the props' level) everywhere but a sunken bed in front of the props
-    at (x, z) = (0.5, 2.5): a 1.6 m x 1.0 m flat floor 0.25 m down (the shot's
+    at (x, z) = (0.5, 2.6): a 2.4 m x 1.2 m flat floor 0.4 m down (the shot's
     ground.heightmap.height_m, value 0) inside banks of 45 degrees, steeper than the shot's
     rest_slope_deg, so leaves that land on a bank slide down and gather on the floor."""
     t = np.linspace(-0.5 * size_m, 0.5 * size_m, n)
     z, x = np.meshgrid(t, t, indexing="ij")
-    depth_m, floor = 0.25, (0.8, 0.5)                 # floor half sizes (x, z), metres
+    depth_m, floor = 0.4, (1.2, 0.6)                  # floor half sizes (x, z), metres
     # distance outside the floor rectangle; the bank rises 1 m per metre (45 degrees)
-    out = np.hypot(np.maximum(np.abs(x - 0.5) - floor[0], 0.0), np.maximum(np.abs(z - 2.5) - floor[1], 0.0))
+    out = np.hypot(np.maximum(np.abs(x - 0.5) - floor[0], 0.0), np.maximum(np.abs(z - 2.6) - floor[1], 0.0))
     h = np.clip(out / depth_m, 0.0, 1.0)
     return np.round(h * 65535).astype(np.uint16)
 
