@@ -61,7 +61,7 @@ class LoadedShot:
 
     def asset_files(self) -> list[tuple[str, str]]:
         """(key, file as written) of every file the shot names: set meshes, from_mesh assets, leaf
-        textures, the environment map and a motion dataset."""
+        textures, the environment map, a motion dataset and a USD camera."""
         s = self.shot
         out = [(f"set[{i}].file", x.file) for i, x in enumerate(s.set)]
         out += [(f"emitters[{i}].from_mesh.file", e.from_mesh.file) for i, e in enumerate(s.emitters)
@@ -73,6 +73,8 @@ class LoadedShot:
                     if tx is not None and getattr(tx, r, None)]
         out += [(k, f) for k, f in (("lighting.envmap", s.lighting.envmap), ("simulation.dataset", s.simulation.dataset))
                 if f]
+        if s.camera.usd is not None:
+            out.append(("camera.usd.file", s.camera.usd.file))
         return out
 
 

@@ -448,8 +448,35 @@ class CameraKey(StrictModel):
     target: Vec3 = Field(description="Point the camera looks at.")
 
 
+USD_SUFFIXES = (".usd", ".usda", ".usdc")
+#: Camera keys a ``camera.usd`` camera gives itself (refused beside it).
+USD_CAMERA_GIVES = ("position", "target", "up", "focal_length_mm", "sensor_width_mm", "f_stop",
+                    "focus_distance_m", "near_clip_m", "far_clip_m", "keyframes")
+
+
+class CameraUsd(StrictModel):
+    """A matchmove camera: an animated ``UsdGeom.Camera`` prim of a USD file (leafpipe/scene/usdcamera.py)."""
+
+    file: str = Field(description="USD file (.usd/.usda/.usdc), relative to the shot file.")
+    prim: str = Field(pattern=r"^/", description="Path of the Camera prim. Its world transform (parents "
+                      "composed, roll included), focalLength, horizontal/verticalAperture and their offsets "
+                      "(mm), focusDistance, fStop (depth of field when > 0) and clippingRange are read at "
+                      "time code frame x timeCodesPerSecond / fps; sub-frames interpolate between time codes "
+                      "as USD does. Every shot frame must lie within its time samples; motion-blur sub-frames "
+                      "and the frame after the last (motion vectors) beyond them hold the end values. The "
+                      "horizontal aperture spans the image width; the vertical extent follows the resolution.")
+
+    @field_validator("file")
+    @classmethod
+    def _suffix(cls, v):
+        if Path(v).suffix.lower() not in USD_SUFFIXES:
+            raise ValueError(f"a USD camera file must be one of {', '.join(USD_SUFFIXES)} "
+                             f"(got {Path(v).suffix or 'no suffix'})")
+        return v
+
+
 class Camera(StrictModel):
-    """A perspective camera with optional thin-lens depth of field."""
+    """A perspective camera with optional thin-lens depth of field, or a matchmove camera from USD."""
 
     position: Vec3 = Field((0.0, 1.6, 9.0), description="Camera position, metres (on the flat ground: "
                            "above ground.height).")
@@ -467,6 +494,8 @@ class Camera(StrictModel):
         "after the last, each with a key on the shot's side of it (they shape the motion into the first "
         "and out of the last frame: motion blur, motion vectors). On the flat ground, every camera "
         "position is above ground.height."))
+    usd: CameraUsd | None = Field(None, description="Read the camera from a USD Camera prim instead "
+                                  f"(its pose and lens: not with {', '.join(USD_CAMERA_GIVES)}).")
 
     @field_validator("keyframes")
     @classmethod
@@ -476,6 +505,16 @@ class Camera(StrictModel):
             if f in frames[:i]:
                 raise _located_error((i, "frame"), f, f"two camera keys at frame {f}")
         return v
+
+    @model_validator(mode="after")
+    def _usd_alone(self):
+        if self.usd is not None:
+            for k in USD_CAMERA_GIVES:
+                if k in self.model_fields_set:
+                    raise _located_error((k,), getattr(self, k) if k != "keyframes" else "[...]",
+                                         "camera.usd gives the camera's pose and lens: this key cannot be "
+                                         "used beside it", expected="no such key with camera.usd")
+        return self
 
     @model_validator(mode="after")
     def _pose(self):
@@ -693,8 +732,8 @@ class Shot(StrictModel):
     def _camera_above_ground(self):
         """Every position the camera takes is above the flat ground: its keys' (the path between
         them is a blend of them), else its static position."""
-        if self.ground.mesh is not None or self.ground.heightmap is not None:
-            return self                  # a terrain's surface is read with its file, not here
+        if self.ground.mesh is not None or self.ground.heightmap is not None or self.camera.usd is not None:
+            return self                  # a terrain's surface (a USD camera) is read with its file, not here
         keys = self.camera.keyframes
         poses = [(("camera", "keyframes", i, "position"), k.position) for i, k in enumerate(keys)] if keys \
             else [(("camera", "position"), self.camera.position)]

@@ -1,10 +1,11 @@
-"""The shot camera: pose at a (fractional) frame, keyframes, and the pinhole model the AOVs, the
-EXR header matrices and the USD cache share. Plain numpy; Mitsuba is not needed here."""
+"""The shot camera: pose at a (fractional) frame, keyframes or a matchmove camera read from USD
+(:mod:`.usdcamera`), and the pinhole model (with film-back offsets) the AOVs, the EXR header
+matrices and the USD cache share. Plain numpy; Mitsuba is not needed here."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -29,6 +30,11 @@ class CameraState:
     height: int
     near: float = 0.05
     far: float = 1000.0
+    offset_x_px: float = 0.0        # principal point right of the image centre, pixels (film-back offset)
+    offset_y_px: float = 0.0        # principal point above the image centre, pixels
+    focal_length_mm: float = 0.0    # the lens, for depth of field (0: not given)
+    f_stop: float = 0.0             # 0: a pinhole
+    focus_distance: float = 0.0     # metres
 
     @staticmethod
     def look_at(position, target, up, fov_x_deg, width, height, near=0.05, far=1000.0) -> "CameraState":
@@ -44,6 +50,11 @@ class CameraState:
         r /= np.linalg.norm(r)
         u = np.cross(r, f)
         return CameraState(o, f, u, r, float(fov_x_deg), int(width), int(height), float(near), float(far))
+
+    @property
+    def aperture_radius_m(self) -> float:
+        """The thin lens's aperture radius (focal length / (2 f-stop)), metres; 0 for a pinhole."""
+        return self.focal_length_mm / 1000.0 / (2.0 * self.f_stop) if self.f_stop > 0 else 0.0
 
     @property
     def tan_half_x(self) -> float:
@@ -64,8 +75,8 @@ class CameraState:
         top-left corner of the image."""
         c = self.camera_coords(p)
         z = np.where(np.abs(c[..., 2]) < 1e-12, 1e-12, c[..., 2])
-        x = 0.5 * self.width + self.focal_px * c[..., 0] / z
-        y = 0.5 * self.height - self.focal_px * c[..., 1] / z
+        x = 0.5 * self.width + self.offset_x_px + self.focal_px * c[..., 0] / z
+        y = 0.5 * self.height - self.offset_y_px - self.focal_px * c[..., 1] / z
         return np.stack([x, y], axis=-1)
 
     def camera_to_world(self) -> np.ndarray:
@@ -87,13 +98,14 @@ class CameraState:
     def world_to_ndc(self) -> np.ndarray:
         """OpenEXR ``worldToNDC`` (row vectors, then divide by w): (0, 0) top-left and (1, 1)
         bottom-right of the display window; z/w is the camera depth's reciprocal mapping
-        ``near -> 0``, ``far -> 1`` (OpenGL-style, in [0, 1])."""
+        ``near -> 0``, ``far -> 1`` (OpenGL-style, in [0, 1]); the film-back offsets shift the window."""
         tx = self.tan_half_x
         ty = tx * self.height / self.width
         n, f = self.near, self.far
         # column-vector form acting on camera coords (x, y, z) with z = -depth
-        p = np.array([[0.5 / tx, 0.0, -0.5, 0.0],
-                      [0.0, -0.5 / ty, -0.5, 0.0],
+        ox, oy = self.offset_x_px / self.width, self.offset_y_px / self.height
+        p = np.array([[0.5 / tx, 0.0, -0.5 - ox, 0.0],
+                      [0.0, -0.5 / ty, -0.5 + oy, 0.0],
                       [0.0, 0.0, -f / (f - n), -f * n / (f - n)],
                       [0.0, 0.0, -1.0, 0.0]])
         return self.world_to_camera() @ p.T
@@ -118,10 +130,18 @@ def camera_pose(cam, frame: float) -> tuple[np.ndarray, np.ndarray]:
     return p, t
 
 
-def camera_state(shot, frame: float) -> CameraState:
-    """The :class:`CameraState` of ``shot`` at a (fractional) frame."""
+def camera_state(shot, frame: float, base_dir=None) -> CameraState:
+    """The :class:`CameraState` of ``shot`` at a (fractional) frame: from ``camera.usd`` (the file
+    relative to ``base_dir``, the shot's folder; :mod:`.usdcamera`) when given, else from the
+    YAML keys."""
     cam = shot.camera
     w, h = shot.render.resolution
+    if cam.usd is not None:
+        from leafpipe.scene.usdcamera import usd_camera
+
+        return usd_camera(shot, base_dir).state(frame, w, h, shot.frames.rate)
     p, t = camera_pose(cam, frame)
-    return CameraState.look_at(p, t, cam.up, fov_x_deg(cam.focal_length_mm, cam.sensor_width_mm), w, h,
-                               cam.near_clip_m, cam.far_clip_m)
+    return replace(CameraState.look_at(p, t, cam.up, fov_x_deg(cam.focal_length_mm, cam.sensor_width_mm), w, h,
+                                       cam.near_clip_m, cam.far_clip_m),
+                   focal_length_mm=float(cam.focal_length_mm), f_stop=float(cam.f_stop),
+                   focus_distance=float(cam.focus_distance_m))

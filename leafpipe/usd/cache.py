@@ -80,7 +80,7 @@ def cache_frames(loaded, frames: Sequence[int], out_dir: str | os.PathLike | Non
         if not force and _clip_is_current(path, meta, static, emit):
             emit({"stage": "cache", "clip": str(path), "skipped": "complete"})
         else:
-            _write_chunk(path, run, sim, static, meta, shot, emit)
+            _write_chunk(path, run, sim, static, meta, shot, emit, loaded.base_dir)
         for old in retire_covered(path, shot.name, meta.config_hash, int(static.leaf_id.shape[0]),
                                   before_removal=lambda: _remove_roots(out, shot.name, emit),
                                   on_damaged=lambda clip: _report_damaged(clip, emit)):
@@ -114,13 +114,13 @@ def _remove_roots(out: Path, shot_name: str, emit: Event) -> None:
         emit({"stage": "cache", "invalidated_root": str(root)})
 
 
-def _write_chunk(path: Path, run: list[int], sim, static, meta, shot, emit: Event) -> None:
+def _write_chunk(path: Path, run: list[int], sim, static, meta, shot, emit: Event, base_dir=None) -> None:
     """One chunk's clip layer, the stitched root removed first."""
     _remove_roots(path.parent.parent, shot.name, emit)
     remove_stale_temps(path)  # left by a killed earlier run of this chunk
     sim_s: list[float] = []
     t0 = time.perf_counter()
-    write_clip_layer(path, instancer_samples(sim, run, sim_s), static, meta, camera_samples(shot, run))
+    write_clip_layer(path, instancer_samples(sim, run, sim_s), static, meta, camera_samples(shot, run, base_dir))
     total = time.perf_counter() - t0
     emit({"stage": "cache", "clip": str(path), "frames": f"{run[0]}:{run[-1]}",
           "simulate_s": round(sum(sim_s), 4), "write_s": round(total - sum(sim_s), 4),

@@ -134,14 +134,27 @@ def instancer_samples(sim, frames, stats):
                               velocities=host["velocities"], angular_velocities=host["angular_velocities"])
 
 
-def camera_samples(shot, frames):
+def camera_samples(shot, frames, base_dir=None):
+    """The render's camera at each frame; a ``camera.usd`` camera as read (apertures, offsets and
+    lens as the file has them, so the cache's camera is the input's)."""
     from leafpipe.scene.camera import camera_state
     from leafpipe.usd.layers import CameraSample
 
     cam = shot.camera
     w, h = shot.render.resolution
     for f in frames:
-        state = camera_state(shot, f)
+        state = camera_state(shot, f, base_dir)
+        if cam.usd is not None:
+            from leafpipe.scene.usdcamera import usd_camera
+
+            uc = usd_camera(shot, base_dir)
+            s = uc.sample(uc.time_code(f, shot.frames.rate))
+            yield CameraSample(frame=f, camera_to_world=s.camera_to_world, focal_length_mm=s.focal_length_mm,
+                               horizontal_aperture_mm=s.horizontal_aperture_mm,
+                               vertical_aperture_mm=s.vertical_aperture_mm, clipping=s.clipping,
+                               focus_distance=s.focus_distance, f_stop=s.f_stop,
+                               horizontal_offset_mm=s.horizontal_offset_mm, vertical_offset_mm=s.vertical_offset_mm)
+            continue
         yield CameraSample(frame=f, camera_to_world=state.camera_to_world(), focal_length_mm=cam.focal_length_mm,
                            horizontal_aperture_mm=cam.sensor_width_mm, vertical_aperture_mm=cam.sensor_width_mm * h / w,
                            clipping=(cam.near_clip_m, cam.far_clip_m), focus_distance=cam.focus_distance_m,

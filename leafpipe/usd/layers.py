@@ -29,7 +29,7 @@ LAYER_SUFFIXES = (".usd", ".usda", ".usdc")
 
 #: Camera attributes carried per frame (chunk layers -> copied into the root).
 CAMERA_ATTRS = ("xformOp:transform", "focalLength", "horizontalAperture", "verticalAperture",
-                "clippingRange", "focusDistance", "fStop")
+                "horizontalApertureOffset", "verticalApertureOffset", "clippingRange", "focusDistance", "fStop")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -70,6 +70,8 @@ class CameraSample:
     clipping: tuple[float, float]   # (near, far) metres
     focus_distance: float           # metres
     f_stop: float                   # 0 = no depth of field
+    horizontal_offset_mm: float = 0.0
+    vertical_offset_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -268,6 +270,8 @@ def define_camera(stage: Usd.Stage, meta: CacheMeta) -> dict[str, Usd.Attribute]
             "focalLength": cam.CreateFocalLengthAttr(),
             "horizontalAperture": cam.CreateHorizontalApertureAttr(),
             "verticalAperture": cam.CreateVerticalApertureAttr(),
+            "horizontalApertureOffset": cam.CreateHorizontalApertureOffsetAttr(),
+            "verticalApertureOffset": cam.CreateVerticalApertureOffsetAttr(),
             "clippingRange": cam.CreateClippingRangeAttr(),
             "focusDistance": cam.CreateFocusDistanceAttr(),
             "fStop": cam.CreateFStopAttr()}
@@ -282,6 +286,8 @@ def _author_camera_frame(attrs: dict[str, Usd.Attribute], cam: CameraSample) -> 
     attrs["focalLength"].Set(float(cam.focal_length_mm), t)
     attrs["horizontalAperture"].Set(float(cam.horizontal_aperture_mm), t)
     attrs["verticalAperture"].Set(float(cam.vertical_aperture_mm), t)
+    attrs["horizontalApertureOffset"].Set(float(cam.horizontal_offset_mm), t)
+    attrs["verticalApertureOffset"].Set(float(cam.vertical_offset_mm), t)
     attrs["clippingRange"].Set(Gf.Vec2f(float(cam.clipping[0]), float(cam.clipping[1])), t)
     attrs["focusDistance"].Set(float(cam.focus_distance), t)
     attrs["fStop"].Set(float(cam.f_stop), t)

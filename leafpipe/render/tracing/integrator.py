@@ -35,7 +35,7 @@ per-sample records (samples of a pixel consecutive) for a fixed-order per-pixel 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import drjit as dr
 import numpy as np
@@ -65,8 +65,11 @@ class FrameContext:
     leaf_coords: object = None      # mi.UInt32: their 12 coordinates in a (12N,) buffer, or None (SceneInfo's)
     held_ptr: object = None         # ShapePtr of the held leaves' mesh (plain) in ``held_scene``
     held_order: object = None       # mi.UInt32: the leaf of each held quad
-    camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h (Float)
+    camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h, offset x, y (Float)
     next_camera: tuple = ()
+    own_rays: bool = False          # camera rays from ``camera`` and ``lens`` (a camera.usd camera), not the sensor
+    lens: tuple = ()                # (aperture radius, focus distance, near, far) Float, with ``own_rays``
+    holdouts: list = field(default_factory=list)   # ShapePtrs of the holdout shapes (:mod:`.holdout`)
 
 
 def _opaque_vec(v):
@@ -78,13 +81,24 @@ def _opaque_vec(v):
 
 def camera_values(cam) -> tuple:
     """A :class:`leafpipe.scene.camera.CameraState` as opaque Dr.Jit values (no recompilation when
-    the camera moves): ``(origin, right, up, forward, focal_px, width, height)``."""
+    the camera moves): ``(origin, right, up, forward, focal_px, width, height, offset_x_px, offset_y_px)``."""
     import drjit as dr
     import mitsuba as mi
 
     return (_opaque_vec(cam.origin), _opaque_vec(cam.right), _opaque_vec(cam.up), _opaque_vec(cam.forward),
             dr.opaque(mi.Float, float(cam.focal_px)), dr.opaque(mi.Float, float(cam.width)),
-            dr.opaque(mi.Float, float(cam.height)))
+            dr.opaque(mi.Float, float(cam.height)), dr.opaque(mi.Float, float(cam.offset_x_px)),
+            dr.opaque(mi.Float, float(cam.offset_y_px)))
+
+
+def lens_values(cam) -> tuple:
+    """The thin lens of a :class:`leafpipe.scene.camera.CameraState` as opaque Dr.Jit values:
+    ``(aperture radius, focus distance, near, far)``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    return tuple(dr.opaque(mi.Float, float(x)) for x in (cam.aperture_radius_m, max(cam.focus_distance, 1e-6),
+                                                         cam.near, cam.far))
 
 
 def _project(cam: tuple, p):
@@ -92,11 +106,30 @@ def _project(cam: tuple, p):
     import drjit as dr
     import mitsuba as mi
 
-    o, r, u, f, fpx, w, h = cam
+    o, r, u, f, fpx, w, h, ox, oy = cam
     d = p - o
     z = dr.dot(d, f)
     z = dr.select(dr.abs(z) < 1e-12, 1e-12, z)
-    return mi.Vector2f(0.5 * w + fpx * dr.dot(d, r) / z, 0.5 * h - fpx * dr.dot(d, u) / z)
+    return mi.Vector2f(0.5 * w + ox + fpx * dr.dot(d, r) / z, 0.5 * h - oy - fpx * dr.dot(d, u) / z)
+
+
+def camera_rays(ctx: FrameContext, pos, aperture):
+    """Camera rays of the context's camera (``CameraState.project`` inverted, thin lens when its
+    aperture radius is positive) through film points ``pos`` in [0, 1]^2 (x right, y down), lens
+    samples ``aperture`` in [0, 1]^2; as Mitsuba's ``thinlens``: from the lens point towards the
+    point of the focus plane the pinhole ray meets, starting at the near clip."""
+    import mitsuba as mi
+
+    o, r, u, f, fpx, w, h, ox, oy = ctx.camera
+    radius, focus, near, far = ctx.lens
+    x = (pos.x * w - 0.5 * w - ox) / fpx
+    y = (0.5 * h - oy - pos.y * h) / fpx
+    d_pin = x * r + y * u + f                       # unit depth along the view axis
+    disk = mi.warp.square_to_uniform_disk_concentric(aperture) * radius
+    lens = disk.x * r + disk.y * u
+    d = dr.normalize(d_pin * focus - lens)
+    cos = dr.dot(d, f)
+    return mi.Ray3f(o + lens + d * (near / cos), d, (far - near) / cos, 0.0, mi.Color0f())
 
 
 @dataclass
@@ -361,7 +394,8 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
     _, obj_ids = cm.name_hashes(names)
     objects = [(mi.ShapePtr(o.shape), mi.Color3f(*(float(x) for x in np.asarray(o.albedo, np.float64))), mi.Float(float(obj_ids[j])))
                for j, o in enumerate(info.objects)]
-    ctx = FrameContext(objects=objects)
+    cam = getattr(getattr(info, "shot", None), "camera", None)
+    ctx = FrameContext(objects=objects, own_rays=getattr(cam, "usd", None) is not None)
     if info.n_leaves:
         inst = getattr(info, "leaf_instance", None)
         ctx.leaf_instanced = inst is not None
@@ -382,6 +416,8 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
 def set_frame(ctx: FrameContext, camera, next_camera, displacement=None) -> None:
     """Point the context at one (sub-)frame: its camera, the next frame's, the leaves' displacement."""
     ctx.camera, ctx.next_camera = camera_values(camera), camera_values(next_camera)
+    if ctx.own_rays:
+        ctx.lens = lens_values(camera)
     # the leaf mesh's quads of the (12N,) displacement of all leaves
     ctx.displacement = None if displacement is None or ctx.leaf_ptr is None else \
         gather_quads(displacement, ctx.leaf_coords)
@@ -417,8 +453,14 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
     jitter = sampler.next_2d()
     pos = mi.Point2f((mi.Float(pix % width) + jitter.x) / width, (mi.Float(pix // width) + jitter.y) / height)
     sensor = scene.sensors()[0]
-    aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
-    ray, weight = sensor.sample_ray(0.0, sampler.next_1d(), pos, aperture)
+    ctx = integrator.context
+    if ctx is not None and ctx.own_rays:             # a camera.usd camera: its offsets and animated lens
+        aperture = sampler.next_2d()
+        sampler.next_1d()                            # the wavelength sample Mitsuba's sensors draw
+        ray, weight = camera_rays(ctx, pos, aperture), 1.0
+    else:
+        aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
+        ray, weight = sensor.sample_ray(0.0, sampler.next_1d(), pos, aperture)
     L, _, aovs = integrator.trace(scene, sampler, ray)
     L = L * weight
     out = {"rgb": L}

@@ -41,7 +41,8 @@ from leafpipe.render.tracing.held import HeldLeaves, held_leaves
 from leafpipe.render.tracing.leafmesh import gather_quads, quad_coordinates
 from leafpipe.render.tracing.leaves import ATLAS_SIZE, LEAF_KEY, LeafMesh, leaf_mesh, leaf_statics
 from leafpipe.scene.leaftextures import check_shot_textures, load_shot_textures
-from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
+from leafpipe.scene.camera import CameraState, camera_state
+from leafpipe.scene.usdcamera import check_usd_camera
 from leafpipe.scene.lighting import sunsky_dict
 from leafpipe.scene.materials import BARK_SRGB
 from leafpipe.scene.setpieces import bark_meshes, set_mesh_arrays, trunks
@@ -81,13 +82,14 @@ class SceneInfo:
     leaf_order: np.ndarray | None = None  # (M,) the leaves of the mesh's quads when it holds a subset
     leaf_coords: object = None            # quad_coordinates(leaf_order), or None (the mesh holds all)
     held: "HeldLeaves | None" = None      # the leaves that stand still all shot, in a scene of their own
+    base_dir: object = None               # the shot's folder (a camera.usd file is relative to it)
 
     @property
     def sensor_key(self) -> str:
         return "sensor"
 
     def camera(self, frame: float) -> CameraState:
-        return camera_state(self.shot, frame)
+        return camera_state(self.shot, frame, self.base_dir)
 
     def sensor_to_world(self, frame: float):
         import mitsuba as mi
@@ -136,21 +138,23 @@ def set_piece_shape(loaded, i: int):
 
 
 # ----------------------------------------------------------------------------- build
-def sensor_dict(shot, frame: float, spp: int) -> dict:
-    """The Mitsuba sensor (perspective, or thinlens when ``f_stop > 0``) of the shot at ``frame``."""
+def sensor_dict(shot, frame: float, spp: int, base_dir=None) -> dict:
+    """The Mitsuba sensor (perspective, or thinlens when ``f_stop > 0``) of the shot at ``frame``.
+    A ``camera.usd`` camera's rays are the integrator's own (:func:`.integrator.render_tile`): its
+    sensor is a plain perspective one that holds the film."""
     import mitsuba as mi
 
     cam = shot.camera
     w, h = shot.render.resolution
-    c = camera_state(shot, frame)
-    d = {"type": "perspective", "fov": fov_x_deg(cam.focal_length_mm, cam.sensor_width_mm), "fov_axis": "x",
-         "near_clip": cam.near_clip_m, "far_clip": cam.far_clip_m,
+    c = camera_state(shot, frame, base_dir)
+    d = {"type": "perspective", "fov": c.fov_x_deg, "fov_axis": "x",
+         "near_clip": c.near, "far_clip": c.far,
          "to_world": mi.ScalarTransform4f().look_at(c.origin.tolist(), (c.origin + c.forward).tolist(),
                                                      c.up.tolist()),
          "sampler": {"type": "independent", "sample_count": int(spp), "seed": 0},
          "film": {"type": "hdrfilm", "width": int(w), "height": int(h), "pixel_format": "rgb",
                   "rfilter": {"type": "box"}}}
-    if cam.f_stop > 0:
+    if cam.f_stop > 0 and cam.usd is None:
         d["type"] = "thinlens"
         d["aperture_radius"] = (cam.focal_length_mm / 1000.0) / (2.0 * cam.f_stop)
         d["focus_distance"] = cam.focus_distance_m
@@ -178,8 +182,9 @@ def emitter_dict(loaded) -> dict:
 
 def check_assets(loaded_shot) -> None:
     """Raise the located :class:`AssetError` of the first missing or unreadable file the shot names
-    (environment map, set meshes, terrain, leaf textures), before any simulation or rendering work."""
+    (environment map, USD camera, set meshes, terrain, leaf textures), before any simulation or rendering work."""
     emitter_dict(loaded_shot)
+    check_usd_camera(loaded_shot)
     for i in range(len(loaded_shot.shot.set)):
         set_mesh_arrays(loaded_shot, i)
     shot_terrain(loaded_shot)
@@ -230,7 +235,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     d: dict = {"type": "scene",
                "integrator": {"type": "leafpipe", "max_depth": int(shot.render.max_depth),
                               "clamp": float(shot.render.clamp)},
-               "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp),
+               "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp, loaded_shot.base_dir),
                "sky": emitter}
     objects = _static_objects(shot, set_shapes, bark_meshes(loaded_shot), terrain, floor)
     for key, o in objects:
@@ -255,7 +260,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
                      leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces, leaf_order=order,
-                     leaf_coords=None if order is None else quad_coordinates(order))
+                     leaf_coords=None if order is None else quad_coordinates(order), base_dir=loaded_shot.base_dir)
     if leaf.mesh is not None and leaf_instance:
         info.leaf_key = f"{LEAF_GROUP}.{LEAF_KEY}"
         info.leaf_instance = _instance_of(scene)
