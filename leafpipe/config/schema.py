@@ -382,6 +382,12 @@ MeshPath = Annotated[str, AfterValidator(_check_mesh_suffix)]
 PRIM_DOC = "USD files only (required there): the path of the Mesh prim to read, through its world transform."
 
 
+HOLDOUT_DOC = ("A holdout (matte) for compositing over a plate: it hides what is behind it and "
+               "catches the leaves' shadows (the EXR's shadow layer), but the camera sees it black with "
+               "alpha 0 and no Cryptomatte coverage; leaves in front of it, and the light it bounces onto "
+               "them, are as without the flag. For the ground, the far ground to the horizon is held out too.")
+
+
 class GroundMesh(StrictModel):
     """A terrain mesh: every face of a PLY/OBJ file, or one Mesh prim of a USD file."""
 
@@ -431,6 +437,7 @@ class Ground(StrictModel):
     mesh: GroundMesh | None = Field(None, description="The ground as a mesh instead of the plane (not with heightmap).")
     heightmap: Heightmap | None = Field(None, description="The ground as a height field instead of the plane "
                                         "(not with mesh): y = height + value x height_m.")
+    holdout: bool = Field(False, description=HOLDOUT_DOC)
 
     @model_validator(mode="after")
     def _one_terrain(self):
@@ -542,6 +549,9 @@ class Lighting(StrictModel):
     sky_scale: float = Field(1.0, ge=0, description="Sky radiance multiplier. The USD cache gets a uniform DomeLight whose luminance (nits) gives a horizontal surface the sky's irradiance.")
     envmap: str | None = Field(None, description="HDR environment map (path relative to the shot) when type is envmap.")
     envmap_scale: float = Field(1.0, ge=0, description="Environment radiance multiplier (the USD cache's DomeLight, textured with the map, gets 76 000 nits per unit).")
+    background: Literal["visible", "hidden"] = Field("visible", description="What the camera sees where no "
+        "surface is: 'visible' the sky or map (and the far ground below the horizon) in RGB with alpha 0; "
+        "'hidden' black with alpha 0, for a plate (the sky and sun, or the map, still light the scene).")
 
     @model_validator(mode="after")
     def _env(self):
@@ -587,6 +597,7 @@ class SetMesh(StrictModel):
                              "then Z (R = Rz Ry Rx), after scale and before translate; render and USD cache alike.")
     scale: PosFloat = Field(1.0, le=MAX_SCALE, description="Uniform scale; every placed vertex lies "
                             "within +-1e6 m.")
+    holdout: bool = Field(False, description=HOLDOUT_DOC)
 
     @field_validator("file")
     @classmethod
@@ -602,7 +613,7 @@ class SetMesh(StrictModel):
         return self
 
 
-ExrLayer = Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]
+ExrLayer = Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object", "shadow"]
 
 
 class ExrOutput(StrictModel):
@@ -614,7 +625,7 @@ class ExrOutput(StrictModel):
     colour_space: Literal["acescg", "rec709"] = Field("acescg", description="Output colour space (linear).")
     layers: list[ExrLayer] = Field(
         default_factory=lambda: list(typing.get_args(ExrLayer)),
-        description="Layers written besides RGBA.")
+        description="Layers written besides RGBA (shadow: only when the shot has a holdout).")
 
     @field_validator("path")
     @classmethod

@@ -24,7 +24,8 @@ The ``aov`` stage of the report is now the host-side reduction of the AOV sample
 Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays in RGB with A 0),
 ``denoised.R/G/B`` HALF (:mod:`.outputs.denoise`, when ``render.denoise``), ``Z`` FLOAT, ``N.X/Y/Z`` HALF,
 ``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and ``CryptoObject00..02``
-``.R/G/B/A`` FLOAT. Colour channels are in the shot's output space
+``.R/G/B/A`` FLOAT, ``shadow.R/G/B`` HALF (with holdouts: the holdouts' direct light with the
+leaves' shadows over without, 1 elsewhere; ``plate x shadow`` under the beauty ``over`` is the comp). Colour channels are in the shot's output space
 (``outputs.exr.colour_space``, ACEScg by default), stamped in ``chromaticities``.
 """
 
@@ -51,10 +52,13 @@ HALF = "half"
 FLOAT = "float"
 
 
-def channel_types(layers, denoise: bool = True) -> dict[str, str]:
-    """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always), and
-    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default)."""
+def channel_types(layers, denoise: bool = True, holdouts: bool = False) -> dict[str, str]:
+    """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always),
+    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default) and
+    ``shadow.R/G/B`` (HALF) when the shot has ``holdouts`` and the layer is asked for."""
     t = {c: HALF for c in "RGBA"}
+    if holdouts and "shadow" in layers:
+        t.update({f"shadow.{c}": HALF for c in "RGB"})
     if denoise:
         t.update({f"denoised.{c}": HALF for c in "RGB"})
     if "depth" in layers:
@@ -69,6 +73,11 @@ def channel_types(layers, denoise: bool = True) -> dict[str, str]:
         if layer in layers:
             t.update({f"{typ}{k:02d}.{c}": FLOAT for k in range(3) for c in "RGBA"})
     return t
+
+
+def has_holdouts(shot) -> bool:
+    """Whether the ground or a set piece is a holdout (``holdout: true``)."""
+    return bool(shot.ground.holdout) or any(s.holdout for s in shot.set)
 
 
 def shutter_offsets(shutter_deg: float, samples: int) -> list[float]:
@@ -390,7 +399,8 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     integrator.context = frame_context(info, leaf_ids)
     integrator.held_scene = info.held.scene if info.held is not None else None
     return _Job(loaded_shot, source, scene, params, info, leaf_ids,
-                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise),
+                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise,
+                              has_holdouts(loaded_shot.shot)),
                 header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
                 integrator.context)
 
@@ -559,6 +569,9 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
         ch.update({f"albedo.{c}": alb[..., i] for i, c in enumerate("RGB")})
     if "motion.X" in types:
         ch["motion.X"], ch["motion.Y"] = aov.motion[..., 0], aov.motion[..., 1]
+    if "shadow.R" in types:         # ratios of linear Rec.709 channels (grey where the sun and sky are blocked alike)
+        shadow = aov.shadow if aov.shadow is not None else np.ones((info.height, info.width, 3))
+        ch.update({f"shadow.{c}": shadow[..., i] for i, c in enumerate("RGB")})
     header = dict(job.base_header, **{"leafpipe/frame": int(frame)})
     object_names = [o.name for o in info.objects] + ([LEAF_OBJECT] if info.n_leaves else [])
     for typ, ranked, names, ids in (("CryptoLeaf", aov.crypto_leaf, aov.leaf_names, aov.leaf_float_ids),

@@ -15,7 +15,9 @@ thread scheduling (no film, no atomic scatter of several samples into one pixel)
 * ``motion``: sum over the hit samples (divided by the hit count);
 * Cryptomatte: per tile the (pixel, ID, sample count) groups, encoded once at the end by
   :func:`leafpipe.render.outputs.cryptomatte.encode_layers` with the counts as weights (weight 1 a sample);
-* the leaves seen (for the manifest).
+* the leaves seen (for the manifest);
+* with holdouts, the shadow layer's two sums: the direct light of the holdout samples with and
+  without the leaves' shadows (their ratio, :meth:`FrameSums.shadow`).
 """
 
 from __future__ import annotations
@@ -131,6 +133,8 @@ class FrameSums:
         self.albedo = np.zeros((self.n_pix, 3))
         self.motion = np.zeros((self.n_pix, 2))
         self.groups: dict[str, list] = {"leaf": [], "object": []}
+        self.shadow_lit: np.ndarray | None = None     # holdouts' direct light with / without leaf shadows
+        self.shadow_free: np.ndarray | None = None
         self.seen = np.zeros(int(n_leaves), bool)
 
     def add(self, tile: dict, pix0: int, pix1: int, spp: int) -> None:
@@ -151,6 +155,21 @@ class FrameSums:
             self.groups[key].append(groups)
         if self.seen.size:
             self.seen[_leaves_hit(tile["leaf_index"], tile["leaf_id"])] = True
+        if "shadow_lit" in tile:
+            if self.shadow_lit is None:
+                self.shadow_lit, self.shadow_free = np.zeros((self.n_pix, 3)), np.zeros((self.n_pix, 3))
+            self.shadow_lit[sl] += _block_sum(tile["shadow_lit"], spp)
+            self.shadow_free[sl] += _block_sum(tile["shadow_free"], spp)
+
+    def shadow(self, height: int, width: int) -> np.ndarray | None:
+        """The shadow layer (H, W, 3): per pixel and channel, the holdout samples' direct light with
+        the leaves' shadows over the same without them (1 where no holdout is seen or nothing lights
+        it); None without holdouts."""
+        if self.shadow_lit is None:
+            return None
+        free = self.shadow_free
+        ratio = np.where(free > 0, self.shadow_lit / np.where(free > 0, free, 1.0), 1.0)
+        return np.clip(ratio, 0.0, 1.0).reshape(height, width, 3)
 
     def beauty(self, height: int, width: int) -> np.ndarray:
         """Mean radiance, linear Rec.709 float64 (H, W, 3)."""
@@ -185,4 +204,5 @@ def aov_result(sums: FrameSums, info, leaf_ids, far: float):
                      albedo=(sums.albedo / n[:, None]).reshape(h, w, 3).astype(np.float32),
                      motion=(sums.motion / np.maximum(sums.hits, 1)[:, None]).reshape(h, w, 2).astype(np.float32),
                      crypto_leaf=sums.ranked("leaf"), crypto_object=sums.ranked("object"),
-                     leaf_names=names, leaf_float_ids=float_ids, object_names=objects)
+                     leaf_names=names, leaf_float_ids=float_ids, object_names=objects,
+                     shadow=sums.shadow(h, w))

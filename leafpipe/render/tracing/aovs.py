@@ -33,6 +33,7 @@ class AovResult:
     leaf_names: list[str]          # the leaves seen in the frame, by leaf id
     object_names: list[str]
     leaf_float_ids: np.ndarray | None = None   # their Cryptomatte float IDs (same order), from LeafIds
+    shadow: np.ndarray | None = None           # (H, W, 3) the shadow layer, with holdouts only
 
 
 class LeafIds:

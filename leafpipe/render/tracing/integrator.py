@@ -69,7 +69,9 @@ class FrameContext:
     next_camera: tuple = ()
     own_rays: bool = False          # camera rays from ``camera`` and ``lens`` (a camera.usd camera), not the sensor
     lens: tuple = ()                # (aperture radius, focus distance, near, far) Float, with ``own_rays``
-    holdouts: list = field(default_factory=list)   # ShapePtrs of the holdout shapes (:mod:`.holdout`)
+    holdouts: list = field(default_factory=list)   # ShapePtrs of the holdout shapes (set/ground ``holdout``)
+    hide_background: bool = False   # ``lighting.background: hidden``: camera rays that leave see black
+    hide_horizon: bool = False      # the far ground is held out too (``ground.holdout``), or hidden
 
 
 def _opaque_vec(v):
@@ -144,6 +146,8 @@ class SampleAovs:
     leaf_id: object      # Float: Cryptomatte ID of the leaf (0 off leaves)
     object_id: object    # Float: Cryptomatte ID of the object (0 where empty)
     leaf_index: object   # UInt32: the leaf (quad) index, 0 off leaves
+    shadow_lit: object = None    # Color3f: direct light of a holdout sample, leaves casting shadows (0 elsewhere)
+    shadow_free: object = None   # Color3f: the same without the leaves' shadows (with holdouts only)
 
 
 class LeafpipeIntegrator:
@@ -227,6 +231,9 @@ def _trace(integ, scene, sampler, ray, active):
     import mitsuba as mi
 
     ctx, held = integ.context, integ.held_scene
+    holdouts = ctx is not None and bool(ctx.holdouts)
+    hide_bg = ctx is not None and ctx.hide_background
+    hide_horizon = ctx is not None and ctx.hide_horizon and integ.horizon is not None
     n = dr.width(ray.o)
     max_depth, rr_depth = integ.max_depth, integ.rr_depth
     bsdf_ctx = mi.BSDFContext()
@@ -243,6 +250,7 @@ def _trace(integ, scene, sampler, ray, active):
     prev_pdf = mi.Float(1.0)
     prev_delta = mi.Bool(True)
     rec = _empty_record(n)
+    shadow_lit, shadow_free = mi.Color3f(0.0), mi.Color3f(0.0)     # holdout direct light (with holdouts)
     loop = mi.Bool(active)
     while dr.hint(loop, max_iterations=-1, label="leafpipe_path"):
         pi = scene.ray_intersect_preliminary(ray, coherent=(depth == 0), active=loop)
@@ -262,13 +270,27 @@ def _trace(integ, scene, sampler, ray, active):
         if dr.hint(integ.horizon is not None, mode="scalar"):
             below = alive & ~si.is_valid() & (ray.d.y < 0.0) & (ray.o.y > integ.horizon[0])
             Le = dr.select(below, beta * integ.horizon[1], Le)
+        if dr.hint(hide_bg or hide_horizon, mode="scalar"):      # what the camera sees where no surface is
+            gone = aov_open & ~si.is_valid()
+            if dr.hint(not hide_bg, mode="scalar"):         # the far ground only: below the horizon
+                gone &= (ray.d.y < 0.0) & (ray.o.y > integ.horizon[0])
+            Le = dr.select(gone, 0.0, Le)
         L_direct += dr.select(alive & (scatters == 0), Le, 0.0)
         L_indirect += dr.select(alive & (scatters > 0), Le, 0.0)
 
         # Emitter sampling.
         active_next = alive & valid & (depth + 1 < max_depth)
+        hold = mi.Bool(False)
+        if dr.hint(holdouts, mode="scalar"):        # the camera's first surface is a holdout: the path ends
+            hold = alive & aov_open & valid & _on_shapes(pi.shape, ctx.holdouts)
+            active_next &= ~hold
         active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-        ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), held is None, active_em)
+        u_em = sampler.next_2d()
+        if dr.hint(holdouts, mode="scalar"):        # ... and gives the shadow layer its two direct lights
+            lit, free = _holdout_light(scene, held, ctx, si, bsdf, bsdf_ctx, u_em, hold)
+            shadow_lit = dr.select(hold, lit, shadow_lit)
+            shadow_free = dr.select(hold, free, shadow_free)
+        ds, em_weight = scene.sample_emitter_direction(si, u_em, held is None, active_em)
         if dr.hint(held is not None, mode="scalar"):      # the shadow ray, as Mitsuba's, in both scenes
             shadow = si.spawn_ray_to(ds.p)
             blocked = scene.ray_test(shadow, active_em)
@@ -287,7 +309,7 @@ def _trace(integ, scene, sampler, ray, active):
         null = _null(bs)
         first = aov_open & valid & ~null
         if dr.hint(ctx is not None, mode="scalar"):
-            rec = _record(ctx, rec, first, pi, si, ray)
+            rec = _record(ctx, rec, first & ~hold, pi, si, ray)      # a holdout is no coverage
         valid_ray |= valid & ~null
         aov_open &= valid & null
 
@@ -309,7 +331,60 @@ def _trace(integ, scene, sampler, ray, active):
         alive = active_next
         loop = alive | aov_open
     L = L_direct + _clamped(L_indirect, integ.clamp)
-    return L, valid_ray, (_finish(rec) if ctx is not None else None)
+    aovs = _finish(rec) if ctx is not None else None
+    if dr.hint(holdouts, mode="scalar"):
+        aovs.shadow_lit, aovs.shadow_free = shadow_lit, shadow_free
+    return L, valid_ray, aovs
+
+
+def _on_shapes(shape, ptrs):
+    """Whether ``shape`` (a ShapePtr) is one of ``ptrs``."""
+    on = shape == ptrs[0]
+    for p in ptrs[1:]:
+        on |= shape == p
+    return on
+
+
+def _holdout_light(scene, held, ctx: FrameContext, si, bsdf, bsdf_ctx, u, active):
+    """``(with leaves, without leaves)``: the direct light a holdout point reflects towards the
+    camera from one emitter sample ``u`` (the sample the path's own emitter sampling draws, so no
+    other lane's random numbers change), its shadow ray blocked by anything, or only by what is
+    not a leaf (the set's shadows are in the plate already). Their per-pixel ratio is the shadow layer."""
+
+    ds, w = scene.sample_emitter_direction(si, u, False, active)
+    active &= ds.pdf != 0.0
+    c = bsdf.eval(bsdf_ctx, si, si.to_local(ds.d), active) * w
+    shadow = si.spawn_ray_to(ds.p)
+    blocked = scene.ray_test(shadow, active)
+    if dr.hint(held is not None, mode="scalar"):
+        blocked |= held.ray_test(shadow, active & ~blocked)
+    by_set = blocked
+    if dr.hint(ctx.leaf_ptr is not None, mode="scalar"):
+        by_set = _blocked_past_leaves(scene, ctx, si, ds, active & blocked)
+    return dr.select(active & ~blocked, c, 0.0), dr.select(active & ~by_set, c, 0.0)
+
+
+@dr.syntax
+def _blocked_past_leaves(scene, ctx: FrameContext, si, ds, active):
+    """Whether the shadow ray from ``si`` to ``ds.p`` meets anything but leaves (of the main
+    scene's leaf mesh; the held leaves' scene is not traced): it steps past leaf hits."""
+    import mitsuba as mi
+
+    ray = si.spawn_ray_to(ds.p)
+    blocked = mi.Bool(False)
+    open_ = mi.Bool(active)
+    while dr.hint(open_, max_iterations=-1, label="leafpipe_shadow_past_leaves"):
+        pi = scene.ray_intersect_preliminary(ray, coherent=False, active=open_)
+        hit = open_ & pi.is_valid()
+        on = pi.shape
+        if dr.hint(ctx.leaf_instanced, mode="scalar"):
+            on = pi.instance
+        leaf = hit & (on == ctx.leaf_ptr)
+        blocked |= hit & ~leaf
+        nxt = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, leaf)
+        ray = dr.select(leaf, nxt.spawn_ray_to(ds.p), ray)
+        open_ = leaf
+    return blocked
 
 
 def _empty_record(n):
@@ -395,7 +470,12 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
     objects = [(mi.ShapePtr(o.shape), mi.Color3f(*(float(x) for x in np.asarray(o.albedo, np.float64))), mi.Float(float(obj_ids[j])))
                for j, o in enumerate(info.objects)]
     cam = getattr(getattr(info, "shot", None), "camera", None)
-    ctx = FrameContext(objects=objects, own_rays=getattr(cam, "usd", None) is not None)
+    shot = getattr(info, "shot", None)
+    ctx = FrameContext(objects=objects, own_rays=getattr(cam, "usd", None) is not None,
+                       holdouts=[mi.ShapePtr(o.shape) for o in info.objects if getattr(o, "holdout", False)])
+    if shot is not None:
+        ctx.hide_background = shot.lighting.background == "hidden"
+        ctx.hide_horizon = ctx.hide_background or bool(shot.ground.holdout)
     if info.n_leaves:
         inst = getattr(info, "leaf_instance", None)
         ctx.leaf_instanced = inst is not None
@@ -467,6 +547,8 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
     if aovs is not None:
         out.update({k: getattr(aovs, k) for k in ("hit", "depth", "normal", "albedo", "motion", "leaf_id",
                                                    "object_id", "leaf_index")})
+        if aovs.shadow_lit is not None:
+            out["shadow_lit"], out["shadow_free"] = aovs.shadow_lit, aovs.shadow_free
     dr.eval(*out.values())
     dr.sync_thread()            # LLVM kernels run asynchronously: the tracing ends here, not in the reduction
     return out

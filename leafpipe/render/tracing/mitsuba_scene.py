@@ -60,6 +60,7 @@ class SceneObject:
     name: str
     shape: object
     albedo: np.ndarray
+    holdout: bool = False     # ``set[].holdout`` / ``ground.holdout`` (:func:`.integrator._trace`)
 
 
 @dataclass
@@ -321,12 +322,12 @@ def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> lis
                                @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
     else:
         ground = _mesh("ground", *terrain, _diffuse(ground_albedo), normals=vertex_normals(*terrain))
-    objects = [("ground", SceneObject("ground", ground, np.asarray(ground_albedo)))]
+    objects = [("ground", SceneObject("ground", ground, np.asarray(ground_albedo), bool(g.holdout)))]
     bark = linear_rec709(BARK_SRGB)
     for name, verts, faces in trunks(shot, floor):
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(bark)), np.asarray(bark))))
     for s, (shape, albedo) in zip(shot.set, set_shapes, strict=True):
-        objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))
+        objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo), bool(s.holdout))))
     for name, verts, faces, albedo in barks:
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(albedo)), np.asarray(albedo))))
     return objects
