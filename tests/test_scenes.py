@@ -28,7 +28,7 @@ def predicted_leaf_pixels(shot, frame: int) -> tuple[float, float]:
 
     sim = LeafSim(shot, base_dir=SCENES)
     quads = np.asarray(sim.quads(sim.state_at(frame), normals=False).vertex_positions, np.float64).reshape(-1, 4, 3)
-    cam = camera_state(shot, frame)
+    cam = camera_state(shot, frame, SCENES)
     p, depth = cam.project(quads), cam.camera_coords(quads)[..., 2]
     x, y = p[..., 0], p[..., 1]
     area = 0.5 * np.abs(np.sum(x * np.roll(y, -1, 1) - np.roll(x, -1, 1) * y, axis=1))

@@ -1,4 +1,4 @@
-"""``leafpipe render``, ``leafpipe preview`` and ``leafpipe flipbook``.
+"""``leafpipe render``, ``leafpipe preview``, ``leafpipe comp`` and ``leafpipe flipbook``.
 
 Each ``cmd_*`` reads as phases: parse, load and validate the shot (overrides applied), choose the
 backend, run, write outputs atomically. Bad input (shot values, missing assets, frame specs) exits 2
@@ -72,6 +72,17 @@ def cmd_preview(args) -> int:
     return 0
 
 
+def cmd_comp(args) -> int:
+    """The leaves over a plate: beauty + (1 - A) x plate x shadow, as sRGB PNGs (render.outputs.comp)."""
+    from leafpipe.atomic import check_destination
+    from leafpipe.render.outputs.comp import comp
+
+    check_destination(Path(args.output) / "comp.png")       # before any frame is read
+    written = comp(args.src, args.plate, args.output, exposure=args.exposure)
+    print(f"wrote {len(written)} comp(s) to {args.output}")
+    return 0
+
+
 def cmd_flipbook(args) -> int:
     """Phases: load the shot with the review settings (the user's -D, --res win), backend, render
     straight into the movie."""
@@ -124,6 +135,16 @@ def add_commands(sub) -> None:
     p.add_argument("--raw", action="store_true",
                    help="show the raw beauty (default: the denoised layer where the EXR has one)")
     p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("comp", help="the leaves over a plate: beauty + (1 - A) x plate x shadow, as sRGB PNGs",
+                       allow_abbrev=False)
+    p.add_argument("src", help="EXR directory, or the first file of a sequence")
+    p.add_argument("--plate", required=True, metavar="PLATE",
+                   help="the plate: an sRGB PNG (or a linear EXR) for every frame, or a path with #### for each frame's")
+    p.add_argument("-o", "--output", required=True, metavar="OUT_DIR", help="directory for <name>.comp.png")
+    p.add_argument("--exposure", type=float, default=None, metavar="EV",
+                   help="exposure of the CG against the plate, stops (default: the shot's outputs.preview.exposure_ev)")
+    p.set_defaults(func=cmd_comp)
 
     p = sub.add_parser("flipbook", help="fast motion review: direct lighting, low spp, straight to an H.264 movie",
                        allow_abbrev=False)

@@ -345,46 +345,67 @@ def _on_shapes(shape, ptrs):
     return on
 
 
+SHADOW_SAMPLES = 4          # emitter samples of the shadow layer per holdout sample (R2-rotated copies of one)
+_R2 = (0.7548776662466927, 0.5698402909980532)      # the R2 sequence's steps (plastic number)
+
+
 def _holdout_light(scene, held, ctx: FrameContext, si, bsdf, bsdf_ctx, u, active):
     """``(with leaves, without leaves)``: the direct light a holdout point reflects towards the
-    camera from one emitter sample ``u`` (the sample the path's own emitter sampling draws, so no
-    other lane's random numbers change), its shadow ray blocked by anything, or only by what is
-    not a leaf (the set's shadows are in the plate already). Their per-pixel ratio is the shadow layer."""
+    camera, from :data:`SHADOW_SAMPLES` emitter samples: ``u`` (the sample the path's own emitter
+    sampling draws) and its R2 rotations, so no lane's random numbers change. The shadow rays count
+    the set's own shadows in both (they are in the plate already) and the leaves' in the first only,
+    through their cut-out (a leaf passes ``1 - opacity`` of the light, :func:`_shadow_past_leaves`).
+    Their per-pixel ratio is the shadow layer."""
+    import mitsuba as mi
 
-    ds, w = scene.sample_emitter_direction(si, u, False, active)
-    active &= ds.pdf != 0.0
-    c = bsdf.eval(bsdf_ctx, si, si.to_local(ds.d), active) * w
-    shadow = si.spawn_ray_to(ds.p)
-    blocked = scene.ray_test(shadow, active)
-    if dr.hint(held is not None, mode="scalar"):
-        blocked |= held.ray_test(shadow, active & ~blocked)
-    by_set = blocked
-    if dr.hint(ctx.leaf_ptr is not None, mode="scalar"):
-        by_set = _blocked_past_leaves(scene, ctx, si, ds, active & blocked)
-    return dr.select(active & ~blocked, c, 0.0), dr.select(active & ~by_set, c, 0.0)
+    lit, free = mi.Color3f(0.0), mi.Color3f(0.0)
+    for k in range(SHADOW_SAMPLES):
+        uk = mi.Point2f(u.x + k * _R2[0], u.y + k * _R2[1])
+        uk -= dr.floor(uk)
+        ds, w = scene.sample_emitter_direction(si, uk, False, active)
+        on = active & (ds.pdf != 0.0)
+        c = bsdf.eval(bsdf_ctx, si, si.to_local(ds.d), on) * w
+        passed, blocked = _shadow_past_leaves(scene, held, ctx, si, ds, on)
+        free += dr.select(on & ~blocked, c, 0.0)
+        lit += dr.select(on & ~blocked, c * passed, 0.0)
+    return lit / SHADOW_SAMPLES, free / SHADOW_SAMPLES
 
 
 @dr.syntax
-def _blocked_past_leaves(scene, ctx: FrameContext, si, ds, active):
-    """Whether the shadow ray from ``si`` to ``ds.p`` meets anything but leaves (of the main
-    scene's leaf mesh; the held leaves' scene is not traced): it steps past leaf hits."""
+def _shadow_past_leaves(scene, held, ctx: FrameContext, si, ds, active):
+    """``(passed, blocked)`` of the shadow ray from ``si`` to ``ds.p``: the share of light the
+    leaves it crosses let through (the product of their ``1 - opacity``, the mask's null
+    transmission, in both scenes) and whether anything but a leaf blocks it. Mitsuba's own shadow
+    rays stop at a leaf's quad whatever its cut-out; this steps past each leaf."""
     import mitsuba as mi
 
     ray = si.spawn_ray_to(ds.p)
+    passed = mi.Float(1.0)
     blocked = mi.Bool(False)
     open_ = mi.Bool(active)
     while dr.hint(open_, max_iterations=-1, label="leafpipe_shadow_past_leaves"):
         pi = scene.ray_intersect_preliminary(ray, coherent=False, active=open_)
+        leaf = mi.Bool(False)
+        if dr.hint(ctx.leaf_ptr is not None, mode="scalar"):
+            on = pi.shape
+            if dr.hint(ctx.leaf_instanced, mode="scalar"):
+                on = pi.instance
+            leaf = on == ctx.leaf_ptr
+        if dr.hint(held is not None, mode="scalar"):       # the nearer of the two scenes' hits
+            near = mi.Ray3f(ray)
+            near.maxt = dr.minimum(ray.maxt, pi.t)
+            pi_held = held.ray_intersect_preliminary(near, coherent=False, active=open_)
+            nearer = pi_held.t < pi.t
+            pi = dr.select(nearer, pi_held, pi)
+            leaf |= nearer
         hit = open_ & pi.is_valid()
-        on = pi.shape
-        if dr.hint(ctx.leaf_instanced, mode="scalar"):
-            on = pi.instance
-        leaf = hit & (on == ctx.leaf_ptr)
+        leaf &= hit
         blocked |= hit & ~leaf
-        nxt = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, leaf)
+        nxt = pi.compute_surface_interaction(ray, mi.RayFlags.All, leaf)
+        passed[leaf] *= dr.mean(mi.unpolarized_spectrum(nxt.bsdf().eval_null_transmission(nxt, leaf)))
         ray = dr.select(leaf, nxt.spawn_ray_to(ds.p), ray)
-        open_ = leaf
-    return blocked
+        open_ = leaf & (passed > 0.0)
+    return passed, blocked
 
 
 def _empty_record(n):
