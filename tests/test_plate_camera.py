@@ -165,3 +165,67 @@ def test_bad_usd_camera_is_refused_at_its_line(tmp_path, camera, key, fragment):
     msg = refused("validate", str(shot))
     assert msg.startswith(f"leafpipe: {shot}:"), msg
     assert f": {key}: " in msg and fragment in msg, msg
+
+
+def _gf(path, tc):
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    return UsdGeom.Camera(stage.GetPrimAtPath("/Shot/Rig/Cam")).GetCamera(Usd.TimeCode(tc))
+
+
+@pytest.mark.parametrize("tcps, fps, frame", [(24.0, "24", 2.25), (48.0, "24", 1.25), (24.0, "48", 5.0)])
+def test_time_codes_and_sub_frames_follow_the_stage_rate(tmp_path, tcps, fps, frame):
+    """Frame f of a shot at fps is time code f x tcps / fps, sub-frames between codes included
+    (USD's interpolation, read through pxr): bug caught, frames taken as time codes, or sub-frames
+    snapped to the nearest sample."""
+    from leafpipe.scene.camera import camera_state
+
+    write_camera(tmp_path / "cam.usda", tcps=tcps)
+    shot = load(write_shot(tmp_path / "s.yaml", res=RES, fps=fps,
+                           camera="{usd: {file: cam.usda, prim: /Shot/Rig/Cam}}"), ["frames.end=6"]).shot
+    tc = frame * tcps / float(fps)
+    state = camera_state(shot, frame, tmp_path)
+    gf = _gf(tmp_path / "cam.usda", tc)
+    np.testing.assert_allclose(state.camera_to_world(), np.array(gf.transform).T, atol=1e-9)
+    assert state.focal_length_mm == pytest.approx(gf.focalLength, abs=1e-6)
+    assert gf.focalLength not in (FOCAL[1], FOCAL[3])                 # between the samples
+
+
+def test_metres_per_unit_scales_the_pose_and_the_clip(tmp_path):
+    """A centimetre stage: the same camera in metres."""
+    from leafpipe.scene.camera import camera_state
+
+    write_camera(tmp_path / "m.usda")
+    write_camera(tmp_path / "cm.usda", meters_per_unit=0.01)
+    a, b = (camera_state(load(write_shot(tmp_path / f"{n}.yaml", res=RES, camera=f"{{usd: {{file: {n}.usda, "
+                                                   "prim: /Shot/Rig/Cam}}")).shot, 2, tmp_path) for n in ("m", "cm"))
+    np.testing.assert_allclose(a.camera_to_world(), b.camera_to_world(), atol=1e-9)
+    assert (a.near, a.far) == pytest.approx((b.near, b.far))
+
+
+def test_f_stop_gives_the_thin_lens_blur(tmp_path):
+    """fStop > 0: the marker, out of focus, spreads over more pixels, the aperture radius being
+    focal / (2 N) (closed form); fStop 0 keeps it sharp."""
+    from pxr import Usd, UsdGeom
+
+    from leafpipe.scene.camera import camera_state
+
+    alphas = {}
+    for n in (0.0, 1.4):
+        sub = tmp_path / f"n{n}"
+        sub.mkdir()
+        shot = plate_shot(sub, spp=32)
+        stage = Usd.Stage.Open(str(sub / "cam.usda"))
+        cam = UsdGeom.Camera(stage.GetPrimAtPath("/Shot/Rig/Cam"))
+        cam.GetFStopAttr().Set(n)
+        cam.GetFocusDistanceAttr().Set(0.5)            # far in front of the marker: ~7 px of blur
+        stage.GetRootLayer().Save()
+        loaded = load(shot)
+        state = camera_state(loaded.shot, 3, sub)
+        assert state.aperture_radius_m == pytest.approx(0.0 if n == 0 else FOCAL[3] / 1000 / (2 * n))
+        ch, _ = render_one(loaded, sub, NoLeaves(), frame=3)
+        alphas[n] = ch["A"].astype(np.float64)
+    sharp, blurred = alphas[0.0], alphas[1.4]
+    assert abs(blurred.sum() - sharp.sum()) < 0.25 * sharp.sum()       # the same light, spread
+    assert (blurred > 0.02).sum() > 2 * (sharp > 0.02).sum()
