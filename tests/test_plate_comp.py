@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from imaging import Quads, facing_quad, load, render_one, rgb, write_shot
+from imaging import Quads, load, render_one, rgb, write_shot
 from leafpipe.cli import main
 
 RES = (64, 36)

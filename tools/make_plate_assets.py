@@ -104,11 +104,12 @@ def plate(frame: int, width: int, height: int) -> np.ndarray:
     """The plate at ``frame``: sRGB uint8 (H, W, 3)."""
     from types import SimpleNamespace
 
+    from leafpipe.scene.camera import usd_camera_state
     from leafpipe.scene.usdcamera import usd_camera
 
     shot = SimpleNamespace(camera=SimpleNamespace(usd=SimpleNamespace(file=str(OUT / "plate_camera.usda"),
                                                                       prim="/Matchmove/Rig/Camera")))
-    cam = usd_camera(shot).state(frame, width, height, 24)
+    cam = usd_camera_state(usd_camera(shot), frame, width, height, 24)
     ys, xs = np.mgrid[0:height, 0:width] + 0.5
     x = (xs - 0.5 * width - cam.offset_x_px) / cam.focal_px
     y = (0.5 * height - cam.offset_y_px - ys) / cam.focal_px

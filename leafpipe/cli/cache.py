@@ -31,6 +31,9 @@ def cmd_cache(args) -> int:
     # 1. load and validate the shot, choose the backend
     loaded = load(args, "simulate")
     frames = frames_of(args, loaded.shot)
+    from leafpipe.scene.usdcamera import check_usd_camera
+
+    check_usd_camera(loaded)            # the camera the cache writes back, before any work
     init(args, loaded)
     # 2. simulate and write the clip layers; a whole-shot run stitches immediately
     from leafpipe.usd.cache import cache_frames

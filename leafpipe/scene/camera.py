@@ -139,9 +139,23 @@ def camera_state(shot, frame: float, base_dir=None) -> CameraState:
     if cam.usd is not None:
         from leafpipe.scene.usdcamera import usd_camera
 
-        return usd_camera(shot, base_dir).state(frame, w, h, shot.frames.rate)
+        return usd_camera_state(usd_camera(shot, base_dir), frame, w, h, shot.frames.rate)
     p, t = camera_pose(cam, frame)
     return replace(CameraState.look_at(p, t, cam.up, fov_x_deg(cam.focal_length_mm, cam.sensor_width_mm), w, h,
                                        cam.near_clip_m, cam.far_clip_m),
                    focal_length_mm=float(cam.focal_length_mm), f_stop=float(cam.f_stop),
                    focus_distance=float(cam.focus_distance_m))
+
+
+def usd_camera_state(cam, frame: float, width: int, height: int, fps) -> CameraState:
+    """The :class:`CameraState` of a :class:`leafpipe.scene.usdcamera.UsdCamera` at (fractional)
+    shot ``frame`` (its module docstring: time codes, image fit, offsets)."""
+    s = cam.sample(cam.time_code(frame, fps))
+    m = s.camera_to_world
+    px_per_mm = width / s.horizontal_aperture_mm
+    return CameraState(origin=m[:3, 3].copy(), forward=-m[:3, 2], up=m[:3, 1].copy(), right=m[:3, 0].copy(),
+                       fov_x_deg=fov_x_deg(s.focal_length_mm, s.horizontal_aperture_mm), width=int(width),
+                       height=int(height), near=s.clipping[0], far=s.clipping[1],
+                       offset_x_px=-s.horizontal_offset_mm * px_per_mm,
+                       offset_y_px=-s.vertical_offset_mm * px_per_mm,
+                       focal_length_mm=s.focal_length_mm, f_stop=s.f_stop, focus_distance=s.focus_distance)

@@ -64,7 +64,8 @@ class UsdCameraSample:
 
 
 class UsdCamera:
-    """An opened ``UsdGeom.Camera`` prim; :meth:`sample` and :meth:`state` evaluate it (cached)."""
+    """An opened ``UsdGeom.Camera`` prim; :meth:`sample` evaluates it (cached); the render's
+    camera of it: :func:`leafpipe.scene.camera.usd_camera_state`."""
 
     def __init__(self, path: Path, prim_path: str):
         from pxr import Usd, UsdGeom
@@ -115,20 +116,6 @@ class UsdCamera:
             raise UsdCameraError("prim", f"camera {self.prim_path!r} has a non-finite value at time code {tc:g}")
         focal, hap, vap, hoff, voff, focus, fstop = values
         return UsdCameraSample(c2w, focal, hap, vap, hoff, voff, (near, far), focus * self.meters_per_unit, fstop)
-
-    def state(self, frame: float, width: int, height: int, fps):
-        """The :class:`leafpipe.scene.camera.CameraState` at (fractional) shot ``frame``."""
-        from leafpipe.scene.camera import CameraState, fov_x_deg
-
-        s = self.sample(self.time_code(frame, fps))
-        m = s.camera_to_world
-        px_per_mm = width / s.horizontal_aperture_mm
-        return CameraState(origin=m[:3, 3].copy(), forward=-m[:3, 2], up=m[:3, 1].copy(), right=m[:3, 0].copy(),
-                           fov_x_deg=fov_x_deg(s.focal_length_mm, s.horizontal_aperture_mm), width=int(width),
-                           height=int(height), near=s.clipping[0], far=s.clipping[1],
-                           offset_x_px=-s.horizontal_offset_mm * px_per_mm,
-                           offset_y_px=-s.vertical_offset_mm * px_per_mm,
-                           focal_length_mm=s.focal_length_mm, f_stop=s.f_stop, focus_distance=s.focus_distance)
 
 
 def orthonormal_camera(m: np.ndarray, meters_per_unit: float = 1.0) -> np.ndarray:

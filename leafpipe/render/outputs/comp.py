@@ -91,12 +91,18 @@ def comp(src: str | Path, plate: str, out_dir: str | Path, exposure: float | Non
     from leafpipe.render.outputs.preview import _FRAME
 
     out_dir = Path(out_dir)
+    files = sequence_files(src)
+    plates = []
+    for f in files:                      # every plate there before anything is written
+        m = _FRAME.match(f.name)
+        plates.append(plate_for(plate, int(m.group("num")) if m else None))
+        if not plates[-1].is_file():
+            raise InputError(f"--plate: {plates[-1]}: no such file")
     written = []
-    for f in sequence_files(src):
+    for f, plate_path in zip(files, plates, strict=True):
         channels, header = read_beauty(f)
         h, w = np.asarray(channels["R"]).shape
-        m = _FRAME.match(f.name)
-        plate_img = read_plate(plate_for(plate, int(m.group("num")) if m else None), w, h, space_of(header))
+        plate_img = read_plate(plate_path, w, h, space_of(header))
         ev = float(header.get("leafpipe/previewExposure", 0.0)) if exposure is None else float(exposure)
         img = comp_image(channels, header, plate_img, ev)
         out_dir.mkdir(parents=True, exist_ok=True)
