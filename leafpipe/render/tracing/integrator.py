@@ -282,7 +282,7 @@ def _trace(integ, scene, sampler, ray, active):
         active_next = alive & valid & (depth + 1 < max_depth)
         hold = mi.Bool(False)
         if dr.hint(holdouts, mode="scalar"):        # the camera's first surface is a holdout: the path ends
-            hold = alive & aov_open & valid & _on_shapes(pi.shape, ctx.holdouts)
+            hold = aov_open & valid & _on_shapes(pi.shape, ctx.holdouts)   # (also where the beauty path ended)
             active_next &= ~hold
         active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
         u_em = sampler.next_2d()
