@@ -158,3 +158,21 @@ def test_bad_holdout_and_background_keys_are_refused(tmp_path, fragment, key, wa
     shot.write_text(MINIMAL_SHOT + fragment + "\n")
     msg = refused("validate", str(shot))
     assert msg.startswith(f"leafpipe: {shot}:") and f": {key}: " in msg and want in msg, msg
+
+
+def test_a_leaf_resting_on_a_holdout_renders_as_on_the_object(tmp_path):
+    """A leaf lying on a holdout crate's top, seen from above: its pixels are those of the same
+    leaf on the crate without the flag (lit by the crate's bounce alike); the top around it is black."""
+    box_obj(tmp_path / "box.obj", (-0.5, 0.0, -0.5), (0.5, 0.8, 0.5))
+    leaf = Quads([[[-0.3, 0.801, 0.3], [0.3, 0.801, 0.3], [0.3, 0.801, -0.3], [-0.3, 0.801, -0.3]]])
+    out = {}
+    for flag in (False, True):
+        shot = write_shot(tmp_path / f"r{flag}.yaml", res=RES, spp=8, camera="{position: [0.0, 3.0, 0.8], "
+                          "target: [0.0, 0.8, 0.0]}", lighting=SUN,
+                          set_=f"[{{name: crate, file: box.obj, collide: false, holdout: {str(flag).lower()}}}]")
+        out[flag], _ = render_one(load(shot), tmp_path, leaf, name=f"r{flag}")
+    on_leaf = crypto_matte(out[False], "leaf.0", "CryptoLeaf") > 0.999
+    top = crypto_matte(out[False], "crate", "CryptoObject") > 0.999
+    assert on_leaf.sum() > 20 and top.sum() > 100
+    np.testing.assert_array_equal(rgb(out[True])[on_leaf], rgb(out[False])[on_leaf])
+    assert (out[True]["A"][top] == 0).all() and (out[True]["A"][on_leaf] == 1).all()
