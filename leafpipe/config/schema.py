@@ -392,6 +392,12 @@ MeshPath = Annotated[str, AfterValidator(_check_mesh_suffix)]
 PRIM_DOC = "USD files only (required there): the path of the Mesh prim to read, through its world transform."
 
 
+HOLDOUT_DOC = ("A holdout (matte) for compositing over a plate: it hides what is behind it and "
+               "catches the leaves' shadows (the EXR's shadow layer), but the camera sees it black with "
+               "alpha 0 and no Cryptomatte coverage; leaves in front of it, and the light it bounces onto "
+               "them, are as without the flag. For the ground, the far ground to the horizon is held out too.")
+
+
 class GroundMesh(StrictModel):
     """A terrain mesh: every face of a PLY/OBJ file, or one Mesh prim of a USD file."""
 
@@ -441,6 +447,7 @@ class Ground(StrictModel):
     mesh: GroundMesh | None = Field(None, description="The ground as a mesh instead of the plane (not with heightmap).")
     heightmap: Heightmap | None = Field(None, description="The ground as a height field instead of the plane "
                                         "(not with mesh): y = height + value x height_m.")
+    holdout: bool = Field(False, description=HOLDOUT_DOC)
 
     @model_validator(mode="after")
     def _one_terrain(self):
@@ -458,8 +465,35 @@ class CameraKey(StrictModel):
     target: Vec3 = Field(description="Point the camera looks at.")
 
 
+USD_SUFFIXES = (".usd", ".usda", ".usdc")
+#: Camera keys a ``camera.usd`` camera gives itself (refused beside it).
+USD_CAMERA_GIVES = ("position", "target", "up", "focal_length_mm", "sensor_width_mm", "f_stop",
+                    "focus_distance_m", "near_clip_m", "far_clip_m", "keyframes")
+
+
+class CameraUsd(StrictModel):
+    """A matchmove camera: an animated ``UsdGeom.Camera`` prim of a USD file (leafpipe/scene/usdcamera.py)."""
+
+    file: str = Field(description="USD file (.usd/.usda/.usdc), relative to the shot file.")
+    prim: str = Field(pattern=r"^/", description="Path of the Camera prim. Its world transform (parents "
+                      "composed, roll included), focalLength, horizontal/verticalAperture and their offsets "
+                      "(mm), focusDistance, fStop (depth of field when > 0) and clippingRange are read at "
+                      "time code frame x timeCodesPerSecond / fps; sub-frames interpolate between time codes "
+                      "as USD does. Every shot frame must lie within its time samples; motion-blur sub-frames "
+                      "and the frame after the last (motion vectors) beyond them hold the end values. The "
+                      "horizontal aperture spans the image width; the vertical extent follows the resolution.")
+
+    @field_validator("file")
+    @classmethod
+    def _suffix(cls, v):
+        if Path(v).suffix.lower() not in USD_SUFFIXES:
+            raise ValueError(f"a USD camera file must be one of {', '.join(USD_SUFFIXES)} "
+                             f"(got {Path(v).suffix or 'no suffix'})")
+        return v
+
+
 class Camera(StrictModel):
-    """A perspective camera with optional thin-lens depth of field."""
+    """A perspective camera with optional thin-lens depth of field, or a matchmove camera from USD."""
 
     position: Vec3 = Field((0.0, 1.6, 9.0), description="Camera position, metres (on the flat ground: "
                            "above ground.height).")
@@ -477,6 +511,8 @@ class Camera(StrictModel):
         "after the last, each with a key on the shot's side of it (they shape the motion into the first "
         "and out of the last frame: motion blur, motion vectors). On the flat ground, every camera "
         "position is above ground.height."))
+    usd: CameraUsd | None = Field(None, description="Read the camera from a USD Camera prim instead "
+                                  f"(its pose and lens: not with {', '.join(USD_CAMERA_GIVES)}).")
 
     @field_validator("keyframes")
     @classmethod
@@ -486,6 +522,16 @@ class Camera(StrictModel):
             if f in frames[:i]:
                 raise _located_error((i, "frame"), f, f"two camera keys at frame {f}")
         return v
+
+    @model_validator(mode="after")
+    def _usd_alone(self):
+        if self.usd is not None:
+            for k in USD_CAMERA_GIVES:
+                if k in self.model_fields_set:
+                    raise _located_error((k,), getattr(self, k) if k != "keyframes" else "[...]",
+                                         "camera.usd gives the camera's pose and lens: this key cannot be "
+                                         "used beside it", expected="no such key with camera.usd")
+        return self
 
     @model_validator(mode="after")
     def _pose(self):
@@ -513,6 +559,9 @@ class Lighting(StrictModel):
     sky_scale: float = Field(1.0, ge=0, description="Sky radiance multiplier. The USD cache gets a uniform DomeLight whose luminance (nits) gives a horizontal surface the sky's irradiance.")
     envmap: str | None = Field(None, description="HDR environment map (path relative to the shot) when type is envmap.")
     envmap_scale: float = Field(1.0, ge=0, description="Environment radiance multiplier (the USD cache's DomeLight, textured with the map, gets 76 000 nits per unit).")
+    background: Literal["visible", "hidden"] = Field("visible", description="What the camera sees where no "
+        "surface is: 'visible' the sky or map (and the far ground below the horizon) in RGB with alpha 0; "
+        "'hidden' black with alpha 0, for a plate (the sky and sun, or the map, still light the scene).")
 
     @model_validator(mode="after")
     def _env(self):
@@ -558,6 +607,7 @@ class SetMesh(StrictModel):
                              "then Z (R = Rz Ry Rx), after scale and before translate; render and USD cache alike.")
     scale: PosFloat = Field(1.0, le=MAX_SCALE, description="Uniform scale; every placed vertex lies "
                             "within +-1e6 m.")
+    holdout: bool = Field(False, description=HOLDOUT_DOC)
 
     @field_validator("file")
     @classmethod
@@ -573,7 +623,7 @@ class SetMesh(StrictModel):
         return self
 
 
-ExrLayer = Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]
+ExrLayer = Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object", "shadow"]
 
 
 class ExrOutput(StrictModel):
@@ -585,7 +635,7 @@ class ExrOutput(StrictModel):
     colour_space: Literal["acescg", "rec709"] = Field("acescg", description="Output colour space (linear).")
     layers: list[ExrLayer] = Field(
         default_factory=lambda: list(typing.get_args(ExrLayer)),
-        description="Layers written besides RGBA.")
+        description="Layers written besides RGBA (shadow: only when the shot has a holdout).")
 
     @field_validator("path")
     @classmethod
@@ -703,8 +753,8 @@ class Shot(StrictModel):
     def _camera_above_ground(self):
         """Every position the camera takes is above the flat ground: its keys' (the path between
         them is a blend of them), else its static position."""
-        if self.ground.mesh is not None or self.ground.heightmap is not None:
-            return self                  # a terrain's surface is read with its file, not here
+        if self.ground.mesh is not None or self.ground.heightmap is not None or self.camera.usd is not None:
+            return self                  # a terrain's surface (a USD camera) is read with its file, not here
         keys = self.camera.keyframes
         poses = [(("camera", "keyframes", i, "position"), k.position) for i, k in enumerate(keys)] if keys \
             else [(("camera", "position"), self.camera.position)]

@@ -19,7 +19,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from leafpipe import backend, rng
+from leafpipe import backend, progress, rng
 from leafpipe.motion.dataset import load_shot_dataset
 from leafpipe.frames import frame_time
 from leafpipe.sim import collide, kernels, quads
@@ -29,6 +29,14 @@ from leafpipe.sim.quads import QuadBuffers
 from leafpipe.sim.streams import LeafState, TrajectoryStreams, build_streams, motion_table, release_times
 
 GRID_EPS = 1e-6   # a time within this many steps of a grid point is that grid point
+SEEK_S = 2.0      # an advance over this many seconds of simulation or more is reported as a stage (a seek)
+
+
+def _assets_text(shot, dataset: bool) -> str:
+    """What :class:`LeafSim` loads, for its stage message."""
+    meshes = sum(1 for e in shot.emitters if getattr(e, "from_mesh", None) is not None)
+    parts = ([f"{meshes} tree mesh{'es' if meshes > 1 else ''}"] if meshes else []) + (["the motion dataset"] if dataset else [])
+    return ", ".join(parts)
 
 
 def grid_index(t: float, dt: float) -> tuple[int, float]:
@@ -57,11 +65,20 @@ class LeafSim:
     """
 
     def __init__(self, shot, dataset=None, base_dir=None, leaf_ids=None, order: str = "release"):
+        self.shot = shot
+        with progress.stage("loading assets", _assets_text(shot, dataset is None)):
+            self.inputs = inp = sim_inputs(shot, base_dir)
+            self.dataset = dataset if dataset is not None else load_shot_dataset(shot.simulation.dataset, base_dir)
+        n = inp.population.count if leaf_ids is None else len(leaf_ids)
+        with progress.stage("leaf streams", f"{n} leaves (trajectories, kernel streams"
+                                            + (", colliders)" if inp.collision else ")")):
+            self._build(leaf_ids, order)
+
+    def _build(self, leaf_ids, order: str) -> None:
+        """The per-leaf streams, packed for the kernels, the colliders and the state at t = 0."""
         import drjit as dr
 
-        self.shot = shot
-        self.inputs = inp = sim_inputs(shot, base_dir)
-        self.dataset = dataset if dataset is not None else load_shot_dataset(shot.simulation.dataset, base_dir)
+        inp = self.inputs
         m = backend.current().module
         self._m = m
         pop = inp.population
@@ -102,7 +119,7 @@ class LeafSim:
         self._initial = kernels.initial(self.packed, self.params, self.n, self.colliders)[0]   # drift state at t = 0
         self._cache_k, self._cache = 0, (self._initial, None)
         self._quad_static = None
-        self.fps: Fraction = shot.frames.rate
+        self.fps: Fraction = self.shot.frames.rate
 
     def _build_colliders(self, c, samples):
         """The collider scene and occupancy grid (:mod:`.collide`); the grid's cells reach a leaf's
@@ -115,14 +132,18 @@ class LeafSim:
         fs = float(dr.max(self.cons.fall_scale)[0]) if self.n else 1.0
         wi = float(dr.max(self.cons.wind_i)[0]) if self.n else 1.0
         travel = collide.speed_bound(self.packed, self.params, fs, wi, v_rec, self.n) * self.params.wind_dt
-        margin = radius + travel + collide.CLEAR_M + collide.SLACK_M
+        margin = radius + travel * collide.reach_steps(self.params.wind_dt) + collide.CLEAR_M + collide.SLACK_M
         cp, self.colliders = collide.build(c.colliders, c.rest_slope_deg, c.friction, margin)
         self.params = dataclasses.replace(self.params, collide=cp)
 
     def _streams(self, ids):
         """:func:`.streams.build_streams` of the leaves ``ids`` (UInt32) of this shot."""
         inp = self.inputs
-        return build_streams(inp.population, inp.emitters, inp.ground.height, self.dataset, ids)
+        g = inp.ground
+        if g.terrain is not None and getattr(self, "_ground_at", None) is None:
+            self._ground_at = collide.heights_below(g.terrain, g.height)      # one scene per simulation
+        ground = g.height if g.terrain is None else self._ground_at
+        return build_streams(inp.population, inp.emitters, ground, self.dataset, ids)
 
     @property
     def traj(self) -> TrajectoryStreams:
@@ -148,7 +169,14 @@ class LeafSim:
             raise InputError(f"simulation: time {t} s is before the simulation start")
         k, h = grid_index(t, self.params.wind_dt)
         base_k, base = (self._cache_k, self._cache) if k >= self._cache_k else (0, (self._initial, None))
-        if k > base_k:
+        if (k - base_k) * self.params.wind_dt >= SEEK_S:
+            import drjit as dr
+
+            with progress.stage("pre-roll seek" if base_k == 0 else "seek", f"{k - base_k} wind steps "
+                                f"({(k - base_k) * self.params.wind_dt:.1f} s of simulation)"):
+                base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k, self.colliders)
+                dr.sync_thread()                    # the kernel's time is the stage's (LLVM runs asynchronously)
+        elif k > base_k:
             base = kernels.advance(base[0], self.packed, self.params, self.n, base_k, k, self.colliders)
         elif base[1] is None and h == 0.0:          # grid point 0: the output built with the initial state
             base = kernels.initial(self.packed, self.params, self.n, self.colliders)
@@ -229,8 +257,9 @@ class LeafSim:
 
     def contact_numpy(self, order: str = "id") -> dict | None:
         """The contact state (:mod:`.collide`) at the last grid point computed (the frame asked for
-        last, or the grid point below a sub-frame): ``push`` (N, 3) m, ``t_rest`` (N,) (+inf while
-        not resting), ``rest_point`` (N, 3), ``rest_normal`` (N, 3); None without colliders."""
+        last, or the grid point below a sub-frame): ``push`` (N, 3) m, its rate ``push_rate`` (N, 3)
+        m/s, ``t_rest`` (N,) (+inf while not resting), ``rest_point`` (N, 3), ``rest_normal`` (N, 3);
+        None without colliders."""
         cs = self._cache[0].contact
         if cs is None:
             return None
@@ -240,7 +269,8 @@ class LeafSim:
             return np.stack([np.broadcast_to(np.asarray(x, dtype=np.float32), (n,)) for x in xs], axis=1)
 
         nx, nz = np.asarray(cs.rest_nx, np.float32), np.asarray(cs.rest_nz, np.float32)
-        out = {"push": col(cs.push_x, cs.push_y, cs.push_z), "t_rest": col(cs.t_rest)[:, 0],
+        out = {"push": col(cs.push_x, cs.push_y, cs.push_z), "push_rate": col(cs.vel_x, cs.vel_y, cs.vel_z),
+               "t_rest": col(cs.t_rest)[:, 0],
                "rest_point": col(cs.rest_x, cs.rest_y, cs.rest_z),
                "rest_normal": col(nx, np.sqrt(np.maximum(1 - nx * nx - nz * nz, 0)), nz)}
         if order == "id":
