@@ -457,8 +457,9 @@ ground: {height: 0.0, heightmap: {file: slope.png, size_m: 6.0, height_m: 1.2}}
     assert sim.params.ground == 0.0 and sim.inputs.collision.colliders.meshes[0].name == "ground"
     size = sim.static_numpy("id")["size"].astype(np.float64)
 
-    def below(v):                                  # how far under the plane y = (x / 6 + 1/2) 1.2
-        return ((v[..., 0] / 6.0 + 0.5) * 1.2 - v[..., 1]) / math.hypot(1.0, 0.2)
+    def below(v):                                  # how far under the plane y = (x / 6 + 1/2) 1.2, over the map
+        over = (np.abs(v[..., 0]) <= 3.0) & (np.abs(v[..., 2]) <= 3.0)    # (gliding leaves may leave it)
+        return np.where(over, ((v[..., 0] / 6.0 + 0.5) * 1.2 - v[..., 1]) / math.hypot(1.0, 0.2), -1.0)
 
     for f in range(2, 121, 2):
         for off in ((0.0, 0.25) if f % 4 == 0 else (0.0,)):
