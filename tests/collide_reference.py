@@ -226,7 +226,8 @@ class ContactReference:
             deep, n_f = np.where(take, dp, deep), np.where(take[:, None], n, n_f)
         touched = (deep > 0) & ~event
         tang = step - n_f * dot(step, n_f)[:, None]
-        delta = np.where(touched[:, None], delta - tang * self.friction, 0.0)
+        fric = np.where(touched[:, None], -tang * self.friction, 0.0)
+        delta = np.where(touched[:, None], delta, 0.0)
         # the cushion: the approach to a deflecting surface on the centre's path, at most the gap
         # from the leaf's nearest point times the slowing share
         gap = sc * np.abs(dot(d, nc)) - extent(q1, size, nc) - CLEAR
@@ -235,8 +236,8 @@ class ContactReference:
         r = excess - dot(delta, nc)
         delta += nc * np.where(slowed & (r > 0), r, 0.0)[:, None]
         touched_or_slowed = (touched | slowed) & ~event
-        self.push[a] = np.where(touched_or_slowed[:, None], push + delta, push)
-        # the rate gains the correction over the step, at most the step's speed; a rest clears it
+        self.push[a] = np.where(touched_or_slowed[:, None], push + delta + fric, push)
+        # the rate gains the planes' correction over the step (not friction's), at most the step's speed; a rest clears it
         gain = np.minimum(1.0, length / np.maximum(np.linalg.norm(delta, axis=1), 1e-9)) / np.where(span > 0, span, 1)
         self.rate[a] = np.where(touched_or_slowed[:, None], rate + delta * gain[:, None], np.where(event[:, None], 0.0, rate))
         ev = a[event]

@@ -520,10 +520,11 @@ def _ground(lf: PackedLeaf, p, sg: Segment, free_y, t_end):
 
 
 def _deflection(cp: CollideParams, sg: Segment, hits, depths):
-    """(push correction, normal of the deepest plane, its depth): every hit plane puts what passed
-    it CLEAR_M in front; bark and trunks undo at most the step's own motion into them (inelastic: a
-    twig met between the centre and a corner stops the leaf rather than throwing it back); friction
-    takes its share of the step's motion along the deepest plane."""
+    """(push correction along the planes, friction's correction, normal of the deepest plane, its
+    depth): every hit plane puts what passed it CLEAR_M in front; bark and trunks undo at most the
+    step's own motion into them (inelastic: a twig met between the centre and a corner stops the
+    leaf rather than throwing it back); friction takes its share of the step's motion along the
+    deepest plane."""
     import drjit as dr
 
     m = backend.current().module
@@ -535,7 +536,7 @@ def _deflection(cp: CollideParams, sg: Segment, hits, depths):
         take = h.valid & (dp > deep)
         deep, n_f = dr.select(take, dp, deep), dr.select(take, h.n, n_f)
     tangential = sg.step - n_f * dr.dot(sg.step, n_f)
-    return delta - tangential * cp.friction, n_f, deep
+    return delta, tangential * -cp.friction, n_f, deep
 
 
 def _contact(lf: PackedLeaf, p, col: ColliderData, sg: Segment, cs: ContactState, free_y, t_end, q_out):
@@ -564,15 +565,16 @@ def _contact(lf: PackedLeaf, p, col: ColliderData, sg: Segment, cs: ContactState
         return m.Array3f(point), m.Array4f(q_out)
 
     point, q_r = dr.if_stmt((point,), event, f_rest, f_none, label="collide_rest")
-    delta, n_f, deep = _deflection(cp, sg, hits, depths)
+    delta, fric, n_f, deep = _deflection(cp, sg, hits, depths)
     touched = (deep > 0.0) & ~event
     slowed, excess = _cushion(sg, hits[0])
     delta = _project(dr.select(touched, delta, 0.0), [replace(hits[0], valid=slowed)], [excess])
     moved = (touched | slowed) & ~event
     push = m.Array3f(cs.push_x, cs.push_y, cs.push_z)
-    push = dr.select(moved, push + delta, push)
-    # the push's rate gains the correction's, at most the step's own speed (a corner turned into a
-    # twig is put back, not thrown off)
+    push = dr.select(moved, push + delta + dr.select(touched, fric, 0.0), push)
+    # the push's rate gains the planes' correction (not friction's: it would compound from step to
+    # step and stop a sliding leaf), at most the step's own speed (a corner turned into a twig is
+    # put back, not thrown off)
     span = sg.t1 - sg.t0
     rate = dr.minimum(1.0, sg.length / dr.maximum(dr.norm(delta), 1e-9)) / dr.select(span > 0.0, span, 1.0)
     vel = m.Array3f(cs.vel_x, cs.vel_y, cs.vel_z)
