@@ -88,3 +88,42 @@ def test_unknown_format_is_refused(tmp_path):
     r = subprocess.run([sys.executable, "-m", "leafpipe", "asset", "tree", "--species", "oak", "-o",
                         str(tmp_path / "t.fbx")], capture_output=True, text=True)
     assert r.returncode == 2 and "expected one of: .ply, .obj" in r.stderr and not (tmp_path / "t.fbx").exists()
+
+
+@pytest.mark.parametrize("species", sorted(TREES))
+def test_bark_is_closed_and_faces_outwards(species):
+    """Every limb is a closed tube (each edge shared by two triangles, in opposite directions), the
+    enclosed volume is positive (tetrahedra from the origin: faces wound counter-clockwise seen from
+    outside), and the trunk's faces point away from its axis (the bug: rings wound inwards, which a
+    one-sided material renders black)."""
+    t = grow_tree(species, 5, depth=3, leaves_per_tip=2)
+    v, f = t.vertices.astype(np.float64), t.bark.astype(np.int64)
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    assert len(np.unique(directed, axis=0)) == len(directed)              # no edge twice the same way ...
+    rev = {tuple(e) for e in directed[:, ::-1].tolist()}
+    assert all(tuple(e) in rev for e in directed.tolist())                # ... each has its twin reversed
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+    sp = TREES[species]
+    assert volume > 0.5 * np.pi * sp.trunk_radius ** 2 * sp.radius_ratio ** 2 * sp.trunk_height  # > a thin trunk
+    n = np.cross(b - a, c - a)
+    centre = (a + b + c) / 3.0
+    trunk = (np.hypot(centre[:, 0], centre[:, 2]) < 1.5 * sp.trunk_radius) & (centre[:, 1] > 0.02) \
+        & (centre[:, 1] < 0.3 * sp.trunk_height)
+    radial = centre[trunk] * [1.0, 0.0, 1.0]
+    assert trunk.sum() > 10 and np.mean(np.einsum("ij,ij->i", n[trunk], radial) > 0) > 0.99
+
+
+def test_limbs_curve_and_taper():
+    """The trunk is no straight cylinder: its ring centres leave the base-to-top line, and its radius
+    shrinks upwards."""
+    t = grow_tree("maple", 3, depth=2, leaves_per_tip=1)
+    v = t.vertices.astype(np.float64)
+    seg = 12                                              # the trunk's ring size, 8 rings + 2 caps
+    rings = v[:8 * seg].reshape(8, seg, 3)
+    centres = rings.mean(axis=1)
+    radii = np.linalg.norm(rings - centres[:, None], axis=2).mean(axis=1)
+    chord = centres[-1] - centres[0]
+    off = np.linalg.norm(np.cross(centres - centres[0], chord / np.linalg.norm(chord)), axis=1)
+    assert off.max() > 0.01                               # a curve, not a ruler
+    assert np.all(np.diff(radii) < 0)                     # tapered all the way up

@@ -122,6 +122,22 @@ def cmd_bench_quality(args) -> int:
     return 0
 
 
+def cmd_bench_look(args) -> int:
+    """How the set reads in a rendered frame (see leafpipe.bench.look)."""
+    from pathlib import Path
+
+    from leafpipe.bench.look import format_figures, object_figures
+
+    if not Path(args.exr).is_file():
+        raise InputError(f"{args.exr}: no such EXR file")
+    report = object_figures(args.exr)
+    if args.json:
+        emit(report, True)
+    else:
+        print(format_figures(report))
+    return 0
+
+
 # ----------------------------------------------------------------------------- the parser
 def add_commands(sub) -> None:
     bench = sub.add_parser("bench", help="benchmarks (never part of the tests)", allow_abbrev=False)
@@ -189,3 +205,10 @@ def _add_render(bench_sub) -> None:
     q.add_argument("--plot", metavar="PNG", help="also write the log-log plot of relMSE against seconds")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_quality)
+
+    q = bench_sub.add_parser("look", allow_abbrev=False,
+                             help="per object of a rendered EXR (Cryptomatte): pixels, fraction exactly 0, "
+                             "mean luminance; bark over ground")
+    q.add_argument("exr", help="a frame leafpipe rendered (beauty and CryptoObject layers)")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=cmd_bench_look)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from leafpipe.cli.options import init, load, shot_options
@@ -21,6 +22,10 @@ def cmd_validate(args) -> int:
 
     load_shot_dataset(shot.simulation.dataset, loaded.base_dir)
     check_assets(loaded)
+    from leafpipe.scene.setpieces import inward_mesh_warnings
+
+    for line in inward_mesh_warnings(loaded):          # renders, but a one-sided renderer shows it black
+        print(f"leafpipe: warning: {line}", file=sys.stderr)
     # 3. the summary
     from leafpipe.config import memory_estimate_bytes
     from leafpipe.config.resources import asset_bytes

@@ -427,6 +427,11 @@ class Ground(StrictModel):
     size_m: PosFloat = Field(40.0, description="Width of the square flat ground in renders and caches (not "
                              "used by a terrain).")
     colour: Colour = Field("#4b5a2c", description="Ground albedo (sRGB hex or [r, g, b]); the USD cache gets it as linear Rec.709 (displayColor and a UsdPreviewSurface diffuseColor).")
+    texture: Literal["none", "lawn"] = Field("none", description="Render texture of the ground: 'none' (the "
+                                             "flat colour), 'lawn' (a solid procedural lawn: the colour varied "
+                                             "towards dry grass in patches of metres to tens of metres, fine "
+                                             "tufts and a normal map; the colour stays its mean). Renders only; "
+                                             "the USD cache keeps the colour.")
     settle_time_s: PosFloat = Field(0.35, description="Time a landed leaf takes to settle flat.")
     mesh: GroundMesh | None = Field(None, description="The ground as a mesh instead of the plane (not with heightmap).")
     heightmap: Heightmap | None = Field(None, description="The ground as a height field instead of the plane "

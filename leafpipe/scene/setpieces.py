@@ -165,3 +165,38 @@ def colliding_set_pieces(loaded) -> list[tuple[str, np.ndarray, np.ndarray]]:
             v, f, _ = set_mesh_arrays(loaded, i)
             out.append((s.name, v, drop_degenerate(v, f).astype(np.uint32)))
     return out
+
+
+def closed_surface(faces: np.ndarray) -> bool:
+    """Every edge of the triangles ``faces`` (F, 3) is shared by exactly two of them (a closed surface)."""
+    f = np.asarray(faces, np.int64)
+    if not len(f):
+        return False
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return bool(np.all(counts == 2))
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The volume a closed triangle mesh encloses, m^3 (divergence theorem): positive when its faces
+    wind counter-clockwise seen from outside (normals out), negative when they point inwards."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    return float(np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0)
+
+
+def inward_mesh_warnings(loaded) -> list[str]:
+    """One located line for each closed set mesh or asset bark whose faces point inwards (negative
+    signed volume): it renders (both sides are shaded) but its normals are backwards for any
+    one-sided renderer and for the USD cache, so the file wants its winding reversed."""
+    out = []
+    meshes = [(("set", i, "file"), *set_mesh_arrays(loaded, i)[:2]) for i in range(len(loaded.shot.set))]
+    by_name = {f"{e.name}_bark": j for j, e in enumerate(loaded.shot.emitters)}
+    meshes += [(("emitters", by_name[name], "from_mesh", "file"), v, f) for name, v, f, _ in bark_meshes(loaded)]
+    for key, v, f in meshes:
+        if closed_surface(f):
+            vol = signed_volume(v, f)
+            if vol < 0.0:
+                out.append(str(located_error(loaded, key, f"closed mesh wound inwards (signed volume {vol:.3g} m^3, "
+                                             "faces point inside): reverse its winding")))
+    return out

@@ -40,6 +40,7 @@ from leafpipe.errors import first_line, located_error
 from leafpipe.render.tracing.held import HeldLeaves, held_leaves
 from leafpipe.render.tracing.leafmesh import gather_quads, quad_coordinates
 from leafpipe.render.tracing.leaves import ATLAS_SIZE, LEAF_KEY, LeafMesh, leaf_mesh, leaf_statics
+from leafpipe.render.tracing.textures import bark_bsdf, ground_bsdf, twosided
 from leafpipe.scene.leaftextures import check_shot_textures, load_shot_textures
 from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
 from leafpipe.scene.lighting import sunsky_dict
@@ -125,14 +126,16 @@ def _diffuse(rgb) -> dict:
 
 def set_piece_shape(loaded, i: int):
     """``(Mitsuba mesh, albedo)`` of set piece ``i``: its world-space triangles
-    (:func:`leafpipe.scene.setpieces.set_mesh_arrays`, the USD cache's too), smooth-shaded, diffuse.
+    (:func:`leafpipe.scene.setpieces.set_mesh_arrays`, the USD cache's too), smooth-shaded, diffuse
+    on both sides (a face wound the wrong way still renders; ``validate`` warns of a closed mesh
+    wound inwards).
 
     Raises:
         AssetError: the file is missing, unreadable or holds no faces (located message).
     """
     verts, faces, colour = set_mesh_arrays(loaded, i)
     name = f"set_{loaded.shot.set[i].name}"
-    return _mesh(name, verts, faces, _diffuse(colour), smooth=True), colour
+    return _mesh(name, verts, faces, twosided(_diffuse(colour)), smooth=True), colour
 
 
 # ----------------------------------------------------------------------------- build
@@ -309,21 +312,23 @@ def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> lis
 
     g = shot.ground
     ground_albedo = linear_rec709(g.colour)
+    ground_bsdf_dict = ground_bsdf(ground_albedo) if g.texture == "lawn" else _diffuse(ground_albedo)
     if terrain is None:
-        ground = mi.load_dict({"type": "rectangle", "bsdf": _diffuse(ground_albedo),
+        ground = mi.load_dict({"type": "rectangle", "bsdf": ground_bsdf_dict,
                                "to_world": mi.ScalarTransform4f().translate([0.0, g.height, 0.0])
                                @ mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)
                                @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
     else:
-        ground = _mesh("ground", *terrain, _diffuse(ground_albedo), normals=vertex_normals(*terrain))
+        ground = _mesh("ground", *terrain, ground_bsdf_dict, normals=vertex_normals(*terrain))
     objects = [("ground", SceneObject("ground", ground, np.asarray(ground_albedo)))]
     bark = linear_rec709(BARK_SRGB)
     for name, verts, faces in trunks(shot, floor):
-        objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(bark)), np.asarray(bark))))
+        objects.append((name, SceneObject(name, _mesh(name, verts, faces, bark_bsdf(bark)), np.asarray(bark))))
     for s, (shape, albedo) in zip(shot.set, set_shapes, strict=True):
         objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))
     for name, verts, faces, albedo in barks:
-        objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(albedo)), np.asarray(albedo))))
+        objects.append((name, SceneObject(name, _mesh(name, verts, faces, bark_bsdf(albedo), smooth=True),
+                                          np.asarray(albedo))))
     return objects
 
 
