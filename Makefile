@@ -35,9 +35,9 @@ docs: setup
 	$(VENV)/bin/leafpipe docs --out docs/config-reference.md
 
 assets: setup
-	$(VENV)/bin/leafpipe asset tree --species maple --seed 3 --depth 6 --leaves-per-tip 12 -o scenes/assets/maple.ply
-	$(VENV)/bin/leafpipe asset tree --species oak --seed 3 --depth 6 --leaves-per-tip 12 -o scenes/assets/oak.ply
-	$(VENV)/bin/leafpipe asset tree --species birch --seed 3 --depth 8 --leaves-per-tip 14 -o scenes/assets/birch.ply
+	$(VENV)/bin/leafpipe asset tree --species maple --seed 3 --depth 6 --leaves-per-tip 20 -o scenes/assets/maple.ply
+	$(VENV)/bin/leafpipe asset tree --species oak --seed 3 --depth 6 --leaves-per-tip 20 -o scenes/assets/oak.ply
+	$(VENV)/bin/leafpipe asset tree --species birch --seed 3 --depth 8 --leaves-per-tip 24 -o scenes/assets/birch.ply
 
 bench: setup
 	$(VENV)/bin/leafpipe bench sim --leaves 1000000 --frames 48 --json

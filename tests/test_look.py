@@ -99,3 +99,69 @@ def test_bark_texture_mean_is_about_its_albedo(llvm):
     p = np.random.default_rng(2).uniform(-3.0, 3.0, (20000, 3)).astype(np.float32)
     b = np.asarray(bark_pattern(mi.Vector3f(*p.T)), np.float64)
     assert 0.75 < b.mean() < 1.25 and b.std() > 0.15 and b.min() > 0.0
+
+
+def test_exposure_closed_forms():
+    """ISO 12232 saturation-based exposure: EV100 15 scales the sky's units (76 000 nits) by
+    76000 / (1.2 * 2^15); f/2.8 at 1/1000 s, ISO 200 is EV100 log2(7.84 * 1000) - 1; the USD
+    camera's exposure is log2 of what one nit becomes."""
+    from types import SimpleNamespace
+
+    from leafpipe.scene.camera import ev100, exposure_scale, usd_exposure
+
+    cam = SimpleNamespace(ev100=15.0, shutter_s=None, iso=100.0, f_stop=2.8)
+    assert exposure_scale(cam) == pytest.approx(76000.0 / (1.2 * 32768.0), rel=1e-12)
+    assert usd_exposure(cam) == pytest.approx(-15.0 - np.log2(1.2), abs=1e-12)
+    cam = SimpleNamespace(ev100=None, shutter_s=1e-3, iso=200.0, f_stop=2.8)
+    assert ev100(cam) == pytest.approx(np.log2(7.84 * 1000.0) - 1.0, abs=1e-12)
+    assert exposure_scale(SimpleNamespace(ev100=None, shutter_s=None, iso=100.0, f_stop=0.0)) == 1.0
+
+
+def test_exposure_and_haze_in_the_render(backend_name, tmp_path):
+    """The render's exposure multiplies every sample by the closed-form scale (same samples: the
+    frames differ by exactly that factor); the haze leaves the sky alone and fades the ground with
+    its distance: the hazed ground is raw * T + H * (1 - T), T = exp(-d / haze), one H for all rows."""
+    from leafpipe.render.frame import NoLeaves
+    from tests.test_render import H, W, load, render_one, write_shot
+
+    def frame(name, extra, ev=""):
+        loaded = load(write_shot(tmp_path / f"{name}.yaml", camera="{position: [0.0, 1.7, 0.0], target: "
+                                 "[0.0, 1.2, -10.0], focal_length_mm: 35.0" + ev + "}",
+                                 ground="{height: 0.0, size_m: 400.0}", extra=extra,
+                                 render=f"{{resolution: [{W}, {H}], spp: 8, max_depth: 2, motion_blur: {{shutter_deg: 0}}, "
+                                 "denoise: false}"))
+        ch, _ = render_one(loaded, tmp_path, NoLeaves(), name=name)
+        return np.stack([ch[c].astype(np.float64) for c in "RGB"], -1), ch["Z"].astype(np.float64)
+
+    raw, z = frame("raw", "")
+    exposed, _ = frame("ev", "", ev=", ev100: 13.0")
+    # the beauty is half float: two roundings of 2^-11 each
+    np.testing.assert_allclose(exposed, raw * 76000.0 / (1.2 * 2 ** 13), rtol=1.5e-3, atol=1e-6)
+    hazed, _ = frame("haze", "world: {haze_distance_m: 20.0}")
+    sky = z == 0
+    np.testing.assert_allclose(hazed[sky], raw[sky], rtol=1e-3, atol=1e-6)
+    # distance along the ray from the camera depth: d = Z / cos(angle between the pixel's ray and the axis)
+    fpx = 0.5 * W / (0.5 * 36.0 / 35.0)
+    yy, xx = np.mgrid[0:H, 0:W] + 0.5
+    d = z * np.sqrt(1.0 + ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / fpx ** 2)
+    ground = (z > 2.0) & (z < 40.0)
+    t = np.exp(-d[ground] / 20.0)[:, None]
+    h_est = (hazed[ground] - raw[ground] * t) / (1.0 - t)
+    assert ground.sum() > 50 and np.all(np.std(h_est, axis=0) < 0.05 * np.mean(h_est, axis=0))
+    assert np.all(hazed[ground].mean(0) > raw[ground].mean(0))        # a bright sky lifts the far ground
+
+
+def test_usd_camera_carries_the_render_exposure(llvm):
+    """The cache's /World/Camera has `exposure` = log2(1 / (1.2 * 2^EV100)) for the default shot's
+    EV100 (read back through pxr), so a UsdLux-lit render of the cache matches the frames."""
+    from pxr import Usd, UsdGeom
+
+    from leafpipe.config import load_shot
+    from leafpipe.usd.from_sim import cache_meta
+    from leafpipe.usd.layers import CAMERA_PATH, define_camera
+
+    loaded = load_shot(SCENES / "default.yaml")
+    stage = Usd.Stage.CreateInMemory()
+    define_camera(stage, cache_meta(loaded, "test"))
+    got = UsdGeom.Camera(stage.GetPrimAtPath(CAMERA_PATH)).GetExposureAttr().Get()
+    assert got == pytest.approx(-np.log2(1.2 * 2.0 ** loaded.shot.camera.ev100), abs=1e-6)

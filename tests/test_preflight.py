@@ -130,10 +130,10 @@ def test_alias_bomb_is_refused_at_once(tmp_path):
 def test_validate_summary():
     rc, out, err = leafpipe("validate", DEFAULT, "--leaves", "1000")
     assert rc == 0 and err == ""
-    # render: 1000 x 2400 B + 480 x 270 pixels x 2000 B + 320 MiB + the tree assets' 15.6 MiB, and 15.6
-    # more as colliders = 601 MiB
+    # render: 1000 x 2400 B + 480 x 270 pixels x 2000 B + 320 MiB + the tree assets' 20.6 MiB, and 20.6
+    # more as colliders = 611 MiB
     assert out.strip() == (f"{DEFAULT}: ok (shot 'garden', frames 1001:1072 at 24 fps, 1000 leaves, "
-                           "~601 MiB to render, ~233 MiB to simulate or cache)")
+                           "~611 MiB to render, ~243 MiB to simulate or cache)")
 
 
 @pytest.mark.slow

@@ -42,7 +42,7 @@ def test_same_seed_same_tree_other_seed_other_tree(tmp_path):
 
 
 # The default shot's trees (scenes/assets/README.md): species -> (seed, depth, leaves per tip).
-DEFAULT_ASSETS = {"maple": (3, 6, 12), "oak": (3, 6, 12), "birch": (3, 8, 14)}
+DEFAULT_ASSETS = {"maple": (3, 6, 20), "oak": (3, 6, 20), "birch": (3, 8, 24)}
 
 
 @pytest.mark.parametrize("species", sorted(DEFAULT_ASSETS))

@@ -464,6 +464,16 @@ class Camera(StrictModel):
     sensor_width_mm: PosFloat = Field(36.0, description="Horizontal film aperture in mm.")
     f_stop: float = Field(0.0, ge=0, description="Aperture f-number for depth of field (0 = pinhole).")
     focus_distance_m: PosFloat = Field(9.0, description="Focus distance for depth of field.")
+    ev100: float | None = Field(None, ge=-10, le=25, allow_inf_nan=False, description=(
+        "Camera exposure value at ISO 100 (sunny day about 15, low sun 12-13, shade 11). The render "
+        "scales the sky's radiance (1 unit = 76 000 nits, see lighting) by 1 / (1.2 x 2^EV100), "
+        "ISO 12232's saturation-based exposure; previews show it (outputs.preview.exposure_ev trims it) "
+        "and the USD camera's `exposure` is its log2. Not given: from iso, shutter_s and f_stop when "
+        "shutter_s is given, else no scaling (the EXR holds the sky's units)."))
+    iso: PosFloat = Field(100.0, description="Sensor sensitivity (with shutter_s): EV100 = log2(f_stop^2 / "
+                          "shutter_s) - log2(iso / 100).")
+    shutter_s: PosFloat | None = Field(None, description="Exposure time in seconds (with iso and f_stop, "
+                                       "instead of ev100; the motion blur keeps render.motion_blur).")
     near_clip_m: PosFloat = Field(0.05, description="Near clip.")
     far_clip_m: PosFloat = Field(1000.0, description="Far clip.")
     keyframes: list[CameraKey] = Field(default_factory=list, description=(
@@ -494,6 +504,12 @@ class Camera(StrictModel):
                 raise ValueError("camera up vector is parallel to the view direction")
         if self.far_clip_m <= self.near_clip_m:
             raise ValueError("camera.far_clip_m must be beyond near_clip_m")
+        if self.shutter_s is not None and self.ev100 is not None:
+            raise _located_error(("shutter_s",), self.shutter_s, "camera.ev100 and camera.shutter_s both set",
+                                 expected="one of them")
+        if self.shutter_s is not None and self.f_stop <= 0:
+            raise _located_error(("shutter_s",), self.shutter_s, "camera.shutter_s needs camera.f_stop > 0 "
+                                 "for the exposure", expected="an f_stop")
         return self
 
 
@@ -514,6 +530,26 @@ class Lighting(StrictModel):
         if self.type == "envmap" and not self.envmap:
             raise ValueError("lighting.envmap is required when lighting.type is 'envmap'")
         return self
+
+
+class Backdrop(StrictModel):
+    """A distant tree line round the set: a ring of rolling crowns that breaks the horizon (render only)."""
+
+    distance_m: PosFloat = Field(160.0, description="Radius of the ring round the camera's first position, metres.")
+    height_m: PosFloat = Field(14.0, description="Typical height of the crowns, metres (they vary from 0.7 to 1.1 "
+                               "times it).")
+    colour: Colour = Field("#2a3a1e", description="Albedo of the tree line (sRGB).")
+
+
+class World(StrictModel):
+    """What lies past the set: a distant tree line and aerial perspective (render only; the USD cache
+    keeps the set)."""
+
+    backdrop: Backdrop | None = Field(None, description="A distant tree line (object `backdrop`); none by default.")
+    haze_distance_m: float = Field(0.0, ge=0, allow_inf_nan=False, description=(
+        "Aerial perspective: a surface d metres from the camera shows exp(-d / haze_distance_m) of itself "
+        "and the rest the sky's radiance near the horizon (as haze); the ground beyond the edge is all haze. "
+        "0 disables it; the AOVs are not hazed."))
 
 
 class MotionBlur(StrictModel):
@@ -682,6 +718,7 @@ class Shot(StrictModel):
     lighting: Lighting = Field(default_factory=Lighting, description="Lighting.")
     render: RenderSettings = Field(default_factory=RenderSettings, description="Render settings.")
     set: list[SetMesh] = Field(default_factory=list, description="Set geometry from files.")
+    world: World = Field(default_factory=World, description="The world past the set (backdrop, haze).")
     simulation: Simulation = Field(default_factory=Simulation, description="Simulation.")
     collision: Collision = Field(default_factory=Collision, description="Collisions with the set.")
     outputs: Outputs = Field(default_factory=Outputs, description="Outputs.")
@@ -779,9 +816,10 @@ class Shot(StrictModel):
         if dup:
             raise ValueError(f"emitter/set names must be unique (duplicated: {', '.join(sorted(dup))})")
         # the objects leafpipe names itself (Cryptomatte objects, USD prims): a set piece may not take one
-        taken = {"ground", "leaves"} | {f"{e.name}_{part}" for e in self.emitters for part in ("trunk", "bark")}
+        taken = {"ground", "leaves", "backdrop"} | {f"{e.name}_{part}" for e in self.emitters for part in ("trunk", "bark")}
         for i, s in enumerate(self.set):
             if s.name in taken:
                 raise _located_error(("set", i, "name"), s.name, f"{s.name!r} is the name of an object leafpipe "
-                                     "makes (the ground, the leaves, an emitter's trunk or bark): choose another")
+                                     "makes (the ground, the leaves, the backdrop, an emitter's trunk or bark): "
+                                     "choose another")
         return self

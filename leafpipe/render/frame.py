@@ -45,6 +45,7 @@ from leafpipe import __version__
 from leafpipe.errors import LeafpipeError
 from leafpipe.render.tracing.aovs import LEAF_OBJECT, LeafIds
 from leafpipe.render.tracing.leafmesh import rigid_displacement, rigid_vertex_displacement
+from leafpipe.scene.camera import exposure_scale
 
 STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write")
 HALF = "half"
@@ -251,7 +252,8 @@ def header_for(loaded, frame: int, command_line: str) -> dict:
             "leafpipe/commandLine": command_line,
             "leafpipe/colourSpace": shot.outputs.exr.colour_space,
             "leafpipe/previewExposure": float(shot.outputs.preview.exposure_ev),
-            "leafpipe/previewView": shot.outputs.preview.view}
+            "leafpipe/previewView": shot.outputs.preview.view,
+            "leafpipe/exposureScale": float(exposure_scale(shot.camera))}
 
 
 def frame_is_complete(path, config_hash: str) -> bool:

@@ -125,3 +125,36 @@ def camera_state(shot, frame: float) -> CameraState:
     p, t = camera_pose(cam, frame)
     return CameraState.look_at(p, t, cam.up, fov_x_deg(cam.focal_length_mm, cam.sensor_width_mm), w, h,
                                cam.near_clip_m, cam.far_clip_m)
+
+
+# ----------------------------------------------------------------------------- exposure
+#: ISO 12232 saturation-based exposure: at EV100 a sensor saturates at 1.2 x 2^EV100 nits
+#: (78 / (0.65 x 100) = 1.2): that luminance is a pixel value of 1.
+SATURATION_NITS_AT_EV0 = 1.2
+
+
+def ev100(cam) -> float | None:
+    """The camera's EV100: ``ev100``, else ``log2(N^2 / t) - log2(ISO / 100)`` from ``f_stop``,
+    ``shutter_s`` and ``iso``, else None (no exposure: the frame holds the sky's units)."""
+    if cam.ev100 is not None:
+        return float(cam.ev100)
+    if cam.shutter_s is not None:
+        return math.log2(cam.f_stop ** 2 / cam.shutter_s) - math.log2(cam.iso / 100.0)
+    return None
+
+
+def exposure_scale(cam) -> float:
+    """What the render multiplies the sky's radiance units by: ``76 000 nits / (1.2 x 2^EV100)``
+    (:data:`leafpipe.scene.lighting.LUX_PER_MITSUBA_UNIT` nits a unit), 1 without an exposure."""
+    from leafpipe.scene.lighting import LUX_PER_MITSUBA_UNIT
+
+    ev = ev100(cam)
+    return 1.0 if ev is None else LUX_PER_MITSUBA_UNIT / (SATURATION_NITS_AT_EV0 * 2.0 ** ev)
+
+
+def usd_exposure(cam) -> float:
+    """The USD camera's ``exposure`` (log2 of what a nit becomes in the image): a UsdLux-lit render of
+    the cache (its lights in nits and lux, :mod:`.lighting`) then shows the frame's pixel values."""
+    from leafpipe.scene.lighting import LUX_PER_MITSUBA_UNIT
+
+    return math.log2(exposure_scale(cam) / LUX_PER_MITSUBA_UNIT)

@@ -53,9 +53,9 @@ class TreeSpecies:
 
 
 TREES = {
-    "maple": TreeSpecies(2.6, 0.16, 5, 3, 40.0, 0.70, 0.62, 0.20, 20, (0.10, 0.10)),
-    "oak": TreeSpecies(2.2, 0.20, 5, 3, 55.0, 0.74, 0.60, 0.08, 20, (0.07, 0.11)),
-    "birch": TreeSpecies(3.6, 0.10, 6, 2, 28.0, 0.74, 0.66, 0.40, 24, (0.05, 0.07)),
+    "maple": TreeSpecies(2.6, 0.16, 5, 3, 40.0, 0.70, 0.62, 0.20, 20, (0.13, 0.13)),
+    "oak": TreeSpecies(2.2, 0.20, 5, 3, 55.0, 0.74, 0.60, 0.08, 20, (0.09, 0.14)),
+    "birch": TreeSpecies(3.6, 0.10, 6, 2, 28.0, 0.74, 0.66, 0.40, 24, (0.065, 0.09)),
 }
 
 
@@ -207,7 +207,7 @@ def _cards(twig: _Branch, sp: TreeSpecies, rng: np.random.Generator) -> np.ndarr
     for _ in range(sp.leaves_per_tip):
         at = rng.uniform(0.4, 1.05)
         along = twig.at(min(at, 1.0))[0] + max(at - 1.0, 0.0) * twig.length * twig.direction
-        stem = along + rng.normal(0.0, 0.5 * sp.leaf_size[1], 3)
+        stem = along + rng.normal(0.0, 1.2 * sp.leaf_size[1], 3)     # a cluster round the twig, not a tuft
         blade = _unit(out_dir + rng.normal(0.0, 0.6, 3))
         side = _unit(np.cross(blade, rng.normal(0.0, 1.0, 3)))
         scale = rng.uniform(0.85, 1.15)

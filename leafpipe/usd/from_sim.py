@@ -20,6 +20,7 @@ def cache_dir_of(loaded, out: str | None) -> Path:
 def cache_meta(loaded, command_line: str):
     """Shot-level facts for the USD layers (shared by chunk writing and stitching): colours in linear
     Rec.709, the sun in lux and the dome in nits (:func:`leafpipe.scene.lighting.usd_light_rig`)."""
+    from leafpipe.scene.camera import usd_exposure
     from leafpipe.scene.lighting import sun_direction, usd_light_rig
     from leafpipe.colour import linear_rec709
     from leafpipe.usd.layers import CacheMeta
@@ -40,7 +41,8 @@ def cache_meta(loaded, command_line: str):
         set_colours=colours,
         ground_colour=tuple(linear_rec709(shot.ground.colour)),
         dome_intensity=rig.dome_nits, dome_colour=rig.dome_colour, dome_texture=rig.dome_texture,
-        leaf_textures={s: f"textures/{s}.png" for s in SPECIES}, leaf_looks=leaf_looks(loaded))
+        leaf_textures={s: f"textures/{s}.png" for s in SPECIES}, leaf_looks=leaf_looks(loaded),
+        camera_exposure=usd_exposure(shot.camera))
 
 
 def leaf_looks(loaded) -> dict:

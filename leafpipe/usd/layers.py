@@ -103,6 +103,7 @@ class CacheMeta:
     dome_intensity: float = 0.0     # nits (UsdLux DomeLight); 0 = no dome
     dome_colour: Sequence[float] = (1.0, 1.0, 1.0)
     dome_texture: str | None = None  # absolute path of a lat-long environment map, or None
+    camera_exposure: float = 0.0    # UsdGeomCamera exposure (log2): the render's EV100 (scene.camera.usd_exposure)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -264,6 +265,7 @@ def define_camera(stage: Usd.Stage, meta: CacheMeta) -> dict[str, Usd.Attribute]
     cam.CreateProjectionAttr(UsdGeom.Tokens.perspective)
     cam.CreateShutterOpenAttr(float(meta.shutter_open))
     cam.CreateShutterCloseAttr(float(meta.shutter_close))
+    cam.CreateExposureAttr(float(meta.camera_exposure))
     return {"xformOp:transform": op.GetAttr(),
             "focalLength": cam.CreateFocalLengthAttr(),
             "horizontalAperture": cam.CreateHorizontalApertureAttr(),

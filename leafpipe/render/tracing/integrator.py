@@ -20,6 +20,11 @@ On top of ``path``:
   which is black below the horizon), a ray that leaves the scene downwards from above the ground
   height sees the far, unshadowed ground (:func:`.mitsuba_scene.horizon_radiance`) instead of
   black: the ground reaches the horizon at any ground size and far clip.
+* **Air and exposure.** With ``haze = (distance, radiance, floor height)`` set (``world.haze_distance_m``), the
+  radiance of a sample's first surface fades with its distance ``d`` along the camera ray into the
+  sky's horizon radiance, ``exp(-d / distance)`` of it kept (aerial perspective; the ground past its
+  edge is all haze, the sky none); then the whole sample is scaled by ``exposure`` (the camera's
+  EV100). AOVs are neither.
 * **Firefly control.** ``clamp > 0`` scales the indirect part of a sample's radiance (everything
   after its first real scattering: what the emitter samples and BSDF samples of the later vertices
   bring) down to a maximum channel value of ``clamp``, like Arnold's
@@ -146,6 +151,8 @@ def _make_class():
             self.clamp = float(props.get("clamp", 0.0))
             self.context: FrameContext | None = None
             self.horizon = None     # (ground height, radiance): rays leaving below it see the far ground
+            self.haze = None        # (distance m, radiance, floor y): aerial perspective of the first surface
+            self.exposure = 1.0     # the camera's exposure (:func:`leafpipe.scene.camera.exposure_scale`)
             self.held_scene = None  # a second scene (the held leaves, :class:`.held.HeldLeaves`) traced too
 
         def aov_names(self):
@@ -210,6 +217,8 @@ def _trace(integ, scene, sampler, ray, active):
     prev_pdf = mi.Float(1.0)
     prev_delta = mi.Bool(True)
     rec = _empty_record(n)
+    travel = mi.Float(0.0)               # camera ray length so far, through null pass-throughs
+    seen_at = mi.Float(0.0)              # distance of the first surface (inf: the ground past the edge)
     loop = mi.Bool(active)
     while dr.hint(loop, max_iterations=-1, label="leafpipe_path"):
         pi = scene.ray_intersect_preliminary(ray, coherent=(depth == 0), active=loop)
@@ -255,6 +264,12 @@ def _trace(integ, scene, sampler, ray, active):
         first = aov_open & valid & ~null
         if dr.hint(ctx is not None, mode="scalar"):
             rec = _record(ctx, rec, first, pi, si, ray)
+        if dr.hint(integ.haze is not None, mode="scalar"):
+            travel += dr.select(aov_open & valid, si.t, 0.0)
+            seen_at = dr.select(first, travel, seen_at)
+            past_edge = aov_open & ~valid & (ray.d.y < 0.0) & (ray.o.y > integ.haze[2])   # not from under it
+            seen_at = dr.select(past_edge, dr.inf, seen_at)
+            seen_at = dr.select(aov_open & ~valid & ~past_edge & (ray.d.y < 0.0), travel, seen_at)
         valid_ray |= valid & ~null
         aov_open &= valid & null
 
@@ -275,8 +290,19 @@ def _trace(integ, scene, sampler, ray, active):
         active_next &= ~rr_active | (sampler.next_1d() < rr_prob)
         alive = active_next
         loop = alive | aov_open
-    L = L_direct + _clamped(L_indirect, integ.clamp)
+    L = _camera_response(integ, L_direct + _clamped(L_indirect, integ.clamp), seen_at)
     return L, valid_ray, (_finish(rec) if ctx is not None else None)
+
+
+def _camera_response(integ, L, seen_at):
+    """``L`` through the air and the camera: the haze (``L`` fades as ``exp(-d / distance)`` into
+    the haze radiance with the first surface's distance ``d``; the sky, ``d = 0``, is not hazed)
+    and then the exposure scale."""
+    if integ.haze is not None:
+        distance, radiance, _ = integ.haze
+        t = dr.exp(-seen_at * (1.0 / distance))
+        L = L * t + radiance * (1.0 - t)
+    return L * integ.exposure if integ.exposure != 1.0 else L
 
 
 def _empty_record(n):

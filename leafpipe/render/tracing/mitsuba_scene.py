@@ -42,7 +42,8 @@ from leafpipe.render.tracing.leafmesh import gather_quads, quad_coordinates
 from leafpipe.render.tracing.leaves import ATLAS_SIZE, LEAF_KEY, LeafMesh, leaf_mesh, leaf_statics
 from leafpipe.render.tracing.textures import bark_bsdf, ground_bsdf, twosided
 from leafpipe.scene.leaftextures import check_shot_textures, load_shot_textures
-from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
+from leafpipe.scene.backdrop import treeline_mesh
+from leafpipe.scene.camera import CameraState, camera_state, exposure_scale, fov_x_deg
 from leafpipe.scene.lighting import sunsky_dict
 from leafpipe.scene.materials import BARK_SRGB
 from leafpipe.scene.setpieces import bark_meshes, set_mesh_arrays, trunks
@@ -254,6 +255,9 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     if shot.lighting.type == "sunsky":
         ground = linear_rec709(shot.ground.colour)
         scene.integrator().horizon = horizon_radiance(scene, ground, floor)
+    if shot.world.haze_distance_m > 0:
+        scene.integrator().haze = (float(shot.world.haze_distance_m), haze_radiance(scene), float(floor))
+    scene.integrator().exposure = exposure_scale(shot.camera)
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
@@ -302,6 +306,25 @@ def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):
     return float(height), mi.Color3f(*(float(x) for x in np.asarray(albedo, np.float64) / np.pi * e))
 
 
+def haze_radiance(scene, elevation_deg: float = 4.0, samples: int = 256):
+    """The colour of the haze: the mean radiance of the scene's emitters (the sky) seen just above the
+    horizon, over every azimuth (a fixed ring of directions). Returns a ``Color3f``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    az = 2.0 * np.pi * (np.arange(samples) + 0.5) / samples
+    el = np.radians(elevation_deg)
+    d = mi.Vector3f(*(np.stack([np.sin(az) * np.cos(el), np.full(samples, np.sin(el)), np.cos(az) * np.cos(el)])
+                      .astype(np.float32)))
+    si = dr.zeros(mi.SurfaceInteraction3f, samples)
+    si.wi = -d
+    total = mi.Color3f(0.0)
+    for emitter in scene.emitters():
+        total += mi.Color3f(emitter.eval(si))
+    e = np.asarray(total, np.float64).mean(axis=1)
+    return mi.Color3f(*(float(x) for x in e))
+
+
 def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> list[tuple[str, SceneObject]]:
     """(scene dict key, :class:`SceneObject`) of the ground, the procedural trunks, the set
     pieces (``set_shapes``: their loaded (shape, albedo)) and the from_mesh assets' bark
@@ -326,6 +349,11 @@ def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> lis
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, bark_bsdf(bark)), np.asarray(bark))))
     for s, (shape, albedo) in zip(shot.set, set_shapes, strict=True):
         objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))
+    backdrop = treeline_mesh(shot)
+    if backdrop is not None:
+        colour = linear_rec709(shot.world.backdrop.colour)
+        shape = _mesh("backdrop", *backdrop, twosided(_diffuse(colour)))
+        objects.append(("backdrop", SceneObject("backdrop", shape, np.asarray(colour))))
     for name, verts, faces, albedo in barks:
         objects.append((name, SceneObject(name, _mesh(name, verts, faces, bark_bsdf(albedo), smooth=True),
                                           np.asarray(albedo))))

@@ -103,7 +103,8 @@ def register() -> None:
     class _Solid(mi.Texture):
         def __init__(self, props):
             mi.Texture.__init__(self, props)
-            self.colour = mi.Color3f(*(float(props.get(f"c{k}", 0.5)) for k in range(3)))
+            self.rgb = tuple(float(props.get(f"c{k}", 0.5)) for k in range(3))
+            self.colour = mi.Color3f(*self.rgb)
 
         def eval_3(self, si, active=True):
             return mi.Vector3f(self.eval(si, active))
@@ -112,7 +113,7 @@ def register() -> None:
             return mi.luminance(self.eval(si, active))
 
         def mean(self):
-            return float(np.dot([0.2126, 0.7152, 0.0722], np.asarray(self.colour, np.float64).ravel()[:3]))
+            return float(np.dot([0.2126, 0.7152, 0.0722], self.rgb))
 
         def is_spatially_varying(self):
             return True
@@ -132,7 +133,7 @@ def register() -> None:
             import drjit as dr
 
             flat = mi.Vector3f(si.p.x * 20.0, 0.0, si.p.z * 20.0)
-            tilt = float(self.colour.x)
+            tilt = self.rgb[0]
             nx = tilt * (2.0 * value_noise(flat) - 1.0)
             ny = tilt * (2.0 * value_noise(flat + 31.0) - 1.0)
             n = dr.normalize(mi.Vector3f(nx, ny, 1.0))
