@@ -165,3 +165,15 @@ def test_usd_camera_carries_the_render_exposure(llvm):
     define_camera(stage, cache_meta(loaded, "test"))
     got = UsdGeom.Camera(stage.GetPrimAtPath(CAMERA_PATH)).GetExposureAttr().Get()
     assert got == pytest.approx(-np.log2(1.2 * 2.0 ** loaded.shot.camera.ev100), abs=1e-6)
+
+
+def test_lawn_noise_is_the_noise_on_the_plane(llvm):
+    """The lawn's 4-point noise is the 8-point value noise at y = 0 (its fade weight is 0 there)."""
+    import mitsuba as mi
+
+    from leafpipe.render.tracing.textures import value_noise, value_noise_2d
+
+    p = np.random.default_rng(3).uniform(-50.0, 50.0, (3000, 2)).astype(np.float32)
+    flat = np.asarray(value_noise_2d(mi.Float(p[:, 0]), mi.Float(p[:, 1])))
+    full = np.asarray(value_noise(mi.Vector3f(mi.Float(p[:, 0]), 0.0, mi.Float(p[:, 1]))))
+    np.testing.assert_allclose(flat, full, atol=1e-6)

@@ -62,6 +62,31 @@ def value_noise(p):
     return out
 
 
+def value_noise_2d(x, z):
+    """:func:`value_noise` on the plane y = 0 (exactly its values there), with 4 lattice points
+    instead of 8: the lawn's noise."""
+    import drjit as dr
+    import mitsuba as mi
+
+    fx, fz = dr.floor(x), dr.floor(z)
+    ix, iz = mi.Int32(fx), mi.Int32(fz)
+    ux, uz = _fade(x - fx), _fade(z - fz)
+    zero = mi.Int32(0)
+    return ((1.0 - ux) * (1.0 - uz) * lattice_hash(ix, zero, iz) + ux * (1.0 - uz) * lattice_hash(ix + 1, zero, iz)
+            + (1.0 - ux) * uz * lattice_hash(ix, zero, iz + 1) + ux * uz * lattice_hash(ix + 1, zero, iz + 1))
+
+
+def fbm_2d(x, z, octaves: int):
+    """:func:`fbm` of :func:`value_noise_2d` (the same octave offsets along x and z)."""
+    total, amp, norm = 0.0, 1.0, 0.0
+    for k in range(octaves):
+        s, o = float(2 ** k), float(17 * k)
+        total = total + amp * value_noise_2d(x * s + o, z * s + o)
+        norm += amp
+        amp *= 0.5
+    return total * (1.0 / norm)
+
+
 def fbm(p, octaves: int):
     """Sum of ``octaves`` octaves of :func:`value_noise` (lacunarity 2, gain 1/2), in [0, 1)."""
     total, amp, norm = 0.0, 1.0, 0.0
@@ -78,18 +103,15 @@ def bark_pattern(p):
     import mitsuba as mi
 
     q = mi.Vector3f(p.x * 25.0, p.y * 4.0, p.z * 25.0)       # fissures: narrow across, long up the stem
-    ridge = 1.0 - dr.abs(2.0 * fbm(q, 3) - 1.0)               # 1 on a ridge, 0 in a fissure
+    ridge = 1.0 - dr.abs(2.0 * fbm(q, 2) - 1.0)               # 1 on a ridge, 0 in a fissure
     blotch = value_noise(p * 2.0)
     return (0.35 + 1.1 * ridge * ridge) * (0.8 + 0.4 * blotch)
 
 
 def lawn_pattern(p):
     """(dryness in [0, 1], brightness about 1) of the lawn at world points."""
-    import mitsuba as mi
-
-    flat = mi.Vector3f(p.x, 0.0, p.z)
-    dry = fbm(flat * (1.0 / 9.0), 3)                         # patches of a few to tens of metres
-    clumps = fbm(flat * 6.0, 2)                              # tufts of about 15 cm
+    dry = fbm_2d(p.x * (1.0 / 9.0), p.z * (1.0 / 9.0), 2)   # patches of a few to tens of metres
+    clumps = value_noise_2d(p.x * 6.0, p.z * 6.0)            # tufts of about 15 cm
     return dry, 0.7 + 0.6 * clumps
 
 
@@ -132,10 +154,10 @@ def register() -> None:
         def eval(self, si, active=True):
             import drjit as dr
 
-            flat = mi.Vector3f(si.p.x * 20.0, 0.0, si.p.z * 20.0)
+            x, z = si.p.x * 20.0, si.p.z * 20.0
             tilt = self.rgb[0]
-            nx = tilt * (2.0 * value_noise(flat) - 1.0)
-            ny = tilt * (2.0 * value_noise(flat + 31.0) - 1.0)
+            nx = tilt * (2.0 * value_noise_2d(x, z) - 1.0)
+            ny = tilt * (2.0 * value_noise_2d(x + 31.0, z + 31.0) - 1.0)
             n = dr.normalize(mi.Vector3f(nx, ny, 1.0))
             return mi.Color3f(0.5 * n.x + 0.5, 0.5 * n.y + 0.5, 0.5 * n.z + 0.5)
 
