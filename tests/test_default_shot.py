@@ -1,7 +1,8 @@
 """The default shot reads as autumn from its first frame: trees that keep most of their leaves, a
 carpet on the lawn, a flurry in flight across the frame, and leaves covering at least 5 % of the
 lower third of frame 1001 (measured from the frame's own Cryptomatte leaf coverage, read back with
-OpenEXR, at a small resolution: coverage is a fraction of the image, not of pixels)."""
+OpenEXR, at a small resolution: coverage is a fraction of the image, not of pixels), and bark that
+renders lit (from the same frame's CryptoObject mattes)."""
 
 from __future__ import annotations
 
@@ -50,3 +51,10 @@ def test_leaves_cover_the_lower_third_of_the_first_frame(backend_name, first_fra
     cover = sum(np.asarray(ch[f"CryptoLeaf0{r}.{c}"].pixels, np.float64) for r in range(3) for c in "GA")
     lower = cover[2 * cover.shape[0] // 3:]
     assert lower.mean() >= 0.05, lower.mean()
+    # the bark renders (the bug: faces wound inwards on a one-sided material, 99 % exactly 0): at most
+    # 1 % of its pixels exactly 0, and at least a tenth of the lawn's mean luminance (CryptoObject mattes)
+    from leafpipe.bench.look import object_figures
+
+    look = object_figures(out / "garden.1001.exr")
+    assert look["bark"]["pixels"] > 50 and look["bark"]["black_fraction"] <= 0.01, look["bark"]
+    assert look["bark_to_ground"] >= 0.1, look["bark_to_ground"]
