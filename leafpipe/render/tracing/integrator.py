@@ -40,7 +40,7 @@ per-sample records (samples of a pixel consecutive) for a fixed-order per-pixel 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import drjit as dr
 import numpy as np
@@ -70,8 +70,13 @@ class FrameContext:
     leaf_coords: object = None      # mi.UInt32: their 12 coordinates in a (12N,) buffer, or None (SceneInfo's)
     held_ptr: object = None         # ShapePtr of the held leaves' mesh (plain) in ``held_scene``
     held_order: object = None       # mi.UInt32: the leaf of each held quad
-    camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h (Float)
+    camera: tuple = ()              # (origin, right, up, forward) mi.Vector3f + focal px, w, h, offset x, y (Float)
     next_camera: tuple = ()
+    own_rays: bool = False          # camera rays from ``camera`` and ``lens`` (a camera.usd camera), not the sensor
+    lens: tuple = ()                # (aperture radius, focus distance, near, far) Float, with ``own_rays``
+    holdouts: list = field(default_factory=list)   # ShapePtrs of the holdout shapes (set/ground ``holdout``)
+    hide_background: bool = False   # ``lighting.background: hidden``: camera rays that leave see black
+    hide_horizon: bool = False      # the far ground is held out too (``ground.holdout``), or hidden
 
 
 def _opaque_vec(v):
@@ -83,13 +88,24 @@ def _opaque_vec(v):
 
 def camera_values(cam) -> tuple:
     """A :class:`leafpipe.scene.camera.CameraState` as opaque Dr.Jit values (no recompilation when
-    the camera moves): ``(origin, right, up, forward, focal_px, width, height)``."""
+    the camera moves): ``(origin, right, up, forward, focal_px, width, height, offset_x_px, offset_y_px)``."""
     import drjit as dr
     import mitsuba as mi
 
     return (_opaque_vec(cam.origin), _opaque_vec(cam.right), _opaque_vec(cam.up), _opaque_vec(cam.forward),
             dr.opaque(mi.Float, float(cam.focal_px)), dr.opaque(mi.Float, float(cam.width)),
-            dr.opaque(mi.Float, float(cam.height)))
+            dr.opaque(mi.Float, float(cam.height)), dr.opaque(mi.Float, float(cam.offset_x_px)),
+            dr.opaque(mi.Float, float(cam.offset_y_px)))
+
+
+def lens_values(cam) -> tuple:
+    """The thin lens of a :class:`leafpipe.scene.camera.CameraState` as opaque Dr.Jit values:
+    ``(aperture radius, focus distance, near, far)``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    return tuple(dr.opaque(mi.Float, float(x)) for x in (cam.aperture_radius_m, max(cam.focus_distance, 1e-6),
+                                                         cam.near, cam.far))
 
 
 def _project(cam: tuple, p):
@@ -97,11 +113,30 @@ def _project(cam: tuple, p):
     import drjit as dr
     import mitsuba as mi
 
-    o, r, u, f, fpx, w, h = cam
+    o, r, u, f, fpx, w, h, ox, oy = cam
     d = p - o
     z = dr.dot(d, f)
     z = dr.select(dr.abs(z) < 1e-12, 1e-12, z)
-    return mi.Vector2f(0.5 * w + fpx * dr.dot(d, r) / z, 0.5 * h - fpx * dr.dot(d, u) / z)
+    return mi.Vector2f(0.5 * w + ox + fpx * dr.dot(d, r) / z, 0.5 * h - oy - fpx * dr.dot(d, u) / z)
+
+
+def camera_rays(ctx: FrameContext, pos, aperture):
+    """Camera rays of the context's camera (``CameraState.project`` inverted, thin lens when its
+    aperture radius is positive) through film points ``pos`` in [0, 1]^2 (x right, y down), lens
+    samples ``aperture`` in [0, 1]^2; as Mitsuba's ``thinlens``: from the lens point towards the
+    point of the focus plane the pinhole ray meets, starting at the near clip."""
+    import mitsuba as mi
+
+    o, r, u, f, fpx, w, h, ox, oy = ctx.camera
+    radius, focus, near, far = ctx.lens
+    x = (pos.x * w - 0.5 * w - ox) / fpx
+    y = (0.5 * h - oy - pos.y * h) / fpx
+    d_pin = x * r + y * u + f                       # unit depth along the view axis
+    disk = mi.warp.square_to_uniform_disk_concentric(aperture) * radius
+    lens = disk.x * r + disk.y * u
+    d = dr.normalize(d_pin * focus - lens)
+    cos = dr.dot(d, f)
+    return mi.Ray3f(o + lens + d * (near / cos), d, (far - near) / cos, 0.0, mi.Color0f())
 
 
 @dataclass
@@ -116,6 +151,8 @@ class SampleAovs:
     leaf_id: object      # Float: Cryptomatte ID of the leaf (0 off leaves)
     object_id: object    # Float: Cryptomatte ID of the object (0 where empty)
     leaf_index: object   # UInt32: the leaf (quad) index, 0 off leaves
+    shadow_lit: object = None    # Color3f: direct light of a holdout sample, leaves casting shadows (0 elsewhere)
+    shadow_free: object = None   # Color3f: the same without the leaves' shadows (with holdouts only)
 
 
 class LeafpipeIntegrator:
@@ -201,6 +238,9 @@ def _trace(integ, scene, sampler, ray, active):
     import mitsuba as mi
 
     ctx, held = integ.context, integ.held_scene
+    holdouts = ctx is not None and bool(ctx.holdouts)
+    hide_bg = ctx is not None and ctx.hide_background
+    hide_horizon = ctx is not None and ctx.hide_horizon and integ.horizon is not None
     n = dr.width(ray.o)
     max_depth, rr_depth = integ.max_depth, integ.rr_depth
     bsdf_ctx = mi.BSDFContext()
@@ -219,6 +259,7 @@ def _trace(integ, scene, sampler, ray, active):
     rec = _empty_record(n)
     travel = mi.Float(0.0)               # camera ray length so far, through null pass-throughs
     seen_at = mi.Float(0.0)              # distance of the first surface (inf: the ground past the edge)
+    shadow_lit, shadow_free = mi.Color3f(0.0), mi.Color3f(0.0)     # holdout direct light (with holdouts)
     loop = mi.Bool(active)
     while dr.hint(loop, max_iterations=-1, label="leafpipe_path"):
         pi = scene.ray_intersect_preliminary(ray, coherent=(depth == 0), active=loop)
@@ -238,13 +279,27 @@ def _trace(integ, scene, sampler, ray, active):
         if dr.hint(integ.horizon is not None, mode="scalar"):
             below = alive & ~si.is_valid() & (ray.d.y < 0.0) & (ray.o.y > integ.horizon[0])
             Le = dr.select(below, beta * integ.horizon[1], Le)
+        if dr.hint(hide_bg or hide_horizon, mode="scalar"):      # what the camera sees where no surface is
+            gone = aov_open & ~si.is_valid()
+            if dr.hint(not hide_bg, mode="scalar"):         # the far ground only: below the horizon
+                gone &= (ray.d.y < 0.0) & (ray.o.y > integ.horizon[0])
+            Le = dr.select(gone, 0.0, Le)
         L_direct += dr.select(alive & (scatters == 0), Le, 0.0)
         L_indirect += dr.select(alive & (scatters > 0), Le, 0.0)
 
         # Emitter sampling.
         active_next = alive & valid & (depth + 1 < max_depth)
+        hold = mi.Bool(False)
+        if dr.hint(holdouts, mode="scalar"):        # the camera's first surface is a holdout: the path ends
+            hold = aov_open & valid & _on_shapes(pi.shape, ctx.holdouts)   # (also where the beauty path ended)
+            active_next &= ~hold
         active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-        ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), held is None, active_em)
+        u_em = sampler.next_2d()
+        if dr.hint(holdouts, mode="scalar"):        # ... and gives the shadow layer its two direct lights
+            lit, free = _holdout_light(scene, held, ctx, si, bsdf, bsdf_ctx, u_em, hold)
+            shadow_lit = dr.select(hold, lit, shadow_lit)
+            shadow_free = dr.select(hold, free, shadow_free)
+        ds, em_weight = scene.sample_emitter_direction(si, u_em, held is None, active_em)
         if dr.hint(held is not None, mode="scalar"):      # the shadow ray, as Mitsuba's, in both scenes
             shadow = si.spawn_ray_to(ds.p)
             blocked = scene.ray_test(shadow, active_em)
@@ -263,7 +318,7 @@ def _trace(integ, scene, sampler, ray, active):
         null = _null(bs)
         first = aov_open & valid & ~null
         if dr.hint(ctx is not None, mode="scalar"):
-            rec = _record(ctx, rec, first, pi, si, ray)
+            rec = _record(ctx, rec, first & ~hold, pi, si, ray)      # a holdout is no coverage
         if dr.hint(integ.haze is not None, mode="scalar"):
             travel += dr.select(aov_open & valid, si.t, 0.0)
             seen_at = dr.select(first, travel, seen_at)
@@ -291,7 +346,81 @@ def _trace(integ, scene, sampler, ray, active):
         alive = active_next
         loop = alive | aov_open
     L = _camera_response(integ, L_direct + _clamped(L_indirect, integ.clamp), seen_at)
-    return L, valid_ray, (_finish(rec) if ctx is not None else None)
+    aovs = _finish(rec) if ctx is not None else None
+    if dr.hint(holdouts, mode="scalar"):
+        aovs.shadow_lit, aovs.shadow_free = shadow_lit, shadow_free
+    return L, valid_ray, aovs
+
+
+def _on_shapes(shape, ptrs):
+    """Whether ``shape`` (a ShapePtr) is one of ``ptrs``."""
+    on = shape == ptrs[0]
+    for p in ptrs[1:]:
+        on |= shape == p
+    return on
+
+
+SHADOW_SAMPLES = 4          # emitter samples of the shadow layer per holdout sample (R2-rotated copies of one)
+_R2 = (0.7548776662466927, 0.5698402909980532)      # the R2 sequence's steps (plastic number)
+
+
+def _holdout_light(scene, held, ctx: FrameContext, si, bsdf, bsdf_ctx, u, active):
+    """``(with leaves, without leaves)``: the direct light a holdout point reflects towards the
+    camera, from :data:`SHADOW_SAMPLES` emitter samples: ``u`` (the sample the path's own emitter
+    sampling draws) and its R2 rotations, so no lane's random numbers change. The shadow rays count
+    the set's own shadows in both (they are in the plate already) and the leaves' in the first only,
+    through their cut-out (a leaf passes ``1 - opacity`` of the light, :func:`_shadow_past_leaves`).
+    Their per-pixel ratio is the shadow layer."""
+    import mitsuba as mi
+
+    lit, free = mi.Color3f(0.0), mi.Color3f(0.0)
+    for k in range(SHADOW_SAMPLES):
+        uk = mi.Point2f(u.x + k * _R2[0], u.y + k * _R2[1])
+        uk -= dr.floor(uk)
+        ds, w = scene.sample_emitter_direction(si, uk, False, active)
+        on = active & (ds.pdf != 0.0)
+        c = bsdf.eval(bsdf_ctx, si, si.to_local(ds.d), on) * w
+        passed, blocked = _shadow_past_leaves(scene, held, ctx, si, ds, on)
+        free += dr.select(on & ~blocked, c, 0.0)
+        lit += dr.select(on & ~blocked, c * passed, 0.0)
+    return lit / SHADOW_SAMPLES, free / SHADOW_SAMPLES
+
+
+@dr.syntax
+def _shadow_past_leaves(scene, held, ctx: FrameContext, si, ds, active):
+    """``(passed, blocked)`` of the shadow ray from ``si`` to ``ds.p``: the share of light the
+    leaves it crosses let through (the product of their ``1 - opacity``, the mask's null
+    transmission, in both scenes) and whether anything but a leaf blocks it. Mitsuba's own shadow
+    rays stop at a leaf's quad whatever its cut-out; this steps past each leaf."""
+    import mitsuba as mi
+
+    ray = si.spawn_ray_to(ds.p)
+    passed = mi.Float(1.0)
+    blocked = mi.Bool(False)
+    open_ = mi.Bool(active)
+    while dr.hint(open_, max_iterations=-1, label="leafpipe_shadow_past_leaves"):
+        pi = scene.ray_intersect_preliminary(ray, coherent=False, active=open_)
+        leaf = mi.Bool(False)
+        if dr.hint(ctx.leaf_ptr is not None, mode="scalar"):
+            on = pi.shape
+            if dr.hint(ctx.leaf_instanced, mode="scalar"):
+                on = pi.instance
+            leaf = on == ctx.leaf_ptr
+        if dr.hint(held is not None, mode="scalar"):       # the nearer of the two scenes' hits
+            near = mi.Ray3f(ray)
+            near.maxt = dr.minimum(ray.maxt, pi.t)
+            pi_held = held.ray_intersect_preliminary(near, coherent=False, active=open_)
+            nearer = pi_held.t < pi.t
+            pi = dr.select(nearer, pi_held, pi)
+            leaf |= nearer
+        hit = open_ & pi.is_valid()
+        leaf &= hit
+        blocked |= hit & ~leaf
+        nxt = pi.compute_surface_interaction(ray, mi.RayFlags.All, leaf)
+        passed[leaf] *= dr.mean(mi.unpolarized_spectrum(nxt.bsdf().eval_null_transmission(nxt, leaf)))
+        ray = dr.select(leaf, nxt.spawn_ray_to(ds.p), ray)
+        open_ = leaf & (passed > 0.0)
+    return passed, blocked
 
 
 def _camera_response(integ, L, seen_at):
@@ -387,7 +516,13 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
     _, obj_ids = cm.name_hashes(names)
     objects = [(mi.ShapePtr(o.shape), mi.Color3f(*(float(x) for x in np.asarray(o.albedo, np.float64))), mi.Float(float(obj_ids[j])))
                for j, o in enumerate(info.objects)]
-    ctx = FrameContext(objects=objects)
+    cam = getattr(getattr(info, "shot", None), "camera", None)
+    shot = getattr(info, "shot", None)
+    ctx = FrameContext(objects=objects, own_rays=getattr(cam, "usd", None) is not None,
+                       holdouts=[mi.ShapePtr(o.shape) for o in info.objects if getattr(o, "holdout", False)])
+    if shot is not None:
+        ctx.hide_background = shot.lighting.background == "hidden"
+        ctx.hide_horizon = ctx.hide_background or bool(shot.ground.holdout)
     if info.n_leaves:
         inst = getattr(info, "leaf_instance", None)
         ctx.leaf_instanced = inst is not None
@@ -408,6 +543,8 @@ def frame_context(info, leaf_ids=None) -> FrameContext:
 def set_frame(ctx: FrameContext, camera, next_camera, displacement=None) -> None:
     """Point the context at one (sub-)frame: its camera, the next frame's, the leaves' displacement."""
     ctx.camera, ctx.next_camera = camera_values(camera), camera_values(next_camera)
+    if ctx.own_rays:
+        ctx.lens = lens_values(camera)
     # the leaf mesh's quads of the (12N,) displacement of all leaves
     ctx.displacement = None if displacement is None or ctx.leaf_ptr is None else \
         gather_quads(displacement, ctx.leaf_coords)
@@ -443,14 +580,22 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
     jitter = sampler.next_2d()
     pos = mi.Point2f((mi.Float(pix % width) + jitter.x) / width, (mi.Float(pix // width) + jitter.y) / height)
     sensor = scene.sensors()[0]
-    aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
-    ray, weight = sensor.sample_ray(0.0, sampler.next_1d(), pos, aperture)
+    ctx = integrator.context
+    if ctx is not None and ctx.own_rays:             # a camera.usd camera: its offsets and animated lens
+        aperture = sampler.next_2d()
+        sampler.next_1d()                            # the wavelength sample Mitsuba's sensors draw
+        ray, weight = camera_rays(ctx, pos, aperture), 1.0
+    else:
+        aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
+        ray, weight = sensor.sample_ray(0.0, sampler.next_1d(), pos, aperture)
     L, _, aovs = integrator.trace(scene, sampler, ray)
     L = L * weight
     out = {"rgb": L}
     if aovs is not None:
         out.update({k: getattr(aovs, k) for k in ("hit", "depth", "normal", "albedo", "motion", "leaf_id",
                                                    "object_id", "leaf_index")})
+        if aovs.shadow_lit is not None:
+            out["shadow_lit"], out["shadow_free"] = aovs.shadow_lit, aovs.shadow_free
     dr.eval(*out.values())
     dr.sync_thread()            # LLVM kernels run asynchronously: the tracing ends here, not in the reduction
     return out
