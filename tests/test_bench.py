@@ -47,7 +47,11 @@ def test_bench_sim_json(capsys, llvm):
     assert BYTES_ON_TREE <= tree["bytes_per_leaf"] < air["bytes_per_leaf"] == BYTES_IN_AIR
     col = r["colliders"]              # the in-air frames with and without colliders, in the same run
     assert col["set_piece_triangles"] >= 100_000
-    assert col["collider_triangles"] == col["set_piece_triangles"] + 2 * 8816 + 4132   # + the trees' bark
+    import meshio                                        # + the trees' bark: the assets' triangle cells
+
+    bark = sum(len(c.data) for a in ("maple", "oak", "birch")
+               for c in meshio.read(SCENES / "assets" / f"{a}.ply").cells if c.type == "triangle")
+    assert col["collider_triangles"] == col["set_piece_triangles"] + bark
     assert set(col["colliders"]) == {"bench_block", "maple_tree_bark", "oak_tree_bark", "birch_tree_bark"}
     assert col["ms_per_frame_with"] > 0 and col["ms_per_frame_without"] > 0
     assert col["ratio"] == pytest.approx(col["ms_per_frame_with"] / col["ms_per_frame_without"], rel=2e-3)
