@@ -518,6 +518,39 @@ class MotionBlur(StrictModel):
     samples: int = Field(3, ge=1, le=64, description="Sub-frame times across the shutter interval.")
 
 
+class Adaptive(StrictModel):
+    """Adaptive sampling: pixels stop once their error estimate (two half-buffers) is below ``threshold``."""
+
+    threshold: float = Field(0.0, ge=0, le=1, description="Per-pixel relMSE estimate (variance of the pixel's mean "
+                             "over (value^2 + 0.01), from two half-buffers, averaged over 3x3 and dilated) below which "
+                             "a pixel stops; 0 disables adaptive sampling (every pixel gets render.spp).")
+    min_spp: int = Field(8, ge=2, le=65536, description="Samples every pixel gets before its error is estimated "
+                         "(split across motion-blur samples as render.spp).")
+    max_spp: int = Field(64, ge=2, le=65536, description="Samples a pixel gets at most.")
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.max_spp < self.min_spp:
+            raise ValueError(f"max_spp ({self.max_spp}) must be >= min_spp ({self.min_spp})")
+        return self
+
+
+class Simplify(StrictModel):
+    """Stochastic simplification of small leaves (Cook et al. 2007): a per-leaf-stable subset of the leaves smaller
+    than ``size_px`` is rendered, enlarged to keep their coverage (docs/simplification.md)."""
+
+    enabled: bool = Field(False, description="Thin out the leaves whose projected size, over the blur footprint "
+                          "(pixel, depth-of-field circle and motion streak), is below size_px.")
+    size_px: float = Field(1.0, gt=0, le=64, description="Relative size (pixels of the blur footprint) below which "
+                           "leaves are thinned: a leaf of relative size r is kept with probability (r / size_px)^2.")
+    min_keep: float = Field(0.1, gt=0, le=1, description="The least fraction kept (survivors are at most "
+                            "1 / min_keep times larger in area).")
+    fade: float = Field(0.2, gt=0, le=1, description="Width (in keep probability) over which a leaf shrinks away "
+                        "instead of vanishing, so no leaf pops from frame to frame.")
+    contrast: bool = Field(True, description="Pull the survivors' tints towards the mean tint by sqrt(keep) so the "
+                           "pixel-to-pixel tint variance of many sub-pixel leaves is kept (Cook et al. 2007, sec. 4).")
+
+
 CLAMP_DEFAULT = 10.0   # render.clamp: see benchmarks/README.md (frame) for how it was chosen
 
 
@@ -530,6 +563,12 @@ class RenderSettings(StrictModel):
     max_depth: int = Field(6, ge=1, le=64, description="Maximum path depth.")
     clamp: float = Field(CLAMP_DEFAULT, ge=0, description="Firefly control: the largest channel value of a sample's indirect radiance (everything after its first scattering), like Arnold's indirect_sample_clamp; 0 disables it.")
     motion_blur: MotionBlur = Field(default_factory=MotionBlur, description="Motion blur.")
+    filter: Literal["box", "gaussian", "blackman-harris"] = Field(
+        "box", description="Pixel reconstruction filter of the beauty, AOVs and mattes, by importance sampling "
+        "(each sample's weight 1, radius 1.5 px for gaussian (sigma 0.5 px) and blackman-harris): what the "
+        "denoiser sees.")
+    adaptive: Adaptive = Field(default_factory=Adaptive, description="Adaptive sampling (off by default).")
+    simplify: Simplify = Field(default_factory=Simplify, description="Stochastic simplification (off by default).")
     denoise: bool = Field(True, description="Write a `denoised` layer (Intel Open Image Denoise guided by the "
                           "albedo and normal AOVs) beside the raw beauty; previews use it.")
 

@@ -24,7 +24,7 @@ The ``aov`` stage of the report is now the host-side reduction of the AOV sample
 Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays in RGB with A 0),
 ``denoised.R/G/B`` HALF (:mod:`.outputs.denoise`, when ``render.denoise``), ``Z`` FLOAT, ``N.X/Y/Z`` HALF,
 ``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and ``CryptoObject00..02``
-``.R/G/B/A`` FLOAT. Colour channels are in the shot's output space
+``.R/G/B/A`` FLOAT, ``spp`` FLOAT (samples traced per pixel, with ``render.adaptive``). Colour channels are in the shot's output space
 (``outputs.exr.colour_space``, ACEScg by default), stamped in ``chromaticities``.
 """
 
@@ -51,9 +51,10 @@ HALF = "half"
 FLOAT = "float"
 
 
-def channel_types(layers, denoise: bool = True) -> dict[str, str]:
-    """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always), and
-    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default)."""
+def channel_types(layers, denoise: bool = True, adaptive: bool = False) -> dict[str, str]:
+    """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always),
+    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default) and ``spp``
+    (FLOAT: the samples traced in each pixel) when ``adaptive`` (``render.adaptive``)."""
     t = {c: HALF for c in "RGBA"}
     if denoise:
         t.update({f"denoised.{c}": HALF for c in "RGB"})
@@ -65,6 +66,8 @@ def channel_types(layers, denoise: bool = True) -> dict[str, str]:
         t.update({f"albedo.{c}": HALF for c in "RGB"})
     if "motion" in layers:
         t.update({f"motion.{c}": FLOAT for c in "XY"})
+    if adaptive:
+        t["spp"] = FLOAT
     for layer, typ in (("crypto_leaf", "CryptoLeaf"), ("crypto_object", "CryptoObject")):
         if layer in layers:
             t.update({f"{typ}{k:02d}.{c}": FLOAT for k in range(3) for c in "RGBA"})
@@ -390,7 +393,8 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     integrator.context = frame_context(info, leaf_ids)
     integrator.held_scene = info.held.scene if info.held is not None else None
     return _Job(loaded_shot, source, scene, params, info, leaf_ids,
-                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise),
+                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise,
+                              loaded_shot.shot.render.adaptive.threshold > 0),
                 header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
                 integrator.context)
 
@@ -458,6 +462,7 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
     sums = _render_samples(job, frame, clock)
     aov = aov_result(sums, info, job.leaf_ids, info.camera(frame).far)
     beauty = sums.beauty(info.height, info.width)
+    spp = getattr(sums, "spp", None)        # adaptive sampling: the samples traced per pixel
     del sums                    # the sample groups: not kept through the write (the frame's memory peak)
     clock.lap("aov")
     denoised = _denoised(job, beauty, aov)
@@ -465,6 +470,9 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
 
     cam = info.camera(frame)
     ch, header = _frame_channels(job, frame, beauty, aov, denoised)
+    if "spp" in job.types:
+        ch["spp"] = (np.zeros(info.width * info.height) if spp is None else spp).reshape(
+            info.height, info.width).astype(np.float32)
     stats = writer(path, ch, half_channels={c for c, v in job.types.items() if v == HALF},
                    compression=shot.outputs.exr.compression, header=header,
                    world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
@@ -483,8 +491,10 @@ def _render_samples(job: _Job, frame: int, clock: _Clock):
     from leafpipe.render.tracing.integrator import render_tile, set_frame, tiles
 
     shot, info = job.loaded.shot, job.info
-    offsets = shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
-    spps = split_spp(shot.render.spp, len(offsets))
+    r = shot.render
+    offsets = shutter_offsets(r.motion_blur.shutter_deg, r.motion_blur.samples)
+    spps = split_spp(r.spp, len(offsets))
+    adaptive = r.adaptive.threshold > 0
     sums = FrameSums(info.width * info.height, info.n_leaves)
     want_motion = "motion.X" in job.types
     for k in sorted(range(len(offsets)), key=lambda k: (abs(offsets[k]) < 1e-12, k)):
@@ -493,12 +503,37 @@ def _render_samples(job: _Job, frame: int, clock: _Clock):
         disp = job.source.displacement(state, frame, pos) if info.n_leaves and want_motion else None
         set_frame(job.context, info.camera(t), info.camera(t + 1.0), disp)
         clock.lap("simulate")
+        if adaptive:
+            sums.add_mean(_adaptive_subframe(job, frame, k, len(offsets), clock))
+            continue
         for i, (p0, p1) in enumerate(tiles(info.width * info.height, spps[k])):
             tile = render_tile(job.scene, job.integrator, info.width, info.height, p0, p1, spps[k],
-                               frame_seed(shot.seed, frame, k, i))
+                               frame_seed(shot.seed, frame, k, i), pixel_filter=r.filter)
             clock.lap("render")
             sums.add(tile, p0, p1, spps[k])
             clock.lap("aov")
+    return sums
+
+
+def _adaptive_subframe(job: _Job, frame: int, k: int, n_sub: int, clock: _Clock):
+    """Sub-frame ``k``'s samples by adaptive sampling (:mod:`.tracing.adaptive`); its tile ``t`` of
+    pass ``j`` draws from ``frame_seed(shot seed, frame, "k:aj", t)``."""
+    from leafpipe.render.tracing import adaptive
+    from leafpipe.render.tracing.integrator import TILE_SAMPLES, render_tile
+
+    shot, info = job.loaded.shot, job.info
+
+    def trace(pixels, spp, tag):
+        clock.lap("aov")
+        tile = render_tile(job.scene, job.integrator, info.width, info.height, 0, 0, spp,
+                           frame_seed(shot.seed, frame, f"{k}:a{tag[0]}", tag[1]),
+                           pixel_filter=shot.render.filter, pixels=pixels)
+        clock.lap("render")
+        return tile
+
+    sums, _ = adaptive.render_subframe(trace, info.width, info.height,
+                                       adaptive.plan(shot.render.adaptive, n_sub, k), info.n_leaves, TILE_SAMPLES)
+    clock.lap("aov")
     return sums
 
 

@@ -133,10 +133,11 @@ class FrameSums:
         self.groups: dict[str, list] = {"leaf": [], "object": []}
         self.seen = np.zeros(int(n_leaves), bool)
 
-    def add(self, tile: dict, pix0: int, pix1: int, spp: int) -> None:
+    def add(self, tile: dict, pix0: int, pix1: int, spp: int, pixels: np.ndarray | None = None) -> None:
         """Add a tile's per-sample records (the Dr.Jit arrays of
-        :func:`leafpipe.render.tracing.integrator.render_tile`)."""
-        sl = slice(pix0, pix1)
+        :func:`leafpipe.render.tracing.integrator.render_tile`) of the pixels ``pix0 .. pix1-1``, or of
+        the (distinct) row-major ``pixels`` given (adaptive sampling's active pixels)."""
+        sl = slice(pix0, pix1) if pixels is None else np.asarray(pixels, np.int64)
         self.rgb[sl] += _block_sum(tile["rgb"], spp)
         self.samples[sl] += spp
         if not self.aovs or "hit" not in tile:
@@ -147,10 +148,31 @@ class FrameSums:
         self.albedo[sl] += _block_sum(tile["albedo"], spp)
         self.motion[sl] += _block_sum(tile["motion"], spp)
         keys = ("leaf", "object")
-        for key, groups in zip(keys, id_groups_dr_layers([tile[f"{k}_id"] for k in keys], pix0, spp), strict=True):
-            self.groups[key].append(groups)
+        layers = id_groups_dr_layers([tile[f"{k}_id"] for k in keys], pix0 if pixels is None else 0, spp)
+        for key, (pix, bits, counts) in zip(keys, layers, strict=True):
+            self.groups[key].append((pix if pixels is None else sl[pix], bits, counts))
         if self.seen.size:
             self.seen[_leaves_hit(tile["leaf_index"], tile["leaf_id"])] = True
+
+    def add_mean(self, sub: "FrameSums") -> None:
+        """Add the per-pixel MEANS of another frame's sums ``sub`` (one adaptive sub-frame, whose pixels
+        have different sample counts) as one unit of weight: after ``add_mean`` of ``N`` sub-frames
+        the beauty, alpha and AOVs are the mean over the sub-frames of each sub-frame's pixel mean
+        (every sub-frame of the shutter weighs the same in every pixel); Cryptomatte samples weigh
+        ``1 / n`` of their pixel's ``n`` samples. ``spp`` (the samples traced) is kept apart."""
+        n = np.maximum(sub.samples, 1).astype(np.float64)
+        self.hits = self.hits.astype(np.float64)
+        self.rgb += sub.rgb / n[:, None]
+        self.samples += 1
+        self.spp = getattr(self, "spp", np.zeros(self.n_pix, np.int64)) + sub.samples
+        self.hits += sub.hits / n
+        self.zmin = np.minimum(self.zmin, sub.zmin)
+        self.normal += sub.normal / n[:, None]
+        self.albedo += sub.albedo / n[:, None]
+        self.motion += sub.motion / n[:, None]
+        for key in ("leaf", "object"):
+            self.groups[key] += [(p, b, c / n[p]) for p, b, c in sub.groups[key]]
+        self.seen |= sub.seen
 
     def beauty(self, height: int, width: int) -> np.ndarray:
         """Mean radiance, linear Rec.709 float64 (H, W, 3)."""
@@ -183,6 +205,7 @@ def aov_result(sums: FrameSums, info, leaf_ids, far: float):
                      depth=np.where(sums.hits > 0, sums.zmin, far).reshape(h, w).astype(np.float32),
                      normal=(sums.normal / n[:, None]).reshape(h, w, 3).astype(np.float32),
                      albedo=(sums.albedo / n[:, None]).reshape(h, w, 3).astype(np.float32),
-                     motion=(sums.motion / np.maximum(sums.hits, 1)[:, None]).reshape(h, w, 2).astype(np.float32),
+                     motion=(np.where(sums.hits[:, None] > 0, sums.motion, 0.0)
+                             / np.where(sums.hits > 0, sums.hits, 1)[:, None]).reshape(h, w, 2).astype(np.float32),
                      crypto_leaf=sums.ranked("leaf"), crypto_object=sums.ranked("object"),
                      leaf_names=names, leaf_float_ids=float_ids, object_names=objects)

@@ -393,12 +393,15 @@ def tiles(n_pix: int, spp: int) -> list[tuple[int, int]]:
     return [(p0, min(n_pix, p0 + step)) for p0 in range(0, n_pix, step)]
 
 
-def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int, spp: int, seed: int) -> dict:
+def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int, spp: int, seed: int,
+                pixel_filter: str = "box", pixels: np.ndarray | None = None) -> dict:
     """Trace ``spp`` samples of pixels ``pix0 .. pix1-1`` (row-major), samples of a pixel consecutive.
 
-    Camera rays are jittered uniformly in the pixel (the box filter OIDN needs), with the lens sampled
-    when the sensor has one; ``seed`` fixes every random number (the sampler of lane ``i`` is seeded
-    from ``(seed, i)``), so a tile depends only on its arguments.
+    Camera rays are offset from the pixel centre by the pixel filter's density
+    (:mod:`.pixelfilter`: uniform in the pixel for ``box``), with the lens sampled when the sensor
+    has one; ``seed`` fixes every random number (the sampler of lane ``i`` is seeded from
+    ``(seed, i)``), so a tile depends only on its arguments. ``pixels`` (row-major indices, numpy)
+    replaces the range ``pix0 .. pix1-1`` (adaptive sampling's active pixels, :mod:`.adaptive`).
 
     Returns:
         evaluated Dr.Jit per-sample arrays (``n = (pix1 - pix0) * spp`` entries): ``rgb``
@@ -409,13 +412,25 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
     """
     import mitsuba as mi
 
-    n_pix, spp = pix1 - pix0, int(spp)
+    from leafpipe.render.tracing.pixelfilter import offsets
+
+    n_pix = (pix1 - pix0) if pixels is None else len(pixels)
+    spp = int(spp)
     n = n_pix * spp
     sampler = mi.load_dict({"type": "independent"})
     sampler.seed(dr.opaque(mi.UInt32, int(seed) & 0xFFFFFFFF), n)
-    pix = dr.arange(mi.UInt32, n) // dr.opaque(mi.UInt32, spp) + dr.opaque(mi.UInt32, pix0)
+    lane_pix = dr.arange(mi.UInt32, n) // dr.opaque(mi.UInt32, spp)
+    if pixels is None:
+        pix = lane_pix + dr.opaque(mi.UInt32, pix0)
+    else:
+        pix = dr.gather(mi.UInt32, mi.UInt32(np.asarray(pixels, np.uint32)), lane_pix)
     jitter = sampler.next_2d()
-    pos = mi.Point2f((mi.Float(pix % width) + jitter.x) / width, (mi.Float(pix // width) + jitter.y) / height)
+    px, py = mi.Float(pix % width), mi.Float(pix // width)
+    if pixel_filter == "box":       # today's bits: the jitter added to the pixel's corner
+        pos = mi.Point2f((px + jitter.x) / width, (py + jitter.y) / height)
+    else:
+        off = offsets(pixel_filter, jitter)
+        pos = mi.Point2f((px + 0.5 + off.x) / width, (py + 0.5 + off.y) / height)
     sensor = scene.sensors()[0]
     aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
     ray, weight = sensor.sample_ray(0.0, sampler.next_1d(), pos, aperture)
