@@ -92,8 +92,12 @@ def time_to_reach(seconds: list[float], errors: list[float], target: float) -> f
 
 
 def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp: int = 256,
-                  target_spp: int = 16, target: float | None = None, repeats: int = 3) -> dict:
-    """Render the reference and the spp sweep of ``frame`` and compare (see the module docstring).
+                  target_spp: int = 16, target: float | None = None, repeats: int = 3,
+                  levers: tuple[str, ...] = ()) -> dict:
+    """Render the reference and the spp sweep of ``frame`` and compare (see the module docstring);
+    with ``levers`` (names of :data:`leafpipe.bench.levers.LEVERS`) also each cost lever alone and
+    together (:func:`leafpipe.bench.levers.bench_levers`): then ``levers`` holds them, ``speedup``
+    is the best lever's and ``speedup_denoise`` the denoiser's (otherwise ``speedup``).
 
     Returns:
         ``{"frame", "resolution", "leaves", "ref_spp", "ref_s", "rows": [{"spp", "spp_rendered", "seconds_raw",
@@ -117,19 +121,34 @@ def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp
             row = _sweep_row(with_render(loaded, spp=spp, denoise=True), frame, tmp, ref["beauty"],
                              repeats if spp <= 16 else 1)
             rows.append({"spp": spp, "spp_rendered": sum(split_spp(spp, n_sub)), **row})
-    return {"frame": frame, "resolution": list(shot.render.resolution), "leaves": shot.leaves.count,
-            "ref_spp": ref_spp, "ref_s": round(sum(ref_t.values()), 3), "trim": TRIM, "rows": rows,
-            **_target(rows, target_spp, target),
-            "speedup_by_target_spp": {str(r["spp"]): _target(rows, r["spp"], None)["speedup"] for r in rows}}
+        report = {"frame": frame, "resolution": list(shot.render.resolution), "leaves": shot.leaves.count,
+                  "ref_spp": ref_spp, "ref_s": round(sum(ref_t.values()), 3), "trim": TRIM, "rows": rows,
+                  **_target(rows, target_spp, target),
+                  "speedup_by_target_spp": {str(r["spp"]): _target(rows, r["spp"], None)["speedup"] for r in rows}}
+        if levers:
+            from leafpipe.bench.levers import bench_levers
+
+            report["levers"] = bench_levers(loaded, frame, tmp, ref["beauty"], rows, report["target_relmse"],
+                                            levers, ref_spp, max_spp, repeats)
+            report["speedup_denoise"] = report["speedup"]
+            best = max((v for v in report["levers"].values() if v.get("speedup")), key=lambda v: v["speedup"],
+                       default=None)
+            report["speedup"] = best["speedup"] if best else None
+            report["best_lever"] = best["name"] if best else None
+    return report
 
 
 def _sweep_row(loaded, frame: int, tmp: str, ref: np.ndarray, repeats: int) -> dict:
-    """Seconds (least of ``repeats`` renders) and relMSE (trimmed and not) of one spp of the sweep."""
+    """Seconds (least of ``repeats`` renders), relMSE (trimmed and not) and mean-luminance bias of
+    one spp of the sweep."""
+    from leafpipe.bench.levers import bias
+
     runs = [_render(loaded, frame, tmp, f"spp{loaded.shot.render.spp}") for _ in range(repeats)]
     layers = runs[0][0]
     return {"seconds_raw": round(min(sum(t.values()) - t["denoise"] for _, t in runs), 4),
             "seconds_denoised": round(min(sum(t.values()) for _, t in runs), 4),
             "relmse_raw": rel_mse(layers["beauty"], ref), "relmse_denoised": rel_mse(layers["denoised"], ref),
+            "bias_raw": round(bias(layers["beauty"], ref), 5), "bias_denoised": round(bias(layers["denoised"], ref), 5),
             "relmse_raw_all": rel_mse(layers["beauty"], ref, 0.0),
             "relmse_denoised_all": rel_mse(layers["denoised"], ref, 0.0)}
 

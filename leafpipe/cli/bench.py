@@ -113,13 +113,26 @@ def cmd_bench_quality(args) -> int:
         except ImportError:
             raise InputError("--plot: needs matplotlib (pip install 'leafpipe[plot]')") from None
     report = bench_quality(loaded, _bench_frame_of(args, loaded.shot), ref_spp=args.ref_spp, max_spp=args.max_spp,
-                           target_spp=args.target_spp, target=args.target)
+                           target_spp=args.target_spp, target=args.target, levers=_levers(args.levers))
     if args.plot:
         from leafpipe.bench.quality import plot
 
         plot(report, args.plot)
     emit(report, args.json)
     return 0
+
+
+def _levers(text: str) -> tuple[str, ...]:
+    """``--levers``: comma-separated names of :data:`leafpipe.bench.levers.LEVERS`, or ``none``."""
+    from leafpipe.bench.levers import LEVERS
+
+    names = tuple(x.strip() for x in text.split(",") if x.strip())
+    if names == ("none",):
+        return ()
+    bad = [x for x in names if x not in LEVERS]
+    if bad:
+        raise InputError(f"--levers: unknown {', '.join(bad)} (known: {', '.join(LEVERS)}, or none)")
+    return names
 
 
 # ----------------------------------------------------------------------------- the parser
@@ -186,6 +199,9 @@ def _add_render(bench_sub) -> None:
     q.add_argument("--target-spp", type=int, default=16, metavar="N",
                    help="target relMSE = the raw beauty's at N spp (default 16)")
     q.add_argument("--target", type=float, metavar="RELMSE", help="target relMSE (overrides --target-spp)")
+    q.add_argument("--levers", default="plain,simplify,adaptive,filter,denoise,all", metavar="LIST",
+                   help="cost levers compared, each alone and all together (default: all six; none: only "
+                        "the raw/denoised sweep); the JSON's speedup is then the best lever's")
     q.add_argument("--plot", metavar="PNG", help="also write the log-log plot of relMSE against seconds")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_quality)

@@ -366,6 +366,8 @@ class _Job:
     base_header: dict             # all but leafpipe/frame is constant
     integrator: object = None     # the scene's render.tracing.integrator.LeafpipeIntegrator
     context: object = None        # its render.tracing.integrator.FrameContext
+    simplifier: object = None     # render.tracing.simplify.Simplifier (render.simplify), or None
+    held_positions: object = None  # the (12N,) quads of the first frame (the held leaves'), with a simplifier
 
 
 def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str,
@@ -385,18 +387,35 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     n = int(source.n_leaves)
     leaf_instance, held = _leaf_layout(loaded_shot, source, leaf_instance, hold)
     scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
+    held_positions = None
     if info.held is not None:           # they stand still: their quads at the first frame, once
         start = int(loaded_shot.shot.frames.start)
-        set_held_positions(info.held, _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0)))))
+        held_positions = _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0))))
+        set_held_positions(info.held, held_positions)
     leaf_ids = _leaf_ids(source) if n else None
     integrator = scene.integrator()
     integrator.context = frame_context(info, leaf_ids)
     integrator.held_scene = info.held.scene if info.held is not None else None
-    return _Job(loaded_shot, source, scene, params, info, leaf_ids,
-                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise,
-                              loaded_shot.shot.render.adaptive.threshold > 0),
-                header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
-                integrator.context)
+    job = _Job(loaded_shot, source, scene, params, info, leaf_ids,
+               channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise,
+                             loaded_shot.shot.render.adaptive.threshold > 0),
+               header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
+               integrator.context)
+    if n and loaded_shot.shot.render.simplify.enabled:
+        job.simplifier, job.held_positions = _simplifier(loaded_shot, source, info), held_positions
+    return job
+
+
+def _simplifier(loaded_shot, source: LeafSource, info):
+    """The shot's :class:`leafpipe.render.tracing.simplify.Simplifier` (``render.simplify``)."""
+    from leafpipe.render.tracing.leaves import leaf_statics
+    from leafpipe.render.tracing.simplify import Simplifier
+
+    n = int(source.n_leaves)
+    species, tint = leaf_statics(source.static, n, loaded_shot.shot)
+    static = source.static
+    ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
+    return Simplifier(loaded_shot.shot, np.arange(n) if ids is None else np.asarray(ids), tint, species)
 
 
 def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, hold: bool | None):
@@ -497,6 +516,8 @@ def _render_samples(job: _Job, frame: int, clock: _Clock):
     adaptive = r.adaptive.threshold > 0
     sums = FrameSums(info.width * info.height, info.n_leaves)
     want_motion = "motion.X" in job.types
+    _simplify_held(job, frame)
+    clock.lap("bvh_update")
     for k in sorted(range(len(offsets)), key=lambda k: (abs(offsets[k]) < 1e-12, k)):
         t = frame + offsets[k]
         state, pos = _pose(job, frame, offsets[k], clock)
@@ -544,12 +565,48 @@ def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
     state = _evaluated(job.source.state(frame, offset))
     clock.lap("simulate")
     pos = _evaluated(job.source.vertex_positions(state))
+    if job.simplifier is not None:
+        pos = _simplified(job, pos, state, frame + offset)
     set_leaf_positions(job.params, job.info, pos)
     set_camera(job.params, job.info, frame + offset)
     clock.lap("geometry")
     job.params.update()
     clock.lap("bvh_update")
     return state, pos
+
+
+def _simplified(job: _Job, pos, state, t: float):
+    """The leaves' quads at time ``t`` after stochastic simplification (:mod:`.tracing.simplify`),
+    their tints set on the leaf mesh and in the AOV context (all leaves' quads are returned)."""
+    import mitsuba as mi
+
+    from leafpipe.render.tracing.leafmesh import gather_quads
+    from leafpipe.render.tracing.simplify import face_tints
+
+    info = job.info
+    vel = getattr(state, "velocity", None)
+    pos, tint = job.simplifier.apply(gather_quads(pos, None), None if vel is None else mi.Vector3f(vel),
+                                     info.camera(t))
+    job.params[f"{info.leaf_key}.face_tint"] = face_tints(tint, job.context.leaf_order)
+    job.context.leaf_tint = mi.Color3f(tint)
+    return pos
+
+
+def _simplify_held(job: _Job, frame: int) -> None:
+    """The held leaves simplified as seen at ``frame`` (their BVH rebuilt once per frame)."""
+    from leafpipe.render.tracing.held import set_held_positions
+    from leafpipe.render.tracing.leafmesh import gather_quads
+    from leafpipe.render.tracing.leaves import LEAF_KEY
+    from leafpipe.render.tracing.simplify import face_tints
+
+    held = job.info.held
+    if job.simplifier is None or held is None:
+        return
+    import mitsuba as mi
+
+    pos, tint = job.simplifier.apply(gather_quads(job.held_positions, None), None, job.info.camera(frame))
+    held.params[f"{LEAF_KEY}.face_tint"] = face_tints(tint, mi.UInt32(np.asarray(held.order, np.uint32)))
+    set_held_positions(held, pos)
 
 
 def _denoised(job: _Job, beauty: np.ndarray, aov) -> np.ndarray | None:
