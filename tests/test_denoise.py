@@ -152,7 +152,7 @@ def test_rel_mse_leaves_out_the_worst_pixels():
 def test_bench_quality_json(capsys, llvm):
     assert main(["bench", "quality", str(SCENES / "default.yaml"), "--res", "32x18", "--leaves", "60",
                  "-D", "render.motion_blur.shutter_deg=0", "--frame", "1060",
-                 "--ref-spp", "8", "--max-spp", "4", "--target-spp", "2", "--json"]) == 0
+                 "--ref-spp", "8", "--max-spp", "4", "--target-spp", "2", "--levers", "none", "--json"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["resolution"] == [32, 18] and r["leaves"] == 60 and r["ref_spp"] == 8 and r["frame"] == 1060
     assert [row["spp"] for row in r["rows"]] == [1, 2, 4] == [row["spp_rendered"] for row in r["rows"]]

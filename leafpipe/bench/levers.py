@@ -28,25 +28,11 @@ LEVERS = ("plain", "simplify", "adaptive", "filter", "denoise", "all")
 THRESHOLD_FACTORS = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)
 ADAPTIVE_MIN_SPP = 4
 FILTER = "gaussian"
-_Y = np.array([0.2126, 0.7152, 0.0722])
-
-
-def mean_luminance(img: np.ndarray) -> float:
-    """Mean Rec.709-weighted luminance of an (H, W, 3) image."""
-    return float((np.asarray(img, np.float64) @ _Y).mean())
-
-
-def bias(img: np.ndarray, ref: np.ndarray) -> float:
-    """Relative mean-luminance bias of ``img`` against ``ref``."""
-    y = mean_luminance(ref)
-    return (mean_luminance(img) - y) / y if y > 0 else 0.0
-
-
 def bench_levers(loaded, frame: int, tmp: str, ref: np.ndarray, rows: list[dict], target: float,
                  levers, ref_spp: int, max_spp: int, repeats: int) -> dict:
     """Each lever of ``levers`` (module docstring) against the reference ``ref`` (the box, full
     geometry one of :func:`leafpipe.bench.quality.bench_quality`, whose spp sweep is ``rows``)."""
-    from leafpipe.bench.quality import _render, time_to_reach, with_render
+    from leafpipe.bench.measure import _render, bias, time_to_reach, with_render
 
     unknown = sorted(set(levers) - set(LEVERS))
     if unknown:
@@ -112,6 +98,6 @@ def bench_levers(loaded, frame: int, tmp: str, ref: np.ndarray, rows: list[dict]
 
 
 def _rel(img, ref) -> float:
-    from leafpipe.bench.quality import rel_mse
+    from leafpipe.bench.measure import rel_mse
 
     return rel_mse(img, ref)

@@ -552,8 +552,9 @@ def _adaptive_subframe(job: _Job, frame: int, k: int, n_sub: int, clock: _Clock)
         clock.lap("render")
         return tile
 
-    sums, _ = adaptive.render_subframe(trace, info.width, info.height,
-                                       adaptive.plan(shot.render.adaptive, n_sub, k), info.n_leaves, TILE_SAMPLES)
+    a = shot.render.adaptive
+    p = adaptive.plan(a, split_spp(a.min_spp, n_sub)[k], split_spp(a.max_spp, n_sub)[k], n_sub)
+    sums, _ = adaptive.render_subframe(trace, info.width, info.height, p, info.n_leaves, TILE_SAMPLES)
     clock.lap("aov")
     return sums
 

@@ -48,14 +48,11 @@ class AdaptivePlan:
         return self.first << self.passes
 
 
-def plan(settings, n_sub: int, k: int) -> AdaptivePlan:
-    """The :class:`AdaptivePlan` of sub-frame ``k`` of ``n_sub`` from ``render.adaptive``."""
-    from leafpipe.render.frame import split_spp
-
-    lo = split_spp(settings.min_spp, n_sub)[k]
-    hi = split_spp(settings.max_spp, n_sub)[k]
-    first = max(2, lo + (lo & 1))
-    passes = max(0, int(math.floor(math.log2(max(hi, first) / first))))
+def plan(settings, min_k: int, max_k: int, n_sub: int) -> AdaptivePlan:
+    """The :class:`AdaptivePlan` of a sub-frame of ``n_sub`` from ``render.adaptive``, whose share
+    of ``min_spp`` and ``max_spp`` is ``min_k`` and ``max_k`` (:func:`leafpipe.render.frame.split_spp`)."""
+    first = max(2, min_k + (min_k & 1))
+    passes = max(0, int(math.floor(math.log2(max(max_k, first) / first))))
     return AdaptivePlan(first, passes, float(settings.threshold) * n_sub)
 
 
