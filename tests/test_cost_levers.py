@@ -166,7 +166,7 @@ def test_simplifier_keeps_close_leaves_and_shrinks_far_ones():
     corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * 0.05
     quads = centres[:, None, :] + corners[None, :, 0, None] * cam.right + corners[None, :, 1, None] * cam.up
     simp = Simplifier(shot, np.arange(n), np.full((n, 3), 0.5), np.zeros(n, int))
-    out, _ = simp.apply(mi.Float(quads.astype(np.float32).reshape(-1)), None, cam)
+    out, _, _ = simp.apply(mi.Float(quads.astype(np.float32).reshape(-1)), None, cam)
     q = np.asarray(out).reshape(n, 4, 3)
     area = np.linalg.norm(np.cross(q[:, 1] - q[:, 0], q[:, 3] - q[:, 0]), axis=1)
     np.testing.assert_allclose(area[: n // 2], 0.01, rtol=1e-4)

@@ -368,6 +368,7 @@ class _Job:
     context: object = None        # its render.tracing.integrator.FrameContext
     simplifier: object = None     # render.tracing.simplify.Simplifier (render.simplify), or None
     held_positions: object = None  # the (12N,) quads of the first frame (the held leaves'), with a simplifier
+    simplify_faces: dict = field(default_factory=dict)   # the leaf meshes' full faces, the held leaves' camera
 
 
 def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str,
@@ -391,7 +392,8 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     if info.held is not None:           # they stand still: their quads at the first frame, once
         start = int(loaded_shot.shot.frames.start)
         held_positions = _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0))))
-        set_held_positions(info.held, held_positions)
+        if not loaded_shot.shot.render.simplify.enabled:     # else built per camera (_simplify_held)
+            set_held_positions(info.held, held_positions)
     leaf_ids = _leaf_ids(source) if n else None
     integrator = scene.integrator()
     integrator.context = frame_context(info, leaf_ids)
@@ -577,37 +579,60 @@ def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
 
 
 def _simplified(job: _Job, pos, state, t: float):
-    """The leaves' quads at time ``t`` after stochastic simplification (:mod:`.tracing.simplify`),
-    their tints set on the leaf mesh and in the AOV context (all leaves' quads are returned)."""
+    """The leaves' quads at time ``t`` after stochastic simplification (:mod:`.tracing.simplify`):
+    the leaf mesh keeps the faces of the survivors only (a smaller BVH), their tints set on it and
+    in the AOV context (all leaves' quads are returned)."""
     import mitsuba as mi
 
     from leafpipe.render.tracing.leafmesh import gather_quads
-    from leafpipe.render.tracing.simplify import face_tints
 
-    info = job.info
+    info, ctx = job.info, job.context
     vel = getattr(state, "velocity", None)
-    pos, tint = job.simplifier.apply(gather_quads(pos, None), None if vel is None else mi.Vector3f(vel),
-                                     info.camera(t))
-    job.params[f"{info.leaf_key}.face_tint"] = face_tints(tint, job.context.leaf_order)
-    job.context.leaf_tint = mi.Color3f(tint)
+    pos, tint, k = job.simplifier.apply(gather_quads(pos, None), None if vel is None else mi.Vector3f(vel),
+                                        info.camera(t))
+    base = info.leaf_order if info.leaf_order is not None else np.arange(info.n_leaves)
+    ctx.leaf_order = _survivor_faces(job.params, info.leaf_key, job.simplify_faces, "main", base, k, tint)
+    ctx.leaf_tint = mi.Color3f(tint)
     return pos
 
 
+def _survivor_faces(params, key: str, cache: dict, name: str, quad_leaves: np.ndarray, k, tint):
+    """Give the leaf mesh ``key`` of ``params`` the faces of its quads whose leaf survives (``k > 0``;
+    at least one quad, as a mesh needs a face) and their tints; returns the leaf of each of its
+    faces' quads (mi.UInt32), the AOV context's order. ``cache[name]``: the mesh's full faces."""
+    import mitsuba as mi
+
+    from leafpipe.render.tracing.simplify import face_tints
+
+    if name not in cache:
+        cache[name] = np.asarray(params[f"{key}.faces"], np.uint32).reshape(-1, 6)
+    keep = np.flatnonzero(np.asarray(k)[quad_leaves] > 0)
+    keep = keep if keep.size else np.zeros(1, np.int64)
+    order = mi.UInt32(np.asarray(quad_leaves, np.uint32)[keep])
+    params[f"{key}.faces"] = mi.UInt32(cache[name][keep].reshape(-1))
+    params[f"{key}.face_tint"] = face_tints(tint, order)
+    return order
+
+
 def _simplify_held(job: _Job, frame: int) -> None:
-    """The held leaves simplified as seen at ``frame`` (their BVH rebuilt once per frame)."""
+    """The held leaves simplified as seen at ``frame``: their BVH rebuilt when the camera moved since
+    the last frame (they stand still, so nothing else changes what is kept)."""
     from leafpipe.render.tracing.held import set_held_positions
     from leafpipe.render.tracing.leafmesh import gather_quads
     from leafpipe.render.tracing.leaves import LEAF_KEY
-    from leafpipe.render.tracing.simplify import face_tints
 
     held = job.info.held
     if job.simplifier is None or held is None:
         return
-    import mitsuba as mi
-
-    pos, tint = job.simplifier.apply(gather_quads(job.held_positions, None), None, job.info.camera(frame))
-    held.params[f"{LEAF_KEY}.face_tint"] = face_tints(tint, mi.UInt32(np.asarray(held.order, np.uint32)))
+    cam = job.info.camera(frame)
+    key = np.concatenate([cam.origin, cam.forward, cam.up, [cam.focal_px]]).tobytes()
+    if job.simplify_faces.get("held_camera") == key:
+        return
+    pos, tint, k = job.simplifier.apply(gather_quads(job.held_positions, None), None, cam)
+    job.context.held_order = _survivor_faces(held.params, LEAF_KEY, job.simplify_faces, "held",
+                                             np.asarray(held.order), k, tint)
     set_held_positions(held, pos)
+    job.simplify_faces["held_camera"] = key
 
 
 def _denoised(job: _Job, beauty: np.ndarray, aov) -> np.ndarray | None:

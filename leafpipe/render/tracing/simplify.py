@@ -122,8 +122,9 @@ class Simplifier:
         return p, leaf_weight(p, self.u, self.fade)
 
     def apply(self, positions, velocity, cam):
-        """``(positions, tint)``: the simplified flat (12N,) quads (mi.Float) and the leaves' tints
-        (mi.Vector3f, N), of the flat (12N,) ``positions`` seen by ``cam``."""
+        """``(positions, tint, k)``: the simplified flat (12N,) quads (mi.Float), the leaves' tints
+        (mi.Vector3f, N) and weights ``k`` (mi.Float, 0: left out) of the flat (12N,) ``positions``
+        seen by ``cam``."""
         import drjit as dr
         import mitsuba as mi
 
@@ -141,8 +142,8 @@ class Simplifier:
         tint = self.tint
         if self.contrast:
             tint = self.mean + dr.sqrt(p) * (self.tint - self.mean)
-        dr.eval(out, tint)
-        return out, tint
+        dr.eval(out, tint, k)
+        return out, tint, k
 
 
 def _centres(positions):
