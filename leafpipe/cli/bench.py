@@ -80,12 +80,27 @@ def cmd_bench_motion(args) -> int:
         raise InputError(f"--seconds: must be > 0 (got {args.seconds})")
     from leafpipe.bench.motion import CALM, run_motion
 
+    if args.still_air:
+        return _bench_still_air(args)
     loaded = falling_shot(args)
     init(args, loaded)
     calm_args = type(args)(**{**vars(args), "overrides": list(args.overrides) + list(CALM)})
     calm = load(calm_args, "simulate")
     res = run_motion(loaded.shot, calm.shot, loaded.base_dir, args.seconds, args.plot)
     emit(res, args.json)
+    return 0
+
+
+def _bench_still_air(args) -> int:
+    """``bench motion --still-air``: the shot's leaves in the still-air experiment
+    (:mod:`leafpipe.bench.still_air`)."""
+    from leafpipe.bench.still_air import run_still_air, still_air_raw
+    from leafpipe.config.loader import validate_dict
+
+    loaded = load(args, "simulate")
+    shot = validate_dict(still_air_raw(loaded.raw, args.leaves), file=str(loaded.path))
+    init(args, loaded)
+    emit(run_still_air(shot, loaded.base_dir, args.plot), args.json)
     return 0
 
 
@@ -135,6 +150,22 @@ def _levers(text: str) -> tuple[str, ...]:
     return names
 
 
+def cmd_bench_look(args) -> int:
+    """How the set reads in a rendered frame (see leafpipe.bench.look)."""
+    from pathlib import Path
+
+    from leafpipe.bench.look import format_figures, object_figures
+
+    if not Path(args.exr).is_file():
+        raise InputError(f"{args.exr}: no such EXR file")
+    report = object_figures(args.exr)
+    if args.json:
+        emit(report, True)
+    else:
+        print(format_figures(report))
+    return 0
+
+
 # ----------------------------------------------------------------------------- the parser
 def add_commands(sub) -> None:
     bench = sub.add_parser("bench", help="benchmarks (never part of the tests)", allow_abbrev=False)
@@ -174,6 +205,9 @@ def _add_sim(bench_sub) -> None:
     r.add_argument("--leaves", type=int, default=6000, help="leaf count (default 6000)")
     r.add_argument("--seconds", type=float, default=15.0, help="seconds simulated from the first frame (default 15)")
     r.add_argument("--plot", metavar="DIR", default=None, help="write PNG plots here (needs matplotlib)")
+    r.add_argument("--still-air", action="store_true",
+                   help="the still-air experiment: the shot's leaves (5-10 cm) released from rest in calm air, "
+                   "their first 1 m of drop against measured falls (descent speed, sideways travel, path length)")
     backend_option(r)
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=cmd_bench_motion)
@@ -205,3 +239,10 @@ def _add_render(bench_sub) -> None:
     q.add_argument("--plot", metavar="PNG", help="also write the log-log plot of relMSE against seconds")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_quality)
+
+    q = bench_sub.add_parser("look", allow_abbrev=False,
+                             help="per object of a rendered EXR (Cryptomatte): pixels, fraction exactly 0, "
+                             "mean luminance; bark over ground")
+    q.add_argument("exr", help="a frame leafpipe rendered (beauty and CryptoObject layers)")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=cmd_bench_look)

@@ -63,7 +63,9 @@ def _located_error(loc: tuple, value, message: str, expected: str | None = None)
     return ValidationError.from_exception_data("Shot", [InitErrorDetails(type=err, loc=loc, input=value)])
 
 
-DEFAULT_INITIAL_LABEL_PROBS = (6 / 21.0, 5 / 21.0, 4 / 21.0, 3 / 21.0, 2 / 21.0, 1 / 21.0)
+# SD, PT, TC, PF, TH, PS: the fluttering and chaotic motions lead, as in measured still-air falls of
+# leaf-sized plates (Howison, Hughes & Iida 2020; docs/motion-model.md); was 6:5:4:3:2:1.
+DEFAULT_INITIAL_LABEL_PROBS = (0.08, 0.20, 0.27, 0.33, 0.08, 0.04)
 
 class FeatureSettings(StrictModel):
     """How the per-leaf trajectory features are drawn (shot config key ``features``)."""
@@ -72,7 +74,8 @@ class FeatureSettings(StrictModel):
         default=DEFAULT_INITIAL_LABEL_PROBS,
         description=("Probabilities of the first stage's primitive motion, in the order SD, PT, TC, "
                      "PF, TH, PS (the paper's L1..L6); each >= 0, summing to 1 within 1e-6. The "
-                     "default weights them 6:5:4:3:2:1, favouring calm motions right after release."))
+                     "default 0.08, 0.20, 0.27, 0.33, 0.08, 0.04 leads with fluttering, chaotic and "
+                     "tumbling motions, as measured still-air falls of leaf-sized plates do."))
     duration_concentration: float = Field(
         default=1.0, gt=0.0, le=1.0e6, allow_inf_nan=False,
         description=("Concentration alpha of the symmetric Dirichlet the five stage durations "
@@ -168,6 +171,11 @@ class Species(StrictModel):
     weight: float = Field(1.0, ge=0, description="Relative share of the population.")
     size_m: tuple[PosFloat, PosFloat] = Field((0.08, 0.08), description="Mean leaf size (width, length) in metres.")
     size_jitter: float = Field(0.2, ge=0, lt=1, description="Relative per-leaf size variation (uniform +- this fraction).")
+    mass_per_area_gsm: float = Field(75.0, ge=10.0, le=400.0, description=(
+        "Leaf mass per area, g/m^2 (real leaves 50-100; Niinemets & Kull 1994: mean 69). It sets the "
+        "species' fall speed: the motion records are falls of the dataset's reference plate (80 g/m^2), "
+        "and a leaf falls sqrt(mass_per_area / 80) times as fast (terminal speed ~ sqrt(mass per area); "
+        "docs/motion-model.md)."))
     colours: list[Colour] = Field(default_factory=lambda: list[Colour](["#c8581e"]), min_length=1,
                                   description="Tints (sRGB hex or [r, g, b] in 0..1); each leaf picks one and varies it slightly. Default ['#c8581e'], or ['#ffffff'] with textures.albedo.")
     textures: LeafTextures = Field(default_factory=LeafTextures,
@@ -193,8 +201,10 @@ class Leaves(StrictModel):
                                    description="Species mix of the population.")
     wind_susceptibility: Distribution = Field(default_factory=lambda: Distribution(min=0.6, max=1.2),
                                               description="Per-leaf W_I of Eq. (7): how strongly wind carries the leaf.")
-    fall_speed_scale: Distribution = Field(default_factory=lambda: Distribution(min=0.85, max=1.15),
-                                           description="Per-leaf scale of the primitive's descent velocity.")
+    fall_speed_scale: Distribution = Field(default_factory=lambda: Distribution(min=0.93, max=1.07),
+                                           description="Per-leaf scale of the primitive's velocity, on top of "
+                                           "the species' mass per area (the leaf-to-leaf spread of mass per area "
+                                           "within a species: +-15 % of it is +-7 % of the speed).")
 
     @model_validator(mode="after")
     def _weights(self):
@@ -382,6 +392,12 @@ MeshPath = Annotated[str, AfterValidator(_check_mesh_suffix)]
 PRIM_DOC = "USD files only (required there): the path of the Mesh prim to read, through its world transform."
 
 
+HOLDOUT_DOC = ("A holdout (matte) for compositing over a plate: it hides what is behind it and "
+               "catches the leaves' shadows (the EXR's shadow layer), but the camera sees it black with "
+               "alpha 0 and no Cryptomatte coverage; leaves in front of it, and the light it bounces onto "
+               "them, are as without the flag. For the ground, the far ground to the horizon is held out too.")
+
+
 class GroundMesh(StrictModel):
     """A terrain mesh: every face of a PLY/OBJ file, or one Mesh prim of a USD file."""
 
@@ -427,10 +443,16 @@ class Ground(StrictModel):
     size_m: PosFloat = Field(40.0, description="Width of the square flat ground in renders and caches (not "
                              "used by a terrain).")
     colour: Colour = Field("#4b5a2c", description="Ground albedo (sRGB hex or [r, g, b]); the USD cache gets it as linear Rec.709 (displayColor and a UsdPreviewSurface diffuseColor).")
+    texture: Literal["none", "lawn"] = Field("none", description="Render texture of the ground: 'none' (the "
+                                             "flat colour), 'lawn' (a solid procedural lawn: the colour varied "
+                                             "towards dry grass in patches of metres to tens of metres, fine "
+                                             "tufts and a normal map; the colour stays its mean). Renders only; "
+                                             "the USD cache keeps the colour.")
     settle_time_s: PosFloat = Field(0.35, description="Time a landed leaf takes to settle flat.")
     mesh: GroundMesh | None = Field(None, description="The ground as a mesh instead of the plane (not with heightmap).")
     heightmap: Heightmap | None = Field(None, description="The ground as a height field instead of the plane "
                                         "(not with mesh): y = height + value x height_m.")
+    holdout: bool = Field(False, description=HOLDOUT_DOC)
 
     @model_validator(mode="after")
     def _one_terrain(self):
@@ -448,8 +470,35 @@ class CameraKey(StrictModel):
     target: Vec3 = Field(description="Point the camera looks at.")
 
 
+USD_SUFFIXES = (".usd", ".usda", ".usdc")
+#: Camera keys a ``camera.usd`` camera gives itself (refused beside it).
+USD_CAMERA_GIVES = ("position", "target", "up", "focal_length_mm", "sensor_width_mm", "f_stop",
+                    "focus_distance_m", "near_clip_m", "far_clip_m", "keyframes")
+
+
+class CameraUsd(StrictModel):
+    """A matchmove camera: an animated ``UsdGeom.Camera`` prim of a USD file (leafpipe/scene/usdcamera.py)."""
+
+    file: str = Field(description="USD file (.usd/.usda/.usdc), relative to the shot file.")
+    prim: str = Field(pattern=r"^/", description="Path of the Camera prim. Its world transform (parents "
+                      "composed, roll included), focalLength, horizontal/verticalAperture and their offsets "
+                      "(mm), focusDistance, fStop (depth of field when > 0) and clippingRange are read at "
+                      "time code frame x timeCodesPerSecond / fps; sub-frames interpolate between time codes "
+                      "as USD does. Every shot frame must lie within its time samples; motion-blur sub-frames "
+                      "and the frame after the last (motion vectors) beyond them hold the end values. The "
+                      "horizontal aperture spans the image width; the vertical extent follows the resolution.")
+
+    @field_validator("file")
+    @classmethod
+    def _suffix(cls, v):
+        if Path(v).suffix.lower() not in USD_SUFFIXES:
+            raise ValueError(f"a USD camera file must be one of {', '.join(USD_SUFFIXES)} "
+                             f"(got {Path(v).suffix or 'no suffix'})")
+        return v
+
+
 class Camera(StrictModel):
-    """A perspective camera with optional thin-lens depth of field."""
+    """A perspective camera with optional thin-lens depth of field, or a matchmove camera from USD."""
 
     position: Vec3 = Field((0.0, 1.6, 9.0), description="Camera position, metres (on the flat ground: "
                            "above ground.height).")
@@ -459,6 +508,16 @@ class Camera(StrictModel):
     sensor_width_mm: PosFloat = Field(36.0, description="Horizontal film aperture in mm.")
     f_stop: float = Field(0.0, ge=0, description="Aperture f-number for depth of field (0 = pinhole).")
     focus_distance_m: PosFloat = Field(9.0, description="Focus distance for depth of field.")
+    ev100: float | None = Field(None, ge=-10, le=25, allow_inf_nan=False, description=(
+        "Camera exposure value at ISO 100 (sunny day about 15, low sun 12-13, shade 11). The render "
+        "scales the sky's radiance (1 unit = 76 000 nits, see lighting) by 1 / (1.2 x 2^EV100), "
+        "ISO 12232's saturation-based exposure; previews show it (outputs.preview.exposure_ev trims it) "
+        "and the USD camera's `exposure` is its log2. Not given: from iso, shutter_s and f_stop when "
+        "shutter_s is given, else no scaling (the EXR holds the sky's units)."))
+    iso: PosFloat = Field(100.0, description="Sensor sensitivity (with shutter_s): EV100 = log2(f_stop^2 / "
+                          "shutter_s) - log2(iso / 100).")
+    shutter_s: PosFloat | None = Field(None, description="Exposure time in seconds (with iso and f_stop, "
+                                       "instead of ev100; the motion blur keeps render.motion_blur).")
     near_clip_m: PosFloat = Field(0.05, description="Near clip.")
     far_clip_m: PosFloat = Field(1000.0, description="Far clip.")
     keyframes: list[CameraKey] = Field(default_factory=list, description=(
@@ -467,6 +526,8 @@ class Camera(StrictModel):
         "after the last, each with a key on the shot's side of it (they shape the motion into the first "
         "and out of the last frame: motion blur, motion vectors). On the flat ground, every camera "
         "position is above ground.height."))
+    usd: CameraUsd | None = Field(None, description="Read the camera from a USD Camera prim instead "
+                                  f"(its pose and lens: not with {', '.join(USD_CAMERA_GIVES)}).")
 
     @field_validator("keyframes")
     @classmethod
@@ -476,6 +537,16 @@ class Camera(StrictModel):
             if f in frames[:i]:
                 raise _located_error((i, "frame"), f, f"two camera keys at frame {f}")
         return v
+
+    @model_validator(mode="after")
+    def _usd_alone(self):
+        if self.usd is not None:
+            for k in USD_CAMERA_GIVES:
+                if k in self.model_fields_set:
+                    raise _located_error((k,), getattr(self, k) if k != "keyframes" else "[...]",
+                                         "camera.usd gives the camera's pose and lens: this key cannot be "
+                                         "used beside it", expected="no such key with camera.usd")
+        return self
 
     @model_validator(mode="after")
     def _pose(self):
@@ -489,6 +560,12 @@ class Camera(StrictModel):
                 raise ValueError("camera up vector is parallel to the view direction")
         if self.far_clip_m <= self.near_clip_m:
             raise ValueError("camera.far_clip_m must be beyond near_clip_m")
+        if self.shutter_s is not None and self.ev100 is not None:
+            raise _located_error(("shutter_s",), self.shutter_s, "camera.ev100 and camera.shutter_s both set",
+                                 expected="one of them")
+        if self.shutter_s is not None and self.f_stop <= 0:
+            raise _located_error(("shutter_s",), self.shutter_s, "camera.shutter_s needs camera.f_stop > 0 "
+                                 "for the exposure", expected="an f_stop")
         return self
 
 
@@ -503,12 +580,35 @@ class Lighting(StrictModel):
     sky_scale: float = Field(1.0, ge=0, description="Sky radiance multiplier. The USD cache gets a uniform DomeLight whose luminance (nits) gives a horizontal surface the sky's irradiance.")
     envmap: str | None = Field(None, description="HDR environment map (path relative to the shot) when type is envmap.")
     envmap_scale: float = Field(1.0, ge=0, description="Environment radiance multiplier (the USD cache's DomeLight, textured with the map, gets 76 000 nits per unit).")
+    background: Literal["visible", "hidden"] = Field("visible", description="What the camera sees where no "
+        "surface is: 'visible' the sky or map (and the far ground below the horizon) in RGB with alpha 0; "
+        "'hidden' black with alpha 0, for a plate (the sky and sun, or the map, still light the scene).")
 
     @model_validator(mode="after")
     def _env(self):
         if self.type == "envmap" and not self.envmap:
             raise ValueError("lighting.envmap is required when lighting.type is 'envmap'")
         return self
+
+
+class Backdrop(StrictModel):
+    """A distant tree line round the set: a ring of rolling crowns that breaks the horizon (render only)."""
+
+    distance_m: PosFloat = Field(160.0, description="Radius of the ring round the camera's first position, metres.")
+    height_m: PosFloat = Field(14.0, description="Typical height of the crowns, metres (they vary from 0.7 to 1.1 "
+                               "times it).")
+    colour: Colour = Field("#2a3a1e", description="Albedo of the tree line (sRGB).")
+
+
+class World(StrictModel):
+    """What lies past the set: a distant tree line and aerial perspective (render only; the USD cache
+    keeps the set)."""
+
+    backdrop: Backdrop | None = Field(None, description="A distant tree line (object `backdrop`); none by default.")
+    haze_distance_m: float = Field(0.0, ge=0, allow_inf_nan=False, description=(
+        "Aerial perspective: a surface d metres from the camera shows exp(-d / haze_distance_m) of itself "
+        "and the rest the sky's radiance near the horizon (as haze); the ground beyond the edge is all haze. "
+        "0 disables it; the AOVs are not hazed."))
 
 
 class MotionBlur(StrictModel):
@@ -587,6 +687,7 @@ class SetMesh(StrictModel):
                              "then Z (R = Rz Ry Rx), after scale and before translate; render and USD cache alike.")
     scale: PosFloat = Field(1.0, le=MAX_SCALE, description="Uniform scale; every placed vertex lies "
                             "within +-1e6 m.")
+    holdout: bool = Field(False, description=HOLDOUT_DOC)
 
     @field_validator("file")
     @classmethod
@@ -602,7 +703,7 @@ class SetMesh(StrictModel):
         return self
 
 
-ExrLayer = Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object"]
+ExrLayer = Literal["beauty", "depth", "normal", "albedo", "motion", "crypto_leaf", "crypto_object", "shadow"]
 
 
 class ExrOutput(StrictModel):
@@ -614,7 +715,7 @@ class ExrOutput(StrictModel):
     colour_space: Literal["acescg", "rec709"] = Field("acescg", description="Output colour space (linear).")
     layers: list[ExrLayer] = Field(
         default_factory=lambda: list(typing.get_args(ExrLayer)),
-        description="Layers written besides RGBA.")
+        description="Layers written besides RGBA (shadow: only when the shot has a holdout).")
 
     @field_validator("path")
     @classmethod
@@ -716,6 +817,7 @@ class Shot(StrictModel):
     lighting: Lighting = Field(default_factory=Lighting, description="Lighting.")
     render: RenderSettings = Field(default_factory=RenderSettings, description="Render settings.")
     set: list[SetMesh] = Field(default_factory=list, description="Set geometry from files.")
+    world: World = Field(default_factory=World, description="The world past the set (backdrop, haze).")
     simulation: Simulation = Field(default_factory=Simulation, description="Simulation.")
     collision: Collision = Field(default_factory=Collision, description="Collisions with the set.")
     outputs: Outputs = Field(default_factory=Outputs, description="Outputs.")
@@ -732,8 +834,8 @@ class Shot(StrictModel):
     def _camera_above_ground(self):
         """Every position the camera takes is above the flat ground: its keys' (the path between
         them is a blend of them), else its static position."""
-        if self.ground.mesh is not None or self.ground.heightmap is not None:
-            return self                  # a terrain's surface is read with its file, not here
+        if self.ground.mesh is not None or self.ground.heightmap is not None or self.camera.usd is not None:
+            return self                  # a terrain's surface (a USD camera) is read with its file, not here
         keys = self.camera.keyframes
         poses = [(("camera", "keyframes", i, "position"), k.position) for i, k in enumerate(keys)] if keys \
             else [(("camera", "position"), self.camera.position)]
@@ -813,9 +915,10 @@ class Shot(StrictModel):
         if dup:
             raise ValueError(f"emitter/set names must be unique (duplicated: {', '.join(sorted(dup))})")
         # the objects leafpipe names itself (Cryptomatte objects, USD prims): a set piece may not take one
-        taken = {"ground", "leaves"} | {f"{e.name}_{part}" for e in self.emitters for part in ("trunk", "bark")}
+        taken = {"ground", "leaves", "backdrop"} | {f"{e.name}_{part}" for e in self.emitters for part in ("trunk", "bark")}
         for i, s in enumerate(self.set):
             if s.name in taken:
                 raise _located_error(("set", i, "name"), s.name, f"{s.name!r} is the name of an object leafpipe "
-                                     "makes (the ground, the leaves, an emitter's trunk or bark): choose another")
+                                     "makes (the ground, the leaves, the backdrop, an emitter's trunk or bark): "
+                                     "choose another")
         return self

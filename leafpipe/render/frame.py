@@ -24,7 +24,9 @@ The ``aov`` stage of the report is now the host-side reduction of the AOV sample
 Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays in RGB with A 0),
 ``denoised.R/G/B`` HALF (:mod:`.outputs.denoise`, when ``render.denoise``), ``Z`` FLOAT, ``N.X/Y/Z`` HALF,
 ``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and ``CryptoObject00..02``
-``.R/G/B/A`` FLOAT, ``spp`` FLOAT (samples traced per pixel, with ``render.adaptive``). Colour channels are in the shot's output space
+``.R/G/B/A`` FLOAT, ``shadow.R/G/B`` HALF (with holdouts: the holdouts' direct light with the
+leaves' shadows over without, 1 elsewhere; ``plate x shadow`` under the beauty ``over`` is the comp), ``spp``
+FLOAT (samples traced per pixel, with ``render.adaptive``). Colour channels are in the shot's output space
 (``outputs.exr.colour_space``, ACEScg by default), stamped in ``chromaticities``.
 """
 
@@ -42,20 +44,25 @@ from pathlib import Path
 import numpy as np
 
 from leafpipe import __version__
+from leafpipe import progress as progress_events
 from leafpipe.errors import LeafpipeError
 from leafpipe.render.tracing.aovs import LEAF_OBJECT, LeafIds
 from leafpipe.render.tracing.leafmesh import rigid_displacement, rigid_vertex_displacement
+from leafpipe.scene.camera import exposure_scale
 
 STAGES = ("simulate", "geometry", "bvh_update", "render", "aov", "denoise", "write")
 HALF = "half"
 FLOAT = "float"
 
 
-def channel_types(layers, denoise: bool = True, adaptive: bool = False) -> dict[str, str]:
+def channel_types(layers, denoise: bool = True, holdouts: bool = False, adaptive: bool = False) -> dict[str, str]:
     """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always),
-    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default) and ``spp``
+    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default),
+    ``shadow.R/G/B`` (HALF) when the shot has ``holdouts`` and the layer is asked for, and ``spp``
     (FLOAT: the samples traced in each pixel) when ``adaptive`` (``render.adaptive``)."""
     t = {c: HALF for c in "RGBA"}
+    if holdouts and "shadow" in layers:
+        t.update({f"shadow.{c}": HALF for c in "RGB"})
     if denoise:
         t.update({f"denoised.{c}": HALF for c in "RGB"})
     if "depth" in layers:
@@ -72,6 +79,11 @@ def channel_types(layers, denoise: bool = True, adaptive: bool = False) -> dict[
         if layer in layers:
             t.update({f"{typ}{k:02d}.{c}": FLOAT for k in range(3) for c in "RGBA"})
     return t
+
+
+def has_holdouts(shot) -> bool:
+    """Whether the ground or a set piece is a holdout (``holdout: true``)."""
+    return bool(shot.ground.holdout) or any(s.holdout for s in shot.set)
 
 
 def shutter_offsets(shutter_deg: float, samples: int) -> list[float]:
@@ -254,7 +266,8 @@ def header_for(loaded, frame: int, command_line: str) -> dict:
             "leafpipe/commandLine": command_line,
             "leafpipe/colourSpace": shot.outputs.exr.colour_space,
             "leafpipe/previewExposure": float(shot.outputs.preview.exposure_ev),
-            "leafpipe/previewView": shot.outputs.preview.view}
+            "leafpipe/previewView": shot.outputs.preview.view,
+            "leafpipe/exposureScale": float(exposure_scale(shot.camera))}
 
 
 def frame_is_complete(path, config_hash: str) -> bool:
@@ -287,7 +300,8 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
             counts as complete when it reads back and its header's config hash is the shot's).
         command_line: the command line stamped into the header (``leafpipe/commandLine``).
         writer: replaces :func:`leafpipe.render.outputs.exr.write_exr` (tests).
-        progress: show a rich progress bar on stderr when it is a terminal.
+        progress: report the stages and the frames to :mod:`leafpipe.progress` (what ``leafpipe
+            render`` prints on stderr); False: report nothing.
         hold: the leaves that stand still all shot in a scene of their own
             (:class:`leafpipe.render.tracing.held.HeldLeaves`); None: where it pays (the default).
 
@@ -300,28 +314,29 @@ def render_frames(loaded_shot, frames, out_template: str, *, on_progress=None, l
     frames, paths = frames_to_render(loaded_shot, frames, out_template, force)
     if not frames and not force:
         return []
+    named = writer is None              # the frame lines name the EXR (a custom writer's: none)
     writer = writer or write_exr
-    # 2. Assets, simulation and scene, once (bad assets are refused here, before any folder is made).
-    job = _prepare(loaded_shot, leaf_source, frames, command_line or "", hold=hold)
-    for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
-        os.makedirs(d, exist_ok=True)
-    # 3. Per frame: render, write, report.
-    reports: list[FrameReport] = []
     with contextlib.ExitStack() as stack:
+        if not progress:
+            stack.enter_context(progress_events.muted())
+        # 2. Assets, simulation and scene, once (bad assets are refused here, before any folder is made).
+        job = _prepare(loaded_shot, leaf_source, frames, command_line or "", hold=hold)
+        for d in sorted({os.path.dirname(os.path.abspath(p)) for p in paths}):
+            os.makedirs(d, exist_ok=True)
+        # 3. Per frame: render, write, report.
+        reports: list[FrameReport] = []
         log = _log_sink(stack, log_json, paths, loaded_shot.shot.name)
-        bar = _progress(progress, len(frames))
-        if bar:
-            stack.callback(bar.stop)
-        task = bar.add_task("render", total=len(frames)) if bar else None
+        progress_events.frames_started("render", len(frames))
         for done, (frame, path) in enumerate(zip(frames, paths, strict=True), start=1):
+            progress_events.frame_started(frame)
             rep = _render_frame(job, frame, path, writer)
             reports.append(rep)
             if log is not None:
                 _append_line(log, rep.json(), own=log_json is None)
-            if bar:
-                bar.update(task, advance=1)
+            progress_events.frame_done(frame, rep.path if named else "")
             if on_progress:
                 on_progress(rep, done, len(frames))
+        progress_events.frames_ended()
     return reports
 
 
@@ -387,20 +402,21 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
     leaf_instance, held = _leaf_layout(loaded_shot, source, leaf_instance, hold)
-    scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
     held_positions = None
-    if info.held is not None:           # they stand still: their quads at the first frame, once
-        start = int(loaded_shot.shot.frames.start)
-        held_positions = _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0))))
-        if not loaded_shot.shot.render.simplify.enabled:     # else built per camera (_simplify_held)
-            set_held_positions(info.held, held_positions)
+    with progress_events.stage("scene and BVH build", _scene_text(loaded_shot, n, held)):
+        scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
+        if info.held is not None:           # they stand still: their quads at the first frame, once
+            start = int(loaded_shot.shot.frames.start)
+            held_positions = _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0))))
+            if not loaded_shot.shot.render.simplify.enabled:     # else built per camera (_simplify_held)
+                set_held_positions(info.held, held_positions)
     leaf_ids = _leaf_ids(source) if n else None
     integrator = scene.integrator()
     integrator.context = frame_context(info, leaf_ids)
     integrator.held_scene = info.held.scene if info.held is not None else None
     job = _Job(loaded_shot, source, scene, params, info, leaf_ids,
                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise,
-                             loaded_shot.shot.render.adaptive.threshold > 0),
+                             has_holdouts(loaded_shot.shot), loaded_shot.shot.render.adaptive.threshold > 0),
                header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
                integrator.context)
     if n and loaded_shot.shot.render.simplify.enabled:
@@ -418,6 +434,14 @@ def _simplifier(loaded_shot, source: LeafSource, info):
     static = source.static
     ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
     return Simplifier(loaded_shot.shot, np.arange(n) if ids is None else np.asarray(ids), tint, species)
+
+
+def _scene_text(loaded_shot, n: int, held) -> str:
+    """What the scene stage builds, for its message."""
+    shot = loaded_shot.shot
+    w, h = shot.render.resolution
+    still = f" ({int(held.sum())} standing still, in a BVH built once)" if held is not None else ""
+    return f"{n} leaves{still}, {len(shot.set)} set piece(s), {w}x{h} at {shot.render.spp} spp"
 
 
 def _leaf_layout(loaded_shot, source: LeafSource, leaf_instance: bool | None, hold: bool | None):
@@ -677,6 +701,9 @@ def _frame_channels(job: _Job, frame: int, beauty: np.ndarray, aov,
         ch.update({f"albedo.{c}": alb[..., i] for i, c in enumerate("RGB")})
     if "motion.X" in types:
         ch["motion.X"], ch["motion.Y"] = aov.motion[..., 0], aov.motion[..., 1]
+    if "shadow.R" in types:         # ratios of linear Rec.709 channels (grey where the sun and sky are blocked alike)
+        shadow = aov.shadow if aov.shadow is not None else np.ones((info.height, info.width, 3))
+        ch.update({f"shadow.{c}": shadow[..., i] for i, c in enumerate("RGB")})
     header = dict(job.base_header, **{"leafpipe/frame": int(frame)})
     object_names = [o.name for o in info.objects] + ([LEAF_OBJECT] if info.n_leaves else [])
     for typ, ranked, names, ids in (("CryptoLeaf", aov.crypto_leaf, aov.leaf_names, aov.leaf_float_ids),
@@ -709,16 +736,3 @@ def _evaluated(x):
         dr.eval(x)
         dr.sync_thread()        # LLVM kernels run asynchronously
     return x
-
-
-def _progress(enabled: bool, total: int):
-    if not enabled or not sys.stderr.isatty() or total == 0:
-        return None
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
-        TimeRemainingColumn
-
-    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                   TextColumn("ETA"), TimeRemainingColumn(), console=Console(stderr=True), transient=False)
-    bar.start()
-    return bar

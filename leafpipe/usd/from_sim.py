@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from leafpipe import __version__
+from leafpipe import __version__, progress
 from leafpipe.atomic import atomic_output
 from leafpipe.scene.atlas import SPECIES
 
@@ -20,6 +20,7 @@ def cache_dir_of(loaded, out: str | None) -> Path:
 def cache_meta(loaded, command_line: str):
     """Shot-level facts for the USD layers (shared by chunk writing and stitching): colours in linear
     Rec.709, the sun in lux and the dome in nits (:func:`leafpipe.scene.lighting.usd_light_rig`)."""
+    from leafpipe.scene.camera import usd_exposure
     from leafpipe.scene.lighting import sun_direction, usd_light_rig
     from leafpipe.colour import linear_rec709
     from leafpipe.usd.layers import CacheMeta
@@ -40,7 +41,8 @@ def cache_meta(loaded, command_line: str):
         set_colours=colours,
         ground_colour=tuple(linear_rec709(shot.ground.colour)),
         dome_intensity=rig.dome_nits, dome_colour=rig.dome_colour, dome_texture=rig.dome_texture,
-        leaf_textures={s: f"textures/{s}.png" for s in SPECIES}, leaf_looks=leaf_looks(loaded))
+        leaf_textures={s: f"textures/{s}.png" for s in SPECIES}, leaf_looks=leaf_looks(loaded),
+        camera_exposure=usd_exposure(shot.camera))
 
 
 def leaf_looks(loaded) -> dict:
@@ -94,13 +96,17 @@ def set_meshes_and_colours(loaded) -> tuple[list, dict]:
 
 
 def instancer_static(sim):
+    """The per-leaf constants of the cache: one prototype per species the shot's leaves use (in
+    atlas order; a species no leaf has gets no prototype and no material), ``proto_index`` into
+    them."""
     from leafpipe.usd.layers import InstancerStatic
 
     st = sim.static_numpy(order="id")     # the same leaf order as to_numpy(order="id")
+    used, proto_index = np.unique(st["species"], return_inverse=True)
     return InstancerStatic(
-        leaf_id=st["leaf_id"], proto_index=st["species"],
+        leaf_id=st["leaf_id"], proto_index=proto_index.astype(np.int32).reshape(-1),
         scales=np.c_[st["size"][:, 0], np.ones(len(st["size"]), np.float32), st["size"][:, 1]].astype(np.float32), tint=st["tint"],
-        species=SPECIES)
+        species=tuple(SPECIES[int(k)] for k in used) or tuple(SPECIES[:1]))
 
 
 def write_textures(cache_dir: Path) -> None:
@@ -127,21 +133,36 @@ def instancer_samples(sim, frames, stats):
     from leafpipe.usd.layers import InstancerSample
 
     for f in frames:
+        progress.frame_started(f)
         t0 = time.perf_counter()
         host = sim.to_numpy(sim.state_at(f), order="id")
         stats.append(time.perf_counter() - t0)
         yield InstancerSample(frame=f, positions=host["positions"], orientations=host["orientations"],
                               velocities=host["velocities"], angular_velocities=host["angular_velocities"])
+        progress.frame_done(f)              # the layer asks for the next frame once this one is written
 
 
-def camera_samples(shot, frames):
+def camera_samples(shot, frames, base_dir=None):
+    """The render's camera at each frame; a ``camera.usd`` camera as read (apertures, offsets and
+    lens as the file has them, so the cache's camera is the input's)."""
     from leafpipe.scene.camera import camera_state
     from leafpipe.usd.layers import CameraSample
 
     cam = shot.camera
     w, h = shot.render.resolution
     for f in frames:
-        state = camera_state(shot, f)
+        state = camera_state(shot, f, base_dir)
+        if cam.usd is not None:
+            from leafpipe.scene.usdcamera import usd_camera
+
+            uc = usd_camera(shot, base_dir)
+            s = uc.sample(uc.time_code(f, shot.frames.rate))
+            yield CameraSample(frame=f, camera_to_world=s.camera_to_world, focal_length_mm=s.focal_length_mm,
+                               horizontal_aperture_mm=s.horizontal_aperture_mm,
+                               vertical_aperture_mm=s.vertical_aperture_mm, clipping=s.clipping,
+                               focus_distance=s.focus_distance, f_stop=s.f_stop,
+                               horizontal_offset_mm=s.horizontal_offset_mm, vertical_offset_mm=s.vertical_offset_mm)
+            continue
         yield CameraSample(frame=f, camera_to_world=state.camera_to_world(), focal_length_mm=cam.focal_length_mm,
                            horizontal_aperture_mm=cam.sensor_width_mm, vertical_aperture_mm=cam.sensor_width_mm * h / w,
                            clipping=(cam.near_clip_m, cam.far_clip_m), focus_distance=cam.focus_distance_m,

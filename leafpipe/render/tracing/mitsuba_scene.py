@@ -40,8 +40,11 @@ from leafpipe.errors import first_line, located_error
 from leafpipe.render.tracing.held import HeldLeaves, held_leaves
 from leafpipe.render.tracing.leafmesh import gather_quads, quad_coordinates
 from leafpipe.render.tracing.leaves import ATLAS_SIZE, LEAF_KEY, LeafMesh, leaf_mesh, leaf_statics
+from leafpipe.render.tracing.textures import bark_bsdf, ground_bsdf, twosided
 from leafpipe.scene.leaftextures import check_shot_textures, load_shot_textures
-from leafpipe.scene.camera import CameraState, camera_state, fov_x_deg
+from leafpipe.scene.backdrop import treeline_mesh
+from leafpipe.scene.camera import CameraState, camera_state, exposure_scale
+from leafpipe.scene.usdcamera import check_usd_camera
 from leafpipe.scene.lighting import sunsky_dict
 from leafpipe.scene.materials import BARK_SRGB
 from leafpipe.scene.setpieces import bark_meshes, set_mesh_arrays, trunks
@@ -59,6 +62,7 @@ class SceneObject:
     name: str
     shape: object
     albedo: np.ndarray
+    holdout: bool = False     # ``set[].holdout`` / ``ground.holdout`` (:func:`.integrator._trace`)
 
 
 @dataclass
@@ -81,13 +85,14 @@ class SceneInfo:
     leaf_order: np.ndarray | None = None  # (M,) the leaves of the mesh's quads when it holds a subset
     leaf_coords: object = None            # quad_coordinates(leaf_order), or None (the mesh holds all)
     held: "HeldLeaves | None" = None      # the leaves that stand still all shot, in a scene of their own
+    base_dir: object = None               # the shot's folder (a camera.usd file is relative to it)
 
     @property
     def sensor_key(self) -> str:
         return "sensor"
 
     def camera(self, frame: float) -> CameraState:
-        return camera_state(self.shot, frame)
+        return camera_state(self.shot, frame, self.base_dir)
 
     def sensor_to_world(self, frame: float):
         import mitsuba as mi
@@ -125,32 +130,36 @@ def _diffuse(rgb) -> dict:
 
 def set_piece_shape(loaded, i: int):
     """``(Mitsuba mesh, albedo)`` of set piece ``i``: its world-space triangles
-    (:func:`leafpipe.scene.setpieces.set_mesh_arrays`, the USD cache's too), smooth-shaded, diffuse.
+    (:func:`leafpipe.scene.setpieces.set_mesh_arrays`, the USD cache's too), smooth-shaded, diffuse
+    on both sides (a face wound the wrong way still renders; ``validate`` warns of a closed mesh
+    wound inwards).
 
     Raises:
         AssetError: the file is missing, unreadable or holds no faces (located message).
     """
     verts, faces, colour = set_mesh_arrays(loaded, i)
     name = f"set_{loaded.shot.set[i].name}"
-    return _mesh(name, verts, faces, _diffuse(colour), smooth=True), colour
+    return _mesh(name, verts, faces, twosided(_diffuse(colour)), smooth=True), colour
 
 
 # ----------------------------------------------------------------------------- build
-def sensor_dict(shot, frame: float, spp: int) -> dict:
-    """The Mitsuba sensor (perspective, or thinlens when ``f_stop > 0``) of the shot at ``frame``."""
+def sensor_dict(shot, frame: float, spp: int, base_dir=None) -> dict:
+    """The Mitsuba sensor (perspective, or thinlens when ``f_stop > 0``) of the shot at ``frame``.
+    A ``camera.usd`` camera's rays are the integrator's own (:func:`.integrator.render_tile`): its
+    sensor is a plain perspective one that holds the film."""
     import mitsuba as mi
 
     cam = shot.camera
     w, h = shot.render.resolution
-    c = camera_state(shot, frame)
-    d = {"type": "perspective", "fov": fov_x_deg(cam.focal_length_mm, cam.sensor_width_mm), "fov_axis": "x",
-         "near_clip": cam.near_clip_m, "far_clip": cam.far_clip_m,
+    c = camera_state(shot, frame, base_dir)
+    d = {"type": "perspective", "fov": c.fov_x_deg, "fov_axis": "x",
+         "near_clip": c.near, "far_clip": c.far,
          "to_world": mi.ScalarTransform4f().look_at(c.origin.tolist(), (c.origin + c.forward).tolist(),
                                                      c.up.tolist()),
          "sampler": {"type": "independent", "sample_count": int(spp), "seed": 0},
          "film": {"type": "hdrfilm", "width": int(w), "height": int(h), "pixel_format": "rgb",
                   "rfilter": {"type": "box"}}}
-    if cam.f_stop > 0:
+    if cam.f_stop > 0 and cam.usd is None:
         d["type"] = "thinlens"
         d["aperture_radius"] = (cam.focal_length_mm / 1000.0) / (2.0 * cam.f_stop)
         d["focus_distance"] = cam.focus_distance_m
@@ -178,8 +187,9 @@ def emitter_dict(loaded) -> dict:
 
 def check_assets(loaded_shot) -> None:
     """Raise the located :class:`AssetError` of the first missing or unreadable file the shot names
-    (environment map, set meshes, terrain, leaf textures), before any simulation or rendering work."""
+    (environment map, USD camera, set meshes, terrain, leaf textures), before any simulation or rendering work."""
     emitter_dict(loaded_shot)
+    check_usd_camera(loaded_shot)
     for i in range(len(loaded_shot.shot.set)):
         set_mesh_arrays(loaded_shot, i)
     shot_terrain(loaded_shot)
@@ -230,7 +240,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     d: dict = {"type": "scene",
                "integrator": {"type": "leafpipe", "max_depth": int(shot.render.max_depth),
                               "clamp": float(shot.render.clamp)},
-               "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp),
+               "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp, loaded_shot.base_dir),
                "sky": emitter}
     objects = _static_objects(shot, set_shapes, bark_meshes(loaded_shot), terrain, floor)
     for key, o in objects:
@@ -251,11 +261,14 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     if shot.lighting.type == "sunsky":
         ground = linear_rec709(shot.ground.colour)
         scene.integrator().horizon = horizon_radiance(scene, ground, floor)
+    if shot.world.haze_distance_m > 0:
+        scene.integrator().haze = (float(shot.world.haze_distance_m), haze_radiance(scene), float(floor))
+    scene.integrator().exposure = exposure_scale(shot.camera)
     params = mi.traverse(scene)
     info = SceneInfo(shot=shot, width=int(w), height=int(h), n_leaves=n, leaf_mesh=leaf.mesh,
                      opacity_texture=leaf.opacity, detail_texture=leaf.detail, leaf_species=species,
                      leaf_tint=tint, objects=[o for _, o in objects], leaf_faces=leaf.faces, leaf_order=order,
-                     leaf_coords=None if order is None else quad_coordinates(order))
+                     leaf_coords=None if order is None else quad_coordinates(order), base_dir=loaded_shot.base_dir)
     if leaf.mesh is not None and leaf_instance:
         info.leaf_key = f"{LEAF_GROUP}.{LEAF_KEY}"
         info.leaf_instance = _instance_of(scene)
@@ -299,6 +312,25 @@ def horizon_radiance(scene, albedo, height: float, samples: int = 1 << 16):
     return float(height), mi.Color3f(*(float(x) for x in np.asarray(albedo, np.float64) / np.pi * e))
 
 
+def haze_radiance(scene, elevation_deg: float = 4.0, samples: int = 256):
+    """The colour of the haze: the mean radiance of the scene's emitters (the sky) seen just above the
+    horizon, over every azimuth (a fixed ring of directions). Returns a ``Color3f``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    az = 2.0 * np.pi * (np.arange(samples) + 0.5) / samples
+    el = np.radians(elevation_deg)
+    d = mi.Vector3f(*(np.stack([np.sin(az) * np.cos(el), np.full(samples, np.sin(el)), np.cos(az) * np.cos(el)])
+                      .astype(np.float32)))
+    si = dr.zeros(mi.SurfaceInteraction3f, samples)
+    si.wi = -d
+    total = mi.Color3f(0.0)
+    for emitter in scene.emitters():
+        total += mi.Color3f(emitter.eval(si))
+    e = np.asarray(total, np.float64).mean(axis=1)
+    return mi.Color3f(*(float(x) for x in e))
+
+
 def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> list[tuple[str, SceneObject]]:
     """(scene dict key, :class:`SceneObject`) of the ground, the procedural trunks, the set
     pieces (``set_shapes``: their loaded (shape, albedo)) and the from_mesh assets' bark
@@ -309,21 +341,28 @@ def _static_objects(shot, set_shapes, barks=(), terrain=None, floor=None) -> lis
 
     g = shot.ground
     ground_albedo = linear_rec709(g.colour)
+    ground_bsdf_dict = ground_bsdf(ground_albedo) if g.texture == "lawn" else _diffuse(ground_albedo)
     if terrain is None:
-        ground = mi.load_dict({"type": "rectangle", "bsdf": _diffuse(ground_albedo),
+        ground = mi.load_dict({"type": "rectangle", "bsdf": ground_bsdf_dict,
                                "to_world": mi.ScalarTransform4f().translate([0.0, g.height, 0.0])
                                @ mi.ScalarTransform4f().rotate([1, 0, 0], -90.0)
                                @ mi.ScalarTransform4f().scale([g.size_m / 2, g.size_m / 2, 1.0])})
     else:
-        ground = _mesh("ground", *terrain, _diffuse(ground_albedo), normals=vertex_normals(*terrain))
-    objects = [("ground", SceneObject("ground", ground, np.asarray(ground_albedo)))]
+        ground = _mesh("ground", *terrain, ground_bsdf_dict, normals=vertex_normals(*terrain))
+    objects = [("ground", SceneObject("ground", ground, np.asarray(ground_albedo), bool(g.holdout)))]
     bark = linear_rec709(BARK_SRGB)
     for name, verts, faces in trunks(shot, floor):
-        objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(bark)), np.asarray(bark))))
+        objects.append((name, SceneObject(name, _mesh(name, verts, faces, bark_bsdf(bark)), np.asarray(bark))))
     for s, (shape, albedo) in zip(shot.set, set_shapes, strict=True):
-        objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo))))
+        objects.append((f"set_{s.name}", SceneObject(s.name, shape, np.asarray(albedo), bool(s.holdout))))
+    backdrop = treeline_mesh(shot)
+    if backdrop is not None:
+        colour = linear_rec709(shot.world.backdrop.colour)
+        shape = _mesh("backdrop", *backdrop, twosided(_diffuse(colour)))
+        objects.append(("backdrop", SceneObject("backdrop", shape, np.asarray(colour))))
     for name, verts, faces, albedo in barks:
-        objects.append((name, SceneObject(name, _mesh(name, verts, faces, _diffuse(albedo)), np.asarray(albedo))))
+        objects.append((name, SceneObject(name, _mesh(name, verts, faces, bark_bsdf(albedo), smooth=True),
+                                          np.asarray(albedo))))
     return objects
 
 
