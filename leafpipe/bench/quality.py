@@ -43,57 +43,16 @@ from pathlib import Path
 
 import numpy as np
 
-EPS = 0.01
-TRIM = 1e-3          # fraction of pixels (largest errors) left out of the mean
-
-
-def rel_mse(x: np.ndarray, ref: np.ndarray, trim: float = TRIM) -> float:
-    """Relative MSE of ``x`` against ``ref`` (H, W, 3): the mean over pixels of the channel mean
-    of (x - ref)^2 / (ref^2 + 0.01), leaving out the ``trim`` fraction of pixels with the largest."""
-    x, ref = np.asarray(x, np.float64), np.asarray(ref, np.float64)
-    per_pixel = np.sort(((x - ref) ** 2 / (ref * ref + EPS)).reshape(-1, x.shape[-1]).mean(axis=1))
-    keep = per_pixel.size - int(per_pixel.size * float(trim))
-    return float(per_pixel[:max(keep, 1)].mean())
-
-
-def with_render(loaded, **fields):
-    """A copy of the :class:`leafpipe.config.LoadedShot` with ``render`` fields replaced."""
-    from leafpipe.config.loader import LoadedShot
-
-    shot = loaded.shot
-    shot = shot.model_copy(update={"render": shot.render.model_copy(update=fields)})
-    return LoadedShot(shot, loaded.path, loaded.raw, loaded.overrides, loaded.lines)
-
-
-def _render(loaded, frame: int, tmp: str, name: str) -> tuple[dict, dict]:
-    """Render ``frame`` to ``tmp/name.####.exr``; return (RGB layers read back, stage seconds)."""
-    from leafpipe.render.outputs.exr import read_exr
-    from leafpipe.render.frame import render_frames
-
-    rep = render_frames(loaded, [frame], f"{tmp}/{name}.####.exr", log_json=False, progress=False)[0]
-    ch, _ = read_exr(rep.path)
-    layers = {"beauty": np.stack([ch[c] for c in "RGB"], -1).astype(np.float64)}
-    if "denoised.R" in ch:
-        layers["denoised"] = np.stack([ch[f"denoised.{c}"] for c in "RGB"], -1).astype(np.float64)
-    return layers, rep.seconds
-
-
-def time_to_reach(seconds: list[float], errors: list[float], target: float) -> float | None:
-    """Seconds at which a (seconds, relMSE) curve first reaches ``target``, log-log interpolated
-    between the measured points around it; the first point's seconds if it starts below; None if
-    it never gets there."""
-    if errors[0] <= target:
-        return seconds[0]
-    for (t0, e0), (t1, e1) in zip(zip(seconds, errors, strict=True), zip(seconds[1:], errors[1:], strict=True), strict=False):
-        if e1 <= target < e0:
-            f = (math.log(e0) - math.log(target)) / (math.log(e0) - math.log(e1))
-            return math.exp(math.log(t0) + f * (math.log(t1) - math.log(t0)))
-    return None
+from leafpipe.bench.measure import EPS, TRIM, _render, bias, rel_mse, time_to_reach, with_render  # noqa: F401
 
 
 def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp: int = 256,
-                  target_spp: int = 16, target: float | None = None, repeats: int = 3) -> dict:
-    """Render the reference and the spp sweep of ``frame`` and compare (see the module docstring).
+                  target_spp: int = 16, target: float | None = None, repeats: int = 3,
+                  levers: tuple[str, ...] = ()) -> dict:
+    """Render the reference and the spp sweep of ``frame`` and compare (see the module docstring);
+    with ``levers`` (names of :data:`leafpipe.bench.levers.LEVERS`) also each cost lever alone and
+    together (:func:`leafpipe.bench.levers.bench_levers`): then ``levers`` holds them, ``speedup``
+    is the best lever's and ``speedup_denoise`` the denoiser's (otherwise ``speedup``).
 
     Returns:
         ``{"frame", "resolution", "leaves", "ref_spp", "ref_s", "rows": [{"spp", "spp_rendered", "seconds_raw",
@@ -117,19 +76,32 @@ def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp
             row = _sweep_row(with_render(loaded, spp=spp, denoise=True), frame, tmp, ref["beauty"],
                              repeats if spp <= 16 else 1)
             rows.append({"spp": spp, "spp_rendered": sum(split_spp(spp, n_sub)), **row})
-    return {"frame": frame, "resolution": list(shot.render.resolution), "leaves": shot.leaves.count,
-            "ref_spp": ref_spp, "ref_s": round(sum(ref_t.values()), 3), "trim": TRIM, "rows": rows,
-            **_target(rows, target_spp, target),
-            "speedup_by_target_spp": {str(r["spp"]): _target(rows, r["spp"], None)["speedup"] for r in rows}}
+        report = {"frame": frame, "resolution": list(shot.render.resolution), "leaves": shot.leaves.count,
+                  "ref_spp": ref_spp, "ref_s": round(sum(ref_t.values()), 3), "trim": TRIM, "rows": rows,
+                  **_target(rows, target_spp, target),
+                  "speedup_by_target_spp": {str(r["spp"]): _target(rows, r["spp"], None)["speedup"] for r in rows}}
+        if levers:
+            from leafpipe.bench.levers import bench_levers
+
+            report["levers"] = bench_levers(loaded, frame, tmp, ref["beauty"], rows, report["target_relmse"],
+                                            levers, ref_spp, max_spp, repeats)
+            report["speedup_denoise"] = report["speedup"]
+            best = max((v for v in report["levers"].values() if v.get("speedup")), key=lambda v: v["speedup"],
+                       default=None)
+            report["speedup"] = best["speedup"] if best else None
+            report["best_lever"] = best["name"] if best else None
+    return report
 
 
 def _sweep_row(loaded, frame: int, tmp: str, ref: np.ndarray, repeats: int) -> dict:
-    """Seconds (least of ``repeats`` renders) and relMSE (trimmed and not) of one spp of the sweep."""
+    """Seconds (least of ``repeats`` renders), relMSE (trimmed and not) and mean-luminance bias of
+    one spp of the sweep."""
     runs = [_render(loaded, frame, tmp, f"spp{loaded.shot.render.spp}") for _ in range(repeats)]
     layers = runs[0][0]
     return {"seconds_raw": round(min(sum(t.values()) - t["denoise"] for _, t in runs), 4),
             "seconds_denoised": round(min(sum(t.values()) for _, t in runs), 4),
             "relmse_raw": rel_mse(layers["beauty"], ref), "relmse_denoised": rel_mse(layers["denoised"], ref),
+            "bias_raw": round(bias(layers["beauty"], ref), 5), "bias_denoised": round(bias(layers["denoised"], ref), 5),
             "relmse_raw_all": rel_mse(layers["beauty"], ref, 0.0),
             "relmse_denoised_all": rel_mse(layers["denoised"], ref, 0.0)}
 

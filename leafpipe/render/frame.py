@@ -25,7 +25,8 @@ Channels (EXR type): ``R G B A`` HALF (A = AOV coverage; the visible sky stays i
 ``denoised.R/G/B`` HALF (:mod:`.outputs.denoise`, when ``render.denoise``), ``Z`` FLOAT, ``N.X/Y/Z`` HALF,
 ``albedo.R/G/B`` HALF, ``motion.X/Y`` FLOAT, ``CryptoLeaf00..02`` and ``CryptoObject00..02``
 ``.R/G/B/A`` FLOAT, ``shadow.R/G/B`` HALF (with holdouts: the holdouts' direct light with the
-leaves' shadows over without, 1 elsewhere; ``plate x shadow`` under the beauty ``over`` is the comp). Colour channels are in the shot's output space
+leaves' shadows over without, 1 elsewhere; ``plate x shadow`` under the beauty ``over`` is the comp), ``spp``
+FLOAT (samples traced per pixel, with ``render.adaptive``). Colour channels are in the shot's output space
 (``outputs.exr.colour_space``, ACEScg by default), stamped in ``chromaticities``.
 """
 
@@ -54,10 +55,11 @@ HALF = "half"
 FLOAT = "float"
 
 
-def channel_types(layers, denoise: bool = True, holdouts: bool = False) -> dict[str, str]:
+def channel_types(layers, denoise: bool = True, holdouts: bool = False, adaptive: bool = False) -> dict[str, str]:
     """EXR channel name -> ``"half"`` / ``"float"`` for the requested layers (RGBA always),
-    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default) and
-    ``shadow.R/G/B`` (HALF) when the shot has ``holdouts`` and the layer is asked for."""
+    ``denoised.R/G/B`` (HALF) when ``denoise`` (``render.denoise``, on by default),
+    ``shadow.R/G/B`` (HALF) when the shot has ``holdouts`` and the layer is asked for, and ``spp``
+    (FLOAT: the samples traced in each pixel) when ``adaptive`` (``render.adaptive``)."""
     t = {c: HALF for c in "RGBA"}
     if holdouts and "shadow" in layers:
         t.update({f"shadow.{c}": HALF for c in "RGB"})
@@ -71,6 +73,8 @@ def channel_types(layers, denoise: bool = True, holdouts: bool = False) -> dict[
         t.update({f"albedo.{c}": HALF for c in "RGB"})
     if "motion" in layers:
         t.update({f"motion.{c}": FLOAT for c in "XY"})
+    if adaptive:
+        t["spp"] = FLOAT
     for layer, typ in (("crypto_leaf", "CryptoLeaf"), ("crypto_object", "CryptoObject")):
         if layer in layers:
             t.update({f"{typ}{k:02d}.{c}": FLOAT for k in range(3) for c in "RGBA"})
@@ -377,6 +381,9 @@ class _Job:
     base_header: dict             # all but leafpipe/frame is constant
     integrator: object = None     # the scene's render.tracing.integrator.LeafpipeIntegrator
     context: object = None        # its render.tracing.integrator.FrameContext
+    simplifier: object = None     # render.tracing.simplify.Simplifier (render.simplify), or None
+    held_positions: object = None  # the (12N,) quads of the first frame (the held leaves'), with a simplifier
+    simplify_faces: dict = field(default_factory=dict)   # the leaf meshes' full faces, the held leaves' camera
 
 
 def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str,
@@ -395,20 +402,38 @@ def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], com
     source = leaf_source if leaf_source is not None else SimLeafSource(loaded_shot)
     n = int(source.n_leaves)
     leaf_instance, held = _leaf_layout(loaded_shot, source, leaf_instance, hold)
+    held_positions = None
     with progress_events.stage("scene and BVH build", _scene_text(loaded_shot, n, held)):
         scene, params, info = build_scene(loaded_shot, n, source.static, leaf_instance=leaf_instance, held=held)
         if info.held is not None:           # they stand still: their quads at the first frame, once
             start = int(loaded_shot.shot.frames.start)
-            set_held_positions(info.held, _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0)))))
+            held_positions = _evaluated(source.vertex_positions(_evaluated(source.state(start, 0.0))))
+            if not loaded_shot.shot.render.simplify.enabled:     # else built per camera (_simplify_held)
+                set_held_positions(info.held, held_positions)
     leaf_ids = _leaf_ids(source) if n else None
     integrator = scene.integrator()
     integrator.context = frame_context(info, leaf_ids)
     integrator.held_scene = info.held.scene if info.held is not None else None
-    return _Job(loaded_shot, source, scene, params, info, leaf_ids,
-                channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise,
-                              has_holdouts(loaded_shot.shot)),
-                header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
-                integrator.context)
+    job = _Job(loaded_shot, source, scene, params, info, leaf_ids,
+               channel_types(list(loaded_shot.shot.outputs.exr.layers), loaded_shot.shot.render.denoise,
+                             has_holdouts(loaded_shot.shot), loaded_shot.shot.render.adaptive.threshold > 0),
+               header_for(loaded_shot, frames[0] if frames else 0, command_line), integrator,
+               integrator.context)
+    if n and loaded_shot.shot.render.simplify.enabled:
+        job.simplifier, job.held_positions = _simplifier(loaded_shot, source, info), held_positions
+    return job
+
+
+def _simplifier(loaded_shot, source: LeafSource, info):
+    """The shot's :class:`leafpipe.render.tracing.simplify.Simplifier` (``render.simplify``)."""
+    from leafpipe.render.tracing.leaves import leaf_statics
+    from leafpipe.render.tracing.simplify import Simplifier
+
+    n = int(source.n_leaves)
+    species, tint = leaf_statics(source.static, n, loaded_shot.shot)
+    static = source.static
+    ids = static.get("leaf_ids") if isinstance(static, dict) else getattr(static, "leaf_ids", None)
+    return Simplifier(loaded_shot.shot, np.arange(n) if ids is None else np.asarray(ids), tint, species)
 
 
 def _scene_text(loaded_shot, n: int, held) -> str:
@@ -482,6 +507,7 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
     sums = _render_samples(job, frame, clock)
     aov = aov_result(sums, info, job.leaf_ids, info.camera(frame).far)
     beauty = sums.beauty(info.height, info.width)
+    spp = getattr(sums, "spp", None)        # adaptive sampling: the samples traced per pixel
     del sums                    # the sample groups: not kept through the write (the frame's memory peak)
     clock.lap("aov")
     denoised = _denoised(job, beauty, aov)
@@ -489,6 +515,9 @@ def _render_frame(job: _Job, frame: int, path: str, writer) -> FrameReport:
 
     cam = info.camera(frame)
     ch, header = _frame_channels(job, frame, beauty, aov, denoised)
+    if "spp" in job.types:
+        ch["spp"] = (np.zeros(info.width * info.height) if spp is None else spp).reshape(
+            info.height, info.width).astype(np.float32)
     stats = writer(path, ch, half_channels={c for c, v in job.types.items() if v == HALF},
                    compression=shot.outputs.exr.compression, header=header,
                    world_to_camera=cam.world_to_camera(), world_to_ndc=cam.world_to_ndc())
@@ -507,22 +536,52 @@ def _render_samples(job: _Job, frame: int, clock: _Clock):
     from leafpipe.render.tracing.integrator import render_tile, set_frame, tiles
 
     shot, info = job.loaded.shot, job.info
-    offsets = shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples)
-    spps = split_spp(shot.render.spp, len(offsets))
+    r = shot.render
+    offsets = shutter_offsets(r.motion_blur.shutter_deg, r.motion_blur.samples)
+    spps = split_spp(r.spp, len(offsets))
+    adaptive = r.adaptive.threshold > 0
     sums = FrameSums(info.width * info.height, info.n_leaves)
     want_motion = "motion.X" in job.types
+    _simplify_held(job, frame)
+    clock.lap("bvh_update")
     for k in sorted(range(len(offsets)), key=lambda k: (abs(offsets[k]) < 1e-12, k)):
         t = frame + offsets[k]
         state, pos = _pose(job, frame, offsets[k], clock)
         disp = job.source.displacement(state, frame, pos) if info.n_leaves and want_motion else None
         set_frame(job.context, info.camera(t), info.camera(t + 1.0), disp)
         clock.lap("simulate")
+        if adaptive:
+            sums.add_mean(_adaptive_subframe(job, frame, k, len(offsets), clock))
+            continue
         for i, (p0, p1) in enumerate(tiles(info.width * info.height, spps[k])):
             tile = render_tile(job.scene, job.integrator, info.width, info.height, p0, p1, spps[k],
-                               frame_seed(shot.seed, frame, k, i))
+                               frame_seed(shot.seed, frame, k, i), pixel_filter=r.filter)
             clock.lap("render")
             sums.add(tile, p0, p1, spps[k])
             clock.lap("aov")
+    return sums
+
+
+def _adaptive_subframe(job: _Job, frame: int, k: int, n_sub: int, clock: _Clock):
+    """Sub-frame ``k``'s samples by adaptive sampling (:mod:`.tracing.adaptive`); its tile ``t`` of
+    pass ``j`` draws from ``frame_seed(shot seed, frame, "k:aj", t)``."""
+    from leafpipe.render.tracing import adaptive
+    from leafpipe.render.tracing.integrator import TILE_SAMPLES, render_tile
+
+    shot, info = job.loaded.shot, job.info
+
+    def trace(pixels, spp, tag):
+        clock.lap("aov")
+        tile = render_tile(job.scene, job.integrator, info.width, info.height, 0, 0, spp,
+                           frame_seed(shot.seed, frame, f"{k}:a{tag[0]}", tag[1]),
+                           pixel_filter=shot.render.filter, pixels=pixels)
+        clock.lap("render")
+        return tile
+
+    a = shot.render.adaptive
+    p = adaptive.plan(a, split_spp(a.min_spp, n_sub)[k], split_spp(a.max_spp, n_sub)[k], n_sub)
+    sums, _ = adaptive.render_subframe(trace, info.width, info.height, p, info.n_leaves, TILE_SAMPLES)
+    clock.lap("aov")
     return sums
 
 
@@ -533,12 +592,71 @@ def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
     state = _evaluated(job.source.state(frame, offset))
     clock.lap("simulate")
     pos = _evaluated(job.source.vertex_positions(state))
+    if job.simplifier is not None:
+        pos = _simplified(job, pos, state, frame + offset)
     set_leaf_positions(job.params, job.info, pos)
     set_camera(job.params, job.info, frame + offset)
     clock.lap("geometry")
     job.params.update()
     clock.lap("bvh_update")
     return state, pos
+
+
+def _simplified(job: _Job, pos, state, t: float):
+    """The leaves' quads at time ``t`` after stochastic simplification (:mod:`.tracing.simplify`):
+    the leaf mesh keeps the faces of the survivors only (a smaller BVH), their tints set on it and
+    in the AOV context (all leaves' quads are returned)."""
+    import mitsuba as mi
+
+    from leafpipe.render.tracing.leafmesh import gather_quads
+
+    info, ctx = job.info, job.context
+    vel = getattr(state, "velocity", None)
+    pos, tint, k = job.simplifier.apply(gather_quads(pos, None), None if vel is None else mi.Vector3f(vel),
+                                        info.camera(t))
+    base = info.leaf_order if info.leaf_order is not None else np.arange(info.n_leaves)
+    ctx.leaf_order = _survivor_faces(job.params, info.leaf_key, job.simplify_faces, "main", base, k, tint)
+    ctx.leaf_tint = mi.Color3f(tint)
+    return pos
+
+
+def _survivor_faces(params, key: str, cache: dict, name: str, quad_leaves: np.ndarray, k, tint):
+    """Give the leaf mesh ``key`` of ``params`` the faces of its quads whose leaf survives (``k > 0``;
+    at least one quad, as a mesh needs a face) and their tints; returns the leaf of each of its
+    faces' quads (mi.UInt32), the AOV context's order. ``cache[name]``: the mesh's full faces."""
+    import mitsuba as mi
+
+    from leafpipe.render.tracing.simplify import face_tints
+
+    if name not in cache:
+        cache[name] = np.asarray(params[f"{key}.faces"], np.uint32).reshape(-1, 6)
+    keep = np.flatnonzero(np.asarray(k)[quad_leaves] > 0)
+    keep = keep if keep.size else np.zeros(1, np.int64)
+    order = mi.UInt32(np.asarray(quad_leaves, np.uint32)[keep])
+    params[f"{key}.faces"] = mi.UInt32(cache[name][keep].reshape(-1))
+    params[f"{key}.face_tint"] = face_tints(tint, order)
+    return order
+
+
+def _simplify_held(job: _Job, frame: int) -> None:
+    """The held leaves simplified as seen at ``frame``: their BVH rebuilt when the camera moved since
+    the last frame (they stand still, so nothing else changes what is kept)."""
+    from leafpipe.render.tracing.held import set_held_positions
+    from leafpipe.render.tracing.leafmesh import gather_quads
+    from leafpipe.render.tracing.leaves import LEAF_KEY
+
+    held = job.info.held
+    if job.simplifier is None or held is None:
+        return
+    cam = job.info.camera(frame)
+    key = np.concatenate([cam.origin, cam.forward, cam.up, [cam.focal_px]]).tobytes()
+    if job.simplify_faces.get("held_camera") == key:
+        return
+    pos, tint, k = job.simplifier.apply(gather_quads(job.held_positions, None), None, cam)
+    job.context.held_order = _survivor_faces(held.params, LEAF_KEY, job.simplify_faces, "held",
+                                             np.asarray(held.order), k, tint)
+    set_held_positions(held, pos)
+    job.simplify_faces["held_camera"] = key
 
 
 def _denoised(job: _Job, beauty: np.ndarray, aov) -> np.ndarray | None:
