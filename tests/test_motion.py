@@ -15,7 +15,7 @@ import pytest
 
 from conftest import SCENES
 
-LEAVES, SECONDS = 400, 8.0
+LEAVES, SECONDS = 2000, 8.0       # 400 leaves sampled the edge-on share at 18 % where 2000 and the 6000-leaf bench give 13-14 %
 
 
 def _arrays(shot: str, extra=()):

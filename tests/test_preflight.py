@@ -322,12 +322,12 @@ def test_render_memory_counts_pixels(tmp_path):
     line = refused("validate", DEFAULT, "-D", "render.resolution=[16384, 16384]")
     assert "(-D render.resolution=[16384, 16384]): render.resolution: resolution needs about 500.5 GiB to render" \
         in line and "(got [16384, 16384], expected at most " in line
-    # 4096 x 4096 x 2000 B + 70000 x 2400 B + 320 MiB + 10 MiB of trees = 31.7 GiB
-    assert "render.resolution: resolution needs about 31.7 GiB to render" in refused(
+    # 4096 x 4096 x 2000 B + 85000 x 2400 B + 320 MiB + 41 MiB of trees = 31.8 GiB
+    assert "render.resolution: resolution needs about 31.8 GiB to render" in refused(
         "farm", "openjd", DEFAULT, "-D", "render.resolution=[4096, 4096]", "-o", str(tmp_path / "b"))
     rc, out, err = leafpipe("farm", "openjd", DEFAULT, "-D", "render.resolution=[4096, 4096]",
                             "--worker-memory", "64", "-o", str(tmp_path / "b"))
-    assert rc == 0 and "~31.7 GiB to render" in out, err
+    assert rc == 0 and "~31.8 GiB to render" in out, err
 
 
 @pytest.mark.slow
