@@ -232,3 +232,24 @@ def test_bench_quality_levers_json(capsys, llvm):
             assert v["speedup"] == pytest.approx(t_plain / v["seconds_to_target"], rel=2e-2)
     best = max((v["speedup"] for v in lev.values() if v["speedup"]), default=None)
     assert r["speedup"] == best and r["speedup_denoise"] == lev["denoise"]["speedup"]
+
+
+@pytest.mark.slow
+def test_simplify_keeps_the_mean_luminance_over_motion_blur_sub_frames(tmp_path, llvm):
+    """Frame 1040 of the default shot at 160x90, 8 spp, three motion-blur sub-frames, with and
+    without ``render.simplify``: the mean luminance of the beauty within 1 % (Eq. (3) keeps the
+    expected coverage). Bug caught: the leaf mesh's faces re-assigned to the survivors' in every
+    sub-frame, which left the rays hitting corrupt triangles from the second sub-frame on (the
+    frame 40 % darker, smeared quads over the sky)."""
+    from leafpipe.cli import main
+
+    base = ["render", str(SCENES / "default.yaml"), "--res", "160x90", "--spp", "8", "--frames", "1040", "-q"]
+    assert main([*base, "--out", str(tmp_path / "plain")]) == 0
+    assert main([*base, "-D", "render.simplify.enabled=true", "--out", str(tmp_path / "simp")]) == 0
+
+    def mean_y(d):
+        ch = _exr(tmp_path / d / "garden.1040.exr")
+        return float(np.mean(0.2126 * ch["R"] + 0.7152 * ch["G"] + 0.0722 * ch["B"], dtype=np.float64))
+
+    plain, simp = mean_y("plain"), mean_y("simp")
+    assert abs(simp / plain - 1.0) < 0.01, (simp, plain)

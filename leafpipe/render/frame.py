@@ -383,7 +383,7 @@ class _Job:
     context: object = None        # its render.tracing.integrator.FrameContext
     simplifier: object = None     # render.tracing.simplify.Simplifier (render.simplify), or None
     held_positions: object = None  # the (12N,) quads of the first frame (the held leaves'), with a simplifier
-    simplify_faces: dict = field(default_factory=dict)   # the leaf meshes' full faces, the held leaves' camera
+    simplify_faces: dict = field(default_factory=dict)   # the held leaves' camera when last simplified
 
 
 def _prepare(loaded_shot, leaf_source: LeafSource | None, frames: list[int], command_line: str,
@@ -604,8 +604,8 @@ def _pose(job: _Job, frame: int, offset: float, clock: _Clock):
 
 def _simplified(job: _Job, pos, state, t: float):
     """The leaves' quads at time ``t`` after stochastic simplification (:mod:`.tracing.simplify`):
-    the leaf mesh keeps the faces of the survivors only (a smaller BVH), their tints set on it and
-    in the AOV context (all leaves' quads are returned)."""
+    left-out leaves collapse to their centres (degenerate quads no ray hits), the survivors' tints
+    are set on the leaf mesh and in the AOV context (all leaves' quads are returned)."""
     import mitsuba as mi
 
     from leafpipe.render.tracing.leafmesh import gather_quads
@@ -615,25 +615,24 @@ def _simplified(job: _Job, pos, state, t: float):
     pos, tint, k = job.simplifier.apply(gather_quads(pos, None), None if vel is None else mi.Vector3f(vel),
                                         info.camera(t))
     base = info.leaf_order if info.leaf_order is not None else np.arange(info.n_leaves)
-    ctx.leaf_order = _survivor_faces(job.params, info.leaf_key, job.simplify_faces, "main", base, k, tint)
+    ctx.leaf_order = _leaf_tints(job.params, info.leaf_key, base, tint)
     ctx.leaf_tint = mi.Color3f(tint)
     return pos
 
 
-def _survivor_faces(params, key: str, cache: dict, name: str, quad_leaves: np.ndarray, k, tint):
-    """Give the leaf mesh ``key`` of ``params`` the faces of its quads whose leaf survives (``k > 0``;
-    at least one quad, as a mesh needs a face) and their tints; returns the leaf of each of its
-    faces' quads (mi.UInt32), the AOV context's order. ``cache[name]``: the mesh's full faces."""
+def _leaf_tints(params, key: str, quad_leaves: np.ndarray, tint):
+    """Set the tints ``tint`` (per leaf) on the faces of leaf mesh ``key`` of ``params``, whose quads
+    are those of the leaves ``quad_leaves``; returns their order (mi.UInt32, the AOV context's).
+
+    The mesh keeps all its faces: re-assigning a Mitsuba 3.9.1 mesh's ``faces`` between the
+    motion-blur sub-frames of a frame corrupts what rays hit (measured: the default shot's frame
+    1040 at 160x90 went 16-40 % darker with 2 or 3 sub-frames, with the same faces assigned
+    again, and not at all with one), so left-out leaves stay in the BVH as collapsed quads."""
     import mitsuba as mi
 
     from leafpipe.render.tracing.simplify import face_tints
 
-    if name not in cache:
-        cache[name] = np.asarray(params[f"{key}.faces"], np.uint32).reshape(-1, 6)
-    keep = np.flatnonzero(np.asarray(k)[quad_leaves] > 0)
-    keep = keep if keep.size else np.zeros(1, np.int64)
-    order = mi.UInt32(np.asarray(quad_leaves, np.uint32)[keep])
-    params[f"{key}.faces"] = mi.UInt32(cache[name][keep].reshape(-1))
+    order = mi.UInt32(np.asarray(quad_leaves, np.uint32))
     params[f"{key}.face_tint"] = face_tints(tint, order)
     return order
 
@@ -653,8 +652,7 @@ def _simplify_held(job: _Job, frame: int) -> None:
     if job.simplify_faces.get("held_camera") == key:
         return
     pos, tint, k = job.simplifier.apply(gather_quads(job.held_positions, None), None, cam)
-    job.context.held_order = _survivor_faces(held.params, LEAF_KEY, job.simplify_faces, "held",
-                                             np.asarray(held.order), k, tint)
+    job.context.held_order = _leaf_tints(held.params, LEAF_KEY, np.asarray(held.order), tint)
     set_held_positions(held, pos)
     job.simplify_faces["held_camera"] = key
 
