@@ -237,8 +237,12 @@ def terrain_mesh(shot, base_dir) -> tuple[np.ndarray, np.ndarray] | None:
 def ground_floor(shot, base_dir) -> float:
     """The height of the simulation's flat-plane landing: the terrain's lowest vertex, or
     ``ground.height`` without a terrain (module docstring)."""
-    t = terrain_mesh(shot, base_dir)
-    return float(shot.ground.height) if t is None else float(t[0][:, 1].min())
+    return floor_of(shot, terrain_mesh(shot, base_dir))
+
+
+def floor_of(shot, terrain) -> float:
+    """:func:`ground_floor` of a terrain already read (:func:`terrain_mesh`'s result, or None)."""
+    return float(shot.ground.height) if terrain is None else float(terrain[0][:, 1].min())
 
 
 def ground_collider(shot, base_dir) -> tuple[str, np.ndarray, np.ndarray] | None:

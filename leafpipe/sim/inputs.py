@@ -214,7 +214,7 @@ def sim_inputs(shot, base_dir=None) -> SimInputs:
     Returns:
         :class:`SimInputs`: population, emitters, wind, clock and ground, frozen.
     """
-    from leafpipe.scene.terrain import ground_floor, terrain_mesh
+    from leafpipe.scene.terrain import floor_of, terrain_mesh
 
     w, g, sim = shot.wind, shot.wind.gust, shot.simulation
     pre = float(sim.preroll_s)       # shot times (first frame = 0) -> simulation times (start = 0)
@@ -228,8 +228,8 @@ def sim_inputs(shot, base_dir=None) -> SimInputs:
     clock = Clock(dt=float(sim.dt_s), wind_dt=float(sim.wind_dt_s), preroll=pre)
     # the analytic plane at the terrain's lowest point (ground.height without one); the terrain's
     # collider catches the leaves above it
-    ground = Ground(height=ground_floor(shot, base_dir), settle_time=float(shot.ground.settle_time_s),
-                    terrain=terrain_mesh(shot, base_dir))
+    terrain = terrain_mesh(shot, base_dir)       # read once: the plane at its lowest point, and the heights
+    ground = Ground(height=floor_of(shot, terrain), settle_time=float(shot.ground.settle_time_s), terrain=terrain)
     return SimInputs(population=_population(shot), emitters=_emitters(shot, base_dir), wind=wind, clock=clock,
                      ground=ground, collision=_collision(shot, base_dir))
 

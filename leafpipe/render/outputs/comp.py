@@ -59,15 +59,14 @@ def read_plate(path: Path, width: int, height: int, space: str) -> np.ndarray:
 
 def plate_for(template: str, frame: int | None) -> Path:
     """The plate of ``frame``: ``template`` with its run of ``#`` replaced by the zero-padded frame
-    number (at least as many digits as ``#``), or the one image ``template`` for every frame."""
-    import re
+    number (:func:`leafpipe.frames.frame_path`), or the one image ``template`` for every frame."""
+    from leafpipe.frames import frame_path
 
-    m = re.search(r"#+", template)
-    if m is None:
+    if "#" not in template:
         return Path(template)
     if frame is None:
         raise InputError(f"--plate: {template}: a #### plate needs frame numbers in the EXR names")
-    return Path(template[:m.start()] + f"{frame:0{len(m.group())}d}" + template[m.end():])
+    return Path(frame_path(template, frame))
 
 
 def comp_image(channels: dict, header: dict, plate: np.ndarray, exposure: float) -> np.ndarray:
