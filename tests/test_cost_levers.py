@@ -65,11 +65,14 @@ def test_plan_counts():
     assert (p.first, p.passes, p.max_spp) == (4, 2, 16) and p.threshold == pytest.approx(0.03)
 
 
-def _fake_trace(sigma: np.ndarray):
-    """A tracer whose pixel p's samples are 1 + sigma[p] * N(0, 1), seeded by (pixels, tag) alone."""
+def _fake_trace(sigma: np.ndarray, calls: list | None = None):
+    """A tracer whose pixel p's samples are 1 + sigma[p] * N(0, 1), seeded by (pixels, tag) alone;
+    ``calls`` gets (pass, spp, first_index) of each call."""
     import mitsuba as mi
 
-    def trace(pixels, spp, tag):
+    def trace(pixels, spp, tag, first_index):
+        if calls is not None:
+            calls.append((tag[0], spp, first_index))
         rng = np.random.default_rng([int(tag[0]), int(tag[1]), int(pixels[0]), len(pixels)])
         v = 1.0 + np.repeat(sigma[pixels], spp) * rng.standard_normal(len(pixels) * spp)
         return {"rgb": mi.Color3f(*(mi.Float(v.astype(np.float32)) for _ in range(3)))}
@@ -97,8 +100,12 @@ def test_adaptive_stops_below_threshold_and_is_deterministic():
     box = sum(pad[i:i + h, j:j + w] for i in range(3) for j in range(3)) / 9.0
     stopped = n < p.max_spp
     assert (box[stopped] <= p.threshold + 1e-12).all()
-    again, _ = render_subframe(_fake_trace(sigma), w, h, p, 0, 1 << 20)
+    calls: list = []
+    again, _ = render_subframe(_fake_trace(sigma, calls), w, h, p, 0, 1 << 20)
     np.testing.assert_array_equal(again.samples, sums.samples)
+    # each pass's first sample index (render.sampler: sobol) is the count an active pixel has so far
+    by_pass = {j: (spp, first) for j, spp, first in calls}
+    assert by_pass[0] == (4, 0) and all(by_pass[j][1] == 4 << (j - 1) for j in by_pass if j)
     np.testing.assert_array_equal(again.rgb, sums.rgb)
 
 
@@ -176,7 +183,7 @@ def test_simplifier_keeps_close_leaves_and_shrinks_far_ones():
 
 
 # ----------------------------------------------------------------------------- all levers in a frame
-LEVERS_ON = ["-D", "render.simplify.enabled=true", "-D", "render.filter=blackman-harris",
+LEVERS_ON = ["-D", "render.simplify.enabled=true", "-D", "render.filter=blackman-harris", "-D", "render.sampler=sobol",
              "-D", "render.adaptive.threshold=0.01", "-D", "render.adaptive.min_spp=4",
              "-D", "render.adaptive.max_spp=16"]
 
@@ -190,7 +197,7 @@ def _exr(path):
 
 @pytest.mark.slow
 def test_every_lever_on_reruns_and_chunks_bit_identical(tmp_path, llvm):
-    """Frames 1060-1061 with simplify, a Blackman-Harris filter and adaptive sampling on: rendered
+    """Frames 1060-1061 with simplify, a Blackman-Harris filter, the Sobol sampler and adaptive sampling on: rendered
     twice in one job and once frame by frame, every channel the same bits; the ``spp`` channel
     holds even per-sub-frame counts within [min, max]. Bugs caught: a seed of the pass or tile
     that depends on the job (chunk), a plan drawn from a global RNG."""

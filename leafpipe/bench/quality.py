@@ -1,6 +1,8 @@
 """``bench quality``: error against compute, raw beauty and denoised layer, on one frame.
 
-Renders the frame at a high-spp reference (``ref_spp``, 1024 by default), then at spp 1, 2, 4 ...
+Every cost lever of the shot is turned off first (:func:`levers_off`: the independent sampler, the
+box filter, no adaptive sampling, no simplification), so ``plain`` is the same baseline whatever
+the shot's defaults. Renders the frame at a high-spp reference (``ref_spp``, 1024 by default), then at spp 1, 2, 4 ...
 ``max_spp`` (256), each through the real frame loop (:func:`leafpipe.render.frame.render_frames`,
 denoise on) and read back from its EXR. Per spp it records the frame's seconds (all stages; the raw
 beauty's without the ``denoise`` stage), the samples actually rendered (each motion-blur sub-frame
@@ -62,6 +64,7 @@ def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp
     """
     from leafpipe.render.frame import shutter_offsets, split_spp
 
+    loaded = levers_off(loaded)
     shot = loaded.shot
     frame = shot.frames.start if frame is None else int(frame)
     n_sub = len(shutter_offsets(shot.render.motion_blur.shutter_deg, shot.render.motion_blur.samples))
@@ -91,6 +94,16 @@ def bench_quality(loaded, frame: int | None = None, ref_spp: int = 1024, max_spp
             report["speedup"] = best["speedup"] if best else None
             report["best_lever"] = best["name"] if best else None
     return report
+
+
+def levers_off(loaded):
+    """The shot with every cost lever off (the reference and the ``plain`` rows): the independent
+    sampler, the box filter, no adaptive sampling, no simplification; the levers are then turned
+    on one by one (:mod:`.levers`), whatever the shot's own ``render`` says."""
+    r = loaded.shot.render
+    return with_render(loaded, sampler="independent", filter="box",
+                       adaptive=r.adaptive.model_copy(update={"threshold": 0.0}),
+                       simplify=r.simplify.model_copy(update={"enabled": False}))
 
 
 def _sweep_row(loaded, frame: int, tmp: str, ref: np.ndarray, repeats: int) -> dict:

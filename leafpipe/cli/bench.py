@@ -138,15 +138,17 @@ def cmd_bench_quality(args) -> int:
 
 
 def _levers(text: str) -> tuple[str, ...]:
-    """``--levers``: comma-separated names of :data:`leafpipe.bench.levers.LEVERS`, or ``none``."""
-    from leafpipe.bench.levers import LEVERS
+    """``--levers``: comma-separated lever names (:func:`leafpipe.bench.levers.atoms_of`), or ``none``."""
+    from leafpipe.bench.levers import atoms_of
 
     names = tuple(x.strip() for x in text.split(",") if x.strip())
     if names == ("none",):
         return ()
-    bad = [x for x in names if x not in LEVERS]
-    if bad:
-        raise InputError(f"--levers: unknown {', '.join(bad)} (known: {', '.join(LEVERS)}, or none)")
+    for x in names:
+        try:
+            atoms_of(x)
+        except ValueError as e:
+            raise InputError(f"--levers: {e}") from None
     return names
 
 
@@ -233,9 +235,10 @@ def _add_render(bench_sub) -> None:
     q.add_argument("--target-spp", type=int, default=16, metavar="N",
                    help="target relMSE = the raw beauty's at N spp (default 16)")
     q.add_argument("--target", type=float, metavar="RELMSE", help="target relMSE (overrides --target-spp)")
-    q.add_argument("--levers", default="plain,simplify,adaptive,filter,denoise,all", metavar="LIST",
-                   help="cost levers compared, each alone and all together (default: all six; none: only "
-                        "the raw/denoised sweep); the JSON's speedup is then the best lever's")
+    q.add_argument("--levers", default="plain,simplify,adaptive,filter,sobol,denoise,all", metavar="LIST",
+                   help="cost levers compared: plain, simplify, adaptive, filter, sobol, denoise, all, or "
+                        "several joined by + (sobol+adaptive+denoise); default: each alone and all; none: only "
+                        "the raw/denoised sweep. The JSON's speedup is then the best lever's")
     q.add_argument("--plot", metavar="PNG", help="also write the log-log plot of relMSE against seconds")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(func=cmd_bench_quality)

@@ -661,12 +661,18 @@ class RenderSettings(StrictModel):
         (960, 540), description="Image width and height in pixels.")
     spp: int = Field(16, gt=0, le=65536, description="Samples per pixel (split across motion-blur samples).")
     max_depth: int = Field(6, ge=1, le=64, description="Maximum path depth.")
+    rr_depth: int = Field(5, ge=1, le=64, description="Path depth from which Russian roulette may end a path "
+                          "(with probability 1 - min(throughput, 0.95), unbiased; Mitsuba's path default).")
     clamp: float = Field(CLAMP_DEFAULT, ge=0, description="Firefly control: the largest channel value of a sample's indirect radiance (everything after its first scattering), like Arnold's indirect_sample_clamp; 0 disables it.")
     motion_blur: MotionBlur = Field(default_factory=MotionBlur, description="Motion blur.")
     filter: Literal["box", "gaussian", "blackman-harris"] = Field(
         "box", description="Pixel reconstruction filter of the beauty, AOVs and mattes, by importance sampling "
         "(each sample's weight 1, radius 1.5 px for gaussian (sigma 0.5 px) and blackman-harris): what the "
         "denoiser sees.")
+    sampler: Literal["sobol", "independent"] = Field(
+        "sobol", description="Random numbers of the film, lens and first surface's light and BSDF samples: each "
+        "pixel's Owen-scrambled Sobol sequence (stratified: the same estimate with less noise at a given spp; "
+        "docs/simplification.md), or independent ones (every frame before render.sampler existed).")
     adaptive: Adaptive = Field(default_factory=Adaptive, description="Adaptive sampling (off by default).")
     simplify: Simplify = Field(default_factory=Simplify, description="Stochastic simplification (off by default).")
     denoise: bool = Field(True, description="Write a `denoised` layer (Intel Open Image Denoise guided by the "

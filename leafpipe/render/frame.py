@@ -553,9 +553,10 @@ def _render_samples(job: _Job, frame: int, clock: _Clock):
         if adaptive:
             sums.add_mean(_adaptive_subframe(job, frame, k, len(offsets), clock))
             continue
+        sequence = (frame_seed(shot.seed, frame, "sobol"), sum(spps[:k])) if r.sampler == "sobol" else None
         for i, (p0, p1) in enumerate(tiles(info.width * info.height, spps[k])):
             tile = render_tile(job.scene, job.integrator, info.width, info.height, p0, p1, spps[k],
-                               frame_seed(shot.seed, frame, k, i), pixel_filter=r.filter)
+                               frame_seed(shot.seed, frame, k, i), pixel_filter=r.filter, sequence=sequence)
             clock.lap("render")
             sums.add(tile, p0, p1, spps[k])
             clock.lap("aov")
@@ -570,11 +571,12 @@ def _adaptive_subframe(job: _Job, frame: int, k: int, n_sub: int, clock: _Clock)
 
     shot, info = job.loaded.shot, job.info
 
-    def trace(pixels, spp, tag):
+    def trace(pixels, spp, tag, first_index):
         clock.lap("aov")
+        sequence = (frame_seed(shot.seed, frame, k), first_index) if shot.render.sampler == "sobol" else None
         tile = render_tile(job.scene, job.integrator, info.width, info.height, 0, 0, spp,
                            frame_seed(shot.seed, frame, f"{k}:a{tag[0]}", tag[1]),
-                           pixel_filter=shot.render.filter, pixels=pixels)
+                           pixel_filter=shot.render.filter, pixels=pixels, sequence=sequence)
         clock.lap("render")
         return tile
 

@@ -92,9 +92,10 @@ def render_subframe(trace, width: int, height: int, p: AdaptivePlan, n_leaves: i
     """The samples of one sub-frame by adaptive sampling (module docstring).
 
     Args:
-        trace: ``trace(pixels, spp, tag) -> tile`` traces ``spp`` samples of each of the row-major
-            ``pixels`` (numpy) with the seed of ``tag`` (``(pass, tile)``), returning
-            :func:`.integrator.render_tile`'s records.
+        trace: ``trace(pixels, spp, tag, first_index) -> tile`` traces ``spp`` samples of each of
+            the row-major ``pixels`` (numpy) with the seed of ``tag`` (``(pass, tile)``), the
+            pixels' samples before them being ``first_index`` (every pixel of a pass has the same),
+            returning :func:`.integrator.render_tile`'s records.
         width, height: the image.
         p: the sub-frame's :class:`AdaptivePlan`.
         n_leaves: leaves of the scene (the Cryptomatte manifest's seen leaves).
@@ -112,14 +113,16 @@ def render_subframe(trace, width: int, height: int, p: AdaptivePlan, n_leaves: i
     active = np.ones(n_pix, bool)
     spp = p.first
     err = np.zeros(n_pix)
+    done = 0                    # samples of each active pixel so far
     for j in range(p.passes + 1):
         pixels = np.flatnonzero(active)
         step = max(1, tile_samples // spp)
         for t, p0 in enumerate(range(0, len(pixels), step)):
             px = pixels[p0:p0 + step]
-            tile = trace(px, spp, (j, t))
+            tile = trace(px, spp, (j, t), done)
             sums.add(tile, 0, 0, spp, pixels=px)
             half[px] += _block_sum(_even(tile["rgb"], spp), spp)
+        done += spp
         err = error_estimate(sums.rgb, half, sums.samples)
         if j == p.passes:
             break

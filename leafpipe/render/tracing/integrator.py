@@ -202,9 +202,10 @@ def _make_class():
             L, valid, _ = self.trace(scene, sampler, ray, active)
             return L, valid, []
 
-        def trace(self, scene, sampler, ray, active=True):
-            """``(radiance, valid, SampleAovs or None)`` of the camera rays ``ray``."""
-            return _trace(self, scene, sampler, mi.Ray3f(ray), mi.Bool(active))
+        def trace(self, scene, sampler, ray, active=True, first=None):
+            """``(radiance, valid, SampleAovs or None)`` of the camera rays ``ray``; ``first =
+            (emitter 2-D, BSDF 1-D, BSDF 2-D)`` replaces the sampler's draws at the first vertex."""
+            return _trace(self, scene, sampler, mi.Ray3f(ray), mi.Bool(active), first)
 
     return _Leafpipe
 
@@ -233,8 +234,9 @@ def _null(bs):
 
 
 @dr.syntax
-def _trace(integ, scene, sampler, ray, active):
-    """The symbolic loop of :class:`LeafpipeIntegrator` (``path`` plus AOVs and the clamp)."""
+def _trace(integ, scene, sampler, ray, active, u_first=None):
+    """The symbolic loop of :class:`LeafpipeIntegrator` (``path`` plus AOVs and the clamp); ``u_first``
+    (or None): the samples of the first vertex, drawn by the caller (:mod:`.qmc`)."""
     import mitsuba as mi
 
     ctx, held = integ.context, integ.held_scene
@@ -295,6 +297,8 @@ def _trace(integ, scene, sampler, ray, active):
             active_next &= ~hold
         active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
         u_em = sampler.next_2d()
+        if dr.hint(u_first is not None, mode="scalar"):
+            u_em = dr.select(depth == 0, u_first[0], u_em)
         if dr.hint(holdouts, mode="scalar"):        # ... and gives the shadow layer its two direct lights
             lit, free = _holdout_light(scene, held, ctx, si, bsdf, bsdf_ctx, u_em, hold)
             shadow_lit = dr.select(hold, lit, shadow_lit)
@@ -314,7 +318,10 @@ def _trace(integ, scene, sampler, ray, active):
         L_indirect += dr.select(scatters > 0, Lr, 0.0)
 
         # BSDF sampling; its null-or-not decides where the AOV ray stops.
-        bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), valid)
+        u_lobe, u_dir = sampler.next_1d(), sampler.next_2d()
+        if dr.hint(u_first is not None, mode="scalar"):
+            u_lobe, u_dir = dr.select(depth == 0, u_first[1], u_lobe), dr.select(depth == 0, u_first[2], u_dir)
+        bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, u_lobe, u_dir, valid)
         null = _null(bs)
         first = aov_open & valid & ~null
         if dr.hint(ctx is not None, mode="scalar"):
@@ -556,8 +563,15 @@ def tiles(n_pix: int, spp: int) -> list[tuple[int, int]]:
     return [(p0, min(n_pix, p0 + step)) for p0 in range(0, n_pix, step)]
 
 
+def _lens_sample(sampler, qmc):
+    """The lens sample: the independent sampler's draw, replaced by the Sobol pair with ``qmc``."""
+    u = sampler.next_2d()
+    return u if qmc is None else qmc.pair("lens")
+
+
 def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int, spp: int, seed: int,
-                pixel_filter: str = "box", pixels: np.ndarray | None = None) -> dict:
+                pixel_filter: str = "box", pixels: np.ndarray | None = None,
+                sequence: tuple[int, int] | None = None) -> dict:
     """Trace ``spp`` samples of pixels ``pix0 .. pix1-1`` (row-major), samples of a pixel consecutive.
 
     Camera rays are offset from the pixel centre by the pixel filter's density
@@ -565,6 +579,10 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
     has one; ``seed`` fixes every random number (the sampler of lane ``i`` is seeded from
     ``(seed, i)``), so a tile depends only on its arguments. ``pixels`` (row-major indices, numpy)
     replaces the range ``pix0 .. pix1-1`` (adaptive sampling's active pixels, :mod:`.adaptive`).
+    ``sequence = (seed, first index)`` (``render.sampler: sobol``) draws the film, lens and first
+    surface's emitter and BSDF samples from each pixel's Owen-scrambled Sobol sequence
+    (:mod:`.qmc`) instead, sample ``s`` of a pixel at index ``first index + s``: the sequence
+    depends on the pixel and ``seed``, not on the tile.
 
     Returns:
         evaluated Dr.Jit per-sample arrays (``n = (pix1 - pix0) * spp`` entries): ``rgb``
@@ -587,7 +605,15 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
         pix = lane_pix + dr.opaque(mi.UInt32, pix0)
     else:
         pix = dr.gather(mi.UInt32, mi.UInt32(np.asarray(pixels, np.uint32)), lane_pix)
+    qmc = None
+    if sequence is not None:                        # render.sampler: sobol (its seed, the first index)
+        from leafpipe.render.tracing.qmc import SobolPixelSamples
+
+        index = dr.arange(mi.UInt32, n) % dr.opaque(mi.UInt32, spp) + dr.opaque(mi.UInt32, int(sequence[1]))
+        qmc = SobolPixelSamples(pix, index, sequence[0])
     jitter = sampler.next_2d()
+    if qmc is not None:
+        jitter = qmc.pair("pixel")
     px, py = mi.Float(pix % width), mi.Float(pix // width)
     if pixel_filter == "box":       # today's bits: the jitter added to the pixel's corner
         pos = mi.Point2f((px + jitter.x) / width, (py + jitter.y) / height)
@@ -597,13 +623,14 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
     sensor = scene.sensors()[0]
     ctx = integrator.context
     if ctx is not None and ctx.own_rays:             # a camera.usd camera: its offsets and animated lens
-        aperture = sampler.next_2d()
+        aperture = _lens_sample(sampler, qmc)
         sampler.next_1d()                            # the wavelength sample Mitsuba's sensors draw
         ray, weight = camera_rays(ctx, pos, aperture), 1.0
     else:
-        aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Point2f(0.5)
+        aperture = _lens_sample(sampler, qmc) if sensor.needs_aperture_sample() else mi.Point2f(0.5)
         ray, weight = sensor.sample_ray(0.0, sampler.next_1d(), pos, aperture)
-    L, _, aovs = integrator.trace(scene, sampler, ray)
+    first = None if qmc is None else (qmc.pair("emitter"), qmc.pair("bsdf_1d").x, qmc.pair("bsdf"))
+    L, _, aovs = integrator.trace(scene, sampler, ray, first=first)
     L = L * weight
     out = {"rgb": L}
     if aovs is not None:

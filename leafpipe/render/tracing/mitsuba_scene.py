@@ -239,7 +239,7 @@ def build_scene(loaded_shot, n_leaves: int, sim_static=None, leaf_instance: bool
     # 2. Integrator, sensor, light rig and the static geometry: ground, trunks, set.
     d: dict = {"type": "scene",
                "integrator": {"type": "leafpipe", "max_depth": int(shot.render.max_depth),
-                              "clamp": float(shot.render.clamp)},
+                              "rr_depth": int(shot.render.rr_depth), "clamp": float(shot.render.clamp)},
                "sensor": sensor_dict(shot, shot.frames.start, shot.render.spp, loaded_shot.base_dir),
                "sky": emitter}
     objects = _static_objects(shot, set_shapes, bark_meshes(loaded_shot), terrain, floor)
