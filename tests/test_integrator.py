@@ -89,6 +89,23 @@ def test_same_samples_as_path(backend_name, tmp_path):
         assert abs(q.mean() / p.mean() - 1.0) < 1e-3
 
 
+def test_russian_roulette_depth_is_paths_and_reaches_the_scene(backend_name, tmp_path):
+    # render.rr_depth goes into the scene's integrator, and with roulette from the first bounce on
+    # (rr_depth 1: most paths ended early, their survivors weighted up) the loop still traces
+    # Mitsuba's path's samples with the same rr_depth, pixel for pixel, and a different image from
+    # rr_depth 5. Bugs caught: the shot's value dropped, roulette's probability or weight not path's.
+    from leafpipe.render.tracing.mitsuba_scene import build_scene
+
+    loaded = load(write_shot(tmp_path / "r.yaml", render=f"{{resolution: [{W}, {H}], rr_depth: 2}}"))
+    assert "rr_depth=2" in str(build_scene(loaded, 0, None)[0].integrator())
+    scene = _scene(tmp_path, Quads(_canopy(), tint=(0.6, 0.35, 0.1)))
+    p = _render(scene, {"type": "path", "max_depth": 4, "rr_depth": 1}, 16, 5)
+    q = _render(scene, {"type": "leafpipe", "max_depth": 4, "rr_depth": 1, "clamp": 0.0}, 16, 5)
+    q5 = _render(scene, {"type": "leafpipe", "max_depth": 4, "rr_depth": 5, "clamp": 0.0}, 16, 5)
+    assert (np.abs(q - p) <= 1e-4 * np.abs(p) + 1e-6).mean() > 0.99
+    assert (np.abs(q5 - q) > 1e-3 * np.abs(q5) + 1e-6).mean() > 0.05
+
+
 def test_aovs_come_from_the_beauty_samples_and_follow_the_mask(backend_name, tmp_path):
     # One leaf facing the camera: the coverage of the one-pass AOVs is the atlas silhouette (the old
     # separate AOV pass, an independent implementation, gives the same coverage within MC error),

@@ -147,15 +147,16 @@ def _frame(tmp_path, name: str, *extra):
 def test_sobol_frame_is_the_independent_estimate_with_less_error(tmp_path, llvm):
     """The default shot's frame 1060 at 48x27: the Sobol frame's mean luminance within 1.5 % of a
     256-spp independent one, and its relMSE against it below the independent frame's at 16 spp.
-    Bugs caught: a sample drawn twice from the same dimension (a biased image), the first vertex's
-    samples not used (no gain)."""
+    Bugs caught: a Sobol coordinate used for two dimensions of one path (a biased image), the
+    setting not reaching the render (the same image, measured: equal relMSE fails)."""
     from leafpipe.bench.measure import bias, rel_mse
 
     def rgb(ch):
         return np.stack([ch[c] for c in "RGB"], -1).astype(np.float64)
 
-    ref = rgb(_frame(tmp_path, "ref", "--spp", "256"))
-    indep = rgb(_frame(tmp_path, "indep", "--spp", "16"))
-    sob = rgb(_frame(tmp_path, "sobol", "--spp", "16", "-D", "render.sampler=sobol"))
+    ind = ("-D", "render.sampler=independent")
+    ref = rgb(_frame(tmp_path, "ref", "--spp", "256", *ind))
+    indep = rgb(_frame(tmp_path, "indep", "--spp", "16", *ind))
+    sob = rgb(_frame(tmp_path, "sobol", "--spp", "16"))            # the default
     assert abs(bias(sob, ref)) < 0.015
     assert rel_mse(sob, ref) < rel_mse(indep, ref)

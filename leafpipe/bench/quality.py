@@ -148,12 +148,19 @@ def plot(report: dict, path) -> None:
     from leafpipe.atomic import atomic_output
 
     rows = report["rows"]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    for key, label, marker in (("raw", "raw beauty", "o"), ("denoised", "denoised (OIDN)", "s")):
+    fig, ax = plt.subplots(figsize=(7.2, 4.8) if report.get("levers") else (6.4, 4.2), dpi=120)
+    for key, label, marker in (("raw", "raw beauty (plain)", "o"), ("denoised", "denoised (OIDN)", "s")):
         t, e = [r[f"seconds_{key}"] for r in rows], [r[f"relmse_{key}"] for r in rows]
         ax.loglog(t, e, marker=marker, label=label)
         for r, x, y in zip(rows, t, e, strict=True):
             ax.annotate(str(r["spp"]), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    for name, lever in (report.get("levers") or {}).items():      # each lever's curve, best first in the legend
+        if name in ("plain", "denoise"):
+            continue
+        pts = [(r["seconds"], r["relmse"]) for r in lever["rows"]]     # in sweep order (spp or threshold)
+        sp = lever.get("speedup")
+        ax.loglog(*zip(*pts, strict=True), marker=".", linewidth=1,
+                  label=f"{name}" + (f" ({sp:.2f}x)" if sp else " (never reaches the target)"))
     ax.axhline(report["target_relmse"], color="grey", linestyle="--", linewidth=1,
                label=f"target relMSE {report['target_relmse']:.3g}")
     w, h = report["resolution"]
@@ -164,7 +171,7 @@ def plot(report: dict, path) -> None:
     ax.set_xlabel("seconds per frame")
     ax.set_ylabel("relMSE vs reference")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7 if report.get("levers") else 8)
     fig.tight_layout()
     with atomic_output(path) as tmp:
         fig.savefig(tmp, format="png")
