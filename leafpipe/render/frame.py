@@ -553,7 +553,7 @@ def _render_samples(job: _Job, frame: int, clock: _Clock):
         if adaptive:
             sums.add_mean(_adaptive_subframe(job, frame, k, len(offsets), clock))
             continue
-        sequence = (frame_seed(shot.seed, frame, "sobol"), sum(spps[:k])) if r.sampler == "sobol" else None
+        sequence = _sobol_sequence(shot, frame, "sobol", sum(spps[:k]))
         for i, (p0, p1) in enumerate(tiles(info.width * info.height, spps[k])):
             tile = render_tile(job.scene, job.integrator, info.width, info.height, p0, p1, spps[k],
                                frame_seed(shot.seed, frame, k, i), pixel_filter=r.filter, sequence=sequence)
@@ -561,6 +561,13 @@ def _render_samples(job: _Job, frame: int, clock: _Clock):
             sums.add(tile, p0, p1, spps[k])
             clock.lap("aov")
     return sums
+
+
+def _sobol_sequence(shot, frame: int, key, first_index: int):
+    """``render_tile``'s ``sequence`` (seed of ``(shot seed, frame, key)``, first sample index) with
+    ``render.sampler: sobol``, else None: one sequence per frame (key ``"sobol"``), or per
+    sub-frame under adaptive sampling (key ``k``), whose sub-frames take as many samples as they need."""
+    return (frame_seed(shot.seed, frame, key), int(first_index)) if shot.render.sampler == "sobol" else None
 
 
 def _adaptive_subframe(job: _Job, frame: int, k: int, n_sub: int, clock: _Clock):
@@ -573,7 +580,7 @@ def _adaptive_subframe(job: _Job, frame: int, k: int, n_sub: int, clock: _Clock)
 
     def trace(pixels, spp, tag, first_index):
         clock.lap("aov")
-        sequence = (frame_seed(shot.seed, frame, k), first_index) if shot.render.sampler == "sobol" else None
+        sequence = _sobol_sequence(shot, frame, k, first_index)
         tile = render_tile(job.scene, job.integrator, info.width, info.height, 0, 0, spp,
                            frame_seed(shot.seed, frame, f"{k}:a{tag[0]}", tag[1]),
                            pixel_filter=shot.render.filter, pixels=pixels, sequence=sequence)

@@ -563,10 +563,11 @@ def tiles(n_pix: int, spp: int) -> list[tuple[int, int]]:
     return [(p0, min(n_pix, p0 + step)) for p0 in range(0, n_pix, step)]
 
 
-def _lens_sample(sampler, qmc):
-    """The lens sample: the independent sampler's draw, replaced by the Sobol pair with ``qmc``."""
+def _draw_2d(sampler, qmc, pair: str):
+    """A 2-D sample: the independent sampler's draw (always drawn, so its stream is the same either
+    way), replaced by the Sobol pair ``pair`` with ``qmc``."""
     u = sampler.next_2d()
-    return u if qmc is None else qmc.pair("lens")
+    return u if qmc is None else qmc.pair(pair)
 
 
 def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int, spp: int, seed: int,
@@ -611,9 +612,7 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
 
         index = dr.arange(mi.UInt32, n) % dr.opaque(mi.UInt32, spp) + dr.opaque(mi.UInt32, int(sequence[1]))
         qmc = SobolPixelSamples(pix, index, sequence[0])
-    jitter = sampler.next_2d()
-    if qmc is not None:
-        jitter = qmc.pair("pixel")
+    jitter = _draw_2d(sampler, qmc, "pixel")
     px, py = mi.Float(pix % width), mi.Float(pix // width)
     if pixel_filter == "box":       # today's bits: the jitter added to the pixel's corner
         pos = mi.Point2f((px + jitter.x) / width, (py + jitter.y) / height)
@@ -623,11 +622,11 @@ def render_tile(scene, integrator, width: int, height: int, pix0: int, pix1: int
     sensor = scene.sensors()[0]
     ctx = integrator.context
     if ctx is not None and ctx.own_rays:             # a camera.usd camera: its offsets and animated lens
-        aperture = _lens_sample(sampler, qmc)
+        aperture = _draw_2d(sampler, qmc, "lens")
         sampler.next_1d()                            # the wavelength sample Mitsuba's sensors draw
         ray, weight = camera_rays(ctx, pos, aperture), 1.0
     else:
-        aperture = _lens_sample(sampler, qmc) if sensor.needs_aperture_sample() else mi.Point2f(0.5)
+        aperture = _draw_2d(sampler, qmc, "lens") if sensor.needs_aperture_sample() else mi.Point2f(0.5)
         ray, weight = sensor.sample_ray(0.0, sampler.next_1d(), pos, aperture)
     first = None if qmc is None else (qmc.pair("emitter"), qmc.pair("bsdf_1d").x, qmc.pair("bsdf"))
     L, _, aovs = integrator.trace(scene, sampler, ray, first=first)
